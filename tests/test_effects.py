@@ -68,3 +68,20 @@ def test_camera_distortion_observation():
     err = np.hypot(seen.x0 - track.x0, seen.y0 - track.y0)
     assert err.max() > 0.01  # metres near the tank edge
     assert CameraDistortion(size=0.0, cameras=eff.cameras).observe(track).equals(track)
+
+
+def test_composed_kernels_are_cached_across_instances():
+    """Two instances of one effect share the compiled chain (no recompile per simulation)."""
+    from pipeline.model.extensions import SimulationContext, compose_hooks
+    from pipeline.model.params import FishParams
+
+    params = FishParams()
+    context = SimulationContext(
+        coefficients=dict(params.hydro.values("identified")),
+        tail_beat_frequency=2.27, xi_deg=70.0, stiffness=1.0,
+        fluid_density=params.conventions.fluid_density, body=params.body,
+    )
+    first = compose_hooks([make_effect("joint_damping", 1.0)], context)
+    second = compose_hooks([make_effect("joint_damping", 2.0)], context)
+    assert first[0] is second[0] and first[1] is second[1]
+    assert not np.array_equal(first[2], second[2])

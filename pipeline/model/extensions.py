@@ -20,6 +20,8 @@ compiled chain by the extensions' kernel identities.
 
 from __future__ import annotations
 
+import inspect
+
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -80,6 +82,21 @@ class ModelExtension:
 _CACHE: dict[tuple, tuple] = {}
 
 
+def _kernel(extension: ModelExtension, name: str) -> Any:
+    """The extension's numba kernel as stored, not as bound through the instance.
+
+    A numba dispatcher kept as a class attribute is a descriptor: reading it through an
+    instance returns a fresh bound method every time, so keying the cache on it would
+    miss (and recompile for ~2 s) on every simulation.  ``inspect.getattr_static``
+    returns the dispatcher itself; the cache key holds the object (not its ``id``) so a
+    garbage-collected kernel's id can never alias a new one.
+    """
+    k = inspect.getattr_static(extension, name, None)
+    if isinstance(k, staticmethod):
+        k = k.__func__
+    return k
+
+
 def _chain_force(f, hp0, hp1, es0, es1, rest):
     @nb.njit
     def chained(t, p, pd, r, v, th, thd, J, hp, es, Q, esd):
@@ -113,26 +130,28 @@ def compose_hooks(
             raise ValueError(f"extension {e.name}: initial_state has {s.size} != n_states")
     hp_off = np.cumsum([0] + [p.size for p in packs])
     es_off = np.cumsum([0] + [s.size for s in states])
-    drives = [i for i, e in enumerate(extensions) if e.drive_kernel is not None]
+    drive_kernels = [_kernel(e, "drive_kernel") for e in extensions]
+    force_kernels = [_kernel(e, "force_kernel") for e in extensions]
+    drives = [i for i, k in enumerate(drive_kernels) if k is not None]
     if len(drives) > 1:
         names = [extensions[i].name for i in drives]
         raise ValueError(f"at most one drive extension at a time, got {names}")
     key = tuple(
-        (id(e.drive_kernel), id(e.force_kernel), int(hp_off[i]), int(hp_off[i + 1]),
+        (drive_kernels[i], force_kernels[i], int(hp_off[i]), int(hp_off[i + 1]),
          int(es_off[i]), int(es_off[i + 1]))
-        for i, e in enumerate(extensions)
+        for i in range(len(extensions))
     )
     if key not in _CACHE:
         force = noop_force_hook
         for i in reversed(range(len(extensions))):
-            k = extensions[i].force_kernel
+            k = force_kernels[i]
             if k is not None:
                 force = _chain_force(k, hp_off[i], hp_off[i + 1], es_off[i], es_off[i + 1], force)
         drive = noop_drive_hook
         if drives:
             i = drives[0]
             drive = _offset_drive(
-                extensions[i].drive_kernel, hp_off[i], hp_off[i + 1], es_off[i], es_off[i + 1]
+                drive_kernels[i], hp_off[i], hp_off[i + 1], es_off[i], es_off[i + 1]
             )
         _CACHE[key] = (drive, force)
     drive, force = _CACHE[key]
