@@ -21,7 +21,6 @@ compiled chain by the extensions' kernel identities.
 from __future__ import annotations
 
 import inspect
-
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
