@@ -152,3 +152,46 @@ def test_parallel_fit_on_dask_matches_serial(ident_exp):
     dask = GreyBoxIdentifier(["cd3"], scheduler="inprocess", n_jobs=2, **kw).fit(
         [ident_exp, other])
     assert dask.coef_["cd3"] == pytest.approx(serial.coef_["cd3"], rel=1e-9)
+
+
+# ----------------------------------------------------------------------------- bootstrap
+def test_get_params_round_trips(fitted):
+    clone = GreyBoxIdentifier(**fitted.get_params())
+    assert clone.get_params() == fitted.get_params()
+
+
+def test_block_bootstrap_interval_covers_truth_and_is_honest(ident_exp):
+    from pipeline.identification.bootstrap import bootstrap
+
+    est = GreyBoxIdentifier(["cd3", "cd0"], start=TRUE | {"cd3": 3.0, "cd0": 3.0}).fit(
+        [ident_exp])
+    boot = bootstrap(est, [ident_exp], n_replicates=12, random_state=1)
+    assert boot.method == "blocks" and boot.samples.shape == (12, 2)
+    assert boot.n_failed == 0
+    lo, hi = boot.interval["cd3"]
+    # the spread is real (the replicates differ) and the interval holds the fit and truth
+    assert boot.std["cd3"] > 0
+    assert lo <= est.coef_["cd3"] <= hi
+    width = hi - lo
+    assert lo - width <= TRUE["cd3"] <= hi + width
+    # the original estimator is untouched and the summary is JSON-ready
+    assert est.coef_["cd3"] == pytest.approx(est.x_[0])
+    d = boot.to_dict()
+    json.dumps(d)
+    assert set(d["interval"]) == {"cd3", "cd0"}
+    assert list(boot.to_pandas().columns) == ["cd3", "cd0"]
+
+
+def test_bootstrap_over_trials_resamples_experiments(ident_exp):
+    from pipeline.identification.bootstrap import bootstrap
+
+    others = [_experiment("JN1", w, 70.0, 20 + w, duration=6.0) for w in (20, 24)]
+    exps = [ident_exp, *others]
+    est = GreyBoxIdentifier(["cd3"], max_nfev=10).fit(exps)
+    boot = bootstrap(est, exps, n_replicates=6, random_state=2)
+    assert boot.method == "trials"
+    assert np.isfinite(boot.samples).all()
+    with pytest.raises(ValueError, match="blocks"):
+        bootstrap(est, [ident_exp], method="trials", n_replicates=4)
+    with pytest.raises(ValueError, match="fitted"):
+        bootstrap(GreyBoxIdentifier(["cd3"]), exps, n_replicates=4)

@@ -50,6 +50,12 @@ def build_parser() -> argparse.ArgumentParser:
                     choices=["vx", "vy", "x0", "y0", "v"])
     ap.add_argument("--multi-start", type=int, default=0, help="extra random starts")
     ap.add_argument("--max-nfev", type=int, default=60)
+    ap.add_argument("--bootstrap", type=int, default=0, metavar="N",
+                    help="bootstrap replicates for intervals (0 = off; 50 is a usual "
+                         "choice; each refit costs a few fits' worth of simulations)")
+    ap.add_argument("--bootstrap-method", default="auto", choices=["auto", "trials", "blocks"],
+                    help="resample trials (>= 3 trials) or residual blocks of one tail-beat "
+                         "cycle (any number, default for 1-2 trials)")
     ap.add_argument("--workers", type=int, default=1, help="parallel simulation processes")
     ap.add_argument("--scheduler", default=None,
                     help="Dask scheduler address (tcp://host:port) for the simulations; "
@@ -76,14 +82,24 @@ def main(argv: Sequence[str] | None = None) -> int:
                                 multi_start=args.multi_start, max_nfev=args.max_nfev,
                                 n_jobs=args.workers, scheduler=args.scheduler, params=params)
         est.fit(ident)
+        boot = None
+        if args.bootstrap:
+            from pipeline.identification.bootstrap import bootstrap
+
+            boot = bootstrap(est, ident, n_replicates=args.bootstrap,
+                             method=args.bootstrap_method, n_jobs=args.workers,
+                             scheduler=args.scheduler)
     except (PipelineError, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     out = est.to_dict()
+    if boot is not None:
+        out["bootstrap"] = boot.to_dict()
     inputs = [Path(args.states) / f"{e.trial_id}.csv" for e in ident]
     inputs += [Path(args.videos) / f"{e.trial_id}.json" for e in ident]
     out["provenance"] = provenance(inputs, free=free, fixed=fixed, outputs=args.outputs,
-                                   multi_start=args.multi_start)
+                                   multi_start=args.multi_start, bootstrap=args.bootstrap,
+                                   bootstrap_method=args.bootstrap_method)
     out["experiment_settings"] = {
         e.trial_id: {"joint": e.joint, "ks_gmm_per_deg": e.ks_gmm_per_deg, "xi_deg": e.xi_deg,
                      "omega": e.omega, "tail_beat_frequency": e.tail_beat_frequency}

@@ -309,7 +309,38 @@ class GreyBoxIdentifier:
             J[:, j] = (rj - r0) / (signs[j] * steps[j])
         return J
 
+    def _solve(self, x0: np.ndarray, experiments: list[Experiment]) -> Any:
+        return least_squares(
+            self._residuals, x0, jac=self._jacobian, bounds=(self._lo, self._hi),
+            method="trf", x_scale="jac", max_nfev=self.max_nfev,
+            args=(experiments,), ftol=1e-8, xtol=1e-8, gtol=1e-8,
+        )
+
     # ---- public API ---------------------------------------------------------------------
+    _PARAM_NAMES = ("free", "start", "bounds", "outputs", "sigma_floor", "diff_step",
+                    "max_nfev", "multi_start", "n_jobs", "scheduler", "extensions",
+                    "extension_params", "params", "random_state")
+
+    def get_params(self) -> dict[str, Any]:
+        """The ``__init__`` parameters (scikit-learn convention)."""
+        return {k: getattr(self, k) for k in self._PARAM_NAMES}
+
+    def fit_values(
+        self, experiments: Sequence[Experiment], x0: np.ndarray | None = None
+    ) -> tuple[np.ndarray, bool]:
+        """Least squares only (no Jacobian analysis, no report): (x, converged).
+
+        Used by the bootstrap, whose replicates start at the original solution ``x0``.
+        """
+        experiments = list(experiments)
+        self._setup()
+        self.history_ = FitHistory()
+        self._cache = None
+        self._pool = None
+        start = self.start_ if x0 is None else self._inside(np.asarray(x0, float))
+        sol = self._solve(start, experiments)
+        return sol.x, bool(sol.status > 0) and self.history_.n_diverged == 0
+
     def fit(self, experiments: Sequence[Experiment]) -> GreyBoxIdentifier:
         """Estimate the free coefficients jointly on ``experiments``."""
         experiments = list(experiments)
@@ -336,11 +367,7 @@ class GreyBoxIdentifier:
         best = None
         self.starts_ = []
         for x0 in starts:
-            sol = least_squares(
-                self._residuals, x0, jac=self._jacobian, bounds=(self._lo, self._hi),
-                method="trf", x_scale="jac", max_nfev=self.max_nfev,
-                args=(experiments,), ftol=1e-8, xtol=1e-8, gtol=1e-8,
-            )
+            sol = self._solve(x0, experiments)
             self.starts_.append({"start": x0.tolist(), "cost": float(sol.cost),
                                  "x": sol.x.tolist(), "status": int(sol.status)})
             if best is None or sol.cost < best.cost:

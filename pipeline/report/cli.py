@@ -238,6 +238,18 @@ def cmd_report(args) -> int:
             f"{_fmt(fit['std_autocorrelation_corrected'].get(n))} | {_fmt(paper[n])} | "
             f"{', '.join(note)} |")
     lines += [""]
+    boot = fit.get("bootstrap")
+    if boot:
+        pct = 100 * boot["level"]
+        lines += [f"Bootstrap ({boot['label']}; {boot['n_replicates']} replicates, "
+                  f"{boot['n_failed']} failed): {pct:.0f} % intervals", "",
+                  "| coefficient | λ* | interval | bootstrap std | replicates at a bound |",
+                  "|---|---|---|---|---|"]
+        for n, (a, b) in boot["interval"].items():
+            lines.append(f"| {n} | {_fmt(fit['coefficients'].get(n))} | [{_fmt(a)}, {_fmt(b)}] | "
+                         f"{_fmt(boot['std'].get(n))} | "
+                         f"{100 * boot['at_bound_fraction'].get(n, float('nan')):.0f} % |")
+        lines += [""]
     if ident.get("flat_directions"):
         lines += ["Flat directions (the data cannot fix these combinations):", ""]
         lines += [f"- {d['combination']} (σ/σmax = {d['singular_value_ratio']:.1e})"
