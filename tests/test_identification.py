@@ -195,3 +195,24 @@ def test_bootstrap_over_trials_resamples_experiments(ident_exp):
         bootstrap(est, [ident_exp], method="trials", n_replicates=4)
     with pytest.raises(ValueError, match="fitted"):
         bootstrap(GreyBoxIdentifier(["cd3"]), exps, n_replicates=4)
+
+
+def test_estimated_initial_heading_removes_a_start_heading_error(ident_exp):
+    import dataclasses
+
+    from pipeline.identification.greybox import heading_name
+
+    x, y, th = ident_exp.initial_pose
+    wrong = dataclasses.replace(ident_exp, initial_pose=(x, y, th + 0.02))
+    start = TRUE | {"cd3": 3.0}
+    measured = GreyBoxIdentifier(["cd3"], start=start).fit([wrong])
+    estimated = GreyBoxIdentifier(["cd3"], start=start, initial_heading="estimated").fit(
+        [wrong])
+    name = heading_name(ident_exp.trial_id)
+    assert estimated.coef_[name] == pytest.approx(-0.02, abs=0.004)
+    assert name not in estimated.coefficients_
+    # the nuisance takes the Vy offset the drag coefficient would otherwise absorb
+    assert estimated.cost_ < 0.5 * measured.cost_
+    assert abs(estimated.coef_["cd3"] - TRUE["cd3"]) <= abs(measured.coef_["cd3"] - TRUE["cd3"])
+    with pytest.raises(ValueError, match="initial_heading"):
+        GreyBoxIdentifier(["cd3"], initial_heading="guess").fit([wrong])

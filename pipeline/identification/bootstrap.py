@@ -144,14 +144,14 @@ def _refit_task(args: tuple) -> tuple[np.ndarray, bool]:
     """One replicate: refit from the solution, serially (a task of the executor)."""
     from pipeline.identification.greybox import GreyBoxIdentifier
 
-    settings, x0, experiments = args
+    settings, x0, names, experiments = args
     est = GreyBoxIdentifier(**settings)
     try:
-        x, ok = est.fit_values(experiments, x0)
+        values, ok = est.fit_values(experiments, x0)
     except Exception as exc:  # a failed replicate is counted, never fatal
         log.warning("bootstrap replicate failed: %s", exc)
-        return np.full(len(x0), np.nan), False
-    return x, ok
+        return np.full(len(names), np.nan), False
+    return np.array([values[n] for n in names], float), ok
 
 
 def bootstrap(
@@ -196,7 +196,11 @@ def bootstrap(
     rng = np.random.default_rng(random_state)
     settings = estimator.get_params()
     settings.update(n_jobs=1, scheduler="serial", multi_start=0, max_nfev=max_nfev)
-    x0 = np.asarray(estimator.x_, float)
+    # the per-trial heading nuisances are refitted in each replicate but not reported:
+    # under trial resampling they are not the same parameters from one replicate to another
+    names = [n for n in estimator.names_ if not n.startswith("heading_offset[")]
+    x0 = dict(estimator.coef_)
+    cols = [estimator.names_.index(n) for n in names]
     fitted = [estimator.predict(e) for e in experiments] if method == "blocks" else None
     tasks = []
     for _ in range(n_replicates):
@@ -205,7 +209,7 @@ def bootstrap(
             data = [experiments[i] for i in idx]
         else:
             data = _replicate_blocks(experiments, fitted, estimator.outputs, rng)
-        tasks.append((settings, x0, data))
+        tasks.append((settings, x0, names, data))
     from tqdm.auto import tqdm
 
     with executor(scheduler, workers=n_jobs) as pool:
@@ -216,14 +220,14 @@ def bootstrap(
             results = pool.map(_refit_task, tasks)
     samples = np.array([r[0] for r in results], float)
     n_failed = int(sum(not r[1] for r in results))
-    lo, hi = estimator._lo, estimator._hi
+    lo, hi = estimator._lo[cols], estimator._hi[cols]
     span = hi - lo
     at_bound = {}
-    for j, name in enumerate(estimator.names_):
+    for j, name in enumerate(names):
         col = samples[:, j]
         good = np.isfinite(col)
         near = (col[good] - lo[j] <= 1e-4 * span[j]) | (hi[j] - col[good] <= 1e-4 * span[j])
         at_bound[name] = float(near.mean()) if good.any() else float("nan")
-    return BootstrapResult(method=method, names=list(estimator.names_), samples=samples,
-                           estimate=x0.copy(), level=level, at_bound_fraction=at_bound,
-                           n_failed=n_failed)
+    return BootstrapResult(method=method, names=names, samples=samples,
+                           estimate=np.array([x0[n] for n in names], float), level=level,
+                           at_bound_fraction=at_bound, n_failed=n_failed)

@@ -50,6 +50,9 @@ def build_parser() -> argparse.ArgumentParser:
                     choices=["vx", "vy", "x0", "y0", "v"])
     ap.add_argument("--multi-start", type=int, default=0, help="extra random starts")
     ap.add_argument("--max-nfev", type=int, default=60)
+    ap.add_argument("--initial-heading", default="measured", choices=["measured", "estimated"],
+                    help="start heading of each simulation: the trial's first measured "
+                         "heading, or that plus a fitted per-trial offset (nuisance)")
     ap.add_argument("--bootstrap", type=int, default=0, metavar="N",
                     help="bootstrap replicates for intervals (0 = off; 50 is a usual "
                          "choice; each refit costs a few fits' worth of simulations)")
@@ -80,7 +83,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         ident, _ = select_identification(exps, args.trials)
         est = GreyBoxIdentifier(free, start=start, outputs=args.outputs,
                                 multi_start=args.multi_start, max_nfev=args.max_nfev,
-                                n_jobs=args.workers, scheduler=args.scheduler, params=params)
+                                n_jobs=args.workers, scheduler=args.scheduler, params=params,
+                                initial_heading=args.initial_heading)
         est.fit(ident)
         boot = None
         if args.bootstrap:
@@ -98,7 +102,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     inputs = [Path(args.states) / f"{e.trial_id}.csv" for e in ident]
     inputs += [Path(args.videos) / f"{e.trial_id}.json" for e in ident]
     out["provenance"] = provenance(inputs, free=free, fixed=fixed, outputs=args.outputs,
-                                   multi_start=args.multi_start, bootstrap=args.bootstrap,
+                                   multi_start=args.multi_start,
+                                   initial_heading=args.initial_heading, bootstrap=args.bootstrap,
                                    bootstrap_method=args.bootstrap_method)
     out["experiment_settings"] = {
         e.trial_id: {"joint": e.joint, "ks_gmm_per_deg": e.ks_gmm_per_deg, "xi_deg": e.xi_deg,

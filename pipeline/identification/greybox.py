@@ -30,6 +30,7 @@ Numerics
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -98,7 +99,10 @@ def simulate_experiment(
 
 
 def _residual_block(args) -> tuple[np.ndarray, bool]:
-    exp, coefs, outputs, sigma_floor, params, extensions = args
+    exp, coefs, outputs, sigma_floor, params, extensions, heading_offset = args
+    if heading_offset:
+        x, y, th = exp.initial_pose
+        exp = dataclasses.replace(exp, initial_pose=(x, y, th + heading_offset))
     sim, diverged = simulate_experiment(exp, coefs, params=params, extensions=extensions)
     blocks = []
     for name in outputs:
@@ -154,6 +158,16 @@ class GreyBoxIdentifier:
         extra free parameters; ``setter(extensions, value)`` applies one.
     params : FishParams, optional
         the model's fixed physical parameters and conventions.
+    initial_heading : "measured" or "estimated"
+        start heading of each simulation: the measured first heading of the trial, or
+        that plus a per-trial offset fitted with the coefficients (bounded by
+        ``heading_bound_rad``).  The first heading is one noisy sample of the pose; an
+        error of 0.5 deg turns a 0.3 m/s swim into a 2.6 mm/s Vy offset, comparable to
+        the measurement noise, which the drag coefficients would otherwise absorb.
+        The offsets are nuisance parameters: in ``coef_`` as ``heading_offset[<id>]``
+        (rad), never in ``coefficients_``.
+    heading_bound_rad : float
+        bound of the fitted heading offsets (rad).
     random_state : int
     """
 
@@ -173,6 +187,8 @@ class GreyBoxIdentifier:
         extensions: Sequence[Any] = (),
         extension_params: dict[str, tuple[float, float, float, Callable]] | None = None,
         params: FishParams | None = None,
+        initial_heading: str = "measured",
+        heading_bound_rad: float = 0.05,
         random_state: int = 0,
     ) -> None:
         self.free = tuple(free)
@@ -188,15 +204,20 @@ class GreyBoxIdentifier:
         self.extensions = tuple(extensions)
         self.extension_params = extension_params
         self.params = params
+        self.initial_heading = initial_heading
+        self.heading_bound_rad = heading_bound_rad
         self.random_state = random_state
 
     # ---- set-up --------------------------------------------------------------------------
-    def _setup(self) -> None:
+    def _setup(self, experiments: Sequence[Experiment] = ()) -> None:
         params = self.params or FishParams()
         table = params.hydro.coefficients
         unknown = [n for n in self.free if n not in HYDRO_NAMES]
         if unknown:
             raise ValueError(f"unknown coefficient(s) {unknown}; known: {list(HYDRO_NAMES)}")
+        if self.initial_heading not in ("measured", "estimated"):
+            raise ValueError(f"initial_heading must be 'measured' or 'estimated', got "
+                             f"{self.initial_heading!r}")
         bad_out = [o for o in self.outputs if o not in ("vx", "vy", "x0", "y0", "v")]
         if bad_out:
             raise ValueError(f"unknown output(s) {bad_out}")
@@ -229,6 +250,16 @@ class GreyBoxIdentifier:
             x0.append(s)
             lo.append(a)
             hi.append(b)
+        # per-trial start-heading nuisances (one per distinct trial, shared by repeats)
+        self._heading_index: dict[str, int] = {}
+        if self.initial_heading == "estimated":
+            for e in experiments:
+                if e.trial_id not in self._heading_index:
+                    self._heading_index[e.trial_id] = len(names)
+                    names.append(heading_name(e.trial_id))
+                    x0.append(0.0)
+                    lo.append(-self.heading_bound_rad)
+                    hi.append(self.heading_bound_rad)
         self.names_ = names
         self._lo = np.asarray(lo, float)
         self._hi = np.asarray(hi, float)
@@ -278,10 +309,14 @@ class GreyBoxIdentifier:
             log.warning("a simulation diverged during the fit; penalised with a large residual")
         return out
 
+    def _heading_offset(self, x: np.ndarray, exp: Experiment) -> float:
+        i = self._heading_index.get(exp.trial_id)
+        return 0.0 if i is None else float(x[i])
+
     def _tasks(self, x: np.ndarray, experiments: Sequence[Experiment]) -> list:
         coefs, exts = self._coefficients(x)
-        return [(e, coefs, self.outputs, self.sigma_floor, self._params, exts)
-                for e in experiments]
+        return [(e, coefs, self.outputs, self.sigma_floor, self._params, exts,
+                 self._heading_offset(x, e)) for e in experiments]
 
     def _residuals(self, x: np.ndarray, experiments: Sequence[Experiment]) -> np.ndarray:
         key = tuple(np.round(x, 15))
@@ -294,19 +329,29 @@ class GreyBoxIdentifier:
     def _jacobian(self, x: np.ndarray, experiments: Sequence[Experiment]) -> np.ndarray:
         r0 = self._residuals(x, experiments)
         steps = self.diff_step * np.maximum(np.abs(x), 1e-2 * (self._hi - self._lo))
-        tasks, signs = [], []
+        heading_steps = 1e-3 * self.heading_bound_rad
+        # row range of each experiment's block in the residual vector
+        sizes = [e.t.size * len(self.outputs) for e in experiments]
+        offs = np.concatenate([[0], np.cumsum(sizes)])
+        tasks, where, signs = [], [], []  # where: (column, experiment index) per task
+        heading_cols = {i: tid for tid, i in self._heading_index.items()}
         for j in range(x.size):
             xj = x.copy()
-            sgn = 1.0 if x[j] + steps[j] <= self._hi[j] else -1.0  # step away from a bound
-            xj[j] += sgn * steps[j]
-            signs.append(sgn)
-            tasks.extend(self._tasks(xj, experiments))
+            step = heading_steps if j in heading_cols else steps[j]
+            sgn = 1.0 if x[j] + step <= self._hi[j] else -1.0  # step away from a bound
+            xj[j] += sgn * step
+            signs.append(sgn * step)
+            # a heading nuisance moves only its own trial's residuals
+            ks = [k for k, e in enumerate(experiments)
+                  if j not in heading_cols or e.trial_id == heading_cols[j]]
+            all_tasks = self._tasks(xj, experiments)
+            tasks.extend(all_tasks[k] for k in ks)
+            where.extend((j, k) for k in ks)
         blocks = self._map(tasks)
-        k = len(experiments)
-        J = np.empty((r0.size, x.size))
-        for j in range(x.size):
-            rj = np.concatenate([b for b, _ in blocks[j * k:(j + 1) * k]])
-            J[:, j] = (rj - r0) / (signs[j] * steps[j])
+        J = np.zeros((r0.size, x.size))
+        for (j, k), (b, _) in zip(where, blocks, strict=True):
+            a, c = offs[k], offs[k + 1]
+            J[a:c, j] = (b - r0[a:c]) / signs[j]
         return J
 
     def _solve(self, x0: np.ndarray, experiments: list[Experiment]) -> Any:
@@ -319,34 +364,40 @@ class GreyBoxIdentifier:
     # ---- public API ---------------------------------------------------------------------
     _PARAM_NAMES = ("free", "start", "bounds", "outputs", "sigma_floor", "diff_step",
                     "max_nfev", "multi_start", "n_jobs", "scheduler", "extensions",
-                    "extension_params", "params", "random_state")
+                    "extension_params", "params", "initial_heading", "heading_bound_rad",
+                    "random_state")
 
     def get_params(self) -> dict[str, Any]:
         """The ``__init__`` parameters (scikit-learn convention)."""
         return {k: getattr(self, k) for k in self._PARAM_NAMES}
 
     def fit_values(
-        self, experiments: Sequence[Experiment], x0: np.ndarray | None = None
-    ) -> tuple[np.ndarray, bool]:
-        """Least squares only (no Jacobian analysis, no report): (x, converged).
+        self, experiments: Sequence[Experiment], x0: dict[str, float] | None = None
+    ) -> tuple[dict[str, float], bool]:
+        """Least squares only (no Jacobian analysis, no report): (values, converged).
 
-        Used by the bootstrap, whose replicates start at the original solution ``x0``.
+        Used by the bootstrap, whose replicates start at the original solution ``x0``
+        (name -> value; names absent from it start at their default).
         """
         experiments = list(experiments)
-        self._setup()
+        self._setup(experiments)
         self.history_ = FitHistory()
         self._cache = None
         self._pool = None
-        start = self.start_ if x0 is None else self._inside(np.asarray(x0, float))
-        sol = self._solve(start, experiments)
-        return sol.x, bool(sol.status > 0) and self.history_.n_diverged == 0
+        start = self.start_.copy()
+        for i, name in enumerate(self.names_):
+            if x0 and name in x0:
+                start[i] = x0[name]
+        sol = self._solve(self._inside(start), experiments)
+        ok = bool(sol.status > 0) and self.history_.n_diverged == 0
+        return dict(zip(self.names_, map(float, sol.x), strict=True)), ok
 
     def fit(self, experiments: Sequence[Experiment]) -> GreyBoxIdentifier:
         """Estimate the free coefficients jointly on ``experiments``."""
         experiments = list(experiments)
         if not experiments:
             raise ValueError("fit needs at least one experiment")
-        self._setup()
+        self._setup(experiments)
         self.history_ = FitHistory()
         self._cache = None
         t0 = time.perf_counter()
@@ -362,8 +413,10 @@ class GreyBoxIdentifier:
         rng = np.random.default_rng(self.random_state)
         for _ in range(self.multi_start):
             lo = np.maximum(self._lo, 1e-6)
-            u = rng.uniform(np.log(lo), np.log(self._hi))
-            starts.append(self._inside(np.exp(u)))
+            u = np.exp(rng.uniform(np.log(lo), np.log(np.maximum(self._hi, 2e-6))))
+            for i in self._heading_index.values():
+                u[i] = 0.0  # nuisances start at the measured heading
+            starts.append(self._inside(u))
         best = None
         self.starts_ = []
         for x0 in starts:
@@ -399,6 +452,10 @@ class GreyBoxIdentifier:
     def predict(self, experiment: Experiment) -> pd.DataFrame:
         """Simulated outputs of ``experiment`` with the fitted coefficients."""
         coefs, exts = self._coefficients(self.x_)
+        off = self._heading_offset(self.x_, experiment)
+        if off:
+            x, y, th = experiment.initial_pose
+            experiment = dataclasses.replace(experiment, initial_pose=(x, y, th + off))
         sim, diverged = simulate_experiment(experiment, coefs, params=self._params,
                                             extensions=exts)
         df = pd.DataFrame({"t": experiment.t, **sim})
@@ -437,6 +494,11 @@ class GreyBoxIdentifier:
             "messages": self.messages_,
             "multi_start": self.starts_,
         }
+
+
+def heading_name(trial_id: str) -> str:
+    """Name of a trial's start-heading nuisance parameter in ``coef_``."""
+    return f"heading_offset[{trial_id}]"
 
 
 def fit_percent(measured: np.ndarray, simulated: np.ndarray) -> float:
