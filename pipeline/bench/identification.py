@@ -7,7 +7,9 @@ Keys: ``coef_rel_error`` per coefficient (goal <= 0.10 for every coefficient the
 calls identifiable), ``validation_rmse_over_noise_floor`` (mean over validation trials of
 the model's RMSE of Vx, Vy divided by the RMS error of the states against truth, i.e. the
 measurement's own error; goal <= 1.5), ``fit_seconds_one_trial`` (goal <= 20) and
-``fit_seconds_12_trials`` (JN1 x six omegas x two xi, 2 processes; goal <= 120).
+``fit_seconds_12_trials`` (JN1 x six omegas x two xi, 2 processes; goal <= 120);
+``bootstrap_one_trial``: block-bootstrap intervals of the single-trial fit and whether
+each covers the true value (no goal: it shows how honest the intervals are).
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline.identification import GreyBoxIdentifier, load_experiments, select_identification
+from pipeline.identification.bootstrap import bootstrap
 from pipeline.io import atomic_write_json, provenance
 from pipeline.model.params import FishParams
 from pipeline.report.validation import validate
@@ -29,7 +32,7 @@ GOALS = {"coef_rel_error_max_identifiable": 0.10, "validation_rmse_over_noise_fl
          "fit_seconds_one_trial": 20.0, "fit_seconds_12_trials": 120.0}
 
 
-def run(videos: Path, results: Path) -> dict:
+def run(videos: Path, results: Path, *, n_bootstrap: int = 20) -> dict:
     truth_coefs = FishParams().hydro.values("identified")
     exps, errors = load_experiments(results / "states", videos)
     if not exps:
@@ -40,8 +43,14 @@ def run(videos: Path, results: Path) -> dict:
     t0 = time.perf_counter()
     est = GreyBoxIdentifier().fit(ident)
     t_one = time.perf_counter() - t0
-    rel = {k: abs(v - truth_coefs[k]) / abs(truth_coefs[k]) for k, v in est.coef_.items()}
-    identifiable = est.report_["identifiable"]
+    rel = {k: abs(v - truth_coefs[k]) / abs(truth_coefs[k]) for k, v in est.coef_.items()
+           if k in truth_coefs}
+    identifiable = [k for k in est.report_["identifiable"] if k in truth_coefs]
+    # bootstrap of the single-trial fit: do its intervals cover the truth?
+    t0 = time.perf_counter()
+    boot = bootstrap(est, ident, n_replicates=n_bootstrap, n_jobs=2)
+    t_boot = time.perf_counter() - t0
+    covers = {k: bool(lo <= truth_coefs[k] <= hi) for k, (lo, hi) in boot.interval.items()}
     # validation RMSE vs the measurement's own error (states vs truth)
     table, _ = validate(valid, est.coefficients_)
     ratios = []
@@ -56,7 +65,8 @@ def run(videos: Path, results: Path) -> dict:
     t0 = time.perf_counter()
     est12 = GreyBoxIdentifier(n_jobs=2).fit(jn1)
     t_12 = time.perf_counter() - t0
-    rel12 = {k: abs(v - truth_coefs[k]) / abs(truth_coefs[k]) for k, v in est12.coef_.items()}
+    rel12 = {k: abs(v - truth_coefs[k]) / abs(truth_coefs[k]) for k, v in est12.coef_.items()
+             if k in truth_coefs}
     out = {
         "coef_rel_error": rel,
         "identifiable": identifiable,
@@ -67,6 +77,8 @@ def run(videos: Path, results: Path) -> dict:
         "validation_rmse_over_noise_floor_max": float(np.max(ratios)) if ratios else None,
         "fit_seconds_one_trial": t_one,
         "fit_seconds_12_trials": t_12,
+        "bootstrap_one_trial": boot.to_dict() | {"covers_truth": covers,
+                                                 "seconds": t_boot},
         "n_trials_12": len(jn1),
         "converged": est.success_,
         "errors": errors,
@@ -83,8 +95,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--videos", default="videos")
     ap.add_argument("--results", default="results")
     ap.add_argument("--out", default="results/bench/identification.json")
+    ap.add_argument("--bootstrap", type=int, default=20,
+                    help="bootstrap replicates of the single-trial fit")
     args = ap.parse_args(argv)
-    res = run(Path(args.videos), Path(args.results))
+    res = run(Path(args.videos), Path(args.results), n_bootstrap=args.bootstrap)
     atomic_write_json(args.out, res)
     print({k: res[k] for k in GOALS})
     return 0
