@@ -24,6 +24,10 @@ WORKERS ?= 2
 # one identification trial (the default) fits faster in-process than on a pool whose
 # workers each JIT-compile the simulator first; raise it for joint fits of many trials
 IDENT_WORKERS ?= 1
+# extra identification options, e.g. IDENT_ARGS="--bootstrap 50 --initial-heading estimated"
+IDENT_ARGS ?= --bootstrap 20
+# `make all` runs its trial layer on WORKERS jobs unless a -j was given on the command line
+JOBS_FLAG = $(if $(filter -j%,$(MAKEFLAGS)),,-j$(WORKERS))
 EFFECT  ?=
 SIZE    ?= 1
 SEED    ?= 0
@@ -89,7 +93,7 @@ EXISTING_STATES = $(wildcard $(RESULTS)/states/*.csv)
 
 $(RESULTS)/identification/params.json: $$(IDENT_STATES) $(SRC_IDENT) | $(STAMP)
 	$(PY) -m pipeline.identification --states $(RESULTS)/states --videos $(VIDEOS) \
-	  --out $@ --workers $(IDENT_WORKERS)
+	  --out $@ --workers $(IDENT_WORKERS) $(IDENT_ARGS)
 
 $(RESULTS)/validation/table5.csv: $(RESULTS)/identification/params.json $$(EXISTING_STATES) \
                                   $(SRC_REPORT) | $(STAMP)
@@ -119,8 +123,8 @@ results: $(RESULTS)/report.md $(RESULTS)/model_vs_paper.md
 # any trial failed.
 all: $(STAMP)
 	$(PY) -m pipeline.synth --out $(VIDEOS) --if-empty --seed $(SEED) --workers $(WORKERS)
-	@$(MAKE) --no-print-directory -k trials; rc=$$?; \
-	 $(MAKE) --no-print-directory results || exit $$?; \
+	@$(MAKE) --no-print-directory $(JOBS_FLAG) -k trials; rc=$$?; \
+	 $(MAKE) --no-print-directory $(JOBS_FLAG) results || exit $$?; \
 	 if [ $$rc -ne 0 ]; then echo "make all: some trials failed (see above); results use the rest" >&2; fi; \
 	 exit $$rc
 
