@@ -210,3 +210,28 @@ def test_interrupted_stage_rerun_completes_identically(folder, tmp_path):
     for name in a:
         pd.testing.assert_frame_equal(read_csv(out_a / name), read_csv(out_b / name))
     _no_temp_files(out_a)
+
+
+# ---------------------------------------------------------------- videos
+def test_zero_frame_video(folder, tmp_path, capsys):
+    """A container with no frames: one line naming the video, exit 1, no track."""
+    import cv2
+
+    from pipeline.vision.cli import main as vision_main
+
+    root, videos, _ = folder
+    v = tmp_path / "videos"
+    v.mkdir()
+    tid = "JN2_w20_xi70"
+    shutil.copy(videos / f"{tid}.json", v / f"{tid}.json")
+    writer = cv2.VideoWriter(str(v / f"{tid}.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 30.0,
+                             (320, 256))
+    writer.release()  # opened and closed without a single frame
+    out = tmp_path / "tracks"
+    code = vision_main(["--videos", str(v), "--out", str(out)])
+    line = _one_line_naming(capsys.readouterr().err, f"{tid}.mp4")
+    assert code != 0
+    assert "frame" in line or "cannot open" in line, line
+    assert not (out / f"{tid}.csv").exists()
+    if out.exists():
+        _no_temp_files(out)
