@@ -370,11 +370,12 @@ def pose_core(
         ``[mpp, head_cut, L0, L1 + L2, L3, nose_offset, 0]``.
     nose_buf : (cap, 3) float32 output
         soft-mask samples (s, t, alpha) around the nose, in the head frame.
-    res : (18,) float64 output
+    res : (21,) float64 output
         cx, cy, ux, uy, tipx, tipy, skew, mass, n_band and n_band_glare (outline band
         pixels of the head window, and those under glare), iterations, n_nose, x_min,
         x_max, y_min, y_max (silhouette extent in world m), glare pixels at the fin, fin
-        area seen (m^2).
+        area seen (m^2), front end of the soft mask ahead of the window centroid (m),
+        head-window area (m^2) and lateral standard deviation (m).
 
     Returns
     -------
@@ -473,6 +474,8 @@ def pose_core(
     mpp, cut = geo[0], geo[1]
     ramp = mpp
     it = 0
+    win_area = 0.0
+    win_lat = 0.0
     for it in range(1, 40):  # noqa: B007 - the count is reported
         # one pass: raw moments about the local origin (coordinates < 1 m: float64 is
         # ample for the centred second moments)
@@ -500,6 +503,14 @@ def pose_core(
             nux, nuy = -nux, -nuy
         moved = np.hypot(ncx - cx, ncy - cy) + abs(nux * uy - nuy * ux) * cut
         cx, cy, ux, uy = ncx, ncy, nux, nuy
+        # the head window's shape (a rigid part of the robot: constant within a trial):
+        # its area and its spread across the axis; a blob cut by glare or grown by a
+        # shadow changes them (checked per trial in the tracker)
+        win_area = mw
+        cxx = sxx / mw - ncx * ncx
+        cyy = syy / mw - ncy * ncy
+        cxy = sxy / mw - ncx * ncy
+        win_lat = uy * uy * cxx + ux * ux * cyy - 2.0 * ux * uy * cxy
         if moved < 2e-7:
             break
     # head-tail shape check: third moment of the whole mass along the axis
@@ -629,6 +640,11 @@ def pose_core(
     res[15] = y_max + oy
     res[16] = n_tail_glare
     res[17] = fin_area
+    # front end of the soft mask ahead of the window centroid (the nose, if visible),
+    # the window's area (m^2) and its lateral standard deviation (m)
+    res[18] = s_front
+    res[19] = win_area * mean_area
+    res[20] = np.sqrt(max(win_lat, 0.0))
     return 0
 
 
@@ -664,6 +680,6 @@ def warm_up() -> None:
     try:  # the machine code is loaded at dispatch; the degenerate input may not run through
         pose_core(f1 + 1, ones, ones, ones, u1, lev, u1, big1f[:4, :4], big1f[:4, :4],
                   big1f[:4, :4], np.zeros(6), np.array([0.01, 0.1, 0.35, 0.09, 0.11, 0.15, 0.0]),
-                  np.zeros((8, 3), np.float32), np.zeros(18))  # fmt: skip
+                  np.zeros((8, 3), np.float32), np.zeros(21))  # fmt: skip
     except ZeroDivisionError:
         pass

@@ -97,6 +97,10 @@ class Measurement:
     nose_a: np.ndarray  # ... and their alpha
     contour: np.ndarray | None = None  # outline in frame px (for overlays)
     iterations: int = 0
+    front_m: float = float("nan")  # front end of the soft mask ahead of (cx, cy), m
+    win_area_m2: float = float("nan")  # head-window area, m^2
+    win_width_m: float = float("nan")  # head window's lateral standard deviation, m
+    washed_frac: float = 0.0  # outline ring around the head window that is washed out
 
 
 @dataclass
@@ -184,6 +188,7 @@ def measure_frame(
     ref_area_px: float | None = None,
     nose_offset_m: float = 0.154,
     keep_contour: bool = False,
+    sat_level: float = 235.0,
     debug: dict | None = None,
 ) -> tuple[Measurement | None, str]:
     """Find the fish in ``roi`` of ``frame`` and measure its pose.
@@ -219,6 +224,9 @@ def measure_frame(
         fin-tip search).
     keep_contour : keyword-only
         store the outline (overlays).
+    sat_level : keyword-only
+        a pixel whose every channel is at least this bright is washed out (saturated
+        glare: the fish cannot be told from the floor there).
     debug : keyword-only
         if a dict, the intermediate images (alpha, masks, soft mask) are stored in it.
 
@@ -299,7 +307,7 @@ def measure_frame(
     geo_v = np.array([geo.mpp, geo.head_cut_m, geo.head_length_m, geo.mid_length_m,
                       geo.fin_length_m, nose_offset_m, 0.0])  # fmt: skip
     nose_buf = np.empty((512, 3), np.float32)
-    res = np.empty(18)
+    res = np.empty(21)
     status = pose_core(alpha, solid, in2, out2, glare, lev, tail,
                        X[y0:y1, x0:x1], Y[y0:y1, x0:x1], area[y0:y1, x0:x1], prior, geo_v,
                        nose_buf, res)  # fmt: skip
@@ -328,6 +336,8 @@ def measure_frame(
         contrast = float(np.mean(p / noise))
     else:
         contrast = float("nan")
+    washed = _washed_fraction(img, med, solid, X[y0:y1, x0:x1], Y[y0:y1, x0:x1],
+                              (cx, cy, ux, uy), geo.head_cut_m, sat_level)
     L, Wt = geo.tank_size_m
     wall = float(min(xmin, L - xmax, ymin, Wt - ymax))
     cpx = (x0 + float(cents[k, 0]), y0 + float(cents[k, 1]))
@@ -343,10 +353,38 @@ def measure_frame(
             bbox=(x0 + int(sx), y0 + int(sy), x0 + int(sx + sw), y0 + int(sy + sh)),
             centroid_px=(float(cpx[0]), float(cpx[1])),
             nose_s=nose[:, 0].copy(), nose_t=nose[:, 1].copy(), nose_a=nose[:, 2].copy(),
-            contour=cont, iterations=it,
+            contour=cont, iterations=it, front_m=float(res[18]),
+            win_area_m2=float(res[19]), win_width_m=float(res[20]), washed_frac=washed,
         ),  # fmt: skip
         "ok",
     )
+
+
+def _washed_fraction(img: np.ndarray, med: np.ndarray, solid: np.ndarray, X: np.ndarray,
+                     Y: np.ndarray, pose: tuple[float, float, float, float], cut: float,
+                     sat_level: float) -> float:  # fmt: skip
+    """Fraction of the ring just outside the front of the head that is washed out.
+
+    A saturated specular hotspot makes the fish and the floor equally white: the part
+    of the robot under it is not seen, and the silhouette ends at the hotspot's edge
+    (the nose vanishes first as the robot swims in).  The ring (2-4 px outside the blob)
+    around the front half of the head window is then white where the body continues
+    under the glare.  A ring pixel is washed out when every channel is at least
+    ``sat_level`` in the frame and nearly so in the background median: a lasting
+    hotspot, not a passing caustic or glitter (glare that comes and goes is found by the
+    brightening test of the foreground kernel).
+    """
+    ring = (cv2.dilate(solid, _K9) > 0) & (cv2.dilate(solid, _K3) == 0)
+    if not np.any(ring):
+        return 0.0
+    cx, cy, ux, uy = pose
+    s = (X - cx) * ux + (Y - cy) * uy
+    ring &= s >= -0.5 * cut
+    n = int(np.count_nonzero(ring))
+    if n == 0:
+        return 0.0
+    white = (img.min(axis=2) >= sat_level) & (med.min(axis=2) >= sat_level - 15.0)
+    return float(np.count_nonzero(white & ring)) / n
 
 
 def _edge_crossing(s: np.ndarray, a: np.ndarray, bw: float) -> float:

@@ -71,6 +71,7 @@ if TYPE_CHECKING:  # pragma: no cover
 #: extra columns of the tracks table (after the contract's TRACK_COLUMNS).
 EXTRA_COLUMNS: list[str] = [
     "frame", "u0", "v0", "ut", "vt", "area_px", "n_blobs", "contrast", "score", "glare_frac",
+    "front_m", "win_width_m", "win_area_m2", "washed_frac",
 ]  # fmt: skip
 
 _K3 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
@@ -101,6 +102,15 @@ class TrackOptions:
         flag ``reflection``.
     area_tolerance : blob area outside this range times the trial's median area: flag
         ``reflection`` (merged with / cut by something).
+    window_area_tolerance, window_width_tolerance : the head window is a rigid part of
+        the robot: its area or lateral spread differing from the trial's median by more
+        than this fraction means the silhouette there is not the robot's (cut by a
+        hotspot that hides the nose, grown by a shadow): flag ``reflection``.  On clean
+        frames both scatter by ~1 % (0.3-0.5 % robust std).
+    washed_frac : more than this fraction of the ring around the head window washed out
+        (every channel >= ``sat_level``): the head may continue under a saturated
+        hotspot: flag ``reflection``.
+    sat_level : brightness (DN, every channel) of a washed-out, saturated pixel.
     max_gap_s : the heading's sign is carried across lost frames up to this gap.
     exclusion_margin_m : margin around the fish masked out of background samples
         (covers its shadow).
@@ -128,6 +138,10 @@ class TrackOptions:
     wall_margin_m: float = 0.02
     reflection_glare_frac: float = 0.06
     area_tolerance: tuple[float, float] = (0.7, 1.4)
+    window_area_tolerance: float = 0.03
+    window_width_tolerance: float = 0.045
+    washed_frac: float = 0.06
+    sat_level: float = 235.0
     max_gap_s: float = 0.5
     exclusion_margin_m: float = 0.12
     overlay_frames: tuple[int, ...] | None = None
@@ -497,6 +511,11 @@ class _Tracker:
         self.sample_ids = {id(sm) for sm in bg.samples}
         self.ref_area = None
         self._areas: list[float] = []
+        # running reference of the head window's (area, lateral std), from frames in
+        # clear view (no glare, nothing washed out next to the head)
+        self.win_ref: tuple[tuple[float, float], tuple[float, float]] | None = None
+        self._win: list[tuple[float, float]] = []
+        self._strict: Appearance | None = None
         self._pool: list[Measurement] = []
         self.last: Measurement | None = None
         self.last_slot = -(10**9)
@@ -688,21 +707,49 @@ class _Tracker:
                  prior_px: tuple[float, float] | None, prior_u: tuple[float, float] | None,
                  keep: bool, prior_c: tuple[float, float] | None = None,
                  ) -> Measurement | None:  # fmt: skip
-        m, why = measure_frame(frame, roi, self.bg, self.app, self.X, self.Y, self.geo,
-                               area=self.area, prior_px=prior_px, prior_u=prior_u,
-                               prior_c=prior_c,
-                               ref_area_px=self.ref_area, nose_offset_m=self.nose_est,
-                               keep_contour=keep)  # fmt: skip
+        def run(app: Appearance, roi: tuple[int, int, int, int]
+                ) -> tuple[Measurement | None, str]:  # fmt: skip
+            return measure_frame(frame, roi, self.bg, app, self.X, self.Y, self.geo,
+                                 area=self.area, prior_px=prior_px, prior_u=prior_u,
+                                 prior_c=prior_c,
+                                 ref_area_px=self.ref_area, nose_offset_m=self.nose_est,
+                                 keep_contour=keep, sat_level=self.opts.sat_level)  # fmt: skip
+
+        m, why = run(self.app, roi)
         if why == "roi_border":
-            x0, y0, x1, y1 = roi
             grow = 0.3 * self.body_length / self.geo.mpp
             roi = _expand(roi, grow, self.W, self.H)
-            m, why = measure_frame(frame, roi, self.bg, self.app, self.X, self.Y, self.geo,
-                                   area=self.area, prior_px=prior_px, prior_u=prior_u,
-                                   prior_c=prior_c,
-                                   ref_area_px=self.ref_area, nose_offset_m=self.nose_est,
-                                   keep_contour=keep)  # fmt: skip
+            m, why = run(self.app, roi)
+        if m is not None and self._window_dev(m) > 1.0:
+            # The head window is larger than the robot's: most often a shadow (or a floor
+            # darker than the background median) joined the silhouette along one flank.
+            # A stricter silhouette level cuts it off; the soft band still places the
+            # outline.  Kept only when it restores the rigid head's shape.
+            strict = self._strict_app()
+            m2, _ = run(strict, roi)
+            if m2 is not None and self._window_dev(m2) < self._window_dev(m):
+                m = m2
         return m
+
+    def _window_dev(self, m: Measurement) -> float:
+        """Head-window shape deviation from the trial's running reference, in tolerances
+        (> 1: not the rigid head's shape); 0 until the reference exists."""
+        ref = self.win_ref
+        if ref is None:
+            return 0.0
+        (a, w), (ta, tw) = ref
+        da = abs(m.win_area_m2 / a - 1.0) / ta
+        dw = abs(m.win_width_m / w - 1.0) / tw
+        return float(max(da, dw)) if math.isfinite(da + dw) else 0.0
+
+    def _strict_app(self) -> Appearance:
+        if self._strict is None:
+            p = self.app.params.copy()
+            p[4] = min(0.9, p[4] + 0.25)  # silhouette level
+            p[5] = max(p[5], 0.8 - 0.5 * self.opts.max_shadow)  # shadows up to ~deeper
+            self._strict = Appearance(d=self.app.d, fish=self.app.fish, delta=self.app.delta,
+                                      params=p, area_m2=self.app.area_m2, snr=self.app.snr)
+        return self._strict
 
     def _global(self, frame: np.ndarray, last: Measurement | None, gap_s: float
                 ) -> _Candidate | None:  # fmt: skip
@@ -764,6 +811,12 @@ class _Tracker:
             a = np.asarray(self._areas)
             near = a[(a > 0.5 * self.learn_area) & (a < 2.0 * self.learn_area)]
             self.ref_area = float(np.median(near)) if near.size >= 5 else self.learn_area
+        if (meas.glare_frac <= opts.reflection_glare_frac
+                and meas.washed_frac <= opts.washed_frac and not meas.touches_frame
+                and math.isfinite(meas.win_area_m2 + meas.win_width_m)):  # fmt: skip
+            self._win.append((meas.win_area_m2, meas.win_width_m))
+            if len(self._win) in (15, 60) or len(self._win) % 200 == 0:
+                self.win_ref = _window_reference(np.asarray(self._win), opts)
         self._pool.append(meas)
         if len(self._pool) in (10, 40, 150):
             # running nose calibration (places J1 for the fin-tip search)
@@ -807,6 +860,24 @@ class _Tracker:
         self.sample_ids.discard(id(self.bg.samples[k]))
         self.bg.replace_sample(k, frame, boxes)
         self._bank_next = (k + 1) % len(self.bg.samples)
+
+
+def _window_reference(w: np.ndarray, opts: TrackOptions
+                      ) -> tuple[tuple[float, float], tuple[float, float]]:  # fmt: skip
+    """Typical head-window (area, lateral std) and the relative tolerances around them.
+
+    ``w`` is (n, 2).  A tolerance is the option's, or six robust standard deviations of
+    the trial's own scatter when that is larger (coarse pixels: a few hundred per fish).
+    """
+    w = w[np.all(np.isfinite(w), axis=1)]
+    if w.size == 0:
+        return (float("nan"), float("nan")), (np.inf, np.inf)
+    med = np.median(w, axis=0)
+    rel = np.abs(w / med - 1.0)
+    rstd = 1.4826 * np.median(rel, axis=0)
+    tol = (max(opts.window_area_tolerance, 6.0 * float(rstd[0])),
+           max(opts.window_width_tolerance, 6.0 * float(rstd[1])))  # fmt: skip
+    return (float(med[0]), float(med[1])), tol
 
 
 def _runs_of(slots: Sequence[int]) -> list[tuple[int, int]]:
@@ -1196,10 +1267,17 @@ def _finish(tr: _Tracker, stream: FrameStream, recs: dict[int, Measurement | Non
     # ---- table --------------------------------------------------------------------------
     cols = {c: np.full(n, np.nan) for c in ("x0", "y0", "theta0", "xt", "yt", "u0", "v0",
                                             "ut", "vt", "area_px", "contrast", "score",
-                                            "glare_frac")}  # fmt: skip
+                                            "glare_frac", "front_m", "win_width_m",
+                                            "win_area_m2", "washed_frac")}  # fmt: skip
     n_blobs = np.zeros(n, dtype=int)
     quality = np.array([QUALITY_LOST] * n, dtype=object)
     lo_a, hi_a = opts.area_tolerance
+    # the rigid head window's shape: the trial's median over frames in clear view
+    clear = [i for i in slots if recs[i].glare_frac <= opts.reflection_glare_frac
+             and recs[i].washed_frac <= opts.washed_frac and not recs[i].touches_frame]
+    pool_w = clear if len(clear) >= 10 else list(slots)
+    (win_a, win_w), (tol_a, tol_w) = _window_reference(
+        np.array([[recs[i].win_area_m2, recs[i].win_width_m] for i in pool_w]), opts)
     for i in slots:
         r = recs[i]
         cols["x0"][i] = r.cx + off * r.ux
@@ -1210,12 +1288,23 @@ def _finish(tr: _Tracker, stream: FrameStream, recs: dict[int, Measurement | Non
         cols["contrast"][i] = r.contrast
         cols["score"][i] = r.skew
         cols["glare_frac"][i] = r.glare_frac
+        cols["front_m"][i] = r.front_m
+        cols["win_width_m"][i] = r.win_width_m
+        cols["win_area_m2"][i] = r.win_area_m2
+        cols["washed_frac"][i] = r.washed_frac
         n_blobs[i] = r.n_blobs
         ratio = r.area_px / ref_area
-        if r.glare_frac > opts.reflection_glare_frac or not lo_a <= ratio <= hi_a:
+        # a head window unlike the rigid head (NaN compares False: not flagged here)
+        misshapen = (abs(r.win_area_m2 / win_a - 1.0) > tol_a
+                     or abs(r.win_width_m / win_w - 1.0) > tol_w)
+        at_wall = r.touches_frame or r.wall_dist < opts.wall_margin_m
+        if r.glare_frac > opts.reflection_glare_frac or r.washed_frac > opts.washed_frac:
             quality[i] = QUALITY_REFLECTION
-        elif r.touches_frame or r.wall_dist < opts.wall_margin_m:
+        elif at_wall:
+            # the edge cuts the silhouette: its size and shape say nothing more
             quality[i] = QUALITY_WALL
+        elif not lo_a <= ratio <= hi_a or misshapen:
+            quality[i] = QUALITY_REFLECTION
         else:
             quality[i] = QUALITY_OK
     # continuous heading within segments (no 2 pi jumps)
@@ -1249,7 +1338,8 @@ def _finish(tr: _Tracker, stream: FrameStream, recs: dict[int, Measurement | Non
     df["n_blobs"] = n_blobs
     df["contrast"] = cols["contrast"]
     df["score"] = cols["score"]
-    df["glare_frac"] = cols["glare_frac"]
+    for c in ("glare_frac", "front_m", "win_width_m", "win_area_m2", "washed_frac"):
+        df[c] = cols[c]
     df = df[TRACK_COLUMNS + EXTRA_COLUMNS]
     counts = {q: int((df.quality == q).sum()) for q in (QUALITY_OK, QUALITY_LOST, QUALITY_WALL,
                                                         QUALITY_REFLECTION)}  # fmt: skip
