@@ -124,3 +124,33 @@ def test_motion_blur_spreads_the_tail(cam, truth):
     g1 = cv2.cvtColor(f1, cv2.COLOR_BGR2GRAY).astype(int)
     g5 = cv2.cvtColor(f5, cv2.COLOR_BGR2GRAY).astype(int)
     assert np.abs(g1 - g5).max() > 20  # the fast tail is smeared differently
+
+
+def test_session_scene_is_shared_and_phased_by_the_lab_clock(cam):
+    a = Renderer(cam, look="colour_on_blue", seed=1, scene_seed=9, noise=0.0)
+    b = Renderer(cam, look="colour_on_blue", seed=2, scene_seed=9, noise=0.0, time_offset=40.0)
+    c = Renderer(cam, look="colour_on_blue", seed=1, scene_seed=10, noise=0.0)
+    assert a.scene is b.scene  # built once per process for the session
+    assert not a.scene.background.flags.writeable  # shared: read-only
+    assert not np.array_equal(a.scene.background, c.scene.background)
+    empty = np.full((1, 6), np.nan)
+    fa, fb = a.render(0.5, empty), b.render(0.5, empty)
+    # same tank, but its caustics and glare are at another phase in the other trial
+    assert np.abs(fa.astype(int) - fb.astype(int)).mean() > 1.0
+    np.testing.assert_array_equal(b.render(0.5, empty), a.render(40.5, empty))
+
+
+def test_threaded_encoder_writes_the_same_video(tmp_path, cam, truth):
+    frames = list(render_trial(truth, look="dark_on_light", camera=cam, fps=FPS, seed=2))
+    assert write_video(tmp_path / "t.mp4", iter(frames), FPS, threaded=True) == len(frames)
+    assert write_video(tmp_path / "u.mp4", iter(frames), FPS, threaded=False) == len(frames)
+    assert (tmp_path / "t.mp4").read_bytes() == (tmp_path / "u.mp4").read_bytes()
+
+    def failing():
+        yield frames[0]
+        yield frames[1]
+        raise RuntimeError("renderer failed")
+
+    with pytest.raises(RuntimeError, match="renderer failed"):
+        write_video(tmp_path / "x.mp4", failing(), FPS)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["t.mp4", "u.mp4"]

@@ -98,7 +98,9 @@ def make_trial(
         frames = render_trial(
             dense, look=spec.look, camera=camera, fps=settings.fps, exposure=settings.exposure,
             seed=spec.seed, n_subframes=settings.n_subframes, noise=settings.noise,
-            swim_depth_m=settings.swim_depth_m, **settings.extra,
+            swim_depth_m=settings.swim_depth_m, scene_seed=spec.scene_seed,
+            time_offset=spec.lab_clock_s() if spec.scene_seed is not None else 0.0,
+            **settings.extra,
         )
         n = write_video(out / f"{spec.trial_id}{settings.container}", frames, settings.fps)
         truth = truth.iloc[:n]
@@ -121,6 +123,14 @@ def _make_trial_job(args):
                       max_duration_s=max_duration_s)
 
 
+def _init_worker() -> None:
+    # one process per core already: OpenCV's own thread pool on top would only add
+    # oversubscription (each worker's encoder thread overlaps its rendering instead)
+    import cv2
+
+    cv2.setNumThreads(1)
+
+
 def make_folder(
     specs: Sequence[TrialSpec],
     out_dir: str | os.PathLike,
@@ -140,12 +150,15 @@ def make_folder(
     params = params or FishParams()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    # jobs go out in the given order: the default set's runs session by session (the
+    # workers' scene caches then build each tank once) and ends on its fastest, shortest
+    # swims (omega 28), so neither worker idles long at the end
     jobs = [(s, out, settings, params, render, max_duration_s) for s in specs]
     disable = (not sys.stderr.isatty()) if progress is None else (not progress)
     results: dict[str, dict] = {}
     bar = tqdm(total=len(jobs), desc="virtual tank", disable=disable)
     if workers > 1 and len(jobs) > 1:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
+        with ProcessPoolExecutor(max_workers=workers, initializer=_init_worker) as pool:
             futs = [pool.submit(_make_trial_job, j) for j in jobs]
             for fut in as_completed(futs):
                 r = fut.result()

@@ -38,7 +38,7 @@ import pandas as pd
 from pipeline.camera import PinholeCamera, calibration_round_trip_error
 from pipeline.model.params import BodyParams
 from pipeline.synth.fish_shape import FishShape, fish_outline, polygon_centroid
-from pipeline.synth.scene import LOOKS, Scene, TankGeometry
+from pipeline.synth.scene import LOOKS, Scene, TankGeometry, camera_fingerprint
 
 POSE_COLUMNS: tuple[str, ...] = ("x0", "y0", "theta0", "phi1", "phi2", "phi3")
 
@@ -51,6 +51,20 @@ _COLOURS_BLUE = {
     "orange": (30, 120, 240),
     "yellow": (40, 200, 240),
 }
+
+
+#: built scenes with their noise banks, per process: every trial of a recording session
+#: (same camera, tank, look and scene seed) reuses one, so a worker pays the ~1.5-2 s of
+#: shading, caustic fields and noise bank once per session instead of once per trial.
+_SCENE_CACHE: dict[tuple, tuple[Scene, list[tuple[np.ndarray, np.ndarray]]]] = {}
+_SCENE_CACHE_SIZE = 4  # >= both looks of a session (~55 MB each at 1280x1024)
+
+
+def _freeze(obj: object) -> None:
+    """Make every array attribute of a shared scene read-only (it is never modified)."""
+    for v in vars(obj).values():
+        if isinstance(v, np.ndarray):
+            v.setflags(write=False)
 
 
 def _fish_colours(look: str, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, str]:
@@ -77,7 +91,15 @@ class Renderer:
     look : keyword-only
         ``"dark_on_light"`` or ``"colour_on_blue"``.
     seed : keyword-only
-        seeds the scene (textures, lights), the fish colours and the noise.
+        seeds the fish colours, the shadow direction and the per-frame noise choice, and
+        the scene when ``scene_seed`` is None.
+    scene_seed : keyword-only
+        seeds the scene (tank textures, lights, caustic and glare fields, noise bank):
+        the trials of one recording session share it (and the built scene is cached per
+        process); None = ``seed``.
+    time_offset : keyword-only
+        lab-clock time (s) of the trial's t = 0: the shared tank's caustics, glare and
+        light drift are at a different phase in each trial.
     swim_depth_m : keyword-only
         depth of the fish's top below the water surface (0: at the surface).
     n_subframes : keyword-only
@@ -100,6 +122,8 @@ class Renderer:
         *,
         look: str = "dark_on_light",
         seed: int = 0,
+        scene_seed: int | None = None,
+        time_offset: float = 0.0,
         swim_depth_m: float = 0.0,
         n_subframes: int = 4,
         noise: float = 1.0,
@@ -123,16 +147,33 @@ class Renderer:
         self.n_subframes = int(n_subframes)
         self.body = body or BodyParams()
         self.shape = shape or FishShape()
-        self.scene = Scene(
-            camera,
-            look=look,
-            seed=seed,
-            tank=tank,
-            caustic_strength=caustic_strength,
-            glare_strength=glare_strength,
-            lighting_drift=lighting_drift,
-        )
+        self.scene_seed = self.seed if scene_seed is None else int(scene_seed)
+        self.time_offset = float(time_offset)
         self.W, self.H = camera.width, camera.height
+        self.noise_level = float(noise)
+        self._pad = 8
+        tank = tank or TankGeometry()
+        key = (camera_fingerprint(camera, tank), look, self.scene_seed, float(caustic_strength),
+               float(glare_strength), float(lighting_drift), self.noise_level)  # fmt: skip
+        cached = _SCENE_CACHE.get(key)
+        if cached is None:
+            scene = Scene(
+                camera,
+                look=look,
+                seed=self.scene_seed,
+                tank=tank,
+                caustic_strength=caustic_strength,
+                glare_strength=glare_strength,
+                lighting_drift=lighting_drift,
+            )
+            cached = (scene, self._noise_bank(scene, self.noise_level))
+            _freeze(scene)
+            for g in scene.glares:
+                _freeze(g)
+            if len(_SCENE_CACHE) >= _SCENE_CACHE_SIZE:
+                _SCENE_CACHE.pop(next(iter(_SCENE_CACHE)))
+            _SCENE_CACHE[key] = cached
+        self.scene, self._bank = cached
         rng = np.random.default_rng([self.seed, 0xF15])
         self.body_colour, self.fin_colour, self.colour_name = _fish_colours(look, rng)
         self.fin_alpha = rng.uniform(0.85, 0.97)
@@ -157,11 +198,10 @@ class Renderer:
         self._bg2d = self.scene.background.reshape(self.H, self.W * 3)
         self._work: np.ndarray | None = None
         self._light_full: np.ndarray | None = None
-        self._noise_setup(float(noise))
 
     # ---- noise ---------------------------------------------------------------------
-    def _noise_setup(self, level: float) -> None:
-        """Bank of noise frames, shot + read noise of the background.
+    def _noise_bank(self, scene: Scene, level: float) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Bank of noise frames, shot + read noise of the background of ``scene``.
 
         The noise std follows the static background's brightness (shot noise) plus a read
         floor; frames are cropped at random offsets of up to ``pad`` px, which misplaces
@@ -169,14 +209,12 @@ class Renderer:
         Each bank frame is stored as its positive and negative parts (uint8), so adding it
         is two saturating uint8 passes (``cv2.add``, ``cv2.subtract``).
         """
-        self.noise_level = level
-        self._bank: list[tuple[np.ndarray, np.ndarray]] = []
-        self._pad = 8
+        bank: list[tuple[np.ndarray, np.ndarray]] = []
         if level <= 0:
-            return
-        rng = np.random.default_rng([self.seed, 0x901])
+            return bank
+        rng = np.random.default_rng([self.scene_seed, 0x901])
         read, gain = 1.6, 0.035  # DN and DN per DN: sigma = sqrt(read^2 + gain * I)
-        gray = cv2.cvtColor(self.scene.background, cv2.COLOR_BGR2GRAY).astype(np.float32)
+        gray = cv2.cvtColor(scene.background, cv2.COLOR_BGR2GRAY).astype(np.float32)
         sigma = level * np.sqrt(read**2 + gain * gray)
         sigma = cv2.copyMakeBorder(sigma, 0, self._pad, 0, self._pad, cv2.BORDER_REPLICATE)
         n_bank = 6
@@ -190,7 +228,10 @@ class Renderer:
             np.round(z, out=z)
             pos = np.clip(z, 0, 255).astype(np.uint8)
             neg = np.clip(-z, 0, 255).astype(np.uint8)
-            self._bank.append((pos, neg))
+            pos.setflags(write=False)
+            neg.setflags(write=False)
+            bank.append((pos, neg))
+        return bank
 
     def _add_noise(
         self, frame: np.ndarray, rng: np.random.Generator, out: np.ndarray
@@ -335,7 +376,8 @@ class Renderer:
         if self._work is None:  # work buffers, reused frame to frame
             self._work = np.empty((H, W, 3), np.uint8)
             self._light_full = np.empty((H, 3 * W), np.uint8)
-        light = sc.light_lo(t)
+        t_lab = t + self.time_offset  # the shared tank's light runs on the lab clock
+        light = sc.light_lo(t_lab)
         light_u8 = cv2.convertScaleAbs(light, alpha=128.0)
         cv2.resize(light_u8, (3 * W, H), dst=self._light_full, interpolation=cv2.INTER_LINEAR)
         work2d = self._work.reshape(H, 3 * W)
@@ -345,7 +387,7 @@ class Renderer:
         poses = poses[np.all(np.isfinite(poses), axis=1)]
         if len(poses):
             self._draw_fish(frame, self._light_full.reshape(H, W, 3), poses)
-        sc.apply_glare(frame, t)
+        sc.apply_glare(frame, t_lab)
         rng = np.random.default_rng([self.seed, 0xF4A, int(frame_index)])
         if out is None:
             out = np.empty((H, W, 3), np.uint8)

@@ -123,6 +123,15 @@ _GLARE_DS = 2
 _TRACE_CACHE: dict[tuple, dict] = {}
 
 
+def camera_fingerprint(camera: PinholeCamera, tank: TankGeometry) -> tuple:
+    """Hashable identity of a true camera and tank build (key of the scene caches)."""
+    cam = camera
+    return (
+        cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy, cam.refractive_index,
+        cam.tank_size_m, cam.dist.tobytes(), cam.R.tobytes(), cam.centre.tobytes(), tank,
+    )  # fmt: skip
+
+
 class Scene:
     """Background, caustic light and glare of one virtual-tank recording.
 
@@ -195,16 +204,9 @@ class Scene:
 
     _TRACE_KEYS = ("kind", "hit", "path", "along", "cos_axis", "footprint", "fresnel", "m_per_px")
 
-    def _fingerprint(self) -> tuple:
-        cam = self.camera
-        return (
-            cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy, cam.refractive_index,
-            cam.tank_size_m, cam.dist.tobytes(), cam.R.tobytes(), cam.centre.tobytes(), self.tank,
-        )  # fmt: skip
-
     def _load_trace(self) -> None:
         """The ray-traced geometry, shared by every trial of one camera (cached: ~1.5 s)."""
-        key = self._fingerprint()
+        key = camera_fingerprint(self.camera, self.tank)
         hit = _TRACE_CACHE.get(key)
         if hit is None:
             self._trace()

@@ -50,9 +50,17 @@ class TrialSpec:
     effects: tuple[EffectSpec, ...] = ()
     look: str = "dark_on_light"
     role: str | None = None
+    #: seed of the tank scene (textures, lights, caustic fields): the trials of one
+    #: recording session share it, as one lab films one build in one tank set-up (and
+    #: the renderer builds it once per process); None = a scene of the trial's own.
+    scene_seed: int | None = None
 
     def rng(self, stream: int) -> np.random.Generator:
         return np.random.default_rng([self.seed, stream])
+
+    def lab_clock_s(self) -> float:
+        """Lab-clock time (s) at the trial's start: phases the shared tank's caustics."""
+        return float(self.rng(3).uniform(0.0, 3600.0))
 
     def tail_beat_frequency(self, params: FishParams) -> float:
         """Measured f: omega x ratio x (1 + N(0, scatter))."""
@@ -67,6 +75,15 @@ class TrialSpec:
         y = W / 2 + rng.uniform(-0.35, 0.35)
         theta = math.radians(rng.uniform(-3.0, 3.0))
         return (x, y, theta)
+
+
+def session_seed(seed: int, joint: str) -> int:
+    """Scene seed of a recording session: one per folder seed and robot build.
+
+    Each build is filmed in its own session (the lights and the tank's floor differ a
+    little from day to day), so a default folder holds 4 tanks per look, not 48.
+    """
+    return int(seed) * 100003 + 7919 * (1 + sum(map(ord, joint)))
 
 
 def trial_id(joint: str, omega: float, xi_deg: float, suffix: str = "") -> str:
@@ -87,6 +104,8 @@ def default_trials(
 
     ``look="alternate"`` gives the dark robot on a light floor to even-numbered trials
     and the coloured robot on a blue floor to odd ones, so both looks are exercised.
+    The trials of one build share a scene (:func:`session_seed`), in the order the
+    trials are listed: build by build, omega ascending within each xi.
     """
     specs = []
     i = 0
@@ -100,6 +119,7 @@ def default_trials(
                 specs.append(TrialSpec(
                     trial_id=trial_id(joint, omega, xi), joint=joint, omega=float(omega),
                     xi_deg=float(xi), seed=seed * 100003 + i, effects=tuple(effects), look=lk,
+                    scene_seed=session_seed(seed, joint),
                 ))
                 i += 1
     return specs
@@ -111,7 +131,8 @@ def quick_trials(*, seed: int = 0, effects: Sequence[EffectSpec] = ()) -> list[T
     return [
         TrialSpec(trial_id=trial_id(j, w, x), joint=j, omega=float(w), xi_deg=x,
                   seed=seed * 100003 + k, effects=tuple(effects),
-                  look="dark_on_light" if k % 2 == 0 else "colour_on_blue")
+                  look="dark_on_light" if k % 2 == 0 else "colour_on_blue",
+                  scene_seed=session_seed(seed, j))
         for k, (j, w, x) in enumerate(picks)
     ]
 

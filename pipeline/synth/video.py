@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import os
+import queue
 import tempfile
+import threading
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -23,12 +25,18 @@ def write_video(
     *,
     codec: str | None = None,
     quality: float | None = None,
+    threaded: bool = True,
 ) -> int:
     """Write BGR uint8 frames to ``path`` atomically; returns the number of frames.
 
     The video is encoded into a temporary file next to ``path`` (same suffix, so the
     container is chosen the same way) and moved into place with :func:`os.replace`;
     an interrupted or failing write leaves no partial video behind.
+
+    With ``threaded`` (default) the encoder runs in a background thread fed through a
+    short queue, overlapped with whatever produces the frames (the renderer): both
+    release the GIL in OpenCV, and encoding costs about as much as rendering.  The
+    output is the same as unthreaded (frames are encoded in order by one encoder).
 
     Parameters
     ----------
@@ -42,6 +50,9 @@ def write_video(
         FourCC, e.g. ``"mp4v"``, ``"MJPG"``; default by suffix.
     quality : keyword-only
         0..100 encoder quality where the backend supports it (MJPG); None = default.
+    threaded : keyword-only
+        encode in a background thread; the frames must then not be modified after
+        they are yielded (each must be its own array, not a reused buffer).
 
     Raises
     ------
@@ -61,6 +72,7 @@ def write_video(
     fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{suffix}", dir=path.parent)
     os.close(fd)
     writer: cv2.VideoWriter | None = None
+    encoder: _Encoder | None = None
     n = 0
     try:
         size: tuple[int, int] | None = None
@@ -80,23 +92,76 @@ def write_video(
                     )
                 if quality is not None:
                     writer.set(cv2.VIDEOWRITER_PROP_QUALITY, float(quality))
+                if threaded:
+                    encoder = _Encoder(writer)
             elif (frame.shape[1], frame.shape[0]) != size:
                 raise PipelineError(
                     f"{path}: frame {n} has size {frame.shape[1]}x{frame.shape[0]}, expected {size}"
                 )
-            writer.write(np.ascontiguousarray(frame))
+            if encoder is not None:
+                encoder.put(np.ascontiguousarray(frame))
+            else:
+                writer.write(np.ascontiguousarray(frame))
             n += 1
         if writer is None:
             raise PipelineError(f"{path}: no frames to write")
+        if encoder is not None:
+            encoder.close()
+            encoder = None
         writer.release()
         writer = None
         os.replace(tmp, path)
     finally:
+        if encoder is not None:
+            encoder.close(abandon=True)
         if writer is not None:
             writer.release()
         if os.path.exists(tmp):
             os.unlink(tmp)
     return n
+
+
+class _Encoder:
+    """Feeds an open ``cv2.VideoWriter`` from a background thread, in order.
+
+    The queue holds at most ``depth`` frames, so a fast producer waits for the encoder
+    (bounded memory) and a slow one never starves it for long.
+    """
+
+    _STOP = None
+
+    def __init__(self, writer: cv2.VideoWriter, depth: int = 3) -> None:
+        self._writer = writer
+        self._queue: queue.Queue[np.ndarray | None] = queue.Queue(maxsize=depth)
+        self._error: BaseException | None = None
+        self._abandon = False
+        self._thread = threading.Thread(target=self._run, name="video-encoder", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while True:
+            frame = self._queue.get()
+            if frame is self._STOP:
+                return
+            if self._error is None and not self._abandon:
+                try:
+                    self._writer.write(frame)
+                except BaseException as exc:  # re-raised in the producer's thread
+                    self._error = exc
+
+    def put(self, frame: np.ndarray) -> None:
+        """Queue one frame (blocks while the queue is full); re-raises encoder errors."""
+        if self._error is not None:
+            raise self._error
+        self._queue.put(frame)
+
+    def close(self, *, abandon: bool = False) -> None:
+        """Wait until every queued frame is encoded (or drop them with ``abandon``)."""
+        self._abandon = abandon
+        self._queue.put(self._STOP)
+        self._thread.join()
+        if self._error is not None and not abandon:
+            raise self._error
 
 
 def video_info(path: str | os.PathLike) -> dict:
