@@ -119,3 +119,56 @@ def test_verdict_rule_none_without_gap():
                                     for k, v in st.items()}}
     v, info = verdict_rule(["null", "servo_lag"], ho, {"servo_lag": -5.0}, 0.003)
     assert v == "none" and not info["servo_lag"]["passes"]
+
+
+def _stub_experiment(joint, omega, xi, role="validation"):
+    import numpy as np
+
+    from pipeline.identification.experiment import Experiment
+
+    t = np.arange(3) * 0.1
+    return Experiment(trial_id=f"{joint}_w{omega}_xi{xi}", joint=joint, ks_gmm_per_deg=100.0,
+                      xi_deg=float(xi), tail_beat_frequency=omega / 12.566, t=t,
+                      outputs={}, stds={}, initial_pose=(0.0, 0.0, 0.0), role=role,
+                      omega=float(omega))
+
+
+def test_select_trials_stratified_and_deterministic():
+    from pipeline.gap.diagnose import select_trials
+
+    exps = [_stub_experiment(j, w, x, "identification" if (j, w, x) == ("JN1", 28, 70)
+                             else "validation")
+            for j in ("JN1", "JN2", "JN3", "JN4") for w in (18, 20, 22, 24, 26, 28)
+            for x in (10, 70)]
+    sel = select_trials(exps, 12)
+    assert len(sel) == 12 and sel == sorted(sel)
+    picked = [exps[i] for i in sel]
+    # every build x phase lag stratum, the identification trial, omegas spread
+    assert {(e.joint, e.xi_deg) for e in picked} == {(j, x) for j in ("JN1", "JN2", "JN3", "JN4")
+                                                     for x in (10.0, 70.0)}
+    assert any(e.role == "identification" for e in picked)
+    assert len({e.omega for e in picked}) >= 4
+    # deterministic whatever the input order
+    rev = exps[::-1]
+    assert sorted(rev[i].trial_id for i in select_trials(rev, 12)) == sorted(
+        e.trial_id for e in picked)
+    assert select_trials(exps, 0) == list(range(len(exps)))
+    assert select_trials(exps[:5], 12) == list(range(5))
+
+
+def test_subset_fit_scores_every_trial_held_out(effect_folder):
+    """Fitted on 3 of 4 trials, the effect still wins, and it also predicts the 4th
+    (purely held-out) trial better than the null does."""
+    from pipeline.gap.diagnose import diagnose
+
+    exps, base = effect_folder
+    d = diagnose(exps, base.coefficients_, base_identifiable=base.report_["identifiable"],
+                 max_nfev=4, max_nfev_null=6, n_boot=50, where=False, max_trials=3)
+    ct = d["candidate_trials"]
+    assert len(ct["fitted"]) == 3 and len(ct["heldout_only"]) == 1
+    assert sum(not v["fitted"] for v in d["trials"].values()) == 1
+    assert d["named_ranking"][0] == "servo_lag"
+    (out,) = ct["heldout_only"]
+    by = {r["effect"]: r for r in d["ranking"]}
+    assert set(by["servo_lag"]["per_trial"]) == {e.trial_id for e in exps}
+    assert by["servo_lag"]["per_trial"][out]["gap_closed"] > 0.3

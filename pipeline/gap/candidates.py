@@ -239,6 +239,60 @@ class PhysicsCandidate(_Candidate):
             self.heldout_residuals_ = dict(self.insample_residuals_)
         return self
 
+    def evaluate_heldout(self, experiments: Sequence[Experiment],
+                         freq_rel_std: Sequence[float] | None = None) -> PhysicsCandidate:
+        """Residuals on trials the candidate was *not* fitted on (pure held-out trials).
+
+        The fitted global parameters are kept; only the trial's own inputs -- its
+        tail-beat-frequency and start-heading corrections, measured nuisances like the
+        start position -- are fitted on its data: one linearised (Gauss-Newton) step
+        with the same priors as in the fit, from zero.  Three simulations per trial
+        (start, frequency difference, result; the heading column is analytic), against
+        a few hundred for a refit: this is what lets the candidates be fitted on a
+        subset of a large folder and still be scored on every trial.
+
+        The results are added to ``insample_residuals_`` (the corrections are the only
+        thing fitted to these trials), ``heldout_residuals_``, ``predictions_`` and
+        the correction dicts; ``trial_ids_`` stays the fitted trials.
+        """
+        from pipeline.gap.core import (
+            FREQ_BOUND_STDS,
+            HEADING_STD_RAD,
+            _heading_column,
+            _steps,
+        )
+
+        spec, theta = self.spec_, self.fit_.theta
+        exps = list(experiments)
+        sds = (np.full(len(exps), DEFAULT_FREQ_REL_STD) if freq_rel_std is None
+               else np.asarray(freq_rel_std, float))
+        for e, sd in zip(exps, sds, strict=True):
+            sim0, _ = simulate_candidate(e, spec, theta, 0.0, self.params, 0.0)
+            r0 = weighted_residual(e, sim0)
+            lo = np.array([-FREQ_BOUND_STDS * sd, -FREQ_BOUND_STDS * HEADING_STD_RAD])
+            hi = -lo
+            h = float(_steps(np.zeros(1), lo[:1], hi[:1])[0])
+            sim1, _ = simulate_candidate(e, spec, theta, h, self.params, 0.0)
+            J = np.stack([(weighted_residual(e, sim1) - r0) / h, _heading_column(e, sim0)],
+                         axis=1)
+            # the priors as extra rows: (delta / sd, heading / heading_std)
+            A = np.vstack([J, np.diag([1.0 / sd, 1.0 / HEADING_STD_RAD])])
+            b = np.concatenate([-r0, np.zeros(2)])
+            x, *_ = np.linalg.lstsq(A, b, rcond=None)
+            dk, hk = (float(v) for v in np.clip(x, lo, hi))
+            sim, _ = simulate_candidate(e, spec, theta, dk, self.params, hk)
+            res = _residuals(e, sim)
+            tid = e.trial_id
+            self.predictions_[tid] = sim
+            self.insample_residuals_[tid] = res
+            self.heldout_residuals_[tid] = res
+            self.frequency_correction_[tid] = dk
+            self.heading_correction_[tid] = hk
+            self.heldout_params_[tid] = {
+                "theta": dict(zip(spec.global_names, theta.tolist(), strict=True)),
+                "frequency_correction": dk, "heading_correction": hk, "fitted_on": False}
+        return self
+
     def predict(self, experiment: Experiment) -> dict[str, np.ndarray]:
         """Outputs of ``experiment`` (its fitted frequency correction if it was fitted)."""
         d = self.frequency_correction_.get(experiment.trial_id, 0.0)
@@ -376,6 +430,10 @@ class WaveCandidate(_Candidate):
         self.insample_residuals_, self.heldout_residuals_ = {}, {}
         self.amplitude_ = {}
         n_band = 0
+        # parameters the BIC charges: the band terms of the trials the base was fitted on
+        # (the BIC compares in-sample fits on those trials)
+        fitted = set(getattr(self.base, "trial_ids_", None)
+                     or [e.trial_id for e in experiments])
         for e in experiments:
             tid = e.trial_id
             ins, ho, amp = {}, {}, {}
@@ -387,7 +445,7 @@ class WaveCandidate(_Candidate):
                 ins[s] = r_in - f_in
                 ho[s] = r_ho - cv_ho
                 amp[s] = float(np.sqrt(np.mean(f_in**2)))
-                n_band += k
+                n_band += k if tid in fitted else 0
             self.insample_residuals_[tid] = ins
             self.heldout_residuals_[tid] = ho
             self.amplitude_[tid] = amp
@@ -527,13 +585,17 @@ class CatchAllCandidate(_Candidate):
         self.insample_residuals_ = {e.trial_id: {} for e in exps}
         self.heldout_residuals_ = {e.trial_id: {} for e in exps}
         n_par = self.base.n_params_
+        # the ridge learns only from the trials the base was fitted on; the others (see
+        # PhysicsCandidate.evaluate_heldout) are held out from it as well
+        fitted = set(getattr(self.base, "trial_ids_", None) or [e.trial_id for e in exps])
+        train = [e for e in exps if e.trial_id in fitted]
         for s in SIGNALS:
-            X = np.concatenate([feats[e.trial_id] for e in exps])
-            y = np.concatenate([self.base.insample_residuals_[e.trial_id][s] for e in exps])
+            X = np.concatenate([feats[e.trial_id] for e in train])
+            y = np.concatenate([self.base.insample_residuals_[e.trial_id][s] for e in train])
             beta, _, dof = _ridge_gcv(X, y)
             self.coef_[s], self.dof_[s] = beta, dof
             n_par += dof
-            for k, e in enumerate(exps):
+            for e in exps:
                 tid = e.trial_id
                 r_in = self.base.insample_residuals_[tid][s] - feats[tid] @ beta
                 self.ridge_residuals_.setdefault(tid, {})[s] = r_in
@@ -541,10 +603,13 @@ class CatchAllCandidate(_Candidate):
                 h_in, _, nh = harmonic_fit(e, r_in, sim)
                 f_in, _, nb = band_fit(e, r_in - h_in)
                 self.insample_residuals_[tid][s] = r_in - h_in - f_in
-                n_par += nb + nh
-                # held out: ridge trained on the other trials, applied to this one
-                others = [o for j, o in enumerate(exps) if j != k]
-                if others:
+                if tid in fitted:
+                    n_par += nb + nh
+                # held out: ridge trained on the other (fitted) trials, applied to this one
+                others = [o for o in train if o.trial_id != tid]
+                if tid not in fitted:
+                    b_o = beta
+                elif others:
                     Xo = np.concatenate([feats[o.trial_id] for o in others])
                     yo = np.concatenate([self.base.insample_residuals_[o.trial_id][s]
                                          for o in others])

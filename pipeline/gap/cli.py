@@ -17,7 +17,7 @@ from pipeline.model.params import HYDRO_NAMES, FishParams
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from pipeline.gap.diagnose import CONTRACT_EFFECTS
+    from pipeline.gap.diagnose import CONTRACT_EFFECTS, DEFAULT_MAX_TRIALS
 
     ap = argparse.ArgumentParser(
         prog="python -m pipeline.gap",
@@ -39,6 +39,11 @@ def build_parser() -> argparse.ArgumentParser:
                     choices=[*CONTRACT_EFFECTS, "catch_all"],
                     help="leave a candidate out of the library (repeatable)")
     ap.add_argument("--max-nfev", type=int, default=5, help="iteration cap of each effect fit")
+    ap.add_argument("--max-trials", type=int, default=DEFAULT_MAX_TRIALS, metavar="N",
+                    help=("fit the candidates on at most N trials, a deterministic subset "
+                          "stratified over build x xi with omegas spread; every other trial "
+                          "is scored held out (default %(default)s: about 2 min on 2 cores "
+                          "for 48 trials; 0 = fit on all trials)"))
     ap.add_argument("--no-figures", action="store_true", help="skip the figures")
     ap.add_argument("--model-params", default=None, help="model parameter file (JSON/YAML)")
     ap.add_argument("-v", "--verbose", action="store_true")
@@ -102,7 +107,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         d = diagnose(exps, coefs, base_identifiable=ident, exclude=args.exclude_effect,
                      workers=args.workers, scheduler=args.scheduler, max_nfev=args.max_nfev,
-                     freq_rel_std=_freq_prior(states, exps), params=params)
+                     freq_rel_std=_freq_prior(states, exps), params=params,
+                     max_trials=args.max_trials)
     except (PipelineError, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -116,7 +122,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     inputs = [Path(args.params)] + [states / f"{t}.csv" for t in d["trials"]]
     d["provenance"] = provenance(inputs, exclude=args.exclude_effect, workers=args.workers,
-                                 max_nfev=args.max_nfev)
+                                 max_nfev=args.max_nfev, max_trials=args.max_trials)
     d["figures"] = [f"gap/figures/{f}" for f in figures]
     atomic_write_text(out / "report_section.md", report_section(d, figures))
     atomic_write_json(out / "diagnosis.json", d)

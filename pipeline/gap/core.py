@@ -133,28 +133,6 @@ def _observe_camera(exp: Experiment, out: dict[str, np.ndarray], size: float) ->
 
 
 # ----------------------------------------------------------------------------- model
-class _StableKernels:
-    """An effect whose kernels are the plain numba dispatchers (a proxy).
-
-    ``pipeline.model.extensions.compose_hooks`` caches the compiled kernel chain by
-    ``id(extension.force_kernel)``; a numba dispatcher stored as a class attribute is a
-    descriptor, so reading it through an *instance* returns a fresh bound method each
-    time -- a new id, a cache miss and a ~2 s recompilation for every simulation.
-    Exposing the class-level dispatcher as an instance attribute makes the key stable
-    (0.01 s per simulation) with identical results.
-    """
-
-    def __init__(self, effect: Any) -> None:
-        self._effect = effect
-        self.drive_kernel = type(effect).drive_kernel
-        self.force_kernel = type(effect).force_kernel
-
-    def __getattr__(self, name: str) -> Any:
-        if name.startswith("__") or name == "_effect":
-            raise AttributeError(name)
-        return getattr(self._effect, name)
-
-
 @dataclass(frozen=True)
 class ModelSpec:
     """Which physics a candidate simulates: base + one contract effect (or none).
@@ -236,7 +214,7 @@ def simulate_candidate(
         eff = make_effect(spec.effect, max(size, 0.0))
         if hasattr(eff, "tank_size"):
             eff.tank_size = tuple(exp.extra.get("tank_size_m", (5.0, 4.0)))
-        exts.append(_StableKernels(eff))
+        exts.append(eff)
     out, diverged = simulate_experiment(e, coefs, params=params, extensions=exts)
     rotate_outputs(exp, out, heading)
     if spec.effect == "camera_distortion":

@@ -71,12 +71,89 @@ MIN_EXCESS = 1.05
 
 # ----------------------------------------------------------------------------- jobs
 def _fit_job(args) -> PhysicsCandidate:
-    # module-level: picklable for the process pool / Dask workers
-    effect, exps, kw = args
+    # module-level: picklable for the process pool / Dask workers.  The held-out
+    # evaluation of the trials outside the fitted subset runs in the same task (it
+    # needs the fitted candidate, and it parallelises with the fits).
+    effect, exps, kw, others, others_sd, reject_cost = args
     t0 = time.perf_counter()
     cand = PhysicsCandidate(effect, **kw).fit(exps)
+    # early rejection: an effect whose training fit is no better than the pooled null's
+    # (the comparator continues from that fit, so it is at least as good) has
+    # delta-BIC > 0 and cannot pass the verdict rule; its evaluation on the trials
+    # outside the subset is skipped (the comparator's residuals stand in for them)
+    cand.early_rejected_ = bool(effect is not None and reject_cost is not None
+                                and cand.fit_.cost >= reject_cost)
+    if others and not cand.early_rejected_:
+        cand.evaluate_heldout(others, freq_rel_std=others_sd)
     cand.seconds_ = time.perf_counter() - t0
     return cand
+
+
+#: default number of trials the candidates are fitted on (``--max-trials``); the others
+#: are held-out trials only.  12 covers every build x phase lag of the default folder
+#: (4 x 2 strata, and 4 of them twice at different omega) and keeps the stage within
+#: ~2 minutes on 2 cores for the 48-trial default folder.
+DEFAULT_MAX_TRIALS = 12
+
+
+def select_trials(experiments: Sequence[Experiment], max_trials: int | None = DEFAULT_MAX_TRIALS
+                  ) -> list[int]:
+    """Deterministic, stratified subset of the trials the candidates are fitted on.
+
+    Strata are build x phase lag (joint, xi).  Rounds take one trial per stratum, in an
+    order that alternates the builds and phase lags (so a partial round still covers
+    every build); within a stratum the first pick is the identification trial if the
+    stratum holds one, else the omega at a golden-ratio quantile that differs from
+    stratum to stratum (so the subset spans the omega range), and later picks are the
+    omega farthest from those already taken.  ``max_trials`` of None or <= 0, or >= the
+    number of trials: all trials.
+
+    Returns
+    -------
+    list of int
+        indices into ``experiments``, in their original order
+    """
+    exps = list(experiments)
+    n = len(exps)
+    if not max_trials or max_trials <= 0 or max_trials >= n:
+        return list(range(n))
+    joints = sorted({e.joint for e in exps})
+    xis = sorted({float(e.xi_deg) for e in exps})
+    strata: dict[tuple[str, float], list[int]] = {}
+    for i, e in enumerate(exps):
+        strata.setdefault((e.joint, float(e.xi_deg)), []).append(i)
+    for v in strata.values():  # ties broken by trial id: deterministic for any order
+        v.sort(key=lambda i: (exps[i].omega, exps[i].tail_beat_frequency, exps[i].trial_id))
+    order = sorted(strata, key=lambda k: ((joints.index(k[0]) + xis.index(k[1])) % len(xis),
+                                          joints.index(k[0]), k[1]))
+    taken: dict[tuple[str, float], list[int]] = {k: [] for k in order}
+    chosen: list[int] = []
+    golden = (math.sqrt(5.0) - 1.0) / 2.0
+    while len(chosen) < max_trials:
+        progressed = False
+        for s_idx, key in enumerate(order):
+            if len(chosen) >= max_trials:
+                break
+            pool = [i for i in strata[key] if i not in taken[key]]
+            if not pool:
+                continue
+            if not taken[key]:
+                ident = [i for i in pool if exps[i].role == "identification"]
+                if ident:
+                    pick = ident[0]
+                else:
+                    q = (s_idx * golden) % 1.0
+                    pick = pool[min(int(q * len(pool)), len(pool) - 1)]
+            else:
+                def dist(i, key=key):
+                    return min(abs(exps[i].omega - exps[j].omega) for j in taken[key])
+                pick = max(pool, key=lambda i: (dist(i), -pool.index(i)))
+            taken[key].append(pick)
+            chosen.append(pick)
+            progressed = True
+        if not progressed:
+            break
+    return sorted(chosen)
 
 
 def _map(fn, items: list, *, workers: int, scheduler: str | None) -> list:
@@ -163,8 +240,11 @@ def gap_closed(rmse_null: float, rmse_cand: float, floor: float) -> float:
 def verdict_rule(
     names: list[str], ho: dict[str, dict[str, np.ndarray]], dbic: dict[str, float],
     floor: float, idx: np.ndarray | None = None, *, named: Sequence[str] = CONTRACT_EFFECTS,
+    rejected: Sequence[str] = (),
 ) -> tuple[str, dict[str, dict[str, Any]]]:
     """Verdict from per-trial held-out statistics (on the trial subset ``idx``).
+
+    ``rejected``: candidates rejected on their training fit (they cannot pass).
 
     Returns the verdict and, per candidate, whether it passed and its numbers.
     """
@@ -194,7 +274,7 @@ def verdict_rule(
         consistent = tstat > T_CRIT or dbic.get(c, 0.0) < STRONG_BIC
         ok = (gap_exists and rel >= MIN_REL_IMPROVEMENT and consistent
               and math.isfinite(g) and g >= MIN_GAP_CLOSED)
-        if c in PHYSICS_EFFECTS and not dbic.get(c, -1.0) < 0:
+        if (c in PHYSICS_EFFECTS and not dbic.get(c, -1.0) < 0) or c in rejected:
             ok = False
         info[c] = {"passes": bool(ok), "t": tstat, "rel_mse_reduction": rel, "gap_closed": g,
                    "rmse": r_c}
@@ -224,6 +304,10 @@ def summarise(cands: dict[str, Any], ctx: dict[str, Any], *, exclude: Sequence[s
     refit, base_identifiable = ctx["refit"], ctx["base_identifiable"]
     ident_null, null_std, skipped = ctx["ident_null"], ctx["null_std"], ctx["skipped"]
     exclude = sorted(set(ctx.get("exclude", ())) | set(exclude))
+    # the trials the candidates were fitted on: in-sample statistics (BIC) are theirs;
+    # held-out statistics cover every trial (the others are purely held out)
+    fit_ids = set(ctx.get("fit_ids") or ids)
+    fit_idx = np.array([k for k, t in enumerate(ids) if t in fit_ids])
     # 4. statistics
     ho = {c: _trial_stats(exps, cands[c].heldout_residuals_) for c in names}
     ins = {c: _trial_stats(exps, cands[c].insample_residuals_) for c in names}
@@ -242,16 +326,18 @@ def summarise(cands: dict[str, Any], ctx: dict[str, Any], *, exclude: Sequence[s
                 var = np.array([floor["per_trial"][t][s] ** 2 for t in ids])
                 ho[c][f"sse_{s}"] = ho[c][f"sse_{s}"] + ho[c][f"n_{s}"] * var * frac
     # effective sample size of correlated residuals: N_eff = N (1 - rho) / (1 + rho)
-    n_k = ins["null"]["n_vx"] + ins["null"]["n_vy"]
-    n_eff = float(np.sum(n_k * (1 - rho) / (1 + rho)))
-    sse_in = {c: ins[c]["sse_vx"].sum() + ins[c]["sse_vy"].sum() for c in names}
+    n_k = (ins["null"]["n_vx"] + ins["null"]["n_vy"])[fit_idx]
+    n_eff = float(np.sum(n_k * (1 - rho[fit_idx]) / (1 + rho[fit_idx])))
+    sse_in = {c: ins[c]["sse_vx"][fit_idx].sum() + ins[c]["sse_vy"][fit_idx].sum()
+              for c in names}
     dbic = {}
     for c in names:
         # a physics candidate is the full null (all coefficients) plus one size
         dp = 1 if c in PHYSICS_EFFECTS else cands[c].n_params_ - null.n_params_
         dbic[c] = float(n_eff * math.log(sse_in[c] / sse_in["null"]) + dp * math.log(n_eff))
     fl = floor["pooled"]["combined"]
-    verdict, vinfo = verdict_rule(names, ho, dbic, fl)
+    rejected = list(ctx.get("early_rejected", ()))
+    verdict, vinfo = verdict_rule(names, ho, dbic, fl, rejected=rejected)
 
     # bootstrap over trials: probability of ranking first, confidence of the verdict
     rng = np.random.default_rng(seed)
@@ -263,7 +349,7 @@ def summarise(cands: dict[str, Any], ctx: dict[str, Any], *, exclude: Sequence[s
         idx = rng.integers(0, K, K)
         r = {c: _combined(ho[c], idx) for c in names}
         first[min(r, key=r.get)] += 1
-        v, _ = verdict_rule(names, ho, dbic, fl, idx)
+        v, _ = verdict_rule(names, ho, dbic, fl, idx, rejected=rejected)
         boot_verdicts[v] = boot_verdicts.get(v, 0) + 1
         same += v == verdict
     p_first = {c: first[c] / max(n_boot, 1) for c in names}
@@ -288,9 +374,10 @@ def summarise(cands: dict[str, Any], ctx: dict[str, Any], *, exclude: Sequence[s
             "delta_bic": dbic[c],
             "p_first": p_first[c],
             "params": describe(cands[c]),
-            "insample_rmse": _rmse_dict(ins[c]),
+            "insample_rmse": _rmse_dict(ins[c], fit_idx),
             "n_params": cands[c].n_params_,
             "passes": vinfo.get(c, {}).get("passes", False),
+            "early_rejected": c in rejected,
             "t_statistic": vinfo.get(c, {}).get("t"),
             "per_trial": per_trial,
             "seconds": getattr(cands[c], "seconds_", None),
@@ -308,11 +395,22 @@ def summarise(cands: dict[str, Any], ctx: dict[str, Any], *, exclude: Sequence[s
             "rmse": _rmse_dict(pub_stats),
             "per_trial": {t: _rmse_dict(pub_stats, np.array([k])) for k, t in enumerate(ids)},
         },
+        "candidate_trials": {
+            "fitted": [t for t in ids if t in fit_ids],
+            "heldout_only": [t for t in ids if t not in fit_ids],
+            "max_trials": ctx.get("max_trials"),
+            "early_rejected": rejected,
+            "rule": ("candidates (null included) are fitted on a deterministic subset "
+                     "stratified over build x phase lag with omegas spread "
+                     "(pipeline.gap.diagnose.select_trials); held-out residuals: leave one "
+                     "fitted trial out (linearised refit), and every other trial purely "
+                     "held out (only its frequency and heading corrections fitted)"),
+        },
         "null": {
             "model": "base physics, all coefficients refitted on the pooled trials with a "
                      "per-trial tail-beat-frequency correction",
             "heldout_rmse": _rmse_dict(ho["null"]),
-            "insample_rmse": _rmse_dict(ins["null"]),
+            "insample_rmse": _rmse_dict(ins["null"], fit_idx),
             "coefficients": null.coefficients_,
             "pooled_fit": {"coefficients": pooled.coefficients_, "coefficient_std": null_std,
                            "identifiable": ident_null, "n_simulations":
@@ -344,10 +442,12 @@ def summarise(cands: dict[str, Any], ctx: dict[str, Any], *, exclude: Sequence[s
         "excluded": exclude,
         "skipped": skipped,
         "trials": {e.trial_id: {"joint": e.joint, "ks_gmm_per_deg": e.ks_gmm_per_deg,
+                                "fitted": e.trial_id in fit_ids,
                                 "xi_deg": e.xi_deg, "omega": e.omega, "role": e.role,
                                 "tail_beat_frequency": e.tail_beat_frequency,
                                 "duration_s": float(e.t[-1] - e.t[0])} for e in exps},
-        "folds": "leave one trial (= one regime: build x xi x omega) out",
+        "folds": ("leave one fitted trial (= one regime: build x xi x omega) out; trials "
+                  "outside the fitted subset are held out entirely"),
     }
     out["_rho"] = rho
     return out
@@ -369,6 +469,7 @@ def diagnose(
     where: bool = True,
     per_trial_fits: bool = True,
     params: FishParams | None = None,
+    max_trials: int | None = DEFAULT_MAX_TRIALS,
 ) -> dict[str, Any]:
     """Diagnose the sim-to-real gap of ``experiments`` against the base model.
 
@@ -382,8 +483,11 @@ def diagnose(
     max_nfev_null, max_nfev : iteration caps of the null and of the effect fits
     n_boot : bootstrap resamples of trials
     freq_rel_std : per-trial prior std of the relative frequency correction
-    where, per_trial_fits : run the WHERE analysis (and its per-trial coefficient fits)
+    where, per_trial_fits : run the WHERE analysis (and its per-trial coefficient fits,
+        on the fitted subset)
     params : model parameters
+    max_trials : candidates are fitted on at most this many trials
+        (:func:`select_trials`; None or 0: all); every trial is scored held out
 
     Returns
     -------
@@ -410,10 +514,17 @@ def diagnose(
         published_res[e.trial_id] = {s: e.outputs[s] - sim[s] for s in SIGNALS}
     pub_stats = _trial_stats(exps, published_res)
 
-    # 2. the null: base physics refitted on all trials (all coefficients, f nuisance)
+    # the fitted subset (all trials for a small folder) and the purely held-out rest
+    sel = select_trials(exps, max_trials)
+    fit_exps = [exps[i] for i in sel]
+    rest = [i for i in range(len(exps)) if i not in set(sel)]
+    others, others_sd = [exps[i] for i in rest], sd[rest]
+    sd_fit = sd[sel]
+
+    # 2. the null: base physics refitted on the subset (all coefficients, f nuisance)
     t0 = time.perf_counter()
-    null = PhysicsCandidate(None, refit=HYDRO_NAMES, coefficients=base, freq_rel_std=sd,
-                            max_nfev=max_nfev_null, params=params).fit(exps)
+    null = PhysicsCandidate(None, refit=HYDRO_NAMES, coefficients=base, freq_rel_std=sd_fit,
+                            max_nfev=max_nfev_null, params=params).fit(fit_exps)
     null.seconds_ = time.perf_counter() - t0
     ident_null, null_std = null.identifiable_()
     refit = [k for k in HYDRO_NAMES if k in set(ident_null) | set(base_identifiable)]
@@ -424,7 +535,7 @@ def diagnose(
     pooled = null
 
     # 3. the library
-    kw = {"refit": refit, "coefficients": pooled.coefficients_, "freq_rel_std": sd,
+    kw = {"refit": refit, "coefficients": pooled.coefficients_, "freq_rel_std": sd_fit,
           "delta_start": pooled.fit_.delta, "heading_start": pooled.fit_.heading,
           "max_nfev": max_nfev, "params": params}
     physics = [e for e in PHYSICS_EFFECTS if e not in exclude]
@@ -435,9 +546,18 @@ def diagnose(
     # the comparator of every effect is the same fit with the size held at 0: same
     # refitted coefficients, same start, same iteration budget -- so no effect wins by
     # merely continuing the pooled fit's iterations
-    fitted = _map(_fit_job, [(eff, exps, kw) for eff in [None, *physics]], workers=workers,
-                  scheduler=scheduler)
+    fitted = _map(_fit_job, [(eff, fit_exps, kw, others, others_sd, pooled.fit_.cost)
+                             for eff in [None, *physics]], workers=workers, scheduler=scheduler)
     null = fitted[0]
+    rejected = []
+    for c in fitted[1:]:
+        if c.early_rejected_:
+            rejected.append(c.effect)
+            for e in others:
+                tid = e.trial_id
+                for attr in ("predictions_", "insample_residuals_", "heldout_residuals_",
+                             "frequency_correction_", "heading_correction_"):
+                    getattr(c, attr)[tid] = getattr(null, attr)[tid]
     cands: dict[str, Any] = {"null": null}
     cands.update({c.effect: c for c in fitted[1:]})
     if "wave_disturbance" not in exclude:
@@ -447,7 +567,9 @@ def diagnose(
     ctx = {"experiments": exps, "floor": floor, "pub_stats": pub_stats, "pooled": pooled,
            "n_boot": n_boot, "seed": seed, "refit": refit,
            "base_identifiable": list(base_identifiable), "ident_null": ident_null,
-           "null_std": null_std, "skipped": skipped, "exclude": list(exclude)}
+           "null_std": null_std, "skipped": skipped, "exclude": list(exclude),
+           "fit_ids": [e.trial_id for e in fit_exps], "max_trials": max_trials,
+           "early_rejected": rejected}
     out = summarise(cands, ctx)
     rho = out.pop("_rho")
     objects = {"candidates": cands, "published_residuals": published_res,
@@ -457,7 +579,8 @@ def diagnose(
 
         w = analyse(exps, published_res, published_sim, null, floor,
                     rho=dict(zip(ids, rho.tolist(), strict=True)), refit=refit,
-                    per_trial_fits=per_trial_fits, params=params)
+                    per_trial_fits=per_trial_fits, params=params,
+                    drift_trials=[e.trial_id for e in fit_exps])
         out["where"] = w.pop("features")
         out["where_details"] = w.pop("summary")
         objects["where"] = w

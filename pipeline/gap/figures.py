@@ -33,7 +33,8 @@ def _save(fig, path: Path) -> str:
 
 def fig_residuals(d: dict, out: Path) -> str:
     objs = d["_objects"]
-    exps = objs["experiments"]
+    # one row per trial: the fitted subset only (a 48-trial folder would be 48 rows)
+    exps = [e for e in objs["experiments"] if d["trials"][e.trial_id].get("fitted", True)]
     null = objs["candidates"]["null"]
     k = len(exps)
     fig, axes = plt.subplots(k, 2, figsize=(11, 1.6 * k + 1), sharex=True, squeeze=False,
@@ -154,7 +155,7 @@ def fig_drift(d: dict, out: Path) -> str | None:
                              constrained_layout=True)
     pooled = d["null"]["coefficients"]
     for ax, k in zip(axes[0], names, strict=True):
-        for e in exps:
+        for e in (e for e in exps if e.trial_id in drift):  # drift: the fitted subset
             c = drift[e.trial_id]["coefficients"][k]
             sd = drift[e.trial_id]["std"].get(k)
             ax.errorbar(e.tail_beat_frequency, c, yerr=sd if sd else None,

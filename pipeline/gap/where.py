@@ -162,8 +162,12 @@ def analyse(
     refit: Sequence[str] = (),
     per_trial_fits: bool = True,
     params: FishParams | None = None,
+    drift_trials: Sequence[str] | None = None,
 ) -> dict[str, Any]:
     """The WHERE analysis: per-trial decomposition, significant features, regime trends.
+
+    The coefficient drift (each trial fitted alone) runs on ``drift_trials`` (default:
+    all): the costly part of the analysis, a few tens of simulations per trial.
 
     Returns a dict with ``features`` (the contract's ``where`` list), ``summary``
     (JSON-able details) and the arrays the figures need.
@@ -213,8 +217,11 @@ def analyse(
                                          "model": m})
     # coefficient drift: each trial fitted alone (refit coefficients + its nuisances)
     drift: dict[str, Any] = {}
-    if per_trial_fits and refit:
-        for e in exps:
+    drift_exps = [e for e in exps if drift_trials is None or e.trial_id in set(drift_trials)]
+    if per_trial_fits and refit and drift_exps:
+        dids = [e.trial_id for e in drift_exps]
+        dreg = regime_variables(drift_exps)
+        for e in drift_exps:
             c = PhysicsCandidate(None, refit=refit, coefficients=null.coefficients_,
                                  freq_rel_std=[null.fit_.info.get("freq_std", 0.003)],
                                  max_nfev=6, params=params).fit([e], heldout=False)
@@ -222,14 +229,14 @@ def analyse(
             drift[e.trial_id] = {"coefficients": {k: c.coefficients_[k] for k in refit},
                                  "std": {k: std.get(k) for k in refit}}
         for k in refit:
-            y = np.array([drift[t]["coefficients"][k] for t in ids])
-            for var, x in reg.items():
+            y = np.array([drift[t]["coefficients"][k] for t in dids])
+            for var, x in dreg.items():
                 r, tstat = _corr_t(x, y)
                 trends.append({"model": "per_trial_fit", "signal": "coefficient",
                                "feature": k, "variable": var, "r": r, "t": tstat})
                 if tstat >= Z_SIGNIFICANT:
                     features.append({"signal": "v", "feature": f"coefficient_drift_{k}_vs_{var}",
-                                     "trials": ids, "strength": tstat, "value": r,
+                                     "trials": dids, "strength": tstat, "value": r,
                                      "model": "per_trial_fit"})
     features.sort(key=lambda d: -d["strength"])
     summary = {
