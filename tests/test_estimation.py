@@ -373,3 +373,43 @@ def test_states_frame_is_contract_shaped(result):
     assert isinstance(s, pd.DataFrame) and len(s) == 600
     assert np.all(np.diff(s["t"]) > 0)
     assert (s[[c for c in STATE_COLUMNS if c.endswith("_std")]] > 0).all().all()
+
+
+def _from_rest(seconds: float = 8.0, fps: float = 30.0, hidden_s: float = 1.5, seed: int = 4):
+    """A robot that starts from rest (smooth ramp to 0.3 m/s over 2 s), first hidden."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(int(seconds * fps)) / fps
+    ramp = 2.0
+    v = np.where(t < ramp, 0.3 * (t / ramp) ** 2 * (3 - 2 * t / ramp), 0.3)
+    x = 1.0 + np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) / fps)])
+    z = np.c_[x, np.full_like(x, 2.0)] + rng.normal(0, 1e-3, (len(t), 2))
+    ok = t >= hidden_s
+    z[~ok] = np.nan
+    return t, z, ok, v
+
+
+def test_track_starting_hidden_uses_rest_prior(monkeypatch):
+    """A track that begins with a gap (robot under glare at the start): the velocity in
+    the unobserved lead-in is anchored by the trial's start from rest, instead of the
+    first measured acceleration extrapolated backwards."""
+    from pipeline.estimation import position_filter as pf
+
+    t, z, ok, v = _from_rest()
+    lead = ~ok
+    est = pf.estimate_positions(t, z, ok, None)
+    err = np.sqrt(np.mean((est.vel[lead, 0] - v[lead]) ** 2))
+    # (the lead-in is unobserved: a smooth ramp from 0, not the truth's exact shape)
+    assert abs(est.vel[0, 0]) < 0.04
+    assert err < 0.07
+    # the same data with the diffuse start: the lead-in is extrapolated
+    monkeypatch.setattr(pf, "REST_MIN_GAP", 10**9)
+    diffuse = pf.estimate_positions(t, z, ok, None)
+    err_d = np.sqrt(np.mean((diffuse.vel[lead, 0] - v[lead]) ** 2))
+    assert err_d > 2 * err
+    # where the data start at frame 0 the prior stays diffuse: same result either way
+    ok_all = np.ones_like(ok)
+    z_all = np.c_[1.0 + np.cumsum(v) / 30.0, np.full(len(t), 2.0)]
+    a = pf.estimate_positions(t, z_all, ok_all, None)
+    monkeypatch.setattr(pf, "REST_MIN_GAP", 3)
+    b = pf.estimate_positions(t, z_all, ok_all, None)
+    np.testing.assert_allclose(a.vel, b.vel)

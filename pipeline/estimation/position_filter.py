@@ -95,6 +95,12 @@ HARMONIC_WALD_THRESHOLD = float(stats.chi2.isf(0.01, 4))
 #: phasor at f (m), phasor at 2f (m).  Weak compared with a second of data.
 PRIOR_STD = {"p": 0.02, "v": 1.0, "a": 3.0, "h1": 0.02, "h2": 0.005}
 
+#: Prior of a trial that begins unobserved (see :func:`initial_state`): v (m/s) and
+#: a (m/s^2) at rest, and the speed (m/s) bounding how far the robot got unseen.
+REST_STD = {"v": 0.02, "a": 0.3, "reach_m_s": 0.3}
+#: Leading frames without a measurement from which the rest prior applies.
+REST_MIN_GAP = 3
+
 #: Start value of the phasor noise densities, m^2/s.
 Q_HARMONIC_START = 1e-10
 
@@ -327,21 +333,44 @@ def axis_transition(
     return F, Q
 
 
-def initial_state(z: np.ndarray, ok: np.ndarray, n_harm: int) -> tuple[np.ndarray, np.ndarray]:
-    """Diffuse initial state: ``p`` at the first measurement, all else zero.
+def initial_state(z: np.ndarray, ok: np.ndarray, n_harm: int,
+                  dt: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """Initial state at frame 0: ``p`` at the first measurement, all else zero.
+
+    With a measurement at frame 0 the prior is diffuse (:data:`PRIOR_STD`): the data
+    decide.  When the track begins with a gap (the robot starts hidden, e.g. under a
+    glare hotspot) nothing observes the first frames, and a diffuse prior lets the
+    smoother extrapolate the first measured acceleration backwards (on the virtual
+    tank: -0.2 m/s at frame 0 for a robot at rest).  A trial starts from rest (the CPG
+    starts from rest, as the tail-beat envelope of :class:`Drive` also assumes), so
+    then ``v`` and ``a`` start at 0 with :data:`REST_STD`, and ``p`` is widened by how
+    far the robot may have swum before it was first seen.
+
+    Parameters
+    ----------
+    z, ok
+        measurements and their mask (at least one ``ok``).
+    n_harm
+        phasors in the model.
+    dt : optional
+        time steps (``dt[0]`` unused), for the reach before the first measurement.
 
     Returns
     -------
     x0 : ndarray, shape (d, 2)
         one column per axis.
     P0 : ndarray, shape (d, d)
-        diagonal, from :data:`PRIOR_STD`.
+        diagonal.
     """
     d = axis_dim(n_harm)
     x0 = np.zeros((d, 2))
     first = int(np.flatnonzero(ok)[0])
     x0[0] = z[first]
     std = [PRIOR_STD["p"], PRIOR_STD["v"], PRIOR_STD["a"]]
+    if first >= REST_MIN_GAP:
+        t_first = float(np.sum(dt[1 : first + 1])) if dt is not None else 0.0
+        std = [PRIOR_STD["p"] + REST_STD["reach_m_s"] * t_first, REST_STD["v"],
+               REST_STD["a"]]  # fmt: skip
     for h in range(n_harm):
         std += [PRIOR_STD["h1"] if h == 0 else PRIOR_STD["h2"]] * 2
     return x0, np.diag(np.square(std))
@@ -412,7 +441,7 @@ def position_nll(
     n_rejected : int
     """
     qh = np.asarray(q_harmonic, dtype=float)
-    x0, P0 = initial_state(z, ok, len(qh))
+    x0, P0 = initial_state(z, ok, len(qh), dt)
     zz = np.where(ok[:, None], z, 0.0)
     innov = np.empty((0, 2)) if innovations is None else innovations
     rej = np.empty(0, bool) if rejected is None else rejected
@@ -497,7 +526,7 @@ def fit_position_noise(
     bounds = [BOUNDS["r"], BOUNDS["q_jerk"]] + [BOUNDS["q_harmonic"]] * n_harm
     log_bounds = [(np.log(lo), np.log(hi)) for lo, hi in bounds]
     theta0 = np.clip(theta0, [b[0] for b in log_bounds], [b[1] for b in log_bounds])
-    x0, P0 = initial_state(z, ok, n_harm)
+    x0, P0 = initial_state(z, ok, n_harm, dt)
     no_innov = np.empty((0, 2))
     no_rej = np.empty(0, bool)
     n_evals = 0
@@ -766,7 +795,7 @@ def run_position_filter(
     kf.H[0, :d] = h
     kf.H[1, d:] = h
     kf.R = np.eye(2) * r
-    x0, P0 = initial_state(z, ok, n_harm)
+    x0, P0 = initial_state(z, ok, n_harm, dt)
     kf.x = np.concatenate([x0[:, 0], x0[:, 1]])
     kf.P = np.zeros((D, D))
     kf.P[:d, :d] = kf.P[d:, d:] = P0
