@@ -374,17 +374,19 @@ def _washed_fraction(img: np.ndarray, med: np.ndarray, solid: np.ndarray, X: np.
     hotspot, not a passing caustic or glitter (glare that comes and goes is found by the
     brightening test of the foreground kernel).
     """
-    ring = (cv2.dilate(solid, _K9) > 0) & (cv2.dilate(solid, _K3) == 0)
-    if not np.any(ring):
+    # only the ring's pixels are looked at (a reduction over the whole ROI would cost
+    # more than the rest of the pose)
+    ys, xs = np.nonzero(cv2.dilate(solid, _K9) - cv2.dilate(solid, _K3))
+    if ys.size == 0:
         return 0.0
     cx, cy, ux, uy = pose
-    s = (X - cx) * ux + (Y - cy) * uy
-    ring &= s >= -0.5 * cut
-    n = int(np.count_nonzero(ring))
+    front = (X[ys, xs] - cx) * ux + (Y[ys, xs] - cy) * uy >= -0.5 * cut
+    n = int(np.count_nonzero(front))
     if n == 0:
         return 0.0
-    white = (img.min(axis=2) >= sat_level) & (med.min(axis=2) >= sat_level - 15.0)
-    return float(np.count_nonzero(white & ring)) / n
+    ys, xs = ys[front], xs[front]
+    white = (img[ys, xs].min(axis=1) >= sat_level) & (med[ys, xs].min(axis=1) >= sat_level - 15.0)
+    return float(np.count_nonzero(white)) / n
 
 
 def _edge_crossing(s: np.ndarray, a: np.ndarray, bw: float) -> float:
