@@ -35,15 +35,25 @@ class RenderSettings:
     exposure: float | None = None
     container: str = ".mp4"
     swim_depth_m: float = 0.0
+    #: mp4v bits per pixel and frame, a camera's recording setting: 0.25 is 10 Mbit/s at
+    #: 1280x1024 and 30 fps (None: OpenCV's near-lossless default, ~2x the bits and
+    #: ~20 % slower to encode on the noisy blue look)
+    bits_per_pixel: float | None = 0.25
     extra: dict[str, Any] = field(default_factory=dict)
 
     def camera(self) -> PinholeCamera:
         return PinholeCamera.default(self.width, self.height, seed=self.camera_seed)
 
+    def bitrate(self) -> float | None:
+        """Encoder target in bits per second (None = the encoder's default)."""
+        if self.bits_per_pixel is None:
+            return None
+        return self.bits_per_pixel * self.width * self.height * self.fps
+
 
 #: the harder variant of the vision benchmark: more noise and blur, 640x512, 25 fps
 HARD = RenderSettings(width=640, height=512, fps=25.0, noise=2.5, n_subframes=6,
-                      exposure=0.035)
+                      exposure=0.035, bits_per_pixel=None)
 
 
 def _sidecar(spec: TrialSpec, params: FishParams, settings: RenderSettings,
@@ -102,7 +112,8 @@ def make_trial(
             time_offset=spec.lab_clock_s() if spec.scene_seed is not None else 0.0,
             **settings.extra,
         )
-        n = write_video(out / f"{spec.trial_id}{settings.container}", frames, settings.fps)
+        n = write_video(out / f"{spec.trial_id}{settings.container}", frames, settings.fps,
+                        bitrate=settings.bitrate())
         truth = truth.iloc[:n]
     prov = provenance(trial=spec.trial_id, seed=spec.seed, look=spec.look)
     atomic_write_csv(out / "truth" / f"{spec.trial_id}.csv", truth, prov)

@@ -2,10 +2,12 @@
 
 Per frame (~7 ms at 1280x1024 on one core, i.e. ~140 frames/s without contention):
 
-1. light: the scene's low-resolution caustic x drift gain, upsampled once with
-   ``cv2.resize`` onto the interleaved (H, 3W) view of the frame and applied to the
-   precomputed uint8 background by one ``cv2.multiply`` (into reused buffers: a fresh
-   4 MB array per step costs more in page faults than the arithmetic);
+1. light and sensor noise: the scene's low-resolution caustic x drift gain, upsampled
+   once with ``cv2.resize`` onto the interleaved (H, 3W) view of the frame (a reused
+   buffer: a fresh 4 MB array per step costs more in page faults than the arithmetic)
+   and applied by one ``cv2.multiply`` to one of a bank of noisy copies of the uint8
+   background (shot + read noise baked in; each block of frames uses every copy once,
+   in an order drawn per block: no noise arithmetic over the frame);
 2. shadow: the fish outline moved along the light direction onto the floor (refracted
    projection), filled, blurred (penumbra) and darkening the floor, on a small ROI;
 3. fish: the outline (~90 vertices) at ``n_subframes`` instants over the exposure,
@@ -14,10 +16,9 @@ Per frame (~7 ms at 1280x1024 on one core, i.e. ~140 frames/s without contention
    coverage, ~0.02 px centroid error), the sub-frames averaged -- motion blur by
    sub-frame integration; colours (body / fin share, the shell's highlight) come from
    cheap 1x ``cv2.LINE_AA`` fills; caustics also light the fish's top (weaker);
-4. glare: the scene's shimmering reflections of the ceiling lights, over everything;
-5. sensor noise: shot + read noise from a pre-generated bank of noise frames, picked and
-   offset per frame (no fresh random numbers per frame), added by one saturating
-   ``cv2.add`` and one ``cv2.subtract``.
+   the fish carries the frame's noise too;
+4. glare: the scene's shimmering reflections of the ceiling lights, over everything
+   (saturating at 255, blown out like a sensor's highlights).
 
 Compression artefacts come from the writer (:mod:`pipeline.synth.video`).
 
@@ -56,8 +57,9 @@ _COLOURS_BLUE = {
 #: built scenes with their noise banks, per process: every trial of a recording session
 #: (same camera, tank, look and scene seed) reuses one, so a worker pays the ~1.5-2 s of
 #: shading, caustic fields and noise bank once per session instead of once per trial.
-_SCENE_CACHE: dict[tuple, tuple[Scene, list[tuple[np.ndarray, np.ndarray]]]] = {}
-_SCENE_CACHE_SIZE = 4  # >= both looks of a session (~55 MB each at 1280x1024)
+_SCENE_CACHE: dict[tuple, tuple[Scene, list[np.ndarray]]] = {}
+_SCENE_CACHE_SIZE = 4  # >= both looks of a session (~60 MB each at 1280x1024)
+_N_BANK = 8  # noisy copies of the background per scene
 
 
 def _freeze(obj: object) -> None:
@@ -151,7 +153,6 @@ class Renderer:
         self.time_offset = float(time_offset)
         self.W, self.H = camera.width, camera.height
         self.noise_level = float(noise)
-        self._pad = 8
         tank = tank or TankGeometry()
         key = (camera_fingerprint(camera, tank), look, self.scene_seed, float(caustic_strength),
                float(glare_strength), float(lighting_drift), self.noise_level)  # fmt: skip
@@ -195,57 +196,51 @@ class Renderer:
             self.body_colour = self.body_colour * att + np.array([150, 110, 40]) * (1 - att) * 0.4
             self.fin_colour = self.fin_colour * att + np.array([150, 110, 40]) * (1 - att) * 0.4
         self.optics_sigma = 0.55 * camera.width / 1280.0  # lens/demosaic blur of the edges
-        self._bg2d = self.scene.background.reshape(self.H, self.W * 3)
-        self._work: np.ndarray | None = None
+        self._bg = self.scene.background
         self._light_full: np.ndarray | None = None
 
     # ---- noise ---------------------------------------------------------------------
-    def _noise_bank(self, scene: Scene, level: float) -> list[tuple[np.ndarray, np.ndarray]]:
-        """Bank of noise frames, shot + read noise of the background of ``scene``.
+    def _noise_bank(self, scene: Scene, level: float) -> list[np.ndarray]:
+        """Noisy copies of the background of ``scene``: shot + read noise, baked in.
 
         The noise std follows the static background's brightness (shot noise) plus a read
-        floor; frames are cropped at random offsets of up to ``pad`` px, which misplaces
-        the std map by at most that -- invisible, and far cheaper than per-frame noise.
-        Each bank frame is stored as its positive and negative parts (uint8), so adding it
-        is two saturating uint8 passes (``cv2.add``, ``cv2.subtract``).
+        floor.  Baking it into ``_N_BANK`` copies of the background makes the per-frame
+        light pass (background x caustic light) also the noise pass: no separate noise
+        arithmetic over the frame.  The light then scales the noise with the brightness
+        (within the caustics' +-50 %), as a sensor's does; the fish gets the same
+        frame's noise on its ROI (:meth:`_draw_fish`).  Without noise the bank is the
+        clean background alone.
         """
-        bank: list[tuple[np.ndarray, np.ndarray]] = []
+        bg = scene.background
         if level <= 0:
-            return bank
+            return [bg.reshape(self.H, 3 * self.W)]
         rng = np.random.default_rng([self.scene_seed, 0x901])
         read, gain = 1.6, 0.035  # DN and DN per DN: sigma = sqrt(read^2 + gain * I)
-        gray = cv2.cvtColor(scene.background, cv2.COLOR_BGR2GRAY).astype(np.float32)
+        gray = cv2.cvtColor(bg, cv2.COLOR_BGR2GRAY).astype(np.float32)
         sigma = level * np.sqrt(read**2 + gain * gray)
-        sigma = cv2.copyMakeBorder(sigma, 0, self._pad, 0, self._pad, cv2.BORDER_REPLICATE)
-        n_bank = 6
-        hp, wp = sigma.shape
-        for _ in range(n_bank):
-            z = rng.standard_normal((hp, wp, 3), dtype=np.float32)
+        bank = []
+        for _ in range(_N_BANK):
+            z = rng.standard_normal(bg.shape, dtype=np.float32)
             # demosaicing correlates neighbouring pixels and channels a little
             z = cv2.GaussianBlur(z, (3, 3), 0.5) * 1.6
             z += 0.35 * z.mean(axis=2, keepdims=True)
             z *= sigma[..., None]
+            z += bg
             np.round(z, out=z)
-            pos = np.clip(z, 0, 255).astype(np.uint8)
-            neg = np.clip(-z, 0, 255).astype(np.uint8)
-            pos.setflags(write=False)
-            neg.setflags(write=False)
-            bank.append((pos, neg))
+            noisy = np.clip(z, 0, 255).astype(np.uint8).reshape(self.H, 3 * self.W)
+            noisy.setflags(write=False)
+            bank.append(noisy)
         return bank
 
-    def _add_noise(
-        self, frame: np.ndarray, rng: np.random.Generator, out: np.ndarray
-    ) -> np.ndarray:
-        if not self._bank:
-            out[...] = frame
-            return out
-        k = int(rng.integers(len(self._bank)))
-        oy, ox = (int(v) for v in rng.integers(0, self._pad, 2))
-        pos, neg = self._bank[k]
-        win = (slice(oy, oy + self.H), slice(ox, ox + self.W))
-        cv2.add(frame, pos[win], dst=out)
-        cv2.subtract(out, neg[win], dst=out)
-        return out
+    def _bank_index(self, frame_index: int) -> int:
+        """Noise copy of a frame: every block of ``_N_BANK`` frames uses each copy once,
+        in an order drawn per block, so consecutive frames almost never share noise and a
+        frame's noise depends only on its index."""
+        n = len(self._bank)
+        if n == 1:
+            return 0
+        block, pos = divmod(int(frame_index), n)
+        return int(np.random.default_rng([self.seed, 0xF4A, block]).permutation(n)[pos])
 
     # ---- geometry ------------------------------------------------------------------
     def project_outlines(self, poses: np.ndarray) -> dict[str, np.ndarray]:
@@ -373,27 +368,27 @@ class Renderer:
         """
         sc = self.scene
         H, W = self.H, self.W
-        if self._work is None:  # work buffers, reused frame to frame
-            self._work = np.empty((H, W, 3), np.uint8)
+        if self._light_full is None:  # work buffer, reused frame to frame
             self._light_full = np.empty((H, 3 * W), np.uint8)
+        if out is None:
+            out = np.empty((H, W, 3), np.uint8)
         t_lab = t + self.time_offset  # the shared tank's light runs on the lab clock
         light = sc.light_lo(t_lab)
         light_u8 = cv2.convertScaleAbs(light, alpha=128.0)
         cv2.resize(light_u8, (3 * W, H), dst=self._light_full, interpolation=cv2.INTER_LINEAR)
-        work2d = self._work.reshape(H, 3 * W)
-        cv2.multiply(self._bg2d, self._light_full, dst=work2d, scale=1.0 / 128.0)
-        frame = self._work
+        noisy = self._bank[self._bank_index(frame_index)]
+        # one pass: (background + sensor noise) x light, saturating
+        cv2.multiply(noisy, self._light_full, dst=out.reshape(H, 3 * W), scale=1.0 / 128.0)
         poses = np.atleast_2d(np.asarray(poses, float))
         poses = poses[np.all(np.isfinite(poses), axis=1)]
         if len(poses):
-            self._draw_fish(frame, self._light_full.reshape(H, W, 3), poses)
-        sc.apply_glare(frame, t_lab)
-        rng = np.random.default_rng([self.seed, 0xF4A, int(frame_index)])
-        if out is None:
-            out = np.empty((H, W, 3), np.uint8)
-        return self._add_noise(frame, rng, out)
+            self._draw_fish(out, self._light_full.reshape(H, W, 3), poses, noisy.reshape(H, W, 3))
+        sc.apply_glare(out, t_lab)
+        return out
 
-    def _draw_fish(self, frame: np.ndarray, light3: np.ndarray, poses: np.ndarray) -> None:
+    def _draw_fish(
+        self, frame: np.ndarray, light3: np.ndarray, poses: np.ndarray, noisy: np.ndarray
+    ) -> None:
         H, W = self.H, self.W
         px = self.project_outlines(poses)
         # --- soft shadow on the floor
@@ -441,7 +436,9 @@ class Renderer:
         fs = fin_share[..., None]
         col = (col_body * (1.0 - fs) + self.fin_colour * fs) * lf
         a = alpha[..., None]
-        roi = roi * (1.0 - a) + col * a
+        # the frame's sensor noise on the fish too (it is baked into the background)
+        noise = noisy[y0:y1, x0:x1].astype(np.float32) - self._bg[y0:y1, x0:x1]
+        roi = roi * (1.0 - a) + (col + noise) * a
         np.clip(roi, 0, 255, out=roi)
         frame[y0:y1, x0:x1] = roi.astype(np.uint8)
 

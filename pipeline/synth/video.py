@@ -25,6 +25,7 @@ def write_video(
     *,
     codec: str | None = None,
     quality: float | None = None,
+    bitrate: float | None = None,
     threaded: bool = True,
 ) -> int:
     """Write BGR uint8 frames to ``path`` atomically; returns the number of frames.
@@ -50,6 +51,10 @@ def write_video(
         FourCC, e.g. ``"mp4v"``, ``"MJPG"``; default by suffix.
     quality : keyword-only
         0..100 encoder quality where the backend supports it (MJPG); None = default.
+    bitrate : keyword-only
+        target bits per second of the mp4v encoder, as a camera's recording setting
+        (OpenCV's default is near-lossless: ~20 Mbit/s for a noisy 1280x1024 frame at
+        30 fps, and slower to encode); ignored for MJPG; None = OpenCV's default.
     threaded : keyword-only
         encode in a background thread; the frames must then not be modified after
         they are yielded (each must be its own array, not a reused buffer).
@@ -83,8 +88,11 @@ def write_video(
                 )
             if writer is None:
                 size = (frame.shape[1], frame.shape[0])
+                params = []
+                if bitrate is not None and fourcc_name.lower() == "mp4v":
+                    params = [cv2.VIDEOWRITER_PROP_BITRATE, int(round(bitrate))]
                 writer = cv2.VideoWriter(
-                    tmp, cv2.VideoWriter_fourcc(*fourcc_name), float(fps), size
+                    tmp, cv2.VideoWriter_fourcc(*fourcc_name), float(fps), size, params
                 )
                 if not writer.isOpened():
                     raise PipelineError(
