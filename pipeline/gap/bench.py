@@ -25,7 +25,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
@@ -38,7 +38,18 @@ FULL_PICKS = (("JN1", 28, 70), ("JN1", 20, 10), ("JN2", 24, 70), ("JN2", 18, 10)
               ("JN3", 26, 10), ("JN3", 22, 70), ("JN4", 20, 70), ("JN4", 26, 10))
 QUICK_PICKS = (("JN1", 28, 70), ("JN2", 20, 10), ("JN3", 24, 70), ("JN4", 26, 10),
                ("JN1", 22, 10))
+#: effect sizes of the grid, as multiples of the noise floor (see :func:`calibrate_sizes`)
 SIZES = (1.0, 2.0, 4.0)
+#: the video route's folders (and their state-space twins): few, short trials -- each
+#: rendered trial costs ~5-10 s, tracking as much again
+VIDEO_PICKS = QUICK_PICKS[:4]
+VIDEO_DURATION_S = 6.0
+#: synth ``size`` values at which each effect's RMS velocity change is simulated; the
+#: size giving a wanted multiple of the noise floor is interpolated between them
+CALIBRATION_SIZES = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0)
+#: largest synth size the grid injects (the diagnosis fits sizes up to
+#: pipeline.gap.core.DEFAULT_SIZE_BOUNDS)
+MAX_SYNTH_SIZE = 16.0
 
 
 def _effects():
@@ -95,6 +106,94 @@ def _observed_truth(folder: Path, spec, truth, settings):
     return obs
 
 
+def effect_rms(effect: str, sizes: Sequence[float], picks=FULL_PICKS,
+               duration: float = 10.0, seed: int = 0) -> list[float]:
+    """RMS change (m/s) of Vx, Vy that ``effect`` at each synth size makes on the grid's
+    trials, as the states see it (a lens error: through the camera), against the same
+    trials (same seeds: same frequency scatter, start, waves) at size 0.
+
+    Noise-free truth only (no rendering): a few seconds per effect.
+    """
+    from pipeline.synth.generate import RenderSettings, make_folder
+
+    settings = RenderSettings()
+    work = Path(tempfile.mkdtemp(prefix="gapcal_"))
+    try:
+        def observed(size: float) -> dict[str, Any]:
+            specs = make_specs(effect, size, seed, picks)
+            d = work / f"s{size:g}"
+            make_folder(specs, d, settings=settings, workers=1, render=False, progress=False,
+                        max_duration_s=duration)
+            return {s.trial_id: _observed_truth(d, s, read_csv(d / "truth" / f"{s.trial_id}.csv"),
+                                                settings) for s in specs}
+
+        ref = observed(0.0)
+        out = []
+        for z in sizes:
+            obs = observed(float(z))
+            sq, n = 0.0, 0
+            for tid, tr in obs.items():
+                m = min(len(tr), len(ref[tid]))  # a wall may end a trial earlier
+                for c in ("vx", "vy"):
+                    dv = tr[c].to_numpy()[:m] - ref[tid][c].to_numpy()[:m]
+                    sq += float(dv @ dv)
+                    n += m
+            out.append(math.sqrt(sq / max(n, 1)))
+        return out
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def _calibration_job(args) -> tuple[str, list[float]]:
+    effect, picks, duration = args
+    return effect, effect_rms(effect, CALIBRATION_SIZES, picks, duration)
+
+
+def calibrate_sizes(noise_floor: float, multiples: Sequence[float] = SIZES, *,
+                    picks=FULL_PICKS, duration: float = 10.0,
+                    effects: Sequence[str] | None = None, workers: int = 2
+                    ) -> dict[str, dict[str, Any]]:
+    """Synth sizes that make each effect ``multiple`` x the noise floor.
+
+    The grid's sizes are multiples of the noise floor (the velocity std of the
+    measurement error model): an effect of multiple m changes Vx, Vy by m x noise floor
+    RMS on the folder's trials.  The effect's RMS change is simulated at
+    :data:`CALIBRATION_SIZES` and the synth size interpolated (log-log, monotone part);
+    an effect that cannot reach m x floor within :data:`MAX_SYNTH_SIZE` is injected at
+    that size and flagged ``saturated``.
+
+    Returns
+    -------
+    dict
+        effect -> {"rms_at_size": {size: m/s}, "synth_size": {multiple: size},
+        "saturated": [multiples]}
+    """
+    effects = list(effects or _effects())
+    jobs = [(e, picks, duration) for e in effects]
+    if workers > 1:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            curves = dict(pool.map(_calibration_job, jobs))
+    else:
+        curves = dict(map(_calibration_job, jobs))
+    out = {}
+    for e in effects:
+        z = np.asarray(CALIBRATION_SIZES, float)
+        r = np.maximum.accumulate(np.maximum(np.asarray(curves[e], float), 1e-12))
+        sizes, sat = {}, []
+        for m in multiples:
+            target = m * noise_floor
+            if target >= r[-1]:
+                sizes[f"{m:g}"] = float(min(z[-1], MAX_SYNTH_SIZE))
+                sat.append(m)
+            elif target <= r[0]:
+                sizes[f"{m:g}"] = float(z[0] * target / r[0])  # linear below the grid
+            else:
+                sizes[f"{m:g}"] = float(np.exp(np.interp(np.log(target), np.log(r), np.log(z))))
+        out[e] = {"rms_at_size": {f"{a:g}": float(b) for a, b in zip(z, curves[e], strict=True)},
+                  "synth_size": sizes, "saturated": sat}
+    return out
+
+
 def _state_space_states(folder: Path, specs, error_model, settings=None) -> Path:
     from pipeline.synth.generate import RenderSettings
     from pipeline.synth.measurement import states_from_truth
@@ -130,21 +229,25 @@ def run_folder(job: dict) -> dict[str, Any]:
     from pipeline.synth.measurement import MeasurementErrorModel
 
     t0 = time.perf_counter()
-    picks = QUICK_PICKS if job.get("quick") else FULL_PICKS
-    specs = make_specs(job["effect"], job["size"], job["seed"], picks)
+    if job.get("pair"):  # a video-route folder or its state-space twin
+        picks, duration = VIDEO_PICKS, VIDEO_DURATION_S
+    else:
+        picks, duration = (QUICK_PICKS if job.get("quick") else FULL_PICKS), job["duration"]
+    # job["size"] is the multiple of the noise floor, job["synth_size"] the synth knob
+    specs = make_specs(job["effect"], job.get("synth_size", job["size"]), job["seed"], picks)
     work = Path(tempfile.mkdtemp(prefix="gapbench_", dir=job.get("tmp")))
     try:
         video = job.get("route") == "video"
         settings = RenderSettings(width=640, height=512) if video else RenderSettings()
         make_folder(specs, work, settings=settings, workers=1, render=video, progress=False,
-                    max_duration_s=job["duration"])
+                    max_duration_s=duration)
         t_gen = time.perf_counter() - t0
         if video:
             states = _video_states(work)
         else:
-            states = _state_space_states(work, specs,
-                                         MeasurementErrorModel.from_bench(job["error_model"]),
-                                         settings)
+            em = dict(job["error_model"])  # read once by main: a rewrite mid-run is ignored
+            em["velocity_bias"] = tuple(em["velocity_bias"])
+            states = _state_space_states(work, specs, MeasurementErrorModel(**em), settings)
         # ---- blind part: only sidecars and states from here to the scoring
         exps, errors = load_experiments(states, work)
         ident, _ = select_identification(exps)
@@ -171,7 +274,10 @@ def run_folder(job: dict) -> dict[str, Any]:
         by = {r["effect"]: r for r in d["ranking"]}
         res: dict[str, Any] = {
             **{k: job[k] for k in ("effect", "size", "seed")},
+            "synth_size": job.get("synth_size", job["size"]),
             "route": job.get("route", "state_space"),
+            "pair": bool(job.get("pair")),
+            "n_trials": len(exps),
             "verdict": d["verdict"]["effect"],
             "confidence": d["verdict"]["confidence"],
             "named_ranking": d["named_ranking"],
@@ -279,7 +385,7 @@ def _routes_agree(results: list[dict]) -> dict[str, Any]:
     vid = {(r["effect"], r["size"], r["seed"]): r for r in results if r["route"] == "video"}
     rows = []
     for key, v in vid.items():
-        s = next((r for r in results if r["route"] == "state_space"
+        s = next((r for r in results if r["route"] == "state_space" and r.get("pair")
                   and (r["effect"], r["size"], r["seed"]) == key), None)
         if s is None:
             continue
@@ -288,10 +394,34 @@ def _routes_agree(results: list[dict]) -> dict[str, Any]:
                      "gap_closed_state_space": s.get("gap_closed_true"),
                      "gap_closed_video": v.get("gap_closed_true"),
                      "fitted_size_state_space": s.get("fitted_size"),
-                     "fitted_size_video": v.get("fitted_size")})
+                     "fitted_size_video": v.get("fitted_size"),
+                     "true_size": v.get("true_size"),
+                     "noise_floor_state_space": s["noise_floor"],
+                     "noise_floor_video": v["noise_floor"],
+                     "named_first_state_space": (s["named_ranking"] or [None])[0],
+                     "named_first_video": (v["named_ranking"] or [None])[0],
+                     "verdict_correct_state_space": s["verdict"] == (s["effect"] or "none"),
+                     "verdict_correct_video": v["verdict"] == (v["effect"] or "none"),
+                     "seconds_video": v["seconds"]["total"]})
     return {"pairs": rows,
             "verdict_agreement": (float(np.mean([r["verdict_state_space"] == r["verdict_video"]
-                                                 for r in rows])) if rows else None)}
+                                                 for r in rows])) if rows else None),
+            "named_first_agreement": (float(np.mean([r["named_first_state_space"]
+                                                     == r["named_first_video"]
+                                                     for r in rows])) if rows else None),
+            "verdict_accuracy_state_space": (float(np.mean([r["verdict_correct_state_space"]
+                                                            for r in rows])) if rows else None),
+            "verdict_accuracy_video": (float(np.mean([r["verdict_correct_video"]
+                                                      for r in rows])) if rows else None),
+            "trials_per_folder": len(VIDEO_PICKS), "trial_duration_s": VIDEO_DURATION_S}
+
+
+def _loadavg() -> list[float] | None:
+    # the machine is shared: the wall time means little without the load it ran under
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        return None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -310,6 +440,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--video-route", action="store_true",
                     help="also run one seed per effect at 2x through rendered video, "
                          "pipeline.vision and pipeline.estimation")
+    ap.add_argument("--video-only", action="store_true",
+                    help="with --video-route: only the video folders and their "
+                         "state-space twins")
     ap.add_argument("--keep", action="store_true", help="keep the generated folders")
     return ap
 
@@ -317,21 +450,49 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     t0 = time.perf_counter()
+    load_start = _loadavg()
     duration = args.duration or (6.0 if args.quick else 10.0)
-    common = {"duration": duration, "error_model": args.error_model, "quick": args.quick,
+    from pipeline.synth.measurement import MeasurementErrorModel
+
+    model = MeasurementErrorModel.from_bench(args.error_model)
+    # hashed now: the error model file may be rewritten while the grid runs
+    prov = provenance([args.error_model], error_model=args.error_model)
+    common = {"duration": duration, "error_model": model.to_dict(), "quick": args.quick,
               "base_nfev": 12 if args.quick else 25, "max_nfev": 4 if args.quick else 5,
               "max_nfev_null": 6 if args.quick else 10, "n_boot": 200, "keep": args.keep}
-    jobs = [{**g, **common} for g in folder_grid(args.quick, args.seeds, args.null_folders,
-                                                 args.effects)]
-    if args.video_route:
-        jobs += [{"effect": e, "size": 2.0, "seed": 0, **common, "route": "video"}
-                 for e in _effects()]
-        if args.quick:  # the pairs need the state-space twin at the same size
-            jobs += [{"effect": e, "size": 2.0, "seed": 0, **common} for e in _effects()]
+    picks = QUICK_PICKS if args.quick else FULL_PICKS
+    effects = list(args.effects or _effects())
+    grid = folder_grid(args.quick, args.seeds, args.null_folders, effects)
+    if args.video_only:
+        grid = []
+    if args.video_route or args.video_only:
+        # one seed per effect at 2x (and one clean folder) through rendered video, each
+        # with a state-space twin of the same trials (VIDEO_PICKS, same seeds and synth
+        # size): the pairs show whether the two routes agree; they are not scored with
+        # the grid
+        for e in [*effects, None]:
+            z = 2.0 if e else 0.0
+            grid += [{"effect": e, "size": z, "seed": 0, "route": "video", "pair": True},
+                     {"effect": e, "size": z, "seed": 0, "pair": True}]
+    # effect sizes are multiples of the noise floor: calibrated once per effect on the
+    # grid's trials (noise-free truth, seconds)
+    t_cal = time.perf_counter()
+    calibration = calibrate_sizes(model.velocity_std, sorted({g["size"] for g in grid
+                                                              if g["effect"]}),
+                                  picks=picks, duration=duration,
+                                  effects=sorted({g["effect"] for g in grid if g["effect"]}),
+                                  workers=args.workers)
+    t_cal = time.perf_counter() - t_cal
+    jobs = []
+    for g in grid:
+        z = calibration[g["effect"]]["synth_size"][f"{g['size']:g}"] if g["effect"] else 0.0
+        jobs.append({**g, **common, "synth_size": z})
+    # longest first: video folders, then large effects (a better packing on 2 workers)
+    jobs.sort(key=lambda j: (j.get("route") != "video", -j["size"]))
     results, failures = [], []
     with ProcessPoolExecutor(max_workers=max(1, args.workers)) as pool:
         futs = {pool.submit(run_folder, j): j for j in jobs}
-        for fut in futs:
+        for fut in as_completed(futs):
             j = futs[fut]
             try:
                 r = fut.result()
@@ -339,21 +500,27 @@ def main(argv: Sequence[str] | None = None) -> int:
                 print(f"{r['route']:11s} {str(r['effect']):18s} x{r['size']:g} seed {r['seed']}: "
                       f"verdict {r['verdict']:18s} ({r['seconds']['total']:.0f} s)", flush=True)
             except Exception as exc:  # a failed folder is reported, not fatal
-                failures.append({"job": {k: j[k] for k in ("effect", "size", "seed")},
+                failures.append({"job": {k: j[k] for k in ("effect", "size", "synth_size",
+                                                           "seed")},
                                  "route": j.get("route", "state_space"), "error": repr(exc)})
                 print(f"FAILED {j['effect']} x{j['size']} seed {j['seed']}: {exc!r}", flush=True)
-    ss = [r for r in results if r["route"] == "state_space"]
-    from pipeline.synth.measurement import MeasurementErrorModel
-
+    ss = [r for r in results if r["route"] == "state_space" and not r.get("pair")]
     out = {**score(ss), "wall_time_s": time.perf_counter() - t0,
-           "error_model": MeasurementErrorModel.from_bench(args.error_model).to_dict(),
+           "error_model": model.to_dict(),
+           "effect_size_definition": (
+               "size = multiple of the noise floor: the injected effect changes Vx, Vy by "
+               "size x error_model.velocity_std RMS on the folder's trials (noise-free, "
+               "against the same trials without it); synth sizes in size_calibration"),
+           "size_calibration": calibration, "calibration_seconds": t_cal,
+           "load_average_start": load_start, "load_average_end": _loadavg(),
            "n_folders": len(results),
            "grid": "quick" if args.quick else "full", "trials_per_folder":
            len(QUICK_PICKS if args.quick else FULL_PICKS), "trial_duration_s": duration,
            "workers": args.workers, "cpu_count": os.cpu_count(),
-           "video_route": _routes_agree(results) if args.video_route else None,
+           "video_route": (_routes_agree(results) if args.video_route or args.video_only
+                           else None),
            "failures": failures, "folders": results,
-           "provenance": provenance(error_model=args.error_model)}
+           "provenance": prov}
     atomic_write_json(args.out, out)
     print(f"{args.out}: first-rank {out['first_rank_accuracy_ge2x']:.2f}, top-2 "
           f"{out['top2_accuracy_ge2x']:.2f}, false detections {out['false_detections']['count']}"

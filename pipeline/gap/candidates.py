@@ -52,8 +52,8 @@ from pipeline.identification.experiment import Experiment
 from pipeline.model.params import FishParams
 
 #: sizes scanned for the start of an effect fit
-SIZE_SCAN = {"default": (0.3, 1.0, 2.0, 4.0),
-             "camera_distortion": (-2.0, -0.5, 0.5, 2.0, 4.0)}
+SIZE_SCAN = {"default": (0.3, 1.0, 2.0, 4.0, 8.0, 16.0),
+             "camera_distortion": (-4.0, -1.0, 0.5, 2.0, 6.0, 16.0)}
 #: the disturbance band (Hz) and the wall-proximity length scale (m) of the wave model
 BAND_HZ = (0.3, 1.3)
 WALL_LENGTH_M = 0.6

@@ -45,6 +45,9 @@ def build_parser() -> argparse.ArgumentParser:
                           "is scored held out (default %(default)s: about 2 min on 2 cores "
                           "for 48 trials; 0 = fit on all trials)"))
     ap.add_argument("--no-figures", action="store_true", help="skip the figures")
+    ap.add_argument("--bench", default=None, metavar="JSON",
+                    help="blind-benchmark results summarised in the report section "
+                         "(default: <out>/../bench/gap.json when it exists)")
     ap.add_argument("--model-params", default=None, help="model parameter file (JSON/YAML)")
     ap.add_argument("-v", "--verbose", action="store_true")
     return ap
@@ -124,7 +127,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     d["provenance"] = provenance(inputs, exclude=args.exclude_effect, workers=args.workers,
                                  max_nfev=args.max_nfev, max_trials=args.max_trials)
     d["figures"] = [f"gap/figures/{f}" for f in figures]
-    atomic_write_text(out / "report_section.md", report_section(d, figures))
+    bench_path = Path(args.bench) if args.bench else out.parent / "bench" / "gap.json"
+    bench = None
+    if bench_path.is_file():
+        try:
+            bench = json.loads(bench_path.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            print(f"warning: {bench_path}: not read ({exc})", file=sys.stderr)
+    atomic_write_text(out / "report_section.md", report_section(d, figures, bench=bench))
     atomic_write_json(out / "diagnosis.json", d)
     v = d["verdict"]
     print(f"{out / 'diagnosis.json'}: verdict {v['effect']} (gap closed "

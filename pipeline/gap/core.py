@@ -47,10 +47,11 @@ SIGNALS = ("vx", "vy")
 DIFF_STEP = 1e-4
 #: residual standing in for a diverged simulation sample, in sigma units
 DIVERGED_RESIDUAL = 30.0
-#: fitted range of every effect's size (its reference value is size 1, the benchmark
-#: injects up to 4); camera distortion may have either sign (lens error of either sign)
-SIZE_BOUNDS = {"camera_distortion": (-8.0, 8.0)}
-DEFAULT_SIZE_BOUNDS = (0.0, 8.0)
+#: fitted range of every effect's size (its reference value is size 1; the benchmark
+#: injects up to 16 when a noisy error model makes 4x the noise floor that large);
+#: camera distortion may have either sign (lens error of either sign)
+SIZE_BOUNDS = {"camera_distortion": (-24.0, 24.0)}
+DEFAULT_SIZE_BOUNDS = (0.0, 24.0)
 #: servo-lag sizes below this (tau = 0.006 s, about the RK4 step) are interpolated
 SERVO_MIN_SIZE = 0.2
 #: Marquardt damping of the linearised leave-one-out step (relative to the curvature of

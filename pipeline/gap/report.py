@@ -12,9 +12,70 @@ def _f(v: Any, fmt: str = ".4f") -> str:
     return format(v, fmt)
 
 
-def report_section(d: dict[str, Any], figures: list[str], fig_prefix: str = "gap/figures"
-                   ) -> str:
-    """Markdown of a diagnosis; figures referenced relative to results/."""
+def _subset_text(d: dict[str, Any]) -> list[str]:
+    ct = d.get("candidate_trials") or {}
+    held = ct.get("heldout_only") or []
+    if not held:
+        return []
+    rej = ct.get("early_rejected") or []
+    return [f"Candidates fitted on {len(ct['fitted'])} of {len(d['trials'])} trials "
+            "(a deterministic subset stratified over build × ξ with ω spread, "
+            f"`--max-trials {ct.get('max_trials')}`); the other {len(held)} are held out "
+            "entirely (only their frequency and heading corrections fitted)."
+            + (f" Rejected on their training fit (no better than the null): {', '.join(rej)}."
+               if rej else ""), ""]
+
+
+def bench_section(bench: dict[str, Any]) -> list[str]:
+    """Lines summarising the blind benchmark (results/bench/gap.json), if given."""
+    lines = ["### Blind benchmark (`make bench-gap`)", ""]
+    em = bench.get("error_model") or {}
+    lines.append(
+        f"{bench.get('n_folders', '–')} folders, effect sizes in multiples of the noise floor "
+        f"(velocity std {_f(em.get('velocity_std'))} m/s of the vision error model), "
+        f"{bench.get('trials_per_folder', '–')} trials of {bench.get('trial_duration_s', '–')} s "
+        f"each; wall time {_f((bench.get('wall_time_s') or math.nan) / 60, '.1f')} min on "
+        f"{bench.get('workers', '–')} workers (load average at start "
+        f"{bench.get('load_average_start')}).")
+    lines += ["", "| figure | value | goal |", "|---|---|---|"]
+    goals = bench.get("goals", {})
+    fd = bench.get("false_detections") or {}
+    loeo = bench.get("leave_one_effect_out") or {}
+    for key, val in (("first_rank_accuracy_ge2x", bench.get("first_rank_accuracy_ge2x")),
+                     ("top2_accuracy_ge2x", bench.get("top2_accuracy_ge2x")),
+                     ("gap_closed_median", bench.get("gap_closed_median")),
+                     ("injected_param_rel_error_median",
+                      bench.get("injected_param_rel_error_median")),
+                     ("leave_one_effect_out.unknown_rate", loeo.get("unknown_rate"))):
+        lines.append(f"| {key} | {_f(val, '.2f')} | {goals.get(key, '')} |")
+    lines.append(f"| false_detections | {fd.get('count', '–')}/{fd.get('folders', '–')} "
+                 f"({_f(fd.get('per_15'), '.1f')} per 15) | {goals.get('false_detections', '')} |")
+    vr = bench.get("video_route") or {}
+    if vr.get("pairs"):
+        lines += ["", "Rendered video end to end against the state-space route (same trials, "
+                  f"{vr.get('trials_per_folder')} x {vr.get('trial_duration_s')} s, effect at "
+                  f"2x): verdicts agree in {_f(vr.get('verdict_agreement'), '.2f')} of the "
+                  "pairs.", "",
+                  "| effect | verdict (state space) | verdict (video) | G state space | "
+                  "G video | size state space | size video | true size |",
+                  "|---|---|---|---|---|---|---|---|"]
+        for r in vr["pairs"]:
+            lines.append(f"| {r['effect'] or 'none'} | {r['verdict_state_space']} | "
+                         f"{r['verdict_video']} | {_f(r.get('gap_closed_state_space'), '.2f')} | "
+                         f"{_f(r.get('gap_closed_video'), '.2f')} | "
+                         f"{_f(r.get('fitted_size_state_space'), '.3g')} | "
+                         f"{_f(r.get('fitted_size_video'), '.3g')} | "
+                         f"{_f(r.get('true_size'), '.3g')} |")
+    return lines + [""]
+
+
+def report_section(d: dict[str, Any], figures: list[str], fig_prefix: str = "gap/figures",
+                   bench: dict[str, Any] | None = None) -> str:
+    """Markdown of a diagnosis; figures referenced relative to results/.
+
+    ``bench``: the blind benchmark's results (``results/bench/gap.json``), summarised at
+    the end when given.
+    """
     v = d["verdict"]
     fl = d["noise_floor"]["pooled"]
     lines = ["## Gap diagnosis", ""]
@@ -36,8 +97,10 @@ def report_section(d: dict[str, Any], figures: list[str], fig_prefix: str = "gap
         f"Vx {_f(d['null']['heldout_rmse']['vx'])}, "
         f"Vy {_f(d['null']['heldout_rmse']['vy'])} m/s.",
         "",
+        *_subset_text(d),
         "G = (RMSE_null − RMSE_candidate) / (RMSE_null − noise floor) on held-out trials "
-        "(leave one trial = one regime out); ΔBIC against the null with the effective "
+        "(leave one fitted trial = one regime out; the others held out entirely); ΔBIC "
+        "(on the fitted trials) against the null with the effective "
         "sample size of correlated residuals "
         f"(N_eff = {_f(d['effective_sample_size']['n_eff'], '.0f')} "
         f"of N = {_f(d['effective_sample_size']['n'], '.0f')}); p_first = bootstrap probability "
@@ -99,4 +162,6 @@ def report_section(d: dict[str, Any], figures: list[str], fig_prefix: str = "gap
     for name in figures:
         lines += [f"![{captions.get(name, name)}]({fig_prefix}/{name})", "",
                   f"*{captions.get(name, name)}*", ""]
+    if bench:
+        lines += bench_section(bench)
     return "\n".join(lines) + "\n"
