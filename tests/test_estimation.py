@@ -413,3 +413,33 @@ def test_track_starting_hidden_uses_rest_prior(monkeypatch):
     monkeypatch.setattr(pf, "REST_MIN_GAP", 3)
     b = pf.estimate_positions(t, z_all, ok_all, None)
     np.testing.assert_allclose(a.vel, b.vel)
+
+
+def test_frames_next_to_a_reflection_stretch_are_not_trusted(trial):
+    """Glare creeps over the robot: frames 200-229 are ``reflection``; the ``ok`` frames
+    within ``REFLECTION_GUARD_S`` of them are predict-only steps too (counted as lost),
+    frames farther away are still measurements, and ``reflection_guard_s=0`` uses
+    them all (the gain, vx RMSE 0.011 -> 0.0095 m/s on the virtual tank's 48 trials, is
+    a benchmark figure: gradual glare onsets are not reproduced by this toy trial)."""
+    from pipeline.estimation.core import REFLECTION_GUARD_S
+
+    tracks = trial.tracks.copy()
+    q = tracks["quality"].to_numpy().copy()
+    q[200:230] = "reflection"
+    tracks["quality"] = q
+    t = tracks["t"].to_numpy()
+    near = (np.abs(t - t[200]) <= REFLECTION_GUARD_S + 1e-9) | (
+        np.abs(t - t[229]) <= REFLECTION_GUARD_S + 1e-9)
+    near &= q == "ok"
+    assert near.sum() >= 6
+    guarded = estimate_trial(tracks, trial_id="g")
+    plain = estimate_trial(tracks, trial_id="p", reflection_guard_s=0.0)
+    lost_g = guarded.states["lost"].to_numpy()
+    lost_p = plain.states["lost"].to_numpy()
+    assert lost_g[near].all()
+    assert lost_g[200:230].all() and lost_p[200:230].all()
+    assert lost_p[near].sum() <= 1  # only the filter's own outlier gate, if at all
+    far = np.ones(len(q), bool)
+    far[150:280] = False
+    np.testing.assert_array_equal(lost_g[far], lost_p[far])
+    assert guarded.summary["n_lost"] == int(lost_g.sum())

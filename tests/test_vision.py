@@ -284,7 +284,11 @@ def test_wall_flag(tmp_path):
     res = track_video(video, tmp_path / "wall.json")
     q = res.tracks.quality.to_numpy()
     nose_x = (clip.truth.x0 + 0.19 * np.cos(clip.truth.theta0)).to_numpy()
-    assert np.all(q[nose_x > 0.1] == "ok")
+    away = nose_x > 0.1
+    # away from the wall: never "wall" (a frame whose head window is misshapen by the
+    # floor's glare may be "reflection": that is the shape check, not the wall's)
+    assert not np.any(q[away] == "wall")
+    assert np.mean(q[away] == "ok") > 0.9
     assert np.all(q[nose_x < -0.05] == "wall")
 
 
@@ -401,3 +405,44 @@ def test_result_api_plot_overlay_and_throughput(folder):
     m = measure_throughput(folder / "dark.mp4", folder / "dark.json")
     assert m["decode_fps"] > 0 and m["tracking_fps"] > 0
     assert m["ratio"] == pytest.approx(m["tracking_fps"] / m["decode_fps"])
+
+
+def _hotspot(frame: np.ndarray, centre_px: np.ndarray, r0: float, r1: float) -> np.ndarray:
+    """A static specular hotspot: reflected light added to the scene (the same in every
+    channel), strong enough within ``r0`` px that fish and floor both clip at 255,
+    fading out by ``r1``."""
+    h, w = frame.shape[:2]
+    yy, xx = np.mgrid[0:h, 0:w]
+    r = np.hypot(xx - centre_px[0], yy - centre_px[1])
+    glare = 300.0 * np.clip((r1 - r) / (r1 - r0), 0.0, 1.0)[..., None] ** 1.5
+    return np.clip(np.round(frame.astype(np.float32) + glare), 0, 255).astype(np.uint8)
+
+
+def test_saturated_hotspot_hides_the_head_frames_flagged(tmp_path, clips):
+    """The robot swims into a static saturated glare hotspot (it is in the background
+    too: the fish vanishes inside it, the silhouette ends at its edge).  No frame whose
+    pose the hotspot corrupts is left ``ok``: those frames are ``reflection`` (or lost),
+    and the frames in clear view stay ``ok``."""
+    clip = clips["dark"]
+    tr = clip.truth
+    k = int(0.55 * len(tr))
+    centre = clip.camera.project_xy(np.array([tr.x0[k] + 0.12, tr.y0[k] + 0.03]))
+    mpp = 5.0 / W
+    frames = [_hotspot(f, centre, 0.08 / mpp, 0.16 / mpp) for f in clip.frames]
+    video = clip.write(tmp_path, "hotspot", frames=frames)
+    res = track_video(video, tmp_path / "hotspot.json")
+    e = _errors(res.tracks, tr)
+    q = res.tracks.quality.to_numpy()
+    ok = e["ok"]
+    # ok frames are the fish to within ~a pixel (8.7 mm at this resolution)
+    assert np.nanmax(e["pos"][ok]) < 0.012, np.nanmax(e["pos"][ok])
+    # the head inside the hotspot: flagged, never silently ok
+    nose = np.c_[tr.x0 + 0.19 * np.cos(tr.theta0), tr.y0 + 0.19 * np.sin(tr.theta0)]
+    nose_px = clip.camera.project_xy(nose)
+    inside = np.hypot(*(nose_px - centre).T) < 0.08 / mpp
+    assert inside.sum() >= 5
+    assert not np.any(q[: len(inside)][inside] == "ok")
+    assert (q == "reflection").sum() >= inside.sum()
+    # far from it: ok
+    far = np.hypot(*(nose_px - centre).T) > 0.5 / mpp
+    assert ok[: len(far)][far].mean() > 0.9

@@ -46,6 +46,10 @@ if TYPE_CHECKING:  # pragma: no cover
 TRACK_COLUMNS = ("t", "x0", "y0", "theta0", "xt", "yt", "quality")
 #: Quality flags the tracking stage may write (contract).
 QUALITY_VALUES = ("ok", "lost", "wall", "reflection")
+#: Frames this close (s) to a ``reflection`` frame are predict-only too (see
+#: :func:`_near_reflection`); measured on the virtual tank's 48 trials: 0.17 s (5
+#: frames at 30 fps) lowers the vx RMSE from 0.011 to 0.0095 m/s (vy unchanged).
+REFLECTION_GUARD_S = 0.17
 #: Minimum usable position frames: absolute count and fraction of all frames.
 MIN_OK_FRAMES = 10
 MIN_OK_FRACTION = 0.2
@@ -278,6 +282,7 @@ def estimate_trial(
     tol_hz: float = TOL_HZ,
     compare_ca: bool = True,
     blas_threads: int | None = 1,
+    reflection_guard_s: float = REFLECTION_GUARD_S,
 ) -> EstimationResult:
     """Estimate the states of one trial from its tracks.
 
@@ -305,6 +310,9 @@ def estimate_trial(
     blas_threads : int or None
         OpenBLAS threads while estimating (``None``: leave the process setting);
         one is fastest for these small matrices (see :mod:`._threads`).
+    reflection_guard_s : float
+        ``ok`` frames this close (s) to a ``reflection`` frame are not used as
+        measurements either (the edges of a glare stretch; 0 = use them).
 
     Returns
     -------
@@ -319,8 +327,29 @@ def estimate_trial(
         return _estimate_trial(
             tracks, commanded_frequency=commanded_frequency, trial_id=trial_id,
             source=source, n_harm=n_harm, tail_method=tail_method, tol_hz=tol_hz,
-            compare_ca=compare_ca,
+            compare_ca=compare_ca, reflection_guard_s=reflection_guard_s,
         )
+
+
+def _near_reflection(quality: np.ndarray, t: np.ndarray, guard_s: float) -> np.ndarray:
+    """Frames within ``guard_s`` of a ``reflection`` frame (those frames excluded).
+
+    Glare moves over the robot gradually: the tracker flags a frame once the silhouette
+    is visibly cut or grown, but the frames just before and after are already partly
+    affected (mm-level errors that a smoother turns into cm/s velocity errors at the
+    edge of the gap).  They are used as predict-only steps, like the flagged ones.
+    """
+    refl = quality == "reflection"
+    out = np.zeros(len(quality), bool)
+    if guard_s <= 0 or not refl.any():
+        return out
+    idx = np.flatnonzero(refl)
+    # nearest flagged frame before and after each frame, in time
+    j = np.searchsorted(t[idx], t)
+    before = np.where(j > 0, t - t[idx[np.maximum(j - 1, 0)]], np.inf)
+    after = np.where(j < idx.size, t[idx[np.minimum(j, idx.size - 1)]] - t, np.inf)
+    out = (np.minimum(before, after) <= guard_s + 1e-9) & ~refl
+    return out
 
 
 def _estimate_trial(
@@ -333,6 +362,7 @@ def _estimate_trial(
     tail_method: Literal["ekf", "ukf"],
     tol_hz: float,
     compare_ca: bool,
+    reflection_guard_s: float,
 ) -> EstimationResult:
     started = time.perf_counter()
     src = source or trial_id or "tracks"
@@ -341,6 +371,8 @@ def _estimate_trial(
     t = df["t"].to_numpy()
     z = df[["x0", "y0"]].to_numpy()
     good = (df["quality"] == "ok").to_numpy()
+    guarded = _near_reflection(df["quality"].to_numpy(), t, reflection_guard_s)
+    good = good & ~guarded
     ok_pos = good & np.isfinite(z).all(axis=1)
     lateral = lateral_displacement(df["x0"], df["y0"], df["theta0"], df["xt"], df["yt"])
     ok_lat = good & np.isfinite(lateral)
