@@ -10,7 +10,7 @@ import pytest
 from pipeline.camera import CameraModel, PinholeCamera
 from pipeline.contract import load_sidecar
 from pipeline.synth.cli import main as synth_main
-from pipeline.synth.generate import RenderSettings, make_trial
+from pipeline.synth.generate import RenderSettings, make_folder, make_trial
 from pipeline.synth.trials import EffectSpec, TrialSpec, default_trials, simulate_trial
 
 
@@ -117,3 +117,21 @@ def test_cli_no_render_and_if_empty(tmp_path):
     assert eff["JN4_w20_xi70"]["servo_lag"]["tau_s"] == pytest.approx(0.06)
     (out / "x.mp4").write_bytes(b"")
     assert synth_main(["--out", str(out), "--if-empty"]) == 0
+
+
+def test_parallel_folder_matches_single_trials(tmp_path):
+    """Parent-side simulation + worker rendering gives the same files as make_trial."""
+    specs = [TrialSpec(trial_id=f"JN1_w2{k}_xi70", joint="JN1", omega=20 + k, xi_deg=70,
+                       seed=k, look=look, scene_seed=77)
+             for k, look in enumerate(("dark_on_light", "colour_on_blue", "dark_on_light"))]
+    s = RenderSettings(width=320, height=256)
+    info = make_folder(specs, tmp_path / "par", settings=s, workers=2, max_duration_s=0.5,
+                       progress=False)
+    assert sorted(info["trials"]) == sorted(sp.trial_id for sp in specs)
+    for sp in specs:
+        make_trial(sp, tmp_path / "one", settings=s, max_duration_s=0.5)
+        for name in (f"{sp.trial_id}.mp4", f"{sp.trial_id}.json"):
+            assert (tmp_path / "par" / name).read_bytes() == (tmp_path / "one" / name).read_bytes()
+        a = pd.read_csv(tmp_path / "par" / "truth" / f"{sp.trial_id}.csv", comment="#")
+        b = pd.read_csv(tmp_path / "one" / "truth" / f"{sp.trial_id}.csv", comment="#")
+        pd.testing.assert_frame_equal(a, b)

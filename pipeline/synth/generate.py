@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pandas as pd
 from tqdm import tqdm
 
 from pipeline.camera import PinholeCamera
@@ -81,15 +82,20 @@ def make_trial(
     params: FishParams | None = None,
     render: bool = True,
     max_duration_s: float | None = None,
+    simulated: tuple[pd.DataFrame, dict] | None = None,
 ) -> dict[str, Any]:
     """Simulate, render and write one trial into ``out_dir``; returns its truth info.
 
     With ``render=False`` only the truth and sidecar are written (the state-space
     route of the gap benchmark, which adds measurement noise instead of rendering).
+    ``simulated`` is the trial's :func:`~pipeline.synth.trials.simulate_trial` result
+    when it was already computed (by :func:`make_folder`'s parent process).
     """
     params = params or FishParams()
     out = Path(out_dir)
-    dense, info = simulate_trial(spec, params, max_duration_s=max_duration_s or 20.0)
+    if simulated is None:
+        simulated = simulate_trial(spec, params, max_duration_s=max_duration_s or 20.0)
+    dense, info = simulated
     camera = settings.camera()
     calibration = camera.to_sidecar_calibration(swim_depth_m=settings.swim_depth_m)
     dist_effect = next((e for e in spec.effects if e.name == "camera_distortion"), None)
@@ -129,9 +135,18 @@ def make_trial(
 
 
 def _make_trial_job(args):
-    spec, out_dir, settings, params, render, max_duration_s = args
+    spec, out_dir, settings, params, render, max_duration_s, simulated = args
     return make_trial(spec, out_dir, settings=settings, params=params, render=render,
-                      max_duration_s=max_duration_s)
+                      max_duration_s=max_duration_s, simulated=simulated)
+
+
+def _warm_scene(spec: TrialSpec, settings: RenderSettings) -> None:
+    """Build (and cache in this worker) the scene a trial will be rendered over."""
+    from pipeline.synth.render import Renderer
+
+    Renderer(settings.camera(), look=spec.look, seed=spec.seed, scene_seed=spec.scene_seed,
+             n_subframes=settings.n_subframes, noise=settings.noise,
+             swim_depth_m=settings.swim_depth_m, **settings.extra)
 
 
 def _init_worker() -> None:
@@ -164,15 +179,30 @@ def make_folder(
     # jobs go out in the given order: the default set's runs session by session (the
     # workers' scene caches then build each tank once) and ends on its fastest, shortest
     # swims (omega 28), so neither worker idles long at the end
-    jobs = [(s, out, settings, params, render, max_duration_s) for s in specs]
+    jobs = [(s, out, settings, params, render, max_duration_s, None) for s in specs]
     disable = (not sys.stderr.isatty()) if progress is None else (not progress)
     results: dict[str, dict] = {}
     bar = tqdm(total=len(jobs), desc="virtual tank", disable=disable)
     if workers > 1 and len(jobs) > 1:
         with ProcessPoolExecutor(max_workers=workers, initializer=_init_worker) as pool:
-            futs = [pool.submit(_make_trial_job, j) for j in jobs]
+            futs = []
+            if render:
+                # The simulator compiles its kernel in every process (~5 s; numba cannot
+                # cache kernels that take hook dispatchers), and simulating costs little
+                # after that: the parent simulates every trial once compiled, while the
+                # workers build the first session's scenes, and then only render.
+                first = {(s.look, s.scene_seed): s for s in specs if s.scene_seed is not None}
+                for s in list(first.values())[:workers]:
+                    futs.append(pool.submit(_warm_scene, s, settings))
+                for j in jobs:
+                    sim = simulate_trial(j[0], params, max_duration_s=max_duration_s or 20.0)
+                    futs.append(pool.submit(_make_trial_job, (*j[:-1], sim)))
+            else:
+                futs = [pool.submit(_make_trial_job, j) for j in jobs]
             for fut in as_completed(futs):
                 r = fut.result()
+                if r is None:  # a scene warm-up
+                    continue
                 results[r["trial_id"]] = r
                 bar.update()
     else:
