@@ -32,6 +32,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from scipy.ndimage import gaussian_filter1d, maximum_filter1d
 
 from pipeline.camera import distort_pixels, undistort_pixels
 from pipeline.contract import Sidecar, save_sidecar
@@ -82,330 +83,609 @@ def order_corners(quad: np.ndarray) -> np.ndarray:
 # ---------------------------------------------------------------------------------------
 # corner detection
 # ---------------------------------------------------------------------------------------
+#
+# The tank model.  Seen from above, each side of a tank shows, from the outside in, the
+# rim's outer edge (Ro), the rim's inner edge = top of the inner wall (Ri), the waterline
+# on the wall (W, what the contract asks for), and the floor-to-wall line seen through
+# the water (F).  All are images of lines parallel to that side, so after undistortion
+# they are straight lines through one vanishing point (a "pencil").  The dry wall between
+# Ri and W and the wet wall between W and F are vertical: their width in the image grows
+# with the distance from the camera's nadir (about the principal point for a camera
+# looking down), ``Ri - W = h' (d0 + W)`` and ``W - F = D' (d0 + W)`` with the same
+# ``h'`` (rim height / camera height) and ``D'`` (apparent depth / camera height) on all
+# four sides; the rim's top is horizontal, so its width ``rho`` (px) is about the same on
+# all sides.  Any one of these edges may be invisible on a given side (a rim of the lab
+# floor's grey, a waterline with no contrast); the model fitted jointly on the four
+# sides still places the waterline from the edges that are visible.
 
 _SIDE_NAMES = ("bottom", "right", "top", "left")
 
+#: profile edges weaker than this multiple of the profile's median gradient are ignored.
+_EDGE_SNR = 3.0
+#: log-evidence below this counts as "edge not seen" (log1p of the SNR threshold).
+_SEEN = math.log1p(_EDGE_SNR)
+#: model grids: h' and D' (log-spaced), rim width rho (px at 1024 px frame height).
+_H_GRID = np.exp(np.linspace(math.log(0.004), math.log(0.08), 44))
+_D_GRID = np.exp(np.linspace(math.log(0.02), math.log(0.4), 56))
 
-def _coarse_sides(gray: np.ndarray) -> list[np.ndarray]:
-    """One long straight edge per image side (bottom, right, top, left) as (2, 2) points.
 
-    Canny + ``cv2.HoughLinesP`` on the median frame; per side the segment with the best
-    length x contrast score among the near-horizontal (bottom/top) or near-vertical
-    (left/right) segments on that half of the frame: on a tank seen from above that is one
-    of the rim's edges (rim against water, lab floor or inner wall), which are the longest
-    high-contrast lines of the image.
-    """
+class _Lens:
+    """Raw <-> undistorted pixels; the identity without a camera model."""
+
+    def __init__(self, K: np.ndarray | None, dist: np.ndarray | None) -> None:
+        self.K = None if K is None else np.asarray(K, float).reshape(3, 3)
+        self.dist = None if dist is None else np.asarray(dist, float).ravel()
+
+    def to_u(self, p: np.ndarray) -> np.ndarray:
+        p = np.asarray(p, float)
+        if self.K is None:
+            return p.copy()
+        return undistort_pixels(p.reshape(-1, 2), self.K, self.dist).reshape(p.shape)
+
+    def to_raw(self, p: np.ndarray) -> np.ndarray:
+        p = np.asarray(p, float)
+        if self.K is None:
+            return p.copy()
+        return distort_pixels(p.reshape(-1, 2), self.K, self.dist).reshape(p.shape)
+
+
+def _undistorted_gray(gray: np.ndarray, lens: _Lens) -> tuple[np.ndarray, np.ndarray]:
+    """The gray frame resampled to undistorted pixels (same K) and its valid-pixel mask."""
     h, w = gray.shape
-    s = min(h, w)
-    blur = cv2.GaussianBlur(gray, (0, 0), max(1.0, s / 500))
-    gx = cv2.Sobel(blur, cv2.CV_32F, 1, 0, ksize=3)
-    gy = cv2.Sobel(blur, cv2.CV_32F, 0, 1, ksize=3)
-    mag = cv2.magnitude(gx, gy)
-    hi = float(np.percentile(mag, 92))
-    edges = cv2.Canny(gx.astype(np.int16), gy.astype(np.int16), 0.4 * hi, hi, L2gradient=True)
-    segs = cv2.HoughLinesP(edges, 1, np.pi / 720, threshold=int(0.08 * s),
-                           minLineLength=0.12 * s, maxLineGap=0.01 * s)
-    if segs is None:
-        raise PipelineError("no long straight edge in the frame; is the tank in view? "
-                            "give the corners by hand")
-    segs = segs.reshape(-1, 4).astype(float)
-    cx, cy = (w - 1) / 2, (h - 1) / 2
-    best: list[tuple[float, np.ndarray] | None] = [None] * 4
-    for x1, y1, x2, y2 in segs:
-        length = math.hypot(x2 - x1, y2 - y1)
-        ang = math.degrees(math.atan2(y2 - y1, x2 - x1)) % 180
-        n = max(int(length), 2)
-        us = np.linspace(x1, x2, n).round().astype(int)
-        vs = np.linspace(y1, y2, n).round().astype(int)
-        contrast = float(np.mean(mag[vs, us]))
-        mx, my = (x1 + x2) / 2, (y1 + y2) / 2
-        if ang < 25 or ang > 155:
-            side = 0 if my > cy else 2
-            out = abs(my - cy) / (h / 2)
-        elif 65 < ang < 115:
-            side = 1 if mx > cx else 3
-            out = abs(mx - cx) / (w / 2)
-        else:
-            continue
-        near_border = min(mx, my, w - 1 - mx, h - 1 - my) < 4 and contrast > 0
-        if near_border:  # codec / sensor artefacts along the frame border
-            continue
-        score = out
-        if best[side] is None or score > best[side][0]:
-            best[side] = (score, np.array([[x1, y1], [x2, y2]]))
-    missing = [_SIDE_NAMES[i] for i, b in enumerate(best) if b is None]
-    if missing:
-        raise PipelineError(f"no tank edge found on the {', '.join(missing)} side of the "
-                            "frame; give the corners by hand")
-    return [b[1] for b in best]  # type: ignore[index]
+    if lens.K is None:
+        return gray, np.ones((h, w), bool)
+    mx, my = cv2.initUndistortRectifyMap(lens.K, lens.dist, None, lens.K, (w, h),
+                                         cv2.CV_32FC1)
+    out = cv2.remap(gray, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    valid = (mx >= 1) & (mx <= w - 2) & (my >= 1) & (my <= h - 2)
+    return out, valid
 
 
-def _intersect_lines(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Intersection of the infinite lines through segments a and b ((2, 2) each)."""
-    p, r = a[0], a[1] - a[0]
-    q, s = b[0], b[1] - b[0]
+def _intersect(p: np.ndarray, r: np.ndarray, q: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Intersection of the lines p + t r and q + u s."""
     den = r[0] * s[1] - r[1] * s[0]
-    if abs(den) < 1e-9:
+    if abs(den) < 1e-12:
         raise PipelineError("two tank edges are parallel; give the corners by hand")
     t = ((q[0] - p[0]) * s[1] - (q[1] - p[1]) * s[0]) / den
     return p + t * r
 
 
-def _quad_from_sides(sides: Sequence[np.ndarray]) -> np.ndarray:
-    """Corners (bottom-left, bottom-right, top-right, top-left) of 4 side lines."""
-    b, r, t, lft = sides
-    return np.array([_intersect_lines(b, lft), _intersect_lines(b, r),
-                     _intersect_lines(t, r), _intersect_lines(t, lft)])
+def _coarse_lines(gray_u: np.ndarray, valid: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """One long straight edge per image side (bottom, right, top, left): (point, direction).
+
+    Hough lines (``cv2.HoughLinesWithAccumulator``) of the Canny edges of the undistorted
+    frame, within 25 degrees of the image axes; per side the outermost line with at least
+    35 % of that side's best vote count.  This only has to land somewhere in the side's
+    wall band (rim, waterline or floor edge): the strips sampled around it are wide
+    enough to hold the whole band either way.
+    """
+    h, w = gray_u.shape
+    s = min(h, w)
+    blur = cv2.GaussianBlur(gray_u, (0, 0), max(1.0, s / 500))
+    gx = cv2.Sobel(blur, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(blur, cv2.CV_32F, 0, 1, ksize=3)
+    mag = cv2.magnitude(gx, gy)
+    inner = cv2.erode(valid.astype(np.uint8), np.ones((7, 7), np.uint8)).astype(bool)
+    inner[:4] = inner[-4:] = False  # codec / sensor artefacts along the frame border
+    inner[:, :4] = inner[:, -4:] = False
+    if not np.any(inner):
+        raise PipelineError("the frame is empty; give the corners by hand")
+    hi = float(np.percentile(mag[inner], 92))
+    edges = cv2.Canny(gx.astype(np.int16), gy.astype(np.int16), 0.4 * hi, hi, L2gradient=True)
+    edges[~inner] = 0
+    cands: list[list[float]] = []
+    for lo_t, hi_t in ((0.0, math.radians(25)), (math.radians(155), math.pi),
+                       (math.radians(65), math.radians(115))):
+        found = cv2.HoughLinesWithAccumulator(edges, 1, np.pi / 720, int(0.15 * s),
+                                              min_theta=lo_t, max_theta=hi_t)
+        if found is not None:
+            cands.extend(found.reshape(-1, 3).tolist())
+    cx, cy = (w - 1) / 2, (h - 1) / 2
+    per_side: list[list[tuple[float, float, np.ndarray, np.ndarray]]] = [[], [], [], []]
+    span = np.linspace(-3 * max(h, w), 3 * max(h, w), 2001)
+    for rho, th, votes in cands:
+        n = np.array([math.cos(th), math.sin(th)])
+        e = np.array([-n[1], n[0]])
+        p0 = n * rho
+        q = p0 + span[:, None] * e
+        ok = (q[:, 0] >= 0) & (q[:, 0] < w) & (q[:, 1] >= 0) & (q[:, 1] < h)
+        if not np.any(ok):
+            continue
+        mid = p0 + 0.5 * (span[ok][0] + span[ok][-1]) * e
+        if abs(n[0]) > abs(n[1]):  # a near-vertical line
+            side = 1 if mid[0] > cx else 3
+            out = abs(mid[0] - cx) / (w / 2)
+        else:
+            side = 0 if mid[1] > cy else 2
+            out = abs(mid[1] - cy) / (h / 2)
+        per_side[side].append((out, votes, p0, e))
+    lines = []
+    for i, found_i in enumerate(per_side):
+        if not found_i:
+            raise PipelineError(f"no tank edge found on the {_SIDE_NAMES[i]} side of the "
+                                "frame; give the corners by hand")
+        vmax = max(c[1] for c in found_i)
+        best = max((c for c in found_i if c[1] >= 0.35 * vmax), key=lambda c: c[0])
+        lines.append((best[2], best[3]))
+    return lines
 
 
 @dataclass
 class _Strip:
-    """Samples of the image on a band across one tank side: rows = offset d (outward,
-    px), columns = position t along the side (px from its first corner)."""
+    """Sample grid on a band across one side, in undistorted pixels.
+
+    Column j is at ``t[j]`` px along the side from ``p0`` (direction ``e``); row
+    coordinate ``r`` is the outward offset (along ``n``) at the strip's middle, and a row
+    follows the pencil ``d(r, tau) = r + (a + b r) tau + c tau^2`` (``tau`` = t scaled to
+    [-1, 1]): with the pencil fitted, every row is one line of the side's edge family.
+    """
 
     p0: np.ndarray
-    e: np.ndarray  # unit vector along the side
-    n: np.ndarray  # unit outward normal
+    e: np.ndarray
+    n: np.ndarray
     t: np.ndarray
-    d: np.ndarray
-    grad: np.ndarray  # (nd, nt) colour-gradient magnitude along d, per px
-    valid: np.ndarray  # (nd, nt) sample inside the frame
+    r: np.ndarray
+    a: float = 0.0
+    b: float = 0.0
+    c: float = 0.0
 
-    def to_image(self, t: np.ndarray, d: np.ndarray) -> np.ndarray:
-        return self.p0 + np.outer(t, self.e) + np.outer(d, self.n)
+    @property
+    def tau(self) -> np.ndarray:
+        return (self.t - self.t.mean()) / max(float(np.ptp(self.t)) / 2, 1e-9)
+
+    def offset(self, r: np.ndarray | float, tau: np.ndarray) -> np.ndarray:
+        return r + (self.a + self.b * np.asarray(r)) * tau + self.c * tau**2
+
+    def points(self, r: float) -> np.ndarray:
+        """Undistorted image points (nt, 2) of the family line at row coordinate r."""
+        d = self.offset(r, self.tau)
+        return self.p0 + np.outer(self.t, self.e) + d[:, None] * self.n
 
 
-def _strip(img: np.ndarray, p0: np.ndarray, p1: np.ndarray, centre: np.ndarray,
-           half_width: float, step_t: float) -> _Strip:
+def _sample(img: np.ndarray, lens: _Lens, st: _Strip) -> tuple[np.ndarray, np.ndarray]:
+    """Samples (nr, nt, channels) of the raw frame on the strip grid, and their validity.
+
+    The grid is in undistorted pixels; it is mapped to raw pixels and sampled there, so
+    the frame is interpolated once.
+    """
     h, w = img.shape[:2]
+    tau = st.tau
+    d = st.offset(st.r[:, None], tau[None, :])
+    pts = st.p0 + st.t[None, :, None] * st.e + d[..., None] * st.n
+    raw = lens.to_raw(pts).astype(np.float32)
+    mx, my = np.ascontiguousarray(raw[..., 0]), np.ascontiguousarray(raw[..., 1])
+    out = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    valid = (mx >= 1) & (mx <= w - 2) & (my >= 1) & (my <= h - 2)
+    return out.reshape(out.shape[0], out.shape[1], -1), valid
+
+
+def _row_gradient(smp: np.ndarray, valid: np.ndarray, dr: float, dt: float) -> np.ndarray:
+    """Colour-gradient magnitude across the rows (per px), zero near invalid samples."""
+    sb = cv2.GaussianBlur(smp, (0, 0), sigmaX=2.0 / dt, sigmaY=0.7 / dr)
+    sb = sb.reshape(smp.shape)
+    diff = (sb[2:] - sb[:-2]) / (2 * dr)
+    g = np.sqrt(np.sum(diff**2, axis=2))
+    g = np.vstack([g[:1], g, g[-1:]])
+    bad = cv2.dilate((~valid).astype(np.uint8), np.ones((7, 3), np.uint8)).astype(bool)
+    g[bad] = 0.0
+    return g
+
+
+def _edge_curves(g: np.ndarray, st: _Strip, deg: int, *, max_curves: int = 12,
+                 tol: float = 0.8) -> list[dict]:
+    """Long edge curves across a strip: Hough voting of the per-column gradient peaks in
+    (offset, slope), then a polynomial r(tau) refit on each line's inliers (degree 1 in
+    undistorted pixels, 2 in raw ones, where the lens bends the edges slightly).
+
+    Voting, unlike random sampling, does not miss a long edge among the many short
+    texture peaks of a tiled floor."""
+    nt = len(st.t)
+    tau = st.tau
+    noise = float(np.median(g[g > 0])) if np.any(g > 0) else 1.0
+    core = g[1:-1]
+    is_peak = (core > g[:-2]) & (core >= g[2:]) & (core > max(3.0 * noise, 1.0))
+    di, ti = np.nonzero(is_peak)
+    if len(ti) < 0.3 * nt:
+        return []
+    di = di + 1
+    ga, gb, gc = g[di - 1, ti], g[di, ti], g[di + 1, ti]
+    den = ga - 2 * gb + gc
+    safe = np.where(np.abs(den) > 1e-9, den, 1.0)
+    off = np.where(np.abs(den) > 1e-9, 0.5 * (ga - gc) / safe, 0.0)
+    dpk = st.r[di] + np.clip(off, -0.5, 0.5) * (st.r[1] - st.r[0])
+    tp = tau[ti]
+    # slopes up to ~3 degrees of the coarse line (px of offset per unit tau)
+    smax = max(4.0, 0.05 * float(np.ptp(st.t)) / 2)
+    slopes = np.arange(-smax, smax + 1e-9, 0.25)
+    r_lo, bw = float(st.r[0]), 0.5
+    nb = int(np.ceil(np.ptp(st.r) / bw)) + 2
+    acc = np.zeros((len(slopes), nb))
+    for k, sl in enumerate(slopes):
+        b = np.floor((dpk - sl * tp - r_lo) / bw).astype(int)
+        ok = (b >= 0) & (b < nb)
+        acc[k] = np.bincount(b[ok], minlength=nb)[:nb]
+    acc = acc + np.roll(acc, 1, axis=1)  # an edge straddling two bins
+    curves: list[dict] = []
+    for _ in range(max_curves):
+        k, b = np.unravel_index(int(np.argmax(acc)), acc.shape)
+        if acc[k, b] < 0.3 * nt:
+            break
+        r0 = r_lo + b * bw
+        acc[max(k - 8, 0):k + 9, max(b - 3, 0):b + 4] = 0.0
+        coef = np.array([slopes[k], r0]) if deg == 1 else np.array([0.0, slopes[k], r0])
+        inl = np.abs(np.polyval(coef, tp) - dpk) < tol
+        for _ref in range(2):
+            if inl.sum() < 6:
+                break
+            coef = np.polyfit(tp[inl], dpk[inl], deg, w=np.sqrt(gb[inl]))
+            inl = np.abs(np.polyval(coef, tp) - dpk) < tol
+        if deg == 2 and abs(coef[0]) > 0.02 * np.ptp(st.t):  # implausibly bent
+            continue
+        cols = np.unique(ti[inl])
+        if len(cols) < 0.3 * nt:
+            continue
+        curves.append({"coef": coef, "support": len(cols) / nt,
+                       "strength": float(np.median(gb[inl]))})
+    return curves
+
+
+def _fit_pencil(curves: list[dict], deg: int) -> tuple[float, float, float]:
+    """Pencil ``(a, b, c)`` of a side's edge family from its long edge curves.
+
+    Lines through one vanishing point have slopes linear in their offset
+    (``slope = a + b r``); fitted robustly over the strong long curves.  ``c`` is the
+    common bend of raw-pixel curves (lens distortion), 0 for straight lines.
+    """
+    if not curves:
+        return 0.0, 0.0, 0.0
+    good = [c for c in curves if c["support"] >= 0.5] or curves
+    top = max(c["strength"] for c in good)
+    good = [c for c in good if c["strength"] >= 0.25 * top]
+    r0 = np.array([np.polyval(c["coef"], 0.0) for c in good])
+    slope = np.array([c["coef"][-2] for c in good])
+    wts = np.array([c["support"] * c["strength"] for c in good])
+    bend = float(np.average([c["coef"][0] for c in good], weights=wts)) if deg == 2 else 0.0
+    if len(good) < 3 or np.ptp(r0) < 8:
+        return float(np.average(slope, weights=wts)), 0.0, bend
+    keep = np.ones(len(good), bool)
+    sol = np.array([float(np.average(slope, weights=wts)), 0.0])
+    for _ in range(3):
+        A = np.c_[np.ones(keep.sum()), r0[keep]] * np.sqrt(wts[keep])[:, None]
+        sol = np.linalg.lstsq(A, slope[keep] * np.sqrt(wts[keep]), rcond=None)[0]
+        res = slope - (sol[0] + sol[1] * r0)
+        new = np.abs(res) < 3 * (1.4826 * np.median(np.abs(res[keep])) + 0.02)
+        if new.sum() < 3 or np.array_equal(new, keep):
+            break
+        keep = new
+    return float(sol[0]), float(sol[1]), bend
+
+
+@dataclass
+class _Side:
+    """One side's wall band: its strip, 1-D edge profile and edge candidates."""
+
+    strip: _Strip
+    d0: float  # distance of the strip's r = 0 line from the principal point, px
+    r: np.ndarray  # row coordinates of the profile
+    snr: np.ndarray  # profile gradient / its median
+    cand: np.ndarray  # candidate edge positions (profile peaks above _EDGE_SNR)
+    smp: np.ndarray  # (nr, nt, channels) samples on the pencil grid
+    valid: np.ndarray  # (nr, nt)
+
+    def evidence(self, x: np.ndarray, tol: float) -> np.ndarray:
+        """log(1 + SNR) of the strongest candidate edge within +-tol px of x."""
+        dr = self.r[1] - self.r[0]
+        k = max(int(round(tol / dr)), 0)
+        arr = self._ev.get(k)
+        if arr is None:
+            # only the peaks count: a strong edge's flanks must not lend evidence to a
+            # predicted edge 1-2 px beside it
+            peaks = np.zeros_like(self.snr)
+            j = np.clip(np.round((self.cand - self.r[0]) / dr).astype(int), 0, len(self.r) - 1)
+            peaks[j] = self.snr[j]
+            arr = np.log1p(maximum_filter1d(peaks, 2 * k + 1))
+            self._ev[k] = arr
+        j = np.clip(np.round((x - self.r[0]) / dr).astype(int), 0, len(self.r) - 1)
+        return np.where((x < self.r[0]) | (x > self.r[-1]), 0.0, arr[j])
+
+    def __post_init__(self) -> None:
+        self._ev: dict[int, np.ndarray] = {}
+
+
+def _side(img: np.ndarray, lens: _Lens, p0: np.ndarray, p1: np.ndarray, centre: np.ndarray,
+          pp: np.ndarray, s: int) -> _Side:
+    """Sample one side's wall band and extract its edge profile."""
     length = float(np.linalg.norm(p1 - p0))
     e = (p1 - p0) / length
     n = np.array([e[1], -e[0]])
     if np.dot(n, (p0 + p1) / 2 - centre) < 0:
         n = -n
-    margin = min(1.2 * half_width, 0.2 * length)  # the next side's rim lies near the corner
+    # the adjacent sides' wall bands lie near the corners: keep away from them
+    margin = 0.16 * s
+    step_t = max(1.0, s / 400)
     t = np.arange(margin, length - margin, step_t)
-    dd = 0.5
-    d = np.arange(-half_width, 0.55 * half_width + dd / 2, dd)
-    mx = (p0[0] + t[None, :] * e[0] + d[:, None] * n[0]).astype(np.float32)
-    my = (p0[1] + t[None, :] * e[1] + d[:, None] * n[1]).astype(np.float32)
-    s = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    s = cv2.GaussianBlur(s, (0, 0), sigmaX=2.0 / step_t, sigmaY=0.7 / dd)
-    diff = (s[2:] - s[:-2]) / (2 * dd)
-    g = np.sqrt(np.sum(diff.reshape(diff.shape[0], diff.shape[1], -1) ** 2, axis=2))
-    g = np.vstack([g[:1], g, g[-1:]])
-    valid = (mx >= 1) & (mx <= w - 2) & (my >= 1) & (my <= h - 2)
-    g[~valid] = 0.0
-    return _Strip(p0=p0, e=e, n=n, t=t, d=d, grad=g, valid=valid)
-
-
-def _fit_curve(tau: np.ndarray, d: np.ndarray, wts: np.ndarray | None = None) -> np.ndarray:
-    """Least-squares quadratic d(tau) (coefficients highest first)."""
-    return np.polyfit(tau, d, 2, w=wts)
-
-
-def _column_peaks(st: _Strip, thr: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Local maxima of the gradient along d, per column, with sub-pixel positions."""
-    g = st.grad
-    core = g[1:-1]
-    is_peak = (core > g[:-2]) & (core >= g[2:]) & (core > thr)
-    di, ti = np.nonzero(is_peak)
-    di = di + 1
-    a, b, c = g[di - 1, ti], g[di, ti], g[di + 1, ti]
-    den = a - 2 * b + c
-    off = np.where(np.abs(den) > 1e-9, 0.5 * (a - c) / np.where(np.abs(den) > 1e-9, den, 1), 0)
-    dd = st.d[1] - st.d[0]
-    return ti, st.d[di] + np.clip(off, -0.5, 0.5) * dd, b
-
-
-def _ransac_curves(st: _Strip, rng: np.random.Generator, *, max_curves: int = 8,
-                   tol: float = 0.8) -> list[dict]:
-    """Edge curves across the strip: sequential RANSAC of quadratics d(tau) through the
-    per-column gradient peaks (each curve: coefficients, inlier columns, strength)."""
-    nt = len(st.t)
-    tau = (st.t - st.t.mean()) / max(np.ptp(st.t) / 2, 1e-9)
-    noise = float(np.median(st.grad[st.valid])) if np.any(st.valid) else 1.0
-    ti, dpk, gpk = _column_peaks(st, max(3.0 * noise, 1.0))
-    alive = np.ones(len(ti), bool)
-    curves: list[dict] = []
-    for _ in range(max_curves):
-        idx = np.nonzero(alive)[0]
-        if len(idx) < 0.25 * nt:
-            break
-        best = None
-        thirds = [idx[tau[ti[idx]] < -1 / 3], idx[np.abs(tau[ti[idx]]) <= 1 / 3],
-                  idx[tau[ti[idx]] > 1 / 3]]
-        if any(len(x) == 0 for x in thirds):
-            break
-        for _it in range(250):
-            pick = [int(rng.choice(x)) for x in thirds]
-            coef = np.polyfit(tau[ti[pick]], dpk[pick], 2)
-            if abs(coef[0]) > 0.05 * np.ptp(st.t):  # implausibly bent
-                continue
-            res = np.abs(np.polyval(coef, tau[ti[idx]]) - dpk[idx])
-            inl = idx[res < tol]
-            score = float(np.sum(np.bincount(ti[inl], weights=gpk[inl], minlength=nt) > 0)
-                          ) + 1e-3 * float(gpk[inl].sum())
-            if best is None or score > best[0]:
-                best = (score, coef)
-        if best is None:
-            break
-        coef = best[1]
-        for _ref in range(3):
-            res = np.abs(np.polyval(coef, tau[ti[idx]]) - dpk[idx])
-            inl = idx[res < tol]
-            if len(inl) < 6:
-                break
-            coef = _fit_curve(tau[ti[inl]], dpk[inl], np.sqrt(gpk[inl]))
-        cols = np.unique(ti[inl])
-        if len(cols) < 0.3 * nt:
-            alive[inl] = False
-            continue
-        curves.append({"coef": coef, "cols": cols, "support": len(cols) / nt,
-                       "strength": float(np.median(gpk[inl])),
-                       "d": float(np.median(dpk[inl]))})
-        res_all = np.abs(np.polyval(coef, tau[ti]) - dpk)
-        alive &= res_all >= 1.5 * tol
-    return curves
-
-
-def _waterline(st: _Strip, curves: list[dict], half_width: float) -> tuple[np.ndarray, str]:
-    """The waterline on one side: image points (N, 2) along it and how it was found.
-
-    The rim is the band of the strongest edges; its innermost strong edge is the top of
-    the inner wall (or the waterline itself on a tank filled to the brim).  The waterline
-    is the first edge inward of it, searched as a copy of that curve shifted inward (a
-    faint step, e.g. a light wall above and below the water, adds up along the side).
-    """
-    tau = (st.t - st.t.mean()) / max(np.ptp(st.t) / 2, 1e-9)
-    top = max(c["strength"] for c in curves)
-    strong = sorted([c for c in curves if c["strength"] >= 0.35 * top], key=lambda c: c["d"])
-    # the rim: walk inward from the outermost long strong edge over strong edges close
-    # to it (the floor edge seen through the water is farther in, the lab floor out)
-    long_ = [c for c in strong if c["support"] >= 0.5] or strong
-    k = max(long_, key=lambda c: c["d"])
-    rim_w = None
-    while True:
-        inner = [c for c in long_ if k["d"] - 0.4 * half_width < c["d"] < k["d"] - 0.5]
-        if not inner:
-            break
-        nxt = max(inner, key=lambda c: c["d"])
-        rim_w = k["d"] - nxt["d"]
-        k = nxt
-    outer = [c for c in strong if c["d"] > k["d"] + 0.5]
-    if rim_w is None and outer:
-        rim_w = min(c["d"] for c in outer) - k["d"]
-    gap_max = max(3.0 * (rim_w or 0.0), 0.25 * half_width)
-    dd = st.d[1] - st.d[0]
-    base = np.polyval(k["coef"], tau)
-    # mean gradient along the shifted rim curve, for shifts 0 .. 2 gap_max
-    shifts = np.arange(0.0, 2 * gap_max + dd, dd / 2)
-    prof = np.zeros(len(shifts))
-    cols = np.arange(len(st.t))
-    for i, s in enumerate(shifts):
-        di = (base - s - st.d[0]) / dd
-        ok = (di >= 0) & (di <= len(st.d) - 1)
-        if not np.any(ok):
-            continue
-        i0 = np.clip(np.floor(di[ok]).astype(int), 0, len(st.d) - 2)
-        f = di[ok] - i0
-        g = st.grad[i0, cols[ok]] * (1 - f) + st.grad[i0 + 1, cols[ok]] * f
-        prof[i] = float(np.mean(g))
-    far = prof[shifts > gap_max]
-    floor_ = float(np.median(far)) if len(far) else 0.0
-    spread = float(np.median(np.abs(far - floor_))) if len(far) else 0.0
-    level = floor_ + max(4.0 * spread, 0.5 * floor_, 0.5)
-    found = None
-    for i in range(1, len(shifts) - 1):
-        if shifts[i] < 1.0 or shifts[i] > gap_max:
-            continue
-        if prof[i] >= prof[i - 1] and prof[i] >= prof[i + 1] and prof[i] > level:
-            found = shifts[i]
-            break
-    how = "waterline edge"
-    if found is None:
-        found, how = 0.0, "rim edge (no waterline edge seen)"
-    # refine: per column, the gradient peak within +-1.5 px of the shifted curve
-    guess = base - found
-    pts_t, pts_d, wts = [], [], []
-    for j in range(len(st.t)):
-        lo = int(np.floor((guess[j] - 1.5 - st.d[0]) / dd))
-        hi = int(np.ceil((guess[j] + 1.5 - st.d[0]) / dd))
-        if lo < 1 or hi > len(st.d) - 2:
-            continue
-        seg = st.grad[lo:hi + 1, j]
-        if not np.all(st.valid[lo:hi + 1, j]):
-            continue
-        m = int(np.argmax(seg)) + lo
-        if m in (lo, hi):
-            continue
-        a, b, c = st.grad[m - 1, j], st.grad[m, j], st.grad[m + 1, j]
-        den = a - 2 * b + c
-        off = 0.5 * (a - c) / den if abs(den) > 1e-9 else 0.0
-        pts_t.append(j)
-        pts_d.append(st.d[m] + float(np.clip(off, -0.5, 0.5)) * dd)
-        wts.append(b)
-    if len(pts_t) < 0.3 * len(st.t):
+    if len(t) < 20:
+        raise PipelineError("the tank edges found are too short; give the corners by hand")
+    extent = (-0.15 * s, 0.10 * s)  # inward / outward of the coarse line
+    deg = 1 if lens.K is not None else 2
+    # pass 1: long edges across the band, for the pencil
+    st = _Strip(p0, e, n, t, np.arange(*extent, 0.5))
+    smp, valid = _sample(img, lens, st)
+    curves = _edge_curves(_row_gradient(smp, valid, 0.5, step_t), st, deg)
+    a, b, c = _fit_pencil(curves, deg)
+    # pass 2: samples along the pencil's lines; the median over each row is the band's
+    # colour profile across the side (robust to the fish, glare, a drain or a ladder)
+    dr = 0.25
+    st = _Strip(p0, e, n, t, np.arange(*extent, dr), a, b, c)
+    smp, valid = _sample(img, lens, st)
+    masked = np.where(valid[..., None], smp, np.nan)
+    rows_ok = valid.mean(axis=1) > 0.3
+    if rows_ok.sum() < 10:
         raise PipelineError("the tank edge is not visible along enough of one side; give "
                             "the corners by hand")
-    pt = np.asarray(pts_t)
-    pd_ = np.asarray(pts_d)
-    coef = _fit_curve(tau[pt], pd_, np.sqrt(np.asarray(wts)))
-    for _ in range(3):  # drop outliers (the fish, a glare spot on the rim)
-        res = pd_ - np.polyval(coef, tau[pt])
-        keep = np.abs(res) < max(3.0 * 1.4826 * np.median(np.abs(res)), 0.5)
-        coef = _fit_curve(tau[pt[keep]], pd_[keep], np.sqrt(np.asarray(wts)[keep]))
-    t_img = st.t[pt[keep]]
-    d_img = np.polyval(coef, tau[pt[keep]])
-    return st.to_image(t_img, d_img), how
+    with np.errstate(all="ignore"):
+        prof = np.nanmedian(masked[rows_ok], axis=1)
+    idx = np.arange(len(st.r))
+    prof = np.stack([np.interp(idx, idx[rows_ok], prof[:, ch]) for ch in range(prof.shape[1])],
+                    axis=1)
+    sm = gaussian_filter1d(prof, 0.6 / dr, axis=0, mode="nearest")
+    grad = np.sqrt(np.sum(np.gradient(sm, dr, axis=0) ** 2, axis=1))
+    grad[~rows_ok] = 0.0
+    snr = grad / (float(np.median(grad[rows_ok])) + 1e-6)
+    pk = np.nonzero((snr[1:-1] > snr[:-2]) & (snr[1:-1] >= snr[2:]) & (snr[1:-1] > _EDGE_SNR))[0]
+    pk = pk + 1
+    ga, gb, gc = snr[pk - 1], snr[pk], snr[pk + 1]
+    den = ga - 2 * gb + gc
+    off = np.where(np.abs(den) > 1e-12, 0.5 * (ga - gc) / np.where(np.abs(den) > 1e-12, den, 1),
+                   0.0)
+    cand = st.r[pk] + np.clip(off, -0.5, 0.5) * dr
+    d0 = float((p0 - pp) @ n)
+    return _Side(strip=st, d0=d0, r=st.r, snr=snr, cand=np.sort(cand), smp=smp, valid=valid)
 
 
-def _corner_of(pa: np.ndarray, pb: np.ndarray, K: np.ndarray | None,
-               dist: np.ndarray | None) -> np.ndarray:
-    """Intersection of two tank edges given as raw image points along each.
+@dataclass
+class _Fit:
+    """Scores of model hypotheses on one side: per model, the best score and its edges."""
 
-    With a camera model the points are undistorted, fitted with straight lines
-    (``cv2.fitLine``), intersected and the intersection distorted back.  Without one each
-    edge is a quadratic in its own frame (lens distortion bends it slightly) and the two
-    are intersected by Newton's method.
+    score: np.ndarray  # (nk,)
+    w: np.ndarray  # (nk,) waterline row coordinate
+    ri: np.ndarray
+    f: np.ndarray
+    ro: np.ndarray
+    alt: np.ndarray  # (nk,) best score with the waterline > 3 px away from w
+
+
+def _fit_side(sd: _Side, hv: np.ndarray, dv: np.ndarray, rho: np.ndarray | None, s: int,
+              *, w_out: float = 0.5, miss: float = 1.0, pen_in: float = 0.25,
+              pen_out: float = 0.25) -> _Fit:
+    """Score every placement of the tank model on one side, for each model (h', D', rho).
+
+    A placement is anchored on a candidate edge taken as W, Ri, F (or Ro when the rim
+    width is given); its score is the evidence of the edges the model predicts, minus
+    ``miss`` per predicted edge not seen, minus a fraction of the evidence of strong
+    edges it leaves unexplained on the dry side of the waterline (between W and Ro: a
+    model shifted inward by one layer leaves the real rim there) and outward of the rim
+    (the tank is the outermost such structure).  Texture inside the waterline (wall
+    tiles, floor grid) is not penalised.
     """
-    if K is not None:
-        ua, ub = undistort_pixels(pa, K, dist), undistort_pixels(pb, K, dist)
-        la = cv2.fitLine(ua.astype(np.float32), cv2.DIST_HUBER, 0, 0.01, 0.01).ravel()
-        lb = cv2.fitLine(ub.astype(np.float32), cv2.DIST_HUBER, 0, 0.01, 0.01).ravel()
-        sa = np.array([la[2:], la[2:] + la[:2]], float)
-        sb = np.array([lb[2:], lb[2:] + lb[:2]], float)
-        return distort_pixels(_intersect_lines(sa, sb)[None], K, dist)[0]
+    nk = len(hv)
+    cand = sd.cand
+    X = cand[None, None, :]
+    ec = sd.evidence(cand, 0.75)[None, None, :]
+    roles = 4 if rho is not None else 3
+    a = np.repeat(cand, roles)[:, None]
+    role = np.tile(np.arange(roles), len(cand))[:, None]
+    d0 = sd.d0
+    ri_from = a if rho is None else np.where(role == 3, a - rho, a)
+    w = np.where(role == 0, a,
+                 np.where(role == 2, (a + dv * d0) / (1 - dv), (ri_from - hv * d0) / (1 + hv)))
+    ri = w + hv * (d0 + w)
+    f = w - dv * (d0 + w)
+    ok = (ri - w >= 2.5) & (w - f >= 2.0 * (ri - w)) & (w - f <= 0.15 * s)
+    e_w, e_ri, e_f = sd.evidence(w, 0.75), sd.evidence(ri, 0.75), sd.evidence(f, 2.0)
+    if rho is None:
+        # rim outer edge free: the strongest candidate 2 px .. 0.04 s outward of Ri
+        inwin = (X > ri[..., None] + 2.0) & (X < ri[..., None] + 0.04 * s)
+        e_ro = np.max(np.where(inwin, ec, 0.0), axis=2)
+        ro = np.where(e_ro > 0, np.take(cand, np.argmax(np.where(inwin, ec, -1.0), axis=2)),
+                      ri + 0.02 * s)
+    else:
+        ro = ri + rho
+        e_ro = sd.evidence(ro, 1.0)
+    sc = e_w + e_ri + e_f + w_out * e_ro
+    sc = sc - miss * ((e_w < _SEEN).astype(float) + (e_ri < _SEEN) + (e_f < _SEEN))
+    expl = ((np.abs(X - w[..., None]) < 1.5) | (np.abs(X - ri[..., None]) < 1.5)
+            | (np.abs(X - ro[..., None]) < 1.5))
+    dry = (X > w[..., None]) & (X < ro[..., None] + 1.0) & ~expl
+    out = (X >= ro[..., None] + 1.0) & ~expl
+    sc = sc - pen_in * np.sum(np.where(dry, ec, 0.0), axis=2)
+    sc = sc - pen_out * np.sum(np.where(out, ec, 0.0), axis=2)
+    sc = np.where(ok, sc, -np.inf)
+    best = np.argmax(sc, axis=0)
+    cols = np.arange(nk)
+    wb = w[best, cols]
+    alt = np.max(np.where(np.abs(w - wb[None, :]) > 3.0, sc, -np.inf), axis=0)
+    return _Fit(score=sc[best, cols], w=wb, ri=ri[best, cols], f=f[best, cols],
+                ro=ro[best, cols], alt=alt)
 
-    def frame(p):
+
+def _fit_model(sides: list[_Side], s: int) -> dict:
+    """Joint fit of the tank model on the four sides; the waterline per side and a margin.
+
+    Stage 1 scores every (h', D') with the rim's outer edge free per side; stage 2 adds a
+    common rim width for the 30 best, which separates the right model from one shifted
+    by a layer (rim width and dry-wall height are often alike in pixels).
+    """
+    hh, dd = np.meshgrid(_H_GRID, _D_GRID, indexing="ij")
+    hv, dv = hh.ravel(), dd.ravel()
+    fits = [_fit_side(sd, hv, dv, None, s) for sd in sides]
+    tot = np.sum([f.score for f in fits], axis=0)
+    top = np.argsort(tot)[::-1][:30]
+    top = top[np.isfinite(tot[top])]
+    if len(top) == 0:
+        raise PipelineError("no tank-like edge sequence (rim, waterline, floor edge) on all "
+                            "four sides; give the corners by hand")
+    rhos = np.arange(4.0, 0.05 * s, 0.5)  # a rim narrower than 4 px is not resolved
+    h2 = np.repeat(hv[top], len(rhos))
+    d2 = np.repeat(dv[top], len(rhos))
+    r2 = np.tile(rhos, len(top))
+    fits2 = [_fit_side(sd, h2, d2, r2, s, w_out=1.0) for sd in sides]
+    tot2 = np.sum([f.score for f in fits2], axis=0)
+    k = int(np.argmax(tot2))
+    ws = np.array([f.w[k] for f in fits2])
+    # margin 1: the best other model placing some waterline > 3 px elsewhere
+    wall = np.stack([f.w for f in fits2], axis=1)
+    differs = np.max(np.abs(wall - ws[None, :]), axis=1) > 3.0
+    other = float(np.max(np.where(differs, tot2, -np.inf))) if np.any(differs) else -np.inf
+    # margin 2: within the chosen model, each side's best other placement
+    side_margin = [float(f.score[k] - f.alt[k]) for f in fits2]
+    return {"h": float(h2[k]), "D": float(d2[k]), "rho": float(r2[k]), "score": float(tot2[k]),
+            "margin": float(tot2[k] - other), "side_margin": side_margin,
+            "fits": [{key: float(getattr(f, key)[k]) for key in ("w", "ri", "f", "ro", "score")}
+                     for f in fits2]}
+
+
+def _waterline(sd: _Side, fit: dict, h: float) -> tuple[float, float, str]:
+    """Row coordinate of the waterline on one side, of the edge it was placed from (itself,
+    the rim top or the floor edge), and how.
+
+    The model's waterline snaps to a profile edge within 1 px (the waterline seen);
+    otherwise it is predicted from the rim top (or, failing that, the floor edge)."""
+    w = fit["w"]
+    near = sd.cand[np.abs(sd.cand - w) <= 1.0]
+    if len(near):
+        ev = sd.evidence(near, 0.0)
+        r_w = float(near[np.argmax(ev)])
+        return r_w, r_w, "waterline edge"
+    ri = fit["ri"]
+    near = sd.cand[np.abs(sd.cand - ri) <= 0.75]
+    if len(near):
+        r_ri = float(near[np.argmax(sd.evidence(near, 0.0))])
+        return (float((r_ri - h * sd.d0) / (1 + h)), r_ri,
+                "predicted from the rim top (waterline not seen)")
+    near = sd.cand[np.abs(sd.cand - fit["f"]) <= 2.0]
+    anchor = float(near[np.argmax(sd.evidence(near, 0.0))]) if len(near) else float(fit["f"])
+    return float(w), anchor, "predicted from the floor edge (waterline and rim top not seen)"
+
+
+def _refine(sd: _Side, r0: float, *, groups: int = 8, win: float = 2.5) -> np.ndarray | None:
+    """Correction ``(e0, e1[, e2])`` of the family line at row r0 to the edge's true course.
+
+    The pencil comes from line fits over the whole band and may be off by a fraction of a
+    degree, which moves the extrapolated corners by pixels.  Per group of columns (an eighth of the
+    side), the median profile's gradient peak within +-win px of r0 is located; a robust
+    polynomial in tau through those peaks (degree 1, 2 in raw pixels) is the correction.
+    ``None`` when the edge is not seen in enough groups.
+    """
+    st = sd.strip
+    dr = float(sd.r[1] - sd.r[0])
+    lo = int(max(np.floor((r0 - win - 2.0 - sd.r[0]) / dr), 0))
+    hi = int(min(np.ceil((r0 + win + 2.0 - sd.r[0]) / dr) + 1, len(sd.r)))
+    if hi - lo < 8:
+        return None
+    cols = np.array_split(np.arange(len(st.t)), groups)
+    tau = st.tau
+    taus, pos, wts = [], [], []
+    for cg in cols:
+        sub = np.where(sd.valid[lo:hi, cg][..., None], sd.smp[lo:hi, cg], np.nan)
+        if np.mean(sd.valid[lo:hi, cg]) < 0.8:
+            continue
+        with np.errstate(all="ignore"):
+            prof = np.nanmedian(sub, axis=1)
+        if not np.all(np.isfinite(prof)):
+            continue
+        sm = gaussian_filter1d(prof, 0.6 / dr, axis=0, mode="nearest")
+        g = np.sqrt(np.sum(np.gradient(sm, dr, axis=0) ** 2, axis=1))
+        rr = sd.r[lo:hi]
+        inwin = np.abs(rr - r0) <= win
+        j = int(np.argmax(np.where(inwin, g, -1.0)))
+        if j in (0, len(g) - 1) or not inwin[j] or g[j] <= max(g[j - 1], g[j + 1]) - 1e-12:
+            continue
+        den = g[j - 1] - 2 * g[j] + g[j + 1]
+        off = 0.5 * (g[j - 1] - g[j + 1]) / den if abs(den) > 1e-12 else 0.0
+        taus.append(float(np.mean(tau[cg])))
+        pos.append(float(rr[j] + np.clip(off, -0.5, 0.5) * dr - r0))
+        wts.append(float(g[j] / (np.median(g) + 1e-6)))
+    deg = 1 if st.c == 0.0 else 2
+    if len(taus) < max(5, deg + 3):
+        return None
+    tt, pp_, ww = np.array(taus), np.array(pos), np.sqrt(np.array(wts))
+    keep = np.ones(len(tt), bool)
+    coef = np.zeros(deg + 1)
+    for _ in range(3):
+        coef = np.polyfit(tt[keep], pp_[keep], deg, w=ww[keep])
+        res = np.abs(np.polyval(coef, tt) - pp_)
+        new = res < max(3 * 1.4826 * np.median(res[keep]), 0.4)
+        if new.sum() < deg + 3 or np.array_equal(new, keep):
+            break
+        keep = new
+    # a correction larger than the search window is a different edge: do not use it
+    if np.max(np.abs(np.polyval(coef, np.array([-1.0, 0.0, 1.0])))) > win:
+        return None
+    return coef[::-1]
+
+
+def _line_points(st: _Strip, r0: float, corr: np.ndarray | None) -> np.ndarray:
+    """Undistorted points along the family line at row r0, corrected by ``corr``."""
+    tau = st.tau
+    r = np.full(len(tau), float(r0))
+    if corr is not None:
+        r = r + sum(c * tau**k for k, c in enumerate(corr))
+    d = st.offset(r, tau)
+    return st.p0 + np.outer(st.t, st.e) + d[:, None] * st.n
+
+
+def _homography_aspect(corners_u: np.ndarray, K: np.ndarray) -> float:
+    """Aspect (side 0-1 over side 0-3, in metres) of the rectangle whose image is the
+    quadrilateral ``corners_u`` (undistorted pixels) for the camera matrix K.
+
+    With K known, the homography of a unit square to the quadrilateral is K [a r1, b r2, t]
+    up to scale: |K^-1 h1| / |K^-1 h2| is the rectangle's aspect a / b.
+    """
+    sq = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], float)
+    H = cv2.getPerspectiveTransform(sq.astype(np.float32), corners_u.astype(np.float32))
+    M = np.linalg.inv(K) @ H
+    return float(np.linalg.norm(M[:, 0]) / np.linalg.norm(M[:, 1]))
+
+
+def _corner(pa: np.ndarray, pb: np.ndarray, straight: bool) -> np.ndarray:
+    """Intersection of two tank edges given as points along each (working pixels).
+
+    Straight lines (undistorted pixels) are fitted with ``cv2.fitLine``; raw-pixel edges,
+    bent by the lens, as quadratics in their own frame, intersected by Newton's method.
+    """
+    if straight:
+        la = cv2.fitLine(pa.astype(np.float32), cv2.DIST_L2, 0, 0.01, 0.01).ravel()
+        lb = cv2.fitLine(pb.astype(np.float32), cv2.DIST_L2, 0, 0.01, 0.01).ravel()
+        return _intersect(la[2:].astype(float), la[:2].astype(float),
+                          lb[2:].astype(float), lb[:2].astype(float))
+
+    def frame(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         c = p.mean(axis=0)
-        _, _, vt = np.linalg.svd(p - c)
-        e = vt[0]
+        e = np.linalg.svd(p - c)[2][0]
         nrm = np.array([-e[1], e[0]])
-        s = (p - c) @ e
-        dd = (p - c) @ nrm
-        return c, e, nrm, np.polyfit(s, dd, 2)
+        return c, e, nrm, np.polyfit((p - c) @ e, (p - c) @ nrm, 2)
+
+    def point(fr: tuple, u: float) -> np.ndarray:
+        c, e, nrm, coef = fr
+        return c + u * e + np.polyval(coef, u) * nrm
 
     fa, fb = frame(pa), frame(pb)
-
-    def point(f, s):
-        c, e, nrm, coef = f
-        return c + s * e + np.polyval(coef, s) * nrm
-
-    seg_a = np.array([point(fa, -1.0), point(fa, 1.0)])
-    seg_b = np.array([point(fb, -1.0), point(fb, 1.0)])
-    x = _intersect_lines(seg_a, seg_b)
-    sa_, sb_ = float((x - fa[0]) @ fa[1]), float((x - fb[0]) @ fb[1])
+    x = _intersect(fa[0], fa[1], fb[0], fb[1])
+    ua, ub = float((x - fa[0]) @ fa[1]), float((x - fb[0]) @ fb[1])
     for _ in range(20):
-        r = point(fa, sa_) - point(fb, sb_)
-        ja = (point(fa, sa_ + 1e-3) - point(fa, sa_ - 1e-3)) / 2e-3
-        jb = (point(fb, sb_ + 1e-3) - point(fb, sb_ - 1e-3)) / 2e-3
-        J = np.column_stack([ja, -jb])
-        step = np.linalg.solve(J, -r)
-        sa_, sb_ = sa_ + step[0], sb_ + step[1]
+        res = point(fa, ua) - point(fb, ub)
+        ja = (point(fa, ua + 1e-3) - point(fa, ua - 1e-3)) / 2e-3
+        jb = (point(fb, ub + 1e-3) - point(fb, ub - 1e-3)) / 2e-3
+        step = np.linalg.solve(np.column_stack([ja, -jb]), -res)
+        ua, ub = ua + step[0], ub + step[1]
         if np.max(np.abs(step)) < 1e-6:
             break
-    return point(fa, sa_)
+    return point(fa, ua)
+
+
+#: below this joint-fit margin (log-evidence units) the proposal is reported ambiguous.
+MIN_MARGIN = 1.0
 
 
 def propose_corners(
@@ -413,25 +693,43 @@ def propose_corners(
     *,
     camera_matrix: np.ndarray | None = None,
     dist_coeffs: np.ndarray | None = None,
+    tank_size_m: Sequence[float] = (5.0, 4.0),
     seed: int = 0,
 ) -> tuple[np.ndarray, float]:
-    """Tank corners (4, 2) in raw pixels, contract order, and the quadrilateral's area
-    fraction of the frame.
+    """Tank corners (4, 2) at the waterline in raw pixels, contract order, and the
+    quadrilateral's area fraction of the frame.
 
     Parameters
     ----------
-    image : BGR (or gray) frame, ideally the median frame (:func:`median_frame`).
-    camera_matrix, dist_coeffs : keyword-only, optional OpenCV camera model; with it the
-        edges are intersected as straight lines in undistorted pixels.
-    seed : keyword-only, seeds the RANSAC.
+    image : np.ndarray
+        BGR (or gray) frame, ideally the median frame (:func:`median_frame`).
+    camera_matrix, dist_coeffs : np.ndarray, optional, keyword-only
+        OpenCV camera model; with it the edges are straight lines in undistorted pixels
+        and the quadrilateral is checked against the tank's aspect ratio.
+    tank_size_m : sequence of 2 floats, keyword-only
+        tank length and width (for the aspect check).
+    seed : int, keyword-only
+        unused (the detector is deterministic); kept for compatibility.
+
+    Returns
+    -------
+    corners : np.ndarray
+        (4, 2) raw pixels, world (0,0), (L,0), (L,W), (0,W).
+    frac : float
+        area of the quadrilateral over the frame's.
 
     Raises
     ------
     PipelineError
-        when no tank-like quadrilateral is found.
+        when no tank-like edge sequence is found or the proposal is ambiguous (one line
+        asking to give the corners by hand).
     """
-    corners, frac, _ = detect_corners(image, camera_matrix=camera_matrix,
-                                      dist_coeffs=dist_coeffs, seed=seed)
+    corners, frac, info = detect_corners(image, camera_matrix=camera_matrix,
+                                         dist_coeffs=dist_coeffs, tank_size_m=tank_size_m,
+                                         seed=seed)
+    if info["ambiguous"]:
+        raise PipelineError(f"the tank corners are ambiguous ({info['why']}); check the frame "
+                            "and give calibration.tank_corners_px by hand")
     return corners, frac
 
 
@@ -440,39 +738,71 @@ def detect_corners(
     *,
     camera_matrix: np.ndarray | None = None,
     dist_coeffs: np.ndarray | None = None,
+    tank_size_m: Sequence[float] = (5.0, 4.0),
     seed: int = 0,
 ) -> tuple[np.ndarray, float, dict]:
-    """:func:`propose_corners` plus diagnostics: per side how its edge was found and the
-    edge points used (raw pixels)."""
+    """:func:`propose_corners` without the ambiguity check, plus diagnostics.
+
+    Returns
+    -------
+    corners, frac
+        as :func:`propose_corners` (the best proposal even when ambiguous).
+    info : dict
+        ``confidence`` (0..1), ``ambiguous`` (bool) and ``why`` (str), the fitted model
+        (``model``: h', D', rim width, margins) and per side (``sides``) how the waterline
+        was placed and its raw-pixel points.
+    """
     img = image if image.ndim == 3 else cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
     h, w = img.shape[:2]
+    s = min(h, w)
+    lens = _Lens(camera_matrix, dist_coeffs)
     gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY).astype(np.float32)
-    K = None if camera_matrix is None else np.asarray(camera_matrix, float).reshape(3, 3)
-    dist = None if dist_coeffs is None else np.asarray(dist_coeffs, float).ravel()
-    quad0 = _quad_from_sides(_coarse_sides(gray))
-    if not cv2.isContourConvex(quad0.astype(np.float32).reshape(-1, 1, 2)) or \
-            cv2.contourArea(quad0.astype(np.float32)) < 0.1 * w * h:
+    gray_u, valid = _undistorted_gray(gray, lens)
+    lines = _coarse_lines(gray_u, valid)
+    quad = np.array([_intersect(*lines[i - 1], *lines[i]) for i in range(4)])
+    if not cv2.isContourConvex(quad.astype(np.float32).reshape(-1, 1, 2)) or \
+            cv2.contourArea(quad.astype(np.float32)) < 0.1 * w * h:
         raise PipelineError("the tank edges found do not form a plausible quadrilateral; "
                             "give the corners by hand")
-    centre = quad0.mean(axis=0)
-    s = min(h, w)
-    half_width = 0.06 * s
-    step_t = max(1.0, s / 400)
-    rng = np.random.default_rng(seed)
+    centre = quad.mean(axis=0)
+    pp = lens.K[:2, 2] if lens.K is not None else np.array([(w - 1) / 2, (h - 1) / 2])
     imgf = img.astype(np.float32)
-    edges, info = [], {"sides": {}}
-    for i in range(4):
-        st = _strip(imgf, quad0[i], quad0[(i + 1) % 4], centre, half_width, step_t)
-        curves = _ransac_curves(st, rng)
-        if not curves:
-            raise PipelineError(f"no tank edge on the {_SIDE_NAMES[i]} side; give the "
-                                "corners by hand")
-        pts, how = _waterline(st, curves, half_width)
+    sides = [_side(imgf, lens, quad[i], quad[(i + 1) % 4], centre, pp, s)
+             for i in range(4)]
+    model = _fit_model(sides, s)
+    edges, info_sides = [], {}
+    for i, sd in enumerate(sides):
+        r_w, r_anchor, how = _waterline(sd, model["fits"][i], model["h"])
+        # the line's course from the edge actually seen (a predicted waterline runs
+        # parallel to its anchor edge in the pencil)
+        pts = _line_points(sd.strip, r_w, _refine(sd, r_anchor))
         edges.append(pts)
-        info["sides"][_SIDE_NAMES[i]] = {"how": how, "points": pts}
-    corners = np.array([_corner_of(edges[(i - 1) % 4], edges[i], K, dist) for i in range(4)])
+        info_sides[_SIDE_NAMES[i]] = {"how": how, "points": lens.to_raw(pts),
+                                      "margin": model["side_margin"][i]}
+    straight = lens.K is not None
+    corners_w = np.array([_corner(edges[i - 1], edges[i], straight) for i in range(4)])
+    corners = lens.to_raw(corners_w)
+    margin = min(model["margin"], min(model["side_margin"]))
+    why = []
+    if margin < MIN_MARGIN:
+        weakest = _SIDE_NAMES[int(np.argmin(model["side_margin"]))]
+        why.append(f"another edge sequence fits almost as well, e.g. on the {weakest} side")
+    ordered = order_corners(corners)
+    if lens.K is not None:
+        cu = lens.to_u(ordered)
+        aspect = _homography_aspect(cu, lens.K)
+        want = max(tank_size_m) / min(tank_size_m)
+        if abs(aspect / want - 1) > 0.03:
+            why.append(f"the corners map to a {aspect:.2f}:1 rectangle, not {want:.2f}:1")
+    n_pred = sum("predicted" in v["how"] for v in info_sides.values())
+    confidence = float(np.clip(margin / (4 * MIN_MARGIN), 0, 1)) * (0.85 ** n_pred)
+    if why:
+        confidence = min(confidence, 0.2)
     area = cv2.contourArea(corners.astype(np.float32))
-    return order_corners(corners), area / (w * h), info
+    info = {"confidence": confidence, "ambiguous": bool(why), "why": "; ".join(why),
+            "model": {k: model[k] for k in ("h", "D", "rho", "score", "margin", "side_margin")},
+            "sides": info_sides}
+    return ordered, area / (w * h), info
 
 
 def overlay(image: np.ndarray, corners: np.ndarray) -> np.ndarray:
