@@ -6,19 +6,28 @@ corners at the waterline, in raw pixels, in the contract's order (world (0,0), (
 
 1. takes the per-pixel median of frames spread over the video (the fish, glare and
    caustics average out, the tank stays);
-2. finds one long straight edge per image side (Canny + HoughLinesP, the outermost
-   long segment: the rim), samples a band across each side, fits the edges in it as
-   quadratic curves (per-column gradient peaks + RANSAC), takes the rim's innermost
-   strong edge and the first (possibly faint) edge inward of it as the waterline, and
-   intersects adjacent waterlines (straight lines in undistorted pixels when a camera
-   model is given, quadratics otherwise);
-3. orders the corners so x runs along the longer side and the turn (0,0)->(L,0)->(L,W)
+2. undistorts with the camera model when given (``--camera``: then every tank edge is
+   a straight line) and finds one long straight edge per image side (Hough lines);
+3. samples a wide band across each side along the side's family of edge lines (they
+   meet in one vanishing point) and takes the median along the side: a 1-D colour
+   profile across the wall in which even a 2-grey-level waterline stands out;
+4. fits a physical tank model to the four profiles at once: from the outside in, the
+   rim's outer edge, the rim's inner edge (top of the wall), the waterline and the
+   floor-to-wall line seen through the water, with the dry- and wet-wall heights in the
+   same proportion to the distance from the nadir on every side and the same rim width
+   (see the comment block "The tank model" below).  An edge invisible on one side is
+   placed from the others;
+5. follows the chosen waterlines out to the corners, intersects them, and checks the
+   quadrilateral against the tank's aspect ratio (``--tank``) under the camera model;
+6. orders the corners so x runs along the longer side and the turn (0,0)->(L,0)->(L,W)
    is counter-clockwise seen from above (in the image, whose v axis points down, that is
    clockwise); the first corner is the one at the image's bottom-left;
-4. writes the sidecar (with the trial settings given on the command line) and an
-   overlay PNG to check the proposal by eye.  Always check it: the detector finds the
-   edge with the strongest contrast, which may be the floor edge rather than the
-   waterline rim on a deep tank.
+7. writes the sidecar (with the trial settings given on the command line) and an
+   overlay PNG to check the proposal by eye, and prints a confidence.  When another
+   edge sequence fits almost as well, or the corners do not map to an L:W rectangle, or
+   (without a camera model) the edges' bend near the corners is uncertain, it writes
+   nothing and asks, in one line, for the corners by hand (``--force`` writes the best
+   guess anyway).
 """
 
 from __future__ import annotations
@@ -49,11 +58,13 @@ def median_frame(video: str | Path, *, n: int = 25) -> np.ndarray:
     idx = set(np.linspace(0, max(total - 1, 0), n).astype(int)) if total > 0 else None
     k = 0
     while True:
-        ok, frame = cap.read()
-        if not ok:
+        # grab() skips the colour conversion of frames not used
+        if not cap.grab():
             break
         if idx is None or k in idx:
-            frames.append(frame)
+            ok, frame = cap.retrieve()
+            if ok:
+                frames.append(frame)
         k += 1
     cap.release()
     if not frames:
@@ -635,6 +646,113 @@ def _line_points(st: _Strip, r0: float, corr: np.ndarray | None) -> np.ndarray:
     return st.p0 + np.outer(st.t, st.e) + d[:, None] * st.n
 
 
+def _trace(img: np.ndarray, lens: _Lens, st: _Strip, pts: np.ndarray, ca: np.ndarray,
+           cb: np.ndarray, straight: bool, s: int) -> tuple[np.ndarray, float] | None:
+    """An edge's course followed over the whole side, close to its corners.
+
+    ``pts`` (working pixels) is the edge found in the side's middle part; ``ca``, ``cb``
+    the current corners at its ends.  A band of +-8 px along the edge, from 2.5 % of the
+    frame off each corner, is sampled; per 12 px the median profile's gradient peak is
+    followed from the middle outwards, each step searched within 1.5 px of the course
+    extrapolated from the steps before (in raw pixels the lens bends the edge most near
+    the corners, beyond what the middle part predicts).  A robust polynomial in t through
+    the peaks (a line in undistorted pixels, a cubic in raw ones) is returned as points
+    from corner to corner, with the spread (px) between the cubic and a quadratic at the
+    corners (how uncertain the bend is where the edge was not followed; 0 for lines).
+    ``None`` when the edge is not seen along most of the side.
+    """
+    t_mid = (pts - st.p0) @ st.e
+    d_mid = (pts - st.p0) @ st.n
+    base = np.polyfit(t_mid, d_mid, 1 if straight else 2)
+    ta, tb = float((ca - st.p0) @ st.e), float((cb - st.p0) @ st.e)
+    m = 0.025 * s
+    t = np.arange(min(ta, tb) + m, max(ta, tb) - m, 2.0)
+    if len(t) < 30:
+        return None
+    du = 0.25
+    u = np.arange(-8.0, 8.0 + du / 2, du)
+    d = np.polyval(base, t)[None, :] + u[:, None]
+    grid = st.p0 + t[None, :, None] * st.e + d[..., None] * st.n
+    raw = lens.to_raw(grid).astype(np.float32)
+    h, w = img.shape[:2]
+    smp = cv2.remap(img, np.ascontiguousarray(raw[..., 0]), np.ascontiguousarray(raw[..., 1]),
+                    cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    smp = smp.reshape(smp.shape[0], smp.shape[1], -1)
+    valid = ((raw[..., 0] >= 1) & (raw[..., 0] <= w - 2) & (raw[..., 1] >= 1)
+             & (raw[..., 1] <= h - 2))
+    groups = np.array_split(np.arange(len(t)), max(len(t) // 6, 1))
+    tcs = np.array([float(np.mean(t[cg])) for cg in groups])
+    grads = []
+    for cg in groups:
+        if not np.all(valid[:, cg]):
+            grads.append(None)
+            continue
+        prof = np.median(smp[:, cg], axis=1)
+        sm = gaussian_filter1d(prof, 0.6 / du, axis=0, mode="nearest")
+        g = np.sqrt(np.sum(np.gradient(sm, du, axis=0) ** 2, axis=1))
+        grads.append(g / (np.median(g) + 1e-6))
+    found: dict[int, tuple[float, float]] = {}
+    t_in = ((t_mid.min() <= tcs) & (tcs <= t_mid.max()))
+    mid_idx = np.nonzero(t_in)[0]
+    if len(mid_idx) == 0:
+        return None
+    start = int(mid_idx[len(mid_idx) // 2])
+
+    def peak(k: int, pred_u: float) -> tuple[float, float] | None:
+        g = grads[k]
+        if g is None:
+            return None
+        inwin = np.abs(u - pred_u) <= 1.0
+        j = int(np.argmax(np.where(inwin, g, -1.0)))
+        if j in (0, len(g) - 1) or not inwin[j] or g[j] < 2.0:
+            return None
+        den = g[j - 1] - 2 * g[j] + g[j + 1]
+        off = 0.5 * (g[j - 1] - g[j + 1]) / den if abs(den) > 1e-12 else 0.0
+        return float(u[j] + np.clip(off, -0.5, 0.5) * du), float(g[j])
+
+    for direction in (1, -1):
+        k = start if direction == 1 else start - 1
+        while 0 <= k < len(groups):
+            ks = sorted(found, key=lambda q: abs(q - k))[:15]
+            if len(ks) >= 6:
+                fdeg = 1 if straight else 2
+                tt = tcs[ks]
+                c = np.polyfit(tt - tcs[k], [found[q][0] for q in ks], fdeg)
+                pred = float(np.polyval(c, 0.0))
+            else:
+                pred = 0.0
+            got = peak(k, pred)
+            if got is not None:
+                found[k] = got
+            k += direction
+    deg = 1 if straight else 3
+    if len(found) < max(0.6 * len(groups), deg + 4):
+        return None
+    ks = np.array(sorted(found))
+    tt = tcs[ks]
+    pp_ = np.array([np.polyval(base, tcs[q]) + found[q][0] for q in ks])
+    ww = np.sqrt(np.array([found[q][1] for q in ks]))
+    tn = (tt - tt.mean()) / max(np.ptp(tt) / 2, 1e-9)
+    keep = np.ones(len(tt), bool)
+    coef = np.polyfit(tn, pp_, deg, w=ww)
+    for _ in range(4):
+        res = np.abs(np.polyval(coef, tn) - pp_)
+        new = res < max(3 * 1.4826 * np.median(res[keep]), 0.3)
+        if new.sum() < deg + 4 or np.array_equal(new, keep):
+            break
+        keep = new
+        coef = np.polyfit(tn[keep], pp_[keep], deg, w=ww[keep])
+    # points over the whole side, corners included, for the intersections
+    t_out = np.linspace(min(ta, tb), max(ta, tb), 200)
+    tn_out = (t_out - tt.mean()) / max(np.ptp(tt) / 2, 1e-9)
+    d_out = np.polyval(coef, tn_out)
+    spread = 0.0
+    if not straight:
+        quad = np.polyfit(tn[keep], pp_[keep], 2, w=ww[keep])
+        spread = float(np.max(np.abs(np.polyval(quad, tn_out[[0, -1]]) - d_out[[0, -1]])))
+    return st.p0 + np.outer(t_out, st.e) + d_out[:, None] * st.n, spread
+
+
 def _homography_aspect(corners_u: np.ndarray, K: np.ndarray) -> float:
     """Aspect (side 0-1 over side 0-3, in metres) of the rectangle whose image is the
     quadrilateral ``corners_u`` (undistorted pixels) for the camera matrix K.
@@ -652,7 +770,7 @@ def _corner(pa: np.ndarray, pb: np.ndarray, straight: bool) -> np.ndarray:
     """Intersection of two tank edges given as points along each (working pixels).
 
     Straight lines (undistorted pixels) are fitted with ``cv2.fitLine``; raw-pixel edges,
-    bent by the lens, as quadratics in their own frame, intersected by Newton's method.
+    bent by the lens, as cubics in their own frame, intersected by Newton's method.
     """
     if straight:
         la = cv2.fitLine(pa.astype(np.float32), cv2.DIST_L2, 0, 0.01, 0.01).ravel()
@@ -664,7 +782,7 @@ def _corner(pa: np.ndarray, pb: np.ndarray, straight: bool) -> np.ndarray:
         c = p.mean(axis=0)
         e = np.linalg.svd(p - c)[2][0]
         nrm = np.array([-e[1], e[0]])
-        return c, e, nrm, np.polyfit((p - c) @ e, (p - c) @ nrm, 2)
+        return c, e, nrm, np.polyfit((p - c) @ e, (p - c) @ nrm, 3)
 
     def point(fr: tuple, u: float) -> np.ndarray:
         c, e, nrm, coef = fr
@@ -770,23 +888,48 @@ def detect_corners(
     sides = [_side(imgf, lens, quad[i], quad[(i + 1) % 4], centre, pp, s)
              for i in range(4)]
     model = _fit_model(sides, s)
-    edges, info_sides = [], {}
+    edges, anchors, deltas, info_sides = [], [], [], {}
     for i, sd in enumerate(sides):
         r_w, r_anchor, how = _waterline(sd, model["fits"][i], model["h"])
         # the line's course from the edge actually seen (a predicted waterline runs
         # parallel to its anchor edge in the pencil)
-        pts = _line_points(sd.strip, r_w, _refine(sd, r_anchor))
-        edges.append(pts)
-        info_sides[_SIDE_NAMES[i]] = {"how": how, "points": lens.to_raw(pts),
-                                      "margin": model["side_margin"][i]}
+        corr = _refine(sd, r_anchor)
+        anchors.append(_line_points(sd.strip, r_anchor, corr))
+        edges.append(_line_points(sd.strip, r_w, corr))
+        deltas.append(float(np.mean((edges[-1] - anchors[-1]) @ sd.strip.n)))
+        info_sides[_SIDE_NAMES[i]] = {"how": how, "margin": model["side_margin"][i]}
     straight = lens.K is not None
     corners_w = np.array([_corner(edges[i - 1], edges[i], straight) for i in range(4)])
+    # the edges found on the sides' middle parts, traced out to the corners: an
+    # extrapolation over the last fifth of a side costs pixels (in raw pixels especially)
+    spreads = [0.0] * 4
+    first = corners_w.copy()
+    for _ in range(2):
+        for i, sd in enumerate(sides):
+            got = _trace(imgf, lens, sd.strip, anchors[i], corners_w[i], corners_w[(i + 1) % 4],
+                         straight, s)
+            if got is not None:
+                anchors[i] = got[0]
+                edges[i] = got[0] + deltas[i] * sd.strip.n
+                spreads[i] = got[1]
+        corners_w = np.array([_corner(edges[i - 1], edges[i], straight) for i in range(4)])
+    for i in range(4):
+        info_sides[_SIDE_NAMES[i]]["points"] = lens.to_raw(edges[i])
     corners = lens.to_raw(corners_w)
     margin = min(model["margin"], min(model["side_margin"]))
     why = []
     if margin < MIN_MARGIN:
         weakest = _SIDE_NAMES[int(np.argmin(model["side_margin"]))]
         why.append(f"another edge sequence fits almost as well, e.g. on the {weakest} side")
+    bent = [i for i in range(4) if spreads[i] > 2.0]
+    if not straight:
+        # in raw pixels the corners rest on the traced edges' bend; when tracing moved a
+        # corner far from where the side's middle part points, that bend is in doubt
+        moved = np.hypot(*(corners_w - first).T)
+        bent += [i for i in range(4) if moved[i] > 0.008 * s]
+    if bent:
+        why.append("without a camera model the edges' bend near the corners is uncertain "
+                   "(give --camera)")
     ordered = order_corners(corners)
     if lens.K is not None:
         cu = lens.to_u(ordered)
@@ -817,7 +960,29 @@ def overlay(image: np.ndarray, corners: np.ndarray) -> np.ndarray:
     return out
 
 
+def _load_camera(path: Path) -> dict:
+    """camera_matrix and dist_coeffs from a JSON file: an OpenCV calibration (top-level
+    keys) or a sidecar (under ``calibration``)."""
+    import json
+
+    try:
+        obj = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise PipelineError(f"--camera {path}: not readable JSON ({exc}); give the OpenCV "
+                            "calibration file") from exc
+    src = obj.get("calibration", obj) if isinstance(obj, dict) else {}
+    if "camera_matrix" not in src:
+        raise PipelineError(f"--camera {path}: key 'camera_matrix' missing; give the OpenCV "
+                            "calibration (camera_matrix, dist_coeffs)")
+    return {"camera_matrix": src["camera_matrix"], "dist_coeffs": src.get("dist_coeffs")}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    """Command line: propose the corners of one video, write its sidecar and overlay.
+
+    Returns the exit status: 0 written, 2 on bad input or an ambiguous proposal (one line
+    on stderr naming the video and what to do; nothing written unless ``--force``).
+    """
     ap = argparse.ArgumentParser(prog="python -m pipeline.calibrate", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("video")
@@ -826,24 +991,28 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--xi", type=float, required=True, help="CPG phase lag, degrees")
     ap.add_argument("--ks", type=float, default=None,
                     help="one spring's Ks, g*mm/deg (omit for the rigid JN4)")
-    ap.add_argument("--tank", type=float, nargs=2, default=(5.0, 4.0), metavar=("L", "W"))
+    ap.add_argument("--tank", type=float, nargs=2, default=(5.0, 4.0), metavar=("L", "W"),
+                    help="tank length and width, m (checks the corners' aspect ratio)")
     ap.add_argument("--camera", default=None,
-                    help="JSON file with camera_matrix and dist_coeffs (OpenCV calibration)")
+                    help="JSON file with camera_matrix and dist_coeffs (OpenCV calibration, "
+                         "or a sidecar holding them); strongly recommended")
     ap.add_argument("--swim-depth", type=float, default=0.0, help="m below the waterline")
     ap.add_argument("--out", default=None, help="sidecar path (default: beside the video)")
+    ap.add_argument("--force", action="store_true",
+                    help="write the best proposal even when it is ambiguous")
     args = ap.parse_args(argv)
     video = Path(args.video)
     out = Path(args.out) if args.out else video.with_suffix(".json")
     try:
+        cam = _load_camera(Path(args.camera)) if args.camera else None
         frame = median_frame(video)
-        cam = None
-        if args.camera:
-            import json
-
-            cam = json.loads(Path(args.camera).read_text())
-        corners, frac = propose_corners(
+        corners, frac, info = detect_corners(
             frame, camera_matrix=cam["camera_matrix"] if cam else None,
-            dist_coeffs=cam["dist_coeffs"] if cam else None)
+            dist_coeffs=cam["dist_coeffs"] if cam else None, tank_size_m=args.tank)
+        if info["ambiguous"] and not args.force:
+            raise PipelineError(f"the tank corners are ambiguous ({info['why']}); check the "
+                                "frame and give calibration.tank_corners_px by hand (or "
+                                "--force to write the best guess)")
         cal = {"tank_corners_px": corners.round(2).tolist(), "swim_depth_m": args.swim_depth}
         if cam:
             cal["camera_matrix"] = cam["camera_matrix"]
@@ -858,8 +1027,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (PipelineError, ValueError, KeyError, OSError) as exc:
         print(f"error: {video}: {exc}", file=sys.stderr)
         return 2
-    print(f"wrote {out} (tank covers {100 * frac:.0f} % of the frame); check "
-          f"{out.with_suffix('.corners.png')}")
+    note = " AMBIGUOUS (--force)" if info["ambiguous"] else ""
+    print(f"wrote {out} (confidence {info['confidence']:.2f}{note}; tank covers "
+          f"{100 * frac:.0f} % of the frame); check {out.with_suffix('.corners.png')}")
     return 0
 
 
