@@ -166,8 +166,9 @@ def _coarse_lines(gray_u: np.ndarray, valid: np.ndarray) -> list[tuple[np.ndarra
 
     Hough lines (``cv2.HoughLinesWithAccumulator``) of the Canny edges of the undistorted
     frame, within 25 degrees of the image axes; per side the outermost line with at least
-    35 % of that side's best vote count.  This only has to land somewhere in the side's
-    wall band (rim, waterline or floor edge): the strips sampled around it are wide
+    35 % of that side's best vote count, within 1.5 degrees of its best-voted line.  This
+    only has to land somewhere in the side's wall band (rim, waterline or floor edge):
+    the strips sampled around it are wide
     enough to hold the whole band either way.
     """
     h, w = gray_u.shape
@@ -215,8 +216,13 @@ def _coarse_lines(gray_u: np.ndarray, valid: np.ndarray) -> list[tuple[np.ndarra
         if not found_i:
             raise PipelineError(f"no tank edge found on the {_SIDE_NAMES[i]} side of the "
                                 "frame; give the corners by hand")
-        vmax = max(c[1] for c in found_i)
-        best = max((c for c in found_i if c[1] >= 0.35 * vmax), key=lambda c: c[0])
+        # the side's direction is the best-voted line's; a line crossing the wall band
+        # obliquely can collect many votes from several edges but is not one of them
+        top = max(found_i, key=lambda c: c[1])
+        vmax = top[1]
+        par = [c for c in found_i if c[1] >= 0.35 * vmax
+               and abs(float(c[3] @ top[3])) > math.cos(math.radians(1.5))]
+        best = max(par, key=lambda c: c[0])
         lines.append((best[2], best[3]))
     return lines
 
@@ -305,8 +311,8 @@ def _edge_curves(g: np.ndarray, st: _Strip, deg: int, *, max_curves: int = 12,
     off = np.where(np.abs(den) > 1e-9, 0.5 * (ga - gc) / safe, 0.0)
     dpk = st.r[di] + np.clip(off, -0.5, 0.5) * (st.r[1] - st.r[0])
     tp = tau[ti]
-    # slopes up to ~3 degrees of the coarse line (px of offset per unit tau)
-    smax = max(4.0, 0.05 * float(np.ptp(st.t)) / 2)
+    # slopes up to ~6 degrees of the coarse line (px of offset per unit tau)
+    smax = max(4.0, 0.1 * float(np.ptp(st.t)) / 2)
     slopes = np.arange(-smax, smax + 1e-9, 0.25)
     r_lo, bw = float(st.r[0]), 0.5
     nb = int(np.ceil(np.ptp(st.r) / bw)) + 2
@@ -322,7 +328,7 @@ def _edge_curves(g: np.ndarray, st: _Strip, deg: int, *, max_curves: int = 12,
         if acc[k, b] < 0.3 * nt:
             break
         r0 = r_lo + b * bw
-        acc[max(k - 8, 0):k + 9, max(b - 3, 0):b + 4] = 0.0
+        acc[max(k - 8, 0):k + 9, max(b - 3, 0):b + 4] = 0.0  # this line's neighbourhood
         coef = np.array([slopes[k], r0]) if deg == 1 else np.array([0.0, slopes[k], r0])
         inl = np.abs(np.polyval(coef, tp) - dpk) < tol
         for _ref in range(2):
@@ -548,10 +554,13 @@ def _fit_model(sides: list[_Side], s: int) -> dict:
     wall = np.stack([f.w for f in fits2], axis=1)
     differs = np.max(np.abs(wall - ws[None, :]), axis=1) > 3.0
     other = float(np.max(np.where(differs, tot2, -np.inf))) if np.any(differs) else -np.inf
+    k_other = int(np.argmax(np.where(differs, tot2, -np.inf))) if np.any(differs) else k
     # margin 2: within the chosen model, each side's best other placement
     side_margin = [float(f.score[k] - f.alt[k]) for f in fits2]
     return {"h": float(h2[k]), "D": float(d2[k]), "rho": float(r2[k]), "score": float(tot2[k]),
             "margin": float(tot2[k] - other), "side_margin": side_margin,
+            "runner_up": {"w": wall[k_other].tolist(), "h": float(h2[k_other]),
+                          "D": float(d2[k_other]), "rho": float(r2[k_other])},
             "fits": [{key: float(getattr(f, key)[k]) for key in ("w", "ri", "f", "ro", "score")}
                      for f in fits2]}
 
@@ -943,7 +952,8 @@ def detect_corners(
         confidence = min(confidence, 0.2)
     area = cv2.contourArea(corners.astype(np.float32))
     info = {"confidence": confidence, "ambiguous": bool(why), "why": "; ".join(why),
-            "model": {k: model[k] for k in ("h", "D", "rho", "score", "margin", "side_margin")},
+            "model": {k: model[k] for k in ("h", "D", "rho", "score", "margin", "side_margin",
+                                            "runner_up")},
             "sides": info_sides}
     return ordered, area / (w * h), info
 

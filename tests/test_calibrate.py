@@ -1,4 +1,4 @@
-"""pipeline.calibrate: tank-corner proposal, contract ordering, CLI."""
+"""pipeline.calibrate: tank-corner proposal, contract ordering, ambiguity, CLI."""
 
 from __future__ import annotations
 
@@ -8,17 +8,19 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.calibrate import main, order_corners, propose_corners
+from pipeline.calibrate import detect_corners, main, order_corners, propose_corners
 from pipeline.camera import PinholeCamera
 from pipeline.contract import load_sidecar
+from pipeline.io import PipelineError
 
 
 def _frame(width: int, height: int, cam_seed: int | None, look: str, seed: int):
-    """Static virtual-tank frame (the median frame without the fish) and its true corners."""
+    """Static virtual-tank frame (the median frame without the fish), its true corners
+    (the waterline, contract order) and the camera."""
     from pipeline.synth.scene import Scene
 
     cam = PinholeCamera.default(width, height, seed=cam_seed)
-    return Scene(cam, look=look, seed=seed).background, cam.tank_corners_px()
+    return Scene(cam, look=look, seed=seed).background, cam.tank_corners_px(), cam
 
 
 def test_order_corners_contract_order():
@@ -32,31 +34,39 @@ def test_order_corners_contract_order():
     np.testing.assert_allclose(order_corners(portrait[::-1]), portrait[[1, 2, 3, 0]])
 
 
-# Cases where the detector locks onto the waterline: sub-3-px proposals.
+# Both looks, two cameras and resolutions.  These renders include sides where the rim's
+# outer edge, the rim's inner edge or the waterline has almost no contrast, and floors
+# whose grid line sits on the floor-to-wall line (what the old detector locked onto).
 @pytest.mark.parametrize("width,height,cam_seed,look,seed", [
     (640, 512, 0, "dark_on_light", 3),
     (640, 512, 0, "colour_on_blue", 4),
-])
-def test_corner_accuracy(width, height, cam_seed, look, seed):
-    frame, truth = _frame(width, height, cam_seed, look, seed)
-    corners, frac = propose_corners(frame)
-    err = np.hypot(*(corners - truth).T)
-    assert err.max() <= 3.0, f"corner errors {err.round(2)} px"
-    assert 0.3 < frac < 1.0
-
-
-# Known limitation (README): on some renders one side locks onto the floor-to-wall line
-# or the rim's outer edge instead of the waterline, 5-27 px off.  The proposal must
-# still be near the tank so the overlay check and a manual fix are quick.
-@pytest.mark.parametrize("width,height,cam_seed,look,seed", [
     (1280, 1024, 7, "colour_on_blue", 6),
     (1280, 1024, 11, "dark_on_light", 7),
 ])
-def test_corner_proposal_near_tank(width, height, cam_seed, look, seed):
-    frame, truth = _frame(width, height, cam_seed, look, seed)
-    corners, _ = propose_corners(frame)
+def test_corner_accuracy_with_camera_model(width, height, cam_seed, look, seed):
+    frame, truth, cam = _frame(width, height, cam_seed, look, seed)
+    corners, frac = propose_corners(frame, camera_matrix=cam.K, dist_coeffs=cam.dist)
     err = np.hypot(*(corners - truth).T)
-    assert err.max() <= 0.03 * width, f"corner errors {err.round(2)} px"
+    assert np.median(err) <= 1.0 and err.max() <= 2.0, f"corner errors {err.round(2)} px"
+    assert 0.3 < frac < 1.0
+
+
+@pytest.mark.parametrize("look,seed", [("dark_on_light", 3), ("colour_on_blue", 4)])
+def test_without_camera_model_never_silently_wrong(look, seed):
+    # raw pixels: the lens bends the edges; the proposal is either right or flagged
+    frame, truth, _ = _frame(640, 512, 0, look, seed)
+    corners, _, info = detect_corners(frame)
+    err = np.hypot(*(corners - truth).T)
+    assert info["ambiguous"] or err.max() <= 5.0, f"silent corner errors {err.round(2)} px"
+    assert err.max() <= 5.0  # on these renders the best guess is right anyway
+
+
+def test_no_tank_structure_is_ambiguous():
+    # one bright rectangle: a single edge per side, no rim / waterline / floor sequence
+    img = np.full((512, 640, 3), 60, np.uint8)
+    cv2.rectangle(img, (80, 60), (560, 450), (200, 200, 200), -1)
+    with pytest.raises(PipelineError, match="by hand"):
+        propose_corners(img)
 
 
 def _write_clip(path, frame, n=8):
@@ -70,21 +80,36 @@ def _write_clip(path, frame, n=8):
 
 
 def test_cli_writes_valid_sidecar_and_overlay(tmp_path, capsys):
-    frame, _ = _frame(640, 512, 0, "colour_on_blue", 4)
+    frame, truth, cam = _frame(640, 512, 0, "colour_on_blue", 4)
     video = tmp_path / "JN1_w28_xi70.avi"
     _write_clip(video, frame)
-    cam = PinholeCamera.default(640, 512, seed=0)
+    # --camera also takes a sidecar holding the camera model
     cam_json = tmp_path / "cam.json"
-    cam_json.write_text(json.dumps({"camera_matrix": cam.K.tolist(),
-                                    "dist_coeffs": cam.dist.tolist()}))
+    cam_json.write_text(json.dumps({"calibration": {"camera_matrix": cam.K.tolist(),
+                                                    "dist_coeffs": cam.dist.tolist()}}))
     rc = main([str(video), "--joint", "JN1", "--omega", "28", "--xi", "70", "--ks", "100",
                "--camera", str(cam_json)])
     assert rc == 0, capsys.readouterr().err
+    assert "confidence" in capsys.readouterr().out
     side = load_sidecar(tmp_path / "JN1_w28_xi70.json")
     assert side.joint == "JN1" and side.omega == 28 and side.xi_deg == 70
-    assert len(side.calibration.tank_corners_px) == 4
+    got = np.array(side.calibration.tank_corners_px)
+    assert np.hypot(*(got - truth).T).max() <= 2.0  # through MJPG compression and noise
     png = cv2.imread(str(tmp_path / "JN1_w28_xi70.corners.png"))
     assert png is not None and png.shape == frame.shape
+
+
+def test_cli_ambiguous_writes_nothing(tmp_path, capsys):
+    img = np.full((512, 640, 3), 60, np.uint8)
+    cv2.rectangle(img, (80, 60), (560, 450), (200, 200, 200), -1)
+    video = tmp_path / "JN2_w20_xi10.avi"
+    _write_clip(video, img, n=3)
+    rc = main([str(video), "--joint", "JN2", "--omega", "20", "--xi", "10", "--ks", "100"])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert err.count("\n") == 1 and "JN2_w20_xi10" in err and "by hand" in err
+    assert not (tmp_path / "JN2_w20_xi10.json").exists()
+    assert not (tmp_path / "JN2_w20_xi10.corners.png").exists()
 
 
 def test_cli_rejects_non_video(tmp_path, capsys):
