@@ -172,3 +172,29 @@ def test_subset_fit_scores_every_trial_held_out(effect_folder):
     by = {r["effect"]: r for r in d["ranking"]}
     assert set(by["servo_lag"]["per_trial"]) == {e.trial_id for e in exps}
     assert by["servo_lag"]["per_trial"][out]["gap_closed"] > 0.3
+
+
+def test_lost_stretch_not_scored():
+    """Predict-only samples (std grown far above the trial's) do not set the noise floor
+    or the RMSE; a constant std (state-space route) keeps every sample."""
+    import numpy as np
+
+    from pipeline.gap.diagnose import _trial_stats, noise_floor, reliable
+
+    e = _stub_experiment("JN1", 28, 70)
+    n = 200
+    e.t = np.arange(n) / 30.0
+    std = np.full(n, 0.004)
+    std[50:80] = np.linspace(0.02, 0.7, 30)  # the tracker lost the fish: std grows
+    e.stds = {"vx": std, "vy": std.copy(), "v": std.copy()}
+    e.outputs = {"vx": np.zeros(n), "vy": np.zeros(n), "v": np.zeros(n)}
+    assert reliable(e, "vx").sum() == n - 30
+    fl = noise_floor([e])["pooled"]
+    assert abs(fl["vx"] - 0.004) < 1e-12
+    res = np.full(n, 0.004)
+    res[50:80] = 0.5  # the lost stretch's residual is the gap in the track
+    st = _trial_stats([e], {e.trial_id: {"vx": res, "vy": res}})
+    assert st["n_vx"][0] == n - 30
+    assert abs(np.sqrt(st["sse_vx"][0] / st["n_vx"][0]) - 0.004) < 1e-12
+    e.stds = {k: np.full(n, 0.004) for k in ("vx", "vy", "v")}
+    assert reliable(e, "v").all()

@@ -174,9 +174,29 @@ def _map(fn, items: list, *, workers: int, scheduler: str | None) -> list:
 
 
 # ----------------------------------------------------------------------------- metrics
+#: a sample whose estimated std exceeds this multiple of its trial's median std is not
+#: scored: the tracker lost the fish there and the Kalman filter only predicted (its
+#: std grows to dm/s), so its residual measures the gap in the track, not in the model.
+#: The fits already give such samples ~no weight (1 / sigma); without the mask one lost
+#: stretch would dominate the RMSEs and the noise floor.  States with a constant std
+#: (the state-space route) are not affected.
+RELIABLE_STD_FACTOR = 4.0
+
+
+def reliable(exp: Experiment, name: str) -> np.ndarray:
+    """Boolean mask of the samples of signal ``name`` scored in the statistics."""
+    if name == "v":
+        return reliable(exp, "vx") & reliable(exp, "vy")
+    s = np.asarray(exp.stds[name], float)
+    ok = np.isfinite(s)
+    if not ok.any():
+        return np.ones(s.shape, bool)
+    return ok & (s <= RELIABLE_STD_FACTOR * float(np.median(s[ok])))
+
+
 def _trial_stats(exps: Sequence[Experiment], res: dict[str, dict[str, np.ndarray]]
                  ) -> dict[str, np.ndarray]:
-    """Per trial: SSE and sample count of vx, vy and speed residuals."""
+    """Per trial: SSE and sample count of vx, vy and speed residuals (reliable samples)."""
     out = {f"sse_{s}": [] for s in (*SIGNALS, "v")}
     out.update({f"n_{s}": [] for s in (*SIGNALS, "v")})
     for e in exps:
@@ -185,9 +205,11 @@ def _trial_stats(exps: Sequence[Experiment], res: dict[str, dict[str, np.ndarray
         pvy = e.outputs["vy"] - r["vy"]
         rv = e.outputs["v"] - np.hypot(pvx, pvy)
         for s, x in (("vx", r["vx"]), ("vy", r["vy"]), ("v", rv)):
-            m = np.isfinite(x)
-            out[f"sse_{s}"].append(float(x[m] @ x[m]) + 1.0 * (~m).sum())  # diverged: 1 m/s
-            out[f"n_{s}"].append(int(x.size))
+            keep = reliable(e, s)
+            m = np.isfinite(x) & keep
+            diverged = int((~np.isfinite(x) & keep).sum())
+            out[f"sse_{s}"].append(float(x[m] @ x[m]) + 1.0 * diverged)  # diverged: 1 m/s
+            out[f"n_{s}"].append(int(keep.sum()))
     return {k: np.asarray(v, float) for k, v in out.items()}
 
 
@@ -207,13 +229,15 @@ def _rmse_dict(stats: dict[str, np.ndarray], idx=None) -> dict[str, float]:
 
 
 def noise_floor(exps: Sequence[Experiment]) -> dict[str, Any]:
-    """RMS of the estimation stage's std per signal, pooled and per trial."""
+    """RMS of the estimation stage's std per signal (reliable samples), pooled and per trial."""
     per = {}
     for e in exps:
-        d = {s: float(np.sqrt(np.nanmean(np.asarray(e.stds[s]) ** 2))) for s in (*SIGNALS, "v")}
+        d = {s: float(np.sqrt(np.nanmean(np.asarray(e.stds[s])[reliable(e, s)] ** 2)))
+             for s in (*SIGNALS, "v")}
         d["combined"] = math.sqrt((d["vx"] ** 2 + d["vy"] ** 2) / 2)
+        d["unreliable_fraction"] = float(1.0 - reliable(e, "v").mean())
         per[e.trial_id] = d
-    n = np.array([e.t.size for e in exps], float)
+    n = np.array([reliable(e, "v").sum() for e in exps], float)
     pooled = {s: float(np.sqrt(np.sum(n * np.array([per[e.trial_id][s] ** 2 for e in exps]))
                                / n.sum())) for s in (*SIGNALS, "v", "combined")}
     return {"pooled": pooled, "per_trial": per}
