@@ -7,7 +7,9 @@ folder (``make all``) against ``truth/`` (only benchmarks read truth):
 (<= 0.01), ``lost_frames_fraction`` (clean videos: 0).  The same metrics for a harder
 variant (more noise and blur, 640x512, 25 fps) under ``hard``, without goals.
 Throughput: ``tracking_fps_over_decode_fps`` (>= 0.8) and
-``estimation_seconds_per_trial`` (<= 0.2).  ``error_model`` is the measured error of
+``estimation_seconds_per_trial`` (<= 0.2, wall clock; ``estimation_cpu_seconds_per_trial``
+is this process's CPU time for the same calls, and ``load_average_1min`` the machine's
+load: both figures depend on what else runs).  ``error_model`` is the measured error of
 the states (bias, std, correlation time) that the gap benchmark draws noise from.
 """
 
@@ -15,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import subprocess
 import sys
 import tempfile
@@ -107,22 +110,38 @@ def score(videos: Path, results: Path) -> dict:
 
 
 def _run_stage(args: list[str]) -> None:
-    subprocess.run([sys.executable, "-m", *args], check=False)
+    """``python <args>`` in a fresh interpreter (a failing trial only loses that trial)."""
+    subprocess.run([sys.executable, *args], check=False)
+
+
+#: Makes the hard variant's folder: run in a fresh interpreter, because forking the
+#: renderer's worker pool from this process (which has run the tracker's reader threads
+#: and numba's) deadlocks the workers on locks held by those threads.
+_MAKE_HARD = """
+import sys
+from pipeline.synth.generate import HARD, make_folder
+from pipeline.synth.trials import default_trials
+n, workers = int(sys.argv[2]), int(sys.argv[3])
+specs = default_trials()[:: max(1, 48 // n)][:n]
+make_folder(specs, sys.argv[1], settings=HARD, workers=workers, progress=False)
+"""
 
 
 def hard_variant(workers: int = 2, n_trials: int = 8) -> dict:
     """Make, track and score the harder variant on a subset of the default set."""
-    from pipeline.synth.generate import HARD, make_folder
-    from pipeline.synth.trials import default_trials
-
-    specs = default_trials()[:: max(1, 48 // n_trials)][:n_trials]
     with tempfile.TemporaryDirectory() as tmp:
         v, r = Path(tmp) / "videos", Path(tmp) / "results"
-        make_folder(specs, v, settings=HARD, workers=workers, progress=False)
-        _run_stage(["pipeline.vision", "--videos", str(v), "--out", str(r / "tracks")])
-        _run_stage(["pipeline.estimation", "--tracks", str(r / "tracks"), "--videos", str(v),
-                    "--out", str(r / "states")])
-        return score(v, r)
+        _run_stage(["-c", _MAKE_HARD, str(v), str(n_trials), str(workers)])
+        _run_stage(["-m", "pipeline.vision", "--videos", str(v), "--out", str(r / "tracks")])
+        _run_stage(["-m", "pipeline.estimation", "--tracks", str(r / "tracks"), "--videos",
+                    str(v), "--out", str(r / "states")])
+        out = score(v, r)
+        from pipeline.synth.generate import HARD
+
+        out["settings"] = {"width": HARD.width, "height": HARD.height, "fps": HARD.fps,
+                           "noise": HARD.noise, "exposure_s": HARD.exposure,
+                           "trials": sorted(out["per_trial"])}  # fmt: skip
+        return out
 
 
 def throughput(videos: Path) -> dict:
@@ -135,18 +154,28 @@ def throughput(videos: Path) -> dict:
     return {"tracking_fps_over_decode_fps": m["ratio"], "throughput": m}
 
 
-def estimation_speed(results: Path) -> float:
+def estimation_speed(results: Path) -> dict:
+    """Median wall-clock (the goal's figure) and CPU seconds of one trial's estimation.
+
+    The CPU time of this process shows the code's own cost when other processes share
+    the cores (the wall-clock figure then grows with the machine's load).
+    """
     from pipeline.estimation import estimate_trial
 
     tracks = sorted((results / "tracks").glob("*.csv"))[:5]
-    times = []
+    wall, cpu = [], []
     for p in tracks:
         df = read_csv(p)
         estimate_trial(df)  # warm-up
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         estimate_trial(df)
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times)) if times else float("nan")
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    def med(v: list[float]) -> float:
+        return float(np.median(v)) if v else float("nan")
+
+    return {"estimation_seconds_per_trial": med(wall),
+            "estimation_cpu_seconds_per_trial": med(cpu)}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -160,7 +189,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     videos, results = Path(args.videos), Path(args.results)
     out = score(videos, results)
     out.update(throughput(videos))
-    out["estimation_seconds_per_trial"] = estimation_speed(results)
+    out.update(estimation_speed(results))
+    try:
+        out["load_average_1min"] = os.getloadavg()[0]  # context of the timing figures
+    except OSError:
+        pass
     if not args.no_hard:
         out["hard"] = hard_variant()
     out["goals"] = GOALS

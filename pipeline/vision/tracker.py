@@ -28,9 +28,16 @@ Pipeline of one video (pure: reads the video and the sidecar, writes nothing)
 
 Quality flags (contract): ``ok``; ``lost`` (nothing fish-like: coordinates NaN);
 ``wall`` (the silhouette touches the tank edge or the frame border); ``reflection``
-(glare covers part of the head's outline, or the blob is much larger/smaller than the
-fish: merged with a reflection or a distractor, or partly hidden).  Glare over the fin
-only leaves the pose ``ok`` but the fin tip NaN.
+(the measured pose is not trusted: the blob is much larger/smaller than the fish --
+merged with a reflection or a distractor, or partly hidden --; or the head window, a
+rigid part of the robot, differs in area or lateral spread from the trial's own
+median -- a saturated hotspot hides the nose, a shadow joined one flank --; or glare
+covers the head's outline, or the ring around the front of the head is washed out
+(saturated in frame and background), with the window's shape also off or much of the
+outline affected).  A head window grown by a shadow is first re-measured with a
+stricter silhouette level, kept when that restores the rigid head's shape.  Glare over
+the fin only leaves the pose ``ok`` but the fin tip NaN.  Flagged frames keep their
+(untrusted) coordinates for inspection; the estimation stage does not use them.
 """
 
 from __future__ import annotations
@@ -99,7 +106,7 @@ class TrackOptions:
     head_cut_m : head window = body in front of this distance behind its own centroid.
     wall_margin_m : closer to a tank wall than this: flag ``wall``.
     reflection_glare_frac : glare on more than this fraction of the outline band:
-        flag ``reflection``.
+        flag ``reflection`` (see ``glare_strong_frac``).
     area_tolerance : blob area outside this range times the trial's median area: flag
         ``reflection`` (merged with / cut by something).
     window_area_tolerance, window_width_tolerance : the head window is a rigid part of
@@ -111,6 +118,9 @@ class TrackOptions:
         (every channel >= ``sat_level``): the head may continue under a saturated
         hotspot: flag ``reflection``.
     sat_level : brightness (DN, every channel) of a washed-out, saturated pixel.
+    glare_strong_frac : glare or washed-out pixels on more than this fraction of the head
+        window's outline (ring): flag ``reflection`` even when the window's shape looks
+        right (below it, only when the shape is also half-way off its tolerance).
     max_gap_s : the heading's sign is carried across lost frames up to this gap.
     exclusion_margin_m : margin around the fish masked out of background samples
         (covers its shadow).
@@ -141,6 +151,7 @@ class TrackOptions:
     window_area_tolerance: float = 0.03
     window_width_tolerance: float = 0.045
     washed_frac: float = 0.06
+    glare_strong_frac: float = 0.15
     sat_level: float = 235.0
     max_gap_s: float = 0.5
     exclusion_margin_m: float = 0.12
@@ -1295,10 +1306,19 @@ def _finish(tr: _Tracker, stream: FrameStream, recs: dict[int, Measurement | Non
         n_blobs[i] = r.n_blobs
         ratio = r.area_px / ref_area
         # a head window unlike the rigid head (NaN compares False: not flagged here)
-        misshapen = (abs(r.win_area_m2 / win_a - 1.0) > tol_a
-                     or abs(r.win_width_m / win_w - 1.0) > tol_w)
+        dev = max(abs(r.win_area_m2 / win_a - 1.0) / tol_a,
+                  abs(r.win_width_m / win_w - 1.0) / tol_w)
+        misshapen = dev > 1.0
         at_wall = r.touches_frame or r.wall_dist < opts.wall_margin_m
-        if r.glare_frac > opts.reflection_glare_frac or r.washed_frac > opts.washed_frac:
+        # Glare on the head's outline or a washed-out ring next to it: the outline may
+        # be wrong there.  Flagged when the head window also looks off (by half its
+        # tolerance) or when much of the ring is affected; a little glare next to a
+        # head window of the rigid head's shape leaves the pose intact (measured on the
+        # virtual tank: half of such frames were within 2 mm).
+        glare = r.glare_frac > opts.reflection_glare_frac
+        washed = r.washed_frac > opts.washed_frac
+        strong = max(r.glare_frac, r.washed_frac) > opts.glare_strong_frac
+        if (glare or washed) and (strong or not dev <= 0.5):
             quality[i] = QUALITY_REFLECTION
         elif at_wall:
             # the edge cuts the silhouette: its size and shape say nothing more
