@@ -511,6 +511,10 @@ def _fit_side(sd: _Side, hv: np.ndarray, dv: np.ndarray, rho: np.ndarray | None,
         e_ro = sd.evidence(ro, 1.0)
     sc = e_w + e_ri + e_f + w_out * e_ro
     sc = sc - miss * ((e_w < _SEEN).astype(float) + (e_ri < _SEEN) + (e_f < _SEEN))
+    if rho is not None:
+        # a model whose rim outer edge falls on nothing is less likely (half the penalty:
+        # a rim of the lab floor's colour is common)
+        sc = sc - 0.5 * miss * (e_ro < _SEEN)
     expl = ((np.abs(X - w[..., None]) < 1.5) | (np.abs(X - ri[..., None]) < 1.5)
             | (np.abs(X - ro[..., None]) < 1.5))
     dry = (X > w[..., None]) & (X < ro[..., None] + 1.0) & ~expl
