@@ -101,6 +101,11 @@ REST_STD = {"v": 0.02, "a": 0.3, "reach_m_s": 0.3}
 #: Leading frames without a measurement from which the rest prior applies.
 REST_MIN_GAP = 3
 
+#: L-BFGS-B settings of the noise fit (objective: NLL per frame).  A looser ``ftol``
+#: (1e-5) needs ~30 % fewer likelihood evaluations but, measured on the virtual tank's
+#: 48 trials, raised the velocity RMSE from 0.009 to 0.012 m/s: the optimum matters.
+ML_OPTIONS = {"maxiter": 60, "ftol": 1e-6, "gtol": 1e-5, "eps": 1e-4}
+
 #: Start value of the phasor noise densities, m^2/s.
 Q_HARMONIC_START = 1e-10
 
@@ -547,7 +552,7 @@ def fit_position_noise(
 
         return optimize.minimize(
             nll, theta_start, method="L-BFGS-B", bounds=log_bounds,
-            options={"maxiter": 60, "ftol": 1e-6, "gtol": 1e-5, "eps": 1e-4},
+            options=dict(ML_OPTIONS),
         )
 
     def outliers(theta: np.ndarray) -> np.ndarray:
