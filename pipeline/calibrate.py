@@ -36,14 +36,14 @@ import argparse
 import math
 import sys
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
 import numpy as np
 from scipy.ndimage import gaussian_filter1d, maximum_filter1d
 
-from pipeline.camera import distort_pixels, undistort_pixels
+from pipeline.camera import distort_pixels, homography_4pt, undistort_pixels
 from pipeline.contract import Sidecar, save_sidecar
 from pipeline.io import PipelineError, atomic_write_bytes
 
@@ -388,6 +388,7 @@ class _Side:
     cand: np.ndarray  # candidate edge positions (profile peaks above _EDGE_SNR)
     smp: np.ndarray  # (nr, nt, channels) samples on the pencil grid
     valid: np.ndarray  # (nr, nt)
+    _ev: dict[int, np.ndarray] = field(default_factory=dict, repr=False)  # evidence cache
 
     def evidence(self, x: np.ndarray, tol: float) -> np.ndarray:
         """log(1 + SNR) of the strongest candidate edge within +-tol px of x."""
@@ -404,9 +405,6 @@ class _Side:
             self._ev[k] = arr
         j = np.clip(np.round((x - self.r[0]) / dr).astype(int), 0, len(self.r) - 1)
         return np.where((x < self.r[0]) | (x > self.r[-1]), 0.0, arr[j])
-
-    def __post_init__(self) -> None:
-        self._ev: dict[int, np.ndarray] = {}
 
 
 def _side(img: np.ndarray, lens: _Lens, p0: np.ndarray, p1: np.ndarray, centre: np.ndarray,
@@ -774,7 +772,7 @@ def _homography_aspect(corners_u: np.ndarray, K: np.ndarray) -> float:
     up to scale: |K^-1 h1| / |K^-1 h2| is the rectangle's aspect a / b.
     """
     sq = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], float)
-    H = cv2.getPerspectiveTransform(sq.astype(np.float32), corners_u.astype(np.float32))
+    H = homography_4pt(sq, corners_u)
     M = np.linalg.inv(K) @ H
     return float(np.linalg.norm(M[:, 0]) / np.linalg.norm(M[:, 1]))
 
@@ -948,7 +946,8 @@ def detect_corners(
         cu = lens.to_u(ordered)
         aspect = _homography_aspect(cu, lens.K)
         want = max(tank_size_m) / min(tank_size_m)
-        if abs(aspect / want - 1) > 0.03:
+        # 2 %: a side on the floor edge instead of the waterline is ~4 % on a 5 x 4 m tank
+        if abs(aspect / want - 1) > 0.02:
             why.append(f"the corners map to a {aspect:.2f}:1 rectangle, not {want:.2f}:1")
     n_pred = sum("predicted" in v["how"] for v in info_sides.values())
     confidence = float(np.clip(margin / (4 * MIN_MARGIN), 0, 1)) * (0.85 ** n_pred)
