@@ -36,7 +36,7 @@ import cv2
 import numpy as np
 import pandas as pd
 
-from pipeline.camera import PinholeCamera, calibration_round_trip_error
+from pipeline.camera import PinholeCamera, calibration_round_trip_error, depth_to_surface
 from pipeline.model.params import BodyParams
 from pipeline.synth.fish_shape import FishShape, fish_outline, polygon_centroid
 from pipeline.synth.scene import LOOKS, Scene, TankGeometry, camera_fingerprint
@@ -196,8 +196,11 @@ class Renderer:
             self.body_colour = self.body_colour * att + np.array([150, 110, 40]) * (1 - att) * 0.4
             self.fin_colour = self.fin_colour * att + np.array([150, 110, 40]) * (1 - att) * 0.4
         self.optics_sigma = 0.55 * camera.width / 1280.0  # lens/demosaic blur of the edges
+        self._body_colour32 = self.body_colour.astype(np.float32)
+        self._fin_colour32 = self.fin_colour.astype(np.float32)
         self._bg = self.scene.background
         self._light_full: np.ndarray | None = None
+        self._surface_tables: dict[float, tuple[np.ndarray, np.ndarray]] = {}
 
     # ---- noise ---------------------------------------------------------------------
     def _noise_bank(self, scene: Scene, level: float) -> list[np.ndarray]:
@@ -243,6 +246,29 @@ class Renderer:
         return int(np.random.default_rng([self.seed, 0xF4A, block]).permutation(n)[pos])
 
     # ---- geometry ------------------------------------------------------------------
+    def _to_surface(self, xy: np.ndarray, depth: float) -> np.ndarray:
+        """Where the camera rays of points (..., 2) at ``depth`` below it cross the surface.
+
+        Refraction at the flat surface moves a point radially towards the camera's nadir
+        by a factor of its radius alone: the factor is tabulated once per depth by
+        :func:`~pipeline.camera.depth_to_surface` (Newton's method) and interpolated
+        (error < 1e-6 m), instead of 8 Newton steps on every frame's vertices.
+        """
+        if depth <= 0:
+            return xy
+        table = self._surface_tables.get(depth)
+        cam = self.camera
+        c = cam.centre[:2]
+        if table is None:
+            r = np.linspace(1e-3, 30.0, 6000)  # 5 mm steps, beyond any tank corner
+            s = depth_to_surface(c + np.c_[r, np.zeros_like(r)], cam.centre, depth,
+                                 cam.refractive_index)  # fmt: skip
+            table = (r, (s[:, 0] - c[0]) / r)
+            self._surface_tables[depth] = table
+        d = xy - c
+        scale = np.interp(np.hypot(d[..., 0], d[..., 1]), *table)
+        return c + d * scale[..., None]
+
     def project_outlines(self, poses: np.ndarray) -> dict[str, np.ndarray]:
         """Raw-pixel outlines for poses (S, 6) = x0, y0, theta0, phi1, phi2, phi3.
 
@@ -251,23 +277,21 @@ class Renderer:
         """
         poses = np.atleast_2d(np.asarray(poses, float))
         o = fish_outline(*poses.T, shape=self.shape, body=self.body)
-        z = -self.swim_depth_m
-        keys = ("body", "fin", "spine", "head")
-        mid = len(poses) // 2
+        keys = ["body", "fin", "spine", "head"]
         parts = [o[k] for k in keys]
-        zf = [np.full(p.shape[:-1] + (1,), z) for p in parts]
-        pts3 = [np.concatenate([p, zz], axis=-1) for p, zz in zip(parts, zf, strict=True)]
-        sz = -self.scene.tank.water_depth
-        sh = []
         if self.shadow > 0:
-            for k in ("body", "fin"):
-                p = o[k][mid : mid + 1] + self.shadow_offset
-                sh.append(np.concatenate([p, np.full(p.shape[:-1] + (1,), sz)], axis=-1))
-        allp = np.concatenate([p.reshape(-1, 3) for p in pts3 + sh])
-        uv = self.camera.project(allp)
+            mid = len(poses) // 2
+            keys += ["shadow_body", "shadow_fin"]
+            parts += [o[k][mid : mid + 1] + self.shadow_offset for k in ("body", "fin")]
+        # everything as seen on the surface plane (z = 0), then one lens projection
+        surf = [self._to_surface(p, self.swim_depth_m) for p in parts[:4]]
+        depth = self.scene.tank.water_depth
+        surf += [self._to_surface(p, depth) for p in parts[4:]]
+        flat = np.concatenate([p.reshape(-1, 2) for p in surf])
+        uv = self.camera.project(np.c_[flat, np.zeros(len(flat))], refract=False)
         out: dict[str, np.ndarray] = {}
         i = 0
-        for k, p in zip(keys + ("shadow_body", "shadow_fin"), pts3 + sh, strict=False):
+        for k, p in zip(keys, surf, strict=True):
             n = p.shape[0] * p.shape[1]
             out[k] = uv[i : i + n].reshape(p.shape[0], p.shape[1], 2)
             i += n
@@ -427,18 +451,27 @@ class Renderer:
         alpha *= 1.0 - (1.0 - self.fin_alpha) * fin_share
         if self.optics_sigma > 0.3:
             alpha = cv2.GaussianBlur(alpha, (0, 0), self.optics_sigma)
-        roi = frame[y0:y1, x0:x1].astype(np.float32)
-        lf = light3[y0:y1, x0:x1].astype(np.float32) * (1.0 / 128.0)
-        lf = 1.0 + self.fish_caustic * (lf - 1.0)
-        lf *= self.scene.vignetting[y0:y1, x0:x1, None]
+        # colour: the body with the shell's highlight, blended towards the fin colour
+        # (float32 in place throughout: this runs every frame)
         hl3 = hl[..., None]
-        col_body = self.body_colour * (1.0 + 0.35 * hl3) + 30.0 * hl3 * hl3
-        fs = fin_share[..., None]
-        col = (col_body * (1.0 - fs) + self.fin_colour * fs) * lf
-        a = alpha[..., None]
+        col = self._body_colour32 * (1.0 + 0.35 * hl3)
+        col += 30.0 * hl3 * hl3
+        col += fin_share[..., None] * (self._fin_colour32 - col)
+        # lit by the (weaker) caustics and vignetted like the floor
+        fc = self.fish_caustic
+        lf = light3[y0:y1, x0:x1].astype(np.float32)
+        lf *= fc / 128.0
+        lf += 1.0 - fc
+        lf *= self.scene.vignetting[y0:y1, x0:x1, None]
+        col *= lf
         # the frame's sensor noise on the fish too (it is baked into the background)
-        noise = noisy[y0:y1, x0:x1].astype(np.float32) - self._bg[y0:y1, x0:x1]
-        roi = roi * (1.0 - a) + (col + noise) * a
+        col += noisy[y0:y1, x0:x1]
+        col -= self._bg[y0:y1, x0:x1]
+        # over the floor with the blurred coverage: roi + a (col - roi)
+        roi = frame[y0:y1, x0:x1].astype(np.float32)
+        col -= roi
+        col *= alpha[..., None]
+        roi += col
         np.clip(roi, 0, 255, out=roi)
         frame[y0:y1, x0:x1] = roi.astype(np.uint8)
 
