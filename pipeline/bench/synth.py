@@ -5,11 +5,16 @@ Keys: ``render_fps`` (1280x1024 frames per second on one core; goal >= 100),
 nothing to a complete folder; goal <= 240) with its per-trial ratio against the render
 rate measured in the same run, and ``reprojection_error_px`` (rendered head-link
 centroid vs. the camera projection of the truth; goal <= 0.5).
+
+The machine may be shared: the set's CPU seconds (all processes) and the load average
+before and after are recorded beside the wall time, so runs under different load can be
+compared (``default_set_cpu_ms_per_frame`` barely depends on it, the wall time does).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import tempfile
 import time
 from collections.abc import Sequence
@@ -31,14 +36,21 @@ def run(*, workers: int = 2, full_set: bool = True) -> dict:
            "reprojection_error_px": rep["mask_max_px"], "reprojection": rep}
     if full_set:
         specs = default_trials()
+        load0 = os.getloadavg()
         with tempfile.TemporaryDirectory() as tmp:
+            c0 = _cpu_s()
             t0 = time.perf_counter()
             info = make_folder(specs, tmp, settings=RenderSettings(), workers=workers,
                                progress=False)
             secs = time.perf_counter() - t0
+            cpu = _cpu_s() - c0  # the pool's workers have exited: their time is counted
         frames = sum(v["frames"] for v in info["trials"].values())
         out["default_set_seconds"] = secs
         out["default_set_frames"] = frames
+        out["default_set_cpu_s"] = cpu
+        out["default_set_cpu_ms_per_frame"] = 1e3 * cpu / frames
+        out["load_average_before"] = list(load0)
+        out["load_average_after"] = list(os.getloadavg())
         # frames per second of the whole set per worker, as a ratio of the bare render rate
         out["default_set_fps_per_worker_over_render_fps"] = frames / secs / workers / (
             render["render_fps"])
@@ -47,6 +59,12 @@ def run(*, workers: int = 2, full_set: bool = True) -> dict:
                    for k, g in GOALS.items() if k in out}
     out["provenance"] = provenance(workers=workers)
     return out
+
+
+def _cpu_s() -> float:
+    """CPU seconds of this process and its finished children (user + system)."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
 
 
 def main(argv: Sequence[str] | None = None) -> int:

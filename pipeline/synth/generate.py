@@ -170,6 +170,11 @@ def make_folder(
 ) -> dict[str, Any]:
     """Write every trial of ``specs`` into ``out_dir`` (in parallel processes).
 
+    With ``workers > 1`` the calling process simulates the trials (the simulator compiles
+    once) and ``workers`` processes render and encode them, in the order given; each
+    worker keeps the scenes of recent sessions (:class:`~pipeline.synth.render.Renderer`)
+    and encodes in a background thread.  The files are the same as :func:`make_trial`'s.
+
     Returns the folder's info; ``truth/effects.json`` maps each trial to its injected
     effects (``{}`` when none) and ``truth/folder.json`` records how it was made.
     """

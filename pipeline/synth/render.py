@@ -1,6 +1,6 @@
 """Frames of the virtual tank: the robot fish drawn through the true camera over a :class:`Scene`.
 
-Per frame (~7 ms at 1280x1024 on one core, i.e. ~140 frames/s without contention):
+Per frame (~5-6 ms at 1280x1024 on one core, i.e. ~170 frames/s without contention):
 
 1. light and sensor noise: the scene's low-resolution caustic x drift gain, upsampled
    once with ``cv2.resize`` onto the interleaved (H, 3W) view of the frame (a reused
@@ -221,16 +221,18 @@ class Renderer:
         read, gain = 1.6, 0.035  # DN and DN per DN: sigma = sqrt(read^2 + gain * I)
         gray = cv2.cvtColor(bg, cv2.COLOR_BGR2GRAY).astype(np.float32)
         sigma = level * np.sqrt(read**2 + gain * gray)
+        sigma3 = cv2.merge([sigma, sigma, sigma])
+        bg_f = bg.astype(np.float32)
+        # demosaicing correlates neighbouring pixels (the blur) and channels a little:
+        # z + 0.35 mean(z) over the channels, as one 3x3 colour transform
+        mix = (1.6 * (np.eye(3) + 0.35 / 3.0)).astype(np.float32)
         bank = []
         for _ in range(_N_BANK):
             z = rng.standard_normal(bg.shape, dtype=np.float32)
-            # demosaicing correlates neighbouring pixels and channels a little
-            z = cv2.GaussianBlur(z, (3, 3), 0.5) * 1.6
-            z += 0.35 * z.mean(axis=2, keepdims=True)
-            z *= sigma[..., None]
-            z += bg
-            np.round(z, out=z)
-            noisy = np.clip(z, 0, 255).astype(np.uint8).reshape(self.H, 3 * self.W)
+            z = cv2.transform(cv2.GaussianBlur(z, (3, 3), 0.5), mix)
+            cv2.multiply(z, sigma3, dst=z)
+            # background + noise, rounded and saturated to uint8 in one pass
+            noisy = cv2.add(bg_f, z, dtype=cv2.CV_8U).reshape(self.H, 3 * self.W)
             noisy.setflags(write=False)
             bank.append(noisy)
         return bank
