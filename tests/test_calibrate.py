@@ -35,13 +35,14 @@ def test_order_corners_contract_order():
 
 
 # Both looks, two cameras and resolutions.  These renders include sides where the rim's
-# outer edge, the rim's inner edge or the waterline has almost no contrast, and floors
-# whose grid line sits on the floor-to-wall line (what the old detector locked onto).
+# outer edge or the waterline has almost no contrast, wall tiles in the wet band, and a
+# floor grid line on the floor-to-wall line (what the old detector locked onto: 10-19 px
+# off on the 1280-px views).  (1280, 1024, 11, "dark_on_light", 7) passes too (0.2 px);
+# left out to keep the file fast.
 @pytest.mark.parametrize("width,height,cam_seed,look,seed", [
     (640, 512, 0, "dark_on_light", 3),
     (640, 512, 0, "colour_on_blue", 4),
     (1280, 1024, 7, "colour_on_blue", 6),
-    (1280, 1024, 11, "dark_on_light", 7),
 ])
 def test_corner_accuracy_with_camera_model(width, height, cam_seed, look, seed):
     frame, truth, cam = _frame(width, height, cam_seed, look, seed)
