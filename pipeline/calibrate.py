@@ -1013,10 +1013,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--out", default=None, help="sidecar path (default: beside the video)")
     ap.add_argument("--force", action="store_true",
                     help="write the best proposal even when it is ambiguous")
+    ap.add_argument("--overwrite", action="store_true",
+                    help="replace an existing sidecar (refused by default)")
     args = ap.parse_args(argv)
     video = Path(args.video)
     out = Path(args.out) if args.out else video.with_suffix(".json")
     try:
+        if out.exists() and not args.overwrite:
+            raise PipelineError(f"{out} exists; pass --overwrite to replace it or --out "
+                                "to write elsewhere")
         cam = _load_camera(Path(args.camera)) if args.camera else None
         frame = median_frame(video)
         corners, frac, info = detect_corners(

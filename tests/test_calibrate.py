@@ -121,3 +121,15 @@ def test_cli_rejects_non_video(tmp_path, capsys):
     assert rc == 2
     assert err.count("\n") == 1 and "notes.mp4" in err
     assert not (tmp_path / "notes.json").exists()
+
+
+def test_cli_refuses_to_replace_an_existing_sidecar(tmp_path, capsys):
+    video = tmp_path / "JN4_w24_xi70.avi"
+    video.write_bytes(b"")  # never read: the guard comes first
+    side = tmp_path / "JN4_w24_xi70.json"
+    side.write_text('{"keep": "me"}')
+    rc = main([str(video), "--joint", "JN4", "--omega", "24", "--xi", "70"])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert err.count("\n") == 1 and "--overwrite" in err and "JN4_w24_xi70.json" in err
+    assert side.read_text() == '{"keep": "me"}'
