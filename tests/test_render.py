@@ -154,3 +154,15 @@ def test_threaded_encoder_writes_the_same_video(tmp_path, cam, truth):
     with pytest.raises(RuntimeError, match="renderer failed"):
         write_video(tmp_path / "x.mp4", failing(), FPS)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["t.mp4", "u.mp4"]
+
+
+def test_light_box_changes_no_pixel(cam, truth):
+    """Lighting only the caustics' box (uniform drift outside) equals the whole map."""
+    pose = np.array([[2.5, 2.0, 0.3, 0.2, 0.2, 0.2]])
+    for look in ("dark_on_light", "colour_on_blue"):
+        boxed = Renderer(cam, look=look, seed=3)
+        whole = Renderer(cam, look=look, seed=3)
+        assert boxed._lit_box is not None
+        whole._lit_box = None
+        for t in (0.0, 0.7, 3.1):
+            np.testing.assert_array_equal(boxed.render(t, pose), whole.render(t, pose))

@@ -7,7 +7,8 @@ Per frame (~5-6 ms at 1280x1024 on one core, i.e. ~170 frames/s without contenti
    buffer: a fresh 4 MB array per step costs more in page faults than the arithmetic)
    and applied by one ``cv2.multiply`` to one of a bank of noisy copies of the uint8
    background (shot + read noise baked in; each block of frames uses every copy once,
-   in an order drawn per block: no noise arithmetic over the frame);
+   in an order drawn per block: no noise arithmetic over the frame); only the box the
+   caustics reach (~70 % of the frame) is upsampled, the rest is scaled by the drift;
 2. shadow: the fish outline moved along the light direction onto the floor (refracted
    projection), filled, blurred (penumbra) and darkening the floor, on a small ROI;
 3. fish: the outline (~90 vertices) at ``n_subframes`` instants over the exposure,
@@ -201,6 +202,32 @@ class Renderer:
         self._bg = self.scene.background
         self._light_full: np.ndarray | None = None
         self._surface_tables: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+        self._lit_box = self._caustic_box()
+
+    def _caustic_box(self) -> tuple[int, int, int, int, int, int] | None:
+        """Low-resolution box (y0, y1, x0, x1) outside which the light is uniform, and a
+        cell (y, x) of that uniform light.
+
+        Caustics reach only the floor and the under-water walls (gain 0 elsewhere: the
+        light there is the global drift alone), ~70 % of the frame.  The box keeps a
+        2-cell margin of uniform light, so upsampling just the box gives the same pixels
+        as upsampling the whole map; the rest of the frame is scaled by the drift.  None
+        (whole frame) when the frame size is not a multiple of the caustic grid's cell.
+        """
+        sc = self.scene
+        ds = sc.ds
+        h, w = sc.lo_shape
+        if self.H != h * ds or self.W != w * ds:
+            return None
+        ys, xs = np.nonzero(sc.caustic_gain != 0)
+        if ys.size == 0:
+            return None
+        y0, y1 = max(0, int(ys.min()) - 2), min(h, int(ys.max()) + 3)
+        x0, x1 = max(0, int(xs.min()) - 2), min(w, int(xs.max()) + 3)
+        if (y1 - y0) * (x1 - x0) > 0.9 * h * w:
+            return None
+        uy, ux = np.argwhere(sc.caustic_gain == 0)[0]
+        return y0, y1, x0, x1, int(uy), int(ux)
 
     # ---- noise ---------------------------------------------------------------------
     def _noise_bank(self, scene: Scene, level: float) -> list[np.ndarray]:
@@ -395,16 +422,39 @@ class Renderer:
         sc = self.scene
         H, W = self.H, self.W
         if self._light_full is None:  # work buffer, reused frame to frame
-            self._light_full = np.empty((H, 3 * W), np.uint8)
+            # (128 = unit light where the box leaves it unwritten: only the fish's
+            # colour reads it there, and the fish swims in the water)
+            self._light_full = np.full((H, 3 * W), 128, np.uint8)
         if out is None:
             out = np.empty((H, W, 3), np.uint8)
         t_lab = t + self.time_offset  # the shared tank's light runs on the lab clock
         light = sc.light_lo(t_lab)
         light_u8 = cv2.convertScaleAbs(light, alpha=128.0)
-        cv2.resize(light_u8, (3 * W, H), dst=self._light_full, interpolation=cv2.INTER_LINEAR)
         noisy = self._bank[self._bank_index(frame_index)]
-        # one pass: (background + sensor noise) x light, saturating
-        cv2.multiply(noisy, self._light_full, dst=out.reshape(H, 3 * W), scale=1.0 / 128.0)
+        out2d = out.reshape(H, 3 * W)
+        box = self._lit_box
+        if box is None:
+            cv2.resize(light_u8, (3 * W, H), dst=self._light_full,
+                       interpolation=cv2.INTER_LINEAR)  # fmt: skip
+            # one pass: (background + sensor noise) x light, saturating
+            cv2.multiply(noisy, self._light_full, dst=out2d, scale=1.0 / 128.0)
+        else:
+            ly0, ly1, lx0, lx1, uy, ux = box
+            ds = sc.ds
+            fy0, fy1, fx0, fx1 = ly0 * ds, ly1 * ds, 3 * ds * lx0, 3 * ds * lx1
+            lit = self._light_full[fy0:fy1, fx0:fx1]
+            cv2.resize(light_u8[ly0:ly1, lx0:lx1], (fx1 - fx0, fy1 - fy0), dst=lit,
+                       interpolation=cv2.INTER_LINEAR)  # fmt: skip
+            cv2.multiply(noisy[fy0:fy1, fx0:fx1], lit, dst=out2d[fy0:fy1, fx0:fx1],
+                         scale=1.0 / 128.0)  # fmt: skip
+            # outside: the uniform drift light (the same rounding as the light map's)
+            gain = float(light_u8[uy, ux]) / 128.0
+            for rows, cols in (
+                (slice(0, fy0), slice(None)), (slice(fy1, H), slice(None)),
+                (slice(fy0, fy1), slice(0, fx0)), (slice(fy0, fy1), slice(fx1, 3 * W)),
+            ):  # fmt: skip
+                if out2d[rows, cols].size:
+                    cv2.convertScaleAbs(noisy[rows, cols], dst=out2d[rows, cols], alpha=gain)
         poses = np.atleast_2d(np.asarray(poses, float))
         poses = poses[np.all(np.isfinite(poses), axis=1)]
         if len(poses):
