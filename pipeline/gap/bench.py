@@ -11,6 +11,18 @@ trial), the diagnosis.  Only then is ``truth/effects.json`` read, to score.
 Per folder 8 trials spanning the four builds and both xi (10 s each: the fish is in
 steady swimming after ~3 s), so that the full grid (52 folders) fits in 60 min on 2
 cores, folders in parallel processes (each process compiles the model kernels once).
+
+Effect sizes are multiples of the noise floor (:func:`calibrate_sizes`): an effect of
+size m changes Vx, Vy by m x the error model's velocity std RMS on the folder's
+(noise-free) trials, so the grid scales with the error model the vision benchmark
+measured.  The size is the *raw* change against the same coefficients; an effect that
+a refit of the base coefficients can largely mimic (speed-dependent drag) leaves less
+than that for the diagnosis to see.
+
+``--video-route`` (or ``--video-only``) adds one folder per effect at 2x and a clean one
+through rendered video, each with a state-space twin of the same trials
+(:data:`VIDEO_PICKS`, :data:`VIDEO_DURATION_S`); ``video_route`` in the output compares
+the two routes' verdicts, gap closed and fitted sizes.
 """
 
 from __future__ import annotations
