@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import math
-import time
 
 import numpy as np
 import pandas as pd
@@ -241,15 +240,33 @@ def test_columns_match_contract_module():
     assert tuple(core.QUALITY_VALUES) == tuple(contract.QUALITY_FLAGS)
 
 
-def test_timing_per_trial(trial):
-    estimate_trial(trial.tracks)  # warm-up (numba cache, imports)
-    times = []
-    for _ in range(3):
-        t0 = time.perf_counter()
-        estimate_trial(trial.tracks)
-        times.append(time.perf_counter() - t0)
-    # goal 0.2 s per 600-frame trial; generous bound against loaded CI machines
-    assert min(times) < 0.5, times
+def test_cost_invariants(trial, monkeypatch):
+    """What the run time rests on, without timing it (speed lives in the benchmark).
+
+    Two things made the stage slow before: idle OpenBLAS threads spinning around the
+    small-matrix filters (BLAS must be pinned to one thread while estimating), and a
+    noise fit wandering over the flat likelihood (the optimiser must converge in a few
+    dozen evaluations of the compiled filter, far below its cap).
+    """
+    from threadpoolctl import threadpool_info
+
+    from pipeline.estimation import core
+
+    seen: list[int] = []
+    inner = core.estimate_positions
+
+    def spy(*args, **kwargs):
+        seen.extend(p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas")
+        return inner(*args, **kwargs)
+
+    monkeypatch.setattr(core, "estimate_positions", spy)
+    res = estimate_trial(trial.tracks, commanded_frequency=2.0, trial_id="syn")
+    assert seen and max(seen) == 1, seen
+    noise = res.summary["position"]["noise"]
+    assert noise["converged"]
+    n_params = 2 + len(noise["q_harmonic_m2_s"])
+    cap = pf.ML_OPTIONS["maxiter"] * (n_params + 1)
+    assert noise["n_evals"] <= 0.5 * cap, (noise["n_evals"], cap)
 
 
 def test_plot_and_to_pandas(result):
