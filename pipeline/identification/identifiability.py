@@ -11,8 +11,11 @@ autocorrelation rho1 of the residuals.
 * flat directions: small singular values of the column-scaled Jacobian, printed as
   the combination of coefficients the data cannot fix, and the combinations it does;
 * pairs with |corr| > 0.95;
-* "identifiable": interior, live coefficients whose corrected std is <= 10 % of the
-  value -- a correlated pair can still be pinned when the data are rich enough.
+* "identifiable": interior, live coefficients whose corrected std is <= 5 % of the
+  value, i.e. the data pin them to +-10 % at about 95 % confidence (two std devs) -- a
+  correlated pair can still be pinned when the data are rich enough.  One std dev (the
+  first choice) was too generous: on a single video trial cd3 was called identifiable
+  at 8 % and was 13 % off.
 """
 
 from __future__ import annotations
@@ -30,8 +33,9 @@ DEAD_RATIO = 1e-8
 AT_BOUND = 1e-4
 CORR_LIMIT = 0.95
 #: a coefficient is called identifiable when its autocorrelation-corrected local std is
-#: at most this fraction of its value (and it is interior and live)
-IDENTIFIABLE_REL_STD = 0.10
+#: at most this fraction of its value (and it is interior and live): two std devs
+#: within 10 %
+IDENTIFIABLE_REL_STD = 0.05
 
 
 def _combination(vec: np.ndarray, names: list[str]) -> str:

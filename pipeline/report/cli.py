@@ -214,7 +214,8 @@ def cmd_report(args) -> int:
               f"{_fmt(fit.get('seconds'), 3)} s", ""]
     lines += ["## Identified hydrodynamic coefficients (like table 4)", "",
               "Std devs are local (Jacobian at the solution), the second column corrected for "
-              "residual autocorrelation; '—' = at a bound or not free.", "",
+              "residual autocorrelation; '—' = at a bound or not free; 'identifiable' = the "
+              "data pin it to ±10 % at about 95 % (corrected std ≤ 5 % of the value).", "",
               "| coefficient | λl | λu | λ0 (start) | λ* (this fit) | std | std (corr.) | "
               "paper λ* | note |", "|---|---|---|---|---|---|---|---|---|"]
     paper = params.hydro.values("identified")
