@@ -5,6 +5,7 @@ Pure core (:func:`make_trial`, :func:`make_folder`); the CLI is :mod:`pipeline.s
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 import sys
 from collections.abc import Sequence
@@ -189,7 +190,11 @@ def make_folder(
     results: dict[str, dict] = {}
     bar = tqdm(total=len(jobs), desc="virtual tank", disable=disable)
     if workers > 1 and len(jobs) > 1:
-        with ProcessPoolExecutor(max_workers=workers, initializer=_init_worker) as pool:
+        # fresh ("spawn") workers: a forked child inherits the state of the caller's
+        # OpenCV/numba/encoder threads without the threads and can deadlock on their locks
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
+                                 initializer=_init_worker) as pool:  # fmt: skip
             futs = []
             if render:
                 # The simulator compiles its kernel in every process (~5 s; numba cannot
