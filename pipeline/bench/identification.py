@@ -32,6 +32,20 @@ GOALS = {"coef_rel_error_max_identifiable": 0.10, "validation_rmse_over_noise_fl
          "fit_seconds_one_trial": 20.0, "fit_seconds_12_trials": 120.0}
 
 
+def _rmse_over_floor(videos: Path, experiments: list, coefficients: dict) -> list[float]:
+    """Model RMSE of Vx, Vy per trial over the measurement's own RMS error (vs truth)."""
+    table, _ = validate(experiments, coefficients)
+    ratios = []
+    for e in experiments:
+        tr = pd.read_csv(videos / "truth" / f"{e.trial_id}.csv", comment="#")
+        row = table[table.trial_id == e.trial_id].iloc[0]
+        for o, col in (("vx", "dVx"), ("vy", "dVy")):
+            meas_err = np.interp(e.t, tr.t, tr[o]) - e.outputs[o]
+            floor = float(np.sqrt(np.mean(meas_err**2)))
+            ratios.append(row[col] / floor)
+    return ratios
+
+
 def run(videos: Path, results: Path, *, n_bootstrap: int = 20) -> dict:
     truth_coefs = FishParams().hydro.values("identified")
     exps, errors = load_experiments(results / "states", videos)
@@ -51,22 +65,16 @@ def run(videos: Path, results: Path, *, n_bootstrap: int = 20) -> dict:
     boot = bootstrap(est, ident, n_replicates=n_bootstrap, n_jobs=2)
     t_boot = time.perf_counter() - t0
     covers = {k: bool(lo <= truth_coefs[k] <= hi) for k, (lo, hi) in boot.interval.items()}
-    # validation RMSE vs the measurement's own error (states vs truth)
-    table, _ = validate(valid, est.coefficients_)
-    ratios = []
-    for e in valid:
-        tr = pd.read_csv(videos / "truth" / f"{e.trial_id}.csv", comment="#")
-        row = table[table.trial_id == e.trial_id].iloc[0]
-        for o, col in (("vx", "dVx"), ("vy", "dVy")):
-            meas_err = np.interp(e.t, tr.t, tr[o]) - e.outputs[o]
-            floor = float(np.sqrt(np.mean(meas_err**2)))
-            ratios.append(row[col] / floor)
+    ratios = _rmse_over_floor(videos, valid, est.coefficients_)
     jn1 = [e for e in exps if e.joint == "JN1" and e.xi_deg in (10.0, 70.0)][:12]
     t0 = time.perf_counter()
     est12 = GreyBoxIdentifier(n_jobs=2).fit(jn1)
     t_12 = time.perf_counter() - t0
     rel12 = {k: abs(v - truth_coefs[k]) / abs(truth_coefs[k]) for k, v in est12.coef_.items()
              if k in truth_coefs}
+    ids12 = {e.trial_id for e in jn1}
+    ratios12 = _rmse_over_floor(videos, [e for e in exps if e.trial_id not in ids12],
+                                est12.coefficients_)
     out = {
         "coef_rel_error": rel,
         "identifiable": identifiable,
@@ -75,6 +83,9 @@ def run(videos: Path, results: Path, *, n_bootstrap: int = 20) -> dict:
         "identifiable_12_trials": est12.report_["identifiable"],
         "validation_rmse_over_noise_floor": float(np.mean(ratios)) if ratios else None,
         "validation_rmse_over_noise_floor_max": float(np.max(ratios)) if ratios else None,
+        # the same with the 12-trial coefficients, on the 36 trials not fitted
+        "validation_rmse_over_noise_floor_12_trials":
+            float(np.mean(ratios12)) if ratios12 else None,
         "fit_seconds_one_trial": t_one,
         "fit_seconds_12_trials": t_12,
         "bootstrap_one_trial": boot.to_dict() | {"covers_truth": covers,
@@ -85,6 +96,12 @@ def run(videos: Path, results: Path, *, n_bootstrap: int = 20) -> dict:
     }
     out["goals"] = GOALS
     out["pass"] = {k: (out[k] is not None and out[k] <= g) for k, g in GOALS.items()}
+    if not identifiable:
+        # "every coefficient the fit calls identifiable" is then vacuous: say so rather
+        # than count it as met
+        out["pass"]["coef_rel_error_max_identifiable"] = None
+        out["note"] = ("the single-trial fit calls no coefficient identifiable (none pinned "
+                       "to +-10 % at ~95 %); see the 12-trial keys")
     out["provenance"] = provenance(videos=str(videos), results=str(results))
     return out
 
