@@ -11,11 +11,14 @@ Throughput: ``tracking_fps_over_decode_fps`` (>= 0.8) and
 is this process's CPU time for the same calls, and ``load_average_1min`` the machine's
 load: both figures depend on what else runs).  ``error_model`` is the measured error of
 the states (bias, std, correlation time) that the gap benchmark draws noise from.
+``peak_rss_mb``: the tracking's peak resident memory per trial (``getrusage``, recorded in
+each trial's tracks summary), its maximum and median.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import subprocess
@@ -109,6 +112,27 @@ def score(videos: Path, results: Path) -> dict:
     }
 
 
+def memory(results: Path) -> dict:
+    """Peak resident memory of the tracking per trial, from the tracks summaries.
+
+    Each summary records its process's ``getrusage`` high-water mark (``peak_rss_mb``):
+    per trial when every trial is tracked in its own process, as ``make tracks`` does.
+    """
+    per = {}
+    for p in sorted((results / "tracks").glob("*.json")):
+        try:
+            v = json.loads(p.read_text()).get("peak_rss_mb")
+        except (OSError, ValueError):
+            continue
+        if isinstance(v, (int, float)):
+            per[p.stem] = float(v)
+    if not per:
+        return {}
+    vals = np.array(list(per.values()))
+    return {"peak_rss_mb": {"max": float(vals.max()), "median": float(np.median(vals)),
+                            "per_trial": per}}
+
+
 def _run_stage(args: list[str]) -> None:
     """``python <args>`` in a fresh interpreter (a failing trial only loses that trial)."""
     subprocess.run([sys.executable, *args], check=False)
@@ -136,6 +160,7 @@ def hard_variant(workers: int = 2, n_trials: int = 8) -> dict:
         _run_stage(["-m", "pipeline.estimation", "--tracks", str(r / "tracks"), "--videos",
                     str(v), "--out", str(r / "states")])
         out = score(v, r)
+        out.update(memory(r))
         from pipeline.synth.generate import HARD
 
         out["settings"] = {"width": HARD.width, "height": HARD.height, "fps": HARD.fps,
@@ -188,6 +213,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = ap.parse_args(argv)
     videos, results = Path(args.videos), Path(args.results)
     out = score(videos, results)
+    out.update(memory(results))
     out.update(throughput(videos))
     out.update(estimation_speed(results))
     try:

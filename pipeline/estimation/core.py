@@ -331,15 +331,21 @@ def estimate_trial(
         )
 
 
-def _near_reflection(quality: np.ndarray, t: np.ndarray, guard_s: float) -> np.ndarray:
+def _near_reflection(quality: np.ndarray, t: np.ndarray, guard_s: float,
+                     recovered: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
     """Frames within ``guard_s`` of a ``reflection`` frame (those frames excluded).
 
     Glare moves over the robot gradually: the tracker flags a frame once the silhouette
     is visibly cut or grown, but the frames just before and after are already partly
     affected (mm-level errors that a smoother turns into cm/s velocity errors at the
     edge of the gap).  They are used as predict-only steps, like the flagged ones.
+    ``recovered`` marks frames whose pose the tracker recovered under glare (tracks
+    column ``pose_fit``): they are used, but their measured neighbours are as suspect
+    as those of a flagged frame, so they are guarded the same way.
     """
     refl = quality == "reflection"
+    if recovered is not None:
+        refl = refl | recovered
     out = np.zeros(len(quality), bool)
     if guard_s <= 0 or not refl.any():
         return out
@@ -371,7 +377,8 @@ def _estimate_trial(
     t = df["t"].to_numpy()
     z = df[["x0", "y0"]].to_numpy()
     good = (df["quality"] == "ok").to_numpy()
-    guarded = _near_reflection(df["quality"].to_numpy(), t, reflection_guard_s)
+    recovered = (df["pose_fit"].to_numpy() == 1) if "pose_fit" in df.columns else None
+    guarded = _near_reflection(df["quality"].to_numpy(), t, reflection_guard_s, recovered)
     good = good & ~guarded
     ok_pos = good & np.isfinite(z).all(axis=1)
     lateral = lateral_displacement(df["x0"], df["y0"], df["theta0"], df["xt"], df["yt"])

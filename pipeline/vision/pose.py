@@ -38,12 +38,14 @@ is the numba kernel :func:`pipeline.vision._kernels.pose_core`.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from pipeline.vision._kernels import foreground, pose_core, rings
+from pipeline.vision.template import FitPixels
 
 _K3 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
 _K5 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
@@ -101,6 +103,10 @@ class Measurement:
     win_area_m2: float = float("nan")  # head-window area, m^2
     win_width_m: float = float("nan")  # head window's lateral standard deviation, m
     washed_frac: float = 0.0  # outline ring around the head window that is washed out
+    # the pixels a head-template fit would use (pipeline.vision.template), made on
+    # demand while the frame is in memory; the tracker drops it unless it keeps them
+    fit_src: Callable[[], FitPixels] | None = None
+    fit_px: FitPixels | None = None
 
 
 @dataclass
@@ -341,6 +347,12 @@ def measure_frame(
     L, Wt = geo.tank_size_m
     wall = float(min(xmin, L - xmax, ymin, Wt - ymax))
     cpx = (x0 + float(cents[k, 0]), y0 + float(cents[k, 1]))
+    Xr, Yr, Ar = X[y0:y1, x0:x1], Y[y0:y1, x0:x1], area[y0:y1, x0:x1]
+
+    def fit_src() -> FitPixels:
+        return _fit_pixels(img, alpha, lev, in2, out2, glare, Xr, Yr, Ar, (cx, cy),
+                           sat_level)  # fmt: skip
+
     cont = None
     if keep_contour and contour.size:
         cont = contour.reshape(-1, 2) + np.array([x0, y0])
@@ -355,9 +367,35 @@ def measure_frame(
             nose_s=nose[:, 0].copy(), nose_t=nose[:, 1].copy(), nose_a=nose[:, 2].copy(),
             contour=cont, iterations=it, front_m=float(res[18]),
             win_area_m2=float(res[19]), win_width_m=float(res[20]), washed_frac=washed,
+            fit_src=fit_src,
         ),  # fmt: skip
         "ok",
     )
+
+
+def _fit_pixels(img: np.ndarray, alpha: np.ndarray, lev: np.ndarray, in2: np.ndarray,
+                out2: np.ndarray, glare: np.ndarray, X: np.ndarray, Y: np.ndarray,
+                area: np.ndarray, centre: tuple[float, float], sat_level: float,
+                radius_m: float = 0.23) -> FitPixels:  # fmt: skip
+    """Soft coverage and visibility of the ROI pixels near the head (template fit).
+
+    The soft coverage is the one the pose kernel uses (1 inside, the locally re-scaled
+    alpha in the outline band, 0 outside).  A pixel is not visible when it is washed
+    out (every channel at least ``sat_level``: fish and floor look alike) or glare-like,
+    grown by one pixel (the hotspot's rim is partly saturated).
+    """
+    lo = np.where(lev[..., 0] > 0.02, lev[..., 1] / np.maximum(lev[..., 0], 1e-6), 0.0)
+    hi = np.where(lev[..., 2] > 0.02, lev[..., 3] / np.maximum(lev[..., 2], 1e-6), 1.0)
+    soft = np.clip((alpha - lo) / np.maximum(hi - lo, 0.3), 0.0, 1.0)
+    soft = np.where(in2 > 0, 1.0, np.where(out2 > 0, soft, 0.0))
+    bad = ((img.min(axis=2) >= sat_level) | (glare > 0)).astype(np.uint8)
+    bad = cv2.dilate(bad, _K3)
+    near = np.hypot(X - centre[0], Y - centre[1]) < radius_m
+    a = area[near]
+    # float32 storage: frames of a long glare stretch wait for the fit until the end
+    return FitPixels(x=X[near].astype(np.float32), y=Y[near].astype(np.float32),
+                     w=(a / max(float(np.median(a)), 1e-12)).astype(np.float32),
+                     soft=soft[near].astype(np.float32), valid=bad[near] == 0)  # fmt: skip
 
 
 def _washed_fraction(img: np.ndarray, med: np.ndarray, solid: np.ndarray, X: np.ndarray,

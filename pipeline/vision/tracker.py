@@ -38,12 +38,18 @@ outline affected).  A head window grown by a shadow is first re-measured with a
 stricter silhouette level, kept when that restores the rigid head's shape.  Glare over
 the fin only leaves the pose ``ok`` but the fin tip NaN.  Flagged frames keep their
 (untrusted) coordinates for inspection; the estimation stage does not use them.
+
+Recovery (:mod:`pipeline.vision.template`): a frame flagged ``reflection`` for its
+head's shape alone (no glare on it) takes the pose of the trial's rigid head template
+fitted to it, and becomes ``ok``, when the fit is well-determined (column ``pose_fit``
+= 1; ``fit_*`` columns give every candidate's fit).  Heads under glare stay flagged.
 """
 
 from __future__ import annotations
 
 import collections
 import math
+import sys
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
@@ -70,6 +76,7 @@ from pipeline.model.params import BodyParams
 from pipeline.vision._kernels import foreground
 from pipeline.vision.background import BackgroundModel, lowres_view
 from pipeline.vision.pose import Appearance, Geometry, Measurement, measure_frame, nose_offset
+from pipeline.vision.template import FitPixels, HeadFit, HeadTemplate
 from pipeline.vision.video import FrameStream
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -78,7 +85,8 @@ if TYPE_CHECKING:  # pragma: no cover
 #: extra columns of the tracks table (after the contract's TRACK_COLUMNS).
 EXTRA_COLUMNS: list[str] = [
     "frame", "u0", "v0", "ut", "vt", "area_px", "n_blobs", "contrast", "score", "glare_frac",
-    "front_m", "win_width_m", "win_area_m2", "washed_frac",
+    "front_m", "win_width_m", "win_area_m2", "washed_frac", "pose_fit", "fit_x0", "fit_y0",
+    "fit_resid", "fit_std_m", "fit_cover",
 ]  # fmt: skip
 
 _K3 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
@@ -124,6 +132,18 @@ class TrackOptions:
     max_gap_s : the heading's sign is carried across lost frames up to this gap.
     exclusion_margin_m : margin around the fish masked out of background samples
         (covers its shadow).
+    fit_cover_min : a glare frame's head-template fit is used only when the visible pixels
+        carry at least this fraction of the template's outline weight.
+    fit_agree_mm : the recovery is off for a trial whose clean frames, fitted the same
+        way, land further than this (median, mm) from their measured poses.
+    fit_max_glare : ... and only when glare or washed-out pixels cover at most this
+        fraction of the head window's outline ring.  Measured on the virtual tank, fits
+        of heads under glare were 2-28 mm off (their covariance claimed 0.2-0.4 mm: the
+        hotspot's unsaturated rim biases the soft mask), fits of heads flagged for their
+        shape alone (a joined shadow) 0.1-1 mm.
+    fit_resid_factor, fit_std_factor : ... and when its residual and its position /
+        heading standard deviations are at most these multiples of the 90th percentile
+        of the same figures on this trial's clean frames fitted the same way.
     overlay_frames : frame indices whose outline is kept for :meth:`TrackResult.overlay`
         (None: three frames spread over the trial).
     max_frames : decode at most this many frames (None: all).
@@ -155,6 +175,11 @@ class TrackOptions:
     sat_level: float = 235.0
     max_gap_s: float = 0.5
     exclusion_margin_m: float = 0.12
+    fit_cover_min: float = 0.9
+    fit_agree_mm: float = 2.0
+    fit_max_glare: float = 0.005
+    fit_resid_factor: float = 2.5
+    fit_std_factor: float = 2.0
     overlay_frames: tuple[int, ...] | None = None
     max_frames: int | None = None
     bin_factor: int | None = None
@@ -535,6 +560,12 @@ class _Tracker:
         self._bank_next = 0  # oldest sample: replaced next by a tracked frame
         self._seg_start = -1
         self.events: list[str] = []
+        # rigid head template (clear frames) and clear frames kept to calibrate its fit
+        # clear frames that teach the rigid head template and calibrate its fit; kept as
+        # (slot, measurement, pixels) and used at the end only if the frame's measurement
+        # still stands (a head-tail correction replaces it)
+        self.template_frames: list[tuple[int, Measurement, FitPixels]] = []
+        self.calib: list[tuple[int, Measurement, FitPixels]] = []
 
     def _set_exclusions(self, chosen: list[_Candidate | None], *, only_found: bool) -> None:
         """Mask the fish (box + margin for the shadow) out of the samples where it was found.
@@ -836,7 +867,37 @@ class _Tracker:
                               np.concatenate([m.nose_a for m in self._pool]), self.geo.mpp)
             if math.isfinite(est):
                 self.nose_est = est
+        self._keep_fit_pixels(slot, meas)
         return meas
+
+    def _keep_fit_pixels(self, slot: int, meas: Measurement) -> None:
+        """Template learning and calibration from clear frames; the pixels of frames
+        whose pose may be compromised by glare are kept for a template fit at the end."""
+        opts = self.opts
+        src, meas.fit_src = meas.fit_src, None  # the frame's buffer is recycled later
+        if src is None:
+            return
+        dev = self._window_dev(meas)
+        ratio = meas.area_px / self.ref_area if self.ref_area else 1.0
+        # a superset of the frames _finish may flag (its references are the trial's)
+        affected = (meas.glare_frac > 0.5 * opts.reflection_glare_frac
+                    or meas.washed_frac > 0.5 * opts.washed_frac or dev > 0.5
+                    or not opts.area_tolerance[0] <= ratio <= opts.area_tolerance[1])
+        if affected:
+            # frames with glare on the head are never recovered (see fit_max_glare)
+            if (not meas.touches_frame
+                    and max(meas.glare_frac, meas.washed_frac) <= opts.fit_max_glare):
+                meas.fit_px = src()
+            return
+        if meas.touches_frame or self.win_ref is None or dev > 0.3:
+            return
+        # clear view (a little glare is masked out of the pixels): every other such
+        # frame teaches the template (up to 80), every other one is kept (up to 40) to
+        # measure how well the fit does on clean frames
+        if slot % 2 == 0 and len(self.template_frames) < 80:
+            self.template_frames.append((slot, meas, src()))
+        elif slot % 2 == 1 and len(self.calib) < 40:
+            self.calib.append((slot, meas, src()))
 
     def remeasure_flipped(self, frames: list[tuple[int, np.ndarray]],
                           recs: dict[int, Measurement | None]) -> list[int]:  # fmt: skip
@@ -851,6 +912,7 @@ class _Tracker:
             roi = _expand(r.bbox, max(6.0, 0.05 / self.geo.mpp), self.W, self.H)
             m = self._measure(_work(raw, self.bin), roi, r.centroid_px, pu, True)
             if m is not None:
+                m.fit_src = None  # (not kept: a flipped frame is no template candidate)
                 recs[slot] = m
                 prev_u = (m.ux, m.uy)
                 done.append(slot)
@@ -991,6 +1053,7 @@ def _remeasure_slots(tr: _Tracker, path: Path, slots: set[int],
                 roi = _expand(r.bbox, max(6.0, 0.05 / tr.geo.mpp), tr.W, tr.H)
                 m = tr._measure(_work(raw, tr.bin), roi, r.centroid_px, (-r.ux, -r.uy), True)
                 if m is not None and m.ux * r.ux + m.uy * r.uy < 0.0:
+                    m.fit_src = None
                     recs[slot] = m
                     done.append(slot)
             stream.release(raw)
@@ -1210,6 +1273,7 @@ def _track_stream(stream: FrameStream, sidecar: Sidecar, sidecar_path: Path,
     t_end = time.perf_counter()
     n_dec = stream.n_decoded
     result.summary["buffer_frames"] = n_buffer
+    result.summary["peak_rss_mb"] = peak_rss_mb()
     result.summary["timing"] = {
         "decode_s": stream.decode_seconds,
         "learn_s": t_track - t_learn,
@@ -1220,6 +1284,137 @@ def _track_stream(stream: FrameStream, sidecar: Sidecar, sidecar_path: Path,
         "tracking_fps": n_dec / (t_end - t_start),
     }
     return result
+
+
+_Fitted = dict[int, tuple[float, float, float, float, bool]]
+
+
+def _recover_glare(tr: _Tracker, recs: dict[int, Measurement | None], slots: np.ndarray,
+                   quality: np.ndarray, off: float, max_gap: int
+                   ) -> tuple[_Fitted, dict]:  # fmt: skip
+    """Template fits of the frames whose head glare compromised (see :mod:`.template`).
+
+    Every frame with kept fit pixels is fitted, started from the motion prediction
+    (the head pose interpolated between the nearest ``ok`` frames, within ``max_gap``);
+    a ``reflection`` frame takes the fitted pose and becomes ``ok`` when the fit is
+    well-determined: most of the template's outline visible, a residual and a pose
+    covariance like those of clean frames fitted the same way (this trial's own
+    calibration frames), and within 3 cm / 10 deg of the prediction.  ``quality`` is
+    updated in place; returns ``{frame: (cx, cy, ux, uy, used)}`` and the extra columns.
+    """
+    n = len(quality)
+    info: dict[str, Any] = {c: np.full(n, np.nan) for c in
+                            ("fit_x0", "fit_y0", "fit_resid", "fit_std_m", "fit_cover")}
+    info["pose_fit"] = np.zeros(n, dtype=int)
+    out: dict[int, tuple[float, float, float, float, bool]] = {}
+    cand = [int(i) for i in slots if recs[i] is not None and recs[i].fit_px is not None]
+    template = HeadTemplate(tr.geo.mpp)
+    for slot, m, px in tr.template_frames:
+        if recs.get(slot) is m and quality[slot] == QUALITY_OK:
+            template.add(px, m.cx, m.cy, m.ux, m.uy)
+    calib = [(m, px) for slot, m, px in tr.calib
+             if recs.get(slot) is m and quality[slot] == QUALITY_OK]
+    tr.template_frames, tr.calib = [], []
+    summ: dict[str, Any] = {"template_frames": template.n_frames, "candidates": len(cand),
+                            "recovered": 0}
+    info["summary"] = summ
+    if not template.ready or len(calib) < 8 or not cand:
+        for i in cand:
+            recs[i].fit_px = None
+        return out, info
+    # calibration: clean frames, started 4 mm / 1 deg off their measured pose
+    cal = []
+    for m, px in calib:
+        c, s_ = math.cos(0.0175), math.sin(0.0175)
+        u = (m.ux * c - m.uy * s_, m.ux * s_ + m.uy * c)
+        f = template.fit(px, (m.cx + 0.004 * m.ux, m.cy + 0.004 * m.uy, *u))
+        if f.success:
+            cal.append((f.resid, f.std_m, f.std_rad, math.hypot(f.cx - m.cx, f.cy - m.cy)))
+    if len(cal) < 8:
+        for i in cand:
+            recs[i].fit_px = None
+        summ["calibration_frames"] = len(cal)
+        return out, info
+    ca = np.array(cal)
+    opts = tr.opts
+    resid_max = opts.fit_resid_factor * float(np.quantile(ca[:, 0], 0.9))
+    std_max = opts.fit_std_factor * float(np.quantile(ca[:, 1], 0.9))
+    rad_max = opts.fit_std_factor * float(np.quantile(ca[:, 2], 0.9))
+    agree = float(np.median(ca[:, 3]))
+    summ.update(calibration_frames=len(cal), resid_max=resid_max, std_max_m=std_max,
+                std_max_rad=rad_max, clean_fit_vs_measured_m=agree)
+    if agree > opts.fit_agree_mm * 1e-3:
+        # the template does not reproduce the clean frames' poses (learned from frames
+        # that were not the robot's head, or too few): no recovery in this trial
+        summ["disabled"] = f"clean frames' fits are {agree * 1e3:.1f} mm off their poses"
+        for i in cand:
+            recs[i].fit_px = None
+        return out, info
+    good = np.array([quality[i] == QUALITY_OK and recs[i] is not None
+                     and recs[i].fit_px is None for i in range(n)])  # fmt: skip
+    good_idx = np.flatnonzero(good)
+    def pose(i: int) -> tuple[float, float, float]:
+        # the prediction is anchored on measured clear frames only: chaining recovered
+        # frames through a long stretch let the fits drift (4-5 mm in 4 frames, measured
+        # on the virtual tank)
+        r = recs[i]
+        return r.cx, r.cy, math.atan2(r.uy, r.ux)
+
+    cover_min = opts.fit_cover_min
+    for i in cand:
+        r = recs[i]
+        px, r.fit_px = r.fit_px, None
+        k = int(np.searchsorted(good_idx, i))
+        before = int(good_idx[k - 1]) if k > 0 and i - good_idx[k - 1] <= max_gap else None
+        after = (int(good_idx[k]) if k < good_idx.size and good_idx[k] - i <= max_gap
+                 else None)  # fmt: skip
+        if before is not None and after is not None:
+            a, b = pose(before), pose(after)
+            w = (i - before) / (after - before)
+            dth = math.remainder(b[2] - a[2], 2 * math.pi)
+            start = (a[0] + w * (b[0] - a[0]), a[1] + w * (b[1] - a[1]), a[2] + w * dth)
+        elif before is not None or after is not None:
+            start = pose(before if before is not None else after)  # type: ignore[arg-type]
+        else:
+            # no motion prediction: the frame's own measurement may be on something else
+            # (a reflection): nothing to anchor the fit, the frame stays flagged
+            continue
+        # heading sign: the measured one (continuity carried it)
+        if math.cos(start[2] - math.atan2(r.uy, r.ux)) < 0:
+            start = (start[0], start[1], start[2] + math.pi)
+        f: HeadFit = template.fit(px, (start[0], start[1], math.cos(start[2]),
+                                          math.sin(start[2])))  # fmt: skip
+        info["fit_x0"][i] = f.cx + off * f.ux
+        info["fit_y0"][i] = f.cy + off * f.uy
+        info["fit_resid"][i], info["fit_std_m"][i], info["fit_cover"][i] = (
+            f.resid, f.std_m, f.cover)
+        near = (math.hypot(f.cx - start[0], f.cy - start[1]) < 0.03
+                and math.cos(math.atan2(f.uy, f.ux) - start[2]) > math.cos(math.radians(10)))
+        clear = max(r.glare_frac, r.washed_frac) <= opts.fit_max_glare
+        well = (f.success and f.cover >= cover_min and f.resid <= resid_max
+                and f.std_m <= std_max and f.std_rad <= rad_max and near and clear)
+        use = bool(well and quality[i] == QUALITY_REFLECTION)
+        out[i] = (f.cx, f.cy, f.ux, f.uy, use)
+        if use:
+            quality[i] = QUALITY_OK
+            info["pose_fit"][i] = 1
+            summ["recovered"] += 1
+    return out, info
+
+
+def peak_rss_mb() -> float | None:
+    """Peak resident memory of this process so far, MB (None where not reported).
+
+    The process's high-water mark (``getrusage``): the trial's own peak when each trial
+    runs in its own process (``make tracks``), an upper bound otherwise.
+    """
+    try:
+        import resource
+    except ImportError:  # pragma: no cover - not on POSIX
+        return None
+    kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    # Linux reports KiB, macOS bytes
+    return float(kb) / (1024.0**2 if sys.platform == "darwin" else 1024.0)
 
 
 def _finish(tr: _Tracker, stream: FrameStream, recs: dict[int, Measurement | None],
@@ -1327,6 +1522,12 @@ def _finish(tr: _Tracker, stream: FrameStream, recs: dict[int, Measurement | Non
             quality[i] = QUALITY_REFLECTION
         else:
             quality[i] = QUALITY_OK
+    fit_cols, fit_info = _recover_glare(tr, recs, slots, quality, off, max_gap)
+    for i, (cx, cy, ux, uy, used) in fit_cols.items():
+        if used:
+            cols["x0"][i] = cx + off * ux
+            cols["y0"][i] = cy + off * uy
+            cols["theta0"][i] = math.atan2(uy, ux)
     # continuous heading within segments (no 2 pi jumps)
     th = cols["theta0"]
     for seg in _segments(slots, n):
@@ -1360,6 +1561,8 @@ def _finish(tr: _Tracker, stream: FrameStream, recs: dict[int, Measurement | Non
     df["score"] = cols["score"]
     for c in ("glare_frac", "front_m", "win_width_m", "win_area_m2", "washed_frac"):
         df[c] = cols[c]
+    for c in ("pose_fit", "fit_x0", "fit_y0", "fit_resid", "fit_std_m", "fit_cover"):
+        df[c] = fit_info[c]
     df = df[TRACK_COLUMNS + EXTRA_COLUMNS]
     counts = {q: int((df.quality == q).sum()) for q in (QUALITY_OK, QUALITY_LOST, QUALITY_WALL,
                                                         QUALITY_REFLECTION)}  # fmt: skip
@@ -1427,6 +1630,7 @@ def _finish(tr: _Tracker, stream: FrameStream, recs: dict[int, Measurement | Non
             "lowres_step": tr.step,
         },
         "head_tail": {"segments": seg_info, "corrected": events},
+        "glare_recovery": fit_info["summary"],
         "options": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(opts).items()},
     }
     if tr.bg.uncertain_px:
