@@ -104,6 +104,10 @@ class TrackOptions:
     buffer_s : seconds of video kept in memory to learn the background and appearance
         (extended, up to ``max_buffer_s``, while the fish has not yet swum a body length
         plus twice ``exclusion_margin_m`` away from where it rested).
+        The buffer is most of the tracker's memory (full frames: 3.9 MB each at
+        1280x1024); 6 s instead of 8 s cut the peak from 1.30 to 1.08 GB with the same
+        or better accuracy on the virtual tank (11 trials, both encodings; the fish
+        leaves its resting place well within 6 s, and the extension covers the rest).
     max_buffer_s : longest buffer.
     bank_every_s : while tracking, a frame this often replaces the oldest background
         sample (fish masked out), so the median follows slow light changes.
@@ -157,7 +161,7 @@ class TrackOptions:
     """
 
     n_samples: int = 15
-    buffer_s: float = 8.0
+    buffer_s: float = 6.0
     max_buffer_s: float = 15.0
     bank_every_s: float = 1.0
     t_any: float = 5.0
