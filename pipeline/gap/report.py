@@ -55,7 +55,10 @@ def bench_section(bench: dict[str, Any]) -> list[str]:
         lines += ["", "Rendered video end to end against the state-space route (same trials, "
                   f"{vr.get('trials_per_folder')} x {vr.get('trial_duration_s')} s, effect at "
                   f"2x): verdicts agree in {_f(vr.get('verdict_agreement'), '.2f')} of the "
-                  "pairs.", "",
+                  "pairs, the best named candidate in "
+                  f"{_f(vr.get('named_first_agreement'), '.2f')}; verdict accuracy "
+                  f"{_f(vr.get('verdict_accuracy_state_space'), '.2f')} (state space) vs "
+                  f"{_f(vr.get('verdict_accuracy_video'), '.2f')} (video).", "",
                   "| effect | verdict (state space) | verdict (video) | G state space | "
                   "G video | size state space | size video | true size |",
                   "|---|---|---|---|---|---|---|---|"]
