@@ -105,9 +105,11 @@ class TrackOptions:
         (extended, up to ``max_buffer_s``, while the fish has not yet swum a body length
         plus twice ``exclusion_margin_m`` away from where it rested).
         The buffer is most of the tracker's memory (full frames: 3.9 MB each at
-        1280x1024); 6 s instead of 8 s cut the peak from 1.30 to 1.08 GB with the same
-        or better accuracy on the virtual tank (11 trials, both encodings; the fish
-        leaves its resting place well within 6 s, and the extension covers the rest).
+        1280x1024).  6 s instead of 8 s cut the peak from 1.30 to 1.08 GB with the same
+        or better accuracy on 11 default-size trials, but on the hard variant (640x512,
+        25 fps) one trial's background kept the resting fish and its first seconds
+        were tracked 2-6 cm off while flagged ok (vx RMSE 0.013 -> 0.089 m/s): kept at
+        8 s until the learning copes with that.
     max_buffer_s : longest buffer.
     bank_every_s : while tracking, a frame this often replaces the oldest background
         sample (fish masked out), so the median follows slow light changes.
@@ -161,7 +163,7 @@ class TrackOptions:
     """
 
     n_samples: int = 15
-    buffer_s: float = 6.0
+    buffer_s: float = 8.0
     max_buffer_s: float = 15.0
     bank_every_s: float = 1.0
     t_any: float = 5.0
