@@ -26,6 +26,8 @@ WORKERS ?= 2
 IDENT_WORKERS ?= 1
 # extra identification options, e.g. IDENT_ARGS="--bootstrap 50 --initial-heading estimated"
 IDENT_ARGS ?= --bootstrap 20
+# trials the gap candidates are refitted on (stratified subset; 0 = all)
+GAP_MAX_TRIALS ?= 12
 # `make all` runs its trial layer on WORKERS jobs unless a -j was given on the command line
 JOBS_FLAG = $(if $(filter -j%,$(MAKEFLAGS)),,-j$(WORKERS))
 EFFECT  ?=
@@ -64,7 +66,8 @@ SRC_EST     := $(wildcard pipeline/estimation/*.py) $(SRC_COMMON)
 SRC_MODEL   := $(wildcard pipeline/model/*.py)
 SRC_IDENT   := $(wildcard pipeline/identification/*.py) $(SRC_MODEL) $(SRC_COMMON)
 SRC_REPORT  := $(wildcard pipeline/report/*.py) $(SRC_IDENT)
-SRC_GAP     := $(wildcard pipeline/gap/*.py) $(wildcard pipeline/synth/effects.py) $(SRC_IDENT)
+SRC_GAP     := $(wildcard pipeline/gap/*.py) pipeline/synth/effects.py \
+               pipeline/synth/measurement.py pipeline/cache.py $(SRC_IDENT)
 # identification trials: sidecar role, else JN1 omega=28 xi=70 (asked once per make run)
 IDENT_IDS    = $(shell $(PY) -m pipeline roles $(VIDEOS) 2>/dev/null)
 IDENT_STATES = $(IDENT_IDS:%=$(RESULTS)/states/%.csv)
@@ -103,7 +106,7 @@ $(RESULTS)/validation/table5.csv: $(RESULTS)/identification/params.json $$(EXIST
 $(RESULTS)/gap/diagnosis.json: $(RESULTS)/identification/params.json $$(EXISTING_STATES) \
                                $(SRC_GAP) | $(STAMP)
 	$(PY) -m pipeline.gap --states $(RESULTS)/states --videos $(VIDEOS) --params $< \
-	  --out $(RESULTS)/gap --workers $(WORKERS)
+	  --out $(RESULTS)/gap --workers $(WORKERS) --max-trials $(GAP_MAX_TRIALS)
 
 $(RESULTS)/report.md: $(RESULTS)/validation/table5.csv $(RESULTS)/gap/diagnosis.json \
                       $(SRC_REPORT) | $(STAMP)
@@ -155,8 +158,12 @@ $(BENCH)/identification.json: $(SRC_IDENT) pipeline/bench/identification.py | $(
 $(BENCH)/pipeline.json: pipeline/bench/pipeline.py Makefile | $(STAMP)
 	$(PY) -m pipeline.bench.pipeline --out $@
 
-$(BENCH)/gap.json: $(SRC_GAP) | $(STAMP)
-	$(PY) -m pipeline.gap.bench --out $@
+# the blind grid (state-space route, noise from the vision bench's error model), then the
+# video route (each effect at 2x through rendered video) as a second run: together they
+# stay inside the 60-minute budget on 2 cores
+$(BENCH)/gap.json: $(SRC_GAP) $(wildcard $(BENCH)/vision.json) | $(STAMP)
+	$(PY) -m pipeline.gap.bench --error-model $(BENCH)/vision.json --out $@
+	$(PY) -m pipeline.gap.bench --video-only --error-model $(BENCH)/vision.json --out $@
 
 bench: $(BENCH)/simulator.json $(BENCH)/synth.json $(BENCH)/vision.json \
        $(BENCH)/identification.json $(BENCH)/pipeline.json

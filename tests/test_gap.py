@@ -198,3 +198,35 @@ def test_lost_stretch_not_scored():
     assert abs(np.sqrt(st["sse_vx"][0] / st["n_vx"][0]) - 0.004) < 1e-12
     e.stds = {k: np.full(n, 0.004) for k in ("vx", "vy", "v")}
     assert reliable(e, "v").all()
+
+
+def test_rerun_on_unchanged_content_reuses_the_diagnosis(clean_folder, tmp_path, capsys):
+    """A touched input with the same numbers loads the cached diagnosis; a changed number
+    gives a new key (so it would be recomputed)."""
+    import dataclasses
+    import os
+    import time
+
+    from pipeline.cache import content_key
+    from pipeline.gap.cli import _experiment_content, main
+    from pipeline.identification import load_experiments
+
+    out = tmp_path / "gap"
+    argv = ["--states", str(clean_folder / "states"), "--videos", str(clean_folder),
+            "--params", str(clean_folder / "params.json"), "--out", str(out),
+            "--workers", "1", "--max-nfev", "4"]
+    assert main(argv) == 0
+    first = json.loads((out / "diagnosis.json").read_text())
+    capsys.readouterr()
+    side = sorted(clean_folder.glob("*.json"))[0]
+    time.sleep(0.01)
+    os.utime(side)  # what `touch` does: same content, newer file
+    assert main(argv) == 0
+    assert "reused" in capsys.readouterr().err
+    second = json.loads((out / "diagnosis.json").read_text())
+    first.pop("provenance"), second.pop("provenance")
+    assert first == second
+    exps, _ = load_experiments(clean_folder / "states", clean_folder)
+    e = exps[0]
+    bumped = dataclasses.replace(e, outputs={**e.outputs, "vx": e.outputs["vx"] + 1e-9})
+    assert content_key(_experiment_content(e)) != content_key(_experiment_content(bumped))

@@ -533,6 +533,26 @@ def main(argv: Sequence[str] | None = None) -> int:
                            else None),
            "failures": failures, "folders": results,
            "provenance": prov}
+    if args.video_only:
+        # the video route runs as its own invocation (so the grid and it each stay inside
+        # the time budget): it adds its section to the grid's file rather than replace it
+        merged = {}
+        if Path(args.out).is_file():
+            try:
+                merged = json.loads(Path(args.out).read_text())
+            except (OSError, json.JSONDecodeError):
+                merged = {}
+        if merged.get("folders"):
+            vr = dict(out["video_route"] or {})
+            vr.update(wall_time_s=out["wall_time_s"], load_average_start=load_start,
+                      load_average_end=out["load_average_end"], failures=failures,
+                      provenance=prov)
+            merged["video_route"] = vr
+            merged["video_route_folders"] = results
+            atomic_write_json(args.out, merged)
+            print(f"{args.out}: video route added to the grid's results; verdict agreement "
+                  f"{vr.get('verdict_agreement')}")
+            return 0 if not failures else 1
     atomic_write_json(args.out, out)
     print(f"{args.out}: first-rank {out['first_rank_accuracy_ge2x']:.2f}, top-2 "
           f"{out['top2_accuracy_ge2x']:.2f}, false detections {out['false_detections']['count']}"

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.cache import ResultCache, content_key, source_digest
 from pipeline.identification.experiment import load_experiments
 from pipeline.io import PipelineError, atomic_write_json, atomic_write_text, provenance, read_csv
 from pipeline.model.params import HYDRO_NAMES, FishParams
@@ -39,6 +40,9 @@ def build_parser() -> argparse.ArgumentParser:
                     choices=[*CONTRACT_EFFECTS, "catch_all"],
                     help="leave a candidate out of the library (repeatable)")
     ap.add_argument("--max-nfev", type=int, default=5, help="iteration cap of each effect fit")
+    ap.add_argument("--no-cache", action="store_true",
+                    help="recompute even when the inputs' content is unchanged (the "
+                         "diagnosis is cached under OUT/cache by the numbers it reads)")
     ap.add_argument("--max-trials", type=int, default=DEFAULT_MAX_TRIALS, metavar="N",
                     help=("fit the candidates on at most N trials, a deterministic subset "
                           "stratified over build x xi with omegas spread; every other trial "
@@ -88,6 +92,12 @@ def _freq_prior(states_dir: Path, exps) -> list[float]:
     return out
 
 
+def _experiment_content(e) -> list:
+    """What of an experiment the diagnosis reads (not its file times or headers)."""
+    return [e.trial_id, e.joint, e.ks_gmm_per_deg, e.xi_deg, e.tail_beat_frequency,
+            e.omega, list(e.initial_pose), e.t, e.outputs, e.stds, e.role]
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
@@ -108,10 +118,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         params = FishParams.load(args.model_params) if args.model_params else FishParams()
         from pipeline.gap.diagnose import diagnose
 
-        d = diagnose(exps, coefs, base_identifiable=ident, exclude=args.exclude_effect,
-                     workers=args.workers, scheduler=args.scheduler, max_nfev=args.max_nfev,
-                     freq_rel_std=_freq_prior(states, exps), params=params,
-                     max_trials=args.max_trials)
+        freq_prior = _freq_prior(states, exps)
+        # the diagnosis is a pure function of the numbers below (workers and scheduler only
+        # change where it runs): a rerun on unchanged content (a touched sidecar, states
+        # rewritten with the same numbers) loads it instead of refitting every candidate
+        cache = ResultCache(out / "cache", enabled=not args.no_cache)
+        key = content_key(
+            [_experiment_content(e) for e in exps], coefs, ident, args.exclude_effect,
+            args.max_nfev, args.max_trials, freq_prior, params,
+            source_digest("pipeline.gap", "pipeline.model", "pipeline.identification",
+                          "pipeline.synth.effects"))
+        d = cache.get_or_compute(key, lambda: diagnose(
+            exps, coefs, base_identifiable=ident, exclude=args.exclude_effect,
+            workers=args.workers, scheduler=args.scheduler, max_nfev=args.max_nfev,
+            freq_rel_std=freq_prior, params=params, max_trials=args.max_trials))
+        if cache.hits:
+            print(f"{out / 'cache'}: inputs unchanged, diagnosis reused (--no-cache to redo)",
+                  file=sys.stderr)
     except (PipelineError, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
