@@ -64,7 +64,12 @@ def run(videos: Path, results: Path, *, n_bootstrap: int = 20) -> dict:
     t0 = time.perf_counter()
     boot = bootstrap(est, ident, n_replicates=n_bootstrap, n_jobs=2)
     t_boot = time.perf_counter() - t0
-    covers = {k: bool(lo <= truth_coefs[k] <= hi) for k, (lo, hi) in boot.interval.items()}
+    # a relative tolerance: a true value on a bound (cIa, the frictions) must count as
+    # covered by an interval that starts at that bound up to round-off
+    tol = 1e-9
+    covers = {k: bool(lo - tol * abs(truth_coefs[k]) <= truth_coefs[k]
+                      <= hi + tol * abs(truth_coefs[k]))
+              for k, (lo, hi) in boot.interval.items()}
     ratios = _rmse_over_floor(videos, valid, est.coefficients_)
     jn1 = [e for e in exps if e.joint == "JN1" and e.xi_deg in (10.0, 70.0)][:12]
     t0 = time.perf_counter()
