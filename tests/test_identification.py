@@ -216,3 +216,23 @@ def test_estimated_initial_heading_removes_a_start_heading_error(ident_exp):
     assert abs(estimated.coef_["cd3"] - TRUE["cd3"]) <= abs(measured.coef_["cd3"] - TRUE["cd3"])
     with pytest.raises(ValueError, match="initial_heading"):
         GreyBoxIdentifier(["cd3"], initial_heading="guess").fit([wrong])
+
+
+def test_failed_frequency_estimate_refused_with_one_line():
+    """A trial whose measured f is far from the commanded one is refused (not fitted)."""
+    spec = TrialSpec(trial_id="JN3_w24_xi70", joint="JN3", omega=24, xi_deg=70.0, seed=3)
+    dense, info = simulate_trial(spec, max_duration_s=4.0)
+    states = states_from_truth(truth_at_frames(dense, 30.0), seed=3)
+    from pipeline.contract import Sidecar
+
+    side = Sidecar.model_validate({
+        "trial_id": spec.trial_id, "joint": "JN3", "ks_gmm_per_deg": P.joint("JN3").ks_gmm_per_deg,
+        "omega": 24, "xi_deg": 70.0, "calibration": {"homography": np.eye(3).tolist()}})
+    summary = {"f_tail_mean": 0.025, "commanded_frequency_hz": 1.91, "lost_fraction": 0.6}
+    with pytest.raises(PipelineError, match="far from the commanded") as err:
+        experiment_from_frames(states, side, summary=summary, source="states/JN3_w24_xi70.csv")
+    assert "\n" not in str(err.value) and "60 %" in str(err.value)
+    ok = experiment_from_frames(states, side, summary={
+        "f_tail_mean": info["tail_beat_frequency"], "commanded_frequency_hz": 1.91},
+        source="x")
+    assert ok.tail_beat_frequency == pytest.approx(info["tail_beat_frequency"])

@@ -478,7 +478,9 @@ def catchall_features(exp: Experiment, sim: dict[str, np.ndarray]) -> np.ndarray
     vx, vy = sim["vx"], sim["vy"]
     speed = np.hypot(vx, vy)
     # cycle-averaged speed: the slow part that drag/thrust effects change
-    n = max(1, int(round(1.0 / (f * exp.dt))))
+    # (at most the trial's length: convolve(mode="same") returns the longer of the two,
+    # so a short trial or a wrongly low f would otherwise change the feature's length)
+    n = min(max(1, int(round(1.0 / (f * exp.dt)))), speed.size)
     u = np.convolve(np.nan_to_num(speed), np.ones(n) / n, mode="same")
     u_n = u / 0.3
     du = np.gradient(u, exp.t)

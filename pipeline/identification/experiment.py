@@ -20,6 +20,11 @@ from pipeline.contract import Sidecar, default_role, load_sidecar
 from pipeline.io import PipelineError, read_csv
 
 OUTPUT_NAMES = ("vx", "vy", "x0", "y0", "v")
+#: relative disagreement between the measured tail-beat frequency and the commanded one
+#: (sidecar omega x the documented ratio) beyond which a trial is refused: the robots'
+#: scatter is a few percent, a factor of 1.5 means the frequency estimate failed (e.g. a
+#: track mostly lost) and the simulation would be driven at a wrong f
+MAX_FREQUENCY_DISAGREEMENT = 0.5
 
 
 @dataclass
@@ -92,6 +97,14 @@ def experiment_from_frames(
     if f is None or not math.isfinite(f) or f <= 0:
         raise PipelineError(f"{source}: no tail-beat frequency in the states; rerun "
                             "`make states`")
+    commanded = (summary or {}).get("commanded_frequency_hz")
+    if commanded and abs(f / commanded - 1.0) > MAX_FREQUENCY_DISAGREEMENT:
+        lost = (summary or {}).get("lost_fraction")
+        why = f" ({100 * lost:.0f} % of the frames lost)" if lost else ""
+        raise PipelineError(
+            f"{source}: measured tail-beat frequency {f:.3g} Hz is far from the commanded "
+            f"{commanded:.3g} Hz{why}; the model would be driven wrongly: check the "
+            "trial's tracks, or fix omega in its sidecar")
     x, y = df.x0.to_numpy(float), df.y0.to_numpy(float)
     if "theta0" in df and np.isfinite(df.theta0.iloc[0]):
         theta = float(df.theta0.iloc[0])
