@@ -312,7 +312,7 @@ class PhysicsCandidate(_Candidate):
         n = fit.n_data
         s2 = 2.0 * fit.cost / max(n - J.shape[1], 1)
         cov = s2 * np.linalg.pinv(J.T @ J, rcond=1e-12)
-        rho = _lag1(np.concatenate([np.concatenate([r[s] for s in SIGNALS])
+        rho = lag1(np.concatenate([np.concatenate([r[s] for s in SIGNALS])
                                     for r in self.insample_residuals_.values()]))
         infl = math.sqrt((1 + rho) / (1 - rho))
         out, stds = [], {}
@@ -327,7 +327,8 @@ class PhysicsCandidate(_Candidate):
         return out, stds
 
 
-def _lag1(r: np.ndarray) -> float:
+def lag1(r: np.ndarray) -> float:
+    """Lag-1 autocorrelation of the finite samples, clipped to [0, 0.98]."""
     r = r[np.isfinite(r)]
     if r.size < 3:
         return 0.0

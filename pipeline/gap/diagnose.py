@@ -45,6 +45,7 @@ from pipeline.gap.candidates import (
     PhysicsCandidate,
     WaveCandidate,
     describe,
+    lag1,
     noise_band_fraction,
 )
 from pipeline.gap.core import DEFAULT_FREQ_REL_STD, SIGNALS, camera_applicable
@@ -241,15 +242,6 @@ def noise_floor(exps: Sequence[Experiment]) -> dict[str, Any]:
     pooled = {s: float(np.sqrt(np.sum(n * np.array([per[e.trial_id][s] ** 2 for e in exps]))
                                / n.sum())) for s in (*SIGNALS, "v", "combined")}
     return {"pooled": pooled, "per_trial": per}
-
-
-def lag1(x: np.ndarray) -> float:
-    x = x[np.isfinite(x)]
-    if x.size < 3:
-        return 0.0
-    x = x - x.mean()
-    den = float(x @ x)
-    return min(max(float(x[:-1] @ x[1:]) / den if den > 0 else 0.0, 0.0), 0.98)
 
 
 def gap_closed(rmse_null: float, rmse_cand: float, floor: float) -> float:

@@ -98,11 +98,17 @@ def simulate_experiment(
     return out, bool(res.diverged)
 
 
+def _turned(exp: Experiment, heading_offset: float) -> Experiment:
+    """``exp`` with its start heading turned by ``heading_offset`` (rad); itself if 0."""
+    if not heading_offset:
+        return exp
+    x, y, th = exp.initial_pose
+    return dataclasses.replace(exp, initial_pose=(x, y, th + heading_offset))
+
+
 def _residual_block(args) -> tuple[np.ndarray, bool]:
     exp, coefs, outputs, sigma_floor, params, extensions, heading_offset = args
-    if heading_offset:
-        x, y, th = exp.initial_pose
-        exp = dataclasses.replace(exp, initial_pose=(x, y, th + heading_offset))
+    exp = _turned(exp, heading_offset)
     sim, diverged = simulate_experiment(exp, coefs, params=params, extensions=extensions)
     blocks = []
     for name in outputs:
@@ -452,10 +458,7 @@ class GreyBoxIdentifier:
     def predict(self, experiment: Experiment) -> pd.DataFrame:
         """Simulated outputs of ``experiment`` with the fitted coefficients."""
         coefs, exts = self._coefficients(self.x_)
-        off = self._heading_offset(self.x_, experiment)
-        if off:
-            x, y, th = experiment.initial_pose
-            experiment = dataclasses.replace(experiment, initial_pose=(x, y, th + off))
+        experiment = _turned(experiment, self._heading_offset(self.x_, experiment))
         sim, diverged = simulate_experiment(experiment, coefs, params=self._params,
                                             extensions=exts)
         df = pd.DataFrame({"t": experiment.t, **sim})
