@@ -225,9 +225,10 @@ def test_lateral_displacement_sign():
 
 def test_harmonic_selection_reports_tests(result):
     tests = result.position.extra["harmonic_tests"]
-    assert tests[0]["harmonic"] == 3  # f and 2f always, 3f tested first
-    assert result.position.noise.n_harm == 2 + sum(t["added"] for t in tests)
-    assert all(t["threshold"] == pf.HARMONIC_WALD_THRESHOLD for t in tests)
+    # fitted with f, 2f, 3f (AUTO_MAX_HARMONICS), 3f tested first, dropped top down
+    assert tests[0]["harmonic"] == pf.AUTO_MAX_HARMONICS == 3
+    assert result.position.noise.n_harm == 3 - sum(not t["added"] for t in tests)
+    assert all(t["threshold"] == pf.HARMONIC_F_THRESHOLD for t in tests)
     assert result.summary["position"]["model"].startswith("ca+harmonic(f,2f")
 
 

@@ -112,7 +112,8 @@ def position_nll(z, ok, dt, omega, scale, r, qj, qh, n_harm, x0, P0, n_burn, gat
     Parameters
     ----------
     z : ndarray, shape (N, 2)
-        measured (x0, y0), m; values at ``~ok`` are ignored.
+        measured head-CM positions in the filter frame (along, lateral), m; values at
+        ``~ok`` are ignored.
     ok : ndarray of bool, shape (N,)
         frames with a usable measurement; the others are predict-only steps.
     dt : ndarray, shape (N,)
@@ -121,8 +122,9 @@ def position_nll(z, ok, dt, omega, scale, r, qj, qh, n_harm, x0, P0, n_burn, gat
         angular tail-beat frequency (rad/s) used for the step k-1 -> k.
     scale : ndarray, shape (N,)
         phasor growth factor of the step k-1 -> k (envelope ratio, 1 = none).
-    r : float
-        measurement variance (m^2), same on both axes.
+    r : ndarray, shape (2,)
+        measurement variance (m^2) of each filter axis (the noise is uncorrelated
+        between the two axes of the filter frame).
     qj : float
         white-jerk spectral density (m^2/s^5).
     qh : ndarray, shape (n_harm,)
@@ -150,7 +152,7 @@ def position_nll(z, ok, dt, omega, scale, r, qj, qh, n_harm, x0, P0, n_burn, gat
     Returns
     -------
     nll : float
-        ``sum 2 log s + min(NIS, gate)`` (``log 2 pi`` omitted).
+        ``sum log s_x + log s_y + min(NIS, gate)`` (``log 2 pi`` omitted).
     n_terms : int
         number of scalar innovations in the sum.
     n_rejected : int
@@ -158,31 +160,36 @@ def position_nll(z, ok, dt, omega, scale, r, qj, qh, n_harm, x0, P0, n_burn, gat
 
     Notes
     -----
-    The axes share F, Q, H and R, so their covariance recursions are identical: one
-    ``P`` serves both means (the 14-state filterpy filter is block diagonal).
-    With ``H = [1, 0, 0, 1, 0, 1, 0, ...]`` (position = slow part + oscillators)::
+    The axes share F, Q and H and their noise is uncorrelated, so the filterpy filter's
+    covariance is block diagonal: one ``P`` per axis (identical when ``r[0] == r[1]``).
+
+    The recursion runs in the phasors' co-rotating coordinates: with ``phase_k`` the
+    summed ``omega dt``, the filterpy state's phasor ``(c_j, s_j)_k`` is
+    ``Rot(j phase_k) (c'_j, s'_j)_k``.  Then the phasors' transition is the growth
+    ``scale`` alone (the rotation moves into the measurement row
+    ``h_k = [1, 0, 0, cos(phase_k), -sin(phase_k), cos(2 phase_k), ...]``), their
+    isotropic noise ``qh dt I`` is unchanged by the rotation, and so are the isotropic
+    prior, the innovations and the likelihood: the same filter as filterpy's (to
+    round-off; tested), at about half the cost of the rotating form
+    (``F P F^T`` touches only the three CA rows and columns)::
 
         predict: x <- F x,   P <- F P F^T + Q
-        update:  S = H P H^T + r,  K = P H^T / S,  x <- x + K nu,  P <- P - K S K^T
+        update:  S = h P h^T + r,  K = P h^T / S,  x <- x + K nu,  P <- P - K S K^T
     """
     n = z.shape[0]
     d = 3 + 2 * n_harm
-    F = np.zeros((d, d))
-    Q = np.zeros((d, d))
-    M = np.zeros((d, d))
-    P = P0.copy()
+    P = np.zeros((2, d, d))
+    for a in range(2):
+        for i in range(d):
+            for j in range(d):
+                P[a, i, j] = P0[i, j]
     x = x0.copy()
-    xn = np.zeros((d, 2))
-    ph = np.zeros(d)
+    ph = np.zeros((2, d))
+    s = np.zeros(2)
+    nu = np.zeros(2)
     h = np.zeros(d)
     h[0] = 1.0
-    lo = np.zeros(d, np.int64)
-    hi = np.zeros(d, np.int64)
-    hi[:3] = 3
-    for j in range(n_harm):
-        h[3 + 2 * j] = 1.0
-        lo[3 + 2 * j : 5 + 2 * j] = 3 + 2 * j
-        hi[3 + 2 * j : 5 + 2 * j] = 5 + 2 * j
+    phase = 0.0
     nll = 0.0
     n_terms = 0
     n_upd = 0
@@ -190,73 +197,91 @@ def position_nll(z, ok, dt, omega, scale, r, qj, qh, n_harm, x0, P0, n_burn, gat
     n_rejected = 0
     for k in range(n):
         if k > 0:
-            position_transition(F, Q, dt[k], omega[k], qj, qh, n_harm, scale[k])
-            # x <- F x
+            t = dt[k]
+            t2 = 0.5 * t * t
+            g = scale[k]
+            phase += omega[k] * t
+            # x <- F x: CA block, phasors only scaled (they rotate with h, see Notes)
             for a in range(2):
-                for i in range(d):
-                    acc = 0.0
-                    for j in range(lo[i], hi[i]):
-                        acc += F[i, j] * x[j, a]
-                    xn[i, a] = acc
+                x[0, a] += t * x[1, a] + t2 * x[2, a]
+                x[1, a] += t * x[2, a]
+                if g != 1.0:
+                    for i in range(3, d):
+                        x[i, a] *= g
             for a in range(2):
-                for i in range(d):
-                    x[i, a] = xn[i, a]
-            # P <- F P F^T + Q, using the block-diagonal structure of F
-            # (blocks [lo[i], hi[i]) of sizes 3, 2, 2, ...): ~3x fewer flops.
-            for i in range(d):
+                # P <- F P F^T: the CA rows, then the CA columns (P symmetric) ...
                 for j in range(d):
-                    acc = 0.0
-                    for m in range(lo[i], hi[i]):
-                        acc += F[i, m] * P[m, j]
-                    M[i, j] = acc
-            for i in range(d):
-                for j in range(i, d):
-                    acc = Q[i, j]
-                    for m in range(lo[j], hi[j]):
-                        acc += M[i, m] * F[j, m]
-                    P[i, j] = acc
-                    P[j, i] = acc
+                    P[a, 0, j] += t * P[a, 1, j] + t2 * P[a, 2, j]
+                    P[a, 1, j] += t * P[a, 2, j]
+                for i in range(d):
+                    P[a, i, 0] += t * P[a, i, 1] + t2 * P[a, i, 2]
+                    P[a, i, 1] += t * P[a, i, 2]
+                # ... the phasors' growth ...
+                if g != 1.0:
+                    for i in range(3, d):
+                        for j in range(d):
+                            P[a, i, j] *= g
+                            P[a, j, i] *= g
+                # ... + Q (white jerk; isotropic phasor noise, invariant under rotation)
+                P[a, 0, 0] += qj * t * t * t * t * t / 20.0
+                P[a, 0, 1] += qj * t * t * t * t / 8.0
+                P[a, 1, 0] += qj * t * t * t * t / 8.0
+                P[a, 0, 2] += qj * t * t * t / 6.0
+                P[a, 2, 0] += qj * t * t * t / 6.0
+                P[a, 1, 1] += qj * t * t * t / 3.0
+                P[a, 1, 2] += qj * t * t / 2.0
+                P[a, 2, 1] += qj * t * t / 2.0
+                P[a, 2, 2] += qj * t
+                for j in range(n_harm):
+                    P[a, 3 + 2 * j, 3 + 2 * j] += qh[j] * t
+                    P[a, 4 + 2 * j, 4 + 2 * j] += qh[j] * t
         if not ok[k]:
             continue
-        # P h^T and S
-        s = r
-        for i in range(d):
-            acc = 0.0
-            for j in range(d):
-                acc += P[i, j] * h[j]
-            ph[i] = acc
-            s += h[i] * acc
-        nu0 = z[k, 0]
-        nu1 = z[k, 1]
-        for i in range(d):
-            nu0 -= h[i] * x[i, 0]
-            nu1 -= h[i] * x[i, 1]
-        nis = (nu0 * nu0 + nu1 * nu1) / s
+        # measurement row at this phase: z = p + sum_j (cos(j phase) c_j - sin(j phase) s_j)
+        for j in range(n_harm):
+            h[3 + 2 * j] = math.cos((j + 1) * phase)
+            h[4 + 2 * j] = -math.sin((j + 1) * phase)
+        # P h^T and S, per axis
+        nis = 0.0
+        for a in range(2):
+            sa = r[a]
+            for i in range(d):
+                acc = 0.0
+                for j in range(d):
+                    acc += P[a, i, j] * h[j]
+                ph[a, i] = acc
+                sa += h[i] * acc
+            s[a] = sa
+            va = z[k, a]
+            for i in range(d):
+                va -= h[i] * x[i, a]
+            nu[a] = va
+            nis += va * va / sa
         if n_upd >= n_burn:
+            logdet = math.log(s[0]) + math.log(s[1])
             if nis > gate and n_rej < max_reject:
                 # outlier: no update; bounded contribution to the likelihood
-                nll += 2.0 * math.log(s) + gate
+                nll += logdet + gate
                 n_terms += 2
                 n_rej += 1
                 n_rejected += 1
                 if rej.shape[0] == n:
                     rej[k] = True
                 continue
-            nll += 2.0 * math.log(s) + nis
+            nll += logdet + nis
             n_terms += 2
             if innov.shape[0] == n:
-                sq = math.sqrt(s)
-                innov[k, 0] = nu0 / sq
-                innov[k, 1] = nu1 / sq
+                innov[k, 0] = nu[0] / math.sqrt(s[0])
+                innov[k, 1] = nu[1] / math.sqrt(s[1])
         n_rej = 0
-        for i in range(d):
-            x[i, 0] += ph[i] * nu0 / s
-            x[i, 1] += ph[i] * nu1 / s
-        for i in range(d):
-            for j in range(i, d):
-                v = P[i, j] - ph[i] * ph[j] / s
-                P[i, j] = v
-                P[j, i] = v
+        for a in range(2):
+            for i in range(d):
+                x[i, a] += ph[a, i] * nu[a] / s[a]
+            for i in range(d):
+                for j in range(i, d):
+                    v = P[a, i, j] - ph[a, i] * ph[a, j] / s[a]
+                    P[a, i, j] = v
+                    P[a, j, i] = v
         n_upd += 1
     return nll, n_terms, n_rejected
 

@@ -213,7 +213,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="output folder (default: %(default)s)")
     parser.add_argument("--harmonics", default="auto", choices=("auto", "0", "1", "2", "3", "4"),
                         help="tail-beat harmonics (f, 2f, ...) in the head-position model: "
-                             "auto = 2 to 4, chosen per trial by the innovations' harmonic "
+                             "auto = 2 or 3, chosen per trial by the innovations' harmonic "
                              "content; 0 = plain constant acceleration (default: %(default)s)")
     parser.add_argument("--tail-filter", choices=("ekf", "ukf"), default="ekf",
                         help="tail-beat filter (default: %(default)s; ukf is ~4x slower)")

@@ -11,8 +11,8 @@ the smoothed states (contract: ``results/states/<trial_id>.csv``) and a summary:
    against the Welch peak and the commanded frequency;
 3. head CM (:mod:`pipeline.estimation.position_filter`): maximum-likelihood noise,
    filterpy Kalman filter + RTS smoother with a constant-acceleration model plus
-   phasors locked to the tail phase at ``f_tail``, ``2 f_tail`` (and ``3f``, ``4f``
-   when the data call for them); ``vx, vy`` with std; NIS consistency.
+   phasors locked to the tail phase at ``f_tail``, ``2 f_tail`` (and ``3f``
+   when the data call for it), noise per body axis; ``vx, vy`` with std; NIS consistency.
 
 A frame is a *measurement* for the position filter when ``quality == "ok"`` and
 ``x0, y0`` are finite; for the tail-beat filter when in addition ``theta0, xt, yt`` are
@@ -299,7 +299,7 @@ def estimate_trial(
         name of the input used in error messages (default: the trial id).
     n_harm : int, optional
         phasors at f, 2f, ... in the position model (0 = plain constant acceleration);
-        ``None`` (default): selected per trial, 2 to 4
+        ``None`` (default): selected per trial, 2 or 3
         (:func:`pipeline.estimation.position_filter.select_harmonics`).
     tail_method : {"ekf", "ukf"}
         tail-beat filter (see :func:`pipeline.estimation.tail_beat.run_tail_filter`).
@@ -394,6 +394,7 @@ def _estimate_trial(
         t, z, ok_pos, tail.f if tail.available else None,
         phase=tail.phase if tail.available else None,
         gain=tail.gain if tail.available else None, n_harm=n_harm, compare_ca=compare_ca,
+        heading=df["theta0"].to_numpy(),
     )
 
     states = pd.DataFrame(
@@ -435,7 +436,7 @@ def _estimate_trial(
         flags.append("innovations_not_white")
     if not pos.noise.converged:
         flags.append("position_fit_not_converged")
-    if "r" in pos.noise.at_bound:
+    if {"r_along", "r_lateral"} & set(pos.noise.at_bound):
         flags.append("measurement_noise_at_bound")
     if n_lost / n > 0.1:
         flags.append("many_lost_frames")

@@ -19,7 +19,14 @@ filterpy :class:`~filterpy.kalman.KalmanFilter`, ordered ``[x-block, y-block]``)
   ~0.1 m against ~6 mm of head sway), and grow with the tail-beat envelope while the
   CPG starts from rest.
 
-Measurement ``z = p + sum_j cj + noise`` per axis, noise std ``measurement_std``.
+Measurement ``z = p + sum_j cj + noise`` per axis.  The axes are those of the *filter
+frame*, turned to the trial's mean body axis (:func:`heading_axis`): the tracker's
+position error is anisotropic in the body frame (virtual tank, 48 trials, against
+truth: 0.5-1.6 mm std along the body, 0.1-0.7 mm across it), so the noise has its own
+std along (``measurement_std_along``) and across (``measurement_std_lateral``) that
+axis.  The motion model is isotropic, so turning the frame changes nothing else; the
+read-outs are turned back to the world axes.  (Measured on those trials: one std for
+both world axes -> vx RMSE 0.0075 m/s, per body axis 0.0068 m/s, vy unchanged 0.0043.)
 Velocity and acceleration are linear read-outs of the state::
 
     v_head = v - sum_j j omega sj,     a_head = a - sum_j (j omega)^2 cj
@@ -42,18 +49,23 @@ vx/vy RMSE of 0.008/0.007 m/s, above the 0.005 m/s goal; CA + phasors at f, 2f
 
 How many harmonics
 ------------------
-f and 2f always; 3f and 4f when the innovations call for them
-(:func:`select_harmonics`, a 1 % Wald test on the innovations): on the Lagrangian model's own
-simulations the sway carries a 3f component of ~0.005 m/s, which is worth modelling at
-0.5-1 mm noise but not at 2 mm and 25 fps, where its estimate costs more than it gains.
+f and 2f always; 3f when the innovations call for it (:func:`select_harmonics`: fitted
+with f, 2f, 3f, then a 1 % test of the 3f line in the innovations of the model without
+it, referred to the innovations' own level at side bands of 3f so that coloured
+tracking noise cannot pass for a line): on the Lagrangian model's own simulations the
+sway carries a 3f component of ~0.005 m/s, which is worth modelling at 0.5-1 mm noise
+but not at 2 mm and 25 fps, where its estimate costs more than it gains.  4f only on
+request (``n_harm=4``; see :data:`AUTO_MAX_HARMONICS`): the 4f lines the tracks show
+are the tracker's own error, locked to the tail phase.
 
 Noise parameters
 ----------------
-``measurement_std``, ``q_jerk`` and ``q_harmonic`` are maximum-likelihood estimates from
-the innovations of the trial itself (:func:`fit_position_noise`): minimise
-``sum log|S_k| + nu_k^T S_k^{-1} nu_k`` over the log-parameters with
-:func:`scipy.optimize.minimize` (L-BFGS-B), evaluating the likelihood with a compiled
-replica of the filterpy filter (:mod:`pipeline.estimation._kernels`; the two
+``measurement_std_along``, ``measurement_std_lateral``, ``q_jerk`` and ``q_harmonic``
+are maximum-likelihood estimates from the innovations of the trial itself
+(:func:`fit_position_noise`): minimise ``sum log|S_k| + nu_k^T S_k^{-1} nu_k`` over the
+log-parameters with :func:`scipy.optimize.minimize` (L-BFGS-B), evaluating the
+likelihood with a compiled replica of the filterpy filter
+(:mod:`pipeline.estimation._kernels`, in the phasors' co-rotating coordinates; the two
 likelihoods agree to 1e-12, tested).  Measurements whose NIS exceeds the chi-square
 1e-6 quantile are outliers (:func:`find_outliers`) and are treated as missing.  Nothing
 is tuned per video.
@@ -68,7 +80,7 @@ normalised innovations (a model that misses a harmonic leaves them coloured).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -90,6 +102,21 @@ MAX_REJECT = 3
 #: A harmonic jf is added to the model when the Wald statistic (4 dof) of its
 #: component in the innovations is significant at 1 % (13.3; see :func:`select_harmonics`).
 HARMONIC_WALD_THRESHOLD = float(stats.chi2.isf(0.01, 4))
+#: Side bands of the coloured-noise reference of that test, as fractions of the
+#: median tail-beat frequency on either side of ``jf`` (below f/2: no other harmonic
+#: inside; 0.1 f spacing: at least a spectral resolution cell apart for the 1.3-2.5 Hz
+#: robot over the >= 8 s of a trial).
+HARMONIC_SIDEBANDS = (0.1, 0.2, 0.3, 0.4)
+#: Threshold of the side-band referred statistic: ``4 F(4, 8 len(HARMONIC_SIDEBANDS))``
+#: at 1 % (15.9).
+HARMONIC_F_THRESHOLD = float(4 * stats.f.isf(0.01, 4, 8 * len(HARMONIC_SIDEBANDS)))
+#: Harmonics the automatic selection starts from (and drops top down, see
+#: :func:`select_harmonics`).  Not 4: on the virtual tank's 48 trials the 4f lines of
+#: the innovations (statistic up to 47) are the tracker's silhouette error, locked to
+#: the tail phase (0.05-0.24 mm along the body at 4f against ~0.02 mm of true head
+#: surge), which a position-only filter cannot tell from motion; a 4f phasor raised
+#: the vx RMSE in 35 of the 48 trials (all: 0.0066 -> 0.0072 m/s).
+AUTO_MAX_HARMONICS = 3
 
 #: Prior standard deviations of the state, per axis: p (m), v (m/s), a (m/s^2),
 #: phasor at f (m), phasor at 2f (m).  Weak compared with a second of data.
@@ -123,8 +150,11 @@ class PositionNoise:
 
     Attributes
     ----------
-    measurement_std : float
-        position measurement noise std (both axes), m.
+    measurement_std_along : float
+        position measurement noise std along the filter frame's first axis (the
+        trial's mean heading, :func:`heading_axis`), m.
+    measurement_std_lateral : float
+        position measurement noise std across it, m.
     q_jerk : float
         white-jerk spectral density of the CA part, m^2/s^5.
     q_harmonic : tuple of float
@@ -142,9 +172,12 @@ class PositionNoise:
     rejected : ndarray of bool, shape (N,), optional
         measurements found to be outliers (:func:`find_outliers`); the fit and the
         filter treat them as missing.
+    frame_angle : float
+        world direction of the filter frame's first axis, rad (0: world axes).
     """
 
-    measurement_std: float
+    measurement_std_along: float
+    measurement_std_lateral: float
     q_jerk: float
     q_harmonic: tuple[float, ...] = ()
     nll: float = float("nan")
@@ -153,6 +186,17 @@ class PositionNoise:
     converged: bool = True
     at_bound: tuple[str, ...] = ()
     rejected: np.ndarray | None = field(default=None, repr=False, compare=False)
+    frame_angle: float = 0.0
+
+    @property
+    def r(self) -> np.ndarray:
+        """Measurement variances of the two filter axes (along, lateral), m^2."""
+        return np.array([self.measurement_std_along, self.measurement_std_lateral]) ** 2
+
+    @property
+    def measurement_std(self) -> float:
+        """RMS of the two axes' measurement noise std, m (one number for summaries)."""
+        return float(np.sqrt(np.mean(self.r)))
 
     @property
     def n_harm(self) -> int:
@@ -163,6 +207,9 @@ class PositionNoise:
         """JSON-friendly summary."""
         return {
             "measurement_std_m": self.measurement_std,
+            "measurement_std_along_m": self.measurement_std_along,
+            "measurement_std_lateral_m": self.measurement_std_lateral,
+            "frame_angle_rad": self.frame_angle,
             "q_jerk_m2_s5": self.q_jerk,
             "q_harmonic_m2_s": list(self.q_harmonic),
             "nll": self.nll,
@@ -382,24 +429,65 @@ def initial_state(z: np.ndarray, ok: np.ndarray, n_harm: int,
 
 
 # --------------------------------------------------------------------------------------
+# filter frame: the noise is anisotropic along / across the body
+# --------------------------------------------------------------------------------------
+def heading_axis(theta: np.ndarray | None, ok: np.ndarray) -> float:
+    """Direction of the trial's mean body axis, rad: the filter frame's first axis.
+
+    The axial mean ``angle(mean(exp(2 i theta))) / 2`` of the tracked headings at the
+    measured frames (a heading and its reverse give the same axis; the tracker's
+    occasional head/tail swap does not move it).  0 (world axes) without headings.
+
+    The tracker's error is anisotropic in the body frame (virtual tank, 48 trials, vs
+    truth: along the body 0.5-1.6 mm std, across it 0.1-0.7 mm); with the noise
+    uncorrelated between the axes of a frame aligned with the body the filter keeps one
+    covariance per axis (twice the cost of the isotropic filter, against four for a
+    per-frame ``Rot(theta_k) diag Rot(theta_k)^T``).  The robot's heading stays within
+    +-10 deg of its mean on these trials, where the two models differ little (a turn of
+    ``delta`` leaks ``sin^2(delta)`` of the along-axis variance into the lateral one: 3 %
+    at 10 deg).
+    """
+    if theta is None:
+        return 0.0
+    th = np.asarray(theta, dtype=float)
+    use = np.asarray(ok, bool) & np.isfinite(th)
+    if not use.any():
+        return 0.0
+    m = np.mean(np.exp(2j * th[use]))
+    return float(0.5 * np.angle(m)) if abs(m) > 0 else 0.0
+
+
+def to_frame(v: np.ndarray, angle: float) -> np.ndarray:
+    """World (x, y) rows -> filter frame (along, lateral) rows, for ``angle`` rad."""
+    c, s = np.cos(angle), np.sin(angle)
+    v = np.asarray(v, dtype=float)
+    return np.stack([c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1]], -1)
+
+
+def from_frame(v: np.ndarray, angle: float) -> np.ndarray:
+    """Filter frame (along, lateral) rows -> world (x, y) rows."""
+    return to_frame(v, -angle)
+
+
+# --------------------------------------------------------------------------------------
 # maximum-likelihood noise fit
 # --------------------------------------------------------------------------------------
-def _robust_noise_var(z: np.ndarray, ok: np.ndarray) -> float:
+def _robust_noise_var(z: np.ndarray, ok: np.ndarray) -> np.ndarray:
     """Start value for the measurement variance from third differences.
 
     For a smooth signal sampled fast, ``d3 = z_k - 3 z_{k-1} + 3 z_{k-2} - z_{k-3}``
     is dominated by white noise of variance ``20 sigma^2``; the MAD makes it robust.
+    One value per axis of ``z``.
     """
-    d3 = []
+    out = np.full(2, 1e-6)
     for a in range(2):
         zz = np.where(ok, z[:, a], np.nan)
         d = zz[3:] - 3 * zz[2:-1] + 3 * zz[1:-2] - zz[:-3]
-        d3.append(d[np.isfinite(d)])
-    d = np.concatenate(d3)
-    if d.size < 5:
-        return 1e-6
-    mad = np.median(np.abs(d - np.median(d))) * 1.4826
-    return float(np.clip(mad**2 / 20.0, BOUNDS["r"][0] * 4, BOUNDS["r"][1] / 4))
+        d = d[np.isfinite(d)]
+        if d.size >= 5:
+            mad = np.median(np.abs(d - np.median(d))) * 1.4826
+            out[a] = mad**2 / 20.0
+    return np.clip(out, BOUNDS["r"][0] * 4, BOUNDS["r"][1] / 4)
 
 
 def position_nll(
@@ -407,7 +495,7 @@ def position_nll(
     ok: np.ndarray,
     dt: np.ndarray,
     drive: Drive,
-    r: float,
+    r: float | np.ndarray,
     q_jerk: float,
     q_harmonic: tuple[float, ...] | np.ndarray,
     *,
@@ -421,14 +509,15 @@ def position_nll(
     Parameters
     ----------
     z : ndarray, shape (N, 2)
-        measurements (NaN allowed where ``~ok``).
+        measurements in the filter frame (:func:`to_frame`; NaN allowed where ``~ok``).
     ok : ndarray of bool, shape (N,)
     dt : ndarray, shape (N,)
         ``t[k] - t[k-1]``.
     drive : Drive
         phasor timing.
     r, q_jerk, q_harmonic
-        noise parameters (see :class:`PositionNoise`).
+        noise parameters (see :class:`PositionNoise`); ``r``: the measurement variance
+        of each filter axis (a scalar: both).
     n_burn : int
         initial updates left out.
     gate : float
@@ -450,8 +539,9 @@ def position_nll(
     zz = np.where(ok[:, None], z, 0.0)
     innov = np.empty((0, 2)) if innovations is None else innovations
     rej = np.empty(0, bool) if rejected is None else rejected
+    rr = np.broadcast_to(np.asarray(r, dtype=float), (2,)).copy()
     nll, n_terms, n_rej = _kernels.position_nll(
-        zz, ok, dt, drive.omega_step, drive.scale, float(r), float(q_jerk), qh, len(qh),
+        zz, ok, dt, drive.omega_step, drive.scale, rr, float(q_jerk), qh, len(qh),
         x0, P0, n_burn, float(gate), MAX_REJECT, innov, rej,
     )
     return nll + n_terms * np.log(2 * np.pi), int(n_terms), int(n_rej)
@@ -462,14 +552,14 @@ def find_outliers(
     ok: np.ndarray,
     dt: np.ndarray,
     drive: Drive,
-    r: float,
+    r: float | np.ndarray,
     q_jerk: float,
     q_harmonic: tuple[float, ...] | np.ndarray,
     *,
     n_burn: int = N_BURN,
 ) -> np.ndarray:
     """Measurements the gate rejects (2-dof NIS > :data:`GATE_NIS`, re-acquiring after
-    :data:`MAX_REJECT` in a row), as a boolean mask."""
+    :data:`MAX_REJECT` in a row), as a boolean mask (``z`` in the filter frame)."""
     rej = np.zeros(len(z), bool)
     position_nll(z, ok, dt, drive, r, q_jerk, q_harmonic, n_burn=n_burn, rejected=rej)
     return rej
@@ -484,13 +574,14 @@ def fit_position_noise(
     n_harm: int = 2,
     n_burn: int = N_BURN,
     start: PositionNoise | None = None,
+    frame_angle: float = 0.0,
 ) -> PositionNoise:
     """Maximum-likelihood measurement and process noise of the position filter.
 
     Minimises the innovation negative log-likelihood over
-    ``theta = log(r, q_jerk, q_harmonic...)`` with L-BFGS-B (finite-difference
-    gradient; a few dozen evaluations of the compiled filter, ~0.3 ms each for
-    600 frames).
+    ``theta = log(r_along, r_lateral, q_jerk, q_harmonic...)`` with L-BFGS-B
+    (finite-difference gradient; a few dozen evaluations of the compiled filter,
+    ~0.5 ms each for 600 frames).
 
     Parameters
     ----------
@@ -508,6 +599,9 @@ def fit_position_noise(
         initial updates left out of the likelihood.
     start : PositionNoise, optional
         warm start (e.g. the fit with one harmonic fewer).
+    frame_angle : float
+        world direction of the filter frame's first axis, rad (:func:`heading_axis`);
+        the measurement noise is fitted per axis of that frame.
 
     Returns
     -------
@@ -521,14 +615,15 @@ def fit_position_noise(
     # amplitude drifts by ~10 um/sqrt(s)); plain CA must absorb the sway as jerk, so it
     # starts much higher.  (Start values matter: the likelihood is flat over decades
     # of a phasor's q, and a start far above its optimum can stop the search early.)
+    z = to_frame(z, frame_angle)
     q0 = [1e-2] if n_harm else [100.0]
     q0 += [Q_HARMONIC_START] * n_harm
-    theta0 = np.log([_robust_noise_var(z, ok), *q0])
+    theta0 = np.log([*_robust_noise_var(z, ok), *q0])
     if start is not None and n_harm >= start.n_harm and (n_harm > 0) == (start.n_harm > 0):
-        known = [start.measurement_std**2, start.q_jerk, *start.q_harmonic]
+        known = [*start.r, start.q_jerk, *start.q_harmonic]
         theta0[: len(known)] = np.log(known)
-    names = ["r", "q_jerk"] + [f"q_harmonic{j + 1}" for j in range(n_harm)]
-    bounds = [BOUNDS["r"], BOUNDS["q_jerk"]] + [BOUNDS["q_harmonic"]] * n_harm
+    names = ["r_along", "r_lateral", "q_jerk"] + [f"q_harmonic{j + 1}" for j in range(n_harm)]
+    bounds = [BOUNDS["r"], BOUNDS["r"], BOUNDS["q_jerk"]] + [BOUNDS["q_harmonic"]] * n_harm
     log_bounds = [(np.log(lo), np.log(hi)) for lo, hi in bounds]
     theta0 = np.clip(theta0, [b[0] for b in log_bounds], [b[1] for b in log_bounds])
     x0, P0 = initial_state(z, ok, n_harm, dt)
@@ -544,8 +639,9 @@ def fit_position_noise(
             n_evals += 1
             p = np.exp(theta)
             val, _, _ = _kernels.position_nll(
-                zz, use, dt, drive.omega_step, drive.scale, p[0], p[1], p[2:].copy(),
-                n_harm, x0, P0, n_burn, np.inf, MAX_REJECT, no_innov, no_rej,
+                zz, use, dt, drive.omega_step, drive.scale, p[:2].copy(), p[2],
+                p[3:].copy(), n_harm, x0, P0, n_burn, np.inf, MAX_REJECT, no_innov,
+                no_rej,
             )
             # scale to O(1) per innovation: better conditioned finite differences
             return val / max(len(z), 1)
@@ -557,7 +653,7 @@ def fit_position_noise(
 
     def outliers(theta: np.ndarray) -> np.ndarray:
         p = np.exp(theta)
-        return find_outliers(z, ok, dt, drive, p[0], p[1], p[2:], n_burn=n_burn)
+        return find_outliers(z, ok, dt, drive, p[:2], p[2], p[3:], n_burn=n_burn)
 
     # outliers are found with the dynamic gate, then removed, and the smooth (gate-free)
     # likelihood is maximised; repeat if the optimum gates a different set
@@ -576,19 +672,28 @@ def fit_position_noise(
         for name, v, (lo, hi) in zip(names, res.x, log_bounds, strict=True)
         if v <= lo + 1e-3 or v >= hi - 1e-3
     )
-    val, n_terms, _ = position_nll(z, use, dt, drive, p[0], p[1], p[2:], n_burn=n_burn,
+    val, n_terms, _ = position_nll(z, use, dt, drive, p[:2], p[2], p[3:], n_burn=n_burn,
                                    gate=np.inf)
     return PositionNoise(
-        measurement_std=float(np.sqrt(p[0])),
-        q_jerk=float(p[1]),
-        q_harmonic=tuple(float(v) for v in p[2:]),
+        measurement_std_along=float(np.sqrt(p[0])),
+        measurement_std_lateral=float(np.sqrt(p[1])),
+        q_jerk=float(p[2]),
+        q_harmonic=tuple(float(v) for v in p[3:]),
         nll=float(val),
         n_terms=n_terms,
         n_evals=n_evals,
         converged=bool(res.success),
         at_bound=at_bound,
         rejected=rejected,
+        frame_angle=float(frame_angle),
     )
+
+
+def _line_statistic(e: np.ndarray, ang: np.ndarray) -> float:
+    """``sum_axes e^T X (X^T X)^{-1} X^T e`` with ``X = [cos ang, sin ang]``."""
+    X = np.column_stack([np.cos(ang), np.sin(ang)])
+    b, *_ = np.linalg.lstsq(X, e, rcond=None)  # (2, 2): component x axis
+    return float(np.sum((X @ b) * e))
 
 
 def harmonic_wald(
@@ -598,6 +703,8 @@ def harmonic_wald(
     drive: Drive,
     noise: PositionNoise,
     harmonic: int,
+    *,
+    t: np.ndarray | None = None,
 ) -> float:
     """Wald statistic of a harmonic ``j`` missing from the model, from its innovations.
 
@@ -606,19 +713,48 @@ def harmonic_wald(
     ``X = [cos(j phase_k), sin(j phase_k)]`` (per axis) gives
     ``W = sum_axes e^T X (X^T X)^{-1} X^T e ~ chi2(4)``; a sway component at ``j f`` that
     the model lacks raises ``W`` by its signal-to-noise ratio.
+
+    With ``t`` (frame times) the statistic is referred to the innovations' own level
+    around ``jf`` instead of the white-noise value: ``W`` is divided by the mean of the
+    same statistic at the side bands ``j phase_k +- 2 pi delta_i t_k``
+    (:data:`HARMONIC_SIDEBANDS`, fractions of the median tail-beat frequency) and
+    multiplied by its white-noise mean, 4.  Coloured innovations (the tracker's error
+    is correlated over 1-4 frames along the body) then cannot pass for a line; under
+    white innovations the ratio is ``4 F(4, 4 K)`` (K side bands), see
+    :data:`HARMONIC_F_THRESHOLD`.
     """
     innov = np.full((len(z), 2), np.nan)
     use = ok if noise.rejected is None else ok & ~noise.rejected
-    position_nll(z, use, dt, drive, noise.measurement_std**2, noise.q_jerk,
+    position_nll(to_frame(z, noise.frame_angle), use, dt, drive, noise.r, noise.q_jerk,
                  noise.q_harmonic, gate=np.inf, innovations=innov)
     use = np.isfinite(innov).all(axis=1)
     if use.sum() < 10:
         return 0.0
-    ang = harmonic * drive.phase[use]
-    X = np.column_stack([np.cos(ang), np.sin(ang)])
-    e = innov[use]
-    b, *_ = np.linalg.lstsq(X, e, rcond=None)  # (2, 2): component x axis
-    return float(np.sum((X @ b) * e))
+    f_med = float(np.median(drive.omega)) / (2 * np.pi)
+    return line_statistic(innov[use], harmonic * drive.phase[use],
+                          None if t is None else np.asarray(t, dtype=float)[use], f_med)
+
+
+def line_statistic(e: np.ndarray, ang: np.ndarray, t: np.ndarray | None = None,
+                   f_ref: float = 1.0) -> float:  # fmt: skip
+    """Statistic of a line at phase ``ang`` in normalised innovations ``e`` (n, 2).
+
+    ``t is None``: the white-noise Wald statistic (chi2(4) without a line).  Else
+    referred to the side bands ``ang +- 2 pi delta f_ref t`` (``delta`` in
+    :data:`HARMONIC_SIDEBANDS`): ``4 W / mean(W_side)``, ``4 F(4, 8 K)`` without a line
+    whatever the innovations' level near the line (see :func:`harmonic_wald`).
+    """
+    w = _line_statistic(e, ang)
+    if t is None:
+        return w
+    side = [_line_statistic(e, ang + sign * 2 * np.pi * frac * f_ref * t)
+            for frac in HARMONIC_SIDEBANDS for sign in (-1.0, 1.0)]
+    return 4.0 * w / max(float(np.mean(side)), 1e-12)
+
+
+def restrict_harmonics(noise: PositionNoise, n_harm: int) -> PositionNoise:
+    """The same noise with only the phasors at f .. ``n_harm`` f (no refit)."""
+    return replace(noise, q_harmonic=noise.q_harmonic[:n_harm])
 
 
 def select_harmonics(
@@ -628,9 +764,12 @@ def select_harmonics(
     drive: Drive,
     *,
     n_min: int = 2,
-    n_max: int = 4,
+    n_max: int = AUTO_MAX_HARMONICS,
+    frame_angle: float = 0.0,
+    t: np.ndarray | None = None,
 ) -> tuple[PositionNoise, list[dict[str, Any]]]:
-    """Fit with ``n_min`` harmonics, then add ``jf`` while the data call for it.
+    """Fit with ``n_max`` harmonics, then drop ``jf`` (top down) where the data do not
+    call for it.
 
     The criterion is the velocity error, not the position likelihood: a phasor at
     ``jf`` is estimated with per-component std ``~ sigma sqrt(2/N)``, which costs
@@ -640,29 +779,39 @@ def select_harmonics(
     ``E[W] = lambda + dof``) when the Wald statistic of :func:`harmonic_wald` exceeds
     ``2 dof = 8`` (Akaike).  A spurious phasor is expensive, though (on a synthetic
     trial without any 3f motion, a chance W = 10.5 raised the vy RMSE from 0.002 to
-    0.007 m/s), so the threshold is the 1 % significance level, 13.3.  (The likelihood
+    0.007 m/s), so the threshold is the 1 % significance level.  (The likelihood
     itself, with its diffuse-prior Occam factor, behaves like BIC and rejects weak
     harmonics that still improve the velocity: with sigma = 1 mm the 3f sway of a
     2.2 Hz beat, 0.14 mm, is such a case.)
+
+    The test of ``jf`` runs on the innovations of the fitted model without its ``jf``
+    phasor (:func:`restrict_harmonics`, same noise otherwise): one filter run instead
+    of a fit per candidate, and a refit only when a phasor is dropped.  (Fitting the
+    smaller model first and adding upwards cost ~340 likelihood evaluations per trial
+    for the f, 2f model alone, which without its 3f phasor wanders over a poor fit.)
 
     Returns
     -------
     noise : PositionNoise
         the selected model's maximum-likelihood noise.
     tests : list of dict
-        ``harmonic, wald, threshold, added`` for each harmonic tested.
+        ``harmonic, wald, threshold, added`` for each harmonic tested (``added``: kept
+        in the model).
     """
-    noise = fit_position_noise(z, ok, dt, drive, n_harm=n_min)
+    noise = fit_position_noise(z, ok, dt, drive, n_harm=n_max, frame_angle=frame_angle)
     tests: list[dict[str, Any]] = []
-    while noise.n_harm < n_max:
-        j = noise.n_harm + 1
-        w = harmonic_wald(z, ok, dt, drive, noise, j)
-        added = w > HARMONIC_WALD_THRESHOLD
-        tests.append({"harmonic": j, "wald": w, "threshold": HARMONIC_WALD_THRESHOLD,
-                      "added": bool(added)})
-        if not added:
+    threshold = HARMONIC_WALD_THRESHOLD if t is None else HARMONIC_F_THRESHOLD
+    while noise.n_harm > n_min:
+        j = noise.n_harm
+        w = harmonic_wald(z, ok, dt, drive, restrict_harmonics(noise, j - 1), j, t=t)
+        keep = w > threshold
+        tests.append({"harmonic": j, "wald": w, "threshold": threshold,
+                      "added": bool(keep)})
+        if keep:
             break
-        noise = fit_position_noise(z, ok, dt, drive, n_harm=j, start=noise)
+        noise = fit_position_noise(z, ok, dt, drive, n_harm=j - 1,
+                                   start=restrict_harmonics(noise, j - 1),
+                                   frame_angle=frame_angle)
     return noise, tests
 
 
@@ -782,7 +931,10 @@ def run_position_filter(
         drive = Drive.none(n)
     d = axis_dim(n_harm)
     D = 2 * d
-    r = noise.measurement_std**2
+    # the filter runs in the noise's frame (along / across the mean heading), where the
+    # measurement noise is uncorrelated; the read-outs are rotated back to the world
+    angle = noise.frame_angle
+    z = to_frame(z, angle)
 
     Fs = np.zeros((n, D, D))
     Qs = np.zeros((n, D, D))
@@ -799,7 +951,7 @@ def run_position_filter(
     kf.H = np.zeros((2, D))
     kf.H[0, :d] = h
     kf.H[1, d:] = h
-    kf.R = np.eye(2) * r
+    kf.R = np.diag(noise.r)
     x0, P0 = initial_state(z, ok, n_harm, dt)
     kf.x = np.concatenate([x0[:, 0], x0[:, 1]])
     kf.P = np.zeros((D, D))
@@ -834,14 +986,22 @@ def run_position_filter(
         [np.stack(readout_rows(wk, n_harm, gk))
          for wk, gk in zip(drive.omega, drive.growth, strict=True)]
     ) if n_harm else np.broadcast_to(np.stack(readout_rows(0.0, 0)), (n, 3, d))
-    out = np.zeros((2, 2, n, 3))  # (mean|std, axis, frame, p|v|a)
+    mean = np.zeros((n, 3, 2))  # (frame, p|v|a, filter axis)
+    cov = np.zeros((n, 3, 2, 2))
     for a in range(2):
         blk = slice(a * d, (a + 1) * d)
-        out[0, a] = np.einsum("nij,nj->ni", J, xs[:, blk])
-        var = np.einsum("nij,njk,nik->ni", J, ps[:, blk, blk], J)
-        out[1, a] = np.sqrt(np.maximum(var, 0.0))
-    pos, vel, acc = (out[0, :, :, i].T.copy() for i in range(3))
-    pos_std, vel_std, acc_std = (out[1, :, :, i].T.copy() for i in range(3))
+        mean[:, :, a] = np.einsum("nij,nj->ni", J, xs[:, blk])
+        for b in range(2):
+            blk_b = slice(b * d, (b + 1) * d)
+            cov[:, :, a, b] = np.einsum("nij,njk,nik->ni", J, ps[:, blk, blk_b], J)
+    # back to world axes: mean Rot m, covariance Rot C Rot^T
+    c, s = np.cos(angle), np.sin(angle)
+    rot = np.array([[c, -s], [s, c]])
+    mean = mean @ rot.T
+    var = np.einsum("ia,nkab,ib->nki", rot, cov, rot)
+    std = np.sqrt(np.maximum(var, 0.0))
+    pos, vel, acc = (mean[:, i].copy() for i in range(3))
+    pos_std, vel_std, acc_std = (std[:, i].copy() for i in range(3))
 
     nis_stats = nis_consistency(nis, 2)
     nis_stats["whiteness"] = whiteness(nu_norm.ravel())
@@ -874,8 +1034,9 @@ def estimate_positions(
     phase: np.ndarray | None = None,
     gain: np.ndarray | None = None,
     n_harm: int | None = None,
-    n_max: int = 4,
+    n_max: int = AUTO_MAX_HARMONICS,
     compare_ca: bool = True,
+    heading: np.ndarray | None = None,
 ) -> PositionEstimate:
     """Fit the noise by maximum likelihood, then filter and smooth.
 
@@ -900,33 +1061,38 @@ def estimate_positions(
         largest number of phasors the selection may use.
     compare_ca : bool
         also fit the plain CA model and report its likelihood (AIC comparison).
+    heading : ndarray, shape (N,), optional
+        tracked heading per frame, rad: the measurement noise is fitted along and
+        across the trial's mean heading (:func:`heading_axis`); ``None``: world axes.
 
     Returns
     -------
     PositionEstimate
     """
     t = np.asarray(t, dtype=float)
+    angle = heading_axis(heading, ok)
     dt = np.concatenate([[0.0], np.diff(t)])
     drive = None
     if f_tail is not None and np.isfinite(f_tail).all() and n_harm != 0:
         drive = Drive.from_tail(t, f_tail, phase, gain)
     tests: list[dict[str, Any]] = []
     if drive is None:
-        noise = fit_position_noise(z, ok, dt, None)
+        noise = fit_position_noise(z, ok, dt, None, frame_angle=angle)
     elif n_harm is None:
-        noise, tests = select_harmonics(z, ok, dt, drive, n_min=min(2, n_max), n_max=n_max)
+        noise, tests = select_harmonics(z, ok, dt, drive, n_min=min(2, n_max), n_max=n_max,
+                                        frame_angle=angle, t=t)
     else:
-        noise = fit_position_noise(z, ok, dt, drive, n_harm=n_harm)
+        noise = fit_position_noise(z, ok, dt, drive, n_harm=n_harm, frame_angle=angle)
     est = run_position_filter(z, ok, dt, noise, drive)
     est.extra["harmonic_tests"] = tests
     if compare_ca and noise.n_harm:
-        ca = fit_position_noise(z, ok, dt, None)
-        k_full = 2 + noise.n_harm
+        ca = fit_position_noise(z, ok, dt, None, frame_angle=angle)
+        k_full = 3 + noise.n_harm
         est.extra["ca_only"] = {
             "nll": ca.nll,
             "measurement_std_m": ca.measurement_std,
             "q_jerk_m2_s5": ca.q_jerk,
             # AIC = 2 k + 2 NLL; positive = the harmonic model is better
-            "delta_aic_vs_harmonic": (2 * 2 + 2 * ca.nll) - (2 * k_full + 2 * noise.nll),
+            "delta_aic_vs_harmonic": (2 * 3 + 2 * ca.nll) - (2 * k_full + 2 * noise.nll),
         }
     return est

@@ -58,6 +58,7 @@ def synthetic_trial(
     joint_amp_deg: tuple[float, float, float] = (26.0, 30.0, 20.0),
     joint_lag_deg: tuple[float, float] = (70.0, 40.0),
     noise_m: float = 1e-3,
+    noise_body_m: tuple[float, float] | None = None,
     heading_noise_rad: float = 0.01,
     n_lost: int = 12,
     gap: tuple[int, int] | None = (150, 5),
@@ -93,6 +94,9 @@ def synthetic_trial(
         phi1 and of phi3 behind phi2, degrees.
     noise_m : float
         std of the Gaussian noise on x0, y0, xt, yt, m.
+    noise_body_m : (float, float), optional
+        ``(along, lateral)``: the noise on x0, y0 instead has these stds along and
+        across the true heading, m (a tracker's error is anisotropic in the body frame).
     heading_noise_rad : float
         std of the noise on theta0, rad.
     n_lost : int
@@ -158,11 +162,19 @@ def synthetic_trial(
             "f_tail": f,
         }
     )
+    # (drawn in the same order with either noise model: same stream for the rest)
+    err = np.c_[rng.standard_normal(n), rng.standard_normal(n)]
+    if noise_body_m is None:
+        err = noise_m * err
+    else:
+        e_a, e_l = noise_body_m[0] * err[:, 0], noise_body_m[1] * err[:, 1]
+        err = np.c_[e_a * np.cos(theta0) - e_l * np.sin(theta0),
+                    e_a * np.sin(theta0) + e_l * np.cos(theta0)]
     meas = pd.DataFrame(
         {
             "t": t,
-            "x0": pos[:, 0] + noise_m * rng.standard_normal(n),
-            "y0": pos[:, 1] + noise_m * rng.standard_normal(n),
+            "x0": pos[:, 0] + err[:, 0],
+            "y0": pos[:, 1] + err[:, 1],
             "theta0": theta0 + heading_noise_rad * rng.standard_normal(n),
             "xt": tip[:, 0] + noise_m * rng.standard_normal(n),
             "yt": tip[:, 1] + noise_m * rng.standard_normal(n),

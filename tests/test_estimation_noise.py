@@ -1,0 +1,102 @@
+"""Tests of the position filter's noise model: anisotropic measurement noise in the
+body frame, the co-rotating likelihood kernel, and the coloured-noise-safe harmonic
+test (pipeline.estimation.position_filter)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.estimation import estimate_trial, synthetic_trial
+from pipeline.estimation import position_filter as pf
+
+ALONG, LATERAL = 1.2e-3, 0.3e-3
+
+
+@pytest.fixture(scope="module")
+def body_noise_trial():
+    # heading 0.3 rad: the body frame is not the world frame
+    return synthetic_trial(seed=3, noise_body_m=(ALONG, LATERAL))
+
+
+def test_anisotropic_noise_recovered(body_noise_trial):
+    """Along / across the body 1.2 / 0.3 mm: both stds and the frame by ML."""
+    res = estimate_trial(body_noise_trial.tracks, trial_id="aniso")
+    noise = res.summary["position"]["noise"]
+    assert noise["measurement_std_along_m"] == pytest.approx(ALONG, rel=0.15)
+    assert noise["measurement_std_lateral_m"] == pytest.approx(LATERAL, rel=0.2)
+    assert noise["frame_angle_rad"] == pytest.approx(0.3, abs=0.02)
+    assert res.summary["position"]["nis"]["consistent"]
+    err = res.states[["vx", "vy"]].to_numpy() - body_noise_trial.truth[["vx", "vy"]].to_numpy()
+    assert np.sqrt(np.mean(err**2, axis=0)).max() < 0.003
+    # the stds are rotated back to the world axes with the estimates
+    z = err / res.states[["vx_std", "vy_std"]].to_numpy()
+    ratio = np.sqrt(np.mean(z**2, axis=0))
+    assert np.all((ratio > 0.5) & (ratio < 2.0)), ratio
+
+
+def test_heading_axis_is_axial():
+    """A head/tail swap (theta + pi) does not move the body axis."""
+    th = np.full(100, 0.4)
+    th[::7] += np.pi
+    assert pf.heading_axis(th, np.ones(100, bool)) == pytest.approx(0.4)
+    assert pf.heading_axis(None, np.ones(100, bool)) == 0.0
+    v = np.array([[0.3, -0.1]])
+    np.testing.assert_allclose(pf.from_frame(pf.to_frame(v, 0.7), 0.7), v)
+
+
+def test_kernel_equals_filterpy_anisotropic_growing_envelope(body_noise_trial):
+    """The co-rotating kernel is the filterpy filter: anisotropic noise in a rotated
+    frame, phasors turning with the tail phase and growing with a CPG start-up."""
+    tr = body_noise_trial.tracks
+    t = tr["t"].to_numpy()
+    dt = np.concatenate([[0.0], np.diff(t)])
+    z = tr[["x0", "y0"]].to_numpy()
+    ok = (tr["quality"] == "ok").to_numpy()
+    f = np.full(len(t), 2.0)
+    gain = np.clip(t / 3.0, 0.05, 1.0)
+    drive = pf.Drive.from_tail(t, f, 2 * np.pi * 2.0 * t, gain)
+    assert (drive.scale != 1.0).any()
+    angle = pf.heading_axis(tr["theta0"].to_numpy(), ok)
+    noise = pf.fit_position_noise(z, ok, dt, drive, n_harm=3, frame_angle=angle)
+    assert noise.measurement_std_along > 2 * noise.measurement_std_lateral
+    est = pf.run_position_filter(z, ok, dt, noise, drive)
+    assert noise.nll == pytest.approx(est.extra["nll_filterpy"], rel=1e-9)
+
+
+def _ar1(rng: np.random.Generator, n: int, rho: float) -> np.ndarray:
+    x = np.zeros(n)
+    w = rng.standard_normal(n)
+    for k in range(1, n):
+        x[k] = rho * x[k - 1] + w[k]
+    return x / x.std()
+
+
+def test_line_statistic_not_fooled_by_coloured_innovations():
+    """Innovations with twice the white level near 4f but no line: the white-noise
+    Wald test finds a "harmonic" often, the side-band referred one at its 1 % level;
+    a real line is still found."""
+    rng = np.random.default_rng(0)
+    fps, n, f = 30.0, 600, 3.0
+    t = np.arange(n) / fps
+    ang = 2 * np.pi * 4 * f * t  # 12 Hz, where AR(1) with rho = -0.6 has ~2x the level
+    white_hits = side_hits = found = 0
+    m = 300
+    for _ in range(m):
+        e = np.c_[_ar1(rng, n, -0.6), _ar1(rng, n, -0.6)]
+        white_hits += pf.line_statistic(e, ang) > pf.HARMONIC_WALD_THRESHOLD
+        side_hits += pf.line_statistic(e, ang, t, f) > pf.HARMONIC_F_THRESHOLD
+        line = 0.35 * np.c_[np.cos(ang + 0.3), np.sin(ang - 0.2)]
+        found += pf.line_statistic(e + line, ang, t, f) > pf.HARMONIC_F_THRESHOLD
+    assert white_hits / m > 0.08
+    assert side_hits / m < 0.03
+    assert found / m > 0.9
+
+
+def test_absent_third_harmonic_is_dropped(body_noise_trial):
+    """The synthetic head has no 3f motion: the fitted 3f phasor is tested and dropped."""
+    res = estimate_trial(body_noise_trial.tracks, trial_id="aniso")
+    tests = res.position.extra["harmonic_tests"]
+    assert [t["harmonic"] for t in tests] == [3]
+    assert not tests[0]["added"]
+    assert res.summary["position"]["model"] == "ca+harmonic(f,2f)"
