@@ -10,22 +10,23 @@ ranking):
   (:mod:`pipeline.gap.core`).  Held out: leave one trial (= one regime: build x xi)
   out, by the linearised refit :func:`pipeline.gap.core.loo_parameters`, then simulated.
 * :class:`WaveCandidate` -- ``wave_disturbance``.  Wall waves have random phases: no
-  deterministic refit can predict them on another trial.  The candidate is therefore a
-  *disturbance model*: per trial, band-limited (0.3-1.3 Hz, below every tail-beat
-  frequency of the robot, 1.4-2.2 Hz) sinusoids times the wall-proximity gain
-  1 + 2 exp(-d / 0.6 m), fitted as nuisance parameters by linear least squares on the
-  null model's residual (the band terms are nearly orthogonal to what the base
-  coefficients change -- the mean and the tail-beat harmonics -- so fitting them after
-  the null refit equals a joint fit).  Held out: within each trial, interleaved 0.4 s
-  blocks (0.15 s), each predicted from a fit to the others, so pure noise is *not*
-  "explained" (the smooth band fit cannot interpolate noise decorrelated within
-  ~0.1 s) while a wave of period >= 0.77 s is.  Its parameter count enters the BIC in full.
+  deterministic refit predicts them on another trial from the drive alone.  Their yaw
+  torque turns the robot (on the virtual tank 60-94 % of the wave's Vy response lies
+  below 0.3 Hz: the swimming direction wanders), and the heading is measured: the
+  candidate rotates the null model's velocity by the cycle-averaged measured-minus-model
+  heading, through a first-order lag (the robot swims where it points: gain 1).  One
+  pooled parameter (the lag), held out like any deterministic candidate; a current or
+  a lens error moves the robot without turning it so, and the two are told apart.
+  (Session 2 modelled the wave as per-trial 0.3-1.3 Hz sinusoids: it found 0 of 6 wave
+  folders, their response being mostly below the band, and it had to be charged for
+  the measurement noise it interpolated.)
 * :class:`CatchAllCandidate` -- the flexible alternative: ridge regression, pooled over
   trials, of the null residual on tail-beat-phase harmonics x (1, speed, f, xi, Ks),
   speed polynomials and the start-up transient, tank position and position x velocity
-  terms; then the per-trial band terms of :class:`WaveCandidate`.  Held out: the ridge
-  trained on the other trials.  When it closes much more of the gap than any named
-  effect the gap is real but "unknown".
+  terms and the measured turn, its penalty chosen by leave-one-trial-out prediction;
+  then per-trial tail-beat harmonics, cross-validated over alternating cycles.  Held
+  out: the ridge trained on the other trials.  When it closes much more of the gap
+  than any named effect the gap is real but "unknown".
 """
 
 from __future__ import annotations
@@ -35,6 +36,8 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+from scipy.ndimage import uniform_filter1d
+from scipy.signal import lfilter
 
 from pipeline.gap.core import (
     DEFAULT_FREQ_REL_STD,
@@ -54,11 +57,9 @@ from pipeline.model.params import FishParams
 #: sizes scanned for the start of an effect fit
 SIZE_SCAN = {"default": (0.3, 1.0, 2.0, 4.0, 8.0, 16.0),
              "camera_distortion": (-4.0, -1.0, 0.5, 2.0, 6.0, 16.0)}
-#: the disturbance band (Hz) and the wall-proximity length scale (m) of the wave model
+#: the wall-wave band (Hz) of the WHERE analysis: below every tail-beat frequency of
+#: the robot (1.4-2.2 Hz)
 BAND_HZ = (0.3, 1.3)
-WALL_LENGTH_M = 0.6
-#: in-trial cross-validation block length (s): > the noise correlation time (~0.08 s)
-CV_BLOCK_S = 0.15
 
 
 def _residuals(exp: Experiment, sim: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -346,18 +347,6 @@ def wall_distance(exp: Experiment) -> np.ndarray:
     return np.maximum(np.minimum.reduce([x, L - x, y, W - y]), 0.0)
 
 
-def band_basis(exp: Experiment, band: tuple[float, float] = BAND_HZ) -> np.ndarray:
-    """(N, 2J) cos/sin at 1/T-spaced frequencies in ``band``, times the wall gain."""
-    t = exp.t - exp.t[0]
-    T = max(float(t[-1]), 1.0)
-    freqs = np.arange(band[0], band[1] + 1e-9, 1.0 / T)
-    gain = 1.0 + 2.0 * np.exp(-wall_distance(exp) / WALL_LENGTH_M)
-    cols = []
-    for f in freqs:
-        cols += [np.cos(2 * np.pi * f * t), np.sin(2 * np.pi * f * t)]
-    return np.stack(cols, axis=1) * gain[:, None]
-
-
 def _ridge(X: np.ndarray, y: np.ndarray, lam: float) -> np.ndarray:
     m = np.isfinite(y) & np.all(np.isfinite(X), axis=1)
     X, y = X[m], y[m]
@@ -366,8 +355,8 @@ def _ridge(X: np.ndarray, y: np.ndarray, lam: float) -> np.ndarray:
                            X.T @ y)
 
 
-#: relative ridge of the per-trial band fit: keeps the 2J x 2J normal matrix of a short
-#: trial well conditioned without shrinking a real wave noticeably
+#: default relative ridge of the per-trial harmonic fit: keeps the normal matrix of a
+#: short trial well conditioned without shrinking a real harmonic noticeably
 BAND_RIDGE = 1e-2
 
 
@@ -375,9 +364,8 @@ def noise_band_fraction(rho: float, band: tuple[float, float] = BAND_HZ,
                         dt: float = 1.0 / 30.0) -> float:
     """Fraction of an AR(1) noise's variance (lag-1 correlation ``rho``) in ``band``.
 
-    The band terms interpolate whatever of the *noise* lies in the band as well as a
-    real wave: that part is predictable within a trial and no evidence of waves.  The
-    diagnosis charges the band models this expected share of the noise floor.
+    The WHERE analysis compares a residual's in-band power with this expected share of
+    the noise floor: correlated noise alone puts this much power in the band.
     """
     w = np.linspace(0.0, np.pi, 4001)
     S = (1 - rho**2) / (1 - 2 * rho * np.cos(w) + rho**2)
@@ -386,82 +374,153 @@ def noise_band_fraction(rho: float, band: tuple[float, float] = BAND_HZ,
     return float(np.trapezoid(S * m, w) / np.trapezoid(S, w))
 
 
-def band_fit(exp: Experiment, r: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
-    """In-sample fit, in-trial cross-validated prediction and parameter count of the band
-    terms for residual ``r`` of trial ``exp``."""
-    X = band_basis(exp)
-    ok = np.isfinite(r)
-    fit_in = np.full(r.shape, np.nan)
-    cv = np.full(r.shape, np.nan)
-    if ok.sum() < 2 * X.shape[1]:
-        return np.zeros_like(r), np.zeros_like(r), 0
-    fit_in[ok] = X[ok] @ _ridge(X[ok], r[ok], BAND_RIDGE)
-    # two folds of alternating short blocks: every gap is short against the band's
-    # shortest period (0.77 s), so the prediction is an interpolation, and the
-    # alternation (period 2 x 0.15 s = 3.3 Hz) is far above the band, so it cannot alias
-    # into it; long or random blocks leave gaps the band basis extrapolates wildly.
-    block = np.floor((exp.t - exp.t[0]) / CV_BLOCK_S).astype(int) % 2
-    for b in (0, 1):
-        tr = ok & (block != b)
-        te = block == b
-        cv[te] = X[te] @ _ridge(X[tr], r[tr], BAND_RIDGE)
-    return np.nan_to_num(fit_in), np.nan_to_num(cv), X.shape[1]
+#: the measured-minus-model heading is averaged over this many tail-beat cycles: the
+#: head yaws at f in the measurement and in the model alike (the difference of those
+#: yaws is model error at f, which the harmonic terms own); a disturbance that turns
+#: the robot acts on longer time scales
+HEADING_AVERAGE_CYCLES = 1.0
+#: time constants (s) tried for the lag of the swimming direction behind a turned
+#: heading (the body's sideslip relaxes through lateral drag and added mass)
+TURN_LAGS_S = (0.0, 0.1, 0.2, 0.4, 0.8)
+
+
+def heading_deviation(exp: Experiment, sim: dict[str, np.ndarray]) -> np.ndarray | None:
+    """Cycle-averaged measured minus simulated heading (rad), or None without a heading.
+
+    A disturbance that turns the robot (wall waves on the yaw, paper section 4) shows in
+    the measured heading; an effect that moves it without turning it (a current, a lens
+    error) does not.  This is what separates the two in a Vy residual.
+    """
+    if exp.heading is None or "theta0" not in sim:
+        return None
+    d = np.asarray(exp.heading, float) - np.asarray(sim["theta0"], float)
+    ok = np.isfinite(d)
+    if ok.sum() < 3:
+        return None
+    d = np.interp(np.arange(d.size), np.flatnonzero(ok), d[ok])
+    d -= 2 * np.pi * np.round(np.median(d) / (2 * np.pi))
+    n = max(1, int(round(HEADING_AVERAGE_CYCLES / (exp.tail_beat_frequency * exp.dt))))
+    n = min(n | 1, d.size)  # odd: a centred window (an even one lags by half a sample)
+    return uniform_filter1d(d, size=n, mode="nearest")
+
+
+def _lagged(x: np.ndarray, tau: float, dt: float) -> np.ndarray:
+    """First-order lag (time constant ``tau``) of ``x``, started at its first value."""
+    if tau <= 0:
+        return x
+    a = math.exp(-dt / tau)
+    return lfilter([1 - a], [1, -a], x, zi=[a * x[0]])[0]
+
+
+def turn_regressor(exp: Experiment, sim: dict[str, np.ndarray], tau: float
+                   ) -> dict[str, np.ndarray] | None:
+    """Velocity change per unit gain when the swimming direction follows the measured
+    turn: (-vy, vx) of the model times the lagged heading deviation (small angles)."""
+    d = heading_deviation(exp, sim)
+    if d is None:
+        return None
+    d = _lagged(d, tau, exp.dt)
+    return {"vx": -np.nan_to_num(sim["vy"]) * d, "vy": np.nan_to_num(sim["vx"]) * d}
 
 
 class WaveCandidate(_Candidate):
-    """``wave_disturbance`` as a per-trial band-limited disturbance on the null model.
+    """``wave_disturbance`` as a disturbance that turns the robot, seen in its heading.
+
+    Wall waves have random phases: no deterministic refit predicts them on another
+    trial from the drive alone.  But the yaw torque they exert turns the robot, and
+    the heading is measured: the swimming direction then follows the measured
+    heading's deviation from the model's, ``dv = g (R(psi_lag) - I) v_model`` with
+    ``psi_lag`` that deviation (cycle-averaged, :func:`heading_deviation`) through a
+    first-order lag.  The lag is a pooled parameter, fitted by least squares on the
+    null's residuals of the trials the null was fitted on; held out: fitted without
+    the trial (those trials) or on all of them (the others).  The gain is 1 -- a turned
+    robot swims where it points -- unless ``fit_gain``: fitted, it is 1.03-1.05 on the
+    virtual tank's wave folders, but 1.8 on a current's (a cross-flow also weathervanes
+    the robot, while the drift, not the turn, moves it sideways), and a free gain let
+    the turn model take 0.6 of a current's gap.  A current or a lens error moves the
+    robot without turning it as the turn predicts, so this candidate cannot take their
+    Vy residual.
 
     Parameters
     ----------
     base : a fitted null :class:`PhysicsCandidate`
+    fit_gain : keyword-only; fit the gain (one more parameter) instead of 1
 
     Attributes
     ----------
+    gain_, lag_s_ : the gain (1 unless fitted) and the fitted lag
     insample_residuals_, heldout_residuals_ : trial id -> {signal: residual}
-    n_params_ : the base's plus every band coefficient of every trial and signal
-    amplitude_ : trial id -> RMS of the fitted band response per signal (m/s)
+    n_params_ : the base's plus 1 (the lag; 2 with ``fit_gain``)
+    amplitude_ : trial id -> RMS of the fitted turn response per signal (m/s)
     """
 
     name = "wave_disturbance"
 
-    def __init__(self, base: PhysicsCandidate) -> None:
+    def __init__(self, base: PhysicsCandidate, *, fit_gain: bool = False) -> None:
         self.base = base
+        self.fit_gain = fit_gain
+
+    def _fit_gain(self, regs: list[dict[str, np.ndarray]], res: list[dict[str, np.ndarray]]
+                  ) -> tuple[float, float]:
+        num = den = sse0 = 0.0
+        for a, r in zip(regs, res, strict=True):
+            for s in SIGNALS:
+                m = np.isfinite(r[s])
+                num += float(a[s][m] @ r[s][m])
+                den += float(a[s][m] @ a[s][m])
+                sse0 += float(r[s][m] @ r[s][m])
+        g = (num / den if den > 0 else 0.0) if self.fit_gain else 1.0
+        return g, sse0 - 2 * g * num + g * g * den  # gain and the SSE at it
 
     def fit(self, experiments: Sequence[Experiment]) -> WaveCandidate:
-        self.insample_residuals_, self.heldout_residuals_ = {}, {}
-        self.amplitude_ = {}
-        n_band = 0
-        # parameters the BIC charges: the band terms of the trials the base was fitted on
-        # (the BIC compares in-sample fits on those trials)
-        fitted = set(getattr(self.base, "trial_ids_", None)
-                     or [e.trial_id for e in experiments])
-        for e in experiments:
+        exps = list(experiments)
+        base = self.base
+        fitted = set(getattr(base, "trial_ids_", None) or [e.trial_id for e in exps])
+        regs = {tau: {e.trial_id: turn_regressor(e, base.predictions_[e.trial_id], tau)
+                      for e in exps} for tau in TURN_LAGS_S}
+        usable = [e for e in exps if regs[0.0][e.trial_id] is not None]
+        train = [e for e in usable if e.trial_id in fitted]
+
+        def solve(trials):
+            best = (math.inf, 0.0, 0.0)
+            for tau in TURN_LAGS_S:
+                g, sse = self._fit_gain([regs[tau][e.trial_id] for e in trials],
+                                        [base.insample_residuals_[e.trial_id] for e in trials])
+                if sse < best[0]:
+                    best = (sse, g, tau)
+            return best[1], best[2]
+
+        self.gain_, self.lag_s_ = solve(train) if train else (0.0, 0.0)
+        self.insample_residuals_, self.heldout_residuals_, self.amplitude_ = {}, {}, {}
+        for e in exps:
             tid = e.trial_id
-            ins, ho, amp = {}, {}, {}
-            for s in SIGNALS:
-                r_in = self.base.insample_residuals_[tid][s]
-                r_ho = self.base.heldout_residuals_[tid][s]
-                f_in, _, k = band_fit(e, r_in)
-                _, cv_ho, _ = band_fit(e, r_ho)
-                ins[s] = r_in - f_in
-                ho[s] = r_ho - cv_ho
-                amp[s] = float(np.sqrt(np.mean(f_in**2)))
-                n_band += k if tid in fitted else 0
-            self.insample_residuals_[tid] = ins
-            self.heldout_residuals_[tid] = ho
-            self.amplitude_[tid] = amp
-        self.n_params_ = self.base.n_params_ + n_band
-        self.coefficients_ = self.base.coefficients_
+            r_in, r_ho = base.insample_residuals_[tid], base.heldout_residuals_[tid]
+            if regs[0.0][tid] is None:  # no measured heading: nothing to predict with
+                self.insample_residuals_[tid] = dict(r_in)
+                self.heldout_residuals_[tid] = dict(r_ho)
+                self.amplitude_[tid] = dict.fromkeys(SIGNALS, 0.0)
+                continue
+            a = regs[self.lag_s_][tid]
+            others = [o for o in train if o.trial_id != tid]
+            g_o, tau_o = (solve(others) if tid in fitted and others
+                          else (self.gain_, self.lag_s_))
+            a_o = regs[tau_o][tid]
+            self.insample_residuals_[tid] = {s: r_in[s] - self.gain_ * a[s] for s in SIGNALS}
+            self.heldout_residuals_[tid] = {s: r_ho[s] - g_o * a_o[s] for s in SIGNALS}
+            self.amplitude_[tid] = {s: float(np.sqrt(np.mean((self.gain_ * a[s]) ** 2)))
+                                    for s in SIGNALS}
+        self.n_params_ = base.n_params_ + 1 + int(self.fit_gain)
+        self.coefficients_ = base.coefficients_
         self.size_ = None
         return self
 
     def predict(self, experiment: Experiment) -> dict[str, np.ndarray]:
-        """Null prediction plus the band response fitted to this trial's residual."""
+        """Null prediction plus the velocity change of the measured turn."""
         sim = dict(self.base.predict(experiment))
-        for s in SIGNALS:
-            r = experiment.outputs[s] - sim[s]
-            f_in, _, _ = band_fit(experiment, r)
-            sim[s] = sim[s] + f_in
+        a = turn_regressor(experiment, sim, self.lag_s_)
+        if a is not None:
+            for s in SIGNALS:
+                sim[s] = sim[s] + self.gain_ * a[s]
         return sim
 
 
@@ -499,30 +558,58 @@ def catchall_features(exp: Experiment, sim: dict[str, np.ndarray]) -> np.ndarray
             cols += [c * m, s * m]
     for pos in (xn, yn, xn * xn, yn * yn, xn * yn):
         cols += [pos, pos * vx / 0.3, pos * vy / 0.3]
+    # a turn seen in the measured heading (slow, whatever turned the robot), at two lags
+    for tau in (0.0, 0.4):
+        a = turn_regressor(exp, sim, tau)
+        if a is not None:
+            cols += [a["vx"], a["vy"]]
+        else:
+            cols += [np.zeros_like(t), np.zeros_like(t)]
     X = np.stack([np.broadcast_to(np.asarray(c, float), t.shape) for c in cols], axis=1)
     return np.nan_to_num(X)
 
 
-#: ridge penalties tried (relative to the mean eigenvalue); chosen by GCV on the training data
-RIDGE_GRID = (1e-4, 1e-3, 1e-2, 1e-1, 1.0)
+#: ridge penalties tried (relative to the mean eigenvalue of X'X); chosen by
+#: leave-one-trial-out prediction on the training trials -- GCV, which treats the
+#: correlated samples of a trial as independent, chose penalties that fitted one
+#: trial's noise and predicted the next trial worse than the null
+RIDGE_GRID = tuple(10.0 ** np.arange(-4.0, 3.01, 0.5))
 
 
-def _ridge_gcv(X: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, float, float]:
-    """Ridge coefficients, penalty and effective degrees of freedom by GCV."""
-    m = np.isfinite(y)
-    X, y = X[m], y[m]
-    U, s, Vt = np.linalg.svd(X, full_matrices=False)
-    uy = U.T @ y
-    scale = np.mean(s**2)
-    best = None
+def _ridge_solve(X: np.ndarray, y: np.ndarray, lam: float) -> tuple[np.ndarray, float]:
+    """Ridge coefficients and effective degrees of freedom at relative penalty ``lam``."""
+    A = X.T @ X
+    scale = np.trace(A) / max(A.shape[0], 1)
+    M = A + lam * scale * np.eye(A.shape[0])
+    beta = np.linalg.solve(M, X.T @ y)
+    dof = float(np.trace(np.linalg.solve(M, A)))
+    return beta, dof
+
+
+def _ridge_loto(Xs: list[np.ndarray], ys: list[np.ndarray], Xh: list[np.ndarray],
+                yh: list[np.ndarray]) -> float:
+    """Penalty of :data:`RIDGE_GRID` with the least leave-one-trial-out error.
+
+    ``Xs, ys``: each training trial's features and in-sample target; ``Xh, yh``: the
+    same trials' features and held-out target (what the left-out trial is scored on).
+    """
+    if len(Xs) < 2:
+        return RIDGE_GRID[len(RIDGE_GRID) // 2]
+    A = [X.T @ X for X in Xs]
+    b = [X.T @ y for X, y in zip(Xs, ys, strict=True)]
+    A_all, b_all = sum(A), sum(b)
+    best = (math.inf, RIDGE_GRID[0])
     for lam in RIDGE_GRID:
-        d = s**2 / (s**2 + lam * scale)
-        dof = float(d.sum())
-        resid = y - U @ (d * uy)
-        gcv = float(resid @ resid) / max(y.size * (1 - dof / y.size) ** 2, 1e-300)
-        if best is None or gcv < best[0]:
-            best = (gcv, lam, dof, Vt.T @ (d / np.where(s > 0, s, 1.0) * uy))
-    return best[3], best[1], best[2]
+        sse = 0.0
+        for k in range(len(Xs)):
+            Ak = A_all - A[k]
+            scale = np.trace(Ak) / max(Ak.shape[0], 1)
+            beta = np.linalg.solve(Ak + lam * scale * np.eye(Ak.shape[0]), b_all - b[k])
+            r = yh[k] - Xh[k] @ beta
+            sse += float(r @ r)
+        if sse < best[0]:
+            best = (sse, lam)
+    return best[1]
 
 
 def harmonic_basis(exp: Experiment, sim: dict[str, np.ndarray]) -> np.ndarray:
@@ -539,12 +626,20 @@ def harmonic_basis(exp: Experiment, sim: dict[str, np.ndarray]) -> np.ndarray:
     return np.stack([np.broadcast_to(np.asarray(c, float), t.shape) for c in cols], axis=1)
 
 
-def harmonic_fit(exp: Experiment, r: np.ndarray, sim: dict[str, np.ndarray]
-                 ) -> tuple[np.ndarray, np.ndarray, int]:
+#: relative ridge penalties tried for the per-trial harmonic terms of the catch-all,
+#: chosen by their in-trial cross-validated error pooled over the training trials: at
+#: the smallest, the 15 terms of a 10 s trial add ~10 % of the noise variance to its
+#: held-out residual where the trial has nothing at the harmonics
+HARMONIC_PENALTIES = (1e-2, 1e-1, 1.0, 10.0, 100.0)
+
+
+def harmonic_fit(exp: Experiment, r: np.ndarray, sim: dict[str, np.ndarray], *,
+                 penalty: float = BAND_RIDGE) -> tuple[np.ndarray, np.ndarray, int]:
     """In-sample fit, in-trial CV prediction and parameter count of the harmonic terms.
 
     CV folds alternate whole tail-beat cycles: the fold pattern's period (two cycles,
-    f/2) is not in the harmonic basis, so it cannot alias into it.
+    f/2) is not in the harmonic basis, so it cannot alias into it.  ``penalty`` is the
+    ridge penalty relative to the mean eigenvalue of the normal matrix.
     """
     X = harmonic_basis(exp, sim)
     ok = np.isfinite(r)
@@ -552,16 +647,26 @@ def harmonic_fit(exp: Experiment, r: np.ndarray, sim: dict[str, np.ndarray]
     cv = np.zeros_like(r)
     if ok.sum() < 3 * X.shape[1]:
         return fit_in, cv, 0
-    fit_in[ok] = X[ok] @ _ridge(X[ok], r[ok], BAND_RIDGE)
+    fit_in[ok] = X[ok] @ _ridge(X[ok], r[ok], penalty)
     cyc = np.floor((exp.t - exp.t[0]) * exp.tail_beat_frequency).astype(int) % 2
     for b in (0, 1):
         tr, te = ok & (cyc != b), cyc == b
-        cv[te] = X[te] @ _ridge(X[tr], r[tr], BAND_RIDGE)
+        cv[te] = X[te] @ _ridge(X[tr], r[tr], penalty)
     return fit_in, cv, X.shape[1]
 
 
 class CatchAllCandidate(_Candidate):
-    """Flexible residual model: pooled ridge on phase/speed/position features + band terms.
+    """Flexible residual model: pooled ridge on phase/speed/position/turn features, plus
+    per-trial tail-beat harmonics.
+
+    The ridge (features :func:`catchall_features`) is trained on the trials the null
+    was fitted on, its penalty chosen by leave-one-trial-out prediction; held out, a
+    trial is predicted by the ridge trained without it.  The per-trial harmonic terms
+    (:func:`harmonic_fit`) take what differs from trial to trial at the tail-beat
+    harmonics (a resonance of the passive joint near one omega); held out, they are
+    cross-validated over alternating cycles, which pure noise does not survive.  No
+    free per-trial band terms: they would interpolate the measurement noise's own low
+    frequencies and must be charged for it (the charge swamped moderate effects).
 
     Parameters
     ----------
@@ -569,9 +674,11 @@ class CatchAllCandidate(_Candidate):
 
     Attributes
     ----------
-    coef_ : signal -> ridge coefficients (all trials)
+    coef_ : signal -> ridge coefficients (training trials)
+    penalty_ : signal -> chosen relative ridge penalty
+    harmonic_penalty_ : signal -> chosen relative penalty of the per-trial harmonics
     dof_ : signal -> effective degrees of freedom of the ridge
-    insample_residuals_, heldout_residuals_, n_params_
+    insample_residuals_, heldout_residuals_, ridge_residuals_, n_params_
     """
 
     name = "catch_all"
@@ -581,54 +688,75 @@ class CatchAllCandidate(_Candidate):
 
     def fit(self, experiments: Sequence[Experiment]) -> CatchAllCandidate:
         exps = list(experiments)
-        feats = {e.trial_id: catchall_features(e, self.base.predictions_[e.trial_id])
+        base = self.base
+        feats = {e.trial_id: catchall_features(e, base.predictions_[e.trial_id])
                  for e in exps}
-        self.coef_, self.dof_ = {}, {}
+        self.coef_, self.dof_, self.penalty_, self.harmonic_penalty_ = {}, {}, {}, {}
         self.ridge_residuals_: dict[str, dict[str, np.ndarray]] = {}
         self.insample_residuals_ = {e.trial_id: {} for e in exps}
         self.heldout_residuals_ = {e.trial_id: {} for e in exps}
-        n_par = self.base.n_params_
+        n_par = base.n_params_
         # the ridge learns only from the trials the base was fitted on; the others (see
         # PhysicsCandidate.evaluate_heldout) are held out from it as well
-        fitted = set(getattr(self.base, "trial_ids_", None) or [e.trial_id for e in exps])
+        fitted = set(getattr(base, "trial_ids_", None) or [e.trial_id for e in exps])
         train = [e for e in exps if e.trial_id in fitted]
+
+        def finite(e, res, s):
+            y = res[e.trial_id][s]
+            m = np.isfinite(y)
+            return feats[e.trial_id][m], y[m]
+
         for s in SIGNALS:
-            X = np.concatenate([feats[e.trial_id] for e in train])
-            y = np.concatenate([self.base.insample_residuals_[e.trial_id][s] for e in train])
-            beta, _, dof = _ridge_gcv(X, y)
-            self.coef_[s], self.dof_[s] = beta, dof
+            ins = [finite(e, base.insample_residuals_, s) for e in train]
+            hos = [finite(e, base.heldout_residuals_, s) for e in train]
+            lam = _ridge_loto([a for a, _ in ins], [b for _, b in ins],
+                              [a for a, _ in hos], [b for _, b in hos])
+            X = np.concatenate([a for a, _ in ins])
+            y = np.concatenate([b for _, b in ins])
+            beta, dof = _ridge_solve(X, y, lam)
+            self.coef_[s], self.dof_[s], self.penalty_[s] = beta, dof, lam
             n_par += dof
+            r_ridge = {e.trial_id: base.insample_residuals_[e.trial_id][s]
+                       - feats[e.trial_id] @ beta for e in exps}
+
+            def harmonic_cv_sse(pen, s=s, r_ridge=r_ridge):
+                sse = 0.0
+                for e in train:
+                    r = r_ridge[e.trial_id]
+                    _, cv, _ = harmonic_fit(e, r, base.predictions_[e.trial_id], penalty=pen)
+                    d = (r - cv)[np.isfinite(r)]
+                    sse += float(d @ d)
+                return sse
+
+            pen_h = min(HARMONIC_PENALTIES, key=harmonic_cv_sse)
+            self.harmonic_penalty_[s] = pen_h
             for e in exps:
                 tid = e.trial_id
-                r_in = self.base.insample_residuals_[tid][s] - feats[tid] @ beta
+                F = feats[tid]
+                sim = base.predictions_[tid]
+                r_in = r_ridge[tid]
                 self.ridge_residuals_.setdefault(tid, {})[s] = r_in
-                sim = self.base.predictions_[tid]
-                h_in, _, nh = harmonic_fit(e, r_in, sim)
-                f_in, _, nb = band_fit(e, r_in - h_in)
-                self.insample_residuals_[tid][s] = r_in - h_in - f_in
+                h_in, _, nh = harmonic_fit(e, r_in, sim, penalty=pen_h)
+                self.insample_residuals_[tid][s] = r_in - h_in
                 if tid in fitted:
-                    n_par += nb + nh
-                # held out: ridge trained on the other (fitted) trials, applied to this one
-                others = [o for o in train if o.trial_id != tid]
-                if tid not in fitted:
-                    b_o = beta
-                elif others:
-                    Xo = np.concatenate([feats[o.trial_id] for o in others])
-                    yo = np.concatenate([self.base.insample_residuals_[o.trial_id][s]
-                                         for o in others])
-                    b_o, _, _ = _ridge_gcv(Xo, yo)
+                    n_par += nh
+                    k = [o.trial_id for o in train].index(tid)
+                    Xo = np.concatenate([a for j, (a, _) in enumerate(ins) if j != k])
+                    yo = np.concatenate([b for j, (_, b) in enumerate(ins) if j != k])
+                    b_o = _ridge_solve(Xo, yo, lam)[0] if yo.size else beta
                 else:
                     b_o = beta
-                r_ho = self.base.heldout_residuals_[tid][s] - feats[tid] @ b_o
-                _, cv_h, _ = harmonic_fit(e, r_ho, sim)
-                _, cv, _ = band_fit(e, r_ho - cv_h)
-                self.heldout_residuals_[tid][s] = r_ho - cv_h - cv
+                r_ho = base.heldout_residuals_[tid][s] - F @ b_o
+                _, cv_h, _ = harmonic_fit(e, r_ho, sim, penalty=pen_h)
+                self.heldout_residuals_[tid][s] = r_ho - cv_h
         self.n_params_ = n_par
-        self.coefficients_ = self.base.coefficients_
+        self.coefficients_ = base.coefficients_
         self.size_ = None
         return self
 
     def predict(self, experiment: Experiment) -> dict[str, np.ndarray]:
+        """Null prediction plus the pooled ridge (the per-trial harmonics need the
+        trial's own residual and are not part of a prediction)."""
         sim = dict(self.base.predict(experiment))
         X = catchall_features(experiment, sim)
         for s in SIGNALS:
@@ -656,14 +784,17 @@ def describe(candidate: Any) -> dict[str, Any]:
         out["frequency_correction"] = candidate.frequency_correction_
         out["n_simulations"] = candidate.fit_.n_simulations
     elif isinstance(candidate, WaveCandidate):
-        out["band_hz"] = list(BAND_HZ)
-        out["wall_length_m"] = WALL_LENGTH_M
-        out["band_rms"] = candidate.amplitude_
+        out["turn_gain"] = candidate.gain_
+        out["turn_lag_s"] = candidate.lag_s_
+        out["turn_rms"] = candidate.amplitude_
     elif isinstance(candidate, CatchAllCandidate):
         out["ridge_dof"] = candidate.dof_
+        out["ridge_penalty"] = candidate.penalty_
+        out["harmonic_penalty"] = candidate.harmonic_penalty_
     out["n_params"] = candidate.n_params_
     return out
 
 
 __all__ = ["CatchAllCandidate", "PhysicsCandidate", "WaveCandidate", "DEFAULT_FREQ_REL_STD",
-           "band_fit", "catchall_features", "describe", "wall_distance"]
+           "catchall_features", "describe", "heading_deviation", "turn_regressor",
+           "wall_distance"]

@@ -95,7 +95,7 @@ def _freq_prior(states_dir: Path, exps) -> list[float]:
 def _experiment_content(e) -> list:
     """What of an experiment the diagnosis reads (not its file times or headers)."""
     return [e.trial_id, e.joint, e.ks_gmm_per_deg, e.xi_deg, e.tail_beat_frequency,
-            e.omega, list(e.initial_pose), e.t, e.outputs, e.stds, e.role]
+            e.omega, list(e.initial_pose), e.t, e.outputs, e.stds, e.role, e.heading]
 
 
 def main(argv: Sequence[str] | None = None) -> int:

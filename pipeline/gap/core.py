@@ -179,6 +179,8 @@ def rotate_outputs(exp: Experiment, out: dict[str, np.ndarray], heading: float) 
     out["x0"], out["y0"] = x0 + c * dx - s_ * dy, y0 + s_ * dx + c * dy
     vx, vy = out["vx"], out["vy"]
     out["vx"], out["vy"] = c * vx - s_ * vy, s_ * vx + c * vy
+    if "theta0" in out:
+        out["theta0"] = out["theta0"] + heading
 
 
 def simulate_candidate(

@@ -22,8 +22,8 @@
 Verdict rule (:func:`verdict_rule`): a candidate *beats the null beyond noise* when its
 held-out mean-square error is lower on the pooled trials by at least
 :data:`MIN_REL_IMPROVEMENT`, the per-trial improvements are consistent
-(t > :data:`T_CRIT`, or ΔBIC < :data:`STRONG_BIC`), it closes at least
-:data:`MIN_GAP_CLOSED` of the gap, and (for a
+(t > :data:`T_CRIT` on the per-trial log MSE ratios, or ΔBIC < :data:`STRONG_BIC`),
+it closes at least :data:`MIN_GAP_CLOSED` of the gap, and (for a
 deterministic candidate) its ΔBIC is negative.  None beats it: "none".  The catch-all
 beats it and closes :data:`UNKNOWN_MARGIN` more of the gap than the best named effect
 (or no named effect beats it): "unknown".  Otherwise the best named effect by
@@ -46,7 +46,6 @@ from pipeline.gap.candidates import (
     WaveCandidate,
     describe,
     lag1,
-    noise_band_fraction,
 )
 from pipeline.gap.core import DEFAULT_FREQ_REL_STD, SIGNALS, camera_applicable
 from pipeline.identification.experiment import Experiment
@@ -277,7 +276,12 @@ def verdict_rule(
     for c in names:
         if c == "null":
             continue
-        d = m_null - mse_k(ho[c])
+        # per-trial improvement as a log MSE ratio: scale-free, so one trial with a large
+        # gap (the passive joint's resonance near one omega) neither makes a candidate
+        # that helps on every trial look inconsistent nor carries one that helps only
+        # there (raw MSE differences made a catch-all that closed 80 % on each of 8
+        # trials fail at t = 1.45)
+        d = np.log(m_null) - np.log(np.maximum(mse_k(ho[c]), 1e-300))
         k = d.size
         tstat = (float(d.mean() / (d.std(ddof=1) / math.sqrt(k))) if k > 1 and d.std(ddof=1) > 0
                  else (math.inf if d.mean() > 0 else -math.inf))
@@ -333,14 +337,6 @@ def summarise(cands: dict[str, Any], ctx: dict[str, Any], *, exclude: Sequence[s
     ridge_res = getattr(cands.get("catch_all"), "ridge_residuals_", None)
     ref_res = ridge_res or null.insample_residuals_
     rho = np.array([np.mean([lag1(ref_res[t][s]) for s in SIGNALS]) for t in ids])
-    # band models: charge them the noise's expected in-band share (see
-    # candidates.noise_band_fraction) -- what they would "explain" of pure noise
-    frac = np.array([noise_band_fraction(r, dt=e.dt) for r, e in zip(rho, exps, strict=True)])
-    for c in ("wave_disturbance", "catch_all"):
-        if c in ho:
-            for s in SIGNALS:
-                var = np.array([floor["per_trial"][t][s] ** 2 for t in ids])
-                ho[c][f"sse_{s}"] = ho[c][f"sse_{s}"] + ho[c][f"n_{s}"] * var * frac
     # effective sample size of correlated residuals: N_eff = N (1 - rho) / (1 + rho)
     n_k = (ins["null"]["n_vx"] + ins["null"]["n_vy"])[fit_idx]
     n_eff = float(np.sum(n_k * (1 - rho[fit_idx]) / (1 + rho[fit_idx])))
@@ -437,9 +433,7 @@ def summarise(cands: dict[str, Any], ctx: dict[str, Any], *, exclude: Sequence[s
         },
         "noise_floor": floor,
         "effective_sample_size": {"n": float(n_k.sum()), "n_eff": n_eff,
-                                  "lag1_per_trial": dict(zip(ids, rho.tolist(), strict=True)),
-                                  "noise_band_fraction": dict(zip(ids, frac.tolist(),
-                                                                  strict=True))},
+                                  "lag1_per_trial": dict(zip(ids, rho.tolist(), strict=True))},
         "refit_coefficients": refit,
         "base_identifiable": list(base_identifiable),
         "ranking": ranking,

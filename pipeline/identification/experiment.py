@@ -43,6 +43,8 @@ class Experiment:
     initial_pose : (x0, y0, theta0) at t = 0
     role : "identification" or "validation"
     omega : the robot's CPG setting (for reporting)
+    heading : (N,) measured head heading theta0, rad, unwrapped (None when the states
+        have none); not fitted, but the gap stage compares it with the model's
     """
 
     trial_id: str
@@ -57,6 +59,7 @@ class Experiment:
     role: str = "validation"
     omega: float = float("nan")
     extra: dict = field(default_factory=dict)
+    heading: np.ndarray | None = None
 
     @property
     def dt(self) -> float:
@@ -72,6 +75,17 @@ def _heading_from_track(x: np.ndarray, y: np.ndarray, t: np.ndarray) -> float:
     # displacement is the heading to within the start-up yaw transient
     m = t <= t[0] + 2.0
     return math.atan2(y[m][-1] - y[m][0], x[m][-1] - x[m][0])
+
+
+def _measured_heading(df: pd.DataFrame, t: np.ndarray) -> np.ndarray | None:
+    """Unwrapped theta0 column, NaNs (lost frames) interpolated; None without one."""
+    if "theta0" not in df:
+        return None
+    th = df.theta0.to_numpy(float)
+    ok = np.isfinite(th)
+    if ok.sum() < 2:
+        return None
+    return np.interp(t, t[ok], np.unwrap(th[ok]))
 
 
 def experiment_from_frames(
@@ -119,6 +133,7 @@ def experiment_from_frames(
             "x0": df.x0_std.to_numpy(float), "y0": df.y0_std.to_numpy(float),
             "v": np.asarray(sv, float)}
     return Experiment(
+        heading=_measured_heading(df, t),
         trial_id=sidecar.trial_id,
         joint=sidecar.joint,
         ks_gmm_per_deg=sidecar.ks_gmm_per_deg,

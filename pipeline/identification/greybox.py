@@ -79,7 +79,10 @@ def simulate_experiment(
     )
     out = {}
     n_ok = res.t.size
-    sig = {"vx": res.vx, "vy": res.vy, "x0": res.x0, "y0": res.y0, "v": res.speed}
+    # theta0 (the head heading) is not fitted by the identification, but the gap stage
+    # compares it with the measured heading (a disturbance turning the fish)
+    sig = {"vx": res.vx, "vy": res.vy, "x0": res.x0, "y0": res.y0, "v": res.speed,
+           "theta0": res.theta0}
     for name, y in sig.items():
         if n_ok >= 2:
             v = np.interp(exp.t, res.t, y, right=np.nan)

@@ -1,0 +1,180 @@
+"""Gap candidates without simulations: the turn model of the wave, the catch-all's
+penalty choice, the verdict's consistency statistic, the measured heading."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from pipeline.gap.core import SIGNALS
+from pipeline.identification.experiment import Experiment
+
+DT = 1 / 30.0
+F_TAIL = 1.9
+
+
+def _experiment(tid: str, n: int = 300, heading: np.ndarray | None = None,
+                joint: str = "JN1") -> Experiment:
+    t = np.arange(n) * DT
+    z = np.zeros(n)
+    return Experiment(trial_id=tid, joint=joint, ks_gmm_per_deg=100.0, xi_deg=40.0,
+                      tail_beat_frequency=F_TAIL, t=t,
+                      outputs={"vx": z.copy(), "vy": z.copy(), "x0": 1.0 + 0.2 * t,
+                               "y0": np.full(n, 2.0), "v": z.copy()},
+                      stds={s: np.full(n, 0.004) for s in ("vx", "vy", "x0", "y0", "v")},
+                      initial_pose=(1.0, 2.0, 0.0), heading=heading)
+
+
+class _Null:
+    """A fitted null's attributes, as the wave and catch-all candidates read them."""
+
+    def __init__(self, exps, sims, fitted):
+        self.trial_ids_ = list(fitted)
+        self.predictions_ = sims
+        self.insample_residuals_ = {e.trial_id: {s: e.outputs[s] - sims[e.trial_id][s]
+                                                 for s in SIGNALS} for e in exps}
+        self.heldout_residuals_ = {k: {s: v.copy() for s, v in r.items()}
+                                   for k, r in self.insample_residuals_.items()}
+        self.n_params_ = 8
+        self.coefficients_ = {}
+
+    def predict(self, e):
+        return dict(self.predictions_[e.trial_id])
+
+
+def _turning_folder(rng, *, turn: bool, drift: float = 0.0, k: int = 6):
+    """Trials whose measured velocity is the model's rotated by a slow random turn (turn)
+    or shifted sideways by a current (drift, no turn), plus white noise."""
+    exps, sims = [], {}
+    for j in range(k):
+        n = 300
+        t = np.arange(n) * DT
+        ph = 2 * np.pi * F_TAIL * t
+        yaw = np.deg2rad(6.0) * np.sin(ph)  # the head yaws at f in model and robot alike
+        vx_m = 0.25 * (1 - np.exp(-t / 1.5)) + 0.02 * np.cos(2 * ph)
+        vy_m = 0.06 * np.cos(ph)
+        psi = 0.0
+        if turn:  # slow wander: a few tenths of a rad over the trial
+            c = rng.normal(0, 0.08, 3)
+            psi = c[0] * t / t[-1] + c[1] * np.sin(2 * np.pi * 0.2 * t + c[2])
+        e = _experiment(f"JN{1 + j % 3}_w{20 + 2 * j}_xi40", n, heading=yaw + psi)
+        vx = np.cos(psi) * vx_m - np.sin(psi) * vy_m
+        vy = np.sin(psi) * vx_m + np.cos(psi) * vy_m + drift
+        e.outputs["vx"] = vx + rng.normal(0, 0.004, n)
+        e.outputs["vy"] = vy + rng.normal(0, 0.004, n)
+        sims[e.trial_id] = {"vx": vx_m, "vy": vy_m, "theta0": yaw,
+                            "x0": e.outputs["x0"], "y0": e.outputs["y0"]}
+        exps.append(e)
+    return exps, sims
+
+
+def _sse(cand, exps):
+    return sum(float(np.nansum(cand.heldout_residuals_[e.trial_id][s] ** 2))
+               for e in exps for s in SIGNALS)
+
+
+def test_heading_deviation_removes_the_tail_beat_yaw_and_keeps_the_turn():
+    from pipeline.gap.candidates import heading_deviation
+
+    n = 300
+    t = np.arange(n) * DT
+    yaw = np.deg2rad(6.0) * np.sin(2 * np.pi * F_TAIL * t)
+    e = _experiment("JN1_w24_xi40", n, heading=yaw + 0.1 * t + 2 * np.pi)  # unwrapped +2pi
+    d = heading_deviation(e, {"theta0": yaw})
+    # the 2 pi offset is folded away, the ramp kept (the centred cycle average of a
+    # ramp is the ramp), nothing of the yaw left
+    inner = slice(20, n - 20)
+    assert np.max(np.abs(d[inner] - 0.1 * t[inner])) < 1e-3
+    e2 = _experiment("JN1_w24_xi40", n, heading=yaw + np.deg2rad(2.0) * np.sin(
+        2 * np.pi * F_TAIL * t + 0.3))  # a model error at f only: no turn
+    d2 = heading_deviation(e2, {"theta0": yaw})
+    assert np.max(np.abs(d2[inner])) < np.deg2rad(0.3)
+    assert heading_deviation(_experiment("x", n), {"theta0": yaw}) is None
+
+
+def test_wave_candidate_explains_a_measured_turn_with_unit_gain():
+    from pipeline.gap.candidates import WaveCandidate
+
+    exps, sims = _turning_folder(np.random.default_rng(0), turn=True)
+    null = _Null(exps, sims, [e.trial_id for e in exps[:4]])
+    w = WaveCandidate(null).fit(exps)
+    assert abs(w.gain_ - 1.0) < 0.1
+    # held out (trials 5, 6 never seen; 1-4 left out in turn): most of the gap closed
+    assert _sse(w, exps) < 0.5 * _sse(null, exps)
+    assert w.n_params_ == null.n_params_ + 1
+    wg = WaveCandidate(null, fit_gain=True).fit(exps)
+    assert abs(wg.gain_ - 1.0) < 0.1 and wg.n_params_ == null.n_params_ + 2
+
+
+def test_wave_candidate_cannot_take_a_current_that_does_not_turn_the_robot():
+    from pipeline.gap.candidates import WaveCandidate
+
+    exps, sims = _turning_folder(np.random.default_rng(1), turn=False, drift=0.01)
+    null = _Null(exps, sims, [e.trial_id for e in exps[:4]])
+    w = WaveCandidate(null).fit(exps)
+    # the sideways drift stays in the residual: the heading says the robot did not turn
+    assert _sse(w, exps) > 0.97 * _sse(null, exps)
+
+
+def test_wave_candidate_without_heading_changes_nothing():
+    from pipeline.gap.candidates import WaveCandidate
+
+    exps, sims = _turning_folder(np.random.default_rng(2), turn=True)
+    for e in exps:
+        e.heading = None
+    null = _Null(exps, sims, [e.trial_id for e in exps[:4]])
+    w = WaveCandidate(null).fit(exps)
+    assert _sse(w, exps) == _sse(null, exps)
+
+
+def test_catch_all_penalty_from_held_out_trials_and_pure_noise_not_explained():
+    from pipeline.gap.candidates import RIDGE_GRID, CatchAllCandidate
+
+    exps, sims = _turning_folder(np.random.default_rng(3), turn=False)
+    null = _Null(exps, sims, [e.trial_id for e in exps[:4]])
+    ca = CatchAllCandidate(null).fit(exps)
+    assert set(ca.penalty_) == set(SIGNALS)
+    assert all(p in RIDGE_GRID for p in ca.penalty_.values())
+    # nothing but white noise left: held out, the flexible model may not beat the null
+    # by more than the noise of its own estimate (a few %)
+    assert _sse(ca, exps) > 0.97 * _sse(null, exps)
+
+
+def test_catch_all_finds_a_turn_it_is_not_told_about():
+    from pipeline.gap.candidates import CatchAllCandidate
+
+    exps, sims = _turning_folder(np.random.default_rng(4), turn=True)
+    null = _Null(exps, sims, [e.trial_id for e in exps[:4]])
+    ca = CatchAllCandidate(null).fit(exps)
+    assert _sse(ca, exps) < 0.6 * _sse(null, exps)
+
+
+def test_consistency_is_scale_free_over_trials():
+    """A candidate removing 60 % of the MSE on every trial is consistent, even when one
+    trial's gap is 30x the others' (raw MSE differences gave t < 2 there)."""
+    from pipeline.gap.diagnose import verdict_rule
+
+    n = np.full(8, 300.0)
+    m_null = np.array([30.0, 1.5, 1.2, 1.4, 1.3, 1.6, 1.2, 1.5]) * 1e-4
+    rng = np.random.default_rng(0)
+    m_c = m_null * 0.4 * np.exp(rng.normal(0, 0.05, 8))
+    st = {"null": {"sse_vx": m_null * n, "sse_vy": m_null * n, "n_vx": n, "n_vy": n},
+          "servo_lag": {"sse_vx": m_c * n, "sse_vy": m_c * n, "n_vx": n, "n_vy": n}}
+    v, info = verdict_rule(["null", "servo_lag"], st, {"servo_lag": -5.0}, 0.006)
+    assert info["servo_lag"]["t"] > 10 and v == "servo_lag"
+    # helping one trial and hurting the others is not consistent
+    m_bad = m_null * np.r_[0.05, np.full(7, 1.1)]
+    st["servo_lag"] = {"sse_vx": m_bad * n, "sse_vy": m_bad * n, "n_vx": n, "n_vy": n}
+    v, info = verdict_rule(["null", "servo_lag"], st, {"servo_lag": -5.0}, 0.006)
+    assert info["servo_lag"]["t"] < 2 and v == "none"
+
+
+def test_measured_heading_from_states_is_unwrapped_and_gap_filled():
+    from pipeline.identification.experiment import _measured_heading
+
+    t = np.arange(100) * DT
+    th = np.angle(np.exp(1j * (3.0 + 0.5 * t)))  # crosses +-pi: wrapped
+    th[40:45] = np.nan  # lost frames
+    h = _measured_heading(pd.DataFrame({"theta0": th}), t)
+    assert np.allclose(h, 3.0 + 0.5 * t, atol=1e-9)
+    assert _measured_heading(pd.DataFrame({"vx": t}), t) is None
