@@ -73,6 +73,15 @@ def _sse(cand, exps):
                for e in exps for s in SIGNALS)
 
 
+def test_catchall_feature_names_match_the_columns():
+    from pipeline.gap.candidates import CATCHALL_FEATURE_NAMES, catchall_features
+
+    exps, sims = _turning_folder(np.random.default_rng(5), turn=True, k=1)
+    X = catchall_features(exps[0], sims[exps[0].trial_id])
+    assert X.shape == (exps[0].t.size, len(CATCHALL_FEATURE_NAMES))
+    assert len(set(CATCHALL_FEATURE_NAMES)) == len(CATCHALL_FEATURE_NAMES)
+
+
 def test_heading_deviation_removes_the_tail_beat_yaw_and_keeps_the_turn():
     from pipeline.gap.candidates import heading_deviation
 
@@ -127,14 +136,14 @@ def test_wave_candidate_without_heading_changes_nothing():
     assert _sse(w, exps) == _sse(null, exps)
 
 
-def test_catch_all_penalty_from_held_out_trials_and_pure_noise_not_explained():
-    from pipeline.gap.candidates import RIDGE_GRID, CatchAllCandidate
+def test_catch_all_selects_nothing_from_pure_noise():
+    from pipeline.gap.candidates import CatchAllCandidate
 
     exps, sims = _turning_folder(np.random.default_rng(3), turn=False)
     null = _Null(exps, sims, [e.trial_id for e in exps[:4]])
     ca = CatchAllCandidate(null).fit(exps)
-    assert set(ca.penalty_) == set(SIGNALS)
-    assert all(p in RIDGE_GRID for p in ca.penalty_.values())
+    assert set(ca.features_) == set(SIGNALS)
+    assert sum(len(v) for v in ca.features_.values()) <= 2, ca.features_
     # nothing but white noise left: held out, the flexible model may not beat the null
     # by more than the noise of its own estimate (a few %)
     assert _sse(ca, exps) > 0.97 * _sse(null, exps)
@@ -147,6 +156,7 @@ def test_catch_all_finds_a_turn_it_is_not_told_about():
     null = _Null(exps, sims, [e.trial_id for e in exps[:4]])
     ca = CatchAllCandidate(null).fit(exps)
     assert _sse(ca, exps) < 0.6 * _sse(null, exps)
+    assert any(f.startswith("turn_") for f in ca.features_["vy"]), ca.features_
 
 
 def test_consistency_is_scale_free_over_trials():

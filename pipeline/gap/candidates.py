@@ -20,11 +20,12 @@ ranking):
   (Session 2 modelled the wave as per-trial 0.3-1.3 Hz sinusoids: it found 0 of 6 wave
   folders, their response being mostly below the band, and it had to be charged for
   the measurement noise it interpolated.)
-* :class:`CatchAllCandidate` -- the flexible alternative: ridge regression, pooled over
-  trials, of the null residual on tail-beat-phase harmonics x (1, speed, f, xi, Ks),
-  speed polynomials and the start-up transient, tank position and position x velocity
-  terms and the measured turn, its penalty chosen by leave-one-trial-out prediction;
-  then per-trial tail-beat harmonics, cross-validated over alternating cycles.  Held
+* :class:`CatchAllCandidate` -- the flexible alternative: sparse regression, pooled
+  over trials, of the null residual on tail-beat-phase harmonics x (1, speed, f, xi,
+  Ks), speed polynomials and the start-up transient, tank position and position x
+  velocity terms and the measured turn, features chosen by leave-one-trial-out
+  prediction; then per-trial tail-beat harmonics, cross-validated over alternating
+  cycles.  Held
   out: the ridge trained on the other trials.  When it closes much more of the gap
   than any named effect the gap is real but "unknown".
 """
@@ -525,6 +526,20 @@ class WaveCandidate(_Candidate):
 
 
 # ----------------------------------------------------------------------------- catch-all
+HARMONICS = (1, 2, 3)
+TURN_FEATURE_LAGS_S = (0.0, 0.4)
+#: names of the columns of :func:`catchall_features` (u: cycle-averaged model speed /
+#: 0.3 m/s; f, xi, Ks normalised; x, y: tank position in -1..1; turn: the measured
+#: turn's velocity change, :func:`turn_regressor`)
+CATCHALL_FEATURE_NAMES = (
+    "1", "u", "u^2", "u^3", "du/dt", "vx_model", "vy_model", "exp(-t)", "t exp(-t)",
+    *[f"{fn}({k}phi){'' if m == '1' else ' ' + m}" for k in HARMONICS
+      for m in ("1", "u", "f", "xi", "Ks") for fn in ("cos", "sin")],
+    *[f"{pos}{v}" for pos in ("x", "y", "x^2", "y^2", "xy") for v in ("", " vx", " vy")],
+    *[f"turn_{c}(lag {tau:g} s)" for tau in TURN_FEATURE_LAGS_S for c in ("vx", "vy")],
+)
+
+
 def catchall_features(exp: Experiment, sim: dict[str, np.ndarray]) -> np.ndarray:
     """Regressors of the flexible candidate for one trial (N, F).
 
@@ -552,14 +567,14 @@ def catchall_features(exp: Experiment, sim: dict[str, np.ndarray]) -> np.ndarray
     ks_n = 0.0 if exp.ks_gmm_per_deg is None else exp.ks_gmm_per_deg / 100.0
     cols = [np.ones_like(t), u_n, u_n**2, u_n**3, du, vx / 0.3, vy / 0.3,
             np.exp(-t / 1.0), t * np.exp(-t / 1.0)]
-    for k in (1, 2, 3):
+    for k in HARMONICS:
         c, s = np.cos(k * ph), np.sin(k * ph)
         for m in (1.0, u_n, f_n, xi_n, ks_n):
             cols += [c * m, s * m]
     for pos in (xn, yn, xn * xn, yn * yn, xn * yn):
         cols += [pos, pos * vx / 0.3, pos * vy / 0.3]
     # a turn seen in the measured heading (slow, whatever turned the robot), at two lags
-    for tau in (0.0, 0.4):
+    for tau in TURN_FEATURE_LAGS_S:
         a = turn_regressor(exp, sim, tau)
         if a is not None:
             cols += [a["vx"], a["vy"]]
@@ -569,47 +584,63 @@ def catchall_features(exp: Experiment, sim: dict[str, np.ndarray]) -> np.ndarray
     return np.nan_to_num(X)
 
 
-#: ridge penalties tried (relative to the mean eigenvalue of X'X); chosen by
-#: leave-one-trial-out prediction on the training trials -- GCV, which treats the
-#: correlated samples of a trial as independent, chose penalties that fitted one
-#: trial's noise and predicted the next trial worse than the null
-RIDGE_GRID = tuple(10.0 ** np.arange(-4.0, 3.01, 0.5))
+#: forward selection of the catch-all's features stops when the best further feature
+#: lowers the leave-one-trial-out SSE by less than this fraction (or after
+#: :data:`MAX_FEATURES`).  A pooled ridge over all ~60 features (penalty by
+#: leave-one-trial-out) added estimation noise to every trial: 2-4 % above the null's
+#: held-out MSE on trials at the noise floor, which made a catch-all that closed 40 %
+#: of a wave's gap inconsistent over trials.  Sparse, as the issue suggests.
+SELECTION_MIN_GAIN = 0.005
+MAX_FEATURES = 12
+#: relative ridge of the selected features' normal equations (numerical safety only)
+SELECTION_RIDGE = 1e-8
 
 
-def _ridge_solve(X: np.ndarray, y: np.ndarray, lam: float) -> tuple[np.ndarray, float]:
-    """Ridge coefficients and effective degrees of freedom at relative penalty ``lam``."""
-    A = X.T @ X
-    scale = np.trace(A) / max(A.shape[0], 1)
-    M = A + lam * scale * np.eye(A.shape[0])
-    beta = np.linalg.solve(M, X.T @ y)
-    dof = float(np.trace(np.linalg.solve(M, A)))
-    return beta, dof
+def _solve_subset(A: np.ndarray, b: np.ndarray, S: list[int]) -> np.ndarray:
+    M = A[np.ix_(S, S)]
+    return np.linalg.solve(M + SELECTION_RIDGE * np.diag(np.diag(M) + 1e-300), b[S])
 
 
-def _ridge_loto(Xs: list[np.ndarray], ys: list[np.ndarray], Xh: list[np.ndarray],
-                yh: list[np.ndarray]) -> float:
-    """Penalty of :data:`RIDGE_GRID` with the least leave-one-trial-out error.
+def forward_select(Xs: list[np.ndarray], ys: list[np.ndarray], yh: list[np.ndarray]
+                   ) -> list[int]:
+    """Columns chosen greedily by leave-one-trial-out prediction error.
 
-    ``Xs, ys``: each training trial's features and in-sample target; ``Xh, yh``: the
-    same trials' features and held-out target (what the left-out trial is scored on).
+    ``Xs``: each training trial's features; ``ys``: its in-sample target (what a fit
+    learns from); ``yh``: its held-out target (what the left-out trial is scored on).
+    All from per-trial Gram matrices, so each step costs a few small solves.
     """
-    if len(Xs) < 2:
-        return RIDGE_GRID[len(RIDGE_GRID) // 2]
+    K = len(Xs)
+    if K < 2:
+        return []
     A = [X.T @ X for X in Xs]
     b = [X.T @ y for X, y in zip(Xs, ys, strict=True)]
+    c = [X.T @ y for X, y in zip(Xs, yh, strict=True)]
+    yy = [float(y @ y) for y in yh]
     A_all, b_all = sum(A), sum(b)
-    best = (math.inf, RIDGE_GRID[0])
-    for lam in RIDGE_GRID:
+
+    def loto(S: list[int]) -> float:
         sse = 0.0
-        for k in range(len(Xs)):
-            Ak = A_all - A[k]
-            scale = np.trace(Ak) / max(Ak.shape[0], 1)
-            beta = np.linalg.solve(Ak + lam * scale * np.eye(Ak.shape[0]), b_all - b[k])
-            r = yh[k] - Xh[k] @ beta
-            sse += float(r @ r)
-        if sse < best[0]:
-            best = (sse, lam)
-    return best[1]
+        for k in range(K):
+            if not S:
+                sse += yy[k]
+                continue
+            beta = _solve_subset(A_all - A[k], b_all - b[k], S)
+            sse += yy[k] - 2 * float(beta @ c[k][S]) + float(beta @ A[k][np.ix_(S, S)] @ beta)
+        return sse
+
+    chosen: list[int] = []
+    current = loto(chosen)
+    usable = [j for j in range(A_all.shape[0]) if A_all[j, j] > 0]
+    while len(chosen) < MAX_FEATURES:
+        trials = [(loto([*chosen, j]), j) for j in usable if j not in chosen]
+        if not trials:
+            break
+        best, j = min(trials)
+        if not best < current * (1.0 - SELECTION_MIN_GAIN):
+            break
+        chosen.append(j)
+        current = best
+    return chosen
 
 
 def harmonic_basis(exp: Experiment, sim: dict[str, np.ndarray]) -> np.ndarray:
@@ -656,12 +687,13 @@ def harmonic_fit(exp: Experiment, r: np.ndarray, sim: dict[str, np.ndarray], *,
 
 
 class CatchAllCandidate(_Candidate):
-    """Flexible residual model: pooled ridge on phase/speed/position/turn features, plus
-    per-trial tail-beat harmonics.
+    """Flexible residual model: sparse pooled regression on phase/speed/position/turn
+    features, plus per-trial tail-beat harmonics.
 
-    The ridge (features :func:`catchall_features`) is trained on the trials the null
-    was fitted on, its penalty chosen by leave-one-trial-out prediction; held out, a
-    trial is predicted by the ridge trained without it.  The per-trial harmonic terms
+    The regression's features (:data:`CATCHALL_FEATURE_NAMES`) are chosen by forward
+    selection on leave-one-trial-out prediction (:func:`forward_select`) over the
+    trials the null was fitted on; held out, a trial is predicted by the regression
+    fitted without it (the others: with all of them).  The per-trial harmonic terms
     (:func:`harmonic_fit`) take what differs from trial to trial at the tail-beat
     harmonics (a resonance of the passive joint near one omega); held out, they are
     cross-validated over alternating cycles, which pure noise does not survive.  No
@@ -674,10 +706,9 @@ class CatchAllCandidate(_Candidate):
 
     Attributes
     ----------
-    coef_ : signal -> ridge coefficients (training trials)
-    penalty_ : signal -> chosen relative ridge penalty
+    coef_ : signal -> regression coefficients over all features (0 where not chosen)
+    features_ : signal -> names of the chosen features, in the order chosen
     harmonic_penalty_ : signal -> chosen relative penalty of the per-trial harmonics
-    dof_ : signal -> effective degrees of freedom of the ridge
     insample_residuals_, heldout_residuals_, ridge_residuals_, n_params_
     """
 
@@ -691,7 +722,7 @@ class CatchAllCandidate(_Candidate):
         base = self.base
         feats = {e.trial_id: catchall_features(e, base.predictions_[e.trial_id])
                  for e in exps}
-        self.coef_, self.dof_, self.penalty_, self.harmonic_penalty_ = {}, {}, {}, {}
+        self.coef_, self.features_, self.harmonic_penalty_ = {}, {}, {}
         self.ridge_residuals_: dict[str, dict[str, np.ndarray]] = {}
         self.insample_residuals_ = {e.trial_id: {} for e in exps}
         self.heldout_residuals_ = {e.trial_id: {} for e in exps}
@@ -709,13 +740,14 @@ class CatchAllCandidate(_Candidate):
         for s in SIGNALS:
             ins = [finite(e, base.insample_residuals_, s) for e in train]
             hos = [finite(e, base.heldout_residuals_, s) for e in train]
-            lam = _ridge_loto([a for a, _ in ins], [b for _, b in ins],
-                              [a for a, _ in hos], [b for _, b in hos])
-            X = np.concatenate([a for a, _ in ins])
-            y = np.concatenate([b for _, b in ins])
-            beta, dof = _ridge_solve(X, y, lam)
-            self.coef_[s], self.dof_[s], self.penalty_[s] = beta, dof, lam
-            n_par += dof
+            S = forward_select([a for a, _ in ins], [b for _, b in ins], [b for _, b in hos])
+            A = sum(a.T @ a for a, _ in ins)
+            bb = sum(a.T @ y for a, y in ins)
+            beta = np.zeros(len(CATCHALL_FEATURE_NAMES))
+            if S:
+                beta[S] = _solve_subset(A, bb, S)
+            self.coef_[s], self.features_[s] = beta, [CATCHALL_FEATURE_NAMES[j] for j in S]
+            n_par += len(S)
             r_ridge = {e.trial_id: base.insample_residuals_[e.trial_id][s]
                        - feats[e.trial_id] @ beta for e in exps}
 
@@ -738,14 +770,14 @@ class CatchAllCandidate(_Candidate):
                 self.ridge_residuals_.setdefault(tid, {})[s] = r_in
                 h_in, _, nh = harmonic_fit(e, r_in, sim, penalty=pen_h)
                 self.insample_residuals_[tid][s] = r_in - h_in
+                b_o = beta
                 if tid in fitted:
                     n_par += nh
                     k = [o.trial_id for o in train].index(tid)
-                    Xo = np.concatenate([a for j, (a, _) in enumerate(ins) if j != k])
-                    yo = np.concatenate([b for j, (_, b) in enumerate(ins) if j != k])
-                    b_o = _ridge_solve(Xo, yo, lam)[0] if yo.size else beta
-                else:
-                    b_o = beta
+                    if S and len(train) > 1:
+                        a_k, y_k = ins[k]
+                        b_o = np.zeros_like(beta)
+                        b_o[S] = _solve_subset(A - a_k.T @ a_k, bb - a_k.T @ y_k, S)
                 r_ho = base.heldout_residuals_[tid][s] - F @ b_o
                 _, cv_h, _ = harmonic_fit(e, r_ho, sim, penalty=pen_h)
                 self.heldout_residuals_[tid][s] = r_ho - cv_h
@@ -788,8 +820,7 @@ def describe(candidate: Any) -> dict[str, Any]:
         out["turn_lag_s"] = candidate.lag_s_
         out["turn_rms"] = candidate.amplitude_
     elif isinstance(candidate, CatchAllCandidate):
-        out["ridge_dof"] = candidate.dof_
-        out["ridge_penalty"] = candidate.penalty_
+        out["features"] = candidate.features_
         out["harmonic_penalty"] = candidate.harmonic_penalty_
     out["n_params"] = candidate.n_params_
     return out
