@@ -100,3 +100,54 @@ def test_absent_third_harmonic_is_dropped(body_noise_trial):
     assert [t["harmonic"] for t in tests] == [3]
     assert not tests[0]["added"]
     assert res.summary["position"]["model"] == "ca+harmonic(f,2f)"
+
+
+# ---------------------------------------------------------------------------- start-up
+def test_envelope_ramps_from_rest_only_at_a_start_up():
+    """The CPG grows the beat from rest: the frames the envelope's windows cannot
+    resolve ramp up from the floor when a start-up is seen (or the robot is hidden at
+    the start), and stay at 1 for a beat already steady at the first frame."""
+    from pipeline.estimation.tail_beat import START_RAMP_BEATS, envelope_gain
+
+    fps, f = 30.0, 2.0
+    t = np.arange(300) / fps
+    rng = np.random.default_rng(5)
+    beat = 0.1 * np.sin(2 * np.pi * f * t)
+    noise = 1e-3 * rng.standard_normal(t.size)
+    ok = np.ones(t.size, bool)
+    start_up = envelope_gain(t, np.minimum(1.0, t / 0.3) * beat + noise, ok, f)
+    assert start_up[0] == pytest.approx(0.02)
+    assert np.all(np.diff(start_up[:4]) > 0)
+    assert np.all(start_up[t > START_RAMP_BEATS / f + 0.3] > 0.9)
+    steady = envelope_gain(t, beat + noise, ok, f)
+    np.testing.assert_allclose(steady, 1.0)
+    hidden = ok.copy()
+    hidden[:20] = False  # robot hidden for the first 2/3 s: it starts from rest
+    late = envelope_gain(t, beat + noise, hidden, f)
+    assert late[0] == pytest.approx(0.02)
+    assert np.all(late[t >= START_RAMP_BEATS / f] > 0.99)
+
+
+def test_start_up_anchors_the_first_velocity_at_rest():
+    """Observed from frame 0, a robot that starts from rest (the tail beat's envelope
+    starts up): the rest prior holds the first frames' velocity near 0, where the
+    diffuse prior extrapolates the first acceleration backwards."""
+    rng = np.random.default_rng(6)
+    fps = 30.0
+    t = np.arange(240) / fps
+    ramp = 2.0
+    v = np.where(t < ramp, 0.3 * (t / ramp) ** 2 * (3 - 2 * t / ramp), 0.3)
+    x = 1.0 + np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) / fps)])
+    z = np.c_[x, np.full_like(x, 2.0)] + rng.normal(0, 1e-3, (len(t), 2))
+    ok = np.ones(len(t), bool)
+    f = np.full(len(t), 2.0)
+    phase = 2 * np.pi * 2.0 * t
+    gain = np.clip(t / 0.5, 0.02, 1.0)
+    rest = pf.estimate_positions(t, z, ok, f, phase=phase, gain=gain, n_harm=2)
+    steady = pf.estimate_positions(t, z, ok, f, phase=phase, gain=np.ones(len(t)),
+                                   n_harm=2)
+    first = t < 0.25
+    err_rest = np.sqrt(np.mean((rest.vel[first, 0] - v[first]) ** 2))
+    err_steady = np.sqrt(np.mean((steady.vel[first, 0] - v[first]) ** 2))
+    assert abs(rest.vel[0, 0]) < 0.005
+    assert err_rest < 0.5 * err_steady, (err_rest, err_steady)

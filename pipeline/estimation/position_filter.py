@@ -122,9 +122,12 @@ AUTO_MAX_HARMONICS = 3
 #: phasor at f (m), phasor at 2f (m).  Weak compared with a second of data.
 PRIOR_STD = {"p": 0.02, "v": 1.0, "a": 3.0, "h1": 0.02, "h2": 0.005}
 
-#: Prior of a trial that begins unobserved (see :func:`initial_state`): v (m/s) and
-#: a (m/s^2) at rest, and the speed (m/s) bounding how far the robot got unseen.
-REST_STD = {"v": 0.02, "a": 0.3, "reach_m_s": 0.3}
+#: Prior of a trial that starts from rest (see :func:`initial_state`): v (m/s) and
+#: a (m/s^2) at rest, and the speed (m/s) bounding how far the robot got unseen.  At
+#: rest in still water the head does not move (v: a 2 mm/s drift at most); the thrust
+#: builds within the first frame (a).  Measured on the virtual tank's 48 trials, v std
+#: 0.02 -> 0.002 m/s: vx RMSE 0.0061 -> 0.0058 m/s (a std 0.3 or 0.05: the same).
+REST_STD = {"v": 0.002, "a": 0.3, "reach_m_s": 0.3}
 #: Leading frames without a measurement from which the rest prior applies.
 REST_MIN_GAP = 3
 
@@ -301,6 +304,9 @@ class Drive:
         ``d ln g / dt`` (1/s), for the velocity read-out ``dc/dt = growth c - omega s``.
     phase : ndarray, shape (N,)
         tail-beat phase, rad (integrated ``omega_step`` when not given).
+    from_rest : bool
+        the tail beat starts up (envelope gain below 1 at the first frame): the trial
+        starts from rest, and so does the head (:func:`initial_state`).
     """
 
     omega: np.ndarray
@@ -308,6 +314,7 @@ class Drive:
     scale: np.ndarray
     growth: np.ndarray
     phase: np.ndarray
+    from_rest: bool = False
 
     @classmethod
     def none(cls, n: int) -> Drive:
@@ -338,11 +345,13 @@ class Drive:
             phase = np.concatenate([[0.0], np.cumsum(w_step[1:] * dt)])
         scale = np.ones(n)
         growth = np.zeros(n)
+        from_rest = False
         if gain is not None and n > 1 and np.isfinite(gain).all() and (gain > 0).all():
             g = np.asarray(gain, dtype=float)
             scale[1:] = g[1:] / g[:-1]
             growth = np.gradient(np.log(g), t)
-        return cls(w, w_step, scale, growth, phase)
+            from_rest = bool(g[0] < 1.0)
+        return cls(w, w_step, scale, growth, phase, from_rest)
 
 
 def readout_rows(
@@ -386,17 +395,22 @@ def axis_transition(
 
 
 def initial_state(z: np.ndarray, ok: np.ndarray, n_harm: int,
-                  dt: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+                  dt: np.ndarray | None = None,
+                  at_rest: bool = False) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """Initial state at frame 0: ``p`` at the first measurement, all else zero.
 
-    With a measurement at frame 0 the prior is diffuse (:data:`PRIOR_STD`): the data
-    decide.  When the track begins with a gap (the robot starts hidden, e.g. under a
-    glare hotspot) nothing observes the first frames, and a diffuse prior lets the
-    smoother extrapolate the first measured acceleration backwards (on the virtual
-    tank: -0.2 m/s at frame 0 for a robot at rest).  A trial starts from rest (the CPG
-    starts from rest, as the tail-beat envelope of :class:`Drive` also assumes), so
-    then ``v`` and ``a`` start at 0 with :data:`REST_STD`, and ``p`` is widened by how
-    far the robot may have swum before it was first seen.
+    With a measurement at frame 0 and a steady tail beat the prior is diffuse
+    (:data:`PRIOR_STD`): the data decide.  When the track begins with a gap (the robot
+    starts hidden, e.g. under a glare hotspot) nothing observes the first frames, and
+    a diffuse prior lets the smoother extrapolate the first measured acceleration
+    backwards (on the virtual tank: -0.2 m/s at frame 0 for a robot at rest).  A trial
+    starts from rest (the CPG starts from rest, as the tail-beat envelope of
+    :class:`Drive` also assumes), so then ``v`` and ``a`` start at 0 with
+    :data:`REST_STD`, and ``p`` is widened by how far the robot may have swum before
+    it was first seen.  The same rest prior applies when the tail beat is seen to
+    start up (``at_rest``, :attr:`Drive.from_rest`): the first frames' velocity is
+    poorly observed at the edge of the record, where the diffuse prior left
+    -0.04 m/s (7 std) at frame 0 of a robot at rest on the virtual tank.
 
     Parameters
     ----------
@@ -406,6 +420,8 @@ def initial_state(z: np.ndarray, ok: np.ndarray, n_harm: int,
         phasors in the model.
     dt : optional
         time steps (``dt[0]`` unused), for the reach before the first measurement.
+    at_rest : bool
+        the trial is known to start from rest (tail-beat start-up).
 
     Returns
     -------
@@ -419,7 +435,7 @@ def initial_state(z: np.ndarray, ok: np.ndarray, n_harm: int,
     first = int(np.flatnonzero(ok)[0])
     x0[0] = z[first]
     std = [PRIOR_STD["p"], PRIOR_STD["v"], PRIOR_STD["a"]]
-    if first >= REST_MIN_GAP:
+    if first >= REST_MIN_GAP or at_rest:
         t_first = float(np.sum(dt[1 : first + 1])) if dt is not None else 0.0
         std = [PRIOR_STD["p"] + REST_STD["reach_m_s"] * t_first, REST_STD["v"],
                REST_STD["a"]]  # fmt: skip
@@ -535,7 +551,7 @@ def position_nll(
     n_rejected : int
     """
     qh = np.asarray(q_harmonic, dtype=float)
-    x0, P0 = initial_state(z, ok, len(qh), dt)
+    x0, P0 = initial_state(z, ok, len(qh), dt, drive.from_rest)
     zz = np.where(ok[:, None], z, 0.0)
     innov = np.empty((0, 2)) if innovations is None else innovations
     rej = np.empty(0, bool) if rejected is None else rejected
@@ -626,7 +642,7 @@ def fit_position_noise(
     bounds = [BOUNDS["r"], BOUNDS["r"], BOUNDS["q_jerk"]] + [BOUNDS["q_harmonic"]] * n_harm
     log_bounds = [(np.log(lo), np.log(hi)) for lo, hi in bounds]
     theta0 = np.clip(theta0, [b[0] for b in log_bounds], [b[1] for b in log_bounds])
-    x0, P0 = initial_state(z, ok, n_harm, dt)
+    x0, P0 = initial_state(z, ok, n_harm, dt, drive.from_rest)
     no_innov = np.empty((0, 2))
     no_rej = np.empty(0, bool)
     n_evals = 0
@@ -952,7 +968,7 @@ def run_position_filter(
     kf.H[0, :d] = h
     kf.H[1, d:] = h
     kf.R = np.diag(noise.r)
-    x0, P0 = initial_state(z, ok, n_harm, dt)
+    x0, P0 = initial_state(z, ok, n_harm, dt, drive.from_rest)
     kf.x = np.concatenate([x0[:, 0], x0[:, 1]])
     kf.P = np.zeros((D, D))
     kf.P[:d, :d] = kf.P[d:, d:] = P0

@@ -71,7 +71,7 @@ from filterpy.kalman import (
 from scipy import optimize, signal, stats
 
 from pipeline.estimation import _kernels
-from pipeline.estimation.position_filter import nis_consistency
+from pipeline.estimation.position_filter import REST_MIN_GAP, nis_consistency
 
 #: Updates left out of the likelihood and NIS statistics.
 N_BURN = 10
@@ -94,6 +94,11 @@ INIT_WINDOW_S = 4.0
 
 #: Minimum Welch peak-to-median power ratio for a usable tail beat.
 MIN_PEAK_SNR = 20.0
+
+#: Duration of the CPG's start from rest, in tail-beat periods, for the part of the
+#: start-up the envelope's half-period windows cannot resolve (:func:`envelope_gain`):
+#: the Hopf oscillator grows the beat to its amplitude within about a beat.
+START_RAMP_BEATS = 1.0
 
 #: Bounds of the maximum-likelihood search (natural units, searched in log space).
 BOUNDS = {
@@ -354,6 +359,11 @@ def envelope_gain(
     change; in steady swimming ``g`` is exactly 1 (deadband) and the random-walk
     amplitude ``A`` follows the rest.  Measured on model simulations started from rest
     (1 mm, 30 fps): whole-trial vy RMSE 0.0042 instead of 0.0053 m/s (JN1, 2.23 Hz).
+    The first frames, which the half-period windows do not resolve, ramp up from
+    ``floor`` when the trial starts from rest (a start-up in the first resolved
+    envelope, or no measurement in the first
+    :data:`~pipeline.estimation.position_filter.REST_MIN_GAP` frames): up to the first
+    resolved value, over at most :data:`START_RAMP_BEATS` periods.
 
     Parameters
     ----------
@@ -421,7 +431,20 @@ def envelope_gain(
     # noise) is left to the random-walk amplitude, only real changes are kept
     dev = g - 1.0
     g = 1.0 + np.sign(dev) * np.maximum(np.abs(dev) - deadband, 0.0)
-    return np.clip(g, floor, 3.0)
+    g = np.clip(g, floor, 3.0)
+    # the start from rest: before the first envelope value the windows resolve (half a
+    # window after the first whole RMS window) the value is only held; when the trial
+    # starts from rest (a start-up seen there, or the robot hidden at the start) the
+    # beat grew from zero instead, over at most START_RAMP_BEATS periods
+    j0 = int(np.flatnonzero(ok2)[0]) + n2 // 2
+    k0 = int(np.searchsorted(idx, j0))
+    if 0 < k0 < len(t):
+        first = int(np.flatnonzero(good)[0])
+        if g[k0] < 1.0 or first >= REST_MIN_GAP:
+            ramp_s = min(float(t[k0] - t[0]), START_RAMP_BEATS / f0)
+            frac = np.clip((t[:k0] - t[0]) / max(ramp_s, 1e-9), 0.0, 1.0)
+            g[:k0] = floor + (g[k0] - floor) * frac
+    return g
 
 
 def _initial_state(
