@@ -188,3 +188,13 @@ def test_measured_heading_from_states_is_unwrapped_and_gap_filled():
     h = _measured_heading(pd.DataFrame({"theta0": th}), t)
     assert np.allclose(h, 3.0 + 0.5 * t, atol=1e-9)
     assert _measured_heading(pd.DataFrame({"vx": t}), t) is None
+
+
+def test_trial_with_a_failed_track_is_left_out_of_the_diagnosis():
+    from pipeline.gap.diagnose import unreliable_trials
+
+    exps = [_experiment(f"JN1_w{20 + 2 * k}_xi40") for k in range(5)]
+    exps[2].stds = {s: np.full(300, 0.05) for s in ("vx", "vy", "x0", "y0", "v")}
+    bad = unreliable_trials(exps)
+    assert list(bad) == [exps[2].trial_id] and "tracks" in bad[exps[2].trial_id]
+    assert unreliable_trials(exps[:2]) == {}  # too few trials to call one an outlier

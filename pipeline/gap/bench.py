@@ -250,7 +250,10 @@ def run_folder(job: dict) -> dict[str, Any]:
     work = Path(tempfile.mkdtemp(prefix="gapbench_", dir=job.get("tmp")))
     try:
         video = job.get("route") == "video"
-        settings = RenderSettings(width=640, height=512) if video else RenderSettings()
+        # the video route renders like the default set, whose vision benchmark gave the
+        # error model the state-space twins draw from: at 640x512 (session 2) the video
+        # states were ~2x noisier than their twins', so the routes could not agree
+        settings = RenderSettings()
         make_folder(specs, work, settings=settings, workers=1, render=video, progress=False,
                     max_duration_s=duration)
         t_gen = time.perf_counter() - t0

@@ -89,6 +89,27 @@ def _fit_job(args) -> PhysicsCandidate:
     return cand
 
 
+#: a trial whose noise floor (RMS of its states' std) exceeds this multiple of the
+#: median trial's is left out of the diagnosis and listed under ``unreliable_trials``:
+#: its tracking failed over much of it.  One such trial of a rendered clean folder had
+#: a floor of 0.066 m/s against ~0.005 for the others and set the pooled floor and RMSEs.
+MAX_TRIAL_FLOOR_FACTOR = 3.0
+
+
+def unreliable_trials(experiments: Sequence[Experiment]) -> dict[str, str]:
+    """Trial id -> why, for trials whose noise floor is far above the others'."""
+    per = noise_floor(experiments)["per_trial"]
+    vals = np.array([per[e.trial_id]["combined"] for e in experiments])
+    if vals.size < 3:
+        return {}
+    med = float(np.median(vals))
+    return {e.trial_id: (f"noise floor {v:.3g} m/s is over {MAX_TRIAL_FLOOR_FACTOR:g}x the "
+                         f"median trial's {med:.3g}: its tracking failed over much of it "
+                         "(check its tracks)")
+            for e, v in zip(experiments, vals, strict=True)
+            if v > MAX_TRIAL_FLOOR_FACTOR * med}
+
+
 #: default number of trials the candidates are fitted on (``--max-trials``); the others
 #: are held-out trials only.  12 covers every build x phase lag of the default folder
 #: (4 x 2 strata, and 4 of them twice at different omega) and keeps the stage within
@@ -507,6 +528,13 @@ def diagnose(
     """
     t_start = time.perf_counter()
     exps = list(experiments)
+    dropped = unreliable_trials(exps)
+    for tid, why in dropped.items():
+        log.warning("gap: trial %s left out: %s", tid, why)
+    keep = [k for k, e in enumerate(exps) if e.trial_id not in dropped]
+    exps = [exps[k] for k in keep]
+    if freq_rel_std is not None:
+        freq_rel_std = [freq_rel_std[k] for k in keep]
     if len(exps) < 2:
         raise ValueError("the gap diagnosis needs at least 2 trials (held-out evaluation)")
     params = params or FishParams()
@@ -596,6 +624,7 @@ def diagnose(
         objects["where"] = w
     else:
         out["where"] = []
+    out["unreliable_trials"] = dropped
     out["seconds"] = time.perf_counter() - t_start
     out["_objects"] = objects
     return out

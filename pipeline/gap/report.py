@@ -72,6 +72,14 @@ def bench_section(bench: dict[str, Any]) -> list[str]:
     return lines + [""]
 
 
+def _unreliable_text(d: dict[str, Any]) -> list[str]:
+    bad = d.get("unreliable_trials") or {}
+    if not bad:
+        return []
+    return [f"Left out of the diagnosis ({len(bad)} trial(s)): "
+            + "; ".join(f"{t}: {why}" for t, why in sorted(bad.items())) + ".", ""]
+
+
 def report_section(d: dict[str, Any], figures: list[str], fig_prefix: str = "gap/figures",
                    bench: dict[str, Any] | None = None) -> str:
     """Markdown of a diagnosis; figures referenced relative to results/.
@@ -100,6 +108,7 @@ def report_section(d: dict[str, Any], figures: list[str], fig_prefix: str = "gap
         f"Vx {_f(d['null']['heldout_rmse']['vx'])}, "
         f"Vy {_f(d['null']['heldout_rmse']['vy'])} m/s.",
         "",
+        *_unreliable_text(d),
         *_subset_text(d),
         "G = (RMSE_null − RMSE_candidate) / (RMSE_null − noise floor) on held-out trials "
         "(leave one fitted trial = one regime out; the others held out entirely); ΔBIC "
