@@ -11,19 +11,25 @@ left) is the same in every frame.  It is learned from the trial's frames in clea
 is fitted by Gauss-Newton least squares to the *unsaturated* pixels only
 (:meth:`HeadTemplate.fit`), started from the motion prediction.
 
-The fit is only used when it is well-determined: the visible pixels must carry enough of
-the template's outline (``cover``), its residual must look like the residual of clean
-frames, and the covariance of the pose must be small compared with clean frames (the
-thresholds are calibrated per trial on clean frames fitted the same way, see
-:func:`pipeline.vision.tracker._finish`).  Otherwise the frame stays flagged: a pose is
-never invented.
+The fit is censored (:meth:`HeadTemplate.fit_censored`): a pixel the template is
+certain about (deep inside or outside the head) whose coverage contradicts it -- a
+specular glint on the robot's back, a shadow or dark floor line joined to a flank --
+is left out together with its blurred rim, after a first fit and again after each refit.
+Without that, fits of heads under glare were 2-28 mm off while their covariance claimed
+0.2-0.4 mm (the glint's unsaturated rim biases the soft mask).
 
-Where it works, measured on the virtual tank: heads flagged for their shape alone (a
-shadow joined to a flank, a window grown or cut without glare on it) are fitted to
-0.1-1 mm.  Heads under glare are not: even with the saturated and glare-like pixels left
-out, the hotspot's unsaturated rim biases the soft mask, and the fits were 2-28 mm off
-while their covariance claimed 0.2-0.4 mm, so the tracker does not use them
-(``TrackOptions.fit_max_glare``).
+The fit is only used when it is well-determined: the visible, uncensored pixels must
+carry enough of the template's outline (``cover``) and of its nose (``cover_nose``: it
+alone fixes the position along the axis), its residual must look like the residual of
+clean frames, and the covariance of the pose must be small compared with clean frames
+(the thresholds are calibrated per trial on clean frames fitted the same way, see
+:func:`pipeline.vision.tracker._recover_glare`).  Otherwise the frame stays flagged: a
+pose is never invented.
+
+Measured on 8 glare / shadow trials of the virtual tank: accepted fits of flagged heads
+0.7 mm rms (max 3.4 mm), of heads left ``ok`` but touched by glare 0.5-0.9 mm rms where
+their measured poses were 2.1-3.7 mm off.  The fitter is a small Levenberg-Marquardt in
+numba (~1 ms per fit), so the censoring rounds and two starts per frame are cheap.
 """
 
 from __future__ import annotations
@@ -33,7 +39,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy import optimize
+from numba import njit
 
 
 @dataclass
@@ -46,6 +52,9 @@ class FitPixels:
     w : pixel world area relative to the ROI's median (weights).
     soft : soft fish coverage in [0, 1].
     valid : pixel neither washed out nor glare-like (its coverage is measured).
+    rows, cols, shape : where each pixel lies in its (h, w) ROI grid (None: unknown);
+        :meth:`HeadTemplate.fit_censored` needs them to grow a censored region by its
+        blurred rim.
     """
 
     x: np.ndarray
@@ -53,6 +62,23 @@ class FitPixels:
     w: np.ndarray
     soft: np.ndarray
     valid: np.ndarray
+    rows: np.ndarray | None = None
+    cols: np.ndarray | None = None
+    shape: tuple[int, int] | None = None
+
+    def with_valid(self, valid: np.ndarray) -> FitPixels:
+        """The same pixels with another visibility mask."""
+        return FitPixels(x=self.x, y=self.y, w=self.w, soft=self.soft, valid=valid,
+                         rows=self.rows, cols=self.cols, shape=self.shape)  # fmt: skip
+
+    def grow(self, mask: np.ndarray, radius_px: int) -> np.ndarray:
+        """``mask`` (one value per pixel) grown by ``radius_px`` on the ROI grid."""
+        if radius_px <= 0 or self.rows is None or self.cols is None or self.shape is None:
+            return mask
+        grid = np.zeros(self.shape, np.uint8)
+        grid[self.rows[mask], self.cols[mask]] = 1
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius_px + 1,) * 2)
+        return cv2.dilate(grid, k)[self.rows, self.cols] > 0
 
 
 @dataclass
@@ -69,6 +95,8 @@ class HeadFit:
     cover: float  # fraction of the template's outline weight on visible pixels
     n_px: int  # visible pixels used
     success: bool
+    n_censored: int = 0  # pixels left out as inconsistent with the template (fit_censored)
+    cover_nose: float = 0.0  # the same as ``cover`` for the nose's outline alone
 
 
 class HeadTemplate:
@@ -83,11 +111,16 @@ class HeadTemplate:
         (the body continues there: coverage ~1) to ahead of the nose.
     t_half
         half extent across the axis, m (beyond the head's flanks).
+    nose_band_m
+        the nose's outline (for ``HeadFit.cover_nose``): the template's outline ahead of
+        this distance behind its front along the axis.
     """
 
     def __init__(self, mpp: float, s_range: tuple[float, float] = (-0.17, 0.20),
-                 t_half: float = 0.075) -> None:  # fmt: skip
+                 t_half: float = 0.075, nose_band_m: float = 0.04) -> None:  # fmt: skip
         self.h = 0.5 * mpp
+        self.nose_band_m = nose_band_m
+        self.nose_s = math.nan
         self.s0, self.s1 = s_range
         self.t_half = t_half
         self.ns = int(math.ceil((self.s1 - self.s0) / self.h)) + 1
@@ -123,6 +156,12 @@ class HeadTemplate:
         self._Ts, self._Tt = (g / self.h for g in np.gradient(T))
         # outline weight: where the template changes (the edges carry the pose)
         self._G = self._Ts**2 + self._Tt**2
+        # the nose: the template's front outline along its axis (t = 0), where T falls
+        # through 1/2; the outline ahead of ``nose_s - nose_band_m`` alone fixes the
+        # position along the axis (the flanks behind it are nearly straight)
+        axis = T[:, self.nt // 2]
+        ahead = np.flatnonzero(axis >= 0.5)
+        self.nose_s = self.s0 + float(ahead.max()) * self.h if ahead.size else math.nan
 
     @property
     def ready(self) -> bool:
@@ -134,25 +173,6 @@ class HeadTemplate:
                ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
         dx, dy = px.x.astype(np.float64) - cx, px.y.astype(np.float64) - cy
         return dx * ux + dy * uy, -dx * uy + dy * ux
-
-    def _sample(self, s: np.ndarray, t: np.ndarray
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
-        """Bilinear template value, its s and t derivatives, outline weight, in-domain."""
-        assert self._T is not None and self._Ts is not None and self._Tt is not None
-        fi = (s - self.s0) / self.h
-        fj = (t + self.t_half) / self.h
-        inside = (fi >= 0) & (fi <= self.ns - 1.001) & (fj >= 0) & (fj <= self.nt - 1.001)
-        fi = np.clip(fi, 0, self.ns - 1.001)
-        fj = np.clip(fj, 0, self.nt - 1.001)
-        i, j = fi.astype(int), fj.astype(int)
-        a, b = fi - i, fj - j
-
-        def bil(A: np.ndarray) -> np.ndarray:
-            return ((1 - a) * (1 - b) * A[i, j] + a * (1 - b) * A[i + 1, j]
-                    + (1 - a) * b * A[i, j + 1] + a * b * A[i + 1, j + 1])  # fmt: skip
-
-        assert self._G is not None
-        return bil(self._T), bil(self._Ts), bil(self._Tt), bil(self._G), inside
 
     def fit(self, px: FitPixels, start: tuple[float, float, float, float]) -> HeadFit:
         """Least-squares pose of the template on the visible pixels of one frame.
@@ -173,59 +193,247 @@ class HeadTemplate:
         """
         if self._T is None:
             self._build()
+        assert self._T is not None and self._Ts is not None and self._Tt is not None
+        assert self._G is not None
         cx0, cy0, ux0, uy0 = start
-        th0 = math.atan2(uy0, ux0)
         v = px.valid
-        x, y, w, soft = (a[v].astype(np.float64) for a in (px.x, px.y, px.w, px.soft))
-        sw = np.sqrt(w)
-
-        def parts(p: np.ndarray):
-            ux, uy = math.cos(p[2]), math.sin(p[2])
-            dx, dy = x - p[0], y - p[1]
-            s, t = dx * ux + dy * uy, -dx * uy + dy * ux
-            T, Ts, Tt, G, inside = self._sample(s, t)
-            return ux, uy, s, t, T, Ts, Tt, G, inside
-
-        def fun(p: np.ndarray) -> np.ndarray:
-            *_, T, _, _, _, inside = parts(p)
-            return np.where(inside, sw * (soft - T), 0.0)
-
-        def jac(p: np.ndarray) -> np.ndarray:
-            ux, uy, s, t, _, Ts, Tt, _, inside = parts(p)
-            # d(s, t)/d(cx, cy, theta) = (-ux, -uy, t), (uy, -ux, -s)
-            g = -np.where(inside, sw, 0.0)
-            return np.stack([g * (-Ts * ux + Tt * uy), g * (-Ts * uy - Tt * ux),
-                             g * (Ts * t - Tt * s)], axis=1)  # fmt: skip
-
-        if x.size < 20:
+        n_vis = int(np.count_nonzero(v))
+        if n_vis < 20:
             return HeadFit(cx0, cy0, ux0, uy0, math.inf, math.inf, math.inf, 0.0, 0, False)
+        x, y, w, soft = (np.ascontiguousarray(a[v], dtype=np.float64)
+                         for a in (px.x, px.y, px.w, px.soft))  # fmt: skip
+        out = np.empty(13)
+        _gauss_newton(x, y, w, soft, self._T, self._Ts, self._Tt, self._G, self.s0,
+                      self.t_half, self.h, cx0, cy0, math.atan2(uy0, ux0), 30, out)
+        cx, cy, th, rr, n_in_f, conv = out[0], out[1], out[2], out[3], out[4], out[5]
+        seen = out[12]
+        n_in = int(n_in_f)
+        ux, uy = math.cos(th), math.sin(th)
+        if not math.isfinite(cx + cy + th + rr) or n_in < 20:
+            return HeadFit(cx0, cy0, ux0, uy0, math.inf, math.inf, math.inf, 0.0, n_in, False)
+        JtJ = np.array([[out[6], out[7], out[8]], [out[7], out[9], out[10]],
+                        [out[8], out[10], out[11]]])  # fmt: skip
+        sig2 = rr / max(n_in - 3, 1)
         try:
-            res = optimize.least_squares(fun, np.array([cx0, cy0, th0]), jac=jac,
-                                         method="lm", x_scale=np.array([0.005, 0.005, 0.02]),
-                                         max_nfev=60)  # fmt: skip
-        except (ValueError, np.linalg.LinAlgError):
-            return HeadFit(cx0, cy0, ux0, uy0, math.inf, math.inf, math.inf, 0.0, 0, False)
-        p = res.x
-        ux, uy, s, t, T, _, _, G, inside = parts(p)
-        n_in = int(np.count_nonzero(inside))
-        r = res.fun
-        dof = max(n_in - 3, 1)
-        sig2 = float(r @ r) / dof
-        J = res.jac
-        try:
-            cov = sig2 * np.linalg.inv(J.T @ J)
+            cov = sig2 * np.linalg.inv(JtJ)
             std_m = float(math.sqrt(max(np.linalg.eigvalsh(cov[:2, :2]).max(), 0.0)))
             std_rad = float(math.sqrt(max(cov[2, 2], 0.0)))
         except np.linalg.LinAlgError:
             std_m = std_rad = math.inf
         # outline weight seen: visible pixels over all pixels of the domain at this pose
-        dxa, dya = px.x.astype(np.float64) - p[0], px.y.astype(np.float64) - p[1]
-        sa, ta = dxa * ux + dya * uy, -dxa * uy + dya * ux
-        _, _, _, Ga, ina = self._sample(sa, ta)
-        tot = float(np.sum(px.w.astype(np.float64) * Ga * ina))
-        seen = float(np.sum(w * G * inside))
+        _, Ga, ina, sa = self._values(px, (cx, cy, ux, uy))
+        wa = px.w * Ga * ina
+        tot = float(np.sum(wa))
         cover = seen / tot if tot > 0 else 0.0
-        return HeadFit(cx=float(p[0]), cy=float(p[1]), ux=ux, uy=uy,
-                       resid=float(math.sqrt(float(r @ r) / max(n_in, 1))), std_m=std_m,
-                       std_rad=std_rad, cover=cover, n_px=n_in,
-                       success=bool(res.success) and n_in >= 20)  # fmt: skip
+        nose = sa >= self.nose_s - self.nose_band_m
+        tot_n = float(np.sum(wa[nose]))
+        cover_nose = float(np.sum(wa[nose & v])) / tot_n if tot_n > 0 else 0.0
+        return HeadFit(cx=float(cx), cy=float(cy), ux=ux, uy=uy,
+                       resid=float(math.sqrt(rr / max(n_in, 1))), std_m=std_m,
+                       std_rad=std_rad, cover=float(cover), n_px=n_in,
+                       success=bool(conv > 0.5) and n_in >= 20,
+                       cover_nose=cover_nose)  # fmt: skip
+
+    def values(self, px: FitPixels, pose: tuple[float, float, float, float]
+               ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+        """Template value at every pixel for a pose (cx, cy, ux, uy), and in-domain."""
+        T, _, inside, _ = self._values(px, pose)
+        return T, inside
+
+    def _values(self, px: FitPixels, pose: tuple[float, float, float, float]
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+        """Template value, outline weight, in-domain and s of every pixel (one pass)."""
+        if self._T is None:
+            self._build()
+        assert self._T is not None and self._G is not None
+        n = px.x.size
+        T, G, s = np.empty(n), np.empty(n), np.empty(n)
+        inside = np.empty(n, np.bool_)
+        _sample_values(px.x, px.y, self._T, self._G, self.s0, self.t_half, self.h,
+                       *(float(v) for v in pose), T, G, inside, s)  # fmt: skip
+        return T, G, inside, s
+
+    def fit_censored(self, px: FitPixels, start: tuple[float, float, float, float], *,
+                     outlier: float = 0.4, core: float = 0.02, rim_px: int = 2,
+                     rounds: int = 3) -> HeadFit:  # fmt: skip
+        """:meth:`fit` that leaves out the pixels the template cannot explain.
+
+        Why: a specular glint on the robot's back makes fish pixels look like floor, a
+        shadow or a dark floor line joined to a flank makes floor pixels look like fish;
+        read as coverage either biases the fit (2-28 mm under glare, measured on the
+        virtual tank).  After a first fit, a pixel is an outlier where the template is
+        certain -- deep inside (``T >= 1 - core``) yet the coverage is more than
+        ``outlier`` lower, or deep outside (``T <= core``) yet more than ``outlier``
+        higher; the outliers grown by ``rim_px`` (the blurred rim of a glint or shadow,
+        which reaches the outline with a smaller, still biased, change) are censored:
+        they carry no information, neither fish nor floor.  The pose is refitted from the
+        last one on the remaining pixels, up to ``rounds`` times, until the censored set
+        no longer changes.  Only pixels certain in the template are ever outlier seeds,
+        so an outline a pixel off is corrected, not censored; what is censored lowers
+        ``cover`` (the caller's test of how much of the outline was seen).
+
+        Parameters
+        ----------
+        px
+            the frame's pixels; ``rows``/``cols``/``shape`` set (else no rim growth).
+        start
+            (cx, cy, ux, uy) start pose.
+        outlier, core, rim_px, rounds : keyword-only
+            see above.
+
+        Returns
+        -------
+        HeadFit
+            with ``n_censored`` the pixels left out besides the invisible ones.
+        """
+        f = self.fit(px, start)
+        valid = px.valid
+        for _ in range(max(0, rounds)):
+            if not f.success:
+                break
+            T, inside = self.values(px, (f.cx, f.cy, f.ux, f.uy))
+            soft = px.soft
+            seed = inside & (((T >= 1.0 - core) & (soft < T - outlier))
+                             | ((T <= core) & (soft > T + outlier)))  # fmt: skip
+            new = px.valid & ~(px.grow(seed, rim_px) & inside)
+            if np.array_equal(new, valid):
+                break
+            valid = new
+            f = self.fit(px.with_valid(valid), (f.cx, f.cy, f.ux, f.uy))
+        f.n_censored = int(np.count_nonzero(px.valid & ~valid))
+        return f
+
+
+@njit(cache=True)
+def _bilinear(A: np.ndarray, i: int, j: int, a: float, b: float) -> float:
+    """Bilinear interpolation of ``A`` at cell (i, j) + fractions (a, b)."""
+    return ((1 - a) * (1 - b) * A[i, j] + a * (1 - b) * A[i + 1, j]
+            + (1 - a) * b * A[i, j + 1] + a * b * A[i + 1, j + 1])  # fmt: skip
+
+
+@njit(cache=True)
+def _normal_equations(x: np.ndarray, y: np.ndarray, w: np.ndarray, soft: np.ndarray,
+                      T: np.ndarray, Ts: np.ndarray, Tt: np.ndarray, G: np.ndarray,
+                      s0: float, t_half: float, h: float, cx: float, cy: float, th: float,
+                      out: np.ndarray) -> None:  # fmt: skip
+    """Residual sum, in-domain count, J^T J (6 entries), J^T r (3) and outline weight
+    seen, at one pose; ``out`` (11,) = (rr, n_in, JtJ00, 01, 02, 11, 12, 22, g0, g1, g2)
+    and out[11] = seen outline weight."""
+    ns, nt = T.shape
+    ux, uy = np.cos(th), np.sin(th)
+    for k in range(12):
+        out[k] = 0.0
+    for k in range(x.size):
+        dx, dy = x[k] - cx, y[k] - cy
+        s = dx * ux + dy * uy
+        t = -dx * uy + dy * ux
+        fi = (s - s0) / h
+        fj = (t + t_half) / h
+        if fi < 0 or fi > ns - 1.001 or fj < 0 or fj > nt - 1.001:
+            continue  # outside the template's domain: no residual
+        i, j = int(fi), int(fj)
+        a, b = fi - i, fj - j
+        tv = _bilinear(T, i, j, a, b)
+        ts = _bilinear(Ts, i, j, a, b)
+        tt = _bilinear(Tt, i, j, a, b)
+        sw = np.sqrt(w[k])
+        r = sw * (soft[k] - tv)
+        # d(s, t)/d(cx, cy, theta) = (-ux, -uy, t), (uy, -ux, -s); dr = -sw dT
+        j0 = -sw * (-ts * ux + tt * uy)
+        j1 = -sw * (-ts * uy - tt * ux)
+        j2 = -sw * (ts * t - tt * s)
+        out[0] += r * r
+        out[1] += 1.0
+        out[2] += j0 * j0
+        out[3] += j0 * j1
+        out[4] += j0 * j2
+        out[5] += j1 * j1
+        out[6] += j1 * j2
+        out[7] += j2 * j2
+        out[8] += j0 * r
+        out[9] += j1 * r
+        out[10] += j2 * r
+        out[11] += w[k] * _bilinear(G, i, j, a, b)
+
+
+@njit(cache=True)
+def _gauss_newton(x: np.ndarray, y: np.ndarray, w: np.ndarray, soft: np.ndarray,
+                  T: np.ndarray, Ts: np.ndarray, Tt: np.ndarray, G: np.ndarray,
+                  s0: float, t_half: float, h: float, cx: float, cy: float, th: float,
+                  max_iter: int, out: np.ndarray) -> None:  # fmt: skip
+    """Levenberg-Marquardt pose (cx, cy, theta) of the template on the pixels.
+
+    ``out`` (13,) = (cx, cy, theta, residual sum, in-domain count, converged, J^T J
+    entries 00, 01, 02, 11, 12, 22, seen outline weight) at the final pose.
+    """
+    ne = np.empty(12)
+    _normal_equations(x, y, w, soft, T, Ts, Tt, G, s0, t_half, h, cx, cy, th, ne)
+    cost = ne[0]
+    lam = 1e-3
+    conv = 0.0
+    A = np.empty((3, 3))
+    g = np.empty(3)
+    trial = np.empty(12)
+    for _ in range(max_iter):
+        A[0, 0], A[0, 1], A[0, 2] = ne[2], ne[3], ne[4]
+        A[1, 0], A[1, 1], A[1, 2] = ne[3], ne[5], ne[6]
+        A[2, 0], A[2, 1], A[2, 2] = ne[4], ne[6], ne[7]
+        g[0], g[1], g[2] = ne[8], ne[9], ne[10]
+        improved = False
+        for _inner in range(10):
+            M = A.copy()
+            for d in range(3):
+                M[d, d] += lam * max(A[d, d], 1e-12)
+            if abs(np.linalg.det(M)) < 1e-300:
+                lam *= 10.0
+                continue
+            dp = -np.linalg.solve(M, g)
+            _normal_equations(x, y, w, soft, T, Ts, Tt, G, s0, t_half, h,
+                              cx + dp[0], cy + dp[1], th + dp[2], trial)  # fmt: skip
+            if trial[1] >= 20 and trial[0] <= cost:
+                cx, cy, th = cx + dp[0], cy + dp[1], th + dp[2]
+                small = (abs(dp[0]) < 1e-6 and abs(dp[1]) < 1e-6 and abs(dp[2]) < 1e-5)
+                rel = (cost - trial[0]) <= 1e-10 * max(cost, 1e-30)
+                cost = trial[0]
+                ne[:] = trial
+                lam = max(lam / 3.0, 1e-7)
+                improved = True
+                if small or rel:
+                    conv = 1.0
+                break
+            lam *= 4.0
+        if not improved:
+            conv = 1.0  # no step lowers the cost: a (local) minimum
+            break
+        if conv > 0.5:
+            break
+    out[0], out[1], out[2], out[3], out[4], out[5] = cx, cy, th, ne[0], ne[1], conv
+    out[6], out[7], out[8], out[9], out[10], out[11] = ne[2], ne[3], ne[4], ne[5], ne[6], ne[7]
+    out[12] = ne[11]
+
+
+@njit(cache=True)
+def _sample_values(x: np.ndarray, y: np.ndarray, T: np.ndarray, G: np.ndarray, s0: float,
+                   t_half: float, h: float, cx: float, cy: float, ux: float, uy: float,
+                   outT: np.ndarray, outG: np.ndarray, inside: np.ndarray,
+                   outS: np.ndarray) -> None:  # fmt: skip
+    """Bilinear T and G at every pixel for one pose (0 outside the domain), in-domain
+    flags and the pixels' s coordinates."""
+    ns, nt = T.shape
+    for k in range(x.size):
+        dx, dy = x[k] - cx, y[k] - cy
+        s = dx * ux + dy * uy
+        t = -dx * uy + dy * ux
+        outS[k] = s
+        fi = (s - s0) / h
+        fj = (t + t_half) / h
+        if fi < 0 or fi > ns - 1.001 or fj < 0 or fj > nt - 1.001:
+            inside[k] = False
+            outT[k] = 0.0
+            outG[k] = 0.0
+            continue
+        inside[k] = True
+        i, j = int(fi), int(fj)
+        a, b = fi - i, fj - j
+        outT[k] = _bilinear(T, i, j, a, b)
+        outG[k] = _bilinear(G, i, j, a, b)

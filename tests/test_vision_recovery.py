@@ -1,0 +1,145 @@
+"""Recovery of compromised heads: the censored head-template fit.
+
+A synthetic head (as in ``test_template``: a half-ellipse nose on a straight body,
+pixel-averaged coverage on a 4 mm grid) is spoiled the two ways the virtual tank spoils
+it: specular glints on the robot's back (fish pixels that look like floor, their cores
+detected as glare, their blurred rims not), and a shadow or dark floor line joined to
+one flank (floor pixels that look like fish).  The plain least-squares fit is pulled off
+by them; the censored fit must give the pose back within a fraction of a pixel.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from pipeline.vision.template import FitPixels, HeadTemplate
+
+MPP = 0.004  # m per pixel
+NOSE = 0.15  # window centroid -> nose, m
+HALF_W = 0.04  # half width of the body, m
+N = 80  # ROI side, px
+
+
+def _coverage(s: np.ndarray, t: np.ndarray) -> np.ndarray:
+    nose_len = 0.08
+    body = (s <= NOSE - nose_len) & (np.abs(t) <= HALF_W)
+    q = (s - (NOSE - nose_len)) / nose_len
+    nose = (s > NOSE - nose_len) & (q**2 + (t / HALF_W) ** 2 <= 1.0)
+    return (body | nose).astype(float)
+
+
+def _grid(cx: float, cy: float) -> tuple[np.ndarray, np.ndarray]:
+    u = (np.arange(N) - N / 2) * MPP + round(cx / MPP) * MPP
+    v = (np.arange(N) - N / 2) * MPP + round(cy / MPP) * MPP
+    return np.meshgrid(u, v)
+
+
+def _render(cx: float, cy: float, th: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pixel-averaged coverage (4x4 supersampling) and the head-frame (s, t) of pixels."""
+    X, Y = _grid(cx, cy)
+    c, s_ = math.cos(th), math.sin(th)
+    acc = np.zeros_like(X)
+    sub = (np.arange(4) + 0.5) / 4 - 0.5
+    for a in sub:
+        for b in sub:
+            dx, dy = X + a * MPP - cx, Y + b * MPP - cy
+            acc += _coverage(dx * c + dy * s_, -dx * s_ + dy * c)
+    dx, dy = X - cx, Y - cy
+    return acc / 16, dx * c + dy * s_, -dx * s_ + dy * c
+
+
+def _pixels(cx: float, cy: float, soft: np.ndarray, valid: np.ndarray) -> FitPixels:
+    X, Y = _grid(cx, cy)
+    near = np.hypot(X - cx, Y - cy) < 0.23
+    rows, cols = np.nonzero(near)
+    return FitPixels(x=X[near].astype(np.float32), y=Y[near].astype(np.float32),
+                     w=np.ones(int(near.sum()), np.float32),
+                     soft=np.clip(soft[near], 0, 1).astype(np.float32), valid=valid[near],
+                     rows=rows.astype(np.int16), cols=cols.astype(np.int16),
+                     shape=near.shape)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def template() -> HeadTemplate:
+    rng = np.random.default_rng(0)
+    tpl = HeadTemplate(MPP)
+    for _ in range(40):
+        cx, cy = 2.0 + rng.uniform(-0.01, 0.01), 1.5 + rng.uniform(-0.01, 0.01)
+        th = rng.uniform(-math.pi, math.pi)
+        soft, _, _ = _render(cx, cy, th)
+        tpl.add(_pixels(cx, cy, soft, np.ones_like(soft, bool)), cx, cy, math.cos(th),
+                math.sin(th))  # fmt: skip
+    return tpl
+
+
+POSE = (2.0031, 1.4987, 0.7)
+
+
+def _start() -> tuple[float, float, float, float]:
+    cx, cy, th = POSE
+    st = th + math.radians(2)
+    return cx + 0.004, cy - 0.003, math.cos(st), math.sin(st)
+
+
+def _err(f) -> tuple[float, float]:
+    cx, cy, th = POSE
+    return (math.hypot(f.cx - cx, f.cy - cy),
+            math.degrees(abs(math.remainder(math.atan2(f.uy, f.ux) - th, 2 * math.pi))))
+
+
+def _blob(s: np.ndarray, t: np.ndarray, s0: float, t0: float, r_px: float) -> np.ndarray:
+    """A glint: Gaussian blob of radius ``r_px`` (its blurred rim reaches ~2 r)."""
+    return np.exp(-((s - s0) ** 2 + (t - t0) ** 2) / (2 * (r_px * MPP) ** 2))
+
+
+def test_glints_on_the_back_are_censored(template):
+    cx, cy, th = POSE
+    soft, s, t = _render(cx, cy, th)
+    g = np.zeros_like(soft)
+    # glints on the back and one on the nose's flank, straddling the outline
+    for s0, t0 in ((0.02, 0.01), (-0.06, -0.02), (0.11, 0.034), (0.13, -0.02)):
+        g = np.maximum(g, _blob(s, t, s0, t0, 1.6))
+    spoiled = soft * (1.0 - 0.9 * g)  # the fish looks like floor under the glint
+    valid = g < 0.5  # the glare test finds the glints' cores, not their rims
+    px = _pixels(cx, cy, spoiled, valid)
+    plain = template.fit(px, _start())
+    cens = template.fit_censored(px, _start())
+    assert cens.success and cens.n_censored > 0
+    e_pos, e_head = _err(cens)
+    assert e_pos < 0.15e-3, e_pos  # within 1/25 px
+    assert e_head < 0.1
+    # the plain fit is pulled off by the rims (0.26 mm here: this is why censoring is
+    # needed; real glints were larger and brighter)
+    assert _err(plain)[0] > 3 * e_pos
+    assert cens.cover > 0.6 and cens.cover_nose > 0.5
+
+
+@pytest.mark.parametrize("depth", [0.9, 0.6])
+def test_shadow_joined_to_a_flank_is_censored(template, depth):
+    """A dark floor line / shadow along the left flank reads as fish coverage."""
+    cx, cy, th = POSE
+    soft, s, t = _render(cx, cy, th)
+    band = (t > HALF_W) & (t < HALF_W + 3 * MPP) & (s < NOSE - 0.06)
+    spoiled = np.maximum(soft, depth * band)
+    px = _pixels(cx, cy, spoiled, np.ones_like(soft, bool))
+    plain = template.fit(px, _start())
+    cens = template.fit_censored(px, _start())
+    e_pos, e_head = _err(cens)
+    assert cens.success and cens.n_censored > 0
+    assert e_pos < 0.15e-3, e_pos
+    assert e_head < 0.1
+    # read as fish, the band pulls the plain fit sideways by 0.9-2.1 mm
+    assert _err(plain)[0] > 0.5e-3
+
+
+def test_hidden_nose_is_reported(template):
+    """With the nose's outline invisible the position along the axis is not fixed:
+    ``cover_nose`` says so (the tracker then keeps the frame flagged)."""
+    cx, cy, th = POSE
+    soft, s, _ = _render(cx, cy, th)
+    px = _pixels(cx, cy, soft, s < NOSE - 0.05)
+    f = template.fit_censored(px, _start())
+    assert f.cover_nose < 0.3
