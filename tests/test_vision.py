@@ -446,3 +446,19 @@ def test_saturated_hotspot_hides_the_head_frames_flagged(tmp_path, clips):
     # far from it: ok
     far = np.hypot(*(nose_px - centre).T) > 0.5 / mpp
     assert ok[: len(far)][far].mean() > 0.9
+
+
+def test_recovery_is_lazy_on_a_clean_clip(folder):
+    """The head template is built and calibrated only when some frame needs a fit (it
+    cost 0.7 s per trial at 1280x1024 when it ran on every trial): with nothing flagged
+    and no ok frame to refine, nothing runs."""
+    res = track_video(folder / "dark.mp4", folder / "dark.json",
+                      options=TrackOptions(fit_refine_ok=False))  # fmt: skip
+    rec = res.summary["glare_recovery"]
+    assert res.summary["quality_counts"]["reflection"] == 0
+    assert rec["candidates"] == 0
+    assert rec["calibrated"] is False and rec["template_frames"] == 0
+    assert res.summary["timing"]["post_s"] < 0.1
+    # by default the ok frames touched by glare are refined: calibrated for them only
+    rec = track_video(folder / "dark.mp4", folder / "dark.json").summary["glare_recovery"]
+    assert rec["calibrated"] is (rec["candidates"] > 0)

@@ -105,7 +105,7 @@ class Measurement:
     washed_frac: float = 0.0  # outline ring around the head window that is washed out
     # the pixels a head-template fit would use (pipeline.vision.template), made on
     # demand while the frame is in memory; the tracker drops it unless it keeps them
-    fit_src: Callable[[], FitPixels] | None = None
+    fit_src: Callable[..., FitPixels] | None = None
     fit_px: FitPixels | None = None
 
 
@@ -349,9 +349,9 @@ def measure_frame(
     cpx = (x0 + float(cents[k, 0]), y0 + float(cents[k, 1]))
     Xr, Yr, Ar = X[y0:y1, x0:x1], Y[y0:y1, x0:x1], area[y0:y1, x0:x1]
 
-    def fit_src() -> FitPixels:
+    def fit_src(rim_px: int = 1) -> FitPixels:
         return _fit_pixels(img, alpha, lev, in2, out2, glare, Xr, Yr, Ar, (cx, cy),
-                           sat_level)  # fmt: skip
+                           sat_level, rim_px=rim_px)  # fmt: skip
 
     cont = None
     if keep_contour and contour.size:
@@ -376,26 +376,33 @@ def measure_frame(
 def _fit_pixels(img: np.ndarray, alpha: np.ndarray, lev: np.ndarray, in2: np.ndarray,
                 out2: np.ndarray, glare: np.ndarray, X: np.ndarray, Y: np.ndarray,
                 area: np.ndarray, centre: tuple[float, float], sat_level: float,
-                radius_m: float = 0.23) -> FitPixels:  # fmt: skip
+                radius_m: float = 0.23, rim_px: int = 1) -> FitPixels:  # fmt: skip
     """Soft coverage and visibility of the ROI pixels near the head (template fit).
 
     The soft coverage is the one the pose kernel uses (1 inside, the locally re-scaled
     alpha in the outline band, 0 outside).  A pixel is not visible when it is washed
     out (every channel at least ``sat_level``: fish and floor look alike) or glare-like,
-    grown by one pixel (the hotspot's rim is partly saturated).
+    grown by ``rim_px`` pixels (the hotspot's blurred rim is brightened too, less than
+    the glare test's threshold, and biases the coverage).  The pixels' places in the ROI
+    grid are kept, for the censored fit's rim growth.
     """
     lo = np.where(lev[..., 0] > 0.02, lev[..., 1] / np.maximum(lev[..., 0], 1e-6), 0.0)
     hi = np.where(lev[..., 2] > 0.02, lev[..., 3] / np.maximum(lev[..., 2], 1e-6), 1.0)
     soft = np.clip((alpha - lo) / np.maximum(hi - lo, 0.3), 0.0, 1.0)
     soft = np.where(in2 > 0, 1.0, np.where(out2 > 0, soft, 0.0))
     bad = ((img.min(axis=2) >= sat_level) | (glare > 0)).astype(np.uint8)
-    bad = cv2.dilate(bad, _K3)
+    if rim_px > 0:
+        bad = cv2.dilate(bad, cv2.getStructuringElement(cv2.MORPH_ELLIPSE,
+                                                        (2 * rim_px + 1,) * 2))  # fmt: skip
     near = np.hypot(X - centre[0], Y - centre[1]) < radius_m
-    a = area[near]
+    rows, cols = np.nonzero(near)
+    a = area[rows, cols]
     # float32 storage: frames of a long glare stretch wait for the fit until the end
-    return FitPixels(x=X[near].astype(np.float32), y=Y[near].astype(np.float32),
+    return FitPixels(x=X[rows, cols].astype(np.float32), y=Y[rows, cols].astype(np.float32),
                      w=(a / max(float(np.median(a)), 1e-12)).astype(np.float32),
-                     soft=soft[near].astype(np.float32), valid=bad[near] == 0)  # fmt: skip
+                     soft=soft[rows, cols].astype(np.float32), valid=bad[rows, cols] == 0,
+                     rows=rows.astype(np.int16), cols=cols.astype(np.int16),
+                     shape=(int(near.shape[0]), int(near.shape[1])))  # fmt: skip
 
 
 def _washed_fraction(img: np.ndarray, med: np.ndarray, solid: np.ndarray, X: np.ndarray,

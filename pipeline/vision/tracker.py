@@ -39,10 +39,14 @@ stricter silhouette level, kept when that restores the rigid head's shape.  Glar
 the fin only leaves the pose ``ok`` but the fin tip NaN.  Flagged frames keep their
 (untrusted) coordinates for inspection; the estimation stage does not use them.
 
-Recovery (:mod:`pipeline.vision.template`): a frame flagged ``reflection`` for its
-head's shape alone (no glare on it) takes the pose of the trial's rigid head template
-fitted to it, and becomes ``ok``, when the fit is well-determined (column ``pose_fit``
-= 1; ``fit_*`` columns give every candidate's fit).  Heads under glare stay flagged.
+Recovery (:mod:`pipeline.vision.template`): a frame flagged ``reflection`` takes the
+pose of the trial's rigid head template fitted to it, and becomes ``ok``, when the fit
+is well-determined (column ``pose_fit`` = 1; ``fit_*`` columns give every candidate's
+fit).  The fit is censored: glare-like and saturated pixels grown by their rim, and
+pixels the template is certain about but that contradict it (a glint on the back, a
+shadow or floor line joined to a flank) carry no information.  An ``ok`` frame whose
+head glare or a misshapen window touched takes the fitted pose too (``pose_fit`` = 2).
+Nothing of this runs on a trial without such frames.
 """
 
 from __future__ import annotations
@@ -140,18 +144,40 @@ class TrackOptions:
     max_gap_s : the heading's sign is carried across lost frames up to this gap.
     exclusion_margin_m : margin around the fish masked out of background samples
         (covers its shadow).
-    fit_cover_min : a glare frame's head-template fit is used only when the visible pixels
-        carry at least this fraction of the template's outline weight.
+    fit_cover_min : a compromised frame's head-template fit is used only when the
+        visible, uncensored pixels carry at least this fraction of the template's outline
+        weight.  With the censored fit (below) 0.6: on 8 glare / shadow trials of the
+        virtual tank, fits that kept more than 60 % of the outline (and the nose, below)
+        were within 3.4 mm of the truth (0.7 mm rms), the failures all had less.
+    fit_nose_cover_min : ... and at least this fraction of the nose's outline (the front
+        ``nose_band_m`` of the template): it alone fixes the position along the axis.
+        Wrong fits (4-60 mm, the nose next to a washed-out hotspot and a floor line)
+        kept 0.4-0.6 of it.
     fit_agree_mm : the recovery is off for a trial whose clean frames, fitted the same
         way, land further than this (median, mm) from their measured poses.
-    fit_max_glare : ... and only when glare or washed-out pixels cover at most this
-        fraction of the head window's outline ring.  Measured on the virtual tank, fits
-        of heads under glare were 2-28 mm off (their covariance claimed 0.2-0.4 mm: the
-        hotspot's unsaturated rim biases the soft mask), fits of heads flagged for their
-        shape alone (a joined shadow) 0.1-1 mm.
+    fit_max_glare : frames whose head window's outline ring is covered by glare or
+        washed out beyond this fraction are not fitted (too little of the head left);
+        below it the censored fit takes them.  The uncensored fit was biased by glare
+        (2-28 mm off while its covariance claimed 0.2-0.4 mm: the hotspot's unsaturated
+        rim biases the soft mask), so this was 0.005; censored fits of heads with up to
+        23 % of the ring washed out were within 2 mm.
     fit_resid_factor, fit_std_factor : ... and when its residual and its position /
         heading standard deviations are at most these multiples of the 90th percentile
-        of the same figures on this trial's clean frames fitted the same way.
+        of the same figures on this trial's clean frames fitted the same way.  Censoring
+        leaves fewer pixels, so a good fit's standard deviation is larger than a clean
+        one's: 3 (it was 2 without censoring; good censored fits reached 2.5x).
+    fit_glare_rim_px : glare-like and saturated pixels grown by this many work pixels
+        are not visible to the fit (the glint's blurred rim).
+    fit_censor_outlier, fit_censor_rim_px : the censored fit
+        (:meth:`~pipeline.vision.template.HeadTemplate.fit_censored`): a pixel the
+        template is certain about whose coverage differs by more than
+        ``fit_censor_outlier`` is an outlier (a glint on the back, a shadow or floor line
+        joined to a flank), and the outliers grown by ``fit_censor_rim_px`` carry no
+        information.
+    fit_refine_ok : frames left ``ok`` although glare, a washed-out ring or a misshapen
+        window touched the head take the fitted pose too when the fit is well-determined
+        (tracks column ``pose_fit`` = 2; recovered flagged frames are 1).  On the 8
+        trials above these frames were 2.1-3.7 mm rms off as measured, 0.5-0.9 mm fitted.
     overlay_frames : frame indices whose outline is kept for :meth:`TrackResult.overlay`
         (None: three frames spread over the trial).
     max_frames : decode at most this many frames (None: all).
@@ -183,11 +209,16 @@ class TrackOptions:
     sat_level: float = 235.0
     max_gap_s: float = 0.5
     exclusion_margin_m: float = 0.12
-    fit_cover_min: float = 0.9
+    fit_cover_min: float = 0.6
+    fit_nose_cover_min: float = 0.5
     fit_agree_mm: float = 2.0
-    fit_max_glare: float = 0.005
+    fit_max_glare: float = 0.3
     fit_resid_factor: float = 2.5
-    fit_std_factor: float = 2.0
+    fit_std_factor: float = 3.0
+    fit_glare_rim_px: int = 1
+    fit_censor_outlier: float = 0.4
+    fit_censor_rim_px: int = 2
+    fit_refine_ok: bool = True
     overlay_frames: tuple[int, ...] | None = None
     max_frames: int | None = None
     bin_factor: int | None = None
@@ -880,32 +911,34 @@ class _Tracker:
 
     def _keep_fit_pixels(self, slot: int, meas: Measurement) -> None:
         """Template learning and calibration from clear frames; the pixels of frames
-        whose pose may be compromised by glare are kept for a template fit at the end."""
+        whose pose may be compromised (glare, a misshapen head window) are kept for a
+        template fit at the end."""
         opts = self.opts
         src, meas.fit_src = meas.fit_src, None  # the frame's buffer is recycled later
-        if src is None:
+        if src is None or meas.touches_frame:
             return
         dev = self._window_dev(meas)
         ratio = meas.area_px / self.ref_area if self.ref_area else 1.0
-        # a superset of the frames _finish may flag (its references are the trial's)
-        affected = (meas.glare_frac > 0.5 * opts.reflection_glare_frac
+        # a superset of the frames _finish may flag (its references are the trial's);
+        # before the running window reference exists every frame may be (its shape
+        # cannot be judged yet)
+        affected = (self.win_ref is None
+                    or meas.glare_frac > 0.5 * opts.reflection_glare_frac
                     or meas.washed_frac > 0.5 * opts.washed_frac or dev > 0.5
                     or not opts.area_tolerance[0] <= ratio <= opts.area_tolerance[1])
         if affected:
-            # frames with glare on the head are never recovered (see fit_max_glare)
-            if (not meas.touches_frame
-                    and max(meas.glare_frac, meas.washed_frac) <= opts.fit_max_glare):
-                meas.fit_px = src()
+            if max(meas.glare_frac, meas.washed_frac) <= opts.fit_max_glare:
+                meas.fit_px = src(opts.fit_glare_rim_px)
             return
-        if meas.touches_frame or self.win_ref is None or dev > 0.3:
+        if dev > 0.3:
             return
         # clear view (a little glare is masked out of the pixels): every other such
         # frame teaches the template (up to 80), every other one is kept (up to 40) to
         # measure how well the fit does on clean frames
         if slot % 2 == 0 and len(self.template_frames) < 80:
-            self.template_frames.append((slot, meas, src()))
+            self.template_frames.append((slot, meas, src(opts.fit_glare_rim_px)))
         elif slot % 2 == 1 and len(self.calib) < 40:
-            self.calib.append((slot, meas, src()))
+            self.calib.append((slot, meas, src(opts.fit_glare_rim_px)))
 
     def remeasure_flipped(self, frames: list[tuple[int, np.ndarray]],
                           recs: dict[int, Measurement | None]) -> list[int]:  # fmt: skip
@@ -1301,116 +1334,186 @@ _Fitted = dict[int, tuple[float, float, float, float, bool]]
 
 
 def _recover_glare(tr: _Tracker, recs: dict[int, Measurement | None], slots: np.ndarray,
-                   quality: np.ndarray, off: float, max_gap: int
+                   quality: np.ndarray, off: float, max_gap: int, affected: np.ndarray
                    ) -> tuple[_Fitted, dict]:  # fmt: skip
-    """Template fits of the frames whose head glare compromised (see :mod:`.template`).
+    """Template fits of the frames whose head may be compromised (see :mod:`.template`).
 
-    Every frame with kept fit pixels is fitted, started from the motion prediction
-    (the head pose interpolated between the nearest ``ok`` frames, within ``max_gap``);
-    a ``reflection`` frame takes the fitted pose and becomes ``ok`` when the fit is
-    well-determined: most of the template's outline visible, a residual and a pose
-    covariance like those of clean frames fitted the same way (this trial's own
-    calibration frames), and within 3 cm / 10 deg of the prediction.  ``quality`` is
-    updated in place; returns ``{frame: (cx, cy, ux, uy, used)}`` and the extra columns.
+    Candidates are the frames with kept fit pixels that are flagged ``reflection``, or
+    ``ok`` with ``fit_refine_ok`` and ``affected`` (by the trial's references: glare, a
+    washed-out ring or a head window half-way off its tolerance, or an odd blob area);
+    nothing is built or calibrated when there is none.  Each is
+    fitted with the censored fit from two starts -- the motion prediction (the head pose
+    interpolated between the nearest frames with a trusted pose within ``max_gap``,
+    extrapolated at constant velocity from one side) and the frame's own measurement
+    -- and the fit with the smaller residual counts.  It is well-determined when most of
+    the template's outline and of its nose is seen, its residual and pose covariance
+    are like those of clean frames fitted the same way (this trial's own calibration
+    frames), and it stays within 3 cm / 10 deg of its start.  Trusted poses are the
+    unaffected ``ok`` frames' measurements and, after each pass over the candidates,
+    the well-determined fits (a stretch longer than ``max_gap`` is reached from both
+    ends; every fit is still judged on its own pixels).  A well-determined fit of a
+    ``reflection`` frame makes it ``ok`` (``pose_fit`` 1), of an ``ok`` frame replaces
+    its pose (``pose_fit`` 2).  ``quality`` is updated in place; returns
+    ``{frame: (cx, cy, ux, uy, used)}`` and the extra columns.
     """
+    opts = tr.opts
     n = len(quality)
     info: dict[str, Any] = {c: np.full(n, np.nan) for c in
                             ("fit_x0", "fit_y0", "fit_resid", "fit_std_m", "fit_cover")}
     info["pose_fit"] = np.zeros(n, dtype=int)
-    out: dict[int, tuple[float, float, float, float, bool]] = {}
-    cand = [int(i) for i in slots if recs[i] is not None and recs[i].fit_px is not None]
+    out: _Fitted = {}
+    kept = [int(i) for i in slots if recs[i] is not None and recs[i].fit_px is not None]
+    cand = [i for i in kept if quality[i] == QUALITY_REFLECTION
+            or (opts.fit_refine_ok and quality[i] == QUALITY_OK and affected[i])]
+    pixels = {i: recs[i].fit_px for i in cand}
+    for i in kept:
+        recs[i].fit_px = None
+    summ: dict[str, Any] = {"template_frames": 0, "candidates": len(cand), "recovered": 0,
+                            "refined": 0, "calibrated": False}
+    info["summary"] = summ
+    template_frames, calib_frames = tr.template_frames, tr.calib
+    tr.template_frames, tr.calib = [], []
+    if not cand:
+        # a clean trial pays nothing for the recovery (the template and its calibration
+        # fits cost 0.7 s at 1280x1024 with the former scipy fit)
+        return out, info
     template = HeadTemplate(tr.geo.mpp)
-    for slot, m, px in tr.template_frames:
+    for slot, m, px in template_frames:
         if recs.get(slot) is m and quality[slot] == QUALITY_OK:
             template.add(px, m.cx, m.cy, m.ux, m.uy)
-    calib = [(m, px) for slot, m, px in tr.calib
+    calib = [(m, px) for slot, m, px in calib_frames
              if recs.get(slot) is m and quality[slot] == QUALITY_OK]
-    tr.template_frames, tr.calib = [], []
-    summ: dict[str, Any] = {"template_frames": template.n_frames, "candidates": len(cand),
-                            "recovered": 0}
-    info["summary"] = summ
-    if not template.ready or len(calib) < 8 or not cand:
-        for i in cand:
-            recs[i].fit_px = None
+    summ.update(template_frames=template.n_frames, calibrated=True)
+    if not template.ready or len(calib) < 8:
         return out, info
+
+    def fit(px: FitPixels, start: tuple[float, float, float, float]) -> HeadFit:
+        return template.fit_censored(px, start, outlier=opts.fit_censor_outlier,
+                                     rim_px=opts.fit_censor_rim_px)  # fmt: skip
+
     # calibration: clean frames, started 4 mm / 1 deg off their measured pose
     cal = []
+    c1, s1 = math.cos(0.0175), math.sin(0.0175)
     for m, px in calib:
-        c, s_ = math.cos(0.0175), math.sin(0.0175)
-        u = (m.ux * c - m.uy * s_, m.ux * s_ + m.uy * c)
-        f = template.fit(px, (m.cx + 0.004 * m.ux, m.cy + 0.004 * m.uy, *u))
+        u = (m.ux * c1 - m.uy * s1, m.ux * s1 + m.uy * c1)
+        f = fit(px, (m.cx + 0.004 * m.ux, m.cy + 0.004 * m.uy, *u))
         if f.success:
             cal.append((f.resid, f.std_m, f.std_rad, math.hypot(f.cx - m.cx, f.cy - m.cy)))
+    summ["calibration_frames"] = len(cal)
     if len(cal) < 8:
-        for i in cand:
-            recs[i].fit_px = None
-        summ["calibration_frames"] = len(cal)
         return out, info
     ca = np.array(cal)
-    opts = tr.opts
     resid_max = opts.fit_resid_factor * float(np.quantile(ca[:, 0], 0.9))
     std_max = opts.fit_std_factor * float(np.quantile(ca[:, 1], 0.9))
     rad_max = opts.fit_std_factor * float(np.quantile(ca[:, 2], 0.9))
     agree = float(np.median(ca[:, 3]))
-    summ.update(calibration_frames=len(cal), resid_max=resid_max, std_max_m=std_max,
-                std_max_rad=rad_max, clean_fit_vs_measured_m=agree)
+    summ.update(resid_max=resid_max, std_max_m=std_max, std_max_rad=rad_max,
+                clean_fit_vs_measured_m=agree)
     if agree > opts.fit_agree_mm * 1e-3:
         # the template does not reproduce the clean frames' poses (learned from frames
         # that were not the robot's head, or too few): no recovery in this trial
         summ["disabled"] = f"clean frames' fits are {agree * 1e3:.1f} mm off their poses"
-        for i in cand:
-            recs[i].fit_px = None
         return out, info
-    good = np.array([quality[i] == QUALITY_OK and recs[i] is not None
-                     and recs[i].fit_px is None for i in range(n)])  # fmt: skip
-    good_idx = np.flatnonzero(good)
-    def pose(i: int) -> tuple[float, float, float]:
-        # the prediction is anchored on measured clear frames only: chaining recovered
-        # frames through a long stretch let the fits drift (4-5 mm in 4 frames, measured
-        # on the virtual tank)
-        r = recs[i]
-        return r.cx, r.cy, math.atan2(r.uy, r.ux)
-
-    cover_min = opts.fit_cover_min
-    for i in cand:
-        r = recs[i]
-        px, r.fit_px = r.fit_px, None
-        k = int(np.searchsorted(good_idx, i))
-        before = int(good_idx[k - 1]) if k > 0 and i - good_idx[k - 1] <= max_gap else None
-        after = (int(good_idx[k]) if k < good_idx.size and good_idx[k] - i <= max_gap
-                 else None)  # fmt: skip
-        if before is not None and after is not None:
-            a, b = pose(before), pose(after)
-            w = (i - before) / (after - before)
-            dth = math.remainder(b[2] - a[2], 2 * math.pi)
-            start = (a[0] + w * (b[0] - a[0]), a[1] + w * (b[1] - a[1]), a[2] + w * dth)
-        elif before is not None or after is not None:
-            start = pose(before if before is not None else after)  # type: ignore[arg-type]
-        else:
-            # no motion prediction: the frame's own measurement may be on something else
-            # (a reflection): nothing to anchor the fit, the frame stays flagged
-            continue
-        # heading sign: the measured one (continuity carried it)
-        if math.cos(start[2] - math.atan2(r.uy, r.ux)) < 0:
-            start = (start[0], start[1], start[2] + math.pi)
-        f: HeadFit = template.fit(px, (start[0], start[1], math.cos(start[2]),
-                                          math.sin(start[2])))  # fmt: skip
-        info["fit_x0"][i] = f.cx + off * f.ux
-        info["fit_y0"][i] = f.cy + off * f.uy
-        info["fit_resid"][i], info["fit_std_m"][i], info["fit_cover"][i] = (
-            f.resid, f.std_m, f.cover)
-        near = (math.hypot(f.cx - start[0], f.cy - start[1]) < 0.03
-                and math.cos(math.atan2(f.uy, f.ux) - start[2]) > math.cos(math.radians(10)))
-        clear = max(r.glare_frac, r.washed_frac) <= opts.fit_max_glare
-        well = (f.success and f.cover >= cover_min and f.resid <= resid_max
-                and f.std_m <= std_max and f.std_rad <= rad_max and near and clear)
-        use = bool(well and quality[i] == QUALITY_REFLECTION)
-        out[i] = (f.cx, f.cy, f.ux, f.uy, use)
-        if use:
+    # trusted poses (cx, cy, theta): unaffected ok frames, then well-determined fits
+    trusted: dict[int, tuple[float, float, float]] = {
+        int(i): (recs[i].cx, recs[i].cy, math.atan2(recs[i].uy, recs[i].ux))
+        for i in slots if quality[i] == QUALITY_OK and not affected[i]}
+    cos10 = math.cos(math.radians(10))
+    mpp = tr.geo.mpp
+    done: dict[int, HeadFit] = {}
+    tried: dict[int, tuple[float, float, float] | None] = {}
+    for _pass in range(3):
+        keys = np.array(sorted(trusted), dtype=int)
+        new: dict[int, HeadFit] = {}
+        for i in cand:
+            if i in done:
+                continue
+            r = recs[i]
+            th_m = math.atan2(r.uy, r.ux)
+            pred = _predict(trusted, keys, i, max_gap)
+            if i in tried:
+                # refitted only when new trusted neighbours moved its prediction
+                old = tried[i]
+                if pred is None or (old is not None and _same_pose(pred, old, mpp)):
+                    continue
+                starts = [pred]
+            else:
+                starts = [(r.cx, r.cy, th_m)] if pred is None else [pred, (r.cx, r.cy, th_m)]
+            tried[i] = pred
+            best: tuple[HeadFit, tuple[float, float, float]] | None = None
+            for st in starts:
+                # heading sign: the measured one (continuity carried it)
+                th = st[2] + (math.pi if math.cos(st[2] - th_m) < 0 else 0.0)
+                if best is not None and _same_pose((st[0], st[1], th), best[1], mpp):
+                    continue  # it would converge where the last one did
+                f = fit(pixels[i], (st[0], st[1], math.cos(th), math.sin(th)))
+                if f.success and (best is None or f.resid < best[0].resid):
+                    best = (f, (st[0], st[1], th))
+            if best is None:
+                continue
+            f, st = best
+            info["fit_x0"][i] = f.cx + off * f.ux
+            info["fit_y0"][i] = f.cy + off * f.uy
+            info["fit_resid"][i], info["fit_std_m"][i], info["fit_cover"][i] = (
+                f.resid, f.std_m, f.cover)
+            near = (math.hypot(f.cx - st[0], f.cy - st[1]) < 0.03
+                    and math.cos(math.atan2(f.uy, f.ux) - st[2]) > cos10)
+            well = (f.cover >= opts.fit_cover_min and f.cover_nose >= opts.fit_nose_cover_min
+                    and f.resid <= resid_max and f.std_m <= std_max and f.std_rad <= rad_max
+                    and near)  # fmt: skip
+            if well:
+                new[i] = f
+        if not new:
+            break
+        done.update(new)
+        for i, f in new.items():
+            trusted[i] = (f.cx, f.cy, math.atan2(f.uy, f.ux))
+    for i, f in done.items():
+        out[i] = (f.cx, f.cy, f.ux, f.uy, True)
+        if quality[i] == QUALITY_REFLECTION:
             quality[i] = QUALITY_OK
             info["pose_fit"][i] = 1
             summ["recovered"] += 1
+        else:
+            info["pose_fit"][i] = 2
+            summ["refined"] += 1
     return out, info
+
+
+def _same_pose(p: tuple[float, float, float], q: tuple[float, float, float],
+               mpp: float) -> bool:  # fmt: skip
+    """Two (cx, cy, theta) poses within a work pixel and a degree of each other."""
+    return (math.hypot(p[0] - q[0], p[1] - q[1]) < mpp
+            and math.cos(p[2] - q[2]) > math.cos(math.radians(1.0)))  # fmt: skip
+
+
+def _predict(trusted: dict[int, tuple[float, float, float]], keys: np.ndarray, i: int,
+             max_gap: int) -> tuple[float, float, float] | None:  # fmt: skip
+    """Head pose (cx, cy, theta) of frame ``i`` from the trusted poses around it.
+
+    Linear interpolation between the nearest trusted frames before and after (both
+    within ``max_gap``); else constant-velocity extrapolation from the two nearest on
+    one side (within ``max_gap``; the nearest alone when its neighbour is missing);
+    None when no trusted frame is that close.
+    """
+    k = int(np.searchsorted(keys, i))
+    b = int(keys[k - 1]) if k > 0 and i - keys[k - 1] <= max_gap else None
+    a = int(keys[k]) if k < keys.size and keys[k] - i <= max_gap else None
+    if b is not None and a is not None:
+        p, q = trusted[b], trusted[a]
+        w = (i - b) / (a - b)
+        return (p[0] + w * (q[0] - p[0]), p[1] + w * (q[1] - p[1]),
+                p[2] + w * math.remainder(q[2] - p[2], 2 * math.pi))  # fmt: skip
+    for j, j2 in ((b, None if b is None else b - 1), (a, None if a is None else a + 1)):
+        if j is None:
+            continue
+        p = trusted[j]
+        if j2 is not None and j2 in trusted:
+            q = trusted[j2]
+            f = (i - j) / (j - j2)
+            return p[0] + f * (p[0] - q[0]), p[1] + f * (p[1] - q[1]), p[2]
+        return p
+    return None
 
 
 def peak_rss_mb() -> float | None:
@@ -1488,6 +1591,7 @@ def _finish(tr: _Tracker, stream: FrameStream, recs: dict[int, Measurement | Non
                                             "win_area_m2", "washed_frac")}  # fmt: skip
     n_blobs = np.zeros(n, dtype=int)
     quality = np.array([QUALITY_LOST] * n, dtype=object)
+    affected = np.zeros(n, dtype=bool)  # the head may be compromised (template fit)
     lo_a, hi_a = opts.area_tolerance
     # the rigid head window's shape: the trial's median over frames in clear view
     clear = [i for i in slots if recs[i].glare_frac <= opts.reflection_glare_frac
@@ -1521,6 +1625,9 @@ def _finish(tr: _Tracker, stream: FrameStream, recs: dict[int, Measurement | Non
         # tolerance) or when much of the ring is affected; a little glare next to a
         # head window of the rigid head's shape leaves the pose intact (measured on the
         # virtual tank: half of such frames were within 2 mm).
+        affected[i] = (r.glare_frac > 0.5 * opts.reflection_glare_frac
+                       or r.washed_frac > 0.5 * opts.washed_frac or not dev <= 0.5
+                       or not lo_a <= ratio <= hi_a)  # fmt: skip
         glare = r.glare_frac > opts.reflection_glare_frac
         washed = r.washed_frac > opts.washed_frac
         strong = max(r.glare_frac, r.washed_frac) > opts.glare_strong_frac
@@ -1533,7 +1640,7 @@ def _finish(tr: _Tracker, stream: FrameStream, recs: dict[int, Measurement | Non
             quality[i] = QUALITY_REFLECTION
         else:
             quality[i] = QUALITY_OK
-    fit_cols, fit_info = _recover_glare(tr, recs, slots, quality, off, max_gap)
+    fit_cols, fit_info = _recover_glare(tr, recs, slots, quality, off, max_gap, affected)
     for i, (cx, cy, ux, uy, used) in fit_cols.items():
         if used:
             cols["x0"][i] = cx + off * ux
