@@ -149,6 +149,12 @@ class TrackOptions:
         weight.  With the censored fit (below) 0.6: on 8 glare / shadow trials of the
         virtual tank, fits that kept more than 60 % of the outline (and the nose, below)
         were within 3.4 mm of the truth (0.7 mm rms), the failures all had less.
+    fit_low_cover_min, fit_low_cover_factor : a fit that saw less than
+        ``fit_cover_min`` but at least ``fit_low_cover_min`` of the outline is used only
+        when it is as clean as a clean frame's: residual and standard deviations at most
+        ``fit_low_cover_factor`` times the clean frames' 90th percentiles (heads along a
+        floor line, 50-60 % of the outline seen, fitted to 0.2-1 mm; the wrong fits of
+        heads next to a hotspot had 1.7-2.2 times the clean residual).
     fit_nose_cover_min : ... and at least this fraction of the nose's outline (the front
         ``nose_band_m`` of the template): it alone fixes the position along the axis.
         Wrong fits (4-60 mm, the nose next to a washed-out hotspot and a floor line)
@@ -156,11 +162,12 @@ class TrackOptions:
     fit_agree_mm : the recovery is off for a trial whose clean frames, fitted the same
         way, land further than this (median, mm) from their measured poses.
     fit_max_glare : frames whose head window's outline ring is covered by glare or
-        washed out beyond this fraction are not fitted (too little of the head left);
-        below it the censored fit takes them.  The uncensored fit was biased by glare
-        (2-28 mm off while its covariance claimed 0.2-0.4 mm: the hotspot's unsaturated
-        rim biases the soft mask), so this was 0.005; censored fits of heads with up to
-        23 % of the ring washed out were within 2 mm.
+        washed out beyond this fraction are not fitted (half the head gone: not worth
+        the pixels' memory); below it the censored fit takes them and its own tests
+        decide.  The uncensored fit was biased by glare (2-28 mm off while its
+        covariance claimed 0.2-0.4 mm: the hotspot's unsaturated rim biases the soft
+        mask), so this was 0.005; censored fits of heads with up to 23 % of the ring
+        washed out were within 2 mm.
     fit_resid_factor, fit_std_factor : ... and when its residual and its position /
         heading standard deviations are at most these multiples of the 90th percentile
         of the same figures on this trial's clean frames fitted the same way.  Censoring
@@ -210,9 +217,11 @@ class TrackOptions:
     max_gap_s: float = 0.5
     exclusion_margin_m: float = 0.12
     fit_cover_min: float = 0.6
+    fit_low_cover_min: float = 0.5
+    fit_low_cover_factor: float = 1.5
     fit_nose_cover_min: float = 0.5
     fit_agree_mm: float = 2.0
-    fit_max_glare: float = 0.3
+    fit_max_glare: float = 0.5
     fit_resid_factor: float = 2.5
     fit_std_factor: float = 3.0
     fit_glare_rim_px: int = 1
@@ -924,13 +933,11 @@ class _Tracker:
         # cannot be judged yet)
         affected = (self.win_ref is None
                     or meas.glare_frac > 0.5 * opts.reflection_glare_frac
-                    or meas.washed_frac > 0.5 * opts.washed_frac or dev > 0.5
+                    or meas.washed_frac > 0.5 * opts.washed_frac or dev > 0.3
                     or not opts.area_tolerance[0] <= ratio <= opts.area_tolerance[1])
         if affected:
             if max(meas.glare_frac, meas.washed_frac) <= opts.fit_max_glare:
                 meas.fit_px = src(opts.fit_glare_rim_px)
-            return
-        if dev > 0.3:
             return
         # clear view (a little glare is masked out of the pixels): every other such
         # frame teaches the template (up to 80), every other one is kept (up to 40) to
@@ -1363,11 +1370,16 @@ def _recover_glare(tr: _Tracker, recs: dict[int, Measurement | None], slots: np.
     info["pose_fit"] = np.zeros(n, dtype=int)
     out: _Fitted = {}
     kept = [int(i) for i in slots if recs[i] is not None and recs[i].fit_px is not None]
-    cand = [i for i in kept if quality[i] == QUALITY_REFLECTION
-            or (opts.fit_refine_ok and quality[i] == QUALITY_OK and affected[i])]
-    pixels = {i: recs[i].fit_px for i in cand}
+    pixels = {i: recs[i].fit_px for i in kept}
     for i in kept:
         recs[i].fit_px = None
+    # a frame kept to teach or calibrate the template may be flagged (or affected) by
+    # the trial's references, which differ from the running ones: its pixels are here
+    for slot, m, px in tr.template_frames + tr.calib:
+        if recs.get(slot) is m:
+            pixels.setdefault(int(slot), px)
+    cand = sorted(i for i in pixels if quality[i] == QUALITY_REFLECTION
+                  or (opts.fit_refine_ok and quality[i] == QUALITY_OK and affected[i]))
     summ: dict[str, Any] = {"template_frames": 0, "candidates": len(cand), "recovered": 0,
                             "refined": 0, "calibrated": False}
     info["summary"] = summ
@@ -1403,9 +1415,10 @@ def _recover_glare(tr: _Tracker, recs: dict[int, Measurement | None], slots: np.
     if len(cal) < 8:
         return out, info
     ca = np.array(cal)
-    resid_max = opts.fit_resid_factor * float(np.quantile(ca[:, 0], 0.9))
-    std_max = opts.fit_std_factor * float(np.quantile(ca[:, 1], 0.9))
-    rad_max = opts.fit_std_factor * float(np.quantile(ca[:, 2], 0.9))
+    q90 = [float(v) for v in np.quantile(ca[:, :3], 0.9, axis=0)]
+    resid_max = opts.fit_resid_factor * q90[0]
+    std_max = opts.fit_std_factor * q90[1]
+    rad_max = opts.fit_std_factor * q90[2]
     agree = float(np.median(ca[:, 3]))
     summ.update(resid_max=resid_max, std_max_m=std_max, std_max_rad=rad_max,
                 clean_fit_vs_measured_m=agree)
@@ -1461,6 +1474,11 @@ def _recover_glare(tr: _Tracker, recs: dict[int, Measurement | None], slots: np.
             well = (f.cover >= opts.fit_cover_min and f.cover_nose >= opts.fit_nose_cover_min
                     and f.resid <= resid_max and f.std_m <= std_max and f.std_rad <= rad_max
                     and near)  # fmt: skip
+            if not well and opts.fit_low_cover_min <= f.cover < opts.fit_cover_min:
+                k = opts.fit_low_cover_factor
+                well = (f.cover_nose >= opts.fit_nose_cover_min and near
+                        and f.resid <= k * q90[0] and f.std_m <= k * q90[1]
+                        and f.std_rad <= k * q90[2])  # fmt: skip
             if well:
                 new[i] = f
         if not new:
