@@ -151,3 +151,47 @@ def test_start_up_anchors_the_first_velocity_at_rest():
     err_steady = np.sqrt(np.mean((steady.vel[first, 0] - v[first]) ** 2))
     assert abs(rest.vel[0, 0]) < 0.005
     assert err_rest < 0.5 * err_steady, (err_rest, err_steady)
+
+
+# ---------------------------------------------------------------------------- symmetric gait
+def test_slow_path_deviation_ignores_the_yaw_of_the_gait():
+    """The heading's yaw at the tail beat averages out; a slow turn does not."""
+    fps, f = 30.0, 2.0
+    t = np.arange(600) / fps
+    ok = np.ones(t.size, bool)
+    yaw = 0.3 + np.deg2rad(4.0) * np.sin(2 * np.pi * f * t)
+    assert np.degrees(pf.slow_path_deviation(yaw, ok, t, f, 0.3)) < 0.2
+    turning = yaw + np.deg2rad(10.0) * np.sin(2 * np.pi * 0.1 * t)
+    angle = pf.heading_axis(turning, ok)
+    assert np.degrees(pf.slow_path_deviation(turning, ok, t, f, angle)) > pf.SYMMETRY_MAX_PATH_DEG
+    assert np.isinf(pf.slow_path_deviation(None, ok, t, f, 0.0))
+    np.testing.assert_array_equal(pf.gait_axes(3, True), [[False, True, False],
+                                                         [True, False, True]])
+    assert pf.gait_axes(3, False).all()
+
+
+def test_phase_locked_tracker_error_off_the_gait_axes_is_not_velocity(monkeypatch):
+    """A tracker error locked to the tail phase at f along the body (0.3 mm; the head
+    moves along the body at 2f only): the symmetric-gait read-out leaves it out of the
+    velocity, reading every phasor as motion does not."""
+    base = synthetic_trial(seed=7, noise_body_m=(0.6e-3, 0.3e-3), n_lost=0, gap=None)
+    tr = base.tracks.copy()
+    t = tr["t"].to_numpy()
+    psi = 2 * np.pi * 2.0 * t
+    th = base.truth["theta0"].to_numpy()
+    e_along = 0.3e-3 * np.sin(psi + 0.4)
+    tr["x0"] += e_along * np.cos(th)
+    tr["y0"] += e_along * np.sin(th)
+    truth = base.truth[["vx", "vy"]].to_numpy()
+
+    def rmse(res):
+        return np.sqrt(np.mean((res.states[["vx", "vy"]].to_numpy() - truth) ** 2, axis=0))
+
+    sym = estimate_trial(tr, trial_id="sym")
+    assert sym.position.extra["symmetric_gait"]
+    monkeypatch.setattr(pf, "SYMMETRY_MAX_PATH_DEG", -1.0)
+    every = estimate_trial(tr, trial_id="every")
+    assert not every.position.extra["symmetric_gait"]
+    assert rmse(sym).max() < 0.5 * rmse(every).max(), (rmse(sym), rmse(every))
+    # same filter, same innovations: only the read-out differs
+    np.testing.assert_allclose(sym.position.nis, every.position.nis, equal_nan=True)

@@ -32,7 +32,11 @@ Velocity and acceleration are linear read-outs of the state::
     v_head = v - sum_j j omega sj,     a_head = a - sum_j (j omega)^2 cj
 
 (``dc/dt = -omega s``, ``ds/dt = omega c``) with variances ``J P J^T`` from the smoothed
-covariance ``P``.
+covariance ``P``.  A symmetric gait moves the head along the body at the even harmonics
+and across it at the odd ones only; the phasors off those axes fit the tracker's error,
+locked to the tail phase, and are left out of the read-outs (:func:`gait_axes`; when
+the path keeps to the filter frame, and not during a start-up from rest).  Measured on
+the virtual tank's 48 trials: vx RMSE 0.0058 -> 0.0043 m/s, vy 0.0032 -> 0.0031.
 
 Why not the plain CA model
 --------------------------
@@ -117,6 +121,12 @@ HARMONIC_F_THRESHOLD = float(4 * stats.f.isf(0.01, 4, 8 * len(HARMONIC_SIDEBANDS
 #: surge), which a position-only filter cannot tell from motion; a 4f phasor raised
 #: the vx RMSE in 35 of the 48 trials (all: 0.0066 -> 0.0072 m/s).
 AUTO_MAX_HARMONICS = 3
+
+#: Largest rms deviation (deg) of the trial's slow heading (one-beat running mean)
+#: from its mean axis for the symmetric-gait read-out (:func:`gait_axes`): the sway
+#: then leaks at most sin(3 deg) = 5 % of itself into the along axis (virtual tank:
+#: 0.2-1.3 deg on all 48 trials).
+SYMMETRY_MAX_PATH_DEG = 3.0
 
 #: Prior standard deviations of the state, per axis: p (m), v (m/s), a (m/s^2),
 #: phasor at f (m), phasor at 2f (m).  Weak compared with a second of data.
@@ -307,6 +317,9 @@ class Drive:
     from_rest : bool
         the tail beat starts up (envelope gain below 1 at the first frame): the trial
         starts from rest, and so does the head (:func:`initial_state`).
+    startup : ndarray of bool, shape (N,), optional
+        the frames of that start-up, before the envelope first reaches 1 (the beat is
+        not yet periodic: no symmetric-gait read-out there, see :func:`gait_axes`).
     """
 
     omega: np.ndarray
@@ -315,6 +328,7 @@ class Drive:
     growth: np.ndarray
     phase: np.ndarray
     from_rest: bool = False
+    startup: np.ndarray | None = None
 
     @classmethod
     def none(cls, n: int) -> Drive:
@@ -346,12 +360,16 @@ class Drive:
         scale = np.ones(n)
         growth = np.zeros(n)
         from_rest = False
+        startup = np.zeros(n, bool)
         if gain is not None and n > 1 and np.isfinite(gain).all() and (gain > 0).all():
             g = np.asarray(gain, dtype=float)
             scale[1:] = g[1:] / g[:-1]
             growth = np.gradient(np.log(g), t)
             from_rest = bool(g[0] < 1.0)
-        return cls(w, w_step, scale, growth, phase, from_rest)
+            if from_rest:
+                steady = np.flatnonzero(g >= 1.0)
+                startup[: steady[0] if steady.size else n] = True
+        return cls(w, w_step, scale, growth, phase, from_rest, startup)
 
 
 def readout_rows(
@@ -483,6 +501,51 @@ def to_frame(v: np.ndarray, angle: float) -> np.ndarray:
 def from_frame(v: np.ndarray, angle: float) -> np.ndarray:
     """Filter frame (along, lateral) rows -> world (x, y) rows."""
     return to_frame(v, -angle)
+
+
+def gait_axes(n_harm: int, symmetric: bool) -> np.ndarray:
+    """Which phasor of which filter axis is head motion: bool array (2 axes, ``n_harm``).
+
+    A symmetric gait (the CPG's beat to the left mirrors the beat to the right) moves
+    the head along the body at the even harmonics of the tail beat and across it at
+    the odd ones: the body at phase ``psi + pi`` is the mirror image of the body at
+    ``psi``.  Measured on the virtual tank's truth, in the frame of the mean heading:
+    along 0.024-0.037 m/s at 2f, <= 0.0007 at f and 3f; across 0.07-0.12 m/s at f,
+    0.005-0.012 at 3f, <= 0.0014 at 2f and 4f.  The tracks do carry lines there: the
+    tracker's error, locked to the tail phase (along the body at f 0.03-0.38 mm, i.e.
+    0.4-5 mm/s of velocity).  So both axes keep all phasors in the filter (dropping
+    them left those lines to distort the noise fit: along-axis noise at its bound, a
+    2f phasor 700x noisier), but with ``symmetric`` the read-out of the along axis
+    takes only the even phasors and that of the lateral axis only the odd ones: the
+    others are measurement error.  Without ``symmetric`` every phasor is motion.
+    """
+    j = np.arange(1, n_harm + 1)
+    if not symmetric:
+        return np.ones((2, n_harm), bool)
+    return np.stack([j % 2 == 0, j % 2 == 1])
+
+
+def slow_path_deviation(theta: np.ndarray | None, ok: np.ndarray, t: np.ndarray,
+                        f_ref: float, angle: float) -> float:  # fmt: skip
+    """Rms deviation (rad) of the heading's one-beat running mean from ``angle``.
+
+    The yaw oscillation of the gait averages out; what remains is how far the path
+    turns away from the filter frame (:data:`SYMMETRY_MAX_PATH_DEG`).  ``inf`` without
+    headings.
+    """
+    from scipy.ndimage import uniform_filter1d
+
+    if theta is None or not np.isfinite(f_ref) or f_ref <= 0:
+        return float("inf")
+    th = np.asarray(theta, dtype=float)
+    use = np.asarray(ok, bool) & np.isfinite(th)
+    if use.sum() < 2:
+        return float("inf")
+    dev = 0.5 * np.angle(np.exp(2j * (th - angle)))
+    dev = np.interp(t, t[use], dev[use])
+    n = max(1, int(round(1.0 / (f_ref * float(np.median(np.diff(t)))))))
+    slow = uniform_filter1d(uniform_filter1d(dev, n, mode="nearest"), n, mode="nearest")
+    return float(np.sqrt(np.mean(slow[use] ** 2)))
 
 
 # --------------------------------------------------------------------------------------
@@ -911,6 +974,8 @@ def run_position_filter(
     dt: np.ndarray,
     noise: PositionNoise,
     drive: Drive | None = None,
+    *,
+    symmetric: bool = False,
 ) -> PositionEstimate:
     """Run filterpy's KalmanFilter forward and its RTS smoother backward.
 
@@ -926,6 +991,10 @@ def run_position_filter(
         noise parameters (typically from :func:`fit_position_noise`).
     drive : Drive, optional
         tail-beat timing of the phasors (required when ``noise.n_harm > 0``).
+    symmetric : bool
+        read out only the phasors a symmetric gait moves the head with
+        (:func:`gait_axes`; not in ``drive.startup``): the others are the tracker's
+        error, locked to the tail phase.
 
     Returns
     -------
@@ -1002,14 +1071,24 @@ def run_position_filter(
         [np.stack(readout_rows(wk, n_harm, gk))
          for wk, gk in zip(drive.omega, drive.growth, strict=True)]
     ) if n_harm else np.broadcast_to(np.stack(readout_rows(0.0, 0)), (n, 3, d))
+    # per axis: the read-out of the phasors that are head motion (:func:`gait_axes`),
+    # except during a start-up from rest (the first beats are not yet periodic)
+    motion = gait_axes(n_harm, symmetric)
+    periodic = np.ones(n, bool) if drive.startup is None else ~drive.startup
+    Js = []
+    for a in range(2):
+        Ja = np.array(J)
+        for j in np.flatnonzero(~motion[a]):
+            Ja[periodic, :, 3 + 2 * j : 5 + 2 * j] = 0.0
+        Js.append(Ja)
     mean = np.zeros((n, 3, 2))  # (frame, p|v|a, filter axis)
     cov = np.zeros((n, 3, 2, 2))
     for a in range(2):
         blk = slice(a * d, (a + 1) * d)
-        mean[:, :, a] = np.einsum("nij,nj->ni", J, xs[:, blk])
+        mean[:, :, a] = np.einsum("nij,nj->ni", Js[a], xs[:, blk])
         for b in range(2):
             blk_b = slice(b * d, (b + 1) * d)
-            cov[:, :, a, b] = np.einsum("nij,njk,nik->ni", J, ps[:, blk, blk_b], J)
+            cov[:, :, a, b] = np.einsum("nij,njk,nik->ni", Js[a], ps[:, blk, blk_b], Js[b])
     # back to world axes: mean Rot m, covariance Rot C Rot^T
     c, s = np.cos(angle), np.sin(angle)
     rot = np.array([[c, -s], [s, c]])
@@ -1037,7 +1116,7 @@ def run_position_filter(
             "f" if j == 0 else f"{j + 1}f" for j in range(n_harm)) + ")",
         # the filterpy run's own innovation likelihood: equals noise.nll when the noise
         # came from fit_position_noise (the kernel replicates this filter)
-        extra={"nll_filterpy": float(nll_fp)},
+        extra={"nll_filterpy": float(nll_fp), "symmetric_gait": bool(symmetric and n_harm)},
     )
 
 
@@ -1099,8 +1178,16 @@ def estimate_positions(
                                         frame_angle=angle, t=t)
     else:
         noise = fit_position_noise(z, ok, dt, drive, n_harm=n_harm, frame_angle=angle)
-    est = run_position_filter(z, ok, dt, noise, drive)
+    # the symmetric-gait read-out needs the filter frame on the body axis and a path
+    # that keeps to it
+    path_dev = float("inf")
+    if drive is not None:
+        path_dev = slow_path_deviation(heading, ok, t, float(np.median(f_tail)), angle)
+    symmetric = bool(path_dev <= np.deg2rad(SYMMETRY_MAX_PATH_DEG))
+    est = run_position_filter(z, ok, dt, noise, drive, symmetric=symmetric)
     est.extra["harmonic_tests"] = tests
+    est.extra["slow_path_deviation_deg"] = (float(np.degrees(path_dev))
+                                            if np.isfinite(path_dev) else None)
     if compare_ca and noise.n_harm:
         ca = fit_position_noise(z, ok, dt, None, frame_angle=angle)
         k_full = 3 + noise.n_harm
