@@ -141,20 +141,37 @@ REST_STD = {"v": 0.002, "a": 0.3, "reach_m_s": 0.3}
 #: Leading frames without a measurement from which the rest prior applies.
 REST_MIN_GAP = 3
 
-#: L-BFGS-B settings of the noise fit (objective: NLL per frame).  A looser ``ftol``
-#: (1e-5) needs ~30 % fewer likelihood evaluations but, measured on the virtual tank's
-#: 48 trials, raised the velocity RMSE from 0.009 to 0.012 m/s: the optimum matters.
+#: L-BFGS-B settings of the noise fits of this stage, position and tail beat
+#: (objective: NLL per frame).  A looser ``ftol`` (1e-5) needs ~30 % fewer likelihood
+#: evaluations but, measured on the virtual tank's 48 trials, raised the velocity RMSE
+#: from 0.009 to 0.012 m/s: the optimum matters.
 ML_OPTIONS = {"maxiter": 60, "ftol": 1e-6, "gtol": 1e-5, "eps": 1e-4}
 
 #: Start value of the phasor noise densities, m^2/s.
 Q_HARMONIC_START = 1e-10
 
-#: Bounds of the maximum-likelihood search (natural units, searched in log space).
-BOUNDS = {
-    "r": (1e-5**2, 0.05**2),  # m^2: 10 um .. 5 cm position noise
-    "q_jerk": (1e-10, 1e5),  # m^2/s^5
-    "q_harmonic": (1e-14, 1e-1),  # m^2/s
+#: Bounds of the maximum-likelihood searches of this stage (natural units, searched in
+#: log space, :func:`log_bounds`), one table for both filters.
+NOISE_BOUNDS = {
+    "position": {
+        "r": (1e-5**2, 0.05**2),  # m^2: 10 um .. 5 cm position noise
+        "q_jerk": (1e-10, 1e5),  # m^2/s^5
+        "q_harmonic": (1e-14, 1e-1),  # m^2/s
+    },
+    "tail": {  # pipeline.estimation.tail_beat
+        "r": (1e-4**2, 0.05**2),  # m^2: lateral fin-tip noise incl. the beat's shape
+        "q_f": (1e-10, 1.0),  # Hz^2/s
+        "q_phi": (1e-10, 10.0),  # rad^2/s
+        "q_a": (1e-12, 1e-1),  # m^2/s
+    },
 }
+#: The position filter's bounds.
+BOUNDS = NOISE_BOUNDS["position"]
+
+
+def log_bounds(bounds: list[tuple[float, float]]) -> list[tuple[float, float]]:
+    """Natural-unit ``(lo, hi)`` bounds -> the log-space bounds the fits search in."""
+    return [(float(np.log(lo)), float(np.log(hi))) for lo, hi in bounds]
 
 
 @dataclass(frozen=True)
@@ -703,8 +720,8 @@ def fit_position_noise(
         theta0[: len(known)] = np.log(known)
     names = ["r_along", "r_lateral", "q_jerk"] + [f"q_harmonic{j + 1}" for j in range(n_harm)]
     bounds = [BOUNDS["r"], BOUNDS["r"], BOUNDS["q_jerk"]] + [BOUNDS["q_harmonic"]] * n_harm
-    log_bounds = [(np.log(lo), np.log(hi)) for lo, hi in bounds]
-    theta0 = np.clip(theta0, [b[0] for b in log_bounds], [b[1] for b in log_bounds])
+    lbounds = log_bounds(bounds)
+    theta0 = np.clip(theta0, [b[0] for b in lbounds], [b[1] for b in lbounds])
     x0, P0 = initial_state(z, ok, n_harm, dt, drive.from_rest)
     no_innov = np.empty((0, 2))
     no_rej = np.empty(0, bool)
@@ -726,7 +743,7 @@ def fit_position_noise(
             return val / max(len(z), 1)
 
         return optimize.minimize(
-            nll, theta_start, method="L-BFGS-B", bounds=log_bounds,
+            nll, theta_start, method="L-BFGS-B", bounds=lbounds,
             options=dict(ML_OPTIONS),
         )
 
@@ -748,7 +765,7 @@ def fit_position_noise(
     p = np.exp(res.x)
     at_bound = tuple(
         name
-        for name, v, (lo, hi) in zip(names, res.x, log_bounds, strict=True)
+        for name, v, (lo, hi) in zip(names, res.x, lbounds, strict=True)
         if v <= lo + 1e-3 or v >= hi - 1e-3
     )
     val, n_terms, _ = position_nll(z, use, dt, drive, p[:2], p[2], p[3:], n_burn=n_burn,

@@ -71,7 +71,13 @@ from filterpy.kalman import (
 from scipy import optimize, signal, stats
 
 from pipeline.estimation import _kernels
-from pipeline.estimation.position_filter import REST_MIN_GAP, nis_consistency
+from pipeline.estimation.position_filter import (
+    ML_OPTIONS,
+    NOISE_BOUNDS,
+    REST_MIN_GAP,
+    log_bounds,
+    nis_consistency,
+)
 
 #: Updates left out of the likelihood and NIS statistics.
 N_BURN = 10
@@ -100,13 +106,9 @@ MIN_PEAK_SNR = 20.0
 #: the Hopf oscillator grows the beat to its amplitude within about a beat.
 START_RAMP_BEATS = 1.0
 
-#: Bounds of the maximum-likelihood search (natural units, searched in log space).
-BOUNDS = {
-    "r": (1e-4**2, 0.05**2),  # m^2
-    "q_f": (1e-10, 1.0),  # Hz^2/s
-    "q_phi": (1e-10, 10.0),  # rad^2/s
-    "q_a": (1e-12, 1e-1),  # m^2/s
-}
+#: Bounds of the maximum-likelihood search (the stage's one table,
+#: :data:`pipeline.estimation.position_filter.NOISE_BOUNDS`).
+BOUNDS = NOISE_BOUNDS["tail"]
 
 
 @dataclass(frozen=True)
@@ -512,8 +514,8 @@ def fit_tail_noise(
     # phase by 0.03 rad/sqrt(s), amplitude by 1 %/sqrt(s)
     theta0 = np.log([(0.05 * amp) ** 2, 1e-4, 1e-3, (0.01 * amp) ** 2])
     bounds = [BOUNDS["r"], BOUNDS["q_f"], BOUNDS["q_phi"], BOUNDS["q_a"]]
-    log_bounds = [(np.log(lo), np.log(hi)) for lo, hi in bounds]
-    theta0 = np.clip(theta0, [b[0] for b in log_bounds], [b[1] for b in log_bounds])
+    lbounds = log_bounds(bounds)
+    theta0 = np.clip(theta0, [b[0] for b in lbounds], [b[1] for b in lbounds])
     no_rej = np.empty(0, bool)
     n_evals = 0
 
@@ -536,8 +538,8 @@ def fit_tail_noise(
             return evaluate(theta, use, np.inf, no_rej)[0] / max(len(y), 1)
 
         return optimize.minimize(
-            nll, theta_start, method="L-BFGS-B", bounds=log_bounds,
-            options={"maxiter": 60, "ftol": 1e-6, "gtol": 1e-5, "eps": 1e-4},
+            nll, theta_start, method="L-BFGS-B", bounds=lbounds,
+            options=dict(ML_OPTIONS),
         )
 
     # find outliers with the dynamic gate, remove them, maximise the smooth likelihood
