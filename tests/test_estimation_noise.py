@@ -195,3 +195,21 @@ def test_phase_locked_tracker_error_off_the_gait_axes_is_not_velocity(monkeypatc
     assert rmse(sym).max() < 0.5 * rmse(every).max(), (rmse(sym), rmse(every))
     # same filter, same innovations: only the read-out differs
     np.testing.assert_allclose(sym.position.nis, every.position.nis, equal_nan=True)
+
+
+def test_starts_at_rest_from_a_still_head():
+    """A still head over the first REST_TEST_S means a start from rest; a swimming
+    head (or too few measurements) does not; a hidden start does."""
+    rng = np.random.default_rng(8)
+    t = np.arange(60) / 30.0
+    still = np.c_[1.0 + 0.5 * t**3, np.full_like(t, 2.0)] + rng.normal(0, 1e-3, (60, 2))
+    ok = np.ones(60, bool)
+    assert pf.starts_at_rest(t, still, ok)
+    moving = still + np.c_[0.1 * t, 0.0 * t]  # 0.1 m/s from the first frame
+    assert not pf.starts_at_rest(t, moving, ok)
+    hidden = ok.copy()
+    hidden[: pf.REST_MIN_GAP] = False
+    assert pf.starts_at_rest(t, moving, hidden)
+    sparse = np.zeros(60, bool)
+    sparse[[0, 5, 30]] = True
+    assert not pf.starts_at_rest(t, still, sparse)

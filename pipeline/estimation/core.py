@@ -30,7 +30,11 @@ import numpy as np
 import pandas as pd
 
 from pipeline.estimation._threads import limit_blas_threads
-from pipeline.estimation.position_filter import PositionEstimate, estimate_positions
+from pipeline.estimation.position_filter import (
+    PositionEstimate,
+    estimate_positions,
+    starts_at_rest,
+)
 from pipeline.estimation.tail_beat import (
     TOL_HZ,
     TailBeatEstimate,
@@ -386,9 +390,11 @@ def _estimate_trial(
 
     if commanded_frequency is not None and not np.isfinite(commanded_frequency):
         commanded_frequency = None
+    # a still head at the start: the CPG starts from rest (envelope ramp, rest prior)
+    at_rest = starts_at_rest(t, z, ok_pos)
     tail = estimate_tail_beat(
         t, lateral, ok_lat, commanded_frequency=commanded_frequency, method=tail_method,
-        tol_hz=tol_hz,
+        tol_hz=tol_hz, from_rest=at_rest,
     )
     pos = estimate_positions(
         t, z, ok_pos, tail.f if tail.available else None,

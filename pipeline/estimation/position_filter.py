@@ -140,6 +140,12 @@ PRIOR_STD = {"p": 0.02, "v": 1.0, "a": 3.0, "h1": 0.02, "h2": 0.005}
 REST_STD = {"v": 0.002, "a": 0.3, "reach_m_s": 0.3}
 #: Leading frames without a measurement from which the rest prior applies.
 REST_MIN_GAP = 3
+#: A head seen from the first frames starts at rest when its least-squares speed over
+#: the first REST_TEST_S of measurements is below REST_MAX_SPEED (m/s): the robot swims
+#: at 0.1-0.3 m/s, a still head's fitted speed is the tracking noise (~0.01 m/s at
+#: 1 mm and 30 fps).  Virtual tank, 47 trials seen from frame 0: 0.002-0.037 m/s.
+REST_TEST_S = 0.2
+REST_MAX_SPEED = 0.05
 
 #: L-BFGS-B settings of the noise fits of this stage, position and tail beat
 #: (objective: NLL per frame).  A looser ``ftol`` (1e-5) needs ~30 % fewer likelihood
@@ -563,6 +569,31 @@ def slow_path_deviation(theta: np.ndarray | None, ok: np.ndarray, t: np.ndarray,
     n = max(1, int(round(1.0 / (f_ref * float(np.median(np.diff(t)))))))
     slow = uniform_filter1d(uniform_filter1d(dev, n, mode="nearest"), n, mode="nearest")
     return float(np.sqrt(np.mean(slow[use] ** 2)))
+
+
+def starts_at_rest(t: np.ndarray, z: np.ndarray, ok: np.ndarray) -> bool:
+    """Whether the trial starts with the robot at rest, from its head positions.
+
+    True when the track begins unobserved (:data:`REST_MIN_GAP`: a trial starts from
+    rest, the robot hidden at first) or when the head's least-squares speed over the
+    first :data:`REST_TEST_S` of measurements is below :data:`REST_MAX_SPEED` (needs
+    four measurements there).  A still head is evidence the tail envelope's first
+    frames cannot give: when the CPG's first beats overshoot, the envelope is above
+    its median from the start (virtual tank: 1.18 at frame 0 of a robot at rest).
+    """
+    t = np.asarray(t, dtype=float)
+    ok = np.asarray(ok, bool) & np.isfinite(z).all(axis=1)
+    if not ok.any():
+        return False
+    first = int(np.flatnonzero(ok)[0])
+    if first >= REST_MIN_GAP:
+        return True
+    w = ok & (t <= t[first] + REST_TEST_S + 1e-9)
+    if w.sum() < 4:
+        return False
+    tt = t[w] - t[w].mean()
+    speed = np.hypot(*(tt @ (z[w] - z[w].mean(axis=0)) / (tt @ tt)))
+    return bool(speed < REST_MAX_SPEED)
 
 
 # --------------------------------------------------------------------------------------

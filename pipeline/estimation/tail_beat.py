@@ -345,6 +345,7 @@ def envelope_gain(
     *,
     floor: float = 0.02,
     deadband: float = 0.08,
+    from_rest: bool = False,
 ) -> np.ndarray:
     """Relative oscillation envelope ``g(t)`` of ``y`` (1 = the trial's median amplitude).
 
@@ -377,6 +378,10 @@ def envelope_gain(
         lower clip of ``g`` (keeps the model's phase observable in principle).
     deadband : float
         deviations from 1 smaller than this are ignored (soft threshold).
+    from_rest : bool
+        the trial is known to start from rest (e.g. the head is still,
+        :func:`pipeline.estimation.position_filter.starts_at_rest`): ramp the first
+        frames even when the first resolved envelope is not below 1.
 
     Returns
     -------
@@ -442,7 +447,7 @@ def envelope_gain(
     k0 = int(np.searchsorted(idx, j0))
     if 0 < k0 < len(t):
         first = int(np.flatnonzero(good)[0])
-        if g[k0] < 1.0 or first >= REST_MIN_GAP:
+        if from_rest or g[k0] < 1.0 or first >= REST_MIN_GAP:
             ramp_s = min(float(t[k0] - t[0]), START_RAMP_BEATS / f0)
             frac = np.clip((t[:k0] - t[0]) / max(ramp_s, 1e-9), 0.0, 1.0)
             g[:k0] = floor + (g[k0] - floor) * frac
@@ -744,6 +749,7 @@ def estimate_tail_beat(
     min_frames: int = 10,
     min_fraction: float = 0.2,
     use_envelope: bool = True,
+    from_rest: bool = False,
 ) -> TailBeatEstimate:
     """Tail-beat frequency f(t) with its std, smoothed, and its cross-checks.
 
@@ -769,6 +775,8 @@ def estimate_tail_beat(
         default: on model simulations that start from rest it reduced the velocity
         error of the first half second only marginally, and on steady trials the
         envelope estimate's own ripple cost more than it gained.
+    from_rest : bool
+        the trial is known to start from rest (:func:`envelope_gain`).
 
     Returns
     -------
@@ -798,7 +806,7 @@ def estimate_tail_beat(
         local = welch_peak(t[head], y[head], ok[head], segment_s=INIT_WINDOW_S)
         if np.isfinite(local.frequency) and local.snr >= MIN_PEAK_SNR:
             f0 = local.frequency
-    gain = envelope_gain(t, y, ok, f0) if use_envelope else np.ones(n)
+    gain = envelope_gain(t, y, ok, f0, from_rest=from_rest) if use_envelope else np.ones(n)
     x0, P0 = _initial_state(t, y, ok, f0, gain)
     noise = fit_tail_noise(y, ok, dt, x0, P0, gain=gain)
     xs, ps, nis, rejected, nll_fp = run_tail_filter(
