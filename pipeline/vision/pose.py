@@ -103,10 +103,12 @@ class Measurement:
     win_area_m2: float = float("nan")  # head-window area, m^2
     win_width_m: float = float("nan")  # head window's lateral standard deviation, m
     washed_frac: float = 0.0  # outline ring around the head window that is washed out
-    # the pixels a head-template fit would use (pipeline.vision.template), made on
-    # demand while the frame is in memory; the tracker drops it unless it keeps them
-    fit_src: Callable[..., FitPixels] | None = None
-    fit_px: FitPixels | None = None
+    # the pixels a head-template fit would use (pipeline.vision.template):
+    # ``fit_src(rim_px)`` must be called while the frame is in memory and returns a
+    # thunk that makes them later (only when a fit is needed); the tracker drops it
+    # unless it keeps the thunk in ``fit_px``
+    fit_src: Callable[..., Callable[[], FitPixels]] | None = None
+    fit_px: Callable[[], FitPixels] | None = None
 
 
 @dataclass
@@ -349,9 +351,13 @@ def measure_frame(
     cpx = (x0 + float(cents[k, 0]), y0 + float(cents[k, 1]))
     Xr, Yr, Ar = X[y0:y1, x0:x1], Y[y0:y1, x0:x1], area[y0:y1, x0:x1]
 
-    def fit_src(rim_px: int = 1) -> FitPixels:
-        return _fit_pixels(img, alpha, lev, in2, out2, glare, Xr, Yr, Ar, (cx, cy),
-                           sat_level, rim_px=rim_px)  # fmt: skip
+    def fit_src(rim_px: int = 1) -> Callable[[], FitPixels]:
+        # the frame's crop is copied (its buffer is recycled); the other arrays are this
+        # call's own.  Deferred: most kept frames are never fitted (a trial with nothing
+        # to recover), and making the pixels costs ~0.8 ms per frame at 1280x1024.
+        img_c = img.copy()
+        return lambda: _fit_pixels(img_c, alpha, lev, in2, out2, glare, Xr, Yr, Ar,
+                                   (cx, cy), sat_level, rim_px=rim_px)  # fmt: skip
 
     cont = None
     if keep_contour and contour.size:

@@ -55,7 +55,7 @@ import collections
 import math
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -608,12 +608,11 @@ class _Tracker:
         self._bank_next = 0  # oldest sample: replaced next by a tracked frame
         self._seg_start = -1
         self.events: list[str] = []
-        # rigid head template (clear frames) and clear frames kept to calibrate its fit
         # clear frames that teach the rigid head template and calibrate its fit; kept as
-        # (slot, measurement, pixels) and used at the end only if the frame's measurement
-        # still stands (a head-tail correction replaces it)
-        self.template_frames: list[tuple[int, Measurement, FitPixels]] = []
-        self.calib: list[tuple[int, Measurement, FitPixels]] = []
+        # (slot, measurement, pixels thunk) and used at the end only if the frame's
+        # measurement still stands (a head-tail correction replaces it)
+        self.template_frames: list[tuple[int, Measurement, Callable[[], FitPixels]]] = []
+        self.calib: list[tuple[int, Measurement, Callable[[], FitPixels]]] = []
 
     def _set_exclusions(self, chosen: list[_Candidate | None], *, only_found: bool) -> None:
         """Mask the fish (box + margin for the shadow) out of the samples where it was found.
@@ -1370,15 +1369,15 @@ def _recover_glare(tr: _Tracker, recs: dict[int, Measurement | None], slots: np.
     info["pose_fit"] = np.zeros(n, dtype=int)
     out: _Fitted = {}
     kept = [int(i) for i in slots if recs[i] is not None and recs[i].fit_px is not None]
-    pixels = {i: recs[i].fit_px for i in kept}
+    pending = {i: recs[i].fit_px for i in kept}
     for i in kept:
         recs[i].fit_px = None
     # a frame kept to teach or calibrate the template may be flagged (or affected) by
     # the trial's references, which differ from the running ones: its pixels are here
     for slot, m, px in tr.template_frames + tr.calib:
         if recs.get(slot) is m:
-            pixels.setdefault(int(slot), px)
-    cand = sorted(i for i in pixels if quality[i] == QUALITY_REFLECTION
+            pending.setdefault(int(slot), px)
+    cand = sorted(i for i in pending if quality[i] == QUALITY_REFLECTION
                   or (opts.fit_refine_ok and quality[i] == QUALITY_OK and affected[i]))
     summ: dict[str, Any] = {"template_frames": 0, "candidates": len(cand), "recovered": 0,
                             "refined": 0, "calibrated": False}
@@ -1392,8 +1391,8 @@ def _recover_glare(tr: _Tracker, recs: dict[int, Measurement | None], slots: np.
     template = HeadTemplate(tr.geo.mpp)
     for slot, m, px in template_frames:
         if recs.get(slot) is m and quality[slot] == QUALITY_OK:
-            template.add(px, m.cx, m.cy, m.ux, m.uy)
-    calib = [(m, px) for slot, m, px in calib_frames
+            template.add(px(), m.cx, m.cy, m.ux, m.uy)
+    calib = [(m, px()) for slot, m, px in calib_frames
              if recs.get(slot) is m and quality[slot] == QUALITY_OK]
     summ.update(template_frames=template.n_frames, calibrated=True)
     if not template.ready or len(calib) < 8:
@@ -1427,6 +1426,7 @@ def _recover_glare(tr: _Tracker, recs: dict[int, Measurement | None], slots: np.
         # that were not the robot's head, or too few): no recovery in this trial
         summ["disabled"] = f"clean frames' fits are {agree * 1e3:.1f} mm off their poses"
         return out, info
+    pixels = {i: pending[i]() for i in cand}
     # trusted poses (cx, cy, theta): unaffected ok frames, then well-determined fits
     trusted: dict[int, tuple[float, float, float]] = {
         int(i): (recs[i].cx, recs[i].cy, math.atan2(recs[i].uy, recs[i].ux))
