@@ -12,7 +12,10 @@ the smoothed states (contract: ``results/states/<trial_id>.csv``) and a summary:
 3. head CM (:mod:`pipeline.estimation.position_filter`): maximum-likelihood noise,
    filterpy Kalman filter + RTS smoother with a constant-acceleration model plus
    phasors locked to the tail phase at ``f_tail``, ``2 f_tail`` (and ``3f``
-   when the data call for it), noise per body axis; ``vx, vy`` with std; NIS consistency.
+   when the data call for it), noise per body axis, the phasors a symmetric gait does
+   not move the head with read out as tracking error; a still head at the start marks
+   a start from rest (tail-envelope ramp, rest prior); ``vx, vy`` with std; NIS
+   consistency.
 
 A frame is a *measurement* for the position filter when ``quality == "ok"`` and
 ``x0, y0`` are finite; for the tail-beat filter when in addition ``theta0, xt, yt`` are
