@@ -181,6 +181,11 @@ class TrackOptions:
         ``fit_censor_outlier`` is an outlier (a glint on the back, a shadow or floor line
         joined to a flank), and the outliers grown by ``fit_censor_rim_px`` carry no
         information.
+    fit_disagree_mm : such a frame (``ok``, touched by glare) whose fit is not
+        well-determined but lands further than this from its measured pose is flagged
+        ``reflection``: its measurement is contradicted.  On the default 48 trials, the
+        10 such frames were 4.6-15 mm off (median 8.7 mm; the other touched frames'
+        median 2.4 mm).
     fit_refine_ok : frames left ``ok`` although glare, a washed-out ring or a misshapen
         window touched the head take the fitted pose too when the fit is well-determined
         (tracks column ``pose_fit`` = 2; recovered flagged frames are 1).  On the 8
@@ -228,6 +233,7 @@ class TrackOptions:
     fit_censor_outlier: float = 0.4
     fit_censor_rim_px: int = 2
     fit_refine_ok: bool = True
+    fit_disagree_mm: float = 3.0
     overlay_frames: tuple[int, ...] | None = None
     max_frames: int | None = None
     bin_factor: int | None = None
@@ -1359,7 +1365,9 @@ def _recover_glare(tr: _Tracker, recs: dict[int, Measurement | None], slots: np.
     the well-determined fits (a stretch longer than ``max_gap`` is reached from both
     ends; every fit is still judged on its own pixels).  A well-determined fit of a
     ``reflection`` frame makes it ``ok`` (``pose_fit`` 1), of an ``ok`` frame replaces
-    its pose (``pose_fit`` 2).  ``quality`` is updated in place; returns
+    its pose (``pose_fit`` 2); an ``ok`` frame whose fit is not well-determined but
+    lands more than ``fit_disagree_mm`` from its measurement is flagged ``reflection``.
+    ``quality`` is updated in place; returns
     ``{frame: (cx, cy, ux, uy, used)}`` and the extra columns.
     """
     opts = tr.opts
@@ -1434,6 +1442,7 @@ def _recover_glare(tr: _Tracker, recs: dict[int, Measurement | None], slots: np.
     cos10 = math.cos(math.radians(10))
     mpp = tr.geo.mpp
     done: dict[int, HeadFit] = {}
+    last: dict[int, HeadFit] = {}
     tried: dict[int, tuple[float, float, float] | None] = {}
     for _pass in range(3):
         keys = np.array(sorted(trusted), dtype=int)
@@ -1465,6 +1474,7 @@ def _recover_glare(tr: _Tracker, recs: dict[int, Measurement | None], slots: np.
             if best is None:
                 continue
             f, st = best
+            last[i] = f
             info["fit_x0"][i] = f.cx + off * f.ux
             info["fit_y0"][i] = f.cy + off * f.uy
             info["fit_resid"][i], info["fit_std_m"][i], info["fit_cover"][i] = (
@@ -1486,6 +1496,15 @@ def _recover_glare(tr: _Tracker, recs: dict[int, Measurement | None], slots: np.
         done.update(new)
         for i, f in new.items():
             trusted[i] = (f.cx, f.cy, math.atan2(f.uy, f.ux))
+    # an ok frame touched by glare whose fit, though not well-determined, lands far
+    # from its measured pose: the measurement is contradicted, the frame is flagged
+    summ["contradicted"] = 0
+    for i, f in last.items():
+        r = recs[i]
+        if (i not in done and quality[i] == QUALITY_OK
+                and math.hypot(f.cx - r.cx, f.cy - r.cy) > opts.fit_disagree_mm * 1e-3):
+            quality[i] = QUALITY_REFLECTION
+            summ["contradicted"] += 1
     for i, f in done.items():
         out[i] = (f.cx, f.cy, f.ux, f.uy, True)
         if quality[i] == QUALITY_REFLECTION:
