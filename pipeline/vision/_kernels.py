@@ -683,3 +683,15 @@ def warm_up() -> None:
                   np.zeros((8, 3), np.float32), np.zeros(21))  # fmt: skip
     except ZeroDivisionError:
         pass
+    # the head-template fit's kernels (pipeline.vision.template), with the tracker's
+    # float32 pixel arrays
+    from pipeline.vision.template import FitPixels, HeadTemplate
+
+    tpl = HeadTemplate(0.01)
+    xs = np.linspace(-0.1, 0.1, 30).astype(np.float32)
+    X, Y = (a.ravel() for a in np.meshgrid(xs, xs))
+    px = FitPixels(x=X, y=Y, w=np.ones_like(X), soft=(np.abs(Y) < 0.04).astype(np.float32),
+                   valid=np.ones(X.size, bool))  # fmt: skip
+    for _ in range(12):
+        tpl.add(px, 0.0, 0.0, 1.0, 0.0)
+    tpl.fit(px, (0.0, 0.0, 1.0, 0.0))

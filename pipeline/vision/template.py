@@ -315,10 +315,10 @@ def _bilinear(A: np.ndarray, i: int, j: int, a: float, b: float) -> float:
 def _normal_equations(x: np.ndarray, y: np.ndarray, w: np.ndarray, soft: np.ndarray,
                       T: np.ndarray, Ts: np.ndarray, Tt: np.ndarray, G: np.ndarray,
                       s0: float, t_half: float, h: float, cx: float, cy: float, th: float,
-                      out: np.ndarray) -> None:  # fmt: skip
+                      out: np.ndarray, seen: bool = False) -> None:  # fmt: skip
     """Residual sum, in-domain count, J^T J (6 entries), J^T r (3) and outline weight
-    seen, at one pose; ``out`` (11,) = (rr, n_in, JtJ00, 01, 02, 11, 12, 22, g0, g1, g2)
-    and out[11] = seen outline weight."""
+    seen, at one pose; ``out`` (12,) = (rr, n_in, JtJ00, 01, 02, 11, 12, 22, g0, g1, g2)
+    and out[11] = seen outline weight (only with ``seen``: the final pose)."""
     ns, nt = T.shape
     ux, uy = np.cos(th), np.sin(th)
     for k in range(12):
@@ -353,7 +353,8 @@ def _normal_equations(x: np.ndarray, y: np.ndarray, w: np.ndarray, soft: np.ndar
         out[8] += j0 * r
         out[9] += j1 * r
         out[10] += j2 * r
-        out[11] += w[k] * _bilinear(G, i, j, a, b)
+        if seen:
+            out[11] += w[k] * _bilinear(G, i, j, a, b)
 
 
 @njit(cache=True)
@@ -392,8 +393,8 @@ def _gauss_newton(x: np.ndarray, y: np.ndarray, w: np.ndarray, soft: np.ndarray,
                               cx + dp[0], cy + dp[1], th + dp[2], trial)  # fmt: skip
             if trial[1] >= 20 and trial[0] <= cost:
                 cx, cy, th = cx + dp[0], cy + dp[1], th + dp[2]
-                small = (abs(dp[0]) < 1e-6 and abs(dp[1]) < 1e-6 and abs(dp[2]) < 1e-5)
-                rel = (cost - trial[0]) <= 1e-10 * max(cost, 1e-30)
+                small = (abs(dp[0]) < 1e-5 and abs(dp[1]) < 1e-5 and abs(dp[2]) < 1e-4)
+                rel = (cost - trial[0]) <= 1e-8 * max(cost, 1e-30)
                 cost = trial[0]
                 ne[:] = trial
                 lam = max(lam / 3.0, 1e-7)
@@ -407,6 +408,7 @@ def _gauss_newton(x: np.ndarray, y: np.ndarray, w: np.ndarray, soft: np.ndarray,
             break
         if conv > 0.5:
             break
+    _normal_equations(x, y, w, soft, T, Ts, Tt, G, s0, t_half, h, cx, cy, th, ne, True)
     out[0], out[1], out[2], out[3], out[4], out[5] = cx, cy, th, ne[0], ne[1], conv
     out[6], out[7], out[8], out[9], out[10], out[11] = ne[2], ne[3], ne[4], ne[5], ne[6], ne[7]
     out[12] = ne[11]

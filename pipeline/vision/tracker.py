@@ -1466,8 +1466,10 @@ def _recover_glare(tr: _Tracker, recs: dict[int, Measurement | None], slots: np.
             for st in starts:
                 # heading sign: the measured one (continuity carried it)
                 th = st[2] + (math.pi if math.cos(st[2] - th_m) < 0 else 0.0)
-                if best is not None and _same_pose((st[0], st[1], th), best[1], mpp):
-                    continue  # it would converge where the last one did
+                if best is not None and _same_pose(
+                        (st[0], st[1], th),
+                        (best[0].cx, best[0].cy, math.atan2(best[0].uy, best[0].ux)), mpp):
+                    continue  # it starts where the last fit converged
                 f = fit(pixels[i], (st[0], st[1], math.cos(th), math.sin(th)))
                 if f.success and (best is None or f.resid < best[0].resid):
                     best = (f, (st[0], st[1], th))
