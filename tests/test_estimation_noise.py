@@ -213,3 +213,53 @@ def test_starts_at_rest_from_a_still_head():
     sparse = np.zeros(60, bool)
     sparse[[0, 5, 30]] = True
     assert not pf.starts_at_rest(t, still, sparse)
+
+
+def _ar1_noise_trial(seed: int, rho: float, std: float = 1e-3):
+    """A synthetic trial whose position noise is AR(1) with lag-1 correlation ``rho``
+    (the tracker's error is correlated over frames), and its truth."""
+    trial = synthetic_trial(seed=seed, noise_m=1e-5)
+    rng = np.random.default_rng(seed)
+    n = len(trial.tracks)
+    e = np.zeros((n, 2))
+    w = rng.normal(0.0, std * np.sqrt(1 - rho**2), (n, 2))
+    for k in range(1, n):
+        e[k] = rho * e[k - 1] + w[k]
+    tracks = trial.tracks.copy()
+    tracks["x0"] += e[:, 0]
+    tracks["y0"] += e[:, 1]
+    return tracks, trial.truth
+
+
+def test_band_noise_levels_white_and_coloured():
+    """White innovations: level ~1 in every band; AR(1)-coloured ones (rho 0.6, whose
+    spectrum at 2 Hz and 30 fps is 2.2x its mean): above 1 at the harmonics."""
+    rng = np.random.default_rng(0)
+    n = 3000
+    t = np.arange(n) / 30.0
+    phase = 2 * np.pi * 2.0 * t
+    white = rng.normal(size=(n, 2))
+    lv = pf.band_noise_levels(white, phase, t, 2.0, 2)
+    assert lv.shape == (2, 3)
+    np.testing.assert_allclose(lv, 1.0, atol=0.3)
+    col = np.zeros((n, 2))
+    for k in range(1, n):
+        col[k] = 0.6 * col[k - 1] + white[k] * np.sqrt(1 - 0.36)
+    assert (pf.band_noise_levels(col, phase, t, 2.0, 2) > 1.3).all()
+    # too few innovations: no calibration
+    assert (pf.band_noise_levels(white[:50], phase[:50], t[:50], 2.0, 2) == 1.0).all()
+
+
+def test_velocity_std_covers_ar1_coloured_noise():
+    """AR(1) position noise (rho 0.8, 1 mm): the white-noise covariance alone gave
+    err/std rms 1.46 / 2.52 (vx / vy) on this trial; scaled by the innovations' level
+    in the harmonic bands 0.85 / 1.33."""
+    tracks, truth = _ar1_noise_trial(seed=6, rho=0.8)
+    res = estimate_trial(tracks, trial_id="ar1")
+    err = res.states[["vx", "vy"]].to_numpy() - truth[["vx", "vy"]].to_numpy()
+    assert np.sqrt(np.mean(err**2, axis=0)).max() < 0.005
+    z = err / res.states[["vx_std", "vy_std"]].to_numpy()
+    ratio = np.sqrt(np.mean(z**2, axis=0))
+    assert np.all((ratio > 0.6) & (ratio < 1.6)), ratio
+    levels = res.summary["position"]["std_calibration"]["band_noise_levels"]
+    assert np.max(levels) > 1.0

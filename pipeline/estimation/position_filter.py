@@ -80,6 +80,14 @@ The normalised innovation squared ``NIS_k = nu_k^T S_k^{-1} nu_k`` (2 dof) of th
 filterpy run is checked with :func:`nis_consistency`: ``n * mean(NIS)`` is chi-square
 with ``2n`` dof for a consistent filter; :func:`whiteness` adds a Ljung-Box test of the
 normalised innovations (a model that misses a harmonic leaves them coloured).
+
+The read-outs' stds allow for the tracker's coloured error, which a white-noise model's
+covariance misses: the smoothed covariance is scaled per filter axis by the level of
+the normalised innovations in the harmonic bands the read-outs pass
+(:func:`band_noise_levels`, :func:`calibrated_covariance`; never below the model's own).
+The filter, its innovations and the NIS are unchanged.  Measured on the virtual tank's
+48 trials (error / std rms, vx / vy): 2.17 / 1.88 -> 1.75 / 1.81; on AR(1) noise of
+rho 0.8 (:mod:`tests.test_estimation_noise`) 1.46 / 2.52 -> 0.85 / 1.33.
 """
 
 from __future__ import annotations
@@ -127,6 +135,12 @@ AUTO_MAX_HARMONICS = 3
 #: then leaks at most sin(3 deg) = 5 % of itself into the along axis (virtual tank:
 #: 0.2-1.3 deg on all 48 trials).
 SYMMETRY_MAX_PATH_DEG = 3.0
+
+#: Innovations needed to measure their level per band (:func:`band_noise_levels`).
+CALIBRATION_MIN_INNOVATIONS = 100
+#: Smallest band level the read-out covariance is scaled with
+#: (:func:`calibrated_covariance`): 1, the white-noise model's own covariance.
+CALIBRATION_MIN_LEVEL = 1.0
 
 #: Prior standard deviations of the state, per axis: p (m), v (m/s), a (m/s^2),
 #: phasor at f (m), phasor at 2f (m).  Weak compared with a second of data.
@@ -1016,6 +1030,83 @@ def whiteness(nu: np.ndarray, *, max_lag: int = 5) -> dict[str, Any]:
     return {"acf": acf.tolist(), "q": q, "p_value": float(stats.chi2.sf(q, max_lag))}
 
 
+def band_noise_levels(nu_norm: np.ndarray, phase: np.ndarray, t: np.ndarray,
+                      f_ref: float, n_harm: int) -> np.ndarray:
+    """Level of the normalised innovations in the bands the read-outs pass, per axis.
+
+    A white-noise model's smoothed covariance is right when the innovations are white
+    with unit variance.  The tracker's error is coloured, and the velocity read-out
+    passes it in narrow bands only: the slow CA part near 0 Hz and each phasor near
+    ``j f``.  The level in such a band is the mean of the white-noise line statistic
+    (2 dof per axis, :func:`_line_statistic`) at the side bands of the band's centre
+    (:data:`HARMONIC_SIDEBANDS`, fractions of ``f_ref``; for the slow band the
+    frequencies ``delta f_ref`` themselves), divided by its white-noise mean 2: 1 for
+    white innovations, ``S(f) / S_white`` for coloured ones.  The side bands, not the
+    centre, because the phasor at ``j f`` whitens the innovations at its own line.
+    (Virtual tank, 24 of the 48 trials: along the body 1.4 near 0 Hz and 1.8-1.9 at
+    f, 2f; across it 0.1 near 0 Hz and 0.7-1.1 at f, 2f, 3f.)
+
+    Parameters
+    ----------
+    nu_norm : ndarray, shape (N, 2)
+        normalised innovations per filter axis (NaN where there was none).
+    phase : ndarray, shape (N,)
+        tail-beat phase, rad.
+    t : ndarray, shape (N,)
+        frame times, s.
+    f_ref : float
+        median tail-beat frequency, Hz (not finite or <= 0: no band, all levels 1).
+    n_harm : int
+        phasors in the model.
+
+    Returns
+    -------
+    ndarray, shape (2, n_harm + 1)
+        level per axis, band 0 (slow) then ``f, 2f, ...``; 1 where too few
+        innovations (< :data:`CALIBRATION_MIN_INNOVATIONS`).
+    """
+    levels = np.ones((2, n_harm + 1))
+    use = np.isfinite(nu_norm).all(axis=1)
+    if use.sum() < CALIBRATION_MIN_INNOVATIONS or not np.isfinite(f_ref) or f_ref <= 0:
+        return levels
+    e, ph, tt = nu_norm[use], phase[use], t[use]
+    for a in range(2):
+        for j in range(n_harm + 1):
+            side = [_line_statistic(e[:, a : a + 1],
+                                    j * ph + sign * 2 * np.pi * frac * f_ref * tt)
+                    for frac in HARMONIC_SIDEBANDS for sign in (-1.0, 1.0)]
+            levels[a, j] = float(np.mean(side)) / 2.0
+    if n_harm:
+        # one level per axis, pooled over the harmonic bands: a band's own level
+        # (16 dof) scatters by +-35 % on white noise, and near 0 Hz the CA model
+        # absorbs the colour (levels 0.1-6 on AR(1) noise of the same level)
+        levels[:] = levels[:, 1:].mean(axis=1, keepdims=True)
+    return levels
+
+
+def calibrated_covariance(ps: np.ndarray, levels: np.ndarray, n_harm: int) -> np.ndarray:
+    """Smoothed covariance with each band's block scaled to its innovation level.
+
+    ``P' = D P D`` with ``D`` the square root of :func:`band_noise_levels` on the
+    state elements of each filter axis: ``p, v, a`` by the slow band's level, the
+    phasor at ``j f`` by that band's.  The estimates' error from the measurement noise
+    scales with the noise spectrum in their band (an effective-sample-size argument:
+    a smoother averaging over many frames sees ``S(f)``, not the white level); levels
+    below 1 are raised to 1 (:data:`CALIBRATION_MIN_LEVEL`): there the filter has
+    already absorbed the colour as motion (across the body near 0 Hz: 0.1), which does
+    not make the motion better known.
+    """
+    d = axis_dim(n_harm)
+    scale = np.ones(2 * d)
+    lv = np.sqrt(np.maximum(levels, CALIBRATION_MIN_LEVEL))
+    for a in range(2):
+        scale[a * d : a * d + 3] = lv[a, 0]
+        for j in range(n_harm):
+            i = a * d + 3 + 2 * j
+            scale[i : i + 2] = lv[a, j + 1]
+    return ps * scale[None, :, None] * scale[None, None, :]
+
+
 def run_position_filter(
     z: np.ndarray,
     ok: np.ndarray,
@@ -1129,6 +1220,12 @@ def run_position_filter(
         for j in np.flatnonzero(~motion[a]):
             Ja[periodic, :, 3 + 2 * j : 5 + 2 * j] = 0.0
         Js.append(Ja)
+    # the std of the read-outs allows for the tracker's coloured error, which the
+    # white-noise model's covariance misses (see :func:`calibrated_covariance`)
+    t_rel = np.concatenate([[0.0], np.cumsum(dt[1:])])
+    levels = band_noise_levels(nu_norm, drive.phase, t_rel,
+                               float(np.median(drive.omega)) / (2 * np.pi), n_harm)
+    ps_cal = calibrated_covariance(ps, levels, n_harm)
     mean = np.zeros((n, 3, 2))  # (frame, p|v|a, filter axis)
     cov = np.zeros((n, 3, 2, 2))
     for a in range(2):
@@ -1136,7 +1233,8 @@ def run_position_filter(
         mean[:, :, a] = np.einsum("nij,nj->ni", Js[a], xs[:, blk])
         for b in range(2):
             blk_b = slice(b * d, (b + 1) * d)
-            cov[:, :, a, b] = np.einsum("nij,njk,nik->ni", Js[a], ps[:, blk, blk_b], Js[b])
+            cov[:, :, a, b] = np.einsum("nij,njk,nik->ni", Js[a], ps_cal[:, blk, blk_b],
+                                        Js[b])
     # back to world axes: mean Rot m, covariance Rot C Rot^T
     c, s = np.cos(angle), np.sin(angle)
     rot = np.array([[c, -s], [s, c]])
@@ -1164,7 +1262,8 @@ def run_position_filter(
             "f" if j == 0 else f"{j + 1}f" for j in range(n_harm)) + ")",
         # the filterpy run's own innovation likelihood: equals noise.nll when the noise
         # came from fit_position_noise (the kernel replicates this filter)
-        extra={"nll_filterpy": float(nll_fp), "symmetric_gait": bool(symmetric and n_harm)},
+        extra={"nll_filterpy": float(nll_fp), "symmetric_gait": bool(symmetric and n_harm),
+               "std_calibration": {"band_noise_levels": levels.tolist()}},
     )
 
 
