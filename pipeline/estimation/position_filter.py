@@ -1062,25 +1062,26 @@ def band_noise_levels(nu_norm: np.ndarray, phase: np.ndarray, t: np.ndarray,
     Returns
     -------
     ndarray, shape (2, n_harm + 1)
-        level per axis, band 0 (slow) then ``f, 2f, ...``; 1 where too few
-        innovations (< :data:`CALIBRATION_MIN_INNOVATIONS`).
+        level per axis, band 0 (slow) then ``f, 2f, ...``, all the pooled level of
+        the harmonic bands; 1 without phasors or with too few innovations
+        (< :data:`CALIBRATION_MIN_INNOVATIONS`).
     """
     levels = np.ones((2, n_harm + 1))
     use = np.isfinite(nu_norm).all(axis=1)
-    if use.sum() < CALIBRATION_MIN_INNOVATIONS or not np.isfinite(f_ref) or f_ref <= 0:
+    if (not n_harm or use.sum() < CALIBRATION_MIN_INNOVATIONS or not np.isfinite(f_ref)
+            or f_ref <= 0):
         return levels
     e, ph, tt = nu_norm[use], phase[use], t[use]
     for a in range(2):
-        for j in range(n_harm + 1):
-            side = [_line_statistic(e[:, a : a + 1],
-                                    j * ph + sign * 2 * np.pi * frac * f_ref * tt)
-                    for frac in HARMONIC_SIDEBANDS for sign in (-1.0, 1.0)]
-            levels[a, j] = float(np.mean(side)) / 2.0
-    if n_harm:
         # one level per axis, pooled over the harmonic bands: a band's own level
-        # (16 dof) scatters by +-35 % on white noise, and near 0 Hz the CA model
-        # absorbs the colour (levels 0.1-6 on AR(1) noise of the same level)
-        levels[:] = levels[:, 1:].mean(axis=1, keepdims=True)
+        # (16 dof) scatters by +-35 % on white noise; the slow band is not measured,
+        # the CA model absorbs the colour there (levels 0.1-6 on AR(1) noise of one
+        # level)
+        side = [_line_statistic(e[:, a : a + 1],
+                                j * ph + sign * 2 * np.pi * frac * f_ref * tt)
+                for j in range(1, n_harm + 1)
+                for frac in HARMONIC_SIDEBANDS for sign in (-1.0, 1.0)]
+        levels[a] = float(np.mean(side)) / 2.0
     return levels
 
 
