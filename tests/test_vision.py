@@ -462,3 +462,36 @@ def test_recovery_is_lazy_on_a_clean_clip(folder):
     # by default the ok frames touched by glare are refined: calibrated for them only
     rec = track_video(folder / "dark.mp4", folder / "dark.json").summary["glare_recovery"]
     assert rec["calibrated"] is (rec["candidates"] > 0)
+
+
+def test_glints_on_the_head_recovered_within_a_pixel(tmp_path, clips):
+    """Specular glints (small bright spots, blurred) sparkle on and around the robot's
+    head for 40 frames.  The frames the censored head-template fit recovers (``pose_fit``
+    1) or refines (2) must be the fish to within a pixel (7.8 mm here); some must be."""
+    clip = clips["dark"]
+    tr = clip.truth
+    rng = np.random.default_rng(1)
+    a, b = 40, 80
+    frames = []
+    h, w = clip.frames[0].shape[:2]
+    yy, xx = np.mgrid[0:h, 0:w]
+    for i, f in enumerate(clip.frames):
+        if a <= i < b:
+            f = f.astype(np.float32)
+            th = tr.theta0[i]
+            c, sn = math.cos(th), math.sin(th)
+            for _ in range(6):
+                s, t = rng.uniform(0.0, 0.26), rng.uniform(-0.04, 0.04)
+                p = clip.camera.project_xy(np.array([tr.x0[i] + s * c - t * sn,
+                                                     tr.y0[i] + s * sn + t * c]))  # fmt: skip
+                g = np.exp(-((xx - p[0]) ** 2 + (yy - p[1]) ** 2) / (2 * 1.2**2))
+                f += 140.0 * g[..., None]
+            f = np.clip(np.round(f), 0, 255).astype(np.uint8)
+        frames.append(f)
+    video = clip.write(tmp_path, "glint", frames=frames)
+    res = track_video(video, tmp_path / "glint.json")
+    e = _errors(res.tracks, tr)
+    pf = res.tracks.pose_fit.to_numpy()[: len(e["pos"])]
+    assert (pf == 1).sum() >= 2 and (pf == 2).sum() >= 2
+    assert np.nanmax(e["pos"][pf > 0]) < 5.0 / W, np.nanmax(e["pos"][pf > 0])
+    assert np.all(res.tracks.quality.to_numpy()[: len(pf)][pf == 1] == "ok")
