@@ -14,6 +14,75 @@ from numba import njit
 
 
 @njit(cache=True, nogil=True)
+def fit_pixel_maps(
+    img: np.ndarray,
+    alpha: np.ndarray,
+    lev: np.ndarray,
+    in2: np.ndarray,
+    out2: np.ndarray,
+    glare: np.ndarray,
+    X: np.ndarray,
+    Y: np.ndarray,
+    cx: float,
+    cy: float,
+    radius: float,
+    sat_level: float,
+    near: np.ndarray,
+    soft: np.ndarray,
+    bad: np.ndarray,
+) -> int:
+    """Pixels of a region near a head and their soft coverage and visibility (one pass).
+
+    Parameters
+    ----------
+    img : (h, w, 3) uint8
+        the region of the frame.
+    alpha, lev, in2, out2, glare
+        the pose kernel's soft alpha, local levels (outside mask, outside alpha, inside
+        mask, inside alpha; box-filtered), inner / outer bands and glare classes.
+    X, Y : (h, w) float32
+        world coordinates of the pixel centres, m.
+    cx, cy, radius : float
+        the disk (world m) whose pixels are used.
+    sat_level : float
+        a pixel whose every channel is at least this bright is washed out.
+    near, soft, bad : (h, w) outputs
+        uint8 1 inside the disk; float32 soft coverage (1 inside the outline band, the
+        locally re-scaled alpha in it, 0 outside); uint8 1 where not visible (washed out
+        or glare-like).
+
+    Returns
+    -------
+    int
+        pixels inside the disk.
+    """
+    h, w = alpha.shape
+    r2 = radius * radius
+    n = 0
+    for y in range(h):
+        for x in range(w):
+            dx = X[y, x] - cx
+            dy = Y[y, x] - cy
+            if dx * dx + dy * dy < r2:
+                near[y, x] = 1
+                n += 1
+            else:
+                near[y, x] = 0
+            m = min(img[y, x, 0], min(img[y, x, 1], img[y, x, 2]))
+            bad[y, x] = 1 if (m >= sat_level or glare[y, x] > 0) else 0
+            if in2[y, x] > 0:
+                soft[y, x] = 1.0
+            elif out2[y, x] > 0:
+                lo = lev[y, x, 1] / max(lev[y, x, 0], 1e-6) if lev[y, x, 0] > 0.02 else 0.0
+                hi = lev[y, x, 3] / max(lev[y, x, 2], 1e-6) if lev[y, x, 2] > 0.02 else 1.0
+                v = (alpha[y, x] - lo) / max(hi - lo, 0.3)
+                soft[y, x] = min(max(v, 0.0), 1.0)
+            else:
+                soft[y, x] = 0.0
+    return n
+
+
+@njit(cache=True, nogil=True)
 def _sort(buf: np.ndarray, n: int) -> None:
     # insertion sort of the first n values (n <= ~64: faster than a general sort)
     for i in range(1, n):
@@ -683,6 +752,8 @@ def warm_up() -> None:
                   np.zeros((8, 3), np.float32), np.zeros(21))  # fmt: skip
     except ZeroDivisionError:
         pass
+    fit_pixel_maps(img.copy(), f1, lev, u1, u1, u1, big1f[:4, :4], big1f[:4, :4], 0.0, 0.0, 1.0,
+                   235.0, u1.copy(), f1.copy(), u1.copy())  # fmt: skip
     # the head-template fit's kernels (pipeline.vision.template), with the tracker's
     # float32 pixel arrays
     from pipeline.vision.template import FitPixels, HeadTemplate

@@ -44,7 +44,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from pipeline.vision._kernels import foreground, pose_core, rings
+from pipeline.vision._kernels import fit_pixel_maps, foreground, pose_core, rings
 from pipeline.vision.template import FitPixels
 
 _K3 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
@@ -392,30 +392,21 @@ def _fit_pixels(img: np.ndarray, alpha: np.ndarray, lev: np.ndarray, in2: np.nda
     the glare test's threshold, and biases the coverage).  The pixels' places in the ROI
     grid are kept, for the censored fit's rim growth.
     """
-    # only the pixels near the head are evaluated (a third to a half of the ROI)
-    near = np.hypot(X - centre[0], Y - centre[1]) < radius_m
-    rows, cols = np.nonzero(near)
-    if rows.size == 0:
-        rows = cols = np.zeros(0, np.intp)
-    L = lev[rows, cols]
-    lo = np.where(L[:, 0] > 0.02, L[:, 1] / np.maximum(L[:, 0], 1e-6), 0.0)
-    hi = np.where(L[:, 2] > 0.02, L[:, 3] / np.maximum(L[:, 2], 1e-6), 1.0)
-    soft = np.clip((alpha[rows, cols] - lo) / np.maximum(hi - lo, 0.3), 0.0, 1.0)
-    soft = np.where(in2[rows, cols] > 0, 1.0, np.where(out2[rows, cols] > 0, soft, 0.0))
-    # invisible pixels, grown by the rim, on the pixels' bounding box (+ the rim)
-    h, w = near.shape
-    r0, c0 = (max(0, int(v.min()) - rim_px) if v.size else 0 for v in (rows, cols))
-    r1, c1 = (min(n, int(v.max()) + rim_px + 1) if v.size else 0 for v, n in ((rows, h), (cols, w)))
-    sub = (slice(r0, r1), slice(c0, c1))
-    bad = ((img[sub].min(axis=2) >= sat_level) | (glare[sub] > 0)).astype(np.uint8)
-    if rim_px > 0 and bad.size:
+    h, w = alpha.shape
+    near = np.empty((h, w), np.uint8)
+    soft_map = np.empty((h, w), np.float32)
+    bad = np.empty((h, w), np.uint8)
+    fit_pixel_maps(img, alpha, lev, in2, out2, glare, X, Y, float(centre[0]), float(centre[1]),
+                   float(radius_m), float(sat_level), near, soft_map, bad)  # fmt: skip
+    if rim_px > 0:
         bad = cv2.dilate(bad, cv2.getStructuringElement(cv2.MORPH_ELLIPSE,
                                                         (2 * rim_px + 1,) * 2))  # fmt: skip
+    rows, cols = np.nonzero(near)
     a = area[rows, cols]
     # float32 storage: frames of a long glare stretch wait for the fit until the end
     return FitPixels(x=X[rows, cols].astype(np.float32), y=Y[rows, cols].astype(np.float32),
                      w=(a / max(float(np.median(a)) if a.size else 1.0, 1e-12)).astype(np.float32),
-                     soft=soft.astype(np.float32), valid=bad[rows - r0, cols - c0] == 0,
+                     soft=soft_map[rows, cols], valid=bad[rows, cols] == 0,
                      rows=rows.astype(np.int16), cols=cols.astype(np.int16),
                      shape=(int(h), int(w)))  # fmt: skip
 
