@@ -263,3 +263,42 @@ def test_velocity_std_covers_ar1_coloured_noise():
     assert np.all((ratio > 0.6) & (ratio < 1.6)), ratio
     levels = res.summary["position"]["std_calibration"]["band_noise_levels"]
     assert np.max(levels) > 1.0
+
+
+def test_line_powers_find_a_line_and_not_white_noise():
+    """A 0.5 mm line at 3f across the body (mean square 1.25e-7 m^2) in 1 mm white noise:
+    its power within 30 %; white noise alone: no line on either axis."""
+    rng = np.random.default_rng(1)
+    n = 600
+    t = np.arange(n) / 30.0
+    ok = np.ones(n, bool)
+    noise = rng.normal(0.0, 1e-3, (n, 2))
+    assert (pf.line_powers(noise, ok, t, 2.0) == 0.0).all()
+    resid = noise.copy()
+    resid[:, 1] += 5e-4 * np.sin(2 * np.pi * 3 * 2.0 * t + 0.4)
+    p = pf.line_powers(resid, ok, t, 2.0)
+    assert p[1, 2] == pytest.approx(1.25e-7, rel=0.3)
+    assert p[0].max() == 0.0 and np.delete(p[1], 2).max() == 0.0
+
+
+def test_line_readout_variance_follows_the_gait_axes():
+    """Along the body (even harmonics are motion) with phasors f, 2f, 3f: the 2f
+    phasor gets the mean power of the off-axis lines f, 3f, 5f; the unmodelled 4f line
+    its excess over that; nothing without the symmetric read-out."""
+    omega = np.full(4, 2 * np.pi * 2.0)
+    periodic = np.array([True, True, True, False])
+    powers = np.array([1e-8, 0.0, 3e-8, 6e-8, 2e-8])
+    motion = pf.gait_axes(3, True)
+    var = pf.line_readout_variance(powers, 3, motion[0], omega, periodic)
+    level = 2e-8
+    w = omega[0]
+    assert var[0, 0] == pytest.approx(level + (6e-8 - level))
+    assert var[0, 1] == pytest.approx((2 * w) ** 2 * level + (4 * w) ** 2 * (6e-8 - level))
+    assert (var[3] == 0.0).all()
+    # across the body: odd harmonics are motion, 2f and 4f the tracker's level
+    var_l = pf.line_readout_variance(powers, 3, motion[1], omega, periodic)
+    level_l = (0.0 + 6e-8) / 2
+    assert var_l[0, 1] == pytest.approx(
+        (w**2 + (3 * w) ** 2) * level_l + (5 * w) ** 2 * max(2e-8 - level_l, 0.0))
+    assert (pf.line_readout_variance(powers, 3, np.ones(3, bool), omega, periodic)
+            == 0.0).all()

@@ -84,9 +84,13 @@ normalised innovations (a model that misses a harmonic leaves them coloured).
 The read-outs' stds allow for the tracker's coloured error, which a white-noise model's
 covariance misses: the smoothed covariance is scaled per filter axis by the level of
 the normalised innovations in the harmonic bands the read-outs pass
-(:func:`band_noise_levels`, :func:`calibrated_covariance`; never below the model's own).
-The filter, its innovations and the NIS are unchanged.  Measured on the virtual tank's
-48 trials (error / std rms, vx / vy): 2.17 / 1.88 -> 1.75 / 1.81; on AR(1) noise of
+(:func:`band_noise_levels`, :func:`calibrated_covariance`; never below the model's own),
+and, with the symmetric-gait read-out, they add the tracker's phase-locked error in
+the phasors read out as motion and the on-axis lines the model has no phasor for, both
+measured as significant lines of the read-out residual (:func:`line_powers`,
+:func:`line_readout_variance`).  The filter, its innovations and the NIS are
+unchanged.  Measured on the virtual tank's 48 trials (error / std rms, vx / vy):
+2.17 / 1.88 -> 1.75 / 1.81 (band levels) -> 1.63 / 1.66 (lines); on AR(1) noise of
 rho 0.8 (:mod:`tests.test_estimation_noise`) 1.46 / 2.52 -> 0.85 / 1.33.
 """
 
@@ -141,6 +145,30 @@ CALIBRATION_MIN_INNOVATIONS = 100
 #: Smallest band level the read-out covariance is scaled with
 #: (:func:`calibrated_covariance`): 1, the white-noise model's own covariance.
 CALIBRATION_MIN_LEVEL = 1.0
+
+#: Welch segment (s) of the residual spectrum that measures the tracker's phase-locked
+#: error (:func:`locked_error_power`): 256 frames at 30 fps, a resolution of 0.12 Hz.
+LOCKED_SEGMENT_S = 8.5
+#: Half width (Hz) of the band around ``j f`` whose excess power is the phase-locked
+#: error: the Welch resolution plus the tail-beat frequency's wander in a steady trial.
+LOCKED_BAND_HZ = 0.15
+#: Offsets (Hz) from ``j f`` of the bands whose median spectrum is the residual's
+#: broadband floor there: beyond the centre band, inside ``f / 2`` (no other harmonic).
+LOCKED_FLOOR_HZ = (0.2, 0.5)
+#: Significance level of the lines of a trial, all of them together (Bonferroni over
+#: the 2 axes x :data:`LOCKED_MAX_HARMONIC` lines): a band's mean spectrum must exceed
+#: the floor's by the F quantile of the two bands' dof (2 per segment and independent
+#: bin) before its excess counts; a chance excess of white noise would otherwise be
+#: read as a tracker error of 0.1 mm at 1 mm noise (seen on a synthetic trial at 1 %
+#: per line).
+LOCKED_ALPHA = 0.05
+#: Equivalent noise bandwidth of the Hann window of :func:`scipy.signal.welch`, in
+#: bins: ``1.5`` bins carry one bin's independent information (dof of the line test).
+HANN_ENBW_BINS = 1.5
+#: Harmonics of the tail beat measured in the residual (:func:`line_powers`): the
+#: model's phasors and the next two (the symmetric gait moves the head along the body
+#: at 4f and across it at 5f too; 5 f < 15 Hz, the Nyquist frequency at 30 fps).
+LOCKED_MAX_HARMONIC = 5
 
 #: Prior standard deviations of the state, per axis: p (m), v (m/s), a (m/s^2),
 #: phasor at f (m), phasor at 2f (m).  Weak compared with a second of data.
@@ -1108,6 +1136,122 @@ def calibrated_covariance(ps: np.ndarray, levels: np.ndarray, n_harm: int) -> np
     return ps * scale[None, :, None] * scale[None, None, :]
 
 
+def line_powers(resid: np.ndarray, ok: np.ndarray, t: np.ndarray, f_ref: float,
+                n_lines: int = LOCKED_MAX_HARMONIC) -> np.ndarray:
+    """Power (m^2, mean square) of the lines at ``f, 2f, ..`` in the read-out residual.
+
+    Per filter axis and harmonic ``j f``: the excess of the Welch spectrum of ``resid``
+    (measurement less the motion read-out: it keeps the tracker's lines off the gait's
+    axes and the lines the model has no phasor for) within :data:`LOCKED_BAND_HZ` of
+    ``j f`` over its mean at :data:`LOCKED_FLOOR_HZ` from ``j f`` (the broadband,
+    coloured floor: coloured noise without lines gives ~0), integrated over the band;
+    0 where the band is not significantly above the floor (:data:`LOCKED_ALPHA`) or
+    does not fit below the Nyquist frequency.
+
+    Parameters
+    ----------
+    resid : ndarray, shape (N, 2)
+        measurement less position read-out, per filter axis, m.
+    ok : ndarray of bool, shape (N,)
+        frames whose measurement was used (the others are interpolated over).
+    t : ndarray, shape (N,)
+        frame times, s.
+    f_ref : float
+        median tail-beat frequency, Hz.
+    n_lines : int
+        harmonics measured.
+
+    Returns
+    -------
+    ndarray, shape (2, n_lines)
+    """
+    from scipy import signal
+
+    out = np.zeros((2, n_lines))
+    ok = np.asarray(ok, bool)
+    if not np.isfinite(f_ref) or f_ref <= 0 or ok.sum() < 2:
+        return out
+    dt = float(np.median(np.diff(t)))
+    nper = min(len(t), max(8, int(round(LOCKED_SEGMENT_S / dt))))
+    n_seg = (len(t) - nper) // (nper // 2) + 1
+    for a in range(2):
+        x = np.interp(t, t[ok], resid[ok, a])
+        fr, spec = signal.welch(x, fs=1.0 / dt, nperseg=nper, detrend="linear")
+        for j in range(n_lines):
+            dist = np.abs(fr - (j + 1) * f_ref)
+            centre = dist <= LOCKED_BAND_HZ
+            floor = (dist >= LOCKED_FLOOR_HZ[0]) & (dist <= LOCKED_FLOOR_HZ[1])
+            if (j + 1) * f_ref + LOCKED_FLOOR_HZ[1] > fr[-1] or not centre.any():
+                continue
+            level = float(np.mean(spec[floor]))
+            # F test of the band against the floor, the trial's 2 n_lines lines at
+            # LOCKED_ALPHA together (Bonferroni); neighbouring bins of a Hann window
+            # are not independent (:data:`HANN_ENBW_BINS`)
+            dof_c = 2 * n_seg * int(centre.sum()) / HANN_ENBW_BINS
+            dof_f = 2 * n_seg * int(floor.sum()) / HANN_ENBW_BINS
+            alpha = LOCKED_ALPHA / (2 * n_lines)
+            if np.mean(spec[centre]) <= level * stats.f.isf(alpha, dof_c, dof_f):
+                continue  # no line above the floor
+            excess = float(np.sum(spec[centre] - level)) * float(fr[1] - fr[0])
+            out[a, j] = max(excess, 0.0)
+    return out
+
+
+def line_readout_variance(powers: np.ndarray, n_harm: int, motion: np.ndarray,
+                          omega: np.ndarray, periodic: np.ndarray) -> np.ndarray:  # fmt: skip
+    """Variance (N, 3) that the lines of one filter axis add to its position,
+    velocity and acceleration read-outs, with the symmetric-gait read-out.
+
+    The lines off the gait's axes (:func:`gait_axes`) are the tracker's error locked to
+    the tail phase.  The same error sits in the phasors on the gait's axes, where no
+    position-only filter can tell it from motion, and the model's covariance knows
+    nothing of it (a line, not white noise); its power there is taken as the mean
+    power ``L`` of the off-axis lines of the axis (the tracker's silhouette error has
+    a flat amplitude spectrum over the harmonics: along the body 0.03-0.38 mm at f and
+    0.05-0.24 mm at 4f on the virtual tank).  An on-axis line the model has no phasor
+    for (``j > n_harm``) is motion the read-out misses, less that tracker error:
+    ``max(P_j - L, 0)``.  A line of mean square ``P`` at ``j omega`` has mean square
+    ``P`` in position, ``(j omega)^2 P`` in velocity, ``(j omega)^4 P`` in acceleration.
+    Only at the periodic frames; nothing without off-axis lines (``motion`` all True:
+    no symmetric read-out).
+
+    Parameters
+    ----------
+    powers : ndarray, shape (n_lines,)
+        :func:`line_powers` of the axis.
+    n_harm : int
+        phasors in the model.
+    motion : ndarray of bool, shape (n_harm,)
+        the axis' row of :func:`gait_axes`: phasors read out as motion.
+    omega : ndarray, shape (N,)
+        angular tail-beat frequency, rad/s.
+    periodic : ndarray of bool, shape (N,)
+        frames of the symmetric read-out.
+
+    Returns
+    -------
+    ndarray, shape (N, 3)
+    """
+    out = np.zeros((len(omega), 3))
+    if motion.all() or not periodic.any():
+        return out
+    n_lines = len(powers)
+    # the gait's axes over all measured lines: this axis' parity follows from motion
+    even_axis = bool(n_harm >= 2 and motion[1]) or bool(n_harm >= 1 and not motion[0])
+    on_axis = (np.arange(1, n_lines + 1) % 2 == 0) == even_axis
+    level = float(np.mean(powers[~on_axis])) if (~on_axis).any() else 0.0
+    for j in np.flatnonzero(on_axis):
+        p = level if j < n_harm else max(float(powers[j]) - level, 0.0)
+        if p <= 0:
+            continue
+        w2 = ((j + 1) * np.asarray(omega, dtype=float)) ** 2
+        out[:, 0] += p
+        out[:, 1] += w2 * p
+        out[:, 2] += w2 * w2 * p
+    out[~periodic] = 0.0
+    return out
+
+
 def run_position_filter(
     z: np.ndarray,
     ok: np.ndarray,
@@ -1224,8 +1368,8 @@ def run_position_filter(
     # the std of the read-outs allows for the tracker's coloured error, which the
     # white-noise model's covariance misses (see :func:`calibrated_covariance`)
     t_rel = np.concatenate([[0.0], np.cumsum(dt[1:])])
-    levels = band_noise_levels(nu_norm, drive.phase, t_rel,
-                               float(np.median(drive.omega)) / (2 * np.pi), n_harm)
+    f_ref = float(np.median(drive.omega)) / (2 * np.pi)
+    levels = band_noise_levels(nu_norm, drive.phase, t_rel, f_ref, n_harm)
     ps_cal = calibrated_covariance(ps, levels, n_harm)
     mean = np.zeros((n, 3, 2))  # (frame, p|v|a, filter axis)
     cov = np.zeros((n, 3, 2, 2))
@@ -1236,6 +1380,13 @@ def run_position_filter(
             blk_b = slice(b * d, (b + 1) * d)
             cov[:, :, a, b] = np.einsum("nij,njk,nik->ni", Js[a], ps_cal[:, blk, blk_b],
                                         Js[b])
+    # the tracker's phase-locked error in the phasors read out as motion
+    resid = np.where(use[:, None], z - mean[:, 0, :], np.nan)
+    locked = (line_powers(resid, use, t_rel, f_ref) if n_harm
+              else np.zeros((2, LOCKED_MAX_HARMONIC)))
+    for a in range(2):
+        cov[:, :, a, a] += line_readout_variance(locked[a], n_harm, motion[a], drive.omega,
+                                                 periodic)
     # back to world axes: mean Rot m, covariance Rot C Rot^T
     c, s = np.cos(angle), np.sin(angle)
     rot = np.array([[c, -s], [s, c]])
@@ -1264,7 +1415,8 @@ def run_position_filter(
         # the filterpy run's own innovation likelihood: equals noise.nll when the noise
         # came from fit_position_noise (the kernel replicates this filter)
         extra={"nll_filterpy": float(nll_fp), "symmetric_gait": bool(symmetric and n_harm),
-               "std_calibration": {"band_noise_levels": levels.tolist()}},
+               "std_calibration": {"band_noise_levels": levels.tolist(),
+                                   "line_power_m2": locked.tolist()}},
     )
 
 
