@@ -26,9 +26,10 @@ clean frames, and the covariance of the pose must be small compared with clean f
 :func:`pipeline.vision.tracker._recover_glare`).  Otherwise the frame stays flagged: a
 pose is never invented.
 
-Measured on 8 glare / shadow trials of the virtual tank: accepted fits of flagged heads
-0.7 mm rms (max 3.4 mm), of heads left ``ok`` but touched by glare 0.5-0.9 mm rms where
-their measured poses were 2.1-3.7 mm off.  The fitter is a small Levenberg-Marquardt in
+Measured on the default 48 trials of the virtual tank: the 326 recovered flagged frames
+are 1.1 mm rms off the truth (median 0.56 mm, max 4.8 mm; the ok frames never fitted
+1.66 mm rms, median 1.11 mm); the 2295 ok frames touched by glare and refined are
+1.85 mm rms where their measurements were 2.36 mm (medians 1.33 and 1.81 mm).  The fitter is a small Levenberg-Marquardt in
 numba (~1 ms per fit), so the censoring rounds and two starts per frame are cheap.
 """
 

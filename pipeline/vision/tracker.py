@@ -188,8 +188,9 @@ class TrackOptions:
         median 2.4 mm).
     fit_refine_ok : frames left ``ok`` although glare, a washed-out ring or a misshapen
         window touched the head take the fitted pose too when the fit is well-determined
-        (tracks column ``pose_fit`` = 2; recovered flagged frames are 1).  On the 8
-        trials above these frames were 2.1-3.7 mm rms off as measured, 0.5-0.9 mm fitted.
+        (tracks column ``pose_fit`` = 2; recovered flagged frames are 1).  On the
+        default 48 trials: 2295 such frames, 2.36 mm rms off as measured, 1.85 mm
+        fitted (worse by 5-10 % on 2 trials whose every frame is ~2.3 mm off).
     overlay_frames : frame indices whose outline is kept for :meth:`TrackResult.overlay`
         (None: three frames spread over the trial).
     max_frames : decode at most this many frames (None: all).
