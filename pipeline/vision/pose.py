@@ -352,12 +352,12 @@ def measure_frame(
     Xr, Yr, Ar = X[y0:y1, x0:x1], Y[y0:y1, x0:x1], area[y0:y1, x0:x1]
 
     def fit_src(rim_px: int = 1) -> Callable[[], FitPixels]:
-        # the frame's crop is copied (its buffer is recycled); the other arrays are this
-        # call's own.  Deferred: most kept frames are never fitted (a trial with nothing
-        # to recover), and making the pixels costs ~0.8 ms per frame at 1280x1024.
-        img_c = img.copy()
-        return lambda: _fit_pixels(img_c, alpha, lev, in2, out2, glare, Xr, Yr, Ar,
-                                   (cx, cy), sat_level, rim_px=rim_px)  # fmt: skip
+        # Made now, while the frame is in memory (one numba pass, ~0.4 ms at 1280x1024):
+        # the compact pixels take a third of the memory of the crops they come from
+        # (keeping the crops instead raised a trial's peak by ~110 MB).
+        px = _fit_pixels(img, alpha, lev, in2, out2, glare, Xr, Yr, Ar, (cx, cy),
+                         sat_level, rim_px=rim_px)  # fmt: skip
+        return lambda: px
 
     cont = None
     if keep_contour and contour.size:
