@@ -302,3 +302,49 @@ def test_line_readout_variance_follows_the_gait_axes():
         (w**2 + (3 * w) ** 2) * level_l + (5 * w) ** 2 * max(2e-8 - level_l, 0.0))
     assert (pf.line_readout_variance(powers, 3, np.ones(3, bool), omega, periodic)
             == 0.0).all()
+
+
+def test_offaxis_error_spectrum_reads_the_white_level_off_axis():
+    """White residual of the model's own variance: level ~1 at the off-axis harmonics
+    (along f, 3f, 5f; across 2f, 4f), NaN on the gait's axes; twice the variance:
+    ~2; the power within ABSORBED_BAND_HZ is the white density times the band."""
+    rng = np.random.default_rng(2)
+    n, dt, r = 3000, 1 / 30.0, 1e-6
+    t = np.arange(n) * dt
+    ok = np.ones(n, bool)
+    resid = rng.normal(0.0, np.sqrt(r), (n, 2))
+    level, power = pf.offaxis_error_spectrum(resid, ok, t, 2.0, np.array([r, r]))
+    off = ~pf.gait_axes(pf.LOCKED_MAX_HARMONIC, True)
+    off[:, 4] &= 5 * 2.0 + pf.ABSORBED_BAND_HZ <= 15.0
+    assert np.isnan(level[~off]).all()
+    np.testing.assert_allclose(level[off], 1.0, atol=0.35)
+    np.testing.assert_allclose(power[off], 2 * r * dt * 2 * pf.ABSORBED_BAND_HZ, rtol=0.35)
+    level2, _ = pf.offaxis_error_spectrum(resid * np.sqrt(2), ok, t, 2.0, np.array([r, r]))
+    np.testing.assert_allclose(level2[off], 2.0, atol=0.7)
+
+
+def test_absorbed_error_variance_grows_with_the_level_and_is_capped():
+    """The on-axis 2f phasor along the body: the neighbours' level 4 over a band level
+    1 adds 3x its block of J P J^T; a level of 1000 is capped by the neighbours' error
+    power; below the band level nothing; nothing at the start-up frames."""
+    n, d = 5, pf.axis_dim(3)
+    omega = np.full(n, 2 * np.pi * 2.0)
+    J = np.stack([np.stack(pf.readout_rows(w, 3)) for w in omega])
+    P = np.broadcast_to(np.eye(d) * 1e-10, (n, d, d)).copy()
+    motion = pf.gait_axes(3, True)[0]  # along: 2f only
+    periodic = np.array([True] * 4 + [False])
+    levels = np.ones(4)
+    nan = np.nan
+    power = np.array([1e-9, nan, 1e-9, nan, nan])
+    var = pf.absorbed_error_variance(J, P, levels, np.array([4.0, nan, 4.0, nan, nan]),
+                                     power, motion, omega, periodic)
+    w2 = (2 * omega[0]) ** 2
+    assert var[0, 1] == pytest.approx(3 * w2 * 1e-10)  # velocity reads s only
+    assert (var[4] == 0).all()
+    big = pf.absorbed_error_variance(J, P, levels, np.array([1e3, nan, 1e3, nan, nan]),
+                                     power, motion, omega, periodic)
+    assert big[0, 1] == pytest.approx(w2 * 1e-9)
+    low = pf.absorbed_error_variance(J, P, np.full(4, 5.0),
+                                     np.array([4.0, nan, 4.0, nan, nan]), power, motion,
+                                     omega, periodic)
+    assert (low == 0).all()

@@ -88,10 +88,13 @@ the normalised innovations in the harmonic bands the read-outs pass
 and, with the symmetric-gait read-out, they add the tracker's phase-locked error in
 the phasors read out as motion and the on-axis lines the model has no phasor for, both
 measured as significant lines of the read-out residual (:func:`line_powers`,
-:func:`line_readout_variance`).  The filter, its innovations and the NIS are
+:func:`line_readout_variance`), and the tracker's error that those phasors absorb as
+motion, measured where the gait has none (:func:`offaxis_error_spectrum`,
+:func:`absorbed_error_variance`).  The filter, its innovations and the NIS are
 unchanged.  Measured on the virtual tank's 48 trials (error / std rms, vx / vy):
-2.17 / 1.88 -> 1.75 / 1.81 (band levels) -> 1.63 / 1.66 (lines); on AR(1) noise of
-rho 0.8 (:mod:`tests.test_estimation_noise`) 1.46 / 2.52 -> 0.85 / 1.33.
+2.17 / 1.88 -> 1.75 / 1.81 (band levels) -> 1.63 / 1.66 (lines) -> 1.37 / 1.58
+(absorbed error); on AR(1) noise of rho 0.8 (:mod:`tests.test_estimation_noise`)
+1.46 / 2.52 -> 0.85 / 1.33.
 """
 
 from __future__ import annotations
@@ -165,6 +168,10 @@ LOCKED_ALPHA = 0.05
 #: Equivalent noise bandwidth of the Hann window of :func:`scipy.signal.welch`, in
 #: bins: ``1.5`` bins carry one bin's independent information (dof of the line test).
 HANN_ENBW_BINS = 1.5
+#: Half width (Hz) of the band around a harmonic whose tracker error a phasor can
+#: absorb at most (:func:`absorbed_error_variance`): up to the floor bands' edge
+#: (:data:`LOCKED_FLOOR_HZ`), below f / 2 for the 1.3-2.5 Hz robot.
+ABSORBED_BAND_HZ = LOCKED_FLOOR_HZ[1]
 #: Harmonics of the tail beat measured in the residual (:func:`line_powers`): the
 #: model's phasors and the next two (the symmetric gait moves the head along the body
 #: at 4f and across it at 5f too; 5 f < 15 Hz, the Nyquist frequency at 30 fps).
@@ -1136,6 +1143,135 @@ def calibrated_covariance(ps: np.ndarray, levels: np.ndarray, n_harm: int) -> np
     return ps * scale[None, :, None] * scale[None, None, :]
 
 
+def offaxis_error_spectrum(
+    resid: np.ndarray,
+    ok: np.ndarray,
+    t: np.ndarray,
+    f_ref: float,
+    r: np.ndarray,
+    n_lines: int = LOCKED_MAX_HARMONIC,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The tracker's error at the harmonics off the gait's axes, from the residual.
+
+    Where a symmetric gait does not move the head (along the body at the odd
+    harmonics, across it at the even ones, :func:`gait_axes`) the read-out residual
+    (measurement less motion read-out) is the tracker's error.  Per filter axis and
+    off-axis harmonic ``j f`` (up to ``n_lines``) its Welch spectrum gives the level
+    within :data:`LOCKED_BAND_HZ` of ``j f`` over the white level the model assumes
+    (``2 r dt``, one-sided), and the power (m^2) within :data:`ABSORBED_BAND_HZ`.
+
+    Parameters
+    ----------
+    resid : ndarray, shape (N, 2)
+        measurement less position read-out, per filter axis, m.
+    ok : ndarray of bool, shape (N,)
+        frames whose measurement was used (the others are interpolated over).
+    t : ndarray, shape (N,)
+        frame times, s.
+    f_ref : float
+        median tail-beat frequency, Hz.
+    r : ndarray, shape (2,)
+        the model's measurement variances per filter axis, m^2.
+    n_lines : int
+        harmonics looked at.
+
+    Returns
+    -------
+    level, power : ndarray, shape (2, n_lines)
+        NaN at the on-axis harmonics and where the band does not fit below Nyquist.
+    """
+    from scipy import signal
+
+    level = np.full((2, n_lines), np.nan)
+    power = np.full((2, n_lines), np.nan)
+    ok = np.asarray(ok, bool)
+    if not np.isfinite(f_ref) or f_ref <= 0 or ok.sum() < 2:
+        return level, power
+    dt = float(np.median(np.diff(t)))
+    nper = min(len(t), max(8, int(round(LOCKED_SEGMENT_S / dt))))
+    gait = gait_axes(n_lines, True)
+    for a in range(2):
+        x = np.interp(t, t[ok], resid[ok, a])
+        fr, spec = signal.welch(x, fs=1.0 / dt, nperseg=nper, detrend="linear")
+        for j in np.flatnonzero(~gait[a]):
+            dist = np.abs(fr - (j + 1) * f_ref)
+            centre = dist <= LOCKED_BAND_HZ
+            if (j + 1) * f_ref + ABSORBED_BAND_HZ > fr[-1] or not centre.any():
+                continue
+            level[a, j] = float(np.mean(spec[centre])) / (2 * float(r[a]) * dt)
+            power[a, j] = float(np.sum(spec[dist <= ABSORBED_BAND_HZ])) * float(fr[1] - fr[0])
+    return level, power
+
+
+def neighbour_mean(values: np.ndarray, j: int) -> float:
+    """Geometric mean of the finite ``values`` at the harmonics next to ``j`` (0-based
+    ``j - 1``, ``j + 1``): the off-axis neighbours of an on-axis harmonic; NaN if none."""
+    near = [float(values[i]) for i in (j - 1, j + 1)
+            if 0 <= i < len(values) and np.isfinite(values[i]) and values[i] > 0]
+    return float(np.exp(np.mean(np.log(near)))) if near else float("nan")
+
+
+def absorbed_error_variance(J: np.ndarray, P: np.ndarray, levels: np.ndarray,
+                            off_level: np.ndarray, off_power: np.ndarray,
+                            motion: np.ndarray, omega: np.ndarray,
+                            periodic: np.ndarray) -> np.ndarray:  # fmt: skip
+    """Variance (N, 3) of the tracker's error that the phasors on the gait's axes
+    absorb as motion, for one filter axis.
+
+    The read-out error of a phasor on the gait's axes is the tracker's error in the
+    phasor's pass band (virtual tank, against truth: the read-out's error at 2f along
+    the body and at f, 3f across it correlates 0.5-1.0 with the tracker's error there,
+    in one-second windows).  The innovations cannot show it (the phasor absorbs it),
+    but :func:`offaxis_error_spectrum` measures the same error next door, off the
+    gait's axes; its level at an on-axis harmonic is taken as the geometric mean of
+    the off-axis neighbours' (:func:`neighbour_mean`; the spectrum is smooth over one
+    harmonic: virtual tank, along the body 0.2-0.8 mm at f, 0.2-0.5 at 2f, 0.13-0.37
+    at 3f).  The phasor's read-out variance then grows with the level not yet allowed
+    for (``max(level - band level, 0)`` times its block of ``J P J^T``, the band
+    level from :func:`band_noise_levels` as in :func:`calibrated_covariance`), but by
+    no more than the neighbours' error power within :data:`ABSORBED_BAND_HZ`
+    (``(j omega)^2`` of it in velocity): a phasor cannot absorb more of the tracker's
+    error than there is (without the cap, an axis whose white noise sits at its
+    10 um bound had a level of 1000).  At the periodic frames only.
+
+    Parameters
+    ----------
+    J : ndarray, shape (N, 3, d)
+        the axis' read-out rows (:func:`readout_rows`).
+    P : ndarray, shape (N, d, d)
+        the axis' block of the smoothed covariance.
+    levels : ndarray, shape (n_harm + 1,)
+        the axis' row of :func:`band_noise_levels`.
+    off_level, off_power : ndarray, shape (n_lines,)
+        the axis' rows of :func:`offaxis_error_spectrum`.
+    motion : ndarray of bool, shape (n_harm,)
+        the axis' row of :func:`gait_axes`.
+    omega : ndarray, shape (N,)
+        angular tail-beat frequency, rad/s.
+    periodic : ndarray of bool, shape (N,)
+        frames of the symmetric read-out.
+
+    Returns
+    -------
+    ndarray, shape (N, 3)
+    """
+    n = len(omega)
+    out = np.zeros((n, 3))
+    for j in np.flatnonzero(motion):
+        lev = neighbour_mean(off_level, j)
+        pw = neighbour_mean(off_power, j)
+        if not np.isfinite(lev) or not np.isfinite(pw):
+            continue
+        blk = slice(3 + 2 * j, 5 + 2 * j)
+        part = np.einsum("nij,njk,nik->ni", J[:, :, blk], P[:, blk, blk], J[:, :, blk])
+        grow = max(lev - max(float(levels[j + 1]), CALIBRATION_MIN_LEVEL), 0.0)
+        w2 = ((j + 1) * np.asarray(omega, dtype=float)) ** 2
+        cap = pw * np.stack([np.ones(n), w2, w2 * w2], axis=1)
+        out += np.minimum(grow * part, cap)
+    out[~periodic] = 0.0
+    return out
+
+
 def line_powers(resid: np.ndarray, ok: np.ndarray, t: np.ndarray, f_ref: float,
                 n_lines: int = LOCKED_MAX_HARMONIC) -> np.ndarray:
     """Power (m^2, mean square) of the lines at ``f, 2f, ..`` in the read-out residual.
@@ -1387,6 +1523,14 @@ def run_position_filter(
     for a in range(2):
         cov[:, :, a, a] += line_readout_variance(locked[a], n_harm, motion[a], drive.omega,
                                                  periodic)
+    # the tracker's error that the on-axis phasors absorb as motion, measured off axis
+    off_level, off_power = offaxis_error_spectrum(resid, use, t_rel, f_ref, noise.r)
+    if not motion.all():
+        for a in range(2):
+            blk = slice(a * d, (a + 1) * d)
+            cov[:, :, a, a] += absorbed_error_variance(
+                Js[a], ps[:, blk, blk], levels[a], off_level[a], off_power[a], motion[a],
+                drive.omega, periodic)
     # back to world axes: mean Rot m, covariance Rot C Rot^T
     c, s = np.cos(angle), np.sin(angle)
     rot = np.array([[c, -s], [s, c]])
@@ -1416,6 +1560,7 @@ def run_position_filter(
         # came from fit_position_noise (the kernel replicates this filter)
         extra={"nll_filterpy": float(nll_fp), "symmetric_gait": bool(symmetric and n_harm),
                "std_calibration": {"band_noise_levels": levels.tolist(),
+                                   "offaxis_level": np.nan_to_num(off_level, nan=-1).tolist(),
                                    "line_power_m2": locked.tolist()}},
     )
 
