@@ -66,9 +66,9 @@ def test_velocity_std_is_calibrated(trial, result):
     surge have constant amplitudes, which the likelihood hardly tells from slowly
     drifting ones (NLL within 0.2 over phasor noise densities 1e-14..1e-10), so the
     phasor noise stays near its start value and the std allows for a drift the truth
-    lacks.  (On the virtual tank's trials the stds are ~2x too small instead: the
-    tracker's phase-locked error at 2f along the body is motion to any position-only
-    filter.)"""
+    lacks.  (On the virtual tank's 48 trials the stds were ~2x too small instead, the
+    tracker's error that the on-axis phasors absorb as motion; with the calibration of
+    position_filter 1.4 / 1.6 for vx / vy.)"""
     err = result.states[["vx", "vy"]].to_numpy() - trial.truth[["vx", "vy"]].to_numpy()
     z = err / result.states[["vx_std", "vy_std"]].to_numpy()
     ratio = np.sqrt(np.mean(z**2, axis=0))
