@@ -198,3 +198,22 @@ def test_trial_with_a_failed_track_is_left_out_of_the_diagnosis():
     bad = unreliable_trials(exps)
     assert list(bad) == [exps[2].trial_id] and "tracks" in bad[exps[2].trial_id]
     assert unreliable_trials(exps[:2]) == {}  # too few trials to call one an outlier
+
+
+def test_forward_selection_refuses_a_feature_that_helps_one_trial_only():
+    from pipeline.gap.candidates import forward_select
+
+    rng = np.random.default_rng(7)
+    n, K = 300, 4
+    Xs, ys = [], []
+    for k in range(K):
+        X = rng.normal(size=(n, 3))
+        y = rng.normal(0, 1.0, n)
+        if k == 0:  # column 0 carries a signal in one trial only
+            y = y + 3.0 * X[:, 0]
+        Xs.append(X)
+        ys.append(y)
+    assert forward_select(Xs, ys, ys) == []
+    # the same signal in every trial is chosen
+    ys2 = [y + 3.0 * X[:, 1] for X, y in zip(Xs, ys, strict=True)]
+    assert forward_select(Xs, ys2, ys2)[0] == 1

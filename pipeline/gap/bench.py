@@ -52,10 +52,12 @@ QUICK_PICKS = (("JN1", 28, 70), ("JN2", 20, 10), ("JN3", 24, 70), ("JN4", 26, 10
                ("JN1", 22, 10))
 #: effect sizes of the grid, as multiples of the noise floor (see :func:`calibrate_sizes`)
 SIZES = (1.0, 2.0, 4.0)
-#: the video route's folders (and their state-space twins): few, short trials -- each
-#: rendered trial costs ~5-10 s, tracking as much again
+#: the video route's folders (and their state-space twins): 4 trials each -- a rendered
+#: 10 s trial at 1280x1024 costs ~5 s, tracking ~3 s -- as long as the grid's trials:
+#: at 6 s (session 2) the tracker's 8 s background-learning buffer held a fish that had
+#: barely left its resting place, and one clean trial in four lost 40 % of its frames
 VIDEO_PICKS = QUICK_PICKS[:4]
-VIDEO_DURATION_S = 6.0
+VIDEO_DURATION_S = 10.0
 #: synth ``size`` values at which each effect's RMS velocity change is simulated; the
 #: size giving a wanted multiple of the noise floor is interpolated between them
 CALIBRATION_SIZES = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0)

@@ -591,6 +591,9 @@ def catchall_features(exp: Experiment, sim: dict[str, np.ndarray]) -> np.ndarray
 #: held-out MSE on trials at the noise floor, which made a catch-all that closed 40 %
 #: of a wave's gap inconsistent over trials.  Sparse, as the issue suggests.
 SELECTION_MIN_GAIN = 0.005
+#: ... and when the per-trial relative gains are not consistent (mean > this many
+#: standard errors; 1 = the one-standard-error rule of cross-validation)
+SELECTION_T = 1.0
 MAX_FEATURES = 12
 #: relative ridge of the selected features' normal equations (numerical safety only)
 SELECTION_RIDGE = 1e-8
@@ -618,28 +621,37 @@ def forward_select(Xs: list[np.ndarray], ys: list[np.ndarray], yh: list[np.ndarr
     yy = [float(y @ y) for y in yh]
     A_all, b_all = sum(A), sum(b)
 
-    def loto(S: list[int]) -> float:
-        sse = 0.0
+    def loto(S: list[int]) -> np.ndarray:
+        sse = np.array(yy, float)
+        if not S:
+            return sse
         for k in range(K):
-            if not S:
-                sse += yy[k]
-                continue
             beta = _solve_subset(A_all - A[k], b_all - b[k], S)
-            sse += yy[k] - 2 * float(beta @ c[k][S]) + float(beta @ A[k][np.ix_(S, S)] @ beta)
+            sse[k] += -2 * float(beta @ c[k][S]) + float(beta @ A[k][np.ix_(S, S)] @ beta)
         return sse
+
+    def accepted(new: np.ndarray, old: np.ndarray) -> bool:
+        # pooled gain, and the per-trial relative gains consistent (one-standard-error
+        # rule: their mean at least SELECTION_T standard errors above 0) -- with 3-4
+        # trials a feature that fits one trial's tracking error lowers the pooled sum
+        # while the other folds get worse
+        if not new.sum() < old.sum() * (1.0 - SELECTION_MIN_GAIN):
+            return False
+        d = 1.0 - new / np.maximum(old, 1e-300)
+        se = d.std(ddof=1) / math.sqrt(d.size)
+        return bool(d.mean() > SELECTION_T * se)
 
     chosen: list[int] = []
     current = loto(chosen)
     usable = [j for j in range(A_all.shape[0]) if A_all[j, j] > 0]
     while len(chosen) < MAX_FEATURES:
-        trials = [(loto([*chosen, j]), j) for j in usable if j not in chosen]
-        if not trials:
+        trials = sorted(((loto([*chosen, j]), j) for j in usable if j not in chosen),
+                        key=lambda x: x[0].sum())
+        pick = next(((sse, j) for sse, j in trials if accepted(sse, current)), None)
+        if pick is None:
             break
-        best, j = min(trials)
-        if not best < current * (1.0 - SELECTION_MIN_GAIN):
-            break
+        current, j = pick
         chosen.append(j)
-        current = best
     return chosen
 
 
