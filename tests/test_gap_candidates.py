@@ -217,3 +217,19 @@ def test_forward_selection_refuses_a_feature_that_helps_one_trial_only():
     # the same signal in every trial is chosen
     ys2 = [y + 3.0 * X[:, 1] for X, y in zip(Xs, ys, strict=True)]
     assert forward_select(Xs, ys2, ys2)[0] == 1
+
+
+def test_unknown_from_per_trial_harmonics_alone_needs_half_the_gap():
+    from pipeline.gap.diagnose import UNKNOWN_HARMONIC_ONLY_MIN_GAP, verdict_rule
+
+    n = np.full(8, 300.0)
+    m_null = np.full(8, 3.4e-3**2)
+    floor = 2.6e-3
+    # catch-all closes ~0.39 of the apparent gap, every trial alike
+    m_ca = np.full(8, 3.06e-3**2) * np.exp(np.random.default_rng(1).normal(0, 0.01, 8))
+    st = {"null": {"sse_vx": m_null * n, "sse_vy": m_null * n, "n_vx": n, "n_vy": n},
+          "catch_all": {"sse_vx": m_ca * n, "sse_vy": m_ca * n, "n_vx": n, "n_vy": n}}
+    v, info = verdict_rule(["null", "catch_all"], st, {}, floor)
+    assert v == "unknown" and info["catch_all"]["gap_closed"] < UNKNOWN_HARMONIC_ONLY_MIN_GAP
+    v, _ = verdict_rule(["null", "catch_all"], st, {}, floor, catch_all_harmonic_only=True)
+    assert v == "none"

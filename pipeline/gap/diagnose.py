@@ -26,8 +26,9 @@ held-out mean-square error is lower on the pooled trials by at least
 it closes at least :data:`MIN_GAP_CLOSED` of the gap, and (for a
 deterministic candidate) its ΔBIC is negative.  None beats it: "none".  The catch-all
 beats it and closes :data:`UNKNOWN_MARGIN` more of the gap than the best named effect
-(or no named effect beats it): "unknown".  Otherwise the best named effect by
-held-out RMSE.
+(or no named effect beats it): "unknown" -- when its gain rests on the per-trial
+harmonics alone, only if it closes :data:`UNKNOWN_HARMONIC_ONLY_MIN_GAP`.  Otherwise
+the best named effect by held-out RMSE.
 """
 
 from __future__ import annotations
@@ -62,6 +63,13 @@ MIN_REL_IMPROVEMENT = 0.05
 T_CRIT = 2.0
 MIN_GAP_CLOSED = 0.2
 UNKNOWN_MARGIN = 0.3
+#: gap the catch-all must close for "unknown" when its pooled regression chose no
+#: feature and its gain rests on the per-trial tail-beat harmonics alone: those cannot
+#: tell a model error at the harmonics from the tracker's phase-locked error, which
+#: the estimation's std under-reports (on the clean 48-trial default folder such a
+#: catch-all closed 0.39 of a "gap" whose null RMSE, 0.0034 m/s, equals the measured
+#: tracking error; the std-based floor said 0.0026)
+UNKNOWN_HARMONIC_ONLY_MIN_GAP = 0.5
 #: ΔBIC that counts as strong evidence on its own (Kass & Raftery: < -10 is very strong;
 #: -30 leaves room for the approximate N_eff)
 STRONG_BIC = -30.0
@@ -276,11 +284,13 @@ def gap_closed(rmse_null: float, rmse_cand: float, floor: float) -> float:
 def verdict_rule(
     names: list[str], ho: dict[str, dict[str, np.ndarray]], dbic: dict[str, float],
     floor: float, idx: np.ndarray | None = None, *, named: Sequence[str] = CONTRACT_EFFECTS,
-    rejected: Sequence[str] = (),
+    rejected: Sequence[str] = (), catch_all_harmonic_only: bool = False,
 ) -> tuple[str, dict[str, dict[str, Any]]]:
     """Verdict from per-trial held-out statistics (on the trial subset ``idx``).
 
     ``rejected``: candidates rejected on their training fit (they cannot pass).
+    ``catch_all_harmonic_only``: the catch-all's pooled part is empty (see
+    :data:`UNKNOWN_HARMONIC_ONLY_MIN_GAP`).
 
     Returns the verdict and, per candidate, whether it passed and its numbers.
     """
@@ -322,6 +332,8 @@ def verdict_rule(
     passing = [c for c in named if c in info and info[c]["passes"]]
     best = min(passing, key=lambda c: info[c]["rmse"]) if passing else None
     ca = info.get("catch_all")
+    if ca and catch_all_harmonic_only and not ca["gap_closed"] >= UNKNOWN_HARMONIC_ONLY_MIN_GAP:
+        ca["passes"] = False
     if ca and ca["passes"] and (best is None
                                 or ca["gap_closed"] - info[best]["gap_closed"] >= UNKNOWN_MARGIN):
         return "unknown", info
@@ -370,7 +382,11 @@ def summarise(cands: dict[str, Any], ctx: dict[str, Any], *, exclude: Sequence[s
         dbic[c] = float(n_eff * math.log(sse_in[c] / sse_in["null"]) + dp * math.log(n_eff))
     fl = floor["pooled"]["combined"]
     rejected = list(ctx.get("early_rejected", ()))
-    verdict, vinfo = verdict_rule(names, ho, dbic, fl, rejected=rejected)
+    ca_obj = cands.get("catch_all")
+    harmonic_only = bool(ca_obj is not None and hasattr(ca_obj, "features_")
+                         and not any(ca_obj.features_.values()))
+    verdict, vinfo = verdict_rule(names, ho, dbic, fl, rejected=rejected,
+                                  catch_all_harmonic_only=harmonic_only)
 
     # bootstrap over trials: probability of ranking first, confidence of the verdict
     rng = np.random.default_rng(seed)
@@ -382,7 +398,8 @@ def summarise(cands: dict[str, Any], ctx: dict[str, Any], *, exclude: Sequence[s
         idx = rng.integers(0, K, K)
         r = {c: _combined(ho[c], idx) for c in names}
         first[min(r, key=r.get)] += 1
-        v, _ = verdict_rule(names, ho, dbic, fl, idx, rejected=rejected)
+        v, _ = verdict_rule(names, ho, dbic, fl, idx, rejected=rejected,
+                            catch_all_harmonic_only=harmonic_only)
         boot_verdicts[v] = boot_verdicts.get(v, 0) + 1
         same += v == verdict
     p_first = {c: first[c] / max(n_boot, 1) for c in names}
@@ -466,8 +483,10 @@ def summarise(cands: dict[str, Any], ctx: dict[str, Any], *, exclude: Sequence[s
             "bootstrap_verdicts": {k: v / max(n_boot, 1) for k, v in boot_verdicts.items()},
             "params": by_name[verdict]["params"] if verdict in by_name else {},
             "candidate_checks": vinfo,
+            "catch_all_harmonic_only": harmonic_only,
             "rule": {"min_rel_mse_reduction": MIN_REL_IMPROVEMENT, "t_crit": T_CRIT,
                      "min_gap_closed": MIN_GAP_CLOSED, "unknown_margin": UNKNOWN_MARGIN,
+                     "unknown_harmonic_only_min_gap": UNKNOWN_HARMONIC_ONLY_MIN_GAP,
                      "gap_exists_mse_factor": MIN_EXCESS},
         },
         "excluded": exclude,
