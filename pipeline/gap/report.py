@@ -131,6 +131,17 @@ def report_section(d: dict[str, Any], figures: list[str], fig_prefix: str = "gap
             f"{_f(r['heldout_rmse']['vy'])} | {_f(r['gap_closed'], '.2f')} | "
             f"{_f(r['delta_bic'], '.1f')} | {_f(r['p_first'], '.2f')} | "
             f"{_f(size, '.3g') if size is not None else '–'} | {'yes' if r['passes'] else 'no'} |")
+    ca = next((r for r in d["ranking"] if r["effect"] == "catch_all"), None)
+    if ca is not None:
+        chosen = ca["params"].get("features") or {}
+        lines += ["", "Catch-all features chosen (pooled sparse regression): "
+                  + "; ".join(f"{s}: {', '.join(v) if v else 'none'}"
+                              for s, v in chosen.items()) + "."]
+        rule = v.get("rule", {})
+        if v.get("catch_all_harmonic_only") and "unknown_harmonic_only_min_gap" in rule:
+            lines += ["Its gain rests on the per-trial tail-beat harmonics alone, which also "
+                      "fit a tracker's phase-locked error: it would call the gap unknown only "
+                      f"at G >= {rule['unknown_harmonic_only_min_gap']:g}."]
     lines += ["", "### Where: significant residual features", ""]
     feats = d.get("where") or []
     if feats:
