@@ -25,9 +25,8 @@ ranking):
   Ks), speed polynomials and the start-up transient, tank position and position x
   velocity terms and the measured turn, features chosen by leave-one-trial-out
   prediction; then per-trial tail-beat harmonics, cross-validated over alternating
-  cycles.  Held
-  out: the ridge trained on the other trials.  When it closes much more of the gap
-  than any named effect the gap is real but "unknown".
+  cycles.  Held out: the regression fitted on the other trials.  When it closes much
+  more of the gap than any named effect the gap is real but "unknown".
 """
 
 from __future__ import annotations
@@ -413,15 +412,28 @@ def _lagged(x: np.ndarray, tau: float, dt: float) -> np.ndarray:
     return lfilter([1 - a], [1, -a], x, zi=[a * x[0]])[0]
 
 
-def turn_regressor(exp: Experiment, sim: dict[str, np.ndarray], tau: float
-                   ) -> dict[str, np.ndarray] | None:
+def turn_regressor(exp: Experiment, sim: dict[str, np.ndarray], tau: float, *,
+                   deviation: np.ndarray | None = None) -> dict[str, np.ndarray] | None:
     """Velocity change per unit gain when the swimming direction follows the measured
-    turn: (-vy, vx) of the model times the lagged heading deviation (small angles)."""
-    d = heading_deviation(exp, sim)
+    turn: (-vy, vx) of the model times the lagged heading deviation (small angles).
+
+    ``deviation``: :func:`heading_deviation` of ``exp`` and ``sim`` when already
+    computed (several lags of one trial).
+    """
+    d = heading_deviation(exp, sim) if deviation is None else deviation
     if d is None:
         return None
     d = _lagged(d, tau, exp.dt)
     return {"vx": -np.nan_to_num(sim["vy"]) * d, "vy": np.nan_to_num(sim["vx"]) * d}
+
+
+def _turn_regressors(exp: Experiment, sim: dict[str, np.ndarray], lags: Sequence[float]
+                     ) -> dict[float, dict[str, np.ndarray]] | None:
+    """:func:`turn_regressor` at each of ``lags`` (one heading deviation for all)."""
+    d = heading_deviation(exp, sim)
+    if d is None:
+        return None
+    return {tau: turn_regressor(exp, sim, tau, deviation=d) for tau in lags}
 
 
 class WaveCandidate(_Candidate):
@@ -461,8 +473,8 @@ class WaveCandidate(_Candidate):
         self.base = base
         self.fit_gain = fit_gain
 
-    def _fit_gain(self, regs: list[dict[str, np.ndarray]], res: list[dict[str, np.ndarray]]
-                  ) -> tuple[float, float]:
+    def _gain_and_sse(self, regs: list[dict[str, np.ndarray]],
+                      res: list[dict[str, np.ndarray]]) -> tuple[float, float]:
         num = den = sse0 = 0.0
         for a, r in zip(regs, res, strict=True):
             for s in SIGNALS:
@@ -477,16 +489,17 @@ class WaveCandidate(_Candidate):
         exps = list(experiments)
         base = self.base
         fitted = set(getattr(base, "trial_ids_", None) or [e.trial_id for e in exps])
-        regs = {tau: {e.trial_id: turn_regressor(e, base.predictions_[e.trial_id], tau)
-                      for e in exps} for tau in TURN_LAGS_S}
-        usable = [e for e in exps if regs[0.0][e.trial_id] is not None]
-        train = [e for e in usable if e.trial_id in fitted]
+        # trial id -> lag -> regressor (None: no measured heading)
+        regs = {e.trial_id: _turn_regressors(e, base.predictions_[e.trial_id], TURN_LAGS_S)
+                for e in exps}
+        train = [e for e in exps if regs[e.trial_id] is not None and e.trial_id in fitted]
 
         def solve(trials):
             best = (math.inf, 0.0, 0.0)
             for tau in TURN_LAGS_S:
-                g, sse = self._fit_gain([regs[tau][e.trial_id] for e in trials],
-                                        [base.insample_residuals_[e.trial_id] for e in trials])
+                g, sse = self._gain_and_sse(
+                    [regs[e.trial_id][tau] for e in trials],
+                    [base.insample_residuals_[e.trial_id] for e in trials])
                 if sse < best[0]:
                     best = (sse, g, tau)
             return best[1], best[2]
@@ -496,16 +509,16 @@ class WaveCandidate(_Candidate):
         for e in exps:
             tid = e.trial_id
             r_in, r_ho = base.insample_residuals_[tid], base.heldout_residuals_[tid]
-            if regs[0.0][tid] is None:  # no measured heading: nothing to predict with
+            if regs[tid] is None:  # no measured heading: nothing to predict with
                 self.insample_residuals_[tid] = dict(r_in)
                 self.heldout_residuals_[tid] = dict(r_ho)
                 self.amplitude_[tid] = dict.fromkeys(SIGNALS, 0.0)
                 continue
-            a = regs[self.lag_s_][tid]
+            a = regs[tid][self.lag_s_]
             others = [o for o in train if o.trial_id != tid]
             g_o, tau_o = (solve(others) if tid in fitted and others
                           else (self.gain_, self.lag_s_))
-            a_o = regs[tau_o][tid]
+            a_o = regs[tid][tau_o]
             self.insample_residuals_[tid] = {s: r_in[s] - self.gain_ * a[s] for s in SIGNALS}
             self.heldout_residuals_[tid] = {s: r_ho[s] - g_o * a_o[s] for s in SIGNALS}
             self.amplitude_[tid] = {s: float(np.sqrt(np.mean((self.gain_ * a[s]) ** 2)))
@@ -574,12 +587,10 @@ def catchall_features(exp: Experiment, sim: dict[str, np.ndarray]) -> np.ndarray
     for pos in (xn, yn, xn * xn, yn * yn, xn * yn):
         cols += [pos, pos * vx / 0.3, pos * vy / 0.3]
     # a turn seen in the measured heading (slow, whatever turned the robot), at two lags
+    turns = _turn_regressors(exp, sim, TURN_FEATURE_LAGS_S)
     for tau in TURN_FEATURE_LAGS_S:
-        a = turn_regressor(exp, sim, tau)
-        if a is not None:
-            cols += [a["vx"], a["vy"]]
-        else:
-            cols += [np.zeros_like(t), np.zeros_like(t)]
+        a = turns[tau] if turns is not None else {"vx": np.zeros_like(t), "vy": np.zeros_like(t)}
+        cols += [a["vx"], a["vy"]]
     X = np.stack([np.broadcast_to(np.asarray(c, float), t.shape) for c in cols], axis=1)
     return np.nan_to_num(X)
 
@@ -721,7 +732,9 @@ class CatchAllCandidate(_Candidate):
     coef_ : signal -> regression coefficients over all features (0 where not chosen)
     features_ : signal -> names of the chosen features, in the order chosen
     harmonic_penalty_ : signal -> chosen relative penalty of the per-trial harmonics
-    insample_residuals_, heldout_residuals_, ridge_residuals_, n_params_
+    insample_residuals_, heldout_residuals_, n_params_
+    regression_residuals_ : trial id -> {signal: residual after the pooled regression,
+        before the per-trial harmonics}
     """
 
     name = "catch_all"
@@ -735,14 +748,15 @@ class CatchAllCandidate(_Candidate):
         feats = {e.trial_id: catchall_features(e, base.predictions_[e.trial_id])
                  for e in exps}
         self.coef_, self.features_, self.harmonic_penalty_ = {}, {}, {}
-        self.ridge_residuals_: dict[str, dict[str, np.ndarray]] = {}
+        self.regression_residuals_: dict[str, dict[str, np.ndarray]] = {}
         self.insample_residuals_ = {e.trial_id: {} for e in exps}
         self.heldout_residuals_ = {e.trial_id: {} for e in exps}
         n_par = base.n_params_
-        # the ridge learns only from the trials the base was fitted on; the others (see
+        # the regression learns only from the trials the base was fitted on; the others (see
         # PhysicsCandidate.evaluate_heldout) are held out from it as well
         fitted = set(getattr(base, "trial_ids_", None) or [e.trial_id for e in exps])
         train = [e for e in exps if e.trial_id in fitted]
+        train_index = {e.trial_id: k for k, e in enumerate(train)}
 
         def finite(e, res, s):
             y = res[e.trial_id][s]
@@ -760,13 +774,13 @@ class CatchAllCandidate(_Candidate):
                 beta[S] = _solve_subset(A, bb, S)
             self.coef_[s], self.features_[s] = beta, [CATCHALL_FEATURE_NAMES[j] for j in S]
             n_par += len(S)
-            r_ridge = {e.trial_id: base.insample_residuals_[e.trial_id][s]
-                       - feats[e.trial_id] @ beta for e in exps}
+            r_reg = {e.trial_id: base.insample_residuals_[e.trial_id][s]
+                     - feats[e.trial_id] @ beta for e in exps}
 
-            def harmonic_cv_sse(pen, s=s, r_ridge=r_ridge):
+            def harmonic_cv_sse(pen, r_reg=r_reg):
                 sse = 0.0
                 for e in train:
-                    r = r_ridge[e.trial_id]
+                    r = r_reg[e.trial_id]
                     _, cv, _ = harmonic_fit(e, r, base.predictions_[e.trial_id], penalty=pen)
                     d = (r - cv)[np.isfinite(r)]
                     sse += float(d @ d)
@@ -778,14 +792,14 @@ class CatchAllCandidate(_Candidate):
                 tid = e.trial_id
                 F = feats[tid]
                 sim = base.predictions_[tid]
-                r_in = r_ridge[tid]
-                self.ridge_residuals_.setdefault(tid, {})[s] = r_in
+                r_in = r_reg[tid]
+                self.regression_residuals_.setdefault(tid, {})[s] = r_in
                 h_in, _, nh = harmonic_fit(e, r_in, sim, penalty=pen_h)
                 self.insample_residuals_[tid][s] = r_in - h_in
                 b_o = beta
                 if tid in fitted:
                     n_par += nh
-                    k = [o.trial_id for o in train].index(tid)
+                    k = train_index[tid]
                     if S and len(train) > 1:
                         a_k, y_k = ins[k]
                         b_o = np.zeros_like(beta)
@@ -799,7 +813,7 @@ class CatchAllCandidate(_Candidate):
         return self
 
     def predict(self, experiment: Experiment) -> dict[str, np.ndarray]:
-        """Null prediction plus the pooled ridge (the per-trial harmonics need the
+        """Null prediction plus the pooled regression (the per-trial harmonics need the
         trial's own residual and are not part of a prediction)."""
         sim = dict(self.base.predict(experiment))
         X = catchall_features(experiment, sim)

@@ -327,13 +327,13 @@ def verdict_rule(
               and math.isfinite(g) and g >= MIN_GAP_CLOSED)
         if (c in PHYSICS_EFFECTS and not dbic.get(c, -1.0) < 0) or c in rejected:
             ok = False
+        if c == "catch_all" and catch_all_harmonic_only and not g >= UNKNOWN_HARMONIC_ONLY_MIN_GAP:
+            ok = False
         info[c] = {"passes": bool(ok), "t": tstat, "rel_mse_reduction": rel, "gap_closed": g,
                    "rmse": r_c}
     passing = [c for c in named if c in info and info[c]["passes"]]
     best = min(passing, key=lambda c: info[c]["rmse"]) if passing else None
     ca = info.get("catch_all")
-    if ca and catch_all_harmonic_only and not ca["gap_closed"] >= UNKNOWN_HARMONIC_ONLY_MIN_GAP:
-        ca["passes"] = False
     if ca and ca["passes"] and (best is None
                                 or ca["gap_closed"] - info[best]["gap_closed"] >= UNKNOWN_MARGIN):
         return "unknown", info
@@ -365,10 +365,10 @@ def summarise(cands: dict[str, Any], ctx: dict[str, Any], *, exclude: Sequence[s
     ho = {c: _trial_stats(exps, cands[c].heldout_residuals_) for c in names}
     ins = {c: _trial_stats(exps, cands[c].insample_residuals_) for c in names}
     # noise correlation per trial: lag-1 autocorrelation of the catch-all's deterministic
-    # residual (the flexible model's, closest to the measurement noise; before its band
-    # terms, which would remove the noise's own low-frequency part)
-    ridge_res = getattr(cands.get("catch_all"), "ridge_residuals_", None)
-    ref_res = ridge_res or null.insample_residuals_
+    # residual (the flexible model's pooled regression, closest to the measurement noise;
+    # before its per-trial harmonics, which would also take part of the noise)
+    reg_res = getattr(cands.get("catch_all"), "regression_residuals_", None)
+    ref_res = reg_res or null.insample_residuals_
     rho = np.array([np.mean([lag1(ref_res[t][s]) for s in SIGNALS]) for t in ids])
     # effective sample size of correlated residuals: N_eff = N (1 - rho) / (1 + rho)
     n_k = (ins["null"]["n_vx"] + ins["null"]["n_vy"])[fit_idx]
