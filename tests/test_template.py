@@ -12,42 +12,18 @@ import math
 
 import numpy as np
 import pytest
+from synthetic_head import MPP, grid, render
 
 from pipeline.vision.template import FitPixels, HeadTemplate
 
-MPP = 0.004  # m per pixel
-NOSE = 0.15  # window centroid -> nose, m
-HALF_W = 0.04  # half width of the body, m
-
-
-def _coverage(s: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Inside test of the head shape in its own frame (s forward, t left)."""
-    nose_len = 0.08
-    body = (s <= NOSE - nose_len) & (np.abs(t) <= HALF_W)
-    q = (s - (NOSE - nose_len)) / nose_len
-    nose = (s > NOSE - nose_len) & (q**2 + (t / HALF_W) ** 2 <= 1.0)
-    return (body | nose).astype(float)
-
 
 def _render(cx: float, cy: float, th: float, hide: float | None = None) -> FitPixels:
-    """Pixel-averaged coverage (4x4 supersampling) around (cx, cy); ``hide``: pixels
-    ahead of this s (m, head frame) are not visible (a hotspot over the nose)."""
-    n = 80
-    u = (np.arange(n) - n / 2) * MPP + round(cx / MPP) * MPP
-    v = (np.arange(n) - n / 2) * MPP + round(cy / MPP) * MPP
-    X, Y = np.meshgrid(u, v)
-    c, s_ = math.cos(th), math.sin(th)
-    acc = np.zeros_like(X)
-    sub = (np.arange(4) + 0.5) / 4 - 0.5
-    for a in sub:
-        for b in sub:
-            dx, dy = X + a * MPP - cx, Y + b * MPP - cy
-            acc += _coverage(dx * c + dy * s_, -dx * s_ + dy * c)
-    soft = acc / 16
-    dx, dy = X - cx, Y - cy
-    s_head = dx * c + dy * s_
+    """The synthetic head's pixels around (cx, cy); ``hide``: pixels ahead of this s (m,
+    head frame) are not visible (a hotspot over the nose)."""
+    soft, s_head, _ = render(cx, cy, th)
+    X, Y = grid(cx, cy)
     valid = np.ones_like(soft, bool) if hide is None else s_head < hide
-    near = np.hypot(dx, dy) < 0.23
+    near = np.hypot(X - cx, Y - cy) < 0.23
     return FitPixels(x=X[near].astype(np.float32), y=Y[near].astype(np.float32),
                      w=np.ones(int(near.sum()), np.float32),
                      soft=soft[near].astype(np.float32), valid=valid[near])  # fmt: skip

@@ -14,41 +14,11 @@ import math
 
 import numpy as np
 import pytest
+from synthetic_head import HALF_W, MPP, NOSE
+from synthetic_head import grid as _grid
+from synthetic_head import render as _render
 
 from pipeline.vision.template import FitPixels, HeadTemplate
-
-MPP = 0.004  # m per pixel
-NOSE = 0.15  # window centroid -> nose, m
-HALF_W = 0.04  # half width of the body, m
-N = 80  # ROI side, px
-
-
-def _coverage(s: np.ndarray, t: np.ndarray) -> np.ndarray:
-    nose_len = 0.08
-    body = (s <= NOSE - nose_len) & (np.abs(t) <= HALF_W)
-    q = (s - (NOSE - nose_len)) / nose_len
-    nose = (s > NOSE - nose_len) & (q**2 + (t / HALF_W) ** 2 <= 1.0)
-    return (body | nose).astype(float)
-
-
-def _grid(cx: float, cy: float) -> tuple[np.ndarray, np.ndarray]:
-    u = (np.arange(N) - N / 2) * MPP + round(cx / MPP) * MPP
-    v = (np.arange(N) - N / 2) * MPP + round(cy / MPP) * MPP
-    return np.meshgrid(u, v)
-
-
-def _render(cx: float, cy: float, th: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Pixel-averaged coverage (4x4 supersampling) and the head-frame (s, t) of pixels."""
-    X, Y = _grid(cx, cy)
-    c, s_ = math.cos(th), math.sin(th)
-    acc = np.zeros_like(X)
-    sub = (np.arange(4) + 0.5) / 4 - 0.5
-    for a in sub:
-        for b in sub:
-            dx, dy = X + a * MPP - cx, Y + b * MPP - cy
-            acc += _coverage(dx * c + dy * s_, -dx * s_ + dy * c)
-    dx, dy = X - cx, Y - cy
-    return acc / 16, dx * c + dy * s_, -dx * s_ + dy * c
 
 
 def _pixels(cx: float, cy: float, soft: np.ndarray, valid: np.ndarray) -> FitPixels:
