@@ -81,7 +81,13 @@ from pipeline.vision._kernels import foreground
 from pipeline.vision.background import BackgroundModel, lowres_view
 from pipeline.vision.pose import Appearance, Geometry, Measurement, measure_frame, nose_offset
 from pipeline.vision.template import FitPixels, HeadFit, HeadTemplate
-from pipeline.vision.video import FrameStream
+from pipeline.vision.video import (
+    AvFrameStream,
+    FrameStream,
+    YuvFrame,
+    keyframe_samples,
+    open_stream,
+)
 
 if TYPE_CHECKING:  # pragma: no cover
     from matplotlib.figure import Figure
@@ -199,6 +205,20 @@ class TrackOptions:
         it makes the per-frame work 4x smaller).
     decoder_threads : FFmpeg decoder threads (None: one less than the usable cores, so
         that the tracker, which runs in parallel with the decoder, has a core).
+    decoder : ``"pyav"`` (frames stay 4:2:0 and only the crops the tracker looks at are
+        converted to BGR: :class:`~pipeline.vision.video.AvFrameStream`), ``"opencv"``
+        (``cv2.VideoCapture``, every frame converted whole) or ``"auto"`` (PyAV when
+        installed).
+    keyframe_learning : learn the background from keyframes decoded alone
+        (:func:`~pipeline.vision.video.keyframe_samples`) instead of holding the first
+        ``buffer_s`` seconds of decoded frames: the tracking starts at once and the
+        decoded frames are handed back as they are tracked (peak memory ~1.3 GB ->
+        ~0.3 GB at 1280x1024).  Needs the PyAV decoder and at least
+        ``min_keyframe_samples`` keyframes in the window (camera videos with long
+        groups of pictures fall back to the buffer).
+    min_keyframe_samples : fewest keyframes that replace the buffer (the background
+        median of 15 samples; the iterative fish exclusion needs several where the fish
+        is away from where it rested).
     """
 
     n_samples: int = 15
@@ -239,6 +259,9 @@ class TrackOptions:
     max_frames: int | None = None
     bin_factor: int | None = None
     decoder_threads: int | None = None
+    decoder: str = "auto"
+    keyframe_learning: bool = True
+    min_keyframe_samples: int = 10
 
 
 @dataclass
@@ -362,8 +385,8 @@ def _work(frame: np.ndarray, b: int) -> np.ndarray | _Binned:
     return frame if b == 1 else _Binned(frame, b)
 
 
-def _full(view: np.ndarray | _Binned) -> np.ndarray:
-    return view.full() if isinstance(view, _Binned) else view
+def _full(view: np.ndarray | _Binned | YuvFrame) -> np.ndarray:
+    return view.full() if isinstance(view, _Binned | YuvFrame) else view
 
 
 def _world_maps(cam: CameraModel, W: int, H: int,
@@ -1097,7 +1120,7 @@ def _remeasure_slots(tr: _Tracker, path: Path, slots: set[int],
     """Decode the video again and measure ``slots`` with the opposite head direction."""
     done: list[int] = []
     last = max(slots)
-    stream = FrameStream(path, max_frames=last + 1, queue_size=16,
+    stream = open_stream(path, decoder=tr.opts.decoder, max_frames=last + 1, queue_size=16,
                          decoder_threads=tr.opts.decoder_threads)  # fmt: skip
     try:
         for slot, raw in stream:
@@ -1173,17 +1196,49 @@ def track_video(
         sidecar = load_sidecar(sidecar_path)
     else:
         sidecar_path = video_path.with_suffix(".json")
-    # The reader may run half a second ahead; the buffer frames are pre-faulted in a
-    # helper thread.  Every queued frame is a full frame in memory: a 64-frame queue
-    # held 0.18 GB more at 1280x1024 (1.48 -> 1.30 GB peak) and was not faster, measured
-    # on the virtual tank's videos.
-    stream = FrameStream(video_path, max_frames=opts.max_frames, queue_size=_QUEUE,
-                         decoder_threads=opts.decoder_threads,
-                         prefault=_expected_buffer(video_path, sidecar, opts) + _QUEUE)
+    # The reader may run half a second ahead.  Every queued frame is a full frame in
+    # memory: a 64-frame queue held 0.18 GB more at 1280x1024 (1.48 -> 1.30 GB peak) and
+    # was not faster, measured on the virtual tank's videos.  The OpenCV reader's buffer
+    # frames are pre-faulted in a helper thread (PyAV's are recycled: see the learning).
+    stream = open_stream(video_path, decoder=opts.decoder, max_frames=opts.max_frames,
+                         queue_size=_QUEUE, decoder_threads=opts.decoder_threads,
+                         prefault=0 if opts.decoder != "opencv" and opts.keyframe_learning
+                         else _expected_buffer(video_path, sidecar, opts) + _QUEUE)
     try:
         return _track_stream(stream, sidecar, sidecar_path, opts, progress, t_start)
     finally:
         stream.close()
+
+
+def _learn_from_keyframes(tr: _Tracker, stream: FrameStream | AvFrameStream, fps: float,
+                          need: float) -> int:  # fmt: skip
+    """Learn from keyframes of the first seconds; the frames of the window, or 0 when
+    the buffer must be used (no PyAV, option off, too few keyframes)."""
+    opts = tr.opts
+    if not opts.keyframe_learning or not isinstance(stream, AvFrameStream):
+        return 0
+    window = max(opts.buffer_s, 1.0)
+    samples, ended = keyframe_samples(stream.path, until_s=window, n_max=opts.n_samples,
+                                      fps=fps)  # fmt: skip
+    if len(samples) < min(opts.min_keyframe_samples, opts.n_samples):
+        return 0
+    tr.learn([f for _, f in samples])
+    # as with the buffer: extend the window (up to max_buffer_s) until the fish has
+    # swum a body length and a margin away from where it rested
+    while not ended and window < opts.max_buffer_s and tr.buffer_travel_m < need:
+        if tr.found and tr.buffer_travel_m > 0.05:
+            target = 1.3 * window * need / tr.buffer_travel_m
+        else:
+            target = 2.0 * window
+        window = min(opts.max_buffer_s, max(target, window + 0.5 * opts.buffer_s))
+        more, ended = keyframe_samples(stream.path, until_s=window, n_max=opts.n_samples,
+                                       fps=fps)  # fmt: skip
+        if len(more) < min(opts.min_keyframe_samples, opts.n_samples):
+            break
+        samples = more
+        tr.learn([f for _, f in samples])
+    last_t = samples[-1][0]
+    return max(1, int(round(last_t * fps)) + 1)
 
 
 def _expected_buffer(video_path: Path, sidecar: Sidecar, opts: TrackOptions) -> int:
@@ -1200,7 +1255,7 @@ def _expected_buffer(video_path: Path, sidecar: Sidecar, opts: TrackOptions) -> 
     return max(0, min(want, 2000))
 
 
-def _track_stream(stream: FrameStream, sidecar: Sidecar, sidecar_path: Path,
+def _track_stream(stream: FrameStream | AvFrameStream, sidecar: Sidecar, sidecar_path: Path,
                   opts: TrackOptions, progress, t_start: float) -> TrackResult:  # fmt: skip
     check_frame_size(sidecar, stream.width, stream.height, path=sidecar_path)
     warnings: list[str] = []
@@ -1236,15 +1291,21 @@ def _track_stream(stream: FrameStream, sidecar: Sidecar, sidecar_path: Path,
                 return
         exhausted = True
 
-    fill(step_n)
-    if not buffer:
-        fill(1)  # raises "no frame could be decoded"
     t_learn = time.perf_counter()
-    tr.learn([f for _, f in buffer])
+    need = tr.body_length + 2 * opts.exclusion_margin_m
+    # frames of the learning window: not banked into the background (they are what it
+    # was learnt from)
+    learn_frames = _learn_from_keyframes(tr, stream, fps, need)
+    learn_source = "keyframes" if learn_frames else "buffer"
+    if not learn_frames:
+        fill(step_n)
+        if not buffer:
+            fill(1)  # raises "no frame could be decoded"
+        tr.learn([f for _, f in buffer])
     # the background where the fish rested is reliable only once it has left: keep
     # buffering (up to max_buffer_s) until it has swum a body length and a margin
-    need = tr.body_length + 2 * opts.exclusion_margin_m
-    while not exhausted and len(buffer) < limit and tr.buffer_travel_m < need:
+    while (not learn_frames and not exhausted and len(buffer) < limit
+           and tr.buffer_travel_m < need):  # fmt: skip
         # jump to where the fish's pace says it will have travelled far enough (each
         # re-learn costs as much as decoding ~50 frames), at least doubling otherwise
         n_now = len(buffer)
@@ -1257,7 +1318,8 @@ def _track_stream(stream: FrameStream, sidecar: Sidecar, sidecar_path: Path,
     if not tr.found:
         raise PipelineError(
             f"{stream.path}: fish never found (no elongated fish-sized blob that recurs in "
-            f"the first {len(buffer) / fps:.0f} s); check that the robot is in view, that "
+            f"the first {max(len(buffer), learn_frames) / fps:.0f} s); check that the robot is "
+            f"in view, that "
             f"the sidecar belongs to this video, and that the robot moves"
         )
     t_track = time.perf_counter()
@@ -1271,7 +1333,7 @@ def _track_stream(stream: FrameStream, sidecar: Sidecar, sidecar_path: Path,
     ring: collections.deque = collections.deque()
     ring_len = 20
     bank_every = max(1, int(round(opts.bank_every_s * fps)))
-    n_buffer = len(buffer)
+    n_buffer = len(buffer) if buffer else learn_frames
     seg: dict[str, Any] = {"start": -1, "skews": [], "checked": False}
     events: list[dict[str, Any]] = []
 
@@ -1316,7 +1378,7 @@ def _track_stream(stream: FrameStream, sidecar: Sidecar, sidecar_path: Path,
     buffer.clear()  # the ring and the samples still hold what they need
     if not exhausted:
         for slot, frame in frames_iter:
-            handle(int(slot), frame, False)
+            handle(int(slot), frame, int(slot) < learn_frames)
     while ring:
         retire(ring.popleft())
     # ---- head-tail over whole runs: body shape and swimming direction ------------------
@@ -1330,6 +1392,8 @@ def _track_stream(stream: FrameStream, sidecar: Sidecar, sidecar_path: Path,
     t_end = time.perf_counter()
     n_dec = stream.n_decoded
     result.summary["buffer_frames"] = n_buffer
+    result.summary["learn_source"] = learn_source
+    result.summary["decoder"] = "pyav" if isinstance(stream, AvFrameStream) else "opencv"
     result.summary["peak_rss_mb"] = peak_rss_mb()
     result.summary["timing"] = {
         "decode_s": stream.decode_seconds,

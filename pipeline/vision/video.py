@@ -286,3 +286,374 @@ class FrameStream:
             except Exception:  # noqa: BLE001 - queue.Empty
                 pass
             self._thread.join(timeout=0.05)
+
+
+# ======================================================================================
+# PyAV decoder: frames stay in 4:2:0 until a crop of them is looked at
+# ======================================================================================
+
+try:  # PyAV (FFmpeg bindings); optional: without it the OpenCV reader is used
+    import av as _av
+except ImportError:  # pragma: no cover - av is a dependency; kept optional on purpose
+    _av = None
+
+
+def pyav_available() -> bool:
+    """Whether the PyAV decoder (:class:`AvFrameStream`) can be used."""
+    return _av is not None
+
+
+class YuvFrame:
+    """A decoded 4:2:0 (I420) frame, converted to BGR only where it is looked at.
+
+    ``cv2.VideoCapture.read`` converts every whole frame to BGR: at 1280x1024 that is
+    40 % of its time (0.8 s of 1.4 s for a 575-frame trial, measured), while the tracker
+    looks at a crop of ~3 % of the frame.  ``frame[y0:y1, x0:x1]`` converts just that
+    crop, :meth:`full` the whole frame (background samples, the global search).
+
+    The crop is widened to even rows and columns (a chroma sample covers 2 x 2 pixels),
+    converted with ``cv2.cvtColor(COLOR_YUV2BGR_I420)`` and trimmed, so a crop equals
+    the same region of :meth:`full` exactly (tested).  OpenCV's conversion differs from
+    FFmpeg's ``swscale`` (what ``VideoCapture.read`` returns) by 1 DN on average and at
+    most 3 DN; every pixel the tracker sees, background included, goes through the same
+    conversion.
+
+    Parameters
+    ----------
+    buf
+        (3 h / 2, w) uint8 array: the Y plane, then U, then V (each h/2 x w/2), packed.
+    """
+
+    __slots__ = ("buf", "shape")
+    dtype = np.dtype(np.uint8)
+    ndim = 3
+
+    def __init__(self, buf: np.ndarray) -> None:
+        h2, w = buf.shape
+        self.buf = buf
+        self.shape = (h2 * 2 // 3, w, 3)
+
+    def _planes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        h, w = self.shape[:2]
+        flat = self.buf.reshape(-1)
+        q = h * w // 4
+        return (self.buf[:h], flat[h * w : h * w + q].reshape(h // 2, w // 2),
+                flat[h * w + q :].reshape(h // 2, w // 2))  # fmt: skip
+
+    def __getitem__(self, key: tuple[slice, slice]) -> np.ndarray:
+        ys, xs = key
+        h, w = self.shape[:2]
+        y0, y1, sy = ys.indices(h)
+        x0, x1, sx = xs.indices(w)
+        if sy != 1 or sx != 1:
+            return self.full()[key]
+        y1, x1 = max(y0, y1), max(x0, x1)
+        if y1 == y0 or x1 == x0:
+            return np.zeros((y1 - y0, x1 - x0, 3), np.uint8)
+        # even-aligned box around the crop (chroma rows/columns cover two pixels)
+        ye0, xe0 = y0 & ~1, x0 & ~1
+        ye1, xe1 = min(h, y1 + (y1 & 1)), min(w, x1 + (x1 & 1))
+        ch, cw = ye1 - ye0, xe1 - xe0
+        Y, U, V = self._planes()
+        tmp = np.empty((ch * 3 // 2, cw), np.uint8)
+        flat = tmp.reshape(-1)
+        q = ch * cw // 4
+        tmp[:ch] = Y[ye0:ye1, xe0:xe1]
+        flat[ch * cw : ch * cw + q].reshape(ch // 2, cw // 2)[:] = \
+            U[ye0 // 2 : ye1 // 2, xe0 // 2 : xe1 // 2]  # fmt: skip
+        flat[ch * cw + q :].reshape(ch // 2, cw // 2)[:] = \
+            V[ye0 // 2 : ye1 // 2, xe0 // 2 : xe1 // 2]  # fmt: skip
+        bgr = cv2.cvtColor(tmp, cv2.COLOR_YUV2BGR_I420)
+        if (ye0, xe0, ye1, xe1) != (y0, x0, y1, x1):
+            bgr = np.ascontiguousarray(bgr[y0 - ye0 : y1 - ye0, x0 - xe0 : x1 - xe0])
+        return bgr
+
+    def full(self) -> np.ndarray:
+        """The whole frame in BGR (a new (h, w, 3) uint8 array)."""
+        return cv2.cvtColor(self.buf, cv2.COLOR_YUV2BGR_I420)
+
+
+def as_bgr(frame: np.ndarray | YuvFrame) -> np.ndarray:
+    """A decoded frame as an (h, w, 3) uint8 BGR array."""
+    return frame.full() if isinstance(frame, YuvFrame) else frame
+
+
+def _av_error(path: Path, exc: BaseException) -> PipelineError:
+    return PipelineError(
+        f"{path}: cannot open as a video (not a video file, or an .mp4 truncated before its "
+        f"index: {type(exc).__name__}); re-export or copy the video again (ffmpeg -i in -c "
+        f"copy out.mkv may rescue a partial file)"
+    )
+
+
+def _open_av(path: str | os.PathLike, threads: int | None):
+    """Open ``path`` with PyAV: (container, video stream); one-line errors like
+    :func:`open_capture`."""
+    p = Path(path)
+    if not p.is_file():
+        raise PipelineError(f"{p}: video file not found; put <trial_id>.mp4 next to its sidecar")
+    if p.stat().st_size == 0:
+        raise PipelineError(f"{p}: video file is empty (0 bytes); copy or export the video again")
+    try:
+        container = _av.open(str(p))
+    except Exception as exc:  # noqa: BLE001 - av raises many FFmpegError subclasses
+        raise _av_error(p, exc) from None
+    if not container.streams.video:
+        container.close()
+        raise PipelineError(f"{p}: the file holds no video stream; export the video again")
+    st = container.streams.video[0]
+    # frame threading buffers frames inside the decoder: one thread keeps the decode
+    # order simple and leaves the other core to the tracker
+    st.thread_type = "NONE" if not threads or threads <= 1 else "AUTO"
+    if threads and threads > 1:
+        st.thread_count = int(threads)
+    return container, st
+
+
+def _av_fps(st, *, prefer_base: bool = False) -> float | None:
+    rates = (st.average_rate, st.guessed_rate, st.base_rate)
+    for rate in (st.base_rate, *rates) if prefer_base else rates:
+        try:
+            fps = float(rate) if rate else float("nan")
+        except (TypeError, ZeroDivisionError):
+            continue
+        if math.isfinite(fps) and 0 < fps <= 1000:
+            return fps
+    return None
+
+
+def _i420_ok(fmt_name: str, width: int, height: int) -> bool:
+    # yuvj420p is full-range (JPEG): OpenCV's I420 conversion assumes video range
+    return fmt_name == "yuv420p" and width % 2 == 0 and height % 2 == 0
+
+
+def _copy_i420(fr, buf: np.ndarray) -> YuvFrame:
+    """Copy an av.VideoFrame's three planes into ``buf`` (packed I420, no allocation)."""
+    h, w = fr.height, fr.width
+    flat = buf.reshape(-1)
+    q = h * w // 4
+    dst = (buf[:h], flat[h * w : h * w + q].reshape(h // 2, w // 2),
+           flat[h * w + q :].reshape(h // 2, w // 2))  # fmt: skip
+    for plane, d in zip(fr.planes, dst, strict=True):
+        src = np.frombuffer(plane, np.uint8).reshape(d.shape[0], plane.line_size)
+        d[:] = src[:, : d.shape[1]]
+    return YuvFrame(buf)
+
+
+class AvFrameStream:
+    """Decodes a video with PyAV in a background thread; frames stay 4:2:0.
+
+    The same interface as :class:`FrameStream` (iteration yields ``(slot, frame)``;
+    :meth:`release`, :meth:`close`; ``width``, ``height``, ``container_fps``,
+    ``header_frames``, ``problems``, ``n_decoded``, ``n_slots``, ``truncated``,
+    ``decode_seconds``), but a frame is a :class:`YuvFrame` (for 4:2:0 video) that
+    converts to BGR only the crops the tracker looks at, and the decode itself runs on
+    one thread: on the default 1280x1024 trials 0.84 s for 575 frames where
+    ``VideoCapture.read`` takes 1.2-1.4 s on two threads (measured).  Other pixel
+    formats (full-range JPEG, grey, 4:2:2, odd sizes) are converted whole by FFmpeg.
+
+    A packet that fails to decode is skipped and reported (the frames it held become
+    lost slots via the presentation times); decoding stops at a demuxer error (a
+    truncated file), and the missing tail is reported as for :class:`FrameStream`.
+    """
+
+    def __init__(self, path: str | os.PathLike, *, max_frames: int | None = None,
+                 queue_size: int = 24, decoder_threads: int | None = None,
+                 prefault: int = 0) -> None:  # fmt: skip
+        import queue
+        import threading
+
+        if _av is None:  # pragma: no cover
+            raise PipelineError("PyAV is not installed; pip install av, or use the OpenCV reader")
+        self.path = Path(path)
+        self.container, self._st = _open_av(self.path, decoder_threads or 1)
+        st = self._st
+        self.width = int(st.codec_context.width)
+        self.height = int(st.codec_context.height)
+        self.container_fps = _av_fps(st)
+        self.header_frames = int(st.frames) if st.frames and st.frames > 0 else None
+        self.max_frames = max_frames
+        self.problems: list[str] = []
+        self.n_decoded = 0
+        self.n_slots = 0
+        self.truncated = False
+        self.decode_seconds = 0.0
+        self._free: queue.SimpleQueue = queue.SimpleQueue()
+        self._q: queue.Queue = queue.Queue(maxsize=queue_size)
+        self._error: BaseException | None = None
+        self._stop = threading.Event()
+        for _ in range(max(0, int(prefault))):
+            b = np.empty((self.height * 3 // 2, self.width), np.uint8)
+            b.fill(0)
+            self._free.put(b)
+        self._thread = threading.Thread(target=self._run, name="video-reader-av", daemon=True)
+        self._thread.start()
+
+    def _frame(self, fr) -> np.ndarray | YuvFrame:
+        if _i420_ok(fr.format.name, fr.width, fr.height) and (fr.width, fr.height) == (
+                self.width, self.height):  # fmt: skip
+            try:
+                buf = self._free.get_nowait()
+            except Exception:  # noqa: BLE001 - queue.Empty: a new buffer
+                buf = np.empty((self.height * 3 // 2, self.width), np.uint8)
+            return _copy_i420(fr, buf)
+        return fr.to_ndarray(format="bgr24")
+
+    def _run(self) -> None:
+        st = self._st
+        # frame slots from presentation times at the stream's base rate (FFmpeg's
+        # r_frame_rate: every timestamp is a multiple of it); the average rate, which
+        # OpenCV reports, is lower when frames are missing inside the file
+        fps = _av_fps(st, prefer_base=True)
+        tb = float(st.time_base) if st.time_base else None
+        pts0: int | None = None
+        pts_ok = fps is not None and tb is not None
+        last_slot = -1
+        n = 0
+        bad_packets = 0
+        t_dec = 0.0
+        try:
+            demux = self.container.demux(st)
+            while not self._stop.is_set():
+                try:
+                    packet = next(demux)
+                except StopIteration:
+                    break
+                except Exception as exc:  # noqa: BLE001 - a demuxer error: the file ends
+                    self.problems.append(f"demuxing stopped after frame {last_slot} "
+                                         f"({type(exc).__name__})")  # fmt: skip
+                    break
+                t0 = time.perf_counter()
+                try:
+                    frames = packet.decode()
+                except Exception:  # noqa: BLE001 - a corrupt packet is skipped
+                    bad_packets += 1
+                    frames = []
+                done = False
+                for fr in frames:
+                    item = self._frame(fr)
+                    slot = last_slot + 1
+                    if pts_ok:
+                        if fr.pts is None:
+                            pts_ok = False
+                        else:
+                            if pts0 is None:
+                                pts0 = fr.pts
+                            expected = int(round((fr.pts - pts0) * tb * fps))
+                            if expected > slot:
+                                self.problems.append(
+                                    f"frames {slot}-{expected - 1} missing inside the file "
+                                    f"(presentation time jumps to {fr.pts * tb:.3f} s)"
+                                )
+                                slot = expected
+                            elif expected < last_slot:  # timestamps not usable
+                                pts_ok = False
+                    last_slot = slot
+                    n += 1
+                    t_dec += time.perf_counter() - t0
+                    self._q.put((slot, item))
+                    t0 = time.perf_counter()
+                    if self.max_frames is not None and n >= self.max_frames:
+                        done = True
+                        break
+                t_dec += time.perf_counter() - t0
+                if done:
+                    break
+            if bad_packets:
+                self.problems.append(f"{bad_packets} corrupt packet(s) could not be decoded "
+                                     f"and were skipped")  # fmt: skip
+        except BaseException as exc:  # noqa: BLE001 - handed to the consumer
+            self._error = exc
+        finally:
+            self.decode_seconds = t_dec
+            self.n_decoded = n
+            self.n_slots = last_slot + 1
+            self.container.close()
+            self._q.put(None)
+
+    __iter__ = FrameStream.__iter__
+
+    def release(self, frame: np.ndarray | YuvFrame) -> None:
+        """Hand a frame's buffer back to the reader (the frame must not be used after)."""
+        if isinstance(frame, YuvFrame) and frame.buf.shape == (self.height * 3 // 2,
+                                                                self.width):  # fmt: skip
+            self._free.put(frame.buf)
+
+    close = FrameStream.close
+
+
+def open_stream(path: str | os.PathLike, *, decoder: str = "auto", **kwargs
+                ) -> FrameStream | AvFrameStream:  # fmt: skip
+    """A frame stream of ``path``: PyAV (``decoder="pyav"``, the default when installed)
+    or OpenCV (``"opencv"``); keyword arguments as for :class:`FrameStream`."""
+    if decoder not in ("auto", "pyav", "opencv"):
+        raise ValueError(f"decoder must be 'auto', 'pyav' or 'opencv', not {decoder!r}")
+    if decoder == "pyav" or (decoder == "auto" and _av is not None):
+        return AvFrameStream(path, **kwargs)
+    return FrameStream(path, **kwargs)
+
+
+Sample = tuple[float, "YuvFrame | np.ndarray"]
+
+
+def keyframe_samples(path: str | os.PathLike, *, until_s: float, n_max: int,
+                     fps: float | None = None) -> tuple[list[Sample], bool]:  # fmt: skip
+    """Up to ``n_max`` keyframes spread over the first ``until_s`` seconds, decoded alone.
+
+    A keyframe (intra-coded) decodes to the same pixels alone as in sequence (tested), so
+    background samples spread over the first seconds cost ~5 ms each instead of decoding
+    and holding every frame up to the last one (8 s: 240 frames, ~1 GB of BGR frames at
+    1280x1024, and the tracker idle until they are in).
+
+    Returns
+    -------
+    (samples, reached_end)
+        ``samples``: (time in s from the first frame, frame) in time order;
+        ``reached_end``: the video ended before ``until_s``.
+    """
+    container, st = _open_av(path, 1)
+    try:
+        tb = float(st.time_base) if st.time_base else None
+        keys = []
+        pts0 = None
+        reached_end = True
+        n = 0
+        for packet in container.demux(st):
+            if packet.size == 0 or packet.pts is None:
+                continue
+            if pts0 is None:
+                pts0 = packet.pts
+            t = (packet.pts - pts0) * tb if tb else (n / fps if fps else float("nan"))
+            n += 1
+            if t > until_s:
+                reached_end = False
+                break
+            if packet.is_keyframe:
+                keys.append((t, packet))
+        if not keys:
+            return [], reached_end
+        pick = np.unique(np.linspace(0, len(keys) - 1, min(n_max, len(keys))).round().astype(int))
+        cc = st.codec_context
+        decoded = []
+        for i in pick:
+            try:
+                decoded += cc.decode(keys[int(i)][1])
+            except Exception:  # noqa: BLE001 - a corrupt keyframe: skipped
+                continue
+        try:  # a decoder with a reordering delay hands out its last frames on a flush
+            decoded += cc.decode(None)
+        except Exception:  # noqa: BLE001
+            pass
+        out: list[Sample] = []
+        for fr in decoded:
+            if fr.pts is None or pts0 is None or not tb:
+                continue
+            if _i420_ok(fr.format.name, fr.width, fr.height):
+                frame = _copy_i420(fr, np.empty((fr.height * 3 // 2, fr.width), np.uint8))
+            else:
+                frame = fr.to_ndarray(format="bgr24")
+            out.append(((fr.pts - pts0) * tb, frame))
+        out.sort(key=lambda s: s[0])
+        return out, reached_end
+    finally:
+        container.close()

@@ -1,0 +1,187 @@
+"""The PyAV reader (frames kept 4:2:0, converted per crop) against OpenCV's reader, and
+background samples from keyframes decoded alone.
+
+Videos are written here with PyAV so that the group-of-pictures length (how often a
+keyframe comes) is known: OpenCV's writer fixes it at 12 frames.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import av
+import cv2
+import numpy as np
+import pytest
+
+from pipeline.io import PipelineError
+from pipeline.vision import TrackOptions, track_video
+from pipeline.vision.video import (
+    AvFrameStream,
+    FrameStream,
+    YuvFrame,
+    keyframe_samples,
+    open_stream,
+)
+
+W, H, FPS = 320, 240, 30
+
+
+def _frames(n: int, seed: int = 0) -> list[np.ndarray]:
+    """A textured floor with a dark ellipse moving across: colour, edges and motion."""
+    rng = np.random.default_rng(seed)
+    floor = cv2.GaussianBlur(rng.integers(60, 200, (H, W, 3), dtype=np.uint8), (0, 0), 3)
+    out = []
+    for i in range(n):
+        f = floor.copy()
+        cv2.ellipse(f, (40 + 3 * i, 120), (30, 8), 5.0, 0, 360, (40, 50, 30), -1)
+        cv2.circle(f, (200, 60), 10, (255, 255, 255), -1)  # a saturated glint
+        out.append(f)
+    return out
+
+
+def _write(path: Path, frames: list[np.ndarray], *, gop: int, fps: int = FPS) -> Path:
+    with av.open(str(path), "w") as c:
+        st = c.add_stream("mpeg4", rate=fps)
+        st.width, st.height, st.pix_fmt = W, H, "yuv420p"
+        st.codec_context.gop_size = gop
+        st.bit_rate = 4_000_000
+        for f in frames:
+            for p in st.encode(av.VideoFrame.from_ndarray(f, format="bgr24")):
+                c.mux(p)
+        for p in st.encode():
+            c.mux(p)
+    return path
+
+
+@pytest.fixture(scope="module")
+def video(tmp_path_factory) -> Path:
+    return _write(tmp_path_factory.mktemp("dec") / "v.mp4", _frames(60), gop=10)
+
+
+def test_crop_equals_the_same_region_of_the_whole_frame(video):
+    """Crops at odd and even edges, at the borders and empty: exactly the whole-frame
+    conversion there, C-contiguous (numba kernels take them)."""
+    stream = AvFrameStream(video)
+    slot, frame = next(iter(stream))
+    stream.close()
+    assert isinstance(frame, YuvFrame) and frame.shape == (H, W, 3)
+    full = frame.full()
+    rng = np.random.default_rng(1)
+    boxes = [(0, H, 0, W), (1, 2, 1, 2), (0, 7, 3, 11), (H - 3, H, W - 5, W)]
+    boxes += [tuple(sorted(rng.integers(0, H, 2))) + tuple(sorted(rng.integers(0, W, 2)))
+              for _ in range(40)]  # fmt: skip
+    for y0, y1, x0, x1 in boxes:
+        crop = frame[y0:y1, x0:x1]
+        assert crop.shape == (y1 - y0, x1 - x0, 3)
+        assert crop.flags.c_contiguous
+        np.testing.assert_array_equal(crop, full[y0:y1, x0:x1])
+
+
+def test_pyav_reader_matches_opencv(video):
+    """Same frame count, slots, frame rate and header; pixels within the two YUV->BGR
+    conversions' rounding (FFmpeg's swscale vs OpenCV's cvtColor: a few DN)."""
+    a, b = AvFrameStream(video), FrameStream(video)
+    assert (a.width, a.height) == (b.width, b.height) == (W, H)
+    assert a.container_fps == pytest.approx(b.container_fps)
+    assert a.header_frames == b.header_frames == 60
+    pairs = list(zip(a, b, strict=True))
+    assert [s for (s, _), _ in pairs] == [s for _, (s, _) in pairs] == list(range(60))
+    diffs = [np.abs(fa.full().astype(int) - fb.astype(int)) for (_, fa), (_, fb) in pairs]
+    assert max(d.max() for d in diffs) <= 4
+    assert np.mean([d.mean() for d in diffs]) < 1.5
+    assert a.n_decoded == a.n_slots == 60 and not a.truncated and not a.problems
+
+
+def test_released_buffers_are_reused(video):
+    """The reader decodes into buffers handed back (no new 4:2:0 buffer per frame)."""
+    stream = AvFrameStream(video, queue_size=2)
+    seen = set()
+    for _, frame in stream:
+        seen.add(id(frame.buf))
+        stream.release(frame)
+    assert stream.n_decoded == 60
+    assert len(seen) <= 8
+
+
+def test_keyframe_samples_equal_sequential_decoding(video):
+    """A keyframe decoded alone is the frame decoded in sequence, at its own time."""
+    seq = [f for _, f in AvFrameStream(video)]
+    samples, ended = keyframe_samples(video, until_s=10.0, n_max=15, fps=FPS)
+    assert ended
+    times = [t for t, _ in samples]
+    np.testing.assert_allclose(times, np.arange(0, 60, 10) / FPS, atol=1e-6)
+    for t, f in samples:
+        np.testing.assert_array_equal(f.buf, seq[int(round(t * FPS))].buf)
+    few, ended = keyframe_samples(video, until_s=1.0, n_max=2, fps=FPS)
+    assert not ended and len(few) == 2 and few[-1][0] <= 1.0
+
+
+def test_errors_one_line(tmp_path):
+    junk = tmp_path / "junk.mp4"
+    junk.write_bytes(b"not a video at all" * 100)
+    with pytest.raises(PipelineError, match="junk.mp4: cannot open as a video"):
+        AvFrameStream(junk)
+    empty = tmp_path / "empty.mp4"
+    empty.write_bytes(b"")
+    with pytest.raises(PipelineError, match="empty"):
+        AvFrameStream(empty)
+    with pytest.raises(ValueError, match="decoder"):
+        open_stream(junk, decoder="gstreamer")
+
+
+def test_frames_dropped_inside_the_file_are_lost_slots(tmp_path):
+    """Packets missing from the middle (presentation times jump): the slots after the gap
+    keep t = index / fps and the gap is reported."""
+    frames = _frames(40)
+    src = _write(tmp_path / "src.mp4", frames, gop=1)
+    cut = tmp_path / "cut.mp4"
+    with av.open(str(src)) as ic, av.open(str(cut), "w") as oc:
+        ist = ic.streams.video[0]
+        ost = oc.add_stream_from_template(ist)
+        for k, p in enumerate(ic.demux(ist)):
+            if p.size == 0 or 15 <= k < 20:
+                continue
+            p.stream = ost
+            oc.mux(p)
+    s = AvFrameStream(cut)
+    slots = [slot for slot, _ in s]
+    assert slots == list(range(15)) + list(range(20, 40))
+    assert any("frames 15-19 missing" in p for p in s.problems)
+
+
+def test_learning_falls_back_to_the_buffer_without_keyframes(tmp_path):
+    """A camera video with one keyframe in 4 s is learnt from decoded frames (the
+    buffer); with a keyframe every 10 frames from keyframes; both track the fish."""
+    from test_vision import Clip, _errors, _rms
+
+    clip = Clip("dark_on_light", seed=3)
+    side = dict(clip.sidecar)
+    results = {}
+    for gop in (10, 1000):
+        folder = tmp_path / f"gop{gop}"
+        folder.mkdir()
+        video = folder / "x.mp4"
+        with av.open(str(video), "w") as c:
+            st = c.add_stream("mpeg4", rate=int(FPS))
+            st.width, st.height, st.pix_fmt = clip.frames[0].shape[1], clip.frames[0].shape[0], \
+                "yuv420p"  # fmt: skip
+            st.codec_context.gop_size = gop
+            st.bit_rate = 8_000_000
+            for f in clip.frames:
+                for p in st.encode(av.VideoFrame.from_ndarray(f, format="bgr24")):
+                    c.mux(p)
+            for p in st.encode():
+                c.mux(p)
+        (folder / "x.json").write_text(json.dumps(dict(side, trial_id="x")))
+        res = track_video(video, folder / "x.json", options=TrackOptions())
+        err = _errors(res.to_pandas(), clip.truth)
+        results[gop] = (res.summary["learn_source"], err["ok"].mean(), _rms(err["pos"][err["ok"]]))
+    assert results[10][0] == "keyframes" and results[1000][0] == "buffer"
+    for _, ok_frac, pos_rms in results.values():
+        assert ok_frac > 0.95 and pos_rms < 0.004
+    # the OpenCV reader gives the same answer through the buffer
+    res = track_video(tmp_path / "gop10" / "x.mp4", tmp_path / "gop10" / "x.json",
+                      options=TrackOptions(decoder="opencv"))  # fmt: skip
+    assert res.summary["decoder"] == "opencv" and res.summary["learn_source"] == "buffer"
