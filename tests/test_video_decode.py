@@ -41,12 +41,16 @@ def _frames(n: int, seed: int = 0) -> list[np.ndarray]:
     return out
 
 
-def _write(path: Path, frames: list[np.ndarray], *, gop: int, fps: int = FPS) -> Path:
+def _write(path: Path, frames: list[np.ndarray], *, gop: int, fps: int = FPS,
+           codec: str = "mpeg4") -> Path:  # fmt: skip
     with av.open(str(path), "w") as c:
-        st = c.add_stream("mpeg4", rate=fps)
+        st = c.add_stream(codec, rate=fps)
         st.width, st.height, st.pix_fmt = W, H, "yuv420p"
-        st.codec_context.gop_size = gop
-        st.bit_rate = 4_000_000
+        if codec == "libx264":  # a camera's H.264: B-frames, frames decoded out of order
+            st.options = {"x264-params": f"keyint={gop}:min-keyint={gop}:bframes=2:scenecut=0"}
+        else:
+            st.codec_context.gop_size = gop
+            st.bit_rate = 4_000_000
         for f in frames:
             for p in st.encode(av.VideoFrame.from_ndarray(f, format="bgr24")):
                 c.mux(p)
@@ -55,9 +59,10 @@ def _write(path: Path, frames: list[np.ndarray], *, gop: int, fps: int = FPS) ->
     return path
 
 
-@pytest.fixture(scope="module")
-def video(tmp_path_factory) -> Path:
-    return _write(tmp_path_factory.mktemp("dec") / "v.mp4", _frames(60), gop=10)
+@pytest.fixture(scope="module", params=["mpeg4", "libx264"])
+def video(tmp_path_factory, request) -> Path:
+    return _write(tmp_path_factory.mktemp("dec") / "v.mp4", _frames(60), gop=10,
+                  codec=request.param)  # fmt: skip
 
 
 def test_crop_equals_the_same_region_of_the_whole_frame(video):
