@@ -54,9 +54,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--out", type=Path, default=Path("results/tracks"),
                     help="output folder (default: %(default)s)")
     ap.add_argument("--buffer-s", type=float, default=TrackOptions.buffer_s,
-                    help="seconds of video kept in memory to learn the background and the "
-                         "robot's appearance, extended while the robot has not swum away "
-                         "from where it rested (default: %(default)s)")
+                    help="seconds of video the background and the robot's appearance are "
+                         "learnt from (keyframes decoded alone; decoded frames held in memory "
+                         "when the video has too few keyframes), extended while the robot "
+                         "has not swum away from where it rested (default: %(default)s)")
     ap.add_argument("--bin", choices=("auto", "1", "2"), default="auto",
                     help="work at full resolution (1) or on 2x2-binned images (2, faster, "
                          "a little less precise); auto bins only when the robot is "
@@ -68,6 +69,10 @@ def build_parser() -> argparse.ArgumentParser:
                          "CM and fin tip drawn on three frames of each trial")
     ap.add_argument("--figures", type=Path, default=None,
                     help="also save <figures>/tracks_<trial_id>.png (trajectory and flags)")
+    ap.add_argument("--decoder", choices=("auto", "pyav", "opencv"), default="auto",
+                    help="pyav keeps frames in 4:2:0 and converts only the region around the "
+                         "fish (faster, less memory); opencv converts every frame whole; "
+                         "auto = pyav when installed (default: %(default)s)")
     ap.add_argument("--allow-fps-mismatch", action="store_true",
                     help="a container fps that disagrees with the sidecar's fps is only a "
                          "warning (the sidecar's value is used either way)")
@@ -86,7 +91,9 @@ def _write_outputs(result: TrackResult, out: Path, video: Path, sidecar: Path,
     tid = result.summary["trial_id"]
     csv_path, json_path = out / f"{tid}.csv", out / f"{tid}.json"
     prov = provenance([video, sidecar], stage="vision", trial_id=tid,
-                      bin=options.bin_factor, samples=options.n_samples)  # fmt: skip
+                      bin=options.bin_factor, samples=options.n_samples,
+                      decoder=result.summary.get("decoder"),
+                      learn_source=result.summary.get("learn_source"))  # fmt: skip
     summary = dict(result.summary)
     summary["provenance"] = prov
     try:
@@ -166,6 +173,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         buffer_s=args.buffer_s,
         n_samples=args.samples,
         bin_factor=None if args.bin == "auto" else int(args.bin),
+        decoder=args.decoder,
     )
     tty = err.isatty()
     for trial in trials:

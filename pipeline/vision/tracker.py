@@ -2,11 +2,13 @@
 
 Pipeline of one video (pure: reads the video and the sidecar, writes nothing)
 ---------------------------------------------------------------------------
-1. decode once, in a reader thread (:class:`pipeline.vision.video.FrameStream`),
-   counting frames by decoding; ``t = frame_index / fps`` with the sidecar's fps if
-   given, else the container's;
-2. learn from the first seconds (kept in memory; extended until the fish has swum a
-   body length away from where it rested):
+1. decode once, in a reader thread (:class:`pipeline.vision.video.AvFrameStream`:
+   frames stay 4:2:0 and only the crops looked at are converted to BGR; or OpenCV's
+   :class:`~pipeline.vision.video.FrameStream`), counting frames by decoding;
+   ``t = frame_index / fps`` with the sidecar's fps if given, else the container's;
+2. learn from the first seconds (``buffer_s``; keyframes decoded alone, so tracking
+   starts at once -- or, with too few keyframes, the decoded frames held in memory;
+   extended until the fish has swum a body length away from where it rested):
 
    * background: per-pixel median / MAD over ``n_samples`` frames
      (:mod:`pipeline.vision.background`), with the fish masked out of the samples where
@@ -111,15 +113,15 @@ class TrackOptions:
     Attributes
     ----------
     n_samples : background sample frames, spread over the buffered first seconds.
-    buffer_s : seconds of video kept in memory to learn the background and appearance
+    buffer_s : seconds of video the background and appearance are learnt from
         (extended, up to ``max_buffer_s``, while the fish has not yet swum a body length
-        plus twice ``exclusion_margin_m`` away from where it rested).
-        The buffer is most of the tracker's memory (full frames: 3.9 MB each at
-        1280x1024).  6 s instead of 8 s cut the peak from 1.30 to 1.08 GB with the same
-        or better accuracy on 11 default-size trials, but on the hard variant (640x512,
-        25 fps) one trial's background kept the resting fish and its first seconds
-        were tracked 2-6 cm off while flagged ok (vx RMSE 0.013 -> 0.089 m/s): kept at
-        8 s until the learning copes with that.
+        plus twice ``exclusion_margin_m`` away from where it rested): ``n_samples``
+        keyframes spread over it (``keyframe_learning``), or the decoded frames held in
+        memory (full frames: 3.9 MB each at 1280x1024, most of the tracker's memory).
+        6 s instead of 8 s gave the same or better accuracy on 11 default-size trials,
+        but on the hard variant (640x512, 25 fps) one trial's background kept the
+        resting fish and its first seconds were tracked 2-6 cm off while flagged ok (vx
+        RMSE 0.013 -> 0.089 m/s): kept at 8 s.
     max_buffer_s : longest buffer.
     bank_every_s : while tracking, a frame this often replaces the oldest background
         sample (fish masked out), so the median follows slow light changes.
