@@ -1,5 +1,5 @@
 """The PyAV reader (frames kept 4:2:0, converted per crop) against OpenCV's reader, and
-background samples from keyframes decoded alone.
+the second decoder that takes the background samples.
 
 Videos are written here with PyAV so that the group-of-pictures length (how often a
 keyframe comes) is known: OpenCV's writer fixes it at 12 frames.
@@ -20,8 +20,8 @@ from pipeline.vision import TrackOptions, track_video
 from pipeline.vision.video import (
     AvFrameStream,
     FrameStream,
+    WindowSampler,
     YuvFrame,
-    keyframe_samples,
     open_stream,
 )
 
@@ -110,17 +110,26 @@ def test_released_buffers_are_reused(video):
     assert len(seen) <= 8
 
 
-def test_keyframe_samples_equal_sequential_decoding(video):
-    """A keyframe decoded alone is the frame decoded in sequence, at its own time."""
+def test_sampler_spreads_samples_and_grows_the_window(video):
+    """Samples are the sequentially decoded frames at their slots, spread over the window
+    (first and last frame included); a longer window continues the same decoder."""
     seq = [f for _, f in AvFrameStream(video)]
-    samples, ended = keyframe_samples(video, until_s=10.0, n_max=15, fps=FPS)
-    assert ended
-    times = [t for t, _ in samples]
-    np.testing.assert_allclose(times, np.arange(0, 60, 10) / FPS, atol=1e-6)
-    for t, f in samples:
-        np.testing.assert_array_equal(f.buf, seq[int(round(t * FPS))].buf)
-    few, ended = keyframe_samples(video, until_s=1.0, n_max=2, fps=FPS)
-    assert not ended and len(few) == 2 and few[-1][0] <= 1.0
+    sampler = WindowSampler(video, fps=FPS, n=5, max_window_s=2.0)
+    assert sampler.stride == 3  # 60 frames of the longest window / (4 x 5 samples)
+    first, ended = sampler.take(1.0)
+    assert not ended
+    slots = [s for s, _ in first]
+    assert slots[0] == 0 and slots[-1] == 29 and len(slots) == 5
+    assert np.all(np.diff(slots) >= 5)
+    for s, f in first:
+        np.testing.assert_array_equal(f.buf, seq[s].buf)
+    decoded = sampler.next_slot
+    more, ended = sampler.take(3.0)  # beyond the end: all 60 frames
+    assert ended and sampler.next_slot == 60 > decoded
+    slots = [s for s, _ in more]
+    assert slots[0] == 0 and slots[-1] == 59 and len(slots) == 5
+    for s, f in more:
+        np.testing.assert_array_equal(f.buf, seq[s].buf)
 
 
 def test_errors_one_line(tmp_path):
@@ -156,37 +165,40 @@ def test_frames_dropped_inside_the_file_are_lost_slots(tmp_path):
     assert any("frames 15-19 missing" in p for p in s.problems)
 
 
-def test_learning_falls_back_to_the_buffer_without_keyframes(tmp_path):
-    """A camera video with one keyframe in 4 s is learnt from decoded frames (the
-    buffer); with a keyframe every 10 frames from keyframes; both track the fish."""
+def test_learning_from_the_sampler_and_from_the_buffer(tmp_path):
+    """The same clip learnt from the second decoder's samples (PyAV reader) and from the
+    buffer of decoded frames (OpenCV reader): both track the fish as well, on an H.264
+    camera-like video (B-frames, a keyframe per second) and on MPEG-4."""
     from test_vision import Clip, _errors, _rms
 
     clip = Clip("dark_on_light", seed=3)
-    side = dict(clip.sidecar)
     results = {}
-    for gop in (10, 1000):
-        folder = tmp_path / f"gop{gop}"
+    for codec in ("mpeg4", "libx264"):
+        folder = tmp_path / codec
         folder.mkdir()
         video = folder / "x.mp4"
+        h, w = clip.frames[0].shape[:2]
         with av.open(str(video), "w") as c:
-            st = c.add_stream("mpeg4", rate=int(FPS))
-            st.width, st.height, st.pix_fmt = clip.frames[0].shape[1], clip.frames[0].shape[0], \
-                "yuv420p"  # fmt: skip
-            st.codec_context.gop_size = gop
-            st.bit_rate = 8_000_000
+            st = c.add_stream(codec, rate=int(FPS))
+            st.width, st.height, st.pix_fmt = w, h, "yuv420p"
+            if codec == "libx264":
+                st.options = {"x264-params": "keyint=30:bframes=2:crf=18"}
+            else:
+                st.bit_rate = 8_000_000
             for f in clip.frames:
                 for p in st.encode(av.VideoFrame.from_ndarray(f, format="bgr24")):
                     c.mux(p)
             for p in st.encode():
                 c.mux(p)
-        (folder / "x.json").write_text(json.dumps(dict(side, trial_id="x")))
-        res = track_video(video, folder / "x.json", options=TrackOptions())
-        err = _errors(res.to_pandas(), clip.truth)
-        results[gop] = (res.summary["learn_source"], err["ok"].mean(), _rms(err["pos"][err["ok"]]))
-    assert results[10][0] == "keyframes" and results[1000][0] == "buffer"
-    for _, ok_frac, pos_rms in results.values():
-        assert ok_frac > 0.95 and pos_rms < 0.004
-    # the OpenCV reader gives the same answer through the buffer
-    res = track_video(tmp_path / "gop10" / "x.mp4", tmp_path / "gop10" / "x.json",
-                      options=TrackOptions(decoder="opencv"))  # fmt: skip
-    assert res.summary["decoder"] == "opencv" and res.summary["learn_source"] == "buffer"
+        (folder / "x.json").write_text(json.dumps(dict(clip.sidecar, trial_id="x")))
+        for decoder in ("pyav", "opencv"):
+            res = track_video(video, folder / "x.json", options=TrackOptions(decoder=decoder))
+            err = _errors(res.to_pandas(), clip.truth)
+            results[codec, decoder] = (res.summary["learn_source"], err["ok"].mean(),
+                                       _rms(err["pos"][err["ok"]]))  # fmt: skip
+    for (codec, decoder), (source, ok_frac, pos_rms) in results.items():
+        assert source == ("sampler" if decoder == "pyav" else "buffer"), (codec, decoder)
+        assert ok_frac > 0.95 and pos_rms < 0.004, (codec, decoder, ok_frac, pos_rms)
+    for codec in ("mpeg4", "libx264"):
+        a, b = results[codec, "pyav"][2], results[codec, "opencv"][2]
+        assert abs(a - b) < 0.25 * b, (codec, a, b)

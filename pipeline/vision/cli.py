@@ -55,8 +55,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="output folder (default: %(default)s)")
     ap.add_argument("--buffer-s", type=float, default=TrackOptions.buffer_s,
                     help="seconds of video the background and the robot's appearance are "
-                         "learnt from (keyframes decoded alone; decoded frames held in memory "
-                         "when the video has too few keyframes), extended while the robot "
+                         "learnt from (samples taken by a second decoder, or decoded frames held "
+                         "in memory with --decoder opencv), extended while the robot "
                          "has not swum away from where it rested (default: %(default)s)")
     ap.add_argument("--bin", choices=("auto", "1", "2"), default="auto",
                     help="work at full resolution (1) or on 2x2-binned images (2, faster, "

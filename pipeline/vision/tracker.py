@@ -6,9 +6,10 @@ Pipeline of one video (pure: reads the video and the sidecar, writes nothing)
    frames stay 4:2:0 and only the crops looked at are converted to BGR; or OpenCV's
    :class:`~pipeline.vision.video.FrameStream`), counting frames by decoding;
    ``t = frame_index / fps`` with the sidecar's fps if given, else the container's;
-2. learn from the first seconds (``buffer_s``; keyframes decoded alone, so tracking
-   starts at once -- or, with too few keyframes, the decoded frames held in memory;
-   extended until the fish has swum a body length away from where it rested):
+2. learn from the first seconds (``buffer_s``; samples from a second decoder, so the
+   frames are tracked as they arrive and handed back -- or, with the OpenCV reader,
+   the decoded frames held in memory; extended until the fish has swum a body length
+   away from where it rested):
 
    * background: per-pixel median / MAD over ``n_samples`` frames
      (:mod:`pipeline.vision.background`), with the fish masked out of the samples where
@@ -86,8 +87,8 @@ from pipeline.vision.template import FitPixels, HeadFit, HeadTemplate
 from pipeline.vision.video import (
     AvFrameStream,
     FrameStream,
+    WindowSampler,
     YuvFrame,
-    keyframe_samples,
     open_stream,
 )
 
@@ -116,7 +117,8 @@ class TrackOptions:
     buffer_s : seconds of video the background and appearance are learnt from
         (extended, up to ``max_buffer_s``, while the fish has not yet swum a body length
         plus twice ``exclusion_margin_m`` away from where it rested): ``n_samples``
-        keyframes spread over it (``keyframe_learning``), or the decoded frames held in
+        frames spread over it (from a second decoder, ``sample_decoder``), or from the
+        decoded frames held in
         memory (full frames: 3.9 MB each at 1280x1024, most of the tracker's memory).
         6 s instead of 8 s gave the same or better accuracy on 11 default-size trials,
         but on the hard variant (640x512, 25 fps) one trial's background kept the
@@ -211,16 +213,12 @@ class TrackOptions:
         converted to BGR: :class:`~pipeline.vision.video.AvFrameStream`), ``"opencv"``
         (``cv2.VideoCapture``, every frame converted whole) or ``"auto"`` (PyAV when
         installed).
-    keyframe_learning : learn the background from keyframes decoded alone
-        (:func:`~pipeline.vision.video.keyframe_samples`) instead of holding the first
-        ``buffer_s`` seconds of decoded frames: the tracking starts at once and the
-        decoded frames are handed back as they are tracked (peak memory ~1.3 GB ->
-        ~0.3 GB at 1280x1024).  Needs the PyAV decoder and at least
-        ``min_keyframe_samples`` keyframes in the window (camera videos with long
-        groups of pictures fall back to the buffer).
-    min_keyframe_samples : fewest keyframes that replace the buffer (the background
-        median of 15 samples; the iterative fish exclusion needs several where the fish
-        is away from where it rested).
+    sample_decoder : learn the background from samples that a second decoder takes
+        from the first ``buffer_s`` seconds (:class:`~pipeline.vision.video.WindowSampler`)
+        instead of holding those seconds of decoded frames: the frames are tracked as
+        they arrive and handed back (peak memory ~1.3 GB -> ~0.5 GB at 1280x1024).
+        Needs the PyAV decoder.  (Keyframes decoded alone were tried: intra-coded
+        frames differ from the tracked ones, vx RMSE +30-40 % on the hard variant.)
     """
 
     n_samples: int = 15
@@ -262,8 +260,7 @@ class TrackOptions:
     bin_factor: int | None = None
     decoder_threads: int | None = None
     decoder: str = "auto"
-    keyframe_learning: bool = True
-    min_keyframe_samples: int = 10
+    sample_decoder: bool = True
 
 
 @dataclass
@@ -1204,7 +1201,7 @@ def track_video(
     # frames are pre-faulted in a helper thread (PyAV's are recycled: see the learning).
     stream = open_stream(video_path, decoder=opts.decoder, max_frames=opts.max_frames,
                          queue_size=_QUEUE, decoder_threads=opts.decoder_threads,
-                         prefault=0 if opts.decoder != "opencv" and opts.keyframe_learning
+                         prefault=0 if opts.decoder != "opencv" and opts.sample_decoder
                          else _expected_buffer(video_path, sidecar, opts) + _QUEUE)
     try:
         return _track_stream(stream, sidecar, sidecar_path, opts, progress, t_start)
@@ -1212,35 +1209,34 @@ def track_video(
         stream.close()
 
 
-def _learn_from_keyframes(tr: _Tracker, stream: FrameStream | AvFrameStream, fps: float,
-                          need: float) -> int:  # fmt: skip
-    """Learn from keyframes of the first seconds; the frames of the window, or 0 when
-    the buffer must be used (no PyAV, option off, too few keyframes)."""
+def _learn_from_sampler(tr: _Tracker, stream: FrameStream | AvFrameStream, fps: float,
+                        need: float) -> int:  # fmt: skip
+    """Learn from samples a second decoder takes from the first seconds; the frames of
+    the learning window, or 0 when the buffer must be used (OpenCV reader, option off)."""
     opts = tr.opts
-    if not opts.keyframe_learning or not isinstance(stream, AvFrameStream):
+    if not opts.sample_decoder or not isinstance(stream, AvFrameStream):
         return 0
     window = max(opts.buffer_s, 1.0)
-    samples, ended = keyframe_samples(stream.path, until_s=window, n_max=opts.n_samples,
-                                      fps=fps)  # fmt: skip
-    if len(samples) < min(opts.min_keyframe_samples, opts.n_samples):
-        return 0
-    tr.learn([f for _, f in samples])
-    # as with the buffer: extend the window (up to max_buffer_s) until the fish has
-    # swum a body length and a margin away from where it rested
-    while not ended and window < opts.max_buffer_s and tr.buffer_travel_m < need:
-        if tr.found and tr.buffer_travel_m > 0.05:
-            target = 1.3 * window * need / tr.buffer_travel_m
-        else:
-            target = 2.0 * window
-        window = min(opts.max_buffer_s, max(target, window + 0.5 * opts.buffer_s))
-        more, ended = keyframe_samples(stream.path, until_s=window, n_max=opts.n_samples,
-                                       fps=fps)  # fmt: skip
-        if len(more) < min(opts.min_keyframe_samples, opts.n_samples):
-            break
-        samples = more
+    sampler = WindowSampler(stream.path, fps=fps, n=opts.n_samples,
+                            max_window_s=max(opts.max_buffer_s, window))  # fmt: skip
+    try:
+        samples, ended = sampler.take(window)
+        if len(samples) < 2:
+            return 0  # nothing decodes: the reader says why
         tr.learn([f for _, f in samples])
-    last_t = samples[-1][0]
-    return max(1, int(round(last_t * fps)) + 1)
+        # as with the buffer: extend the window (up to max_buffer_s) until the fish has
+        # swum a body length and a margin away from where it rested
+        while not ended and window < opts.max_buffer_s and tr.buffer_travel_m < need:
+            if tr.found and tr.buffer_travel_m > 0.05:
+                target = 1.3 * window * need / tr.buffer_travel_m
+            else:
+                target = 2.0 * window
+            window = min(opts.max_buffer_s, max(target, window + 0.5 * opts.buffer_s))
+            samples, ended = sampler.take(window)
+            tr.learn([f for _, f in samples])
+    finally:
+        sampler.close()
+    return int(samples[-1][0]) + 1
 
 
 def _expected_buffer(video_path: Path, sidecar: Sidecar, opts: TrackOptions) -> int:
@@ -1297,8 +1293,8 @@ def _track_stream(stream: FrameStream | AvFrameStream, sidecar: Sidecar, sidecar
     need = tr.body_length + 2 * opts.exclusion_margin_m
     # frames of the learning window: not banked into the background (they are what it
     # was learnt from)
-    learn_frames = _learn_from_keyframes(tr, stream, fps, need)
-    learn_source = "keyframes" if learn_frames else "buffer"
+    learn_frames = _learn_from_sampler(tr, stream, fps, need)
+    learn_source = "sampler" if learn_frames else "buffer"
     if not learn_frames:
         fill(step_n)
         if not buffer:

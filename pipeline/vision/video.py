@@ -593,67 +593,84 @@ def open_stream(path: str | os.PathLike, *, decoder: str = "auto", **kwargs
     return FrameStream(path, **kwargs)
 
 
-Sample = tuple[float, "YuvFrame | np.ndarray"]
+class WindowSampler:
+    """Background samples spread over the first seconds, from a second decoder.
 
+    The tracker learns the background from ``n`` frames spread over the first seconds of
+    a trial.  Holding every decoded frame until the last sample arrives costs ~1 GB at
+    1280x1024 and leaves the tracker idle; keyframes decoded alone are cheap but differ
+    from the frames tracked (intra-coded: other noise and blocking; on the hard variant
+    the velocity RMSE rose 30-40 %, measured).  This decoder runs through the window on
+    two threads (while the tracker waits and the reader's queue is full) and keeps
+    only a pool of frames at a stride, from which the samples are chosen; the window can
+    grow (:meth:`take` again) without decoding it twice.
 
-def keyframe_samples(path: str | os.PathLike, *, until_s: float, n_max: int,
-                     fps: float | None = None) -> tuple[list[Sample], bool]:  # fmt: skip
-    """Up to ``n_max`` keyframes spread over the first ``until_s`` seconds, decoded alone.
-
-    A keyframe (intra-coded) decodes to the same pixels alone as in sequence (tested), so
-    background samples spread over the first seconds cost ~5 ms each instead of decoding
-    and holding every frame up to the last one (8 s: 240 frames, ~1 GB of BGR frames at
-    1280x1024, and the tracker idle until they are in).
-
-    Returns
-    -------
-    (samples, reached_end)
-        ``samples``: (time in s from the first frame, frame) in time order;
-        ``reached_end``: the video ended before ``until_s``.
+    Parameters
+    ----------
+    path
+        the video.
+    fps
+        frames per second (slots are counted by decoding, as in the reader).
+    n
+        samples per window.
+    max_window_s
+        longest window asked for (sets the pool's stride: at most ``4 n`` frames kept).
+    threads
+        decoder threads.
     """
-    container, st = _open_av(path, 1)
-    try:
-        tb = float(st.time_base) if st.time_base else None
-        keys = []
-        pts0 = None
-        reached_end = True
-        n = 0
-        for packet in container.demux(st):
-            if packet.size == 0 or packet.pts is None:
-                continue
-            if pts0 is None:
-                pts0 = packet.pts
-            t = (packet.pts - pts0) * tb if tb else (n / fps if fps else float("nan"))
-            n += 1
-            if t > until_s:
-                reached_end = False
-                break
-            if packet.is_keyframe:
-                keys.append((t, packet))
-        if not keys:
-            return [], reached_end
-        pick = np.unique(np.linspace(0, len(keys) - 1, min(n_max, len(keys))).round().astype(int))
-        cc = st.codec_context
-        decoded = []
-        for i in pick:
+
+    def __init__(self, path: str | os.PathLike, *, fps: float, n: int, max_window_s: float,
+                 threads: int = 2) -> None:  # fmt: skip
+        self.container, self._st = _open_av(path, threads)
+        self.fps = float(fps)
+        self.n = int(n)
+        self.stride = max(1, int(max_window_s * self.fps) // (4 * self.n))
+        self._frames = self.container.decode(self._st)
+        self.pool: list[tuple[int, YuvFrame | np.ndarray]] = []
+        self.next_slot = 0
+        self.ended = False
+
+    def take(self, until_s: float) -> tuple[list[tuple[int, YuvFrame | np.ndarray]], bool]:
+        """Samples of the window [0, ``until_s``] s: (slot, frame) pairs, and whether the
+        video ended inside the window."""
+        last = max(0, int(round(until_s * self.fps)) - 1)
+        latest = None  # the newest frame decoded: the window's end if the video ends
+        while not self.ended and self.next_slot <= last:
             try:
-                decoded += cc.decode(keys[int(i)][1])
-            except Exception:  # noqa: BLE001 - a corrupt keyframe: skipped
-                continue
-        try:  # a decoder with a reordering delay hands out its last frames on a flush
-            decoded += cc.decode(None)
-        except Exception:  # noqa: BLE001
-            pass
-        out: list[Sample] = []
-        for fr in decoded:
-            if fr.pts is None or pts0 is None or not tb:
-                continue
-            if _i420_ok(fr.format.name, fr.width, fr.height):
-                frame = _copy_i420(fr, np.empty((fr.height * 3 // 2, fr.width), np.uint8))
-            else:
-                frame = fr.to_ndarray(format="bgr24")
-            out.append(((fr.pts - pts0) * tb, frame))
-        out.sort(key=lambda s: s[0])
-        return out, reached_end
-    finally:
-        container.close()
+                fr = next(self._frames)
+            except StopIteration:
+                self.ended = True
+                break
+            except Exception:  # noqa: BLE001 - corrupt data: the reader reports it
+                self.ended = True
+                break
+            slot = self.next_slot
+            self.next_slot += 1
+            latest = (slot, fr)
+            if slot % self.stride == 0 or slot == last:
+                self._keep(slot, fr)
+        if self.ended and latest is not None and self.pool[-1][0] != latest[0]:
+            self._keep(*latest)
+        if self.ended:
+            self.close()
+        if not self.pool:
+            return [], self.ended
+        # the pool frames nearest to n evenly spaced slots of the window
+        slots = np.array([s for s, _ in self.pool])
+        end = min(last, int(slots[-1]))
+        want = np.linspace(0, end, min(self.n, len(slots)))
+        idx = np.unique(np.abs(slots[None, :] - want[:, None]).argmin(axis=1))
+        return [self.pool[int(i)] for i in idx], self.ended
+
+    def _keep(self, slot: int, fr) -> None:
+        if _i420_ok(fr.format.name, fr.width, fr.height):
+            frame = _copy_i420(fr, np.empty((fr.height * 3 // 2, fr.width), np.uint8))
+        else:
+            frame = fr.to_ndarray(format="bgr24")
+        self.pool.append((slot, frame))
+
+    def close(self) -> None:
+        """Free the decoder (the samples taken stay valid)."""
+        if self.container is not None:
+            self.container.close()
+            self.container = None
