@@ -110,24 +110,20 @@ def test_released_buffers_are_reused(video):
     assert len(seen) <= 8
 
 
-def test_sampler_spreads_samples_and_grows_the_window(video):
-    """Samples are the sequentially decoded frames at their slots, spread over the window
-    (first and last frame included); a longer window continues the same decoder."""
+def test_sampler_takes_the_buffers_samples(video):
+    """The samples are the frames a buffer of the window would give at
+    ``linspace(0, frames - 1, n)`` (first and last frame included), decoded in sequence;
+    a window longer than the video spreads them over the frames it has."""
     seq = [f for _, f in AvFrameStream(video)]
-    sampler = WindowSampler(video, fps=FPS, n=5, max_window_s=2.0)
-    assert sampler.stride == 3  # 60 frames of the longest window / (4 x 5 samples)
-    first, ended = sampler.take(1.0)
-    assert not ended
-    slots = [s for s, _ in first]
-    assert slots[0] == 0 and slots[-1] == 29 and len(slots) == 5
-    assert np.all(np.diff(slots) >= 5)
+    sampler = WindowSampler(video, n=5)
+    first, ended = sampler.take(30)
+    assert not ended and sampler.decoded == 30
+    assert [s for s, _ in first] == [0, 7, 14, 22, 29]
     for s, f in first:
         np.testing.assert_array_equal(f.buf, seq[s].buf)
-    decoded = sampler.next_slot
-    more, ended = sampler.take(3.0)  # beyond the end: all 60 frames
-    assert ended and sampler.next_slot == 60 > decoded
-    slots = [s for s, _ in more]
-    assert slots[0] == 0 and slots[-1] == 59 and len(slots) == 5
+    more, ended = sampler.take(90)  # beyond the end (60 frames)
+    assert ended and sampler.decoded == 60
+    assert [s for s, _ in more] == [0, 15, 30, 44, 59]
     for s, f in more:
         np.testing.assert_array_equal(f.buf, seq[s].buf)
 

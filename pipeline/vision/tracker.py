@@ -1211,32 +1211,30 @@ def track_video(
 
 def _learn_from_sampler(tr: _Tracker, stream: FrameStream | AvFrameStream, fps: float,
                         need: float) -> int:  # fmt: skip
-    """Learn from samples a second decoder takes from the first seconds; the frames of
-    the learning window, or 0 when the buffer must be used (OpenCV reader, option off)."""
+    """Learn from samples a second decoder takes from the first frames; the frames of
+    the learning window, or 0 when the buffer must be used (OpenCV reader, option off).
+
+    The window and its growth are the buffer's, frame for frame (see the caller)."""
     opts = tr.opts
     if not opts.sample_decoder or not isinstance(stream, AvFrameStream):
         return 0
-    window = max(opts.buffer_s, 1.0)
-    sampler = WindowSampler(stream.path, fps=fps, n=opts.n_samples,
-                            max_window_s=max(opts.max_buffer_s, window))  # fmt: skip
-    try:
-        samples, ended = sampler.take(window)
-        if len(samples) < 2:
-            return 0  # nothing decodes: the reader says why
+    sampler = WindowSampler(stream.path, n=max(5, opts.n_samples))
+    step_n = max(30, int(round(opts.buffer_s * fps)))
+    limit = max(step_n, int(round(opts.max_buffer_s * fps)))
+    samples, ended = sampler.take(step_n)
+    if len(samples) < 2:
+        return 0  # nothing decodes: the reader says why
+    n_now = sampler.decoded
+    tr.learn([f for _, f in samples])
+    while not ended and n_now < limit and tr.buffer_travel_m < need:
+        if tr.found and tr.buffer_travel_m > 0.05:
+            target = int(1.3 * n_now * need / tr.buffer_travel_m)
+        else:
+            target = 2 * n_now
+        samples, ended = sampler.take(min(limit, max(target, n_now + step_n // 2)))
+        n_now = sampler.decoded
         tr.learn([f for _, f in samples])
-        # as with the buffer: extend the window (up to max_buffer_s) until the fish has
-        # swum a body length and a margin away from where it rested
-        while not ended and window < opts.max_buffer_s and tr.buffer_travel_m < need:
-            if tr.found and tr.buffer_travel_m > 0.05:
-                target = 1.3 * window * need / tr.buffer_travel_m
-            else:
-                target = 2.0 * window
-            window = min(opts.max_buffer_s, max(target, window + 0.5 * opts.buffer_s))
-            samples, ended = sampler.take(window)
-            tr.learn([f for _, f in samples])
-    finally:
-        sampler.close()
-    return int(samples[-1][0]) + 1
+    return n_now
 
 
 def _expected_buffer(video_path: Path, sidecar: Sidecar, opts: TrackOptions) -> int:

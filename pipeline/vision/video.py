@@ -594,83 +594,69 @@ def open_stream(path: str | os.PathLike, *, decoder: str = "auto", **kwargs
 
 
 class WindowSampler:
-    """Background samples spread over the first seconds, from a second decoder.
+    """Background samples spread over the first frames, from a second decoder.
 
-    The tracker learns the background from ``n`` frames spread over the first seconds of
-    a trial.  Holding every decoded frame until the last sample arrives costs ~1 GB at
-    1280x1024 and leaves the tracker idle; keyframes decoded alone are cheap but differ
-    from the frames tracked (intra-coded: other noise and blocking; on the hard variant
-    the velocity RMSE rose 30-40 %, measured).  This decoder runs through the window on
-    two threads (while the tracker waits and the reader's queue is full) and keeps
-    only a pool of frames at a stride, from which the samples are chosen; the window can
-    grow (:meth:`take` again) without decoding it twice.
+    The tracker learns the background from ``n`` frames spread evenly over the first
+    seconds of a trial.  Holding every decoded frame until the last sample arrives costs
+    ~1 GB at 1280x1024 and leaves the tracker idle; keyframes decoded alone are cheap
+    but differ from the frames tracked (intra-coded: other noise and blocking; on the
+    hard variant the velocity RMSE rose 30-40 %, measured).  This decoder runs through
+    the window on two threads (while the tracker waits and the reader's queue is full)
+    and keeps only the sample frames: the same slots as from a buffer of the window
+    (``linspace(0, frames - 1, n)`` rounded), so the background is the same.  A longer
+    window decodes again from the start (rare: a fish that rests for long).
 
     Parameters
     ----------
     path
         the video.
-    fps
-        frames per second (slots are counted by decoding, as in the reader).
     n
         samples per window.
-    max_window_s
-        longest window asked for (sets the pool's stride: at most ``4 n`` frames kept).
     threads
         decoder threads.
     """
 
-    def __init__(self, path: str | os.PathLike, *, fps: float, n: int, max_window_s: float,
-                 threads: int = 2) -> None:  # fmt: skip
-        self.container, self._st = _open_av(path, threads)
-        self.fps = float(fps)
+    def __init__(self, path: str | os.PathLike, *, n: int, threads: int = 2) -> None:
+        self.path = Path(path)
         self.n = int(n)
-        self.stride = max(1, int(max_window_s * self.fps) // (4 * self.n))
-        self._frames = self.container.decode(self._st)
-        self.pool: list[tuple[int, YuvFrame | np.ndarray]] = []
-        self.next_slot = 0
-        self.ended = False
+        self.threads = int(threads)
+        self.decoded = 0  # frames decoded by the last call (the window or less)
 
-    def take(self, until_s: float) -> tuple[list[tuple[int, YuvFrame | np.ndarray]], bool]:
-        """Samples of the window [0, ``until_s``] s: (slot, frame) pairs, and whether the
-        video ended inside the window."""
-        last = max(0, int(round(until_s * self.fps)) - 1)
-        latest = None  # the newest frame decoded: the window's end if the video ends
-        while not self.ended and self.next_slot <= last:
-            try:
-                fr = next(self._frames)
-            except StopIteration:
-                self.ended = True
-                break
-            except Exception:  # noqa: BLE001 - corrupt data: the reader reports it
-                self.ended = True
-                break
-            slot = self.next_slot
-            self.next_slot += 1
-            latest = (slot, fr)
-            if slot % self.stride == 0 or slot == last:
-                self._keep(slot, fr)
-        if self.ended and latest is not None and self.pool[-1][0] != latest[0]:
-            self._keep(*latest)
-        if self.ended:
-            self.close()
-        if not self.pool:
-            return [], self.ended
-        # the pool frames nearest to n evenly spaced slots of the window
-        slots = np.array([s for s, _ in self.pool])
-        end = min(last, int(slots[-1]))
-        want = np.linspace(0, end, min(self.n, len(slots)))
-        idx = np.unique(np.abs(slots[None, :] - want[:, None]).argmin(axis=1))
-        return [self.pool[int(i)] for i in idx], self.ended
+    def _decode(self, slots: set[int], last: int) -> tuple[list[tuple[int, np.ndarray]], bool]:
+        container, st = _open_av(self.path, self.threads)
+        kept: list[tuple[int, YuvFrame | np.ndarray]] = []
+        ended = True
+        slot = -1
+        try:
+            for fr in container.decode(st):
+                slot += 1
+                if slot in slots:
+                    if _i420_ok(fr.format.name, fr.width, fr.height):
+                        buf = np.empty((fr.height * 3 // 2, fr.width), np.uint8)
+                        kept.append((slot, _copy_i420(fr, buf)))
+                    else:
+                        kept.append((slot, fr.to_ndarray(format="bgr24")))
+                if slot >= last:
+                    ended = False
+                    break
+        except Exception:  # noqa: BLE001 - corrupt data: the reader reports it
+            pass
+        finally:
+            container.close()
+        self.decoded = slot + 1
+        return kept, ended
 
-    def _keep(self, slot: int, fr) -> None:
-        if _i420_ok(fr.format.name, fr.width, fr.height):
-            frame = _copy_i420(fr, np.empty((fr.height * 3 // 2, fr.width), np.uint8))
-        else:
-            frame = fr.to_ndarray(format="bgr24")
-        self.pool.append((slot, frame))
-
-    def close(self) -> None:
-        """Free the decoder (the samples taken stay valid)."""
-        if self.container is not None:
-            self.container.close()
-            self.container = None
+    def take(self, frames: int) -> tuple[list[tuple[int, YuvFrame | np.ndarray]], bool]:
+        """Samples of the first ``frames`` frames: (slot, frame) pairs, and whether the
+        video ended inside the window (then they are spread over the frames it has)."""
+        last = max(0, int(frames) - 1)
+        n = max(1, min(self.n, last + 1))
+        slots = set(np.unique(np.linspace(0, last, n).round().astype(int)).tolist())
+        kept, ended = self._decode(slots, last)
+        if ended and 0 < self.decoded < last + 1:
+            # a shorter video: spread the samples over the frames it has
+            last = self.decoded - 1
+            n = max(1, min(self.n, last + 1))
+            slots = set(np.unique(np.linspace(0, last, n).round().astype(int)).tolist())
+            kept, _ = self._decode(slots, last)
+        return kept, ended
