@@ -219,6 +219,9 @@ class TrackOptions:
         they arrive and handed back (peak memory ~1.3 GB -> ~0.5 GB at 1280x1024).
         Needs the PyAV decoder.  (Keyframes decoded alone were tried: intra-coded
         frames differ from the tracked ones, vx RMSE +30-40 % on the hard variant.)
+    reader_queue_mb : decoded 4:2:0 frames the PyAV reader may hold ahead of the
+        tracker, in MB (130 frames at 1280x1024): it decodes ahead while the background
+        is learnt, instead of idling on a full queue.
     """
 
     n_samples: int = 15
@@ -261,6 +264,7 @@ class TrackOptions:
     decoder_threads: int | None = None
     decoder: str = "auto"
     sample_decoder: bool = True
+    reader_queue_mb: float = 256.0
 
 
 @dataclass
@@ -1195,12 +1199,15 @@ def track_video(
         sidecar = load_sidecar(sidecar_path)
     else:
         sidecar_path = video_path.with_suffix(".json")
-    # The reader may run half a second ahead.  Every queued frame is a full frame in
-    # memory: a 64-frame queue held 0.18 GB more at 1280x1024 (1.48 -> 1.30 GB peak) and
-    # was not faster, measured on the virtual tank's videos.  The OpenCV reader's buffer
-    # frames are pre-faulted in a helper thread (PyAV's are recycled: see the learning).
+    # The OpenCV reader may run half a second ahead: every queued frame is a full BGR
+    # frame, and a 64-frame queue held 0.18 GB more at 1280x1024 (1.48 -> 1.30 GB peak)
+    # without being faster, measured on the virtual tank's videos; its buffer frames
+    # are pre-faulted in a helper thread.  The PyAV reader decodes ahead into
+    # ``reader_queue_mb`` of 4:2:0 frames while the background is learnt (its core is
+    # otherwise idle then).
     stream = open_stream(video_path, decoder=opts.decoder, max_frames=opts.max_frames,
-                         queue_size=_QUEUE, decoder_threads=opts.decoder_threads,
+                         queue_size=_QUEUE, queue_mb=opts.reader_queue_mb,
+                         decoder_threads=opts.decoder_threads,
                          prefault=0 if opts.decoder != "opencv" and opts.sample_decoder
                          else _expected_buffer(video_path, sidecar, opts) + _QUEUE)
     try:

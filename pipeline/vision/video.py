@@ -459,7 +459,7 @@ class AvFrameStream:
 
     def __init__(self, path: str | os.PathLike, *, max_frames: int | None = None,
                  queue_size: int = 24, decoder_threads: int | None = None,
-                 prefault: int = 0) -> None:  # fmt: skip
+                 prefault: int = 0, queue_mb: float | None = None) -> None:  # fmt: skip
         import queue
         import threading
 
@@ -478,6 +478,10 @@ class AvFrameStream:
         self.n_slots = 0
         self.truncated = False
         self.decode_seconds = 0.0
+        if queue_mb is not None:  # as many 4:2:0 frames as fit in queue_mb
+            frame_mb = 1.5 * self.width * self.height / 1e6
+            queue_size = int(np.clip(queue_mb / max(frame_mb, 1e-6), queue_size, 512))
+        self.queue_size = int(queue_size)
         self._free: queue.SimpleQueue = queue.SimpleQueue()
         self._q: queue.Queue = queue.Queue(maxsize=queue_size)
         self._error: BaseException | None = None
@@ -585,11 +589,13 @@ class AvFrameStream:
 def open_stream(path: str | os.PathLike, *, decoder: str = "auto", **kwargs
                 ) -> FrameStream | AvFrameStream:  # fmt: skip
     """A frame stream of ``path``: PyAV (``decoder="pyav"``, the default when installed)
-    or OpenCV (``"opencv"``); keyword arguments as for :class:`FrameStream`."""
+    or OpenCV (``"opencv"``); keyword arguments as for :class:`FrameStream`
+    (``queue_mb``: PyAV only)."""
     if decoder not in ("auto", "pyav", "opencv"):
         raise ValueError(f"decoder must be 'auto', 'pyav' or 'opencv', not {decoder!r}")
     if decoder == "pyav" or (decoder == "auto" and _av is not None):
         return AvFrameStream(path, **kwargs)
+    kwargs.pop("queue_mb", None)
     return FrameStream(path, **kwargs)
 
 
