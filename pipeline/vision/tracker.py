@@ -1295,6 +1295,7 @@ def _track_stream(stream: FrameStream | AvFrameStream, sidecar: Sidecar, sidecar
         exhausted = True
 
     t_learn = time.perf_counter()
+    c_learn = time.thread_time()
     need = tr.body_length + 2 * opts.exclusion_margin_m
     # frames of the learning window: not banked into the background (they are what it
     # was learnt from)
@@ -1326,6 +1327,7 @@ def _track_stream(stream: FrameStream | AvFrameStream, sidecar: Sidecar, sidecar
             f"the sidecar belongs to this video, and that the robot moves"
         )
     t_track = time.perf_counter()
+    c_track = time.thread_time()
     if tr.buffer_travel_m < 0.3 * tr.body_length:
         warnings.append(
             f"the fish moved only {tr.buffer_travel_m:.2f} m while the background was "
@@ -1391,8 +1393,10 @@ def _track_stream(stream: FrameStream | AvFrameStream, sidecar: Sidecar, sidecar
         for a, b in _runs_of(done):
             events.append({"frames": [a, b], "reason": "body shape and swimming direction"})
     t_post = time.perf_counter()
+    c_post = time.thread_time()
     result = _finish(tr, stream, recs, fps, warnings, events)
     t_end = time.perf_counter()
+    c_end = time.thread_time()
     n_dec = stream.n_decoded
     result.summary["buffer_frames"] = n_buffer
     result.summary["learn_source"] = learn_source
@@ -1406,6 +1410,11 @@ def _track_stream(stream: FrameStream | AvFrameStream, sidecar: Sidecar, sidecar
         "total_s": t_end - t_start,
         "decode_fps": n_dec / stream.decode_seconds if stream.decode_seconds > 0 else None,
         "tracking_fps": n_dec / (t_end - t_start),
+        # the tracking thread's own CPU time per phase (wall time minus waiting, and a
+        # figure that does not grow with other processes' load)
+        "cpu_learn_s": c_track - c_learn,
+        "cpu_track_s": c_post - c_track,
+        "cpu_post_s": c_end - c_post,
     }
     return result
 
