@@ -128,6 +128,27 @@ def test_sampler_takes_the_buffers_samples(video):
         np.testing.assert_array_equal(f.buf, seq[s].buf)
 
 
+@pytest.mark.parametrize("codec", ["mpeg4", "libx264"])
+def test_sampler_seeks_to_keyframes_when_cheaper(tmp_path, codec):
+    """With a keyframe every 10 frames, 15 samples of a 240-frame window are decoded from
+    the keyframe before each (no more than 60 % of the window decoded) and are exactly
+    the frames of sequential decoding, B-frames (H.264) included."""
+    video = _write(tmp_path / "long.mp4", _frames(300), gop=10, codec=codec)
+    seeking = WindowSampler(video, n=15)
+    got, ended = seeking.take(240)
+    assert seeking.seeks == 1 and not ended and seeking.decoded == 240
+    plain = WindowSampler(video, n=15, seek=False)
+    ref, _ = plain.take(240)
+    assert plain.seeks == 0
+    assert [s for s, _ in got] == [s for s, _ in ref] == list(
+        np.unique(np.linspace(0, 239, 15).round().astype(int)))  # fmt: skip
+    for (_, a), (_, b) in zip(got, ref, strict=True):
+        np.testing.assert_array_equal(a.buf, b.buf)
+    # beyond the end of the video: decoded in sequence, spread over what there is
+    short, ended = WindowSampler(video, n=15).take(400)
+    assert ended and short[-1][0] == 299
+
+
 def test_errors_one_line(tmp_path):
     junk = tmp_path / "junk.mp4"
     junk.write_bytes(b"not a video at all" * 100)

@@ -609,8 +609,9 @@ class WindowSampler:
     hard variant the velocity RMSE rose 30-40 %, measured).  This decoder runs through
     the window on two threads (while the tracker waits and the reader's queue is full)
     and keeps only the sample frames: the same slots as from a buffer of the window
-    (``linspace(0, frames - 1, n)`` rounded), so the background is the same.  A longer
-    window decodes again from the start (rare: a fish that rests for long).
+    (``linspace(0, frames - 1, n)`` rounded), so the background is the same.  When the
+    keyframes are frequent it seeks to the one before each sample instead (``seek``).
+    A longer window decodes again (rare: a fish that rests for long).
 
     Parameters
     ----------
@@ -619,16 +620,120 @@ class WindowSampler:
     n
         samples per window.
     threads
-        decoder threads.
+        decoder threads (sequential decoding).
+    seek
+        seek to keyframes when that decodes at most 60 % of the window's frames.
     """
 
-    def __init__(self, path: str | os.PathLike, *, n: int, threads: int = 2) -> None:
+    def __init__(self, path: str | os.PathLike, *, n: int, threads: int = 2,
+                 seek: bool = True) -> None:  # fmt: skip
         self.path = Path(path)
         self.n = int(n)
         self.threads = int(threads)
-        self.decoded = 0  # frames decoded by the last call (the window or less)
+        self.seek = bool(seek)
+        self.seeks = 0  # windows taken by seeking (the rest: decoded in sequence)
+        self.decoded = 0  # frames of the last window (the window, or the video if shorter)
+
+    def _seek_plan(self, container, st, slots: list[int], last: int
+                   ) -> tuple[list[tuple[int, int | None]], float, float] | None:  # fmt: skip
+        """Where to seek for each sample, when seeking decodes fewer frames.
+
+        From the packets alone (no decoding): the keyframes' slots.  A sample is decoded
+        from the last keyframe before it (seek), or onward from the sample before it
+        when that is nearer.  None (decode in sequence) when it would not save 40 % of
+        the frames (long groups of pictures), or the timestamps do not allow it.
+
+        Returns (plan, pts0, ticks per frame); plan = [(slot, keyframe slot or None)].
+        """
+        fps = _av_fps(st, prefer_base=True)
+        tb = float(st.time_base) if st.time_base else 0.0
+        if not fps or tb <= 0:
+            return None
+        ticks = 1.0 / (fps * tb)
+        pts0 = None
+        keys: list[int] = []
+        reached = False
+        for p in container.demux(st):
+            if p.size == 0:
+                continue
+            if p.pts is None:
+                return None
+            if pts0 is None:
+                if not p.is_keyframe:
+                    return None
+                pts0 = p.pts
+            slot = int(round((p.pts - pts0) / ticks))
+            if p.is_keyframe and slot <= last:
+                keys.append(slot)
+            t_dec = p.dts if p.dts is not None else p.pts
+            if (t_dec - pts0) / ticks > last + 4:  # past the window in decoding order
+                reached = True
+                break
+        if not reached or not keys:
+            return None  # the video ends inside the window: decode it in sequence
+        keys = sorted(set(keys))
+        plan: list[tuple[int, int | None]] = []
+        cost, pos = 0, -1
+        for t in slots:
+            k = keys[int(np.searchsorted(keys, t, side="right")) - 1] if keys[0] <= t else None
+            if k is None:
+                return None
+            if 0 <= pos <= t and pos >= k:
+                plan.append((t, None))  # decode on from the previous sample
+                cost += t - pos + 1
+            else:
+                plan.append((t, k))
+                cost += t - k + 1
+            pos = t + 1
+        if cost > 0.6 * (last + 1):
+            return None
+        return plan, float(pts0), ticks
+
+    def _decode_seeking(self, container, st, plan, pts0: float, ticks: float
+                        ) -> list[tuple[int, np.ndarray]] | None:  # fmt: skip
+        kept: list[tuple[int, YuvFrame | np.ndarray]] = []
+        frames = None
+        for t, k in plan:
+            if k is not None:
+                container.seek(int(round(pts0 + k * ticks)), stream=st, backward=True,
+                               any_frame=False)  # fmt: skip
+                frames = container.decode(st)
+            for fr in frames:
+                if fr.pts is None:
+                    return None
+                slot = int(round((fr.pts - pts0) / ticks))
+                if slot < t:
+                    continue
+                if slot > t:
+                    return None  # the sample's frame is missing: decode in sequence
+                if _i420_ok(fr.format.name, fr.width, fr.height):
+                    buf = np.empty((fr.height * 3 // 2, fr.width), np.uint8)
+                    kept.append((t, _copy_i420(fr, buf)))
+                else:
+                    kept.append((t, fr.to_ndarray(format="bgr24")))
+                break
+            else:
+                return None
+        return kept
 
     def _decode(self, slots: set[int], last: int) -> tuple[list[tuple[int, np.ndarray]], bool]:
+        # seeking to the keyframe before each sample decodes fewer frames (92 instead of
+        # 240 for 15 samples of 8 s at 30 fps with a keyframe every 12 frames: 0.15-0.19 s
+        # instead of 0.34-0.40 s, measured); decoded alone on one thread
+        if self.seek:
+            container, st = _open_av(self.path, 1)
+            try:
+                planned = self._seek_plan(container, st, sorted(slots), last)
+                if planned is not None:
+                    kept = self._decode_seeking(container, st, *planned)
+                    if kept is not None and len(kept) == len(slots):
+                        self.decoded = last + 1
+                        self.seeks += 1
+                        return kept, False
+            except Exception:  # noqa: BLE001 - any trouble: decode in sequence
+                pass
+            finally:
+                container.close()
         container, st = _open_av(self.path, self.threads)
         kept: list[tuple[int, YuvFrame | np.ndarray]] = []
         ended = True
