@@ -90,6 +90,7 @@ from pipeline.vision.video import (
     WindowSampler,
     YuvFrame,
     open_stream,
+    pyav_available,
 )
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -117,9 +118,9 @@ class TrackOptions:
     buffer_s : seconds of video the background and appearance are learnt from
         (extended, up to ``max_buffer_s``, while the fish has not yet swum a body length
         plus twice ``exclusion_margin_m`` away from where it rested): ``n_samples``
-        frames spread over it (from a second decoder, ``sample_decoder``), or from the
-        decoded frames held in
-        memory (full frames: 3.9 MB each at 1280x1024, most of the tracker's memory).
+        frames spread over it, taken by a second decoder (``sample_decoder``) or from the
+        decoded frames held in memory (OpenCV reader: full frames, 3.9 MB each at
+        1280x1024).
         6 s instead of 8 s gave the same or better accuracy on 11 default-size trials,
         but on the hard variant (640x512, 25 fps) one trial's background kept the
         resting fish and its first seconds were tracked 2-6 cm off while flagged ok (vx
@@ -1199,6 +1200,8 @@ def track_video(
         sidecar = load_sidecar(sidecar_path)
     else:
         sidecar_path = video_path.with_suffix(".json")
+    sampled = opts.sample_decoder and (
+        opts.decoder == "pyav" or (opts.decoder == "auto" and pyav_available()))
     # The OpenCV reader may run half a second ahead: every queued frame is a full BGR
     # frame, and a 64-frame queue held 0.18 GB more at 1280x1024 (1.48 -> 1.30 GB peak)
     # without being faster, measured on the virtual tank's videos; its buffer frames
@@ -1208,8 +1211,8 @@ def track_video(
     stream = open_stream(video_path, decoder=opts.decoder, max_frames=opts.max_frames,
                          queue_size=_QUEUE, queue_mb=opts.reader_queue_mb,
                          decoder_threads=opts.decoder_threads,
-                         prefault=0 if opts.decoder != "opencv" and opts.sample_decoder
-                         else _expected_buffer(video_path, sidecar, opts) + _QUEUE)
+                         prefault=0 if sampled else _expected_buffer(video_path, sidecar, opts)
+                         + _QUEUE)  # fmt: skip
     try:
         return _track_stream(stream, sidecar, sidecar_path, opts, progress, t_start)
     finally:
@@ -1322,9 +1325,8 @@ def _track_stream(stream: FrameStream | AvFrameStream, sidecar: Sidecar, sidecar
     if not tr.found:
         raise PipelineError(
             f"{stream.path}: fish never found (no elongated fish-sized blob that recurs in "
-            f"the first {max(len(buffer), learn_frames) / fps:.0f} s); check that the robot is "
-            f"in view, that "
-            f"the sidecar belongs to this video, and that the robot moves"
+            f"the first {max(len(buffer), learn_frames) / fps:.0f} s); check that the robot "
+            f"is in view, that the sidecar belongs to this video, and that the robot moves"
         )
     t_track = time.perf_counter()
     c_track = time.thread_time()
