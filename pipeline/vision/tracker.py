@@ -46,6 +46,10 @@ fit).  The fit is censored: glare-like and saturated pixels grown by their rim, 
 pixels the template is certain about but that contradict it (a glint on the back, a
 shadow or floor line joined to a flank) carry no information.  An ``ok`` frame whose
 head glare or a misshapen window touched takes the fitted pose too (``pose_fit`` = 2).
+A flagged frame whose fit is clean but not well-determined on its own (the nose hidden:
+such fits slide along the axis) is recovered when the fitted pose agrees with the motion
+of trusted frames on both sides within a few frames (``fit_motion_*`` options); the
+pose written is still the fit's, never the prediction.
 Nothing of this runs on a trial without such frames.
 """
 
@@ -191,6 +195,28 @@ class TrackOptions:
         (tracks column ``pose_fit`` = 2; recovered flagged frames are 1).  On the
         default 48 trials: 2295 such frames, 2.36 mm rms off as measured, 1.85 mm
         fitted (worse by 5-10 % on 2 trials whose every frame is ~2.3 mm off).
+    fit_motion_gap_s, fit_motion_along_mm, fit_motion_lat_mm, fit_motion_deg : a
+        ``reflection`` frame whose fit is not well-determined (mostly: the nose hidden
+        next to a washed-out hotspot or a dark floor line, ``cover_nose`` too low) is
+        recovered (``pose_fit`` = 1) when its fitted pose agrees with the motion of
+        trusted frames (unaffected ``ok`` frames, well-determined fits) on both sides
+        within ``fit_motion_gap_s``: along the predicted heading within
+        ``fit_motion_along_mm``, across it within ``fit_motion_lat_mm``, heading within
+        ``fit_motion_deg`` (:func:`_motion_gate`; the prediction gates, the pose is the
+        fit's).  Such fits were off 0.3-63 mm, nearly all along the axis (lateral
+        < 1 mm, heading < 1 deg except in the worst); the two-sided prediction from
+        trusted poses was off the truth by 1.3 mm along / 0.4 mm across (rms; 99th
+        percentiles 3.4 / 1.0 mm) one frame away on each side, 2.8 / 1.5 mm three frames
+        away.  On the 8 default trials with such frames, 15 fits had a two-sided
+        prediction: the 10 accepted (|along| <= 1.92, |across| <= 1.04 mm) are 0.5-3.3 mm
+        off the truth (1.85 mm rms; the 3.3 mm one in a trial whose ok frames are
+        2.3 mm rms); rejected were 2.1-3.2 mm along (fits 2.7-3.7 mm off, one 0.9 mm)
+        and one 1.5 mm across (3.3 mm off).
+    fit_motion_cover_min, fit_motion_fit_factor : ... and when that fit saw at least
+        ``fit_motion_cover_min`` of the template's outline and its residual and standard
+        deviations are within ``fit_motion_fit_factor`` times the well-determined fits'
+        limits (three accepted fits had 1.02-1.2 times a limit; the outline seen was
+        0.55-0.99).
     overlay_frames : frame indices whose outline is kept for :meth:`TrackResult.overlay`
         (None: three frames spread over the trial).
     max_frames : decode at most this many frames (None: all).
@@ -235,6 +261,12 @@ class TrackOptions:
     fit_censor_rim_px: int = 2
     fit_refine_ok: bool = True
     fit_disagree_mm: float = 3.0
+    fit_motion_gap_s: float = 0.1
+    fit_motion_along_mm: float = 2.0
+    fit_motion_lat_mm: float = 1.2
+    fit_motion_deg: float = 1.0
+    fit_motion_cover_min: float = 0.5
+    fit_motion_fit_factor: float = 1.5
     overlay_frames: tuple[int, ...] | None = None
     max_frames: int | None = None
     bin_factor: int | None = None
@@ -1368,6 +1400,9 @@ def _recover_glare(tr: _Tracker, recs: dict[int, Measurement | None], slots: np.
     ``reflection`` frame makes it ``ok`` (``pose_fit`` 1), of an ``ok`` frame replaces
     its pose (``pose_fit`` 2); an ``ok`` frame whose fit is not well-determined but
     lands more than ``fit_disagree_mm`` from its measurement is flagged ``reflection``.
+    Last, a ``reflection`` frame whose clean fit agrees with the motion of trusted frames
+    on both sides (:func:`_motion_gate`) is recovered too (``pose_fit`` 1; listed in the
+    summary's ``motion_gated``).
     ``quality`` is updated in place; returns
     ``{frame: (cx, cy, ux, uy, used)}`` and the extra columns.
     """
@@ -1508,6 +1543,19 @@ def _recover_glare(tr: _Tracker, recs: dict[int, Measurement | None], slots: np.
                 and math.hypot(f.cx - r.cx, f.cy - r.cy) > opts.fit_disagree_mm * 1e-3):
             quality[i] = QUALITY_REFLECTION
             summ["contradicted"] += 1
+    # flagged frames whose fit is clean but not well-determined on its own (the nose
+    # hidden): accepted when it agrees with the motion of trusted frames on both sides
+    k = opts.fit_motion_fit_factor
+    pool = {i: f for i, f in last.items()
+            if i not in done and quality[i] == QUALITY_REFLECTION
+            and f.cover >= opts.fit_motion_cover_min and f.resid <= k * resid_max
+            and f.std_m <= k * std_max and f.std_rad <= k * rad_max}
+    gap = max(1, int(round(opts.fit_motion_gap_s * tr.fps)))
+    reference = trusted
+    gated = _motion_gate(reference, pool, gap, opts.fit_motion_along_mm * 1e-3,
+                         opts.fit_motion_lat_mm * 1e-3, math.radians(opts.fit_motion_deg))
+    done.update(gated)
+    summ["motion_gated"] = sorted(int(i) for i in gated)
     for i, f in done.items():
         out[i] = (f.cx, f.cy, f.ux, f.uy, True)
         if quality[i] == QUALITY_REFLECTION:
@@ -1554,6 +1602,61 @@ def _predict(trusted: dict[int, tuple[float, float, float]], keys: np.ndarray, i
             return p[0] + f * (p[0] - q[0]), p[1] + f * (p[1] - q[1]), p[2]
         return p
     return None
+
+
+def _motion_gate(reference: dict[int, tuple[float, float, float]], fits: dict[int, HeadFit],
+                 gap: int, tol_along: float, tol_lat: float, tol_rad: float
+                 ) -> dict[int, HeadFit]:  # fmt: skip
+    """The ``fits`` (window-centroid poses) that agree with the motion of their neighbours.
+
+    Why: when the nose is hidden (a washed-out hotspot or a dark floor line next to it)
+    a fit still fixes the lateral position and the heading from the flanks, but may
+    slide along the axis (on the default 48 trials the flagged frames' fits that were
+    not well-determined were 0.3-63 mm off, nearly all of it along the axis) while its
+    residual and covariance look like a clean fit's.  The robot swims smoothly, so a fit
+    is accepted when its position along and across the predicted heading and its heading
+    are within ``tol_along``, ``tol_lat``, ``tol_rad`` of :func:`_predict_motion` from the
+    ``reference`` poses (frames left ``ok``) on *both* sides within ``gap`` frames.
+    Accepted fits do not become references: neighbouring fits share their bias (two
+    adjacent fits 2.7 and 3.0 mm behind the truth agreed with each other to 0.5 mm), so
+    a chain would carry it into a long stretch.  The prediction only gates: the pose
+    written is the fit's, from the frame's own pixels.
+    """
+    out: dict[int, HeadFit] = {}
+    for i in sorted(fits):
+        p = _predict_motion(reference, i, gap)
+        if p is None:
+            continue
+        f = fits[i]
+        c, s = math.cos(p[2]), math.sin(p[2])
+        dx, dy = f.cx - p[0], f.cy - p[1]
+        dth = math.remainder(math.atan2(f.uy, f.ux) - p[2], 2 * math.pi)
+        if (abs(dx * c + dy * s) <= tol_along and abs(-dx * s + dy * c) <= tol_lat
+                and abs(dth) <= tol_rad):  # fmt: skip
+            out[i] = f
+    return out
+
+
+def _predict_motion(trusted: dict[int, tuple[float, float, float]], i: int, gap: int
+                    ) -> tuple[float, float, float] | None:  # fmt: skip
+    """Pose (cx, cy, theta) of frame ``i`` from the two nearest trusted frames on each
+    side (the nearest within ``gap`` frames, the second within ``gap + 2``): a quadratic
+    in time through them (least squares; a line through two), None unless both sides
+    have one.  Two-sided only: extrapolated along-axis positions were off by 2-6 mm
+    (rms, 99th percentile) one frame ahead, interpolated ones by 1.3 and 3.4 mm.
+    """
+    before = [j for j in range(i - 1, i - gap - 3, -1) if j in trusted][:2]
+    after = [j for j in range(i + 1, i + gap + 3) if j in trusted][:2]
+    if not before or not after or i - before[0] > gap or after[0] - i > gap:
+        return None
+    js = np.array(sorted(before + after), dtype=float)
+    P = np.array([trusted[int(j)] for j in js])
+    P[:, 2] = P[0, 2] + np.unwrap(P[:, 2] - P[0, 2])
+    deg = 2 if js.size >= 3 else 1
+    A = np.vander(js - i, deg + 1)
+    coef = np.linalg.lstsq(A, P, rcond=None)[0]
+    cx, cy, th = coef[-1]
+    return float(cx), float(cy), float(th)
 
 
 def peak_rss_mb() -> float | None:

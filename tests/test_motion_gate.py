@@ -1,0 +1,142 @@
+"""Motion gate of the head-template recovery (:func:`pipeline.vision.tracker._motion_gate`).
+
+A head whose nose is hidden (washed out) still gives a clean-looking fit, but when the
+hotspot's unsaturated rim also dims the front of the head the fit slides back along the
+axis by several mm -- lateral position and heading stay right, the residual and the
+covariance look like a good fit's (the failure on the virtual tank).  The gate must
+accept the fit of a merely hidden nose, reject the slid one, and never accept a fit
+without trusted motion on both sides.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from synthetic_head import MPP, NOSE
+from synthetic_head import grid as _grid
+from synthetic_head import render as _render
+
+from pipeline.vision.template import FitPixels, HeadFit, HeadTemplate
+from pipeline.vision.tracker import TrackOptions, _motion_gate, _predict_motion
+
+FPS = 30.0
+
+
+def _pixels(cx: float, cy: float, soft: np.ndarray, valid: np.ndarray) -> FitPixels:
+    X, Y = _grid(cx, cy)
+    near = np.hypot(X - cx, Y - cy) < 0.23
+    rows, cols = np.nonzero(near)
+    return FitPixels(x=X[near].astype(np.float32), y=Y[near].astype(np.float32),
+                     w=np.ones(int(near.sum()), np.float32),
+                     soft=np.clip(soft[near], 0, 1).astype(np.float32), valid=valid[near],
+                     rows=rows.astype(np.int16), cols=cols.astype(np.int16),
+                     shape=near.shape)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def template() -> HeadTemplate:
+    rng = np.random.default_rng(1)
+    tpl = HeadTemplate(MPP)
+    for _ in range(40):
+        cx, cy = 2.0 + rng.uniform(-0.01, 0.01), 1.5 + rng.uniform(-0.01, 0.01)
+        th = rng.uniform(-math.pi, math.pi)
+        soft, _, _ = _render(cx, cy, th)
+        tpl.add(_pixels(cx, cy, soft, np.ones_like(soft, bool)), cx, cy, math.cos(th),
+                math.sin(th))  # fmt: skip
+    return tpl
+
+
+def _path(k: int) -> tuple[float, float, float]:
+    """A smooth swim: 0.2 m/s, the heading oscillating by 3 deg at 2 Hz."""
+    th0, v = 0.7, 0.2
+    t = k / FPS
+    th = th0 + math.radians(3.0) * math.sin(2 * math.pi * 2.0 * t)
+    # position: the speed along the mean heading plus a small lateral sway
+    sway = 0.002 * math.sin(2 * math.pi * 2.0 * t)
+    cx = 2.0 + v * t * math.cos(th0) - sway * math.sin(th0)
+    cy = 1.5 + v * t * math.sin(th0) + sway * math.cos(th0)
+    return cx, cy, th
+
+
+def _hidden_nose_fit(tpl: HeadTemplate, k: int, dim: float) -> HeadFit:
+    """Fit of frame ``k`` with the front 3 cm of the head washed out (invisible) and the
+    2 cm behind it dimmed by ``dim`` (the hotspot's unsaturated rim)."""
+    cx, cy, th = _path(k)
+    soft, s, _ = _render(cx, cy, th)
+    hidden = NOSE - 0.03
+    valid = s < hidden
+    soft = soft.copy()
+    soft[(s >= hidden - 0.02) & valid] *= 1.0 - dim
+    px = _pixels(cx, cy, soft, valid)
+    start = (cx + 0.003 * math.cos(th), cy + 0.003 * math.sin(th), math.cos(th), math.sin(th))
+    return tpl.fit_censored(px, start)
+
+
+def _along(f: HeadFit, k: int) -> float:
+    cx, cy, th = _path(k)
+    return (f.cx - cx) * math.cos(th) + (f.cy - cy) * math.sin(th)
+
+
+def _gate(reference, fits):
+    o = TrackOptions()
+    gap = max(1, int(round(o.fit_motion_gap_s * FPS)))
+    return _motion_gate(reference, fits, gap, o.fit_motion_along_mm * 1e-3,
+                        o.fit_motion_lat_mm * 1e-3, math.radians(o.fit_motion_deg))
+
+
+def test_slid_fit_rejected_true_fit_accepted(template):
+    good = _hidden_nose_fit(template, 10, 0.0)
+    slid = _hidden_nose_fit(template, 13, 0.35)
+    # the premise: both fits look clean and see little of the nose; the slid one is
+    # several mm behind the truth along the axis, the good one within a millimetre
+    for f in (good, slid):
+        assert f.success and f.cover > 0.7 and f.cover_nose < 0.5
+    assert abs(_along(good, 10)) < 1e-3
+    assert _along(slid, 13) < -3e-3
+    reference = {k: _path(k) for k in range(30) if k not in (10, 13)}
+    out = _gate(reference, {10: good, 13: slid})
+    assert set(out) == {10}
+    # the pose written is the fit's own, not the prediction
+    assert out[10] is good
+
+
+def test_no_acceptance_without_both_sides(template):
+    good = _hidden_nose_fit(template, 10, 0.0)
+    # trusted frames only before: an extrapolation never decides
+    assert _gate({k: _path(k) for k in range(10)}, {10: good}) == {}
+    # trusted frames on both sides but the nearer after is 5 frames away (> 0.1 s)
+    ref = {k: _path(k) for k in range(30) if not 10 <= k < 15}
+    assert _gate(ref, {10: good}) == {}
+
+
+def test_accepted_fits_do_not_extend_the_reference(template):
+    """Fits share their bias with their neighbours: a stretch is not eaten from its ends
+    by a chain of accepted fits."""
+    fits = {k: _hidden_nose_fit(template, k, 0.0) for k in range(10, 17)}
+    ref = {k: _path(k) for k in range(40) if k not in fits}
+    out = _gate(ref, fits)
+    # frames 10-16: the nearest trusted frames are 9 and 17; only those within 3 frames
+    # of both (14, 15, 16 have 9 too far; 10-13 have 17 too far): none
+    assert out == {}
+    ref[13] = _path(13)  # a trusted frame in the middle: 10-16 now reachable
+    assert set(_gate(ref, {k: f for k, f in fits.items() if k != 13})) == {10, 11, 12, 14,
+                                                                          15, 16}
+
+
+def test_predict_motion_quadratic_and_sides():
+    def p(k):
+        return 1.0 + 0.01 * k + 0.001 * k**2, 2.0 - 0.02 * k, 0.3 + 0.01 * k**2
+
+    trusted = {k: p(k) for k in (3, 4, 7, 8)}
+    got = _predict_motion(trusted, 5, 3)
+    assert got is not None
+    assert np.allclose(got, p(5), atol=1e-9)
+    # heading continuous across +-pi
+    tw = {3: (0.0, 0.0, math.pi - 0.02), 4: (0.0, 0.0, math.pi - 0.01),
+          6: (0.0, 0.0, -math.pi + 0.01), 7: (0.0, 0.0, -math.pi + 0.02)}
+    th = _predict_motion(tw, 5, 3)[2]
+    assert abs(math.remainder(th - math.pi, 2 * math.pi)) < 1e-9
+    assert _predict_motion({k: p(k) for k in (3, 4)}, 5, 3) is None
+    assert _predict_motion({k: p(k) for k in (1, 9)}, 5, 3) is None
