@@ -49,7 +49,9 @@ head glare or a misshapen window touched takes the fitted pose too (``pose_fit``
 A flagged frame whose fit is clean but not well-determined on its own (the nose hidden:
 such fits slide along the axis) is recovered when the fitted pose agrees with the motion
 of trusted frames on both sides within a few frames (``fit_motion_*`` options); the
-pose written is still the fit's, never the prediction.
+pose written is still the fit's, never the prediction.  A lost frame between frames
+tracked a few frames away is searched again around them after tracking; the fish found
+there is flagged ``reflection`` and recovered only by its own template fit.
 Nothing of this runs on a trial without such frames.
 """
 
@@ -217,6 +219,14 @@ class TrackOptions:
         deviations are within ``fit_motion_fit_factor`` times the well-determined fits'
         limits (three accepted fits had 1.02-1.2 times a limit; the outline seen was
         0.55-0.99).
+    refind_gap_s, refind_margin_m : a lost frame whose nearest tracked frames on both
+        sides are within ``refind_gap_s`` is searched again after tracking
+        (:func:`_refind_lost`), in their boxes grown by ``refind_margin_m``; what it finds
+        is flagged ``reflection`` until its head-template fit recovers it.  The one lost
+        frame of the default 48 trials (tracked neighbours 2 and 1 frames away; its blob
+        kept touching the region's edge) was found with the stricter silhouette in a
+        region grown by 0.2 m (45 px; 10 px were not enough, 40 px were) and recovered
+        0.4 mm off the truth.
     overlay_frames : frame indices whose outline is kept for :meth:`TrackResult.overlay`
         (None: three frames spread over the trial).
     max_frames : decode at most this many frames (None: all).
@@ -267,6 +277,8 @@ class TrackOptions:
     fit_motion_deg: float = 1.0
     fit_motion_cover_min: float = 0.5
     fit_motion_fit_factor: float = 1.5
+    refind_gap_s: float = 0.1
+    refind_margin_m: float = 0.2
     overlay_frames: tuple[int, ...] | None = None
     max_frames: int | None = None
     bin_factor: int | None = None
@@ -1659,6 +1671,76 @@ def _predict_motion(trusted: dict[int, tuple[float, float, float]], i: int, gap:
     return float(cx), float(cy), float(th)
 
 
+def _refind_lost(tr: _Tracker, path: Path, recs: dict[int, Measurement | None],
+                 fps: float) -> list[int]:  # fmt: skip
+    """Search the lost frames between tracked neighbours again; the slots found.
+
+    Why: a frame is lost when the fish's blob keeps touching the edge of its region of
+    interest (a dark floor line or the tail joined to it; on the default 48 trials one
+    frame, between frames tracked 1 and 2 frames away) and the global search finds
+    nothing either.  A lost frame whose nearest tracked frames on both sides are within
+    ``refind_gap_s`` is decoded again and measured in the union of their boxes grown by
+    ``refind_margin_m``, seeded by their interpolated position and the earlier one's
+    heading, with the tracker's silhouette and, failing that, its stricter one (the
+    frame's own pixels; the seeds only choose the blob).  The measurement keeps its
+    fit pixels; the caller flags it ``reflection`` (recovered only by its head-template
+    fit).
+    """
+    opts = tr.opts
+    gap = max(1, int(round(opts.refind_gap_s * fps)))
+    todo: dict[int, tuple[Measurement, Measurement, float]] = {}
+    for i, r in recs.items():
+        if r is not None:
+            continue
+        b = next((j for j in range(i - 1, i - gap - 1, -1) if recs.get(j) is not None), None)
+        a = next((j for j in range(i + 1, i + gap + 1) if recs.get(j) is not None), None)
+        if b is None or a is None:
+            continue
+        rb, ra = recs[b], recs[a]
+        assert rb is not None and ra is not None
+        if rb.ux * ra.ux + rb.uy * ra.uy < 0.0:
+            continue  # the heading flips between them: no seed
+        todo[int(i)] = (rb, ra, (i - b) / (a - b))
+    if not todo:
+        return []
+    done: list[int] = []
+    last = max(todo)
+    margin = opts.refind_margin_m / tr.geo.mpp
+    stream = FrameStream(path, max_frames=last + 1, queue_size=16,
+                         decoder_threads=opts.decoder_threads)  # fmt: skip
+    try:
+        for slot, raw in stream:
+            slot = int(slot)
+            if slot in todo:
+                rb, ra, w = todo[slot]
+                box = (min(rb.bbox[0], ra.bbox[0]), min(rb.bbox[1], ra.bbox[1]),
+                       max(rb.bbox[2], ra.bbox[2]), max(rb.bbox[3], ra.bbox[3]))  # fmt: skip
+                roi = _expand(box, margin, tr.W, tr.H)
+                pred = (rb.centroid_px[0] + w * (ra.centroid_px[0] - rb.centroid_px[0]),
+                        rb.centroid_px[1] + w * (ra.centroid_px[1] - rb.centroid_px[1]))
+                pc = (rb.cx + w * (ra.cx - rb.cx), rb.cy + w * (ra.cy - rb.cy))
+                frame = _work(raw, tr.bin)
+                m = tr._measure(frame, roi, pred, (rb.ux, rb.uy), True, pc)
+                if m is None:
+                    m, _ = measure_frame(frame, roi, tr.bg, tr._strict_app(), tr.X, tr.Y,
+                                         tr.geo, area=tr.area, prior_px=pred,
+                                         prior_u=(rb.ux, rb.uy), prior_c=pc,
+                                         ref_area_px=tr.ref_area, nose_offset_m=tr.nose_est,
+                                         keep_contour=True, sat_level=opts.sat_level)  # fmt: skip
+                if m is not None:
+                    src, m.fit_src = m.fit_src, None
+                    if src is not None and not m.touches_frame:
+                        m.fit_px = src(opts.fit_glare_rim_px)
+                    recs[slot] = m
+                    done.append(slot)
+            stream.release(raw)
+            if slot >= last:
+                break
+    finally:
+        stream.close()
+    return done
+
+
 def peak_rss_mb() -> float | None:
     """Peak resident memory of this process so far, MB (None where not reported).
 
@@ -1680,6 +1762,7 @@ def _finish(tr: _Tracker, stream: FrameStream, recs: dict[int, Measurement | Non
     opts = tr.opts
     n = stream.n_slots
     warnings = warnings + list(stream.problems)
+    refound = set(_refind_lost(tr, stream.path, recs, fps))
     slots = np.array(sorted(i for i, r in recs.items() if r is not None), dtype=int)
     if slots.size == 0:
         raise PipelineError(
@@ -1783,6 +1866,11 @@ def _finish(tr: _Tracker, stream: FrameStream, recs: dict[int, Measurement | Non
             quality[i] = QUALITY_REFLECTION
         else:
             quality[i] = QUALITY_OK
+    for i in refound:
+        # re-found between tracked neighbours: trusted only once its head-template fit
+        # is (well-determined, or in agreement with the motion around it)
+        if quality[i] == QUALITY_OK:
+            quality[i] = QUALITY_REFLECTION
     fit_cols, fit_info = _recover_glare(tr, recs, slots, quality, off, max_gap, affected)
     for i, (cx, cy, ux, uy, used) in fit_cols.items():
         if used:
@@ -1892,6 +1980,7 @@ def _finish(tr: _Tracker, stream: FrameStream, recs: dict[int, Measurement | Non
         },
         "head_tail": {"segments": seg_info, "corrected": events},
         "glare_recovery": fit_info["summary"],
+        "refound_lost": sorted(int(i) for i in refound),
         "options": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(opts).items()},
     }
     if tr.bg.uncertain_px:
