@@ -209,11 +209,14 @@ class TrackOptions:
         < 1 mm, heading < 1 deg except in the worst); the two-sided prediction from
         trusted poses was off the truth by 1.3 mm along / 0.4 mm across (rms; 99th
         percentiles 3.4 / 1.0 mm) one frame away on each side, 2.8 / 1.5 mm three frames
-        away.  On the 8 default trials with such frames, 15 fits had a two-sided
-        prediction: the 10 accepted (|along| <= 1.92, |across| <= 1.04 mm) are 0.5-3.3 mm
-        off the truth (1.85 mm rms; the 3.3 mm one in a trial whose ok frames are
-        2.3 mm rms); rejected were 2.1-3.2 mm along (fits 2.7-3.7 mm off, one 0.9 mm)
-        and one 1.5 mm across (3.3 mm off).
+        away.  Measured against the prediction, the 922 well-determined fits (10 default
+        trials) that had one were 0.75 mm rms along (99th percentile 2.3 mm), 0.2 mm
+        across (0.65 mm), heading 0.6 deg (99th percentile): 97 % pass these tolerances.
+        On the 8 default trials with such frames, 15 of the remaining fits had a
+        two-sided prediction: the 10 accepted (|along| <= 1.92, |across| <= 1.04 mm) are
+        0.5-3.3 mm off the truth (1.85 mm rms; the 3.3 mm one in a trial whose ok frames
+        are 2.3 mm rms); rejected were 2.1-3.2 mm along (fits 2.7-3.7 mm off, one
+        0.9 mm) and one 1.5 mm across (3.3 mm off).
     fit_motion_cover_min, fit_motion_fit_factor : ... and when that fit saw at least
         ``fit_motion_cover_min`` of the template's outline and its residual and standard
         deviations are within ``fit_motion_fit_factor`` times the well-determined fits'
@@ -1796,12 +1799,14 @@ def _finish(tr: _Tracker, stream: FrameStream, recs: dict[int, Measurement | Non
                 f"body shape, check these frames"
             )
     # ---- per-trial nose calibration -----------------------------------------------------
-    areas = np.array([recs[i].area_px for i in slots])
+    # the trial's references come from the frames the tracker measured itself
+    own = [i for i in slots if i not in refound]
+    areas = np.array([recs[i].area_px for i in own])
     ref_area = float(np.median(areas))
-    ok_geom = [i for i in slots if recs[i].glare_frac <= opts.reflection_glare_frac
+    ok_geom = [i for i in own if recs[i].glare_frac <= opts.reflection_glare_frac
                and opts.area_tolerance[0] <= recs[i].area_px / ref_area <= opts.area_tolerance[1]
                and not recs[i].touches_frame]  # fmt: skip
-    pool = ok_geom if len(ok_geom) >= 3 else list(slots)
+    pool = ok_geom if len(ok_geom) >= 3 else own
     ns = np.concatenate([recs[i].nose_s for i in pool])
     nt = np.concatenate([recs[i].nose_t for i in pool])
     na = np.concatenate([recs[i].nose_a for i in pool])
@@ -1820,9 +1825,9 @@ def _finish(tr: _Tracker, stream: FrameStream, recs: dict[int, Measurement | Non
     affected = np.zeros(n, dtype=bool)  # the head may be compromised (template fit)
     lo_a, hi_a = opts.area_tolerance
     # the rigid head window's shape: the trial's median over frames in clear view
-    clear = [i for i in slots if recs[i].glare_frac <= opts.reflection_glare_frac
+    clear = [i for i in own if recs[i].glare_frac <= opts.reflection_glare_frac
              and recs[i].washed_frac <= opts.washed_frac and not recs[i].touches_frame]
-    pool_w = clear if len(clear) >= 10 else list(slots)
+    pool_w = clear if len(clear) >= 10 else own
     (win_a, win_w), (tol_a, tol_w) = _window_reference(
         np.array([[recs[i].win_area_m2, recs[i].win_width_m] for i in pool_w]), opts)
     for i in slots:
