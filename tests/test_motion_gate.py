@@ -81,8 +81,8 @@ def _along(f: HeadFit, k: int) -> float:
 
 def _gate(reference, fits):
     o = TrackOptions()
-    gap = max(1, int(round(o.fit_motion_gap_s * FPS)))
-    return _motion_gate(reference, fits, gap, o.fit_motion_along_mm * 1e-3,
+    span = max(2, int(round(o.fit_motion_span_s * FPS)))
+    return _motion_gate(reference, fits, span, o.fit_motion_along_mm * 1e-3,
                         o.fit_motion_lat_mm * 1e-3, math.radians(o.fit_motion_deg))
 
 
@@ -106,7 +106,7 @@ def test_no_acceptance_without_both_sides(template):
     good = _hidden_nose_fit(template, 10, 0.0)
     # trusted frames only before: an extrapolation never decides
     assert _gate({k: _path(k) for k in range(10)}, {10: good}) == {}
-    # trusted frames on both sides but the nearer after is 5 frames away (> 0.1 s)
+    # trusted frames on both sides but 6 frames apart (> 0.14 s)
     ref = {k: _path(k) for k in range(30) if not 10 <= k < 15}
     assert _gate(ref, {10: good}) == {}
 
@@ -117,10 +117,9 @@ def test_accepted_fits_do_not_extend_the_reference(template):
     fits = {k: _hidden_nose_fit(template, k, 0.0) for k in range(10, 17)}
     ref = {k: _path(k) for k in range(40) if k not in fits}
     out = _gate(ref, fits)
-    # frames 10-16: the nearest trusted frames are 9 and 17; only those within 3 frames
-    # of both (14, 15, 16 have 9 too far; 10-13 have 17 too far): none
+    # frames 10-16: the nearest trusted frames, 9 and 17, are 8 frames apart: none
     assert out == {}
-    ref[13] = _path(13)  # a trusted frame in the middle: 10-16 now reachable
+    ref[13] = _path(13)  # a trusted frame in the middle: 10-16 now within 4 frames
     assert set(_gate(ref, {k: f for k, f in fits.items() if k != 13})) == {10, 11, 12, 14,
                                                                           15, 16}
 
@@ -139,4 +138,8 @@ def test_predict_motion_quadratic_and_sides():
     th = _predict_motion(tw, 5, 3)[2]
     assert abs(math.remainder(th - math.pi, 2 * math.pi)) < 1e-9
     assert _predict_motion({k: p(k) for k in (3, 4)}, 5, 3) is None
+    # the span is between the nearest trusted frames on either side
+    wide = {k: p(k) for k in (2, 3, 7, 8)}
+    assert _predict_motion(wide, 5, 4) is not None
+    assert _predict_motion(wide, 5, 3) is None
     assert _predict_motion({k: p(k) for k in (1, 9)}, 5, 3) is None

@@ -197,26 +197,27 @@ class TrackOptions:
         (tracks column ``pose_fit`` = 2; recovered flagged frames are 1).  On the
         default 48 trials: 2295 such frames, 2.36 mm rms off as measured, 1.85 mm
         fitted (worse by 5-10 % on 2 trials whose every frame is ~2.3 mm off).
-    fit_motion_gap_s, fit_motion_along_mm, fit_motion_lat_mm, fit_motion_deg : a
+    fit_motion_span_s, fit_motion_along_mm, fit_motion_lat_mm, fit_motion_deg : a
         ``reflection`` frame whose fit is not well-determined (mostly: the nose hidden
         next to a washed-out hotspot or a dark floor line, ``cover_nose`` too low) is
         recovered (``pose_fit`` = 1) when its fitted pose agrees with the motion of
-        trusted frames (unaffected ``ok`` frames, well-determined fits) on both sides
-        within ``fit_motion_gap_s``: along the predicted heading within
-        ``fit_motion_along_mm``, across it within ``fit_motion_lat_mm``, heading within
-        ``fit_motion_deg`` (:func:`_motion_gate`; the prediction gates, the pose is the
-        fit's).  Such fits were off 0.3-63 mm, nearly all along the axis (lateral
-        < 1 mm, heading < 1 deg except in the worst); the two-sided prediction from
-        trusted poses was off the truth by 1.3 mm along / 0.4 mm across (rms; 99th
-        percentiles 3.4 / 1.0 mm) one frame away on each side, 2.8 / 1.5 mm three frames
-        away.  Measured against the prediction, the 922 well-determined fits (10 default
-        trials) that had one were 0.75 mm rms along (99th percentile 2.3 mm), 0.2 mm
-        across (0.65 mm), heading 0.6 deg (99th percentile): 97 % pass these tolerances.
-        On the 8 default trials with such frames, 15 of the remaining fits had a
-        two-sided prediction: the 10 accepted (|along| <= 1.92, |across| <= 1.04 mm) are
-        0.5-3.3 mm off the truth (1.85 mm rms; the 3.3 mm one in a trial whose ok frames
-        are 2.3 mm rms); rejected were 2.1-3.2 mm along (fits 2.7-3.7 mm off, one
-        0.9 mm) and one 1.5 mm across (3.3 mm off).
+        trusted frames (unaffected ``ok`` frames, well-determined fits) on both sides,
+        the nearest two at most ``fit_motion_span_s`` apart (4 frames at 30 fps): along
+        the predicted heading within ``fit_motion_along_mm``, across it within
+        ``fit_motion_lat_mm``, heading within ``fit_motion_deg`` (:func:`_motion_gate`;
+        the prediction gates, the pose written is the fit's).  Such fits were off
+        0.3-63 mm, nearly all of it along the axis (across < 1 mm, heading < 1 deg but
+        in the worst).  Measured on 10 default trials, trusted poses against the
+        prediction from the others (nearest before / after b / a frames away): along
+        0.68, 0.80, 0.94, 1.03 mm rms (99th percentiles 2.3, 2.7, 3.1, 3.4 mm) for
+        b / a = 1 / 1, 1 / 2, 1 / 3, 2 / 2, but 1.23 and 1.51 mm (4.0, 4.9 mm) for 2 / 3
+        and 3 / 3, hence the span; across 0.18-0.35 mm rms (99th percentiles
+        0.6-1.1 mm); heading 99th percentiles 0.5-0.7 deg.  97 % of the well-determined
+        fits pass these tolerances.  On the 8 default trials with such frames, 15 of
+        the remaining fits had such a prediction: the 10 accepted (|along| <= 1.92,
+        |across| <= 1.04 mm) are 0.5-3.3 mm off the truth (1.85 mm rms; the 3.3 mm one
+        in a trial whose ok frames are 2.3 mm rms); rejected were 2.1-3.2 mm along (fits
+        2.7-3.7 mm off, one 0.9 mm) and one 1.5 mm across (3.3 mm off).
     fit_motion_cover_min, fit_motion_fit_factor : ... and when that fit saw at least
         ``fit_motion_cover_min`` of the template's outline and its residual and standard
         deviations are within ``fit_motion_fit_factor`` times the well-determined fits'
@@ -274,7 +275,7 @@ class TrackOptions:
     fit_censor_rim_px: int = 2
     fit_refine_ok: bool = True
     fit_disagree_mm: float = 3.0
-    fit_motion_gap_s: float = 0.1
+    fit_motion_span_s: float = 0.14
     fit_motion_along_mm: float = 2.0
     fit_motion_lat_mm: float = 1.2
     fit_motion_deg: float = 1.0
@@ -1565,9 +1566,9 @@ def _recover_glare(tr: _Tracker, recs: dict[int, Measurement | None], slots: np.
             if i not in done and quality[i] == QUALITY_REFLECTION
             and f.cover >= opts.fit_motion_cover_min and f.resid <= k * resid_max
             and f.std_m <= k * std_max and f.std_rad <= k * rad_max}
-    gap = max(1, int(round(opts.fit_motion_gap_s * tr.fps)))
+    span = max(2, int(round(opts.fit_motion_span_s * tr.fps)))
     reference = trusted
-    gated = _motion_gate(reference, pool, gap, opts.fit_motion_along_mm * 1e-3,
+    gated = _motion_gate(reference, pool, span, opts.fit_motion_along_mm * 1e-3,
                          opts.fit_motion_lat_mm * 1e-3, math.radians(opts.fit_motion_deg))
     done.update(gated)
     summ["motion_gated"] = sorted(int(i) for i in gated)
@@ -1620,7 +1621,7 @@ def _predict(trusted: dict[int, tuple[float, float, float]], keys: np.ndarray, i
 
 
 def _motion_gate(reference: dict[int, tuple[float, float, float]], fits: dict[int, HeadFit],
-                 gap: int, tol_along: float, tol_lat: float, tol_rad: float
+                 span: int, tol_along: float, tol_lat: float, tol_rad: float
                  ) -> dict[int, HeadFit]:  # fmt: skip
     """The ``fits`` (window-centroid poses) that agree with the motion of their neighbours.
 
@@ -1631,7 +1632,8 @@ def _motion_gate(reference: dict[int, tuple[float, float, float]], fits: dict[in
     residual and covariance look like a clean fit's.  The robot swims smoothly, so a fit
     is accepted when its position along and across the predicted heading and its heading
     are within ``tol_along``, ``tol_lat``, ``tol_rad`` of :func:`_predict_motion` from the
-    ``reference`` poses (frames left ``ok``) on *both* sides within ``gap`` frames.
+    ``reference`` poses (trusted frames: unaffected ``ok`` frames, well-determined fits)
+    on *both* sides, the nearest two at most ``span`` frames apart.
     Accepted fits do not become references: neighbouring fits share their bias (two
     adjacent fits 2.7 and 3.0 mm behind the truth agreed with each other to 0.5 mm), so
     a chain would carry it into a long stretch.  The prediction only gates: the pose
@@ -1639,7 +1641,7 @@ def _motion_gate(reference: dict[int, tuple[float, float, float]], fits: dict[in
     """
     out: dict[int, HeadFit] = {}
     for i in sorted(fits):
-        p = _predict_motion(reference, i, gap)
+        p = _predict_motion(reference, i, span)
         if p is None:
             continue
         f = fits[i]
@@ -1652,17 +1654,18 @@ def _motion_gate(reference: dict[int, tuple[float, float, float]], fits: dict[in
     return out
 
 
-def _predict_motion(trusted: dict[int, tuple[float, float, float]], i: int, gap: int
+def _predict_motion(trusted: dict[int, tuple[float, float, float]], i: int, span: int
                     ) -> tuple[float, float, float] | None:  # fmt: skip
     """Pose (cx, cy, theta) of frame ``i`` from the two nearest trusted frames on each
-    side (the nearest within ``gap`` frames, the second within ``gap + 2``): a quadratic
-    in time through them (least squares; a line through two), None unless both sides
-    have one.  Two-sided only: extrapolated along-axis positions were off by 2-6 mm
-    (rms, 99th percentile) one frame ahead, interpolated ones by 1.3 and 3.4 mm.
+    side: a quadratic in time through them (least squares; a line through two); None
+    unless there is one on each side and the nearest two are at most ``span`` frames
+    apart.  Two-sided only: extrapolated along-axis positions were off the truth by 2.0
+    and 6.5 mm (rms, 99th percentile) one frame ahead, interpolated ones by 1.3 and
+    3.4 mm with neighbours one frame away (10 default trials).
     """
-    before = [j for j in range(i - 1, i - gap - 3, -1) if j in trusted][:2]
-    after = [j for j in range(i + 1, i + gap + 3) if j in trusted][:2]
-    if not before or not after or i - before[0] > gap or after[0] - i > gap:
+    before = [j for j in range(i - 1, i - span - 3, -1) if j in trusted][:2]
+    after = [j for j in range(i + 1, i + span + 3) if j in trusted][:2]
+    if not before or not after or after[0] - before[0] > span:
         return None
     js = np.array(sorted(before + after), dtype=float)
     P = np.array([trusted[int(j)] for j in js])
