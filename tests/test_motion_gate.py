@@ -143,3 +143,36 @@ def test_predict_motion_quadratic_and_sides():
     assert _predict_motion(wide, 5, 4) is not None
     assert _predict_motion(wide, 5, 3) is None
     assert _predict_motion({k: p(k) for k in (1, 9)}, 5, 3) is None
+
+
+def test_transient_hotspot_on_the_nose_recovered_on_a_clip(tmp_path):
+    """End to end: a saturated hotspot (3 cm core, fading by 7 cm) sits on the nose in two
+    single frames of a clip.  The frames are flagged, their fits see too little of the
+    nose to be well-determined on their own, and the motion of the frames around them
+    recovers them within a pixel (8.7 mm); with the gate off they stay flagged."""
+    from test_vision import Clip, _errors, _hotspot
+
+    from pipeline.vision import TrackOptions, track_video
+
+    clip = Clip("dark_on_light", seed=3, seconds=3.0)
+    tr = clip.truth
+    mpp = 5.0 / 640
+    hit = (40, 60)
+    frames = []
+    for i, f in enumerate(clip.frames):
+        if i in hit:
+            nose = np.array([tr.x0[i] + 0.19 * math.cos(tr.theta0[i]),
+                             tr.y0[i] + 0.19 * math.sin(tr.theta0[i])])  # fmt: skip
+            f = _hotspot(f, clip.camera.project_xy(nose), 0.03 / mpp, 0.07 / mpp)
+        frames.append(f)
+    video = clip.write(tmp_path, "nose_hotspot", frames=frames)
+    res = track_video(video, tmp_path / "nose_hotspot.json")
+    tk = res.tracks
+    assert res.summary["glare_recovery"]["motion_gated"] == list(hit)
+    e = _errors(tk, tr)
+    for k in hit:
+        assert tk.quality[k] == "ok" and tk.pose_fit[k] == 1
+        assert e["pos"][k] < 0.004, e["pos"][k]
+    off = track_video(video, tmp_path / "nose_hotspot.json",
+                      options=TrackOptions(fit_motion_along_mm=0.0))  # fmt: skip
+    assert all(off.tracks.quality[k] == "reflection" for k in hit)
