@@ -29,7 +29,10 @@ pose is never invented.
 Measured on the default 48 trials of the virtual tank: the 326 recovered flagged frames
 are 1.1 mm rms off the truth (median 0.56 mm, max 4.8 mm; the ok frames never fitted
 1.66 mm rms, median 1.11 mm); the 2295 ok frames touched by glare and refined are
-1.85 mm rms where their measurements were 2.36 mm (medians 1.33 and 1.81 mm).  The
+1.85 mm rms where their measurements were 2.36 mm (medians 1.33 and 1.81 mm).  Fits
+that are not well-determined on their own (the nose hidden: they slide along the axis,
+0.3-63 mm) are used only when they agree with the motion of trusted frames on both sides
+(:func:`pipeline.vision.tracker._motion_gate`: 12 more frames, 0.4-3.3 mm off).  The
 fitter is a small Levenberg-Marquardt in numba (~0.5 ms per fit), so the censoring
 rounds and two starts per frame are cheap.
 """

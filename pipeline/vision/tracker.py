@@ -1440,7 +1440,7 @@ def _recover_glare(tr: _Tracker, recs: dict[int, Measurement | None], slots: np.
     cand = sorted(i for i in pending if quality[i] == QUALITY_REFLECTION
                   or (opts.fit_refine_ok and quality[i] == QUALITY_OK and affected[i]))
     summ: dict[str, Any] = {"template_frames": 0, "candidates": len(cand), "recovered": 0,
-                            "refined": 0, "calibrated": False}
+                            "refined": 0, "calibrated": False, "motion_gated": []}
     info["summary"] = summ
     template_frames, calib_frames = tr.template_frames, tr.calib
     tr.template_frames, tr.calib = [], []
