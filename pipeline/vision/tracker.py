@@ -1657,7 +1657,8 @@ def _motion_gate(reference: dict[int, tuple[float, float, float]], fits: dict[in
 def _predict_motion(trusted: dict[int, tuple[float, float, float]], i: int, span: int
                     ) -> tuple[float, float, float] | None:  # fmt: skip
     """Pose (cx, cy, theta) of frame ``i`` from the two nearest trusted frames on each
-    side: a quadratic in time through them (least squares; a line through two); None
+    side (within ``span + 2`` frames of ``i``): a quadratic in time through them (least
+    squares; a line through two); None
     unless there is one on each side and the nearest two are at most ``span`` frames
     apart.  Two-sided only: extrapolated along-axis positions were off the truth by 2.0
     and 6.5 mm (rms, 99th percentile) one frame ahead, interpolated ones by 1.3 and
