@@ -49,6 +49,12 @@ fit).  The fit is censored: glare-like and saturated pixels grown by their rim, 
 pixels the template is certain about but that contradict it (a glint on the back, a
 shadow or floor line joined to a flank) carry no information.  An ``ok`` frame whose
 head glare or a misshapen window touched takes the fitted pose too (``pose_fit`` = 2).
+A flagged frame whose fit is clean but not well-determined on its own (the nose hidden:
+such fits slide along the axis) is recovered when the fitted pose agrees with the motion
+of trusted frames on both sides within a few frames (``fit_motion_*`` options); the
+pose written is still the fit's, never the prediction.  A lost frame between frames
+tracked a few frames away is searched again around them after tracking; the fish found
+there is flagged ``reflection`` and recovered only by its own template fit.
 Nothing of this runs on a trial without such frames.
 """
 
@@ -202,6 +208,40 @@ class TrackOptions:
         (tracks column ``pose_fit`` = 2; recovered flagged frames are 1).  On the
         default 48 trials: 2295 such frames, 2.36 mm rms off as measured, 1.85 mm
         fitted (worse by 5-10 % on 2 trials whose every frame is ~2.3 mm off).
+    fit_motion_span_s, fit_motion_along_mm, fit_motion_lat_mm, fit_motion_deg : a
+        ``reflection`` frame whose fit is not well-determined (mostly: the nose hidden
+        next to a washed-out hotspot or a dark floor line, ``cover_nose`` too low) is
+        recovered (``pose_fit`` = 1) when its fitted pose agrees with the motion of
+        trusted frames (unaffected ``ok`` frames, well-determined fits) on both sides,
+        the nearest two at most ``fit_motion_span_s`` apart (4 frames at 30 fps): along
+        the predicted heading within ``fit_motion_along_mm``, across it within
+        ``fit_motion_lat_mm``, heading within ``fit_motion_deg`` (:func:`_motion_gate`;
+        the prediction gates, the pose written is the fit's).  Such fits were off
+        0.3-63 mm, nearly all of it along the axis (across < 1 mm, heading < 1 deg but
+        in the worst).  Measured on 10 default trials, trusted poses against the
+        prediction from the others (nearest before / after b / a frames away): along
+        0.68, 0.80, 0.94, 1.03 mm rms (99th percentiles 2.3, 2.7, 3.1, 3.4 mm) for
+        b / a = 1 / 1, 1 / 2, 1 / 3, 2 / 2, but 1.23 and 1.51 mm (4.0, 4.9 mm) for 2 / 3
+        and 3 / 3, hence the span; across 0.18-0.35 mm rms (99th percentiles
+        0.6-1.1 mm); heading 99th percentiles 0.5-0.7 deg.  97 % of the well-determined
+        fits pass these tolerances.  On the 8 default trials with such frames, 15 of
+        the remaining fits had such a prediction: the 10 accepted (|along| <= 1.92,
+        |across| <= 1.04 mm) are 0.5-3.3 mm off the truth (1.85 mm rms; the 3.3 mm one
+        in a trial whose ok frames are 2.3 mm rms); rejected were 2.1-3.2 mm along (fits
+        2.7-3.7 mm off, one 0.9 mm) and one 1.5 mm across (3.3 mm off).
+    fit_motion_cover_min, fit_motion_fit_factor : ... and when that fit saw at least
+        ``fit_motion_cover_min`` of the template's outline and its residual and standard
+        deviations are within ``fit_motion_fit_factor`` times the well-determined fits'
+        limits (three accepted fits had 1.02-1.2 times a limit; the outline seen was
+        0.55-0.99).
+    refind_gap_s, refind_margin_m : a lost frame whose nearest tracked frames on both
+        sides are within ``refind_gap_s`` is searched again after tracking
+        (:func:`_refind_lost`), in their boxes grown by ``refind_margin_m``; what it finds
+        is flagged ``reflection`` until its head-template fit recovers it.  The one lost
+        frame of the default 48 trials (tracked neighbours 2 and 1 frames away; its blob
+        kept touching the region's edge) was found with the stricter silhouette in a
+        region grown by 0.2 m (45 px; 10 px were not enough, 40 px were) and recovered
+        0.4 mm off the truth.
     overlay_frames : frame indices whose outline is kept for :meth:`TrackResult.overlay`
         (None: three frames spread over the trial).
     max_frames : decode at most this many frames (None: all).
@@ -259,6 +299,14 @@ class TrackOptions:
     fit_censor_rim_px: int = 2
     fit_refine_ok: bool = True
     fit_disagree_mm: float = 3.0
+    fit_motion_span_s: float = 0.14
+    fit_motion_along_mm: float = 2.0
+    fit_motion_lat_mm: float = 1.2
+    fit_motion_deg: float = 1.0
+    fit_motion_cover_min: float = 0.5
+    fit_motion_fit_factor: float = 1.5
+    refind_gap_s: float = 0.1
+    refind_margin_m: float = 0.2
     overlay_frames: tuple[int, ...] | None = None
     max_frames: int | None = None
     bin_factor: int | None = None
@@ -1446,6 +1494,9 @@ def _recover_glare(tr: _Tracker, recs: dict[int, Measurement | None], slots: np.
     ``reflection`` frame makes it ``ok`` (``pose_fit`` 1), of an ``ok`` frame replaces
     its pose (``pose_fit`` 2); an ``ok`` frame whose fit is not well-determined but
     lands more than ``fit_disagree_mm`` from its measurement is flagged ``reflection``.
+    Last, a ``reflection`` frame whose clean fit agrees with the motion of trusted frames
+    on both sides (:func:`_motion_gate`) is recovered too (``pose_fit`` 1; listed in the
+    summary's ``motion_gated``).
     ``quality`` is updated in place; returns
     ``{frame: (cx, cy, ux, uy, used)}`` and the extra columns.
     """
@@ -1467,7 +1518,7 @@ def _recover_glare(tr: _Tracker, recs: dict[int, Measurement | None], slots: np.
     cand = sorted(i for i in pending if quality[i] == QUALITY_REFLECTION
                   or (opts.fit_refine_ok and quality[i] == QUALITY_OK and affected[i]))
     summ: dict[str, Any] = {"template_frames": 0, "candidates": len(cand), "recovered": 0,
-                            "refined": 0, "calibrated": False}
+                            "refined": 0, "calibrated": False, "motion_gated": []}
     info["summary"] = summ
     template_frames, calib_frames = tr.template_frames, tr.calib
     tr.template_frames, tr.calib = [], []
@@ -1586,6 +1637,19 @@ def _recover_glare(tr: _Tracker, recs: dict[int, Measurement | None], slots: np.
                 and math.hypot(f.cx - r.cx, f.cy - r.cy) > opts.fit_disagree_mm * 1e-3):
             quality[i] = QUALITY_REFLECTION
             summ["contradicted"] += 1
+    # flagged frames whose fit is clean but not well-determined on its own (the nose
+    # hidden): accepted when it agrees with the motion of trusted frames on both sides
+    k = opts.fit_motion_fit_factor
+    pool = {i: f for i, f in last.items()
+            if i not in done and quality[i] == QUALITY_REFLECTION
+            and f.cover >= opts.fit_motion_cover_min and f.resid <= k * resid_max
+            and f.std_m <= k * std_max and f.std_rad <= k * rad_max}
+    span = max(2, int(round(opts.fit_motion_span_s * tr.fps)))
+    reference = trusted
+    gated = _motion_gate(reference, pool, span, opts.fit_motion_along_mm * 1e-3,
+                         opts.fit_motion_lat_mm * 1e-3, math.radians(opts.fit_motion_deg))
+    done.update(gated)
+    summ["motion_gated"] = sorted(int(i) for i in gated)
     for i, f in done.items():
         out[i] = (f.cx, f.cy, f.ux, f.uy, True)
         if quality[i] == QUALITY_REFLECTION:
@@ -1634,6 +1698,134 @@ def _predict(trusted: dict[int, tuple[float, float, float]], keys: np.ndarray, i
     return None
 
 
+def _motion_gate(reference: dict[int, tuple[float, float, float]], fits: dict[int, HeadFit],
+                 span: int, tol_along: float, tol_lat: float, tol_rad: float
+                 ) -> dict[int, HeadFit]:  # fmt: skip
+    """The ``fits`` (window-centroid poses) that agree with the motion of their neighbours.
+
+    Why: when the nose is hidden (a washed-out hotspot or a dark floor line next to it)
+    a fit still fixes the lateral position and the heading from the flanks, but may
+    slide along the axis (on the default 48 trials the flagged frames' fits that were
+    not well-determined were 0.3-63 mm off, nearly all of it along the axis) while its
+    residual and covariance look like a clean fit's.  The robot swims smoothly, so a fit
+    is accepted when its position along and across the predicted heading and its heading
+    are within ``tol_along``, ``tol_lat``, ``tol_rad`` of :func:`_predict_motion` from the
+    ``reference`` poses (trusted frames: unaffected ``ok`` frames, well-determined fits)
+    on *both* sides, the nearest two at most ``span`` frames apart.
+    Accepted fits do not become references: neighbouring fits share their bias (two
+    adjacent fits 2.7 and 3.0 mm behind the truth agreed with each other to 0.5 mm), so
+    a chain would carry it into a long stretch.  The prediction only gates: the pose
+    written is the fit's, from the frame's own pixels.
+    """
+    out: dict[int, HeadFit] = {}
+    for i in sorted(fits):
+        p = _predict_motion(reference, i, span)
+        if p is None:
+            continue
+        f = fits[i]
+        c, s = math.cos(p[2]), math.sin(p[2])
+        dx, dy = f.cx - p[0], f.cy - p[1]
+        dth = math.remainder(math.atan2(f.uy, f.ux) - p[2], 2 * math.pi)
+        if (abs(dx * c + dy * s) <= tol_along and abs(-dx * s + dy * c) <= tol_lat
+                and abs(dth) <= tol_rad):  # fmt: skip
+            out[i] = f
+    return out
+
+
+def _predict_motion(trusted: dict[int, tuple[float, float, float]], i: int, span: int
+                    ) -> tuple[float, float, float] | None:  # fmt: skip
+    """Pose (cx, cy, theta) of frame ``i`` from the two nearest trusted frames on each
+    side (within ``span + 2`` frames of ``i``): a quadratic in time through them (least
+    squares; a line through two); None
+    unless there is one on each side and the nearest two are at most ``span`` frames
+    apart.  Two-sided only: extrapolated along-axis positions were off the truth by 2.0
+    and 6.5 mm (rms, 99th percentile) one frame ahead, interpolated ones by 1.3 and
+    3.4 mm with neighbours one frame away (10 default trials).
+    """
+    before = [j for j in range(i - 1, i - span - 3, -1) if j in trusted][:2]
+    after = [j for j in range(i + 1, i + span + 3) if j in trusted][:2]
+    if not before or not after or after[0] - before[0] > span:
+        return None
+    js = np.array(sorted(before + after), dtype=float)
+    P = np.array([trusted[int(j)] for j in js])
+    P[:, 2] = P[0, 2] + np.unwrap(P[:, 2] - P[0, 2])
+    deg = 2 if js.size >= 3 else 1
+    A = np.vander(js - i, deg + 1)
+    coef = np.linalg.lstsq(A, P, rcond=None)[0]
+    cx, cy, th = coef[-1]
+    return float(cx), float(cy), float(th)
+
+
+def _refind_lost(tr: _Tracker, path: Path, recs: dict[int, Measurement | None],
+                 fps: float) -> list[int]:  # fmt: skip
+    """Search the lost frames between tracked neighbours again; the slots found.
+
+    Why: a frame is lost when the fish's blob keeps touching the edge of its region of
+    interest (a dark floor line or the tail joined to it; on the default 48 trials one
+    frame, between frames tracked 1 and 2 frames away) and the global search finds
+    nothing either.  A lost frame whose nearest tracked frames on both sides are within
+    ``refind_gap_s`` is decoded again and measured in the union of their boxes grown by
+    ``refind_margin_m``, seeded by their interpolated position and the earlier one's
+    heading, with the tracker's silhouette and, failing that, its stricter one (the
+    frame's own pixels; the seeds only choose the blob).  The measurement keeps its
+    fit pixels; the caller flags it ``reflection`` (recovered only by its head-template
+    fit).
+    """
+    opts = tr.opts
+    gap = max(1, int(round(opts.refind_gap_s * fps)))
+    todo: dict[int, tuple[Measurement, Measurement, float]] = {}
+    for i, r in recs.items():
+        if r is not None:
+            continue
+        b = next((j for j in range(i - 1, i - gap - 1, -1) if recs.get(j) is not None), None)
+        a = next((j for j in range(i + 1, i + gap + 1) if recs.get(j) is not None), None)
+        if b is None or a is None:
+            continue
+        rb, ra = recs[b], recs[a]
+        assert rb is not None and ra is not None
+        if rb.ux * ra.ux + rb.uy * ra.uy < 0.0:
+            continue  # the heading flips between them: no seed
+        todo[int(i)] = (rb, ra, (i - b) / (a - b))
+    if not todo:
+        return []
+    done: list[int] = []
+    last = max(todo)
+    margin = opts.refind_margin_m / tr.geo.mpp
+    stream = FrameStream(path, max_frames=last + 1, queue_size=16,
+                         decoder_threads=opts.decoder_threads)  # fmt: skip
+    try:
+        for slot, raw in stream:
+            slot = int(slot)
+            if slot in todo:
+                rb, ra, w = todo[slot]
+                box = (min(rb.bbox[0], ra.bbox[0]), min(rb.bbox[1], ra.bbox[1]),
+                       max(rb.bbox[2], ra.bbox[2]), max(rb.bbox[3], ra.bbox[3]))  # fmt: skip
+                roi = _expand(box, margin, tr.W, tr.H)
+                pred = (rb.centroid_px[0] + w * (ra.centroid_px[0] - rb.centroid_px[0]),
+                        rb.centroid_px[1] + w * (ra.centroid_px[1] - rb.centroid_px[1]))
+                pc = (rb.cx + w * (ra.cx - rb.cx), rb.cy + w * (ra.cy - rb.cy))
+                frame = _work(raw, tr.bin)
+                m = tr._measure(frame, roi, pred, (rb.ux, rb.uy), True, pc)
+                if m is None:
+                    m, _ = measure_frame(frame, roi, tr.bg, tr._strict_app(), tr.X, tr.Y,
+                                         tr.geo, area=tr.area, prior_px=pred,
+                                         prior_u=(rb.ux, rb.uy), prior_c=pc,
+                                         ref_area_px=tr.ref_area, nose_offset_m=tr.nose_est,
+                                         keep_contour=True, sat_level=opts.sat_level)  # fmt: skip
+                if m is not None:
+                    src, m.fit_src = m.fit_src, None
+                    if src is not None and not m.touches_frame:
+                        m.fit_px = src(opts.fit_glare_rim_px)
+                    recs[slot] = m
+                    done.append(slot)
+            stream.release(raw)
+            if slot >= last:
+                break
+    finally:
+        stream.close()
+    return done
+
+
 def peak_rss_mb() -> float | None:
     """Peak resident memory of this process so far, MB (None where not reported).
 
@@ -1655,6 +1847,7 @@ def _finish(tr: _Tracker, stream: FrameStream, recs: dict[int, Measurement | Non
     opts = tr.opts
     n = stream.n_slots
     warnings = warnings + list(stream.problems)
+    refound = set(_refind_lost(tr, stream.path, recs, fps))
     slots = np.array(sorted(i for i, r in recs.items() if r is not None), dtype=int)
     if slots.size == 0:
         raise PipelineError(
@@ -1688,12 +1881,14 @@ def _finish(tr: _Tracker, stream: FrameStream, recs: dict[int, Measurement | Non
                 f"body shape, check these frames"
             )
     # ---- per-trial nose calibration -----------------------------------------------------
-    areas = np.array([recs[i].area_px for i in slots])
+    # the trial's references come from the frames the tracker measured itself
+    own = [i for i in slots if i not in refound]
+    areas = np.array([recs[i].area_px for i in own])
     ref_area = float(np.median(areas))
-    ok_geom = [i for i in slots if recs[i].glare_frac <= opts.reflection_glare_frac
+    ok_geom = [i for i in own if recs[i].glare_frac <= opts.reflection_glare_frac
                and opts.area_tolerance[0] <= recs[i].area_px / ref_area <= opts.area_tolerance[1]
                and not recs[i].touches_frame]  # fmt: skip
-    pool = ok_geom if len(ok_geom) >= 3 else list(slots)
+    pool = ok_geom if len(ok_geom) >= 3 else own
     ns = np.concatenate([recs[i].nose_s for i in pool])
     nt = np.concatenate([recs[i].nose_t for i in pool])
     na = np.concatenate([recs[i].nose_a for i in pool])
@@ -1712,9 +1907,9 @@ def _finish(tr: _Tracker, stream: FrameStream, recs: dict[int, Measurement | Non
     affected = np.zeros(n, dtype=bool)  # the head may be compromised (template fit)
     lo_a, hi_a = opts.area_tolerance
     # the rigid head window's shape: the trial's median over frames in clear view
-    clear = [i for i in slots if recs[i].glare_frac <= opts.reflection_glare_frac
+    clear = [i for i in own if recs[i].glare_frac <= opts.reflection_glare_frac
              and recs[i].washed_frac <= opts.washed_frac and not recs[i].touches_frame]
-    pool_w = clear if len(clear) >= 10 else list(slots)
+    pool_w = clear if len(clear) >= 10 else own
     (win_a, win_w), (tol_a, tol_w) = _window_reference(
         np.array([[recs[i].win_area_m2, recs[i].win_width_m] for i in pool_w]), opts)
     for i in slots:
@@ -1758,6 +1953,11 @@ def _finish(tr: _Tracker, stream: FrameStream, recs: dict[int, Measurement | Non
             quality[i] = QUALITY_REFLECTION
         else:
             quality[i] = QUALITY_OK
+    for i in refound:
+        # re-found between tracked neighbours: trusted only once its head-template fit
+        # is (well-determined, or in agreement with the motion around it)
+        if quality[i] == QUALITY_OK:
+            quality[i] = QUALITY_REFLECTION
     fit_cols, fit_info = _recover_glare(tr, recs, slots, quality, off, max_gap, affected)
     for i, (cx, cy, ux, uy, used) in fit_cols.items():
         if used:
@@ -1867,6 +2067,7 @@ def _finish(tr: _Tracker, stream: FrameStream, recs: dict[int, Measurement | Non
         },
         "head_tail": {"segments": seg_info, "corrected": events},
         "glare_recovery": fit_info["summary"],
+        "refound_lost": sorted(int(i) for i in refound),
         "options": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(opts).items()},
     }
     if tr.bg.uncertain_px:
