@@ -1791,7 +1791,7 @@ def _refind_lost(tr: _Tracker, path: Path, recs: dict[int, Measurement | None],
     done: list[int] = []
     last = max(todo)
     margin = opts.refind_margin_m / tr.geo.mpp
-    stream = FrameStream(path, max_frames=last + 1, queue_size=16,
+    stream = open_stream(path, decoder=opts.decoder, max_frames=last + 1, queue_size=16,
                          decoder_threads=opts.decoder_threads)  # fmt: skip
     try:
         for slot, raw in stream:
