@@ -309,14 +309,14 @@ class HeadTemplate:
         return f
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _bilinear(A: np.ndarray, i: int, j: int, a: float, b: float) -> float:
     """Bilinear interpolation of ``A`` at cell (i, j) + fractions (a, b)."""
     return ((1 - a) * (1 - b) * A[i, j] + a * (1 - b) * A[i + 1, j]
             + (1 - a) * b * A[i, j + 1] + a * b * A[i + 1, j + 1])  # fmt: skip
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _normal_equations(x: np.ndarray, y: np.ndarray, w: np.ndarray, soft: np.ndarray,
                       T: np.ndarray, Ts: np.ndarray, Tt: np.ndarray, G: np.ndarray,
                       s0: float, t_half: float, h: float, cx: float, cy: float, th: float,
@@ -362,7 +362,7 @@ def _normal_equations(x: np.ndarray, y: np.ndarray, w: np.ndarray, soft: np.ndar
             out[11] += w[k] * _bilinear(G, i, j, a, b)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _gauss_newton(x: np.ndarray, y: np.ndarray, w: np.ndarray, soft: np.ndarray,
                   T: np.ndarray, Ts: np.ndarray, Tt: np.ndarray, G: np.ndarray,
                   s0: float, t_half: float, h: float, cx: float, cy: float, th: float,
@@ -419,7 +419,7 @@ def _gauss_newton(x: np.ndarray, y: np.ndarray, w: np.ndarray, soft: np.ndarray,
     out[12] = ne[11]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _sample_values(x: np.ndarray, y: np.ndarray, T: np.ndarray, G: np.ndarray, s0: float,
                    t_half: float, h: float, cx: float, cy: float, ux: float, uy: float,
                    outT: np.ndarray, outG: np.ndarray, inside: np.ndarray,

@@ -62,9 +62,11 @@ from __future__ import annotations
 
 import collections
 import math
+import os
 import sys
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -1540,12 +1542,21 @@ def _recover_glare(tr: _Tracker, recs: dict[int, Measurement | None], slots: np.
         return template.fit_censored(px, start, outlier=opts.fit_censor_outlier,
                                      rim_px=opts.fit_censor_rim_px)  # fmt: skip
 
+    # The fits are independent within a step (calibration; each pass over the
+    # candidates): they run on two threads (the fit's kernels release the GIL; the
+    # reader has finished, its core is free), in order, so the results are the same.
+    pmap = _parallel_map(len(calib) + len(cand))
+
     # calibration: clean frames, started 4 mm / 1 deg off their measured pose
     cal = []
     c1, s1 = math.cos(0.0175), math.sin(0.0175)
-    for m, px in calib:
+
+    def fit_clean(item: tuple[Measurement, FitPixels]) -> HeadFit:
+        m, px = item
         u = (m.ux * c1 - m.uy * s1, m.ux * s1 + m.uy * c1)
-        f = fit(px, (m.cx + 0.004 * m.ux, m.cy + 0.004 * m.uy, *u))
+        return fit(px, (m.cx + 0.004 * m.ux, m.cy + 0.004 * m.uy, *u))
+
+    for (m, _), f in zip(calib, pmap(fit_clean, calib), strict=True):
         if f.success:
             cal.append((f.resid, f.std_m, f.std_rad, math.hypot(f.cx - m.cx, f.cy - m.cy)))
     summ["calibration_frames"] = len(cal)
@@ -1574,14 +1585,33 @@ def _recover_glare(tr: _Tracker, recs: dict[int, Measurement | None], slots: np.
     done: dict[int, HeadFit] = {}
     last: dict[int, HeadFit] = {}
     tried: dict[int, tuple[float, float, float] | None] = {}
+
+    def fit_candidate(job: tuple[int, list[tuple[float, float, float]]]
+                      ) -> tuple[HeadFit, tuple[float, float, float]] | None:  # fmt: skip
+        i, starts = job
+        r = recs[i]
+        th_m = math.atan2(r.uy, r.ux)
+        best: tuple[HeadFit, tuple[float, float, float]] | None = None
+        for st in starts:
+            # heading sign: the measured one (continuity carried it)
+            th = st[2] + (math.pi if math.cos(st[2] - th_m) < 0 else 0.0)
+            if best is not None and _same_pose(
+                    (st[0], st[1], th),
+                    (best[0].cx, best[0].cy, math.atan2(best[0].uy, best[0].ux)), mpp):
+                continue  # it starts where the last fit converged
+            f = fit(pixels[i], (st[0], st[1], math.cos(th), math.sin(th)))
+            if f.success and (best is None or f.resid < best[0].resid):
+                best = (f, (st[0], st[1], th))
+        return best
+
     for _pass in range(3):
         keys = np.array(sorted(trusted), dtype=int)
         new: dict[int, HeadFit] = {}
+        jobs: list[tuple[int, list[tuple[float, float, float]]]] = []
         for i in cand:
             if i in done:
                 continue
             r = recs[i]
-            th_m = math.atan2(r.uy, r.ux)
             pred = _predict(trusted, keys, i, max_gap)
             if i in tried:
                 # refitted only when new trusted neighbours moved its prediction
@@ -1590,19 +1620,11 @@ def _recover_glare(tr: _Tracker, recs: dict[int, Measurement | None], slots: np.
                     continue
                 starts = [pred]
             else:
-                starts = [(r.cx, r.cy, th_m)] if pred is None else [pred, (r.cx, r.cy, th_m)]
+                own = (r.cx, r.cy, math.atan2(r.uy, r.ux))
+                starts = [own] if pred is None else [pred, own]
             tried[i] = pred
-            best: tuple[HeadFit, tuple[float, float, float]] | None = None
-            for st in starts:
-                # heading sign: the measured one (continuity carried it)
-                th = st[2] + (math.pi if math.cos(st[2] - th_m) < 0 else 0.0)
-                if best is not None and _same_pose(
-                        (st[0], st[1], th),
-                        (best[0].cx, best[0].cy, math.atan2(best[0].uy, best[0].ux)), mpp):
-                    continue  # it starts where the last fit converged
-                f = fit(pixels[i], (st[0], st[1], math.cos(th), math.sin(th)))
-                if f.success and (best is None or f.resid < best[0].resid):
-                    best = (f, (st[0], st[1], th))
+            jobs.append((i, starts))
+        for (i, _), best in zip(jobs, pmap(fit_candidate, jobs), strict=True):
             if best is None:
                 continue
             f, st = best
@@ -1660,6 +1682,26 @@ def _recover_glare(tr: _Tracker, recs: dict[int, Measurement | None], slots: np.
             info["pose_fit"][i] = 2
             summ["refined"] += 1
     return out, info
+
+
+def _parallel_map(n_jobs: int) -> Callable:
+    """``map`` over two threads (results in order) for ``n_jobs`` >= 8, else serial.
+
+    For the template fits after tracking: their numba kernels release the GIL, and by
+    then the reader thread has finished, so its core is free.
+    """
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
+    if n_jobs < 8 or cores < 2:
+        return lambda fn, items: [fn(x) for x in items]
+
+    def pmap(fn, items):
+        items = list(items)
+        if len(items) < 8:
+            return [fn(x) for x in items]
+        with ThreadPoolExecutor(max_workers=2) as ex:
+            return list(ex.map(fn, items))
+
+    return pmap
 
 
 def _same_pose(p: tuple[float, float, float], q: tuple[float, float, float],
