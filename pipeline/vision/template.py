@@ -168,6 +168,12 @@ class HeadTemplate:
         ahead = np.flatnonzero(axis >= 0.5)
         self.nose_s = self.s0 + float(ahead.max()) * self.h if ahead.size else math.nan
 
+    def build(self) -> None:
+        """Make the template from the frames added so far (else done by the first fit;
+        call it before fitting from several threads)."""
+        if self._T is None:
+            self._build()
+
     @property
     def ready(self) -> bool:
         """Enough clear frames averaged (sub-pixel offsets sample the grid densely)."""

@@ -1260,7 +1260,7 @@ def track_video(
     # otherwise idle then).
     stream = open_stream(video_path, decoder=opts.decoder, max_frames=opts.max_frames,
                          queue_size=_QUEUE, queue_mb=opts.reader_queue_mb,
-                         decoder_threads=opts.decoder_threads,
+                         decoder_threads=opts.decoder_threads, start=not sampled,
                          prefault=0 if sampled else _expected_buffer(video_path, sidecar, opts)
                          + _QUEUE)  # fmt: skip
     try:
@@ -1281,7 +1281,12 @@ def _learn_from_sampler(tr: _Tracker, stream: FrameStream | AvFrameStream, fps: 
     sampler = WindowSampler(stream.path, n=max(5, opts.n_samples))
     step_n = max(30, int(round(opts.buffer_s * fps)))
     limit = max(step_n, int(round(opts.max_buffer_s * fps)))
-    samples, ended = sampler.take(step_n)
+    try:
+        samples, ended = sampler.take(step_n)
+    finally:
+        # the reader waited so that the sampler had both cores; it decodes ahead while
+        # the background is learnt
+        stream.start()
     if len(samples) < 2:
         return 0  # nothing decodes: the reader says why
     n_now = sampler.decoded
@@ -1546,6 +1551,7 @@ def _recover_glare(tr: _Tracker, recs: dict[int, Measurement | None], slots: np.
     # candidates): they run on two threads (the fit's kernels release the GIL; the
     # reader has finished, its core is free), in order, so the results are the same.
     pmap = _parallel_map(len(calib) + len(cand))
+    template.build()  # not lazily inside the threads
 
     # calibration: clean frames, started 4 mm / 1 deg off their measured pose
     cal = []

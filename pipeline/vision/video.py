@@ -271,6 +271,9 @@ class FrameStream:
                     f"{header} frames (implausible, not padded)"
                 )
 
+    def start(self) -> None:
+        """Decoding starts on construction (for the interface of :class:`AvFrameStream`)."""
+
     def release(self, frame: np.ndarray) -> None:
         """Hand a frame's buffer back to the reader (the array must not be used after)."""
         if frame.shape == (self.height, self.width, 3) and frame.dtype == np.uint8:
@@ -459,7 +462,8 @@ class AvFrameStream:
 
     def __init__(self, path: str | os.PathLike, *, max_frames: int | None = None,
                  queue_size: int = 24, decoder_threads: int | None = None,
-                 prefault: int = 0, queue_mb: float | None = None) -> None:  # fmt: skip
+                 prefault: int = 0, queue_mb: float | None = None,
+                 start: bool = True) -> None:  # fmt: skip
         import queue
         import threading
 
@@ -491,7 +495,16 @@ class AvFrameStream:
             b.fill(0)
             self._free.put(b)
         self._thread = threading.Thread(target=self._run, name="video-reader-av", daemon=True)
-        self._thread.start()
+        self._started = False
+        if start:
+            self.start()
+
+    def start(self) -> None:
+        """Start decoding (``start=False`` defers it: the background sampler first has
+        both cores; the frames are then decoded ahead while the background is learnt)."""
+        if not self._started:
+            self._started = True
+            self._thread.start()
 
     def _frame(self, fr) -> np.ndarray | YuvFrame:
         if _i420_ok(fr.format.name, fr.width, fr.height) and (fr.width, fr.height) == (
@@ -575,7 +588,9 @@ class AvFrameStream:
             self.container.close()
             self._q.put(None)
 
-    __iter__ = FrameStream.__iter__
+    def __iter__(self):
+        self.start()
+        return FrameStream.__iter__(self)
 
     def release(self, frame: np.ndarray | YuvFrame) -> None:
         """Hand a frame's buffer back to the reader (the frame must not be used after)."""
@@ -596,6 +611,7 @@ def open_stream(path: str | os.PathLike, *, decoder: str = "auto", **kwargs
     if decoder == "pyav" or (decoder == "auto" and _av is not None):
         return AvFrameStream(path, **kwargs)
     kwargs.pop("queue_mb", None)
+    kwargs.pop("start", None)  # the OpenCV reader starts at once
     return FrameStream(path, **kwargs)
 
 
@@ -643,7 +659,7 @@ class WindowSampler:
         when that is nearer.  None (decode in sequence) when it would not save 40 % of
         the frames (long groups of pictures), or the timestamps do not allow it.
 
-        Returns (plan, pts0, ticks per frame); plan = [(slot, keyframe slot or None)].
+        Returns (plan, pts0, ticks per frame); plan = [(slot, keyframe slot, seek)].
         """
         fps = _av_fps(st, prefer_base=True)
         tb = float(st.time_base) if st.time_base else 0.0
@@ -672,17 +688,17 @@ class WindowSampler:
         if not reached or not keys:
             return None  # the video ends inside the window: decode it in sequence
         keys = sorted(set(keys))
-        plan: list[tuple[int, int | None]] = []
+        plan: list[tuple[int, int, bool]] = []
         cost, pos = 0, -1
         for t in slots:
             k = keys[int(np.searchsorted(keys, t, side="right")) - 1] if keys[0] <= t else None
             if k is None:
                 return None
             if 0 <= pos <= t and pos >= k:
-                plan.append((t, None))  # decode on from the previous sample
+                plan.append((t, k, False))  # decode on from the previous sample
                 cost += t - pos + 1
             else:
-                plan.append((t, k))
+                plan.append((t, k, True))
                 cost += t - k + 1
             pos = t + 1
         if cost > 0.6 * (last + 1):
@@ -693,8 +709,8 @@ class WindowSampler:
                         ) -> list[tuple[int, np.ndarray]] | None:  # fmt: skip
         kept: list[tuple[int, YuvFrame | np.ndarray]] = []
         frames = None
-        for t, k in plan:
-            if k is not None:
+        for n, (t, k, seek) in enumerate(plan):
+            if seek or n == 0:
                 container.seek(int(round(pts0 + k * ticks)), stream=st, backward=True,
                                any_frame=False)  # fmt: skip
                 frames = container.decode(st)
@@ -716,16 +732,48 @@ class WindowSampler:
                 return None
         return kept
 
+    def _seek_parts(self, container, st, plan, pts0: float, ticks: float
+                    ) -> list[tuple[int, np.ndarray]] | None:  # fmt: skip
+        """The plan in ``threads`` parts, each on its own demuxer and decoder (PyAV
+        decodes without the GIL; the tracker is waiting for the samples)."""
+        parts = max(1, min(self.threads, len(plan) // 4))
+        if parts == 1:
+            return self._decode_seeking(container, st, plan, pts0, ticks)
+        import threading
+
+        cuts = np.linspace(0, len(plan), parts + 1).round().astype(int)
+        chunks = [plan[a:b] for a, b in zip(cuts[:-1], cuts[1:], strict=True)]
+        results: list[list | None] = [None] * parts
+
+        def run(j: int) -> None:
+            c, s2 = _open_av(self.path, 1)
+            try:
+                results[j] = self._decode_seeking(c, s2, chunks[j], pts0, ticks)
+            except Exception:  # noqa: BLE001 - that part decodes in sequence
+                results[j] = None
+            finally:
+                c.close()
+
+        workers = [threading.Thread(target=run, args=(j,), daemon=True) for j in range(1, parts)]
+        for w in workers:
+            w.start()
+        results[0] = self._decode_seeking(container, st, chunks[0], pts0, ticks)
+        for w in workers:
+            w.join()
+        if any(r is None for r in results):
+            return None
+        return [x for r in results for x in r]
+
     def _decode(self, slots: set[int], last: int) -> tuple[list[tuple[int, np.ndarray]], bool]:
         # seeking to the keyframe before each sample decodes fewer frames (92 instead of
         # 240 for 15 samples of 8 s at 30 fps with a keyframe every 12 frames: 0.15-0.19 s
-        # instead of 0.34-0.40 s, measured); decoded alone on one thread
+        # instead of 0.34-0.40 s on one thread, measured), on ``threads`` threads
         if self.seek:
             container, st = _open_av(self.path, 1)
             try:
                 planned = self._seek_plan(container, st, sorted(slots), last)
                 if planned is not None:
-                    kept = self._decode_seeking(container, st, *planned)
+                    kept = self._seek_parts(container, st, *planned)
                     if kept is not None and len(kept) == len(slots):
                         self.decoded = last + 1
                         self.seeks += 1
