@@ -20,6 +20,8 @@ def fit_pixel_maps(
     lev: np.ndarray,
     in2: np.ndarray,
     out2: np.ndarray,
+    wy0: int,
+    wx0: int,
     glare: np.ndarray,
     X: np.ndarray,
     Y: np.ndarray,
@@ -37,9 +39,13 @@ def fit_pixel_maps(
     ----------
     img : (h, w, 3) uint8
         the region of the frame.
-    alpha, lev, in2, out2, glare
-        the pose kernel's soft alpha, local levels (outside mask, outside alpha, inside
-        mask, inside alpha; box-filtered), inner / outer bands and glare classes.
+    alpha, glare : (h, w)
+        the pose kernel's soft alpha and glare classes.
+    lev, in2, out2 : (wh, ww, 4), (wh, ww)
+        local levels (outside mask, outside alpha, inside mask, inside alpha;
+        box-filtered) and the inner / outer bands, over the blob's window, whose top-left
+        corner is at row ``wy0``, column ``wx0`` of the region (outside it ``out2`` is 0:
+        the window holds the blob dilated by 2 px).
     X, Y : (h, w) float32
         world coordinates of the pixel centres, m.
     cx, cy, radius : float
@@ -57,6 +63,7 @@ def fit_pixel_maps(
         pixels inside the disk.
     """
     h, w = alpha.shape
+    wh, ww = in2.shape
     r2 = radius * radius
     n = 0
     for y in range(h):
@@ -70,28 +77,41 @@ def fit_pixel_maps(
                 near[y, x] = 0
             m = min(img[y, x, 0], min(img[y, x, 1], img[y, x, 2]))
             bad[y, x] = 1 if (m >= sat_level or glare[y, x] > 0) else 0
-            if in2[y, x] > 0:
+            v = y - wy0
+            u = x - wx0
+            if not (0 <= v < wh and 0 <= u < ww):
+                soft[y, x] = 0.0
+            elif in2[v, u] > 0:
                 soft[y, x] = 1.0
-            elif out2[y, x] > 0:
-                lo = lev[y, x, 1] / max(lev[y, x, 0], 1e-6) if lev[y, x, 0] > 0.02 else 0.0
-                hi = lev[y, x, 3] / max(lev[y, x, 2], 1e-6) if lev[y, x, 2] > 0.02 else 1.0
-                v = (alpha[y, x] - lo) / max(hi - lo, 0.3)
-                soft[y, x] = min(max(v, 0.0), 1.0)
+            elif out2[v, u] > 0:
+                lo = lev[v, u, 1] / max(lev[v, u, 0], 1e-6) if lev[v, u, 0] > 0.02 else 0.0
+                hi = lev[v, u, 3] / max(lev[v, u, 2], 1e-6) if lev[v, u, 2] > 0.02 else 1.0
+                a = (alpha[y, x] - lo) / max(hi - lo, 0.3)
+                soft[y, x] = min(max(a, 0.0), 1.0)
             else:
                 soft[y, x] = 0.0
     return n
 
 
 @njit(cache=True, nogil=True)
-def _sort(buf: np.ndarray, n: int) -> None:
-    # insertion sort of the first n values (n <= ~64: faster than a general sort)
-    for i in range(1, n):
-        v = buf[i]
-        j = i - 1
-        while j >= 0 and buf[j] > v:
-            buf[j + 1] = buf[j]
-            j -= 1
-        buf[j + 1] = v
+def _rank_sort(src: np.ndarray, n: int, dst: np.ndarray) -> None:
+    """Stable sort of ``src[:n]`` into ``dst[:n]`` by counting ranks.
+
+    The rank of ``src[i]`` is the number of values before it that are ``<=`` it plus
+    the number after it that are ``<`` it: equal values keep their order, so ``dst`` is
+    exactly what a stable insertion sort gives (the order of ``-0.0`` and ``0.0``
+    included).  O(n^2) comparisons, but without data-dependent branches: for the
+    ~15 background samples it is 1.5x faster than insertion sort, whose inner loop
+    mispredicts on noisy data (measured 74 vs 112 ns per 15 values).
+    """
+    for i in range(n):
+        v = src[i]
+        r = 0
+        for j in range(i):
+            r += src[j] <= v
+        for j in range(i + 1, n):
+            r += src[j] < v
+        dst[r] = v
 
 
 @njit(cache=True, nogil=True)
@@ -171,7 +191,8 @@ def stack_stats(
         samples used (-1: none was usable, all used).
     """
     N, h, w = stack.shape[0], stack.shape[1], stack.shape[2]
-    buf = np.empty(N, np.float32)
+    raw = np.empty(N, np.float32)  # gathered samples, in sample order
+    buf = np.empty(N, np.float32)  # ... sorted
     idx = np.empty(N, np.int64)
     proj = np.empty(N, np.float32)
     for y in range(h):
@@ -213,16 +234,16 @@ def stack_stats(
                 proj[k] = 0.0
             for c in range(3):
                 for k in range(n):
-                    buf[k] = stack[idx[k], y, x, c]
-                _sort(buf, n)
+                    raw[k] = stack[idx[k], y, x, c]
+                _rank_sort(raw, n, buf)
                 med = _median_of_sorted(buf, n)
                 out_med[y, x, c] = med
                 out_madc[y, x, c] = _mad_of_sorted(buf, n, med)
                 for k in range(n):
-                    proj[k] += (stack[idx[k], y, x, c] - med) * d[c]
-            _sort(proj, n)
-            pm = _median_of_sorted(proj, n)
-            out_madd[y, x] = _mad_of_sorted(proj, n, pm)
+                    proj[k] += (raw[k] - med) * d[c]
+            _rank_sort(proj, n, buf)
+            pm = _median_of_sorted(buf, n)
+            out_madd[y, x] = _mad_of_sorted(buf, n, pm)
 
 
 @njit(cache=True, nogil=True)
@@ -368,6 +389,71 @@ def foreground(
 
 
 @njit(cache=True, nogil=True)
+def grow_tail(
+    weak: np.ndarray, solid: np.ndarray, oy: int, ox: int, tail: np.ndarray
+) -> tuple[int, int, int, int]:
+    """The blob grown by the weakly fish-like pixels 8-connected to it (a faint fin).
+
+    Same pixels as labelling ``weak | solid`` (8-connectivity) and keeping the component
+    that holds the blob: the blob is 8-connected, so it lies in one component, and a
+    flood fill from one of its pixels visits only that component (~the fish's pixels)
+    instead of labelling the whole region (it cost a ``cv2.connectedComponents`` and
+    two full-region comparisons, ~75 us per frame at 1280x1024).
+
+    Parameters
+    ----------
+    weak : (h, w) uint8
+        weakly fish-like pixels (closed), over the region.
+    solid : (sh, sw) uint8
+        the hole-free blob, in its bounding box, whose top-left corner is at row ``oy``,
+        column ``ox`` of the region; it must hold at least one pixel.
+    tail : (h, w) uint8 output
+        1 on the grown blob, 0 elsewhere.
+
+    Returns
+    -------
+    (y0, x0, y1, x1) : (int, int, int, int)
+        bounding box of the grown blob in the region (end exclusive).
+    """
+    h, w = weak.shape
+    sh, sw = solid.shape
+    for y in range(h):
+        for x in range(w):
+            tail[y, x] = 0
+    stack = np.empty(h * w, np.int64)
+    top = 0
+    for y in range(sh):
+        for x in range(sw):
+            if solid[y, x] > 0 and top == 0:
+                stack[0] = (y + oy) * w + (x + ox)
+                tail[y + oy, x + ox] = 1
+                top = 1
+    by0, bx0, by1, bx1 = h, w, 0, 0
+    while top > 0:
+        top -= 1
+        q = stack[top]
+        y = q // w
+        x = q - y * w
+        by0 = min(by0, y)
+        by1 = max(by1, y + 1)
+        bx0 = min(bx0, x)
+        bx1 = max(bx1, x + 1)
+        for yy in range(max(0, y - 1), min(h, y + 2)):
+            for xx in range(max(0, x - 1), min(w, x + 2)):
+                if tail[yy, xx] > 0:
+                    continue
+                inside = weak[yy, xx] > 0
+                if not inside:
+                    sy, sx = yy - oy, xx - ox
+                    inside = 0 <= sy < sh and 0 <= sx < sw and solid[sy, sx] > 0
+                if inside:
+                    tail[yy, xx] = 1
+                    stack[top] = yy * w + xx
+                    top += 1
+    return by0, bx0, by1, bx1
+
+
+@njit(cache=True, nogil=True)
 def rings(
     alpha: np.ndarray,
     out2: np.ndarray,
@@ -394,6 +480,129 @@ def rings(
             out[y, x, 1] = mo * alpha[y, x]
             out[y, x, 2] = mi
             out[y, x, 3] = mi * alpha[y, x]
+
+
+@njit(cache=True, nogil=True)
+def contrast_washed(
+    img: np.ndarray,
+    med: np.ndarray,
+    madd: np.ndarray,
+    alpha: np.ndarray,
+    solid: np.ndarray,
+    in2: np.ndarray,
+    out4: np.ndarray,
+    X: np.ndarray,
+    Y: np.ndarray,
+    fish: np.ndarray,
+    d: np.ndarray,
+    sig0d: float,
+    cx: float,
+    cy: float,
+    ux: float,
+    uy: float,
+    front_min: float,
+    sat_level: float,
+) -> tuple[float, float]:
+    """Contrast of the covered pixels and washed-out fraction of the head's ring (one pass).
+
+    Fuses two reductions of :func:`pipeline.vision.pose.measure_frame` that were a dozen
+    numpy temporaries and fancy-indexing gathers (~0.3 ms per frame at 1280x1024, as much
+    as the foreground kernel):
+
+    * contrast: mean over the pixels of ``in2`` (the blob eroded by 2 px) of
+      ``alpha (fish - med) . d / (1.4826 madd + sig0d)``, the fish-floor difference along
+      ``d`` in robust floor sigmas; NaN without such pixels.
+    * washed fraction: the ring 2-4 px outside the blob (``out4`` = the blob dilated by
+      the 9x9 ellipse, minus the blob dilated by the 3x3 cross), restricted to its front
+      part, ``(X - cx) ux + (Y - cy) uy >= front_min``; the fraction of those pixels
+      whose every channel is at least ``sat_level`` in the frame and at least
+      ``sat_level - 15`` in the background median; 0 without such pixels.
+
+    Parameters
+    ----------
+    img : (h, w, 3) uint8
+        the frame region.
+    med : (h, w, 3) float32
+        background median.
+    madd : (h, w) float32
+        background MAD along ``d``.
+    alpha : (h, w) float32
+        soft alpha.
+    solid, in2, out4 : (h, w) uint8
+        the hole-free blob, eroded by the 5x5 ellipse, dilated by the 9x9 ellipse.
+    X, Y : (h, w) float32
+        world coordinates of the pixel centres, m.
+    fish, d : (3,) float64
+        learned fish colour and contrast direction.
+    sig0d : float
+        noise floor along ``d``, DN.
+    cx, cy, ux, uy : float
+        head-window centroid and axis, world.
+    front_min : float
+        lowest position along the axis of the ring's front part, m.
+    sat_level : float
+        brightness of a washed-out pixel, DN.
+
+    Returns
+    -------
+    (contrast, washed) : (float, float)
+
+    Notes
+    -----
+    Why the washed-out ring: a saturated specular hotspot makes the fish and the floor
+    equally white, so the part of the robot under it is not seen and the silhouette ends
+    at the hotspot's edge (the nose vanishes first as the robot swims in).  The ring
+    around the front half of the head window is then white where the body continues
+    under the glare.  Requiring the background median to be nearly as white too keeps
+    to lasting hotspots (glare that comes and goes is found by the brightening test of
+    :func:`foreground`).
+
+    The arithmetic follows the numpy expressions it replaces: the front test in float32
+    (float32 coordinates with Python-float operands, NumPy 2 promotion), the contrast
+    terms in float64 (the sum is sequential, numpy's mean pairwise: they differ in the
+    last bits; the contrast is only reported).
+    """
+    h, w = alpha.shape
+    f0, f1, f2 = fish[0], fish[1], fish[2]
+    d0, d1, d2 = d[0], d[1], d[2]
+    cx32, cy32 = np.float32(cx), np.float32(cy)
+    ux32, uy32 = np.float32(ux), np.float32(uy)
+    fm32 = np.float32(front_min)
+    k32 = np.float32(1.4826)
+    med_min = sat_level - 15.0
+    csum = 0.0
+    nc = 0
+    n_front = 0
+    n_white = 0
+    for y in range(h):
+        for x in range(w):
+            if in2[y, x] > 0:
+                den = (f0 - med[y, x, 0]) * d0 + (f1 - med[y, x, 1]) * d1 + (f2 - med[y, x, 2]) * d2
+                noise = np.float64(k32 * madd[y, x]) + sig0d
+                csum += (alpha[y, x] * den) / noise
+                nc += 1
+            if out4[y, x] == 0 or solid[y, x] > 0:
+                continue
+            # outside the 3x3-cross dilation of the blob (solid and its 4 neighbours)
+            if y > 0 and solid[y - 1, x] > 0:
+                continue
+            if y + 1 < h and solid[y + 1, x] > 0:
+                continue
+            if x > 0 and solid[y, x - 1] > 0:
+                continue
+            if x + 1 < w and solid[y, x + 1] > 0:
+                continue
+            s = (X[y, x] - cx32) * ux32 + (Y[y, x] - cy32) * uy32
+            if not s >= fm32:
+                continue
+            n_front += 1
+            mi = min(img[y, x, 0], min(img[y, x, 1], img[y, x, 2]))
+            mm = min(med[y, x, 0], min(med[y, x, 1], med[y, x, 2]))
+            if mi >= sat_level and mm >= med_min:
+                n_white += 1
+    contrast = csum / nc if nc > 0 else np.nan
+    washed = n_white / n_front if n_front > 0 else 0.0
+    return contrast, washed
 
 
 @njit(cache=True, nogil=True)
@@ -744,16 +953,23 @@ def warm_up() -> None:
     foreground(big3u[::2, ::2], big3f[:4, :4].copy(), big3f[:4, :4].copy(), big1f[:4, :4].copy(),
                d, fish, params, f1.copy(), u1.copy(), u1.copy())  # fmt: skip
     lev = np.zeros((4, 4, 4), np.float32)
-    rings(f1, u1, u1, u1, u1, u1, lev)
     ones = np.ones((4, 4), np.uint8)
+    # the blob's window: alpha, glare and the grown blob are views of ROI-sized arrays
+    f1w, u1w = np.zeros((6, 6), np.float32)[1:5, 1:5], np.zeros((6, 6), np.uint8)[1:5, 1:5]
+    rings(f1w, u1, u1, u1, u1, u1w, lev)
     try:  # the machine code is loaded at dispatch; the degenerate input may not run through
-        pose_core(f1 + 1, ones, ones, ones, u1, lev, u1, big1f[:4, :4], big1f[:4, :4],
+        pose_core(f1w + 1, ones, ones, ones, u1w, lev, u1w, big1f[:4, :4], big1f[:4, :4],
                   big1f[:4, :4], np.zeros(6), np.array([0.01, 0.1, 0.35, 0.09, 0.11, 0.15, 0.0]),
                   np.zeros((8, 3), np.float32), np.zeros(21))  # fmt: skip
     except ZeroDivisionError:
         pass
-    fit_pixel_maps(img.copy(), f1, lev, u1, u1, u1, big1f[:4, :4], big1f[:4, :4], 0.0, 0.0, 1.0,
-                   235.0, u1.copy(), f1.copy(), u1.copy())  # fmt: skip
+    for crop in (img, img.copy()):  # a frame's crop (view) or the lead's C-contiguous crop
+        contrast_washed(crop[:3, :3], med[:3, :3], madd[:3, :3], f1w[:3, :3], u1[:3, :3],
+                        u1[:3, :3], u1[:3, :3], big1f[:3, :3], big1f[:3, :3], fish, d, 2.0, 0.0,
+                        0.0, 1.0, 0.0, -0.07, 235.0)  # fmt: skip
+        fit_pixel_maps(crop, f1, lev, u1, u1, 0, 0, u1, big1f[:4, :4], big1f[:4, :4], 0.0, 0.0,
+                       1.0, 235.0, u1.copy(), f1.copy(), u1.copy())  # fmt: skip
+    grow_tail(u1, ones, 0, 0, np.empty((4, 4), np.uint8))
     # the head-template fit's kernels (pipeline.vision.template), with the tracker's
     # float32 pixel arrays
     from pipeline.vision.template import FitPixels, HeadTemplate

@@ -44,7 +44,14 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from pipeline.vision._kernels import fit_pixel_maps, foreground, pose_core, rings
+from pipeline.vision._kernels import (
+    contrast_washed,
+    fit_pixel_maps,
+    foreground,
+    grow_tail,
+    pose_core,
+    rings,
+)
 from pipeline.vision.template import FitPixels
 
 _K3 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
@@ -125,7 +132,12 @@ class Geometry:
 
 
 def _solid_from_component(lab: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """Hole-free mask of component ``k`` and its outer contour."""
+    """Hole-free mask of component ``k`` and its outer contour (in ``lab``'s pixels).
+
+    ``lab`` may be the component's bounding box only: the outline and the filled mask are
+    the same as in the whole label image (checked on 3000 random blobs, many touching the
+    border).
+    """
     comp = (lab == k).astype(np.uint8)
     contours, _ = cv2.findContours(comp, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     if not contours:
@@ -280,14 +292,7 @@ def measure_frame(
         pieces = np.flatnonzero(areas >= max(8.0, 0.01 * ref_area_px)) + 1
         reach = int(np.clip(round(0.025 / geo.mpp), 3, 15))
         k = _merge_split(lab, stats, cents, pieces, k, ref_area_px, reach)
-    solid, contour = _solid_from_component(lab, k)
-    # the blob grown by weakly fish-like pixels connected to it (a faint fin), for the
-    # fin tip only
-    weak = cv2.morphologyEx((fg > 0).astype(np.uint8), cv2.MORPH_CLOSE, _K3) | solid
-    n_w, lab_w = cv2.connectedComponents(weak, connectivity=8)
-    seed = lab_w[solid > 0]
-    tail = (lab_w == np.bincount(seed).argmax()).astype(np.uint8) if seed.size else solid
-    sx, sy, sw, sh, _ = stats[k]
+    sx, sy, sw, sh = (int(v) for v in stats[k, :4])
     touches_roi = (
         (sx == 0 and x0 > 0) or (sy == 0 and y0 > 0)
         or (sx + sw == w and x1 < W) or (sy + sh == h and y1 < H)
@@ -295,14 +300,34 @@ def measure_frame(
     if touches_roi:
         return None, "roi_border"
     touches_frame = sx == 0 or sy == 0 or sx + sw == w or sy + sh == h
+    # hole-free blob, made in its own bounding box (the same outline as in the whole ROI,
+    # at a fraction of the pixels)
+    solid_b, contour = _solid_from_component(lab[sy : sy + sh, sx : sx + sw], k)
+    # the blob grown by weakly fish-like pixels connected to it (a faint fin), for the
+    # fin tip only
+    weak = cv2.morphologyEx((fg > 0).astype(np.uint8), cv2.MORPH_CLOSE, _K3)
+    tail_r = np.empty((h, w), np.uint8)
+    ty0, tx0, ty1, tx1 = grow_tail(weak, solid_b, sy, sx, tail_r)
 
     # ---- soft mask and pose (numba kernels; see the module docstring) ---------------------
+    # Everything below looks only at the blob, its outline band and rings (<= 4 px out)
+    # and the rings' 7x7 local means (3 px more), and at the grown blob: the window of
+    # the blob's box + 5 px and the grown blob's box (clipped to the ROI, where the
+    # morphology and the box filter then see the same border as on the whole ROI) gives
+    # the same values as the whole ROI, and is ~half its pixels.
+    wy0, wx0 = max(0, min(sy - 5, ty0)), max(0, min(sx - 5, tx0))
+    wy1, wx1 = min(h, max(sy + sh + 5, ty1)), min(w, max(sx + sw + 5, tx1))
+    solid = np.zeros((wy1 - wy0, wx1 - wx0), np.uint8)
+    solid[sy - wy0 : sy - wy0 + sh, sx - wx0 : sx - wx0 + sw] = solid_b
+    tail = tail_r[wy0:wy1, wx0:wx1]
+    alpha_w, glare_w = alpha[wy0:wy1, wx0:wx1], glare[wy0:wy1, wx0:wx1]
+    gy0, gy1, gx0, gx1 = y0 + wy0, y0 + wy1, x0 + wx0, x0 + wx1  # window in frame px
     out2 = cv2.dilate(solid, _K5)
     out4 = cv2.dilate(solid, _K9)
     in2 = cv2.erode(solid, _K5)
     in4 = cv2.erode(solid, _K9)
-    lev = np.empty((h, w, 4), np.float32)
-    rings(alpha, out2, out4, in2, in4, glare, lev)
+    lev = np.empty((wy1 - wy0, wx1 - wx0, 4), np.float32)
+    rings(alpha_w, out2, out4, in2, in4, glare_w, lev)
     # local levels: mean over ~7 px along the outline (shadows and caustics vary slowly)
     lev = cv2.blur(lev, (7, 7))
     if area is None:
@@ -316,17 +341,24 @@ def measure_frame(
                       geo.fin_length_m, nose_offset_m, 0.0])  # fmt: skip
     nose_buf = np.empty((512, 3), np.float32)
     res = np.empty(21)
-    status = pose_core(alpha, solid, in2, out2, glare, lev, tail,
-                       X[y0:y1, x0:x1], Y[y0:y1, x0:x1], area[y0:y1, x0:x1], prior, geo_v,
-                       nose_buf, res)  # fmt: skip
+    status = pose_core(alpha_w, solid, in2, out2, glare_w, lev, tail,
+                       X[gy0:gy1, gx0:gx1], Y[gy0:gy1, gx0:gx1], area[gy0:gy1, gx0:gx1], prior,
+                       geo_v, nose_buf, res)  # fmt: skip
     if debug is not None:
         debug["res"] = res
-        lo = np.where(lev[..., 0] > 0.02, lev[..., 1] / np.maximum(lev[..., 0], 1e-6), 0.0)
-        hi = np.where(lev[..., 2] > 0.02, lev[..., 3] / np.maximum(lev[..., 2], 1e-6), 1.0)
+
+        def roi_sized(a: np.ndarray) -> np.ndarray:  # a window array placed in the ROI
+            out = np.zeros((h, w) + a.shape[2:], a.dtype)
+            out[wy0:wy1, wx0:wx1] = a
+            return out
+
+        lev_r, in2_r, out2_r = roi_sized(lev), roi_sized(in2), roi_sized(out2)
+        lo = np.where(lev_r[..., 0] > 0.02, lev_r[..., 1] / np.maximum(lev_r[..., 0], 1e-6), 0.0)
+        hi = np.where(lev_r[..., 2] > 0.02, lev_r[..., 3] / np.maximum(lev_r[..., 2], 1e-6), 1.0)
         soft = np.clip((alpha - lo) / np.maximum(hi - lo, 0.3), -0.5, 1.5)
-        soft = np.where(in2 > 0, 1.0, np.where(out2 > 0, soft, 0.0))
-        debug.update(roi=(x0, y0, x1, y1), alpha=alpha, fg=fg, glare=glare, solid=solid,
-                     soft=soft, a_out=lo, a_in=hi)  # fmt: skip
+        soft = np.where(in2_r > 0, 1.0, np.where(out2_r > 0, soft, 0.0))
+        debug.update(roi=(x0, y0, x1, y1), alpha=alpha, fg=fg, glare=glare,
+                     solid=roi_sized(solid), soft=soft, a_out=lo, a_in=hi)  # fmt: skip
     if status != 0:
         return None, "no_blob" if status == 1 else "no_head"
     cx, cy, ux, uy, tipx, tipy, skew, mass = (float(v) for v in res[:8])
@@ -334,18 +366,14 @@ def measure_frame(
     xmin, xmax, ymin, ymax = (float(v) for v in res[12:16])
     nose = nose_buf[:nn]
 
-    # contrast along d of the fully covered pixels, in robust floor sigmas
-    core = in2 > 0
-    if np.any(core):
-        bc = med[core]
-        den = (app.fish[None, :] - bc) @ app.d
-        p = alpha[core] * den
-        noise = 1.4826 * madd[core] + app.params[1]
-        contrast = float(np.mean(p / noise))
-    else:
-        contrast = float("nan")
-    washed = _washed_fraction(img, med, solid, X[y0:y1, x0:x1], Y[y0:y1, x0:x1],
-                              (cx, cy, ux, uy), geo.head_cut_m, sat_level)
+    # contrast along d of the fully covered pixels, in robust floor sigmas, and the
+    # washed-out part of the ring around the front of the head (one numba pass; see
+    # :func:`~pipeline.vision._kernels.contrast_washed` for why a saturated ring matters)
+    contrast, washed = contrast_washed(img[wy0:wy1, wx0:wx1], med[wy0:wy1, wx0:wx1],
+                                       madd[wy0:wy1, wx0:wx1], alpha_w, solid, in2, out4,
+                                       X[gy0:gy1, gx0:gx1], Y[gy0:gy1, gx0:gx1], app.fish, app.d,
+                                       float(app.params[1]), cx, cy, ux, uy,
+                                       -0.5 * geo.head_cut_m, float(sat_level))  # fmt: skip
     L, Wt = geo.tank_size_m
     wall = float(min(xmin, L - xmax, ymin, Wt - ymax))
     cpx = (x0 + float(cents[k, 0]), y0 + float(cents[k, 1]))
@@ -355,13 +383,13 @@ def measure_frame(
         # Made now, while the frame is in memory (one numba pass, ~0.4 ms at 1280x1024):
         # the compact pixels take a third of the memory of the crops they come from
         # (keeping the crops instead raised a trial's peak by ~110 MB).
-        px = _fit_pixels(img, alpha, lev, in2, out2, glare, Xr, Yr, Ar, (cx, cy),
+        px = _fit_pixels(img, alpha, lev, in2, out2, (wy0, wx0), glare, Xr, Yr, Ar, (cx, cy),
                          sat_level, rim_px=rim_px)  # fmt: skip
         return lambda: px
 
     cont = None
     if keep_contour and contour.size:
-        cont = contour.reshape(-1, 2) + np.array([x0, y0])
+        cont = contour.reshape(-1, 2) + np.array([x0 + sx, y0 + sy])
     return (
         Measurement(
             cx=cx, cy=cy, ux=ux, uy=uy, tipx=tipx, tipy=tipy,
@@ -380,8 +408,8 @@ def measure_frame(
 
 
 def _fit_pixels(img: np.ndarray, alpha: np.ndarray, lev: np.ndarray, in2: np.ndarray,
-                out2: np.ndarray, glare: np.ndarray, X: np.ndarray, Y: np.ndarray,
-                area: np.ndarray, centre: tuple[float, float], sat_level: float,
+                out2: np.ndarray, origin: tuple[int, int], glare: np.ndarray, X: np.ndarray,
+                Y: np.ndarray, area: np.ndarray, centre: tuple[float, float], sat_level: float,
                 radius_m: float = 0.23, rim_px: int = 1) -> FitPixels:  # fmt: skip
     """Soft coverage and visibility of the ROI pixels near the head (template fit).
 
@@ -390,14 +418,16 @@ def _fit_pixels(img: np.ndarray, alpha: np.ndarray, lev: np.ndarray, in2: np.nda
     out (every channel at least ``sat_level``: fish and floor look alike) or glare-like,
     grown by ``rim_px`` pixels (the hotspot's blurred rim is brightened too, less than
     the glare test's threshold, and biases the coverage).  The pixels' places in the ROI
-    grid are kept, for the censored fit's rim growth.
+    grid are kept, for the censored fit's rim growth.  ``lev``, ``in2`` and ``out2``
+    cover the blob's window only, placed at ``origin`` (row, column) of the ROI.
     """
     h, w = alpha.shape
     near = np.empty((h, w), np.uint8)
     soft_map = np.empty((h, w), np.float32)
     bad = np.empty((h, w), np.uint8)
-    fit_pixel_maps(img, alpha, lev, in2, out2, glare, X, Y, float(centre[0]), float(centre[1]),
-                   float(radius_m), float(sat_level), near, soft_map, bad)  # fmt: skip
+    fit_pixel_maps(img, alpha, lev, in2, out2, int(origin[0]), int(origin[1]), glare, X, Y,
+                   float(centre[0]), float(centre[1]), float(radius_m), float(sat_level), near,
+                   soft_map, bad)  # fmt: skip
     if rim_px > 0:
         bad = cv2.dilate(bad, cv2.getStructuringElement(cv2.MORPH_ELLIPSE,
                                                         (2 * rim_px + 1,) * 2))  # fmt: skip
@@ -409,35 +439,6 @@ def _fit_pixels(img: np.ndarray, alpha: np.ndarray, lev: np.ndarray, in2: np.nda
                      soft=soft_map[rows, cols], valid=bad[rows, cols] == 0,
                      rows=rows.astype(np.int16), cols=cols.astype(np.int16),
                      shape=(int(h), int(w)))  # fmt: skip
-
-
-def _washed_fraction(img: np.ndarray, med: np.ndarray, solid: np.ndarray, X: np.ndarray,
-                     Y: np.ndarray, pose: tuple[float, float, float, float], cut: float,
-                     sat_level: float) -> float:  # fmt: skip
-    """Fraction of the ring just outside the front of the head that is washed out.
-
-    A saturated specular hotspot makes the fish and the floor equally white: the part
-    of the robot under it is not seen, and the silhouette ends at the hotspot's edge
-    (the nose vanishes first as the robot swims in).  The ring (2-4 px outside the blob)
-    around the front half of the head window is then white where the body continues
-    under the glare.  A ring pixel is washed out when every channel is at least
-    ``sat_level`` in the frame and nearly so in the background median: a lasting
-    hotspot, not a passing caustic or glitter (glare that comes and goes is found by the
-    brightening test of the foreground kernel).
-    """
-    # only the ring's pixels are looked at (a reduction over the whole ROI would cost
-    # more than the rest of the pose)
-    ys, xs = np.nonzero(cv2.dilate(solid, _K9) - cv2.dilate(solid, _K3))
-    if ys.size == 0:
-        return 0.0
-    cx, cy, ux, uy = pose
-    front = (X[ys, xs] - cx) * ux + (Y[ys, xs] - cy) * uy >= -0.5 * cut
-    n = int(np.count_nonzero(front))
-    if n == 0:
-        return 0.0
-    ys, xs = ys[front], xs[front]
-    white = (img[ys, xs].min(axis=1) >= sat_level) & (med[ys, xs].min(axis=1) >= sat_level - 15.0)
-    return float(np.count_nonzero(white)) / n
 
 
 def _edge_crossing(s: np.ndarray, a: np.ndarray, bw: float) -> float:
