@@ -90,13 +90,16 @@ def _stats(fn, stack, valid, d, min_valid):
 def test_stack_stats_equals_insertion_sort_reference():
     rng = np.random.default_rng(1)
     for trial in range(30):
-        n_s = int(rng.integers(1, 20))
+        # 15 samples (the default) take the sorting network, others the rank sort
+        n_s = 15 if trial % 2 else int(rng.integers(1, 20))
         # narrow value ranges make many ties (a quiet floor); wide ones none
         span = int(rng.choice([3, 12, 256]))
         lo = int(rng.integers(0, 256 - span + 1))
         stack = rng.integers(lo, lo + span, (n_s, 9, 11, 3)).astype(np.uint8)
         valid = rng.choice(np.array([0, 1, 2], np.uint8), size=(n_s, 9, 11),
                            p=rng.dirichlet(np.ones(3)))  # fmt: skip
+        if trial % 4 == 1:
+            valid[:] = 2  # every sample free: all pixels have 15
         d = rng.normal(size=3)
         d = d / np.linalg.norm(d) if trial % 3 else np.zeros(3)
         min_valid = int(rng.integers(1, 8))
@@ -199,3 +202,154 @@ def test_grow_tail_equals_labelling_reference():
         np.testing.assert_array_equal(tail, ref)
         ys, xs = np.nonzero(ref)
         assert (y0, x0, y1, x1) == (ys.min(), xs.min(), ys.max() + 1, xs.max() + 1)
+
+
+# ---- reference: the former foreground kernel (every division computed) -------------------
+@njit(cache=True)
+def _ref_foreground(
+    img: np.ndarray,
+    bg: np.ndarray,
+    madc: np.ndarray,
+    madd: np.ndarray,
+    d: np.ndarray,
+    fish: np.ndarray,
+    params: np.ndarray,
+    alpha: np.ndarray,
+    fg: np.ndarray,
+    glare: np.ndarray,
+) -> int:
+    sig0, sig0d, t_any, t_d, a_bin = params[0], params[1], params[2], params[3], params[4]
+    shadow_min, shadow_spread, glare_tau = params[5], params[6], params[7]
+    glare_on = params[8] > 0.5
+    den_min = params[9]
+    veto_dark = params[10] > 0.5
+    h, w = img.shape[0], img.shape[1]
+    d0, d1, d2 = d[0], d[1], d[2]
+    f0, f1, f2 = fish[0], fish[1], fish[2]
+    have_d = (d0 * d0 + d1 * d1 + d2 * d2) > 0.25
+    count = 0
+    for y in range(h):
+        for x in range(w):
+            b0 = bg[y, x, 0]
+            b1 = bg[y, x, 1]
+            b2 = bg[y, x, 2]
+            i0 = np.float32(img[y, x, 0])
+            i1 = np.float32(img[y, x, 1])
+            i2 = np.float32(img[y, x, 2])
+            e0 = i0 - b0
+            e1 = i1 - b1
+            e2 = i2 - b2
+            level = 0
+            a = 0.0
+            unknown = False
+            if have_d:
+                p = e0 * d0 + e1 * d1 + e2 * d2
+                den = (f0 - b0) * d0 + (f1 - b1) * d1 + (f2 - b2) * d2
+                if den < den_min:
+                    # the floor here looks like the fish along d (a dark grid line under
+                    # a dark robot): alpha is undefined, not large
+                    unknown = True
+                    den = den_min
+                a = p / den
+                zd = p / (1.4826 * madd[y, x] + sig0d)
+                darker = e0 < 0 and e1 < 0 and e2 < 0
+                # a fish that brightens some channel (red, orange, yellow on blue) is
+                # never darker in all three: such pixels are shadows or dark caustics
+                if a > a_bin and not unknown and not (veto_dark and darker):
+                    if zd > t_d:
+                        level = 2
+            alpha[y, x] = a
+            z0 = abs(e0) / (1.4826 * madc[y, x, 0] + sig0)
+            z1 = abs(e1) / (1.4826 * madc[y, x, 1] + sig0)
+            z2 = abs(e2) / (1.4826 * madc[y, x, 2] + sig0)
+            z = max(z0, max(z1, z2))
+            is_glare = False
+            if z > 0.5 * t_any:
+                if glare_on and e0 > 0 and e1 > 0 and e2 > 0:
+                    # brighter in every channel: caustic or glare, never the fish (the
+                    # learned fish is not brighter than the floor in all channels)
+                    if z > t_any and min(e0, min(e1, e2)) > glare_tau:
+                        is_glare = True
+                elif level < 2:
+                    # shadow: the floor times one common factor r (least squares), with
+                    # residuals within the noise (a ratio test would be unstable in a
+                    # dark channel); r no lower than the deepest shadow
+                    shadow = False
+                    bb = b0 * b0 + b1 * b1 + b2 * b2
+                    if bb > 1.0:
+                        r = (i0 * b0 + i1 * b1 + i2 * b2) / bb
+                        if shadow_min <= r <= 1.05:
+                            s0 = 1.4826 * madc[y, x, 0] + sig0 + shadow_spread * b0
+                            s1 = 1.4826 * madc[y, x, 1] + sig0 + shadow_spread * b1
+                            s2 = 1.4826 * madc[y, x, 2] + sig0 + shadow_spread * b2
+                            q0 = (i0 - r * b0) / s0
+                            q1 = (i1 - r * b1) / s1
+                            q2 = (i2 - r * b2) / s2
+                            if q0 * q0 + q1 * q1 + q2 * q2 < 9.0:
+                                shadow = True
+                    if not shadow:
+                        level = max(level, 2 if z > t_any else 1)
+            fg[y, x] = level
+            glare[y, x] = 1 if is_glare else (2 if unknown else 0)
+            if level == 2:
+                count += 1
+    return count
+
+
+def test_foreground_equals_reference():
+    rng = np.random.default_rng(4)
+    for trial in range(40):
+        h, w = int(rng.integers(5, 40)), int(rng.integers(5, 40))
+        bg = rng.uniform(20, 230, (h, w, 3)).astype(np.float32)
+        madc = rng.choice([0.0, 0.5, 1.0, 3.0], (h, w, 3)).astype(np.float32)
+        madd = rng.choice([0.0, 0.5, 2.0], (h, w)).astype(np.float32)
+        # floor noise, shadows, glare and a fish-coloured patch
+        img = bg + rng.normal(0, rng.choice([0.5, 3.0, 10.0]), (h, w, 3))
+        img[: h // 3] *= rng.uniform(0.4, 1.0)
+        img[h // 2 :, : w // 2] += rng.uniform(0, 60)
+        fish = rng.uniform(0, 255, 3)
+        img[h // 3 : h // 2, w // 3 :] = fish + rng.normal(0, 5, 3)
+        img = np.clip(img, 0, 255).round().astype(np.uint8)
+        d = (fish - bg.reshape(-1, 3).mean(0)) if trial % 4 else np.zeros(3)
+        d = d / max(np.linalg.norm(d), 1e-12) if trial % 4 else d
+        params = np.array([float(rng.choice([0.5, 2.0])), 2.0, float(rng.choice([4.0, 5.0])), 4.0,
+                           0.5, 0.45, 0.04, 25.0, float(trial % 2), 3.0, float(trial % 3 == 0)])
+        outs = []
+        for fn in (_ref_foreground, K.foreground):
+            alpha = np.empty((h, w), np.float32)
+            fg = np.empty((h, w), np.uint8)
+            gl = np.empty((h, w), np.uint8)
+            n = fn(img, bg, madc, madd, d, fish, params, alpha, fg, gl)
+            outs.append((n, alpha, fg, gl))
+        assert outs[0][0] == outs[1][0]
+        for a, b in zip(outs[0][1:], outs[1][1:], strict=True):
+            np.testing.assert_array_equal(a, b)
+
+
+def test_background_blocks_equal_single_tiles():
+    """Tiles computed in blocks (one kernel call) equal tiles computed one at a time."""
+    from pipeline.vision.background import BackgroundModel
+
+    rng = np.random.default_rng(5)
+    samples = [rng.integers(90, 110, (70, 90, 3)).astype(np.uint8) for _ in range(15)]
+    lev = rng.integers(0, 3, (20, 25)).astype(np.uint8)
+
+    def model():
+        bg = BackgroundModel([s.copy() for s in samples], tile=16)
+        bg.set_direction(np.array([0.6, 0.6, 0.529]))
+        bg.exclude(3, 10, 5, 40, 30, level=0)
+        bg.exclude(4, 20, 20, 60, 50, level=1)
+        bg.exclude_levels(7, lev, (30, 12))
+        return bg
+
+    one = model()
+    for ty in range(one._done.shape[0]):
+        for tx in range(one._done.shape[1]):
+            one._compute_tiles(ty, ty + 1, tx, tx + 1)
+    blk = model()
+    blk.ensure(18, 3, 61, 40)  # part of the frame, then the rest (ragged missing tiles)
+    blk.ensure(0, 0, 90, 70)
+    assert blk._done.all()
+    for a, b in ((one.med, blk.med), (one.madc, blk.madc), (one.madd, blk.madd),
+                 (one.nvalid, blk.nvalid)):  # fmt: skip
+        np.testing.assert_array_equal(a, b)

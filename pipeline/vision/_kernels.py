@@ -115,6 +115,111 @@ def _rank_sort(src: np.ndarray, n: int, dst: np.ndarray) -> None:
 
 
 @njit(cache=True, nogil=True)
+def _sort15(src: np.ndarray, dst: np.ndarray) -> None:
+    """Sort 15 values (``src[:15]`` into ``dst[:15]``) with a fixed sorting network.
+
+    The tracker's default background has 15 samples, and a pixel away from the fish
+    uses all of them: this is the common case of :func:`stack_stats`.  The network is
+    Batcher's odd-even merge sort for 16 inputs without the comparators touching the
+    16th input (a +inf there would never move, so they are no-ops): 59 compare-exchange
+    steps, each a branch-free min / max on values held in registers -- 19 ns per sort
+    against 74 ns for :func:`_rank_sort` and 112 ns for insertion sort (measured on
+    noisy-floor values).  It was checked to sort all 2^15 0-1 inputs (0-1 principle).
+    The sorted values are the same as any sort's (a min / max network may order -0.0 and
+    0.0 differently, which changes no median or MAD value).
+    """
+    v0 = src[0]
+    v1 = src[1]
+    v2 = src[2]
+    v3 = src[3]
+    v4 = src[4]
+    v5 = src[5]
+    v6 = src[6]
+    v7 = src[7]
+    v8 = src[8]
+    v9 = src[9]
+    v10 = src[10]
+    v11 = src[11]
+    v12 = src[12]
+    v13 = src[13]
+    v14 = src[14]
+    v0, v1 = min(v0, v1), max(v0, v1)
+    v2, v3 = min(v2, v3), max(v2, v3)
+    v0, v2 = min(v0, v2), max(v0, v2)
+    v1, v3 = min(v1, v3), max(v1, v3)
+    v1, v2 = min(v1, v2), max(v1, v2)
+    v4, v5 = min(v4, v5), max(v4, v5)
+    v6, v7 = min(v6, v7), max(v6, v7)
+    v4, v6 = min(v4, v6), max(v4, v6)
+    v5, v7 = min(v5, v7), max(v5, v7)
+    v5, v6 = min(v5, v6), max(v5, v6)
+    v0, v4 = min(v0, v4), max(v0, v4)
+    v2, v6 = min(v2, v6), max(v2, v6)
+    v2, v4 = min(v2, v4), max(v2, v4)
+    v1, v5 = min(v1, v5), max(v1, v5)
+    v3, v7 = min(v3, v7), max(v3, v7)
+    v3, v5 = min(v3, v5), max(v3, v5)
+    v1, v2 = min(v1, v2), max(v1, v2)
+    v3, v4 = min(v3, v4), max(v3, v4)
+    v5, v6 = min(v5, v6), max(v5, v6)
+    v8, v9 = min(v8, v9), max(v8, v9)
+    v10, v11 = min(v10, v11), max(v10, v11)
+    v8, v10 = min(v8, v10), max(v8, v10)
+    v9, v11 = min(v9, v11), max(v9, v11)
+    v9, v10 = min(v9, v10), max(v9, v10)
+    v12, v13 = min(v12, v13), max(v12, v13)
+    v12, v14 = min(v12, v14), max(v12, v14)
+    v13, v14 = min(v13, v14), max(v13, v14)
+    v8, v12 = min(v8, v12), max(v8, v12)
+    v10, v14 = min(v10, v14), max(v10, v14)
+    v10, v12 = min(v10, v12), max(v10, v12)
+    v9, v13 = min(v9, v13), max(v9, v13)
+    v11, v13 = min(v11, v13), max(v11, v13)
+    v9, v10 = min(v9, v10), max(v9, v10)
+    v11, v12 = min(v11, v12), max(v11, v12)
+    v13, v14 = min(v13, v14), max(v13, v14)
+    v0, v8 = min(v0, v8), max(v0, v8)
+    v4, v12 = min(v4, v12), max(v4, v12)
+    v4, v8 = min(v4, v8), max(v4, v8)
+    v2, v10 = min(v2, v10), max(v2, v10)
+    v6, v14 = min(v6, v14), max(v6, v14)
+    v6, v10 = min(v6, v10), max(v6, v10)
+    v2, v4 = min(v2, v4), max(v2, v4)
+    v6, v8 = min(v6, v8), max(v6, v8)
+    v10, v12 = min(v10, v12), max(v10, v12)
+    v1, v9 = min(v1, v9), max(v1, v9)
+    v5, v13 = min(v5, v13), max(v5, v13)
+    v5, v9 = min(v5, v9), max(v5, v9)
+    v3, v11 = min(v3, v11), max(v3, v11)
+    v7, v11 = min(v7, v11), max(v7, v11)
+    v3, v5 = min(v3, v5), max(v3, v5)
+    v7, v9 = min(v7, v9), max(v7, v9)
+    v11, v13 = min(v11, v13), max(v11, v13)
+    v1, v2 = min(v1, v2), max(v1, v2)
+    v3, v4 = min(v3, v4), max(v3, v4)
+    v5, v6 = min(v5, v6), max(v5, v6)
+    v7, v8 = min(v7, v8), max(v7, v8)
+    v9, v10 = min(v9, v10), max(v9, v10)
+    v11, v12 = min(v11, v12), max(v11, v12)
+    v13, v14 = min(v13, v14), max(v13, v14)
+    dst[0] = v0
+    dst[1] = v1
+    dst[2] = v2
+    dst[3] = v3
+    dst[4] = v4
+    dst[5] = v5
+    dst[6] = v6
+    dst[7] = v7
+    dst[8] = v8
+    dst[9] = v9
+    dst[10] = v10
+    dst[11] = v11
+    dst[12] = v12
+    dst[13] = v13
+    dst[14] = v14
+
+
+@njit(cache=True, nogil=True)
 def _median_of_sorted(buf: np.ndarray, n: int) -> float:
     if n % 2 == 1:
         return buf[n // 2]
@@ -235,13 +340,19 @@ def stack_stats(
             for c in range(3):
                 for k in range(n):
                     raw[k] = stack[idx[k], y, x, c]
-                _rank_sort(raw, n, buf)
+                if n == 15:
+                    _sort15(raw, buf)
+                else:
+                    _rank_sort(raw, n, buf)
                 med = _median_of_sorted(buf, n)
                 out_med[y, x, c] = med
                 out_madc[y, x, c] = _mad_of_sorted(buf, n, med)
                 for k in range(n):
                     proj[k] += (raw[k] - med) * d[c]
-            _rank_sort(proj, n, buf)
+            if n == 15:
+                _sort15(proj, buf)
+            else:
+                _rank_sort(proj, n, buf)
             pm = _median_of_sorted(buf, n)
             out_madd[y, x] = _mad_of_sorted(buf, n, pm)
 
@@ -319,6 +430,7 @@ def foreground(
     d0, d1, d2 = d[0], d[1], d[2]
     f0, f1, f2 = fish[0], fish[1], fish[2]
     have_d = (d0 * d0 + d1 * d1 + d2 * d2) > 0.25
+    half_any_lo = 0.5 * t_any * (1.0 - 1e-9)
     count = 0
     for y in range(h):
         for x in range(w):
@@ -343,18 +455,26 @@ def foreground(
                     unknown = True
                     den = den_min
                 a = p / den
-                zd = p / (1.4826 * madd[y, x] + sig0d)
                 darker = e0 < 0 and e1 < 0 and e2 < 0
                 # a fish that brightens some channel (red, orange, yellow on blue) is
                 # never darker in all three: such pixels are shadows or dark caustics
                 if a > a_bin and not unknown and not (veto_dark and darker):
-                    if zd > t_d:
+                    # (the score along d is needed only here: divided only here)
+                    if p / (1.4826 * madd[y, x] + sig0d) > t_d:
                         level = 2
             alpha[y, x] = a
-            z0 = abs(e0) / (1.4826 * madc[y, x, 0] + sig0)
-            z1 = abs(e1) / (1.4826 * madc[y, x, 1] + sig0)
-            z2 = abs(e2) / (1.4826 * madc[y, x, 2] + sig0)
-            z = max(z0, max(z1, z2))
+            # any-channel score z = max_c |e_c| / n_c.  Most pixels are floor, far below
+            # half the threshold: a test by multiplication with a relative margin of
+            # 1e-9 (rounding is ~1e-16) proves z <= t_any / 2 without the three
+            # divisions (they were most of this kernel's time); otherwise z is computed
+            # exactly as before, so the classification is unchanged.
+            n0 = 1.4826 * madc[y, x, 0] + sig0
+            n1 = 1.4826 * madc[y, x, 1] + sig0
+            n2 = 1.4826 * madc[y, x, 2] + sig0
+            ae0, ae1, ae2 = abs(e0), abs(e1), abs(e2)
+            z = 0.0
+            if ae0 > half_any_lo * n0 or ae1 > half_any_lo * n1 or ae2 > half_any_lo * n2:
+                z = max(ae0 / n0, max(ae1 / n1, ae2 / n2))
             is_glare = False
             if z > 0.5 * t_any:
                 if glare_on and e0 > 0 and e1 > 0 and e2 > 0:
@@ -611,6 +731,49 @@ def _axis(sxx: float, syy: float, sxy: float) -> tuple[float, float]:
     return np.cos(ang), np.sin(ang)
 
 
+@njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
+def _window_moments(
+    xs: np.ndarray,
+    ys: np.ndarray,
+    aw: np.ndarray,
+    cx: float,
+    cy: float,
+    ux: float,
+    uy: float,
+    cut: float,
+    ramp: float,
+) -> tuple[float, float, float, float, float, float]:
+    """Raw moments (about the local origin) of the head window's soft weights.
+
+    A pixel at ``s = (x - c) . u`` along the axis has weight
+    ``aw * clip((s + cut) / ramp + 0.5, 0, 1)``: the window is the mass in front of a cut
+    ``cut`` behind the centroid, with a linear ramp one pixel wide (so the fixed point is
+    smooth in c and u).  Returns ``(m, sum w x, sum w y, sum w x^2, sum w y^2, sum w x y)``.
+
+    The fixed-point iteration of :func:`pose_core` calls this up to ~10 times per frame
+    over all the blob's pixels: it was most of that kernel's time.  ``reassoc`` lets
+    LLVM split the six sums into SIMD lanes (4-8x fewer instructions); the sums then
+    differ from the sequential ones in the last bits only (~1e-16 relative, far below
+    the 2e-7 m convergence tolerance of the iteration).
+    """
+    mw = 0.0
+    sx = 0.0
+    sy = 0.0
+    sxx = 0.0
+    syy = 0.0
+    sxy = 0.0
+    for i in range(xs.size):
+        s = (xs[i] - cx) * ux + (ys[i] - cy) * uy
+        wt = aw[i] * min(max((s + cut) / ramp + 0.5, 0.0), 1.0)
+        mw += wt
+        sx += wt * xs[i]
+        sy += wt * ys[i]
+        sxx += wt * xs[i] * xs[i]
+        syy += wt * ys[i] * ys[i]
+        sxy += wt * xs[i] * ys[i]
+    return mw, sx, sy, sxx, syy, sxy
+
+
 @njit(cache=True, nogil=True)
 def pose_core(
     alpha: np.ndarray,
@@ -757,21 +920,7 @@ def pose_core(
     for it in range(1, 40):  # noqa: B007 - the count is reported
         # one pass: raw moments about the local origin (coordinates < 1 m: float64 is
         # ample for the centred second moments)
-        mw = 0.0
-        sx = 0.0
-        sy = 0.0
-        sxx = 0.0
-        syy = 0.0
-        sxy = 0.0
-        for i in range(n):
-            s = (xs[i] - cx) * ux + (ys[i] - cy) * uy
-            wt = aw[i] * min(max((s + cut) / ramp + 0.5, 0.0), 1.0)
-            mw += wt
-            sx += wt * xs[i]
-            sy += wt * ys[i]
-            sxx += wt * xs[i] * xs[i]
-            syy += wt * ys[i] * ys[i]
-            sxy += wt * xs[i] * ys[i]
+        mw, sx, sy, sxx, syy, sxy = _window_moments(xs, ys, aw, cx, cy, ux, uy, cut, ramp)
         if mw <= 0:
             return 2
         ncx = sx / mw

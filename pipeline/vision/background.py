@@ -161,17 +161,24 @@ class BackgroundModel:
                     np.minimum(sub, lev[iy0 - ey0 : iy1 - ey0, ix0 - ex0 : ix1 - ex0], out=sub)
         return valid
 
-    def _compute_tile(self, ty: int, tx: int) -> None:
+    def _compute_tiles(self, ty0: int, ty1: int, tx0: int, tx1: int) -> None:
+        """Statistics of the block of tiles [ty0, ty1) x [tx0, tx1) in one kernel call.
+
+        Every pixel's statistics depend on its own samples only, so a block gives the
+        same values as its tiles one by one; one call per block saves the per-call
+        stacking, validity masks and dispatch (~80 us per 16x16 tile, a third of its
+        cost when the tracker asked for tiles one at a time).
+        """
         t = self.tile
-        y0, x0 = ty * t, tx * t
-        y1, x1 = min(self.H, y0 + t), min(self.W, x0 + t)
+        y0, x0 = ty0 * t, tx0 * t
+        y1, x1 = min(self.H, ty1 * t), min(self.W, tx1 * t)
         stack = np.stack([s[y0:y1, x0:x1] for s in self.samples])
         stack_stats(
             stack, self._valid_stack(x0, y0, x1, y1), self.d, self.min_valid,
             self.med[y0:y1, x0:x1], self.madc[y0:y1, x0:x1],
             self.madd[y0:y1, x0:x1], self.nvalid[y0:y1, x0:x1],
         )  # fmt: skip
-        self._done[ty, tx] = True
+        self._done[ty0:ty1, tx0:tx1] = True
 
     def valid_mask(self, k: int) -> np.ndarray:
         """Full validity map (H, W) of sample ``k`` (2 free, 1 near the fish, 0 fish)."""
@@ -189,8 +196,22 @@ class BackgroundModel:
         block = self._done[ty0:ty1, tx0:tx1]
         if block.all():
             return
-        for ty, tx in zip(*np.nonzero(~block), strict=True):
-            self._compute_tile(ty0 + int(ty), tx0 + int(tx))
+        # cover the missing tiles with few rectangles (greedy: from the first missing
+        # tile in raster order, as wide as the run of missing tiles, then as tall as the
+        # rows below are missing over that width); the fish entering new floor typically
+        # asks for a row or a column of tiles at once
+        todo = ~block
+        for ty, tx in zip(*np.nonzero(todo), strict=True):
+            if not todo[ty, tx]:
+                continue
+            tx_end = tx + 1
+            while tx_end < todo.shape[1] and todo[ty, tx_end]:
+                tx_end += 1
+            ty_end = ty + 1
+            while ty_end < todo.shape[0] and todo[ty_end, tx:tx_end].all():
+                ty_end += 1
+            todo[ty:ty_end, tx:tx_end] = False
+            self._compute_tiles(ty0 + ty, ty0 + ty_end, tx0 + tx, tx0 + tx_end)
 
     def region(
         self, x0: int, y0: int, x1: int, y1: int
