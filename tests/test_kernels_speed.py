@@ -353,3 +353,30 @@ def test_background_blocks_equal_single_tiles():
     for a, b in ((one.med, blk.med), (one.madc, blk.madc), (one.madd, blk.madd),
                  (one.nvalid, blk.nvalid)):  # fmt: skip
         np.testing.assert_array_equal(a, b)
+
+
+def test_median_equals_numpy():
+    from pipeline.vision.pose import _median
+
+    rng = np.random.default_rng(7)
+    for n in list(range(1, 12)) + [999, 1000, 9001, 9002]:
+        for dt in (np.float32, np.float64):
+            a = rng.uniform(1e-5, 2e-5, n).astype(dt)
+            if n > 4:
+                a[: n // 3] = a[0]  # ties
+            assert _median(a) == float(np.median(a))
+
+
+def test_gather_near_equals_fancy_indexing():
+    rng = np.random.default_rng(8)
+    h, w = 23, 31
+    near = (rng.random((h, w)) < 0.6).astype(np.uint8)
+    bad = (rng.random((h, w)) < 0.2).astype(np.uint8)
+    soft, X, Y, A = (rng.random((h, w)).astype(np.float32) for _ in range(4))
+    x, y, a, s, v, r, c = K.gather_near(near, soft, bad, X, Y, A, int(near.sum()))
+    rows, cols = np.nonzero(near)
+    for got, ref in ((x, X[rows, cols]), (y, Y[rows, cols]), (a, A[rows, cols]),
+                     (s, soft[rows, cols]), (v, bad[rows, cols] == 0),
+                     (r, rows.astype(np.int16)), (c, cols.astype(np.int16))):  # fmt: skip
+        assert got.dtype == ref.dtype
+        np.testing.assert_array_equal(got, ref)

@@ -94,6 +94,62 @@ def fit_pixel_maps(
 
 
 @njit(cache=True, nogil=True)
+def gather_near(
+    near: np.ndarray,
+    soft: np.ndarray,
+    bad: np.ndarray,
+    X: np.ndarray,
+    Y: np.ndarray,
+    area: np.ndarray,
+    n: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The pixels of ``near`` as flat arrays, in raster order (one pass).
+
+    Replaces ``rows, cols = np.nonzero(near)`` and seven fancy-indexing gathers (with
+    their dtype conversions) of the head-template pixels: ~0.2 ms per kept frame at
+    1280x1024, where the disk covers most of the ROI.
+
+    Parameters
+    ----------
+    near, bad : (h, w) uint8
+        the pixels to take; not visible (grown glare / washed out).
+    soft : (h, w) float32
+        soft coverage.
+    X, Y, area : (h, w) float32
+        world coordinates and world area of the pixels.
+    n : int
+        number of nonzero pixels of ``near``.
+
+    Returns
+    -------
+    (x, y, a, soft, valid, rows, cols)
+        float32 x, y, area, soft coverage; bool ``bad == 0``; int16 row and column.
+    """
+    h, w = near.shape
+    xo = np.empty(n, np.float32)
+    yo = np.empty(n, np.float32)
+    ao = np.empty(n, np.float32)
+    so = np.empty(n, np.float32)
+    vo = np.empty(n, np.bool_)
+    ro = np.empty(n, np.int16)
+    co = np.empty(n, np.int16)
+    k = 0
+    for y in range(h):
+        for x in range(w):
+            if near[y, x] == 0:
+                continue
+            xo[k] = X[y, x]
+            yo[k] = Y[y, x]
+            ao[k] = area[y, x]
+            so[k] = soft[y, x]
+            vo[k] = bad[y, x] == 0
+            ro[k] = y
+            co[k] = x
+            k += 1
+    return xo, yo, ao, so, vo, ro, co
+
+
+@njit(cache=True, nogil=True)
 def _rank_sort(src: np.ndarray, n: int, dst: np.ndarray) -> None:
     """Stable sort of ``src[:n]`` into ``dst[:n]`` by counting ranks.
 
@@ -1119,6 +1175,7 @@ def warm_up() -> None:
         fit_pixel_maps(crop, f1, lev, u1, u1, 0, 0, u1, big1f[:4, :4], big1f[:4, :4], 0.0, 0.0,
                        1.0, 235.0, u1.copy(), f1.copy(), u1.copy())  # fmt: skip
     grow_tail(u1, ones, 0, 0, np.empty((4, 4), np.uint8))
+    gather_near(ones, f1, u1, big1f[:4, :4], big1f[:4, :4], big1f[:4, :4], 16)
     # the head-template fit's kernels (pipeline.vision.template), with the tracker's
     # float32 pixel arrays
     from pipeline.vision.template import FitPixels, HeadTemplate

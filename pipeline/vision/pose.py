@@ -48,6 +48,7 @@ from pipeline.vision._kernels import (
     contrast_washed,
     fit_pixel_maps,
     foreground,
+    gather_near,
     grow_tail,
     pose_core,
     rings,
@@ -407,6 +408,21 @@ def measure_frame(
     )
 
 
+def _median(a: np.ndarray) -> float:
+    """``float(np.median(a))`` of a non-empty float array without NaN, at a third of the cost.
+
+    The same partition and the same arithmetic (an even count: the two middle values
+    added and halved in ``a``'s dtype, as ``np.mean`` does), without ``np.median``'s
+    generic-axis and NaN-check overhead (~50 us per call on ~9000 pixel areas).
+    """
+    n = a.size
+    k = n // 2
+    if n % 2:
+        return float(np.partition(a, k)[k])
+    part = np.partition(a, (k - 1, k))
+    return float((part[k - 1] + part[k]) / 2)
+
+
 def _fit_pixels(img: np.ndarray, alpha: np.ndarray, lev: np.ndarray, in2: np.ndarray,
                 out2: np.ndarray, origin: tuple[int, int], glare: np.ndarray, X: np.ndarray,
                 Y: np.ndarray, area: np.ndarray, centre: tuple[float, float], sat_level: float,
@@ -425,19 +441,16 @@ def _fit_pixels(img: np.ndarray, alpha: np.ndarray, lev: np.ndarray, in2: np.nda
     near = np.empty((h, w), np.uint8)
     soft_map = np.empty((h, w), np.float32)
     bad = np.empty((h, w), np.uint8)
-    fit_pixel_maps(img, alpha, lev, in2, out2, int(origin[0]), int(origin[1]), glare, X, Y,
-                   float(centre[0]), float(centre[1]), float(radius_m), float(sat_level), near,
-                   soft_map, bad)  # fmt: skip
+    n = fit_pixel_maps(img, alpha, lev, in2, out2, int(origin[0]), int(origin[1]), glare, X, Y,
+                       float(centre[0]), float(centre[1]), float(radius_m), float(sat_level),
+                       near, soft_map, bad)  # fmt: skip
     if rim_px > 0:
         bad = cv2.dilate(bad, cv2.getStructuringElement(cv2.MORPH_ELLIPSE,
                                                         (2 * rim_px + 1,) * 2))  # fmt: skip
-    rows, cols = np.nonzero(near)
-    a = area[rows, cols]
     # float32 storage: frames of a long glare stretch wait for the fit until the end
-    return FitPixels(x=X[rows, cols].astype(np.float32), y=Y[rows, cols].astype(np.float32),
-                     w=(a / max(float(np.median(a)) if a.size else 1.0, 1e-12)).astype(np.float32),
-                     soft=soft_map[rows, cols], valid=bad[rows, cols] == 0,
-                     rows=rows.astype(np.int16), cols=cols.astype(np.int16),
+    x, y, a, soft, valid, rows, cols = gather_near(near, soft_map, bad, X, Y, area, n)
+    wt = (a / max(_median(a) if a.size else 1.0, 1e-12)).astype(np.float32)
+    return FitPixels(x=x, y=y, w=wt, soft=soft, valid=valid, rows=rows, cols=cols,
                      shape=(int(h), int(w)))  # fmt: skip
 
 
