@@ -380,3 +380,27 @@ def test_gather_near_equals_fancy_indexing():
                      (r, rows.astype(np.int16)), (c, cols.astype(np.int16))):  # fmt: skip
         assert got.dtype == ref.dtype
         np.testing.assert_array_equal(got, ref)
+
+
+def test_pick_blob_equals_numpy_selection():
+    rng = np.random.default_rng(9)
+    for trial in range(300):
+        n = int(rng.integers(1, 8))
+        stats = np.zeros((n, 5), np.int32)
+        stats[:, 4] = rng.integers(1, 60, n) if trial % 2 else rng.choice([10, 20], n)  # ties
+        cents = rng.integers(0, 30, (n, 2)).astype(float)  # integer centroids: tied scores
+        min_area = float(rng.choice([5.0, 15.0, 30.0]))
+        use_prior = bool(trial % 3)
+        px, py = float(rng.integers(0, 30)), float(rng.integers(0, 30))
+        areas = stats[1:, 4].astype(float)
+        big = np.flatnonzero(areas >= min_area) + 1
+        k, n_big = K.pick_blob(stats, cents, min_area, use_prior, px, py)
+        assert n_big == big.size
+        if big.size == 0:
+            continue
+        if use_prior:
+            dist = np.hypot(cents[big, 0] - px, cents[big, 1] - py)
+            ref = int(big[np.argmin(dist - 0.5 * np.sqrt(areas[big - 1]))])
+        else:
+            ref = int(big[np.argmax(areas[big - 1])])
+        assert k == ref

@@ -9,6 +9,8 @@ region of interest instead of a dozen numpy temporaries.  All kernels release th
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numba import njit
 
@@ -562,6 +564,51 @@ def foreground(
             if level == 2:
                 count += 1
     return count
+
+
+@njit(cache=True, nogil=True)
+def pick_blob(
+    stats: np.ndarray, cents: np.ndarray, min_area: float, use_prior: bool, px: float, py: float
+) -> tuple[int, int]:
+    """The fish's component among the labelled blobs of a ROI.
+
+    Among the components (labels >= 1) of at least ``min_area`` pixels: with a
+    prediction ``(px, py)``, the one with the lowest ``distance - 0.5 sqrt(area)``
+    (nearest, but never a speck when a fish-sized blob is near); without, the largest;
+    the first such label on ties.  The same values and tie-breaking as the numpy
+    expressions it replaces (a dozen small-array operations, ~35 us per frame).
+
+    Parameters
+    ----------
+    stats, cents
+        ``cv2.connectedComponentsWithStats`` statistics and centroids.
+    min_area : float
+        smallest area considered.
+    use_prior : bool
+        whether ``(px, py)`` (ROI px) is a prediction.
+
+    Returns
+    -------
+    (k, n_big) : (int, int)
+        the chosen label (0 when none) and the number of components considered.
+    """
+    k = 0
+    n_big = 0
+    best = np.inf
+    for i in range(1, stats.shape[0]):
+        a = float(stats[i, 4])
+        if not a >= min_area:
+            continue
+        n_big += 1
+        if use_prior:
+            score = math.hypot(cents[i, 0] - px, cents[i, 1] - py) - 0.5 * math.sqrt(a)
+            if k == 0 or score < best:
+                best = score
+                k = i
+        elif k == 0 or a > best:
+            best = a
+            k = i
+    return k, n_big
 
 
 @njit(cache=True, nogil=True)
@@ -1176,6 +1223,7 @@ def warm_up() -> None:
                        1.0, 235.0, u1.copy(), f1.copy(), u1.copy())  # fmt: skip
     grow_tail(u1, ones, 0, 0, np.empty((4, 4), np.uint8))
     gather_near(ones, f1, u1, big1f[:4, :4], big1f[:4, :4], big1f[:4, :4], 16)
+    pick_blob(np.ones((3, 5), np.int32), np.ones((3, 2)), 1.0, True, 0.0, 0.0)
     # the head-template fit's kernels (pipeline.vision.template), with the tracker's
     # float32 pixel arrays
     from pipeline.vision.template import FitPixels, HeadTemplate

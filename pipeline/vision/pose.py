@@ -50,6 +50,7 @@ from pipeline.vision._kernels import (
     foreground,
     gather_near,
     grow_tail,
+    pick_blob,
     pose_core,
     rings,
 )
@@ -275,21 +276,17 @@ def measure_frame(
     # bridge 1-px gaps (thin peduncle, compression noise) before labelling
     fgc = cv2.morphologyEx((fg == 2).astype(np.uint8), cv2.MORPH_CLOSE, _K3)
     n_lab, lab, stats, cents = cv2.connectedComponentsWithStats(fgc, connectivity=8)
-    areas = stats[1:, cv2.CC_STAT_AREA].astype(float)
-    big = np.flatnonzero(areas >= min_area) + 1
-    if big.size == 0:
+    # the blob: among those of at least min_area, the nearest to the prediction (but
+    # never a speck when a fish-sized blob is near), else the largest
+    use_prior = prior_px is not None
+    px, py = (prior_px[0] - x0, prior_px[1] - y0) if use_prior else (0.0, 0.0)
+    k, n_big = pick_blob(stats, cents, float(min_area), use_prior, float(px), float(py))
+    if n_big == 0:
         return None, "no_blob"
-    if prior_px is not None:
-        px = np.array([prior_px[0] - x0, prior_px[1] - y0])
-        dist = np.hypot(cents[big, 0] - px[0], cents[big, 1] - px[1])
-        # nearest to the prediction, but never a speck when a fish-sized blob is near
-        score = dist - 0.5 * np.sqrt(areas[big - 1])
-        k = int(big[np.argmin(score)])
-    else:
-        k = int(big[np.argmax(areas[big - 1])])
     if ref_area_px and n_lab > 2:
         # pieces of any size: one cut by the ROI's edge is small, and once joined the
         # blob touches the edge, so the ROI is grown and the whole fish seen
+        areas = stats[1:, cv2.CC_STAT_AREA].astype(float)
         pieces = np.flatnonzero(areas >= max(8.0, 0.01 * ref_area_px)) + 1
         reach = int(np.clip(round(0.025 / geo.mpp), 3, 15))
         k = _merge_split(lab, stats, cents, pieces, k, ref_area_px, reach)
@@ -394,7 +391,7 @@ def measure_frame(
     return (
         Measurement(
             cx=cx, cy=cy, ux=ux, uy=uy, tipx=tipx, tipy=tipy,
-            area_px=float(stats[k, cv2.CC_STAT_AREA]), area_m2=mass, n_blobs=int(big.size),
+            area_px=float(stats[k, cv2.CC_STAT_AREA]), area_m2=mass, n_blobs=n_big,
             contrast=contrast, glare_frac=n_band_glare / max(n_band, 1), skew=skew,
             touches_frame=bool(touches_frame), wall_dist=wall,
             bbox=(x0 + int(sx), y0 + int(sy), x0 + int(sx + sw), y0 + int(sy + sh)),
