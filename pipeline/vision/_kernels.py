@@ -278,6 +278,21 @@ def _sort15(src: np.ndarray, dst: np.ndarray) -> None:
 
 
 @njit(cache=True, nogil=True)
+def _mad15(buf: np.ndarray, med: float, dev: np.ndarray, dsort: np.ndarray) -> float:
+    """MAD of 15 sorted values with median ``med``: the 8th smallest ``|v - med|``.
+
+    The same value as :func:`_mad_of_sorted` (the same differences, computed in float64,
+    and for an odd count the middle one: ``0.5 (v + v) = v`` exactly), but branch-free:
+    the deviations go through the sorting network instead of the two-pointer walk, whose
+    comparisons mispredict on noisy samples.
+    """
+    for i in range(15):
+        dev[i] = abs(buf[i] - med)
+    _sort15(dev, dsort)
+    return dsort[7]
+
+
+@njit(cache=True, nogil=True)
 def _median_of_sorted(buf: np.ndarray, n: int) -> float:
     if n % 2 == 1:
         return buf[n // 2]
@@ -358,6 +373,8 @@ def stack_stats(
     buf = np.empty(N, np.float32)  # ... sorted
     idx = np.empty(N, np.int64)
     proj = np.empty(N, np.float32)
+    dev = np.empty(15, np.float64)
+    dsort = np.empty(15, np.float64)
     for y in range(h):
         for x in range(w):
             # samples in order of preference: free (2), near the fish (1), fish (0)
@@ -400,19 +417,22 @@ def stack_stats(
                     raw[k] = stack[idx[k], y, x, c]
                 if n == 15:
                     _sort15(raw, buf)
+                    med = np.float64(buf[7])
+                    out_madc[y, x, c] = _mad15(buf, med, dev, dsort)
                 else:
                     _rank_sort(raw, n, buf)
-                med = _median_of_sorted(buf, n)
+                    med = _median_of_sorted(buf, n)
+                    out_madc[y, x, c] = _mad_of_sorted(buf, n, med)
                 out_med[y, x, c] = med
-                out_madc[y, x, c] = _mad_of_sorted(buf, n, med)
                 for k in range(n):
                     proj[k] += (raw[k] - med) * d[c]
             if n == 15:
                 _sort15(proj, buf)
+                out_madd[y, x] = _mad15(buf, np.float64(buf[7]), dev, dsort)
             else:
                 _rank_sort(proj, n, buf)
-            pm = _median_of_sorted(buf, n)
-            out_madd[y, x] = _mad_of_sorted(buf, n, pm)
+                pm = _median_of_sorted(buf, n)
+                out_madd[y, x] = _mad_of_sorted(buf, n, pm)
 
 
 @njit(cache=True, nogil=True)
