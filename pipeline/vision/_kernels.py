@@ -872,6 +872,15 @@ def contrast_washed(
     return contrast, washed
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _dist(dx: float, dy: float) -> float:
+    # sqrt(dx^2 + dy^2) for the per-pixel distance tests of the fin-tip search: libm's
+    # hypot (overflow-safe, ~40 cycles) cost more than the rest of those loops; the
+    # distances here are < 1 m, and the two differ by at most an ulp (1e-16 m), which
+    # moves a pixel across a threshold only when it lies that close to it
+    return math.sqrt(dx * dx + dy * dy)
+
+
 @njit(cache=True, nogil=True)
 def _axis(sxx: float, syy: float, sxy: float) -> tuple[float, float]:
     ang = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
@@ -1130,7 +1139,7 @@ def pose_core(
     nj = 0
     for i in range(n):
         if tl[i] and (xs[i] - j1x) * ux + (ys[i] - j1y) * uy < 0.02:
-            r = np.hypot(xs[i] - j1x, ys[i] - j1y)
+            r = _dist(xs[i] - j1x, ys[i] - j1y)
             if abs(r - Lmid) < band_w:
                 j3x += xs[i]
                 j3y += ys[i]
@@ -1147,8 +1156,8 @@ def pose_core(
         fw = 0.0
         for i in range(n):
             if tl[i] and (xs[i] - j1x) * ux + (ys[i] - j1y) * uy < 0.02:
-                far_j3 = np.hypot(xs[i] - j3x, ys[i] - j3y) > 0.03
-                if far_j3 and np.hypot(xs[i] - j1x, ys[i] - j1y) > r3:
+                far_j3 = _dist(xs[i] - j3x, ys[i] - j3y) > 0.03
+                if far_j3 and _dist(xs[i] - j1x, ys[i] - j1y) > r3:
                     wt = 1.0
                     fx += wt * xs[i]
                     fy += wt * ys[i]
@@ -1175,7 +1184,7 @@ def pose_core(
             if gband[i]:
                 n_band_glare += 1
         elif (xs[i] - j1x) * ux + (ys[i] - j1y) * uy < 0.02:
-            if np.hypot(xs[i] - j1x, ys[i] - j1y) > Lmid - 0.02:
+            if _dist(xs[i] - j1x, ys[i] - j1y) > Lmid - 0.02:
                 n_tail += 1
                 if gband[i]:
                     n_tail_glare += 1
