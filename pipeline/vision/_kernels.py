@@ -277,6 +277,89 @@ def _sort15(src: np.ndarray, dst: np.ndarray) -> None:
     dst[14] = v14
 
 
+#: the comparators of :func:`_sort15`, for the pixel-parallel version in :func:`_batch15`
+_NET15 = np.array(
+    [
+        (0, 1), (2, 3), (0, 2), (1, 3), (1, 2), (4, 5), (6, 7), (4, 6), (5, 7), (5, 6), (0, 4),
+        (2, 6), (2, 4), (1, 5), (3, 7), (3, 5), (1, 2), (3, 4), (5, 6), (8, 9), (10, 11), (8, 10),
+        (9, 11), (9, 10), (12, 13), (12, 14), (13, 14), (8, 12), (10, 14), (10, 12), (9, 13),
+        (11, 13), (9, 10), (11, 12), (13, 14), (0, 8), (4, 12), (4, 8), (2, 10), (6, 14), (6, 10),
+        (2, 4), (6, 8), (10, 12), (1, 9), (5, 13), (5, 9), (3, 11), (7, 11), (3, 5), (7, 9),
+        (11, 13), (1, 2), (3, 4), (5, 6), (7, 8), (9, 10), (11, 12), (13, 14),
+    ],
+    np.int64,
+)
+
+
+@njit(cache=True, nogil=True)
+def _net_rows(V: np.ndarray, P: int) -> None:
+    # the sorting network applied to the columns of V[:15, :P] at once: each
+    # compare-exchange is a min / max of two rows, a loop over pixels that LLVM turns
+    # into SIMD instructions (16 float32 or 8 float64 pixels per instruction)
+    for t in range(_NET15.shape[0]):
+        i = _NET15[t, 0]
+        j = _NET15[t, 1]
+        for q in range(P):
+            a = V[i, q]
+            b = V[j, q]
+            V[i, q] = min(a, b)
+            V[j, q] = max(a, b)
+
+
+@njit(cache=True, nogil=True)
+def _batch15(
+    stack: np.ndarray,
+    y: int,
+    xs: np.ndarray,
+    P: int,
+    d: np.ndarray,
+    out_med: np.ndarray,
+    out_madc: np.ndarray,
+    out_madd: np.ndarray,
+    V: np.ndarray,
+    U: np.ndarray,
+    D: np.ndarray,
+    Pj: np.ndarray,
+) -> None:
+    """:func:`stack_stats` of the pixels ``xs[:P]`` of row ``y`` that use all 15 samples.
+
+    The same arithmetic as the per-pixel path (sorting network, median = 8th value, MAD =
+    8th sorted deviation computed in float64, projections accumulated in float32 channel
+    by channel), but pixel-parallel: the values of the P pixels are laid out as rows
+    ``V[k, :P]`` (sample k) and every step is a loop over pixels.  Far from the fish,
+    where every sample is free, this is almost every pixel of a tile.
+    """
+    for k in range(15):
+        for q in range(P):
+            Pj[k, q] = 0.0
+    for c in range(3):
+        dc = d[c]
+        for k in range(15):
+            for q in range(P):
+                v = np.float32(stack[k, y, xs[q], c])
+                V[k, q] = v
+                U[k, q] = v
+        _net_rows(V, P)
+        for q in range(P):
+            out_med[y, xs[q], c] = V[7, q]
+        for k in range(15):
+            for q in range(P):
+                D[k, q] = abs(np.float64(V[k, q]) - np.float64(V[7, q]))
+        _net_rows(D, P)
+        for q in range(P):
+            out_madc[y, xs[q], c] = D[7, q]
+        for k in range(15):
+            for q in range(P):
+                Pj[k, q] += (U[k, q] - np.float64(V[7, q])) * dc
+    _net_rows(Pj, P)
+    for k in range(15):
+        for q in range(P):
+            D[k, q] = abs(np.float64(Pj[k, q]) - np.float64(Pj[7, q]))
+    _net_rows(D, P)
+    for q in range(P):
+        out_madd[y, xs[q]] = D[7, q]
+
+
 @njit(cache=True, nogil=True)
 def _mad15(buf: np.ndarray, med: float, dev: np.ndarray, dsort: np.ndarray) -> float:
     """MAD of 15 sorted values with median ``med``: the 8th smallest ``|v - med|``.
@@ -375,7 +458,16 @@ def stack_stats(
     proj = np.empty(N, np.float32)
     dev = np.empty(15, np.float64)
     dsort = np.empty(15, np.float64)
+    pad = np.empty(15, np.float32)  # [:n] the samples, then +inf
+    buf15 = np.empty(15, np.float32)
+    # the pixel-parallel path for pixels using all of 15 samples (see _batch15)
+    xs15 = np.empty(w, np.int64)
+    V = np.empty((15, w), np.float32)
+    U = np.empty((15, w), np.float32)
+    D = np.empty((15, w), np.float64)
+    Pj = np.empty((15, w), np.float32)
     for y in range(h):
+        P = 0
         for x in range(w):
             # samples in order of preference: free (2), near the fish (1), fish (0)
             n = 0
@@ -388,6 +480,12 @@ def stack_stats(
                     if valid[k, y, x] == 1:
                         idx[n] = k
                         n += 1
+            if n == 15 and N == 15:
+                # every sample: the same multiset whatever the order
+                out_n[y, x] = 15
+                xs15[P] = x
+                P += 1
+                continue
             if n >= 1:
                 out_n[y, x] = n
             else:
@@ -419,6 +517,14 @@ def stack_stats(
                     _sort15(raw, buf)
                     med = np.float64(buf[7])
                     out_madc[y, x, c] = _mad15(buf, med, dev, dsort)
+                elif n < 15:
+                    # fewer samples: the network on the values padded with +inf (they
+                    # stay at the end), then the general median / MAD of the first n
+                    for k in range(15):
+                        pad[k] = raw[k] if k < n else np.inf
+                    _sort15(pad, buf15)
+                    med = _median_of_sorted(buf15, n)
+                    out_madc[y, x, c] = _mad_of_sorted(buf15, n, med)
                 else:
                     _rank_sort(raw, n, buf)
                     med = _median_of_sorted(buf, n)
@@ -429,10 +535,18 @@ def stack_stats(
             if n == 15:
                 _sort15(proj, buf)
                 out_madd[y, x] = _mad15(buf, np.float64(buf[7]), dev, dsort)
+            elif n < 15:
+                for k in range(15):
+                    pad[k] = proj[k] if k < n else np.inf
+                _sort15(pad, buf15)
+                pm = _median_of_sorted(buf15, n)
+                out_madd[y, x] = _mad_of_sorted(buf15, n, pm)
             else:
                 _rank_sort(proj, n, buf)
                 pm = _median_of_sorted(buf, n)
                 out_madd[y, x] = _mad_of_sorted(buf, n, pm)
+        if P > 0:
+            _batch15(stack, y, xs15, P, d, out_med, out_madc, out_madd, V, U, D, Pj)
 
 
 @njit(cache=True, nogil=True)
