@@ -404,3 +404,19 @@ def test_pick_blob_equals_numpy_selection():
         else:
             ref = int(big[np.argmax(areas[big - 1])])
         assert k == ref
+
+
+def test_16bit_labels_equal_32bit_labels():
+    """measure_frame labels with CV_16U (faster): the same labels, stats and centroids."""
+    rng = np.random.default_rng(10)
+    for trial in range(200):
+        h, w = (int(v) for v in rng.integers(2, 300, 2))
+        m = (rng.random((h, w)) < rng.uniform(0.02, 0.8)).astype(np.uint8)
+        if trial % 2:
+            m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, _K3)
+        a = cv2.connectedComponentsWithStats(m, connectivity=8)
+        b = cv2.connectedComponentsWithStats(m, connectivity=8, ltype=cv2.CV_16U)
+        assert a[0] == b[0]
+        np.testing.assert_array_equal(a[1], b[1])
+        np.testing.assert_array_equal(a[2], b[2])
+        np.testing.assert_array_equal(a[3], b[3])  # (NaN == NaN here)

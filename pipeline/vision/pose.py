@@ -275,7 +275,12 @@ def measure_frame(
         return None, "no_blob"
     # bridge 1-px gaps (thin peduncle, compression noise) before labelling
     fgc = cv2.morphologyEx((fg == 2).astype(np.uint8), cv2.MORPH_CLOSE, _K3)
-    n_lab, lab, stats, cents = cv2.connectedComponentsWithStats(fgc, connectivity=8)
+    # 16-bit labels when they cannot overflow (8-connected components are at least one
+    # 2x2 block apart): OpenCV labels them exactly as with 32-bit labels (checked on 3000
+    # random masks up to 800x800: labels, stats, centroids) but 2.5x faster on the
+    # tracker's ROIs (32 vs 79 us; the 32-bit call takes a slower path)
+    ltype = cv2.CV_16U if ((h + 1) // 2) * ((w + 1) // 2) < 65535 else cv2.CV_32S
+    n_lab, lab, stats, cents = cv2.connectedComponentsWithStats(fgc, connectivity=8, ltype=ltype)
     # the blob: among those of at least min_area, the nearest to the prediction (but
     # never a speck when a fish-sized blob is near), else the largest
     use_prior = prior_px is not None
