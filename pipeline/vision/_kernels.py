@@ -1147,17 +1147,18 @@ def pose_core(
     if n == 0:
         return 1
     mean_area = area_sum / n
+    # (passes over the pixels are merged where their sums are independent: each sum
+    # still adds the same terms in the same order, so the results are unchanged)
     m0 = 0.0
-    for i in range(n):
-        aw[i] /= mean_area
-        m0 += aw[i]
-    if m0 <= 0:
-        return 1
     cx = 0.0
     cy = 0.0
     for i in range(n):
+        aw[i] /= mean_area
+        m0 += aw[i]
         cx += aw[i] * xs[i]
         cy += aw[i] * ys[i]
+    if m0 <= 0:
+        return 1
     cx /= m0
     cy /= m0
     sxx = 0.0
@@ -1210,98 +1211,105 @@ def pose_core(
         win_lat = uy * uy * cxx + ux * ux * cyy - 2.0 * ux * uy * cxy
         if moved < 2e-7:
             break
-    # head-tail shape check: third moment of the whole mass along the axis
-    ms = 0.0
-    for i in range(n):
-        ms += aw[i] * ((xs[i] - cx) * ux + (ys[i] - cy) * uy)
-    ms /= m0
-    m2 = 0.0
-    m3 = 0.0
-    for i in range(n):
-        s = (xs[i] - cx) * ux + (ys[i] - cy) * uy - ms
-        m2 += aw[i] * s * s
-        m3 += aw[i] * s * s * s
-    m2 /= m0
-    m3 /= m0
-    skew = -m3 / max(m2, 1e-12) ** 1.5
-    # nose samples around the front end of the axis
-    s_front = -1e9
-    for i in range(n):
-        if ap[i] > 0.5:
-            s = (xs[i] - cx) * ux + (ys[i] - cy) * uy
-            if s > s_front:
-                s_front = s
-    cap = nose_buf.shape[0]
-    nn = 0
-    for i in range(n):
-        s = (xs[i] - cx) * ux + (ys[i] - cy) * uy
-        t = -(xs[i] - cx) * uy + (ys[i] - cy) * ux
-        if abs(t) < 6.0 * mpp and s > s_front - 8.0 * mpp and nn < cap:
-            nose_buf[nn, 0] = s
-            nose_buf[nn, 1] = t
-            nose_buf[nn, 2] = ap[i]
-            nn += 1
-    # fin tip: J1 from the head pose; J3 = centroid of the silhouette on the circle of
-    # radius L1 + L2 around J1 (the thin peduncle); the fin beyond J3 is symmetric about
-    # its own axis, so its centroid gives the fin direction; the tip is L3 along it
     L0, Lmid, L3, dn = geo[2], geo[3], geo[4], geo[5]
     j1x = cx + (dn - L0) * ux
     j1y = cy + (dn - L0) * uy
     band_w = max(0.01, 1.5 * mpp)
+    # first pass: mean position along the axis (head-tail shape check), front end of the
+    # soft mask (nose samples), the silhouette on the circle of radius L1 + L2 around J1
+    # (J3, fin tip), glare on the outline, the silhouette's extent
+    ms = 0.0
+    s_front = -1e9
     j3x = 0.0
     j3y = 0.0
     nj = 0
+    n_band = 0
+    n_band_glare = 0
+    n_tail = 0
+    n_tail_glare = 0
+    x_min = 1e9
+    x_max = -1e9
+    y_min = 1e9
+    y_max = -1e9
     for i in range(n):
-        if tl[i] and (xs[i] - j1x) * ux + (ys[i] - j1y) * uy < 0.02:
+        s = (xs[i] - cx) * ux + (ys[i] - cy) * uy
+        ms += aw[i] * s
+        if ap[i] > 0.5 and s > s_front:
+            s_front = s
+        behind_j1 = (xs[i] - j1x) * ux + (ys[i] - j1y) * uy < 0.02
+        if tl[i] and behind_j1:
             r = _dist(xs[i] - j1x, ys[i] - j1y)
             if abs(r - Lmid) < band_w:
                 j3x += xs[i]
                 j3y += ys[i]
                 nj += 1
-    tipx = np.nan
-    tipy = np.nan
-    nf = 0
-    if nj >= 2:
+        # glare on the outline: over the head window (the pose) and at the fin (the tip)
+        if band[i]:
+            if s >= -cut:
+                n_band += 1
+                if gband[i]:
+                    n_band_glare += 1
+            elif behind_j1:
+                if _dist(xs[i] - j1x, ys[i] - j1y) > Lmid - 0.02:
+                    n_tail += 1
+                    if gband[i]:
+                        n_tail_glare += 1
+        if sol[i]:
+            x_min = min(x_min, xs[i])
+            x_max = max(x_max, xs[i])
+            y_min = min(y_min, ys[i])
+            y_max = max(y_max, ys[i])
+    ms /= m0
+    # second pass: third moment along the axis (head-tail), nose samples around the
+    # front end of the axis, the fin beyond J3
+    # fin tip: J1 from the head pose; J3 = centroid of the silhouette on the circle of
+    # radius L1 + L2 around J1 (the thin peduncle); the fin beyond J3 is symmetric about
+    # its own axis, so its centroid gives the fin direction; the tip is L3 along it
+    do_fin = nj >= 2
+    r3 = 0.0
+    if do_fin:
         j3x /= nj
         j3y /= nj
         r3 = np.hypot(j3x - j1x, j3y - j1y)
-        fx = 0.0
-        fy = 0.0
-        fw = 0.0
-        for i in range(n):
-            if tl[i] and (xs[i] - j1x) * ux + (ys[i] - j1y) * uy < 0.02:
-                far_j3 = _dist(xs[i] - j3x, ys[i] - j3y) > 0.03
-                if far_j3 and _dist(xs[i] - j1x, ys[i] - j1y) > r3:
-                    wt = 1.0
-                    fx += wt * xs[i]
-                    fy += wt * ys[i]
-                    fw += wt
-                    nf += 1
-        if nf >= 3:
-            fx /= fw
-            fy /= fw
-            nrm = np.hypot(fx - j3x, fy - j3y)
-            if nrm > 1e-6:
-                tipx = j3x + L3 * (fx - j3x) / nrm + ox
-                tipy = j3y + L3 * (fy - j3y) / nrm + oy
-    # glare on the outline: over the head window (the pose) and at the fin (the tip)
-    n_band = 0
-    n_band_glare = 0
-    n_tail = 0
-    n_tail_glare = 0
+    m2 = 0.0
+    m3 = 0.0
+    cap = nose_buf.shape[0]
+    nn = 0
+    fx = 0.0
+    fy = 0.0
+    fw = 0.0
+    nf = 0
     for i in range(n):
-        if not band[i]:
-            continue
-        s = (xs[i] - cx) * ux + (ys[i] - cy) * uy
-        if s >= -cut:
-            n_band += 1
-            if gband[i]:
-                n_band_glare += 1
-        elif (xs[i] - j1x) * ux + (ys[i] - j1y) * uy < 0.02:
-            if _dist(xs[i] - j1x, ys[i] - j1y) > Lmid - 0.02:
-                n_tail += 1
-                if gband[i]:
-                    n_tail_glare += 1
+        s0 = (xs[i] - cx) * ux + (ys[i] - cy) * uy
+        s = s0 - ms
+        m2 += aw[i] * s * s
+        m3 += aw[i] * s * s * s
+        t = -(xs[i] - cx) * uy + (ys[i] - cy) * ux
+        if abs(t) < 6.0 * mpp and s0 > s_front - 8.0 * mpp and nn < cap:
+            nose_buf[nn, 0] = s0
+            nose_buf[nn, 1] = t
+            nose_buf[nn, 2] = ap[i]
+            nn += 1
+        if do_fin and tl[i] and (xs[i] - j1x) * ux + (ys[i] - j1y) * uy < 0.02:
+            far_j3 = _dist(xs[i] - j3x, ys[i] - j3y) > 0.03
+            if far_j3 and _dist(xs[i] - j1x, ys[i] - j1y) > r3:
+                wt = 1.0
+                fx += wt * xs[i]
+                fy += wt * ys[i]
+                fw += wt
+                nf += 1
+    m2 /= m0
+    m3 /= m0
+    skew = -m3 / max(m2, 1e-12) ** 1.5
+    tipx = np.nan
+    tipy = np.nan
+    if do_fin and nf >= 3:
+        fx /= fw
+        fy /= fw
+        nrm = np.hypot(fx - j3x, fy - j3y)
+        if nrm > 1e-6:
+            tipx = j3x + L3 * (fx - j3x) / nrm + ox
+            tipy = j3y + L3 * (fy - j3y) / nrm + oy
     # the fin seen (world area) vs the robot's fin plate (~0.0075 m^2): a fin mostly
     # hidden (glare) or missed gives no tip rather than a wrong one
     fin_area = nf * mean_area
@@ -1309,16 +1317,6 @@ def pose_core(
     if hidden or (n_tail_glare >= 3 and n_tail_glare > 0.1 * n_tail):
         tipx = np.nan
         tipy = np.nan
-    x_min = 1e9
-    x_max = -1e9
-    y_min = 1e9
-    y_max = -1e9
-    for i in range(n):
-        if sol[i]:
-            x_min = min(x_min, xs[i])
-            x_max = max(x_max, xs[i])
-            y_min = min(y_min, ys[i])
-            y_max = max(y_max, ys[i])
     res[0] = cx + ox
     res[1] = cy + oy
     res[2] = ux
