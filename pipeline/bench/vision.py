@@ -50,6 +50,7 @@ def _corr_time(err: np.ndarray, dt: float) -> float:
 def score(videos: Path, results: Path) -> dict:
     """Accuracy of ``results/tracks`` and ``results/states`` against ``videos/truth``."""
     pos, head, vx, vy, fer, lost, n_frames = [], [], [], [], [], 0, 0
+    flags: dict[str, int] = {}
     errs = {"vx": [], "vy": [], "x0": []}
     taus = {"vx": [], "x0": []}
     per_trial = {}
@@ -62,7 +63,11 @@ def score(videos: Path, results: Path) -> dict:
         n = min(len(truth), len(tracks))
         tr, tk = truth.iloc[:n], tracks.iloc[:n]
         ok = tk.quality.eq("ok").to_numpy() & tk.x0.notna().to_numpy()
+        # lost = every frame without a trusted pose: flagged lost (no fish found) or
+        # reflection (found, pose not trusted); both are predict-only in the filter
         lost += int((~tk.quality.isin(["ok", "wall"])).sum())
+        for q, c in tk.quality.value_counts().items():
+            flags[str(q)] = flags.get(str(q), 0) + int(c)
         n_frames += n
         d = np.hypot(tk.x0 - tr.x0, tk.y0 - tr.y0).to_numpy()[ok]
         dth = np.degrees(np.angle(np.exp(1j * (tk.theta0 - tr.theta0).to_numpy()[ok])))
@@ -99,6 +104,7 @@ def score(videos: Path, results: Path) -> dict:
         "position_rmse_m": rms(pos), "heading_rmse_deg": rms(head), "vx_rmse": rms(vx),
         "vy_rmse": rms(vy), "f_tail_abs_error_hz": float(np.mean(fer)),
         "lost_frames_fraction": lost / max(n_frames, 1), "n_trials": len(per_trial),
+        "frames": n_frames, "quality_counts": flags,
         "per_trial": per_trial,
         "error_model": {
             "velocity_std": float(np.nanstd(allv)),
