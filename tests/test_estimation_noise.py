@@ -281,6 +281,29 @@ def test_line_powers_find_a_line_and_not_white_noise():
     assert p[0].max() == 0.0 and np.delete(p[1], 2).max() == 0.0
 
 
+def test_line_power_grows_continuously_from_the_threshold():
+    """A line's power does not jump from 0 to its full value where it crosses the
+    significance threshold: over a sweep of amplitudes (1 mm white noise, one seed) it
+    never exceeds 1.5x the true mean square, the first amplitude detected gets well
+    under it, and a clear line gets it within 30 %."""
+    rng = np.random.default_rng(7)
+    n = 600
+    t = np.arange(n) / 30.0
+    ok = np.ones(n, bool)
+    noise = rng.normal(0.0, 1e-3, (n, 2))
+    first = None
+    for amp in np.geomspace(2e-5, 6e-4, 40):
+        resid = noise.copy()
+        resid[:, 0] += amp * np.sin(2 * np.pi * 4 * 2.0 * t + 0.3)
+        p = pf.line_powers(resid, ok, t, 2.0)[0, 3]
+        true = amp**2 / 2
+        assert p <= 1.5 * true
+        if p > 0 and first is None:
+            first = p / true
+    assert first is not None and first < 0.5
+    assert p == pytest.approx(true, rel=0.3)
+
+
 def test_line_readout_variance_follows_the_gait_axes():
     """Along the body (even harmonics are motion) with phasors f, 2f, 3f: the 2f
     phasor gets the mean power of the off-axis lines f, 3f, 5f; the unmodelled 4f line

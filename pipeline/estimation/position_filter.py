@@ -1326,10 +1326,18 @@ def line_powers(resid: np.ndarray, ok: np.ndarray, t: np.ndarray, f_ref: float,
             dof_c = 2 * n_seg * int(centre.sum()) / HANN_ENBW_BINS
             dof_f = 2 * n_seg * int(floor.sum()) / HANN_ENBW_BINS
             alpha = LOCKED_ALPHA / (2 * n_lines)
-            if np.mean(spec[centre]) <= level * stats.f.isf(alpha, dof_c, dof_f):
+            crit = float(stats.f.isf(alpha, dof_c, dof_f))
+            ratio = float(np.mean(spec[centre])) / max(level, 1e-300)
+            if ratio <= crit:
                 continue  # no line above the floor
+            # A line just at the threshold is as likely chance as a line: its excess
+            # counts in proportion to how far it clears the threshold, fully once by the
+            # threshold's own margin over the floor.  All or nothing, a 4f line of
+            # 3e-8 m^2 that crossed the threshold between two tracks of one trial
+            # tripled its vx std (3.3 -> 10.2 mm/s; its error is 4.8 mm/s).
+            weight = min(1.0, (ratio - crit) / max(crit - 1.0, 1e-9))
             excess = float(np.sum(spec[centre] - level)) * float(fr[1] - fr[0])
-            out[a, j] = max(excess, 0.0)
+            out[a, j] = weight * max(excess, 0.0)
     return out
 
 
