@@ -307,6 +307,27 @@ def _net_rows(V: np.ndarray, P: int) -> None:
 
 
 @njit(cache=True, nogil=True)
+def _mad_rows(V: np.ndarray, P: int, out: np.ndarray) -> None:
+    """MAD of each column of ``V[:15, :P]`` (sorted columns), into ``out[:P]`` (float64).
+
+    The deviations from the median ``m = V[7]`` are two sorted runs, ``A_i = m - V[7 - i]``
+    and ``B_j = V[7 + j] - m`` (i, j = 1..7), plus the median's own 0; the MAD, the 8th
+    smallest deviation, is the 7th smallest of the union of the runs, which is
+    ``min over i = 0..7 of max(A_i, B_(7 - i))`` (A_0 = B_0 = -inf) -- the k-th order
+    statistic of two sorted lists.  15 branch-free min / max per pixel instead of
+    sorting the deviations; the same values (the same float64 differences, selected).
+    """
+    for q in range(P):
+        out[q] = np.float64(V[14, q]) - np.float64(V[7, q])  # i = 0
+    for i in range(1, 7):
+        for q in range(P):
+            m = np.float64(V[7, q])
+            out[q] = min(out[q], max(m - np.float64(V[7 - i, q]), np.float64(V[14 - i, q]) - m))
+    for q in range(P):
+        out[q] = min(out[q], np.float64(V[7, q]) - np.float64(V[0, q]))  # i = 7
+
+
+@njit(cache=True, nogil=True)
 def _batch15(
     stack: np.ndarray,
     y: int,
@@ -318,14 +339,15 @@ def _batch15(
     out_madd: np.ndarray,
     V: np.ndarray,
     U: np.ndarray,
-    D: np.ndarray,
+    M: np.ndarray,
     Pj: np.ndarray,
 ) -> None:
     """:func:`stack_stats` of the pixels ``xs[:P]`` of row ``y`` that use all 15 samples.
 
     The same arithmetic as the per-pixel path (sorting network, median = 8th value, MAD =
-    8th sorted deviation computed in float64, projections accumulated in float32 channel
-    by channel), but pixel-parallel: the values of the P pixels are laid out as rows
+    8th smallest deviation computed in float64 (:func:`_mad_rows`), projections
+    accumulated in float32 channel by channel), but pixel-parallel: the values of the P
+    pixels are laid out as rows
     ``V[k, :P]`` (sample k) and every step is a loop over pixels.  Far from the fish,
     where every sample is free, this is almost every pixel of a tile.
     """
@@ -340,24 +362,17 @@ def _batch15(
                 V[k, q] = v
                 U[k, q] = v
         _net_rows(V, P)
+        _mad_rows(V, P, M)
         for q in range(P):
             out_med[y, xs[q], c] = V[7, q]
-        for k in range(15):
-            for q in range(P):
-                D[k, q] = abs(np.float64(V[k, q]) - np.float64(V[7, q]))
-        _net_rows(D, P)
-        for q in range(P):
-            out_madc[y, xs[q], c] = D[7, q]
+            out_madc[y, xs[q], c] = M[q]
         for k in range(15):
             for q in range(P):
                 Pj[k, q] += (U[k, q] - np.float64(V[7, q])) * dc
     _net_rows(Pj, P)
-    for k in range(15):
-        for q in range(P):
-            D[k, q] = abs(np.float64(Pj[k, q]) - np.float64(Pj[7, q]))
-    _net_rows(D, P)
+    _mad_rows(Pj, P, M)
     for q in range(P):
-        out_madd[y, xs[q]] = D[7, q]
+        out_madd[y, xs[q]] = M[q]
 
 
 @njit(cache=True, nogil=True)
@@ -460,7 +475,7 @@ def stack_stats(
     pixels; the others are sorted one by one (network padded with +inf for fewer than
     15, rank sort for more).  Median and MAD are order statistics, so every path gives
     the values of a plain sort (tested against the former insertion-sort kernel); on
-    the 121 calls of one default trial the kernel went from 474 to 236 ns per pixel.
+    the 121 calls of one default trial the kernel went from 474 to 155 ns per pixel.
     """
     N, h, w = stack.shape[0], stack.shape[1], stack.shape[2]
     raw = np.empty(N, np.float32)  # gathered samples, in sample order
@@ -475,7 +490,7 @@ def stack_stats(
     xs15 = np.empty(w, np.int64)
     V = np.empty((15, w), np.float32)
     U = np.empty((15, w), np.float32)
-    D = np.empty((15, w), np.float64)
+    M = np.empty(w, np.float64)
     Pj = np.empty((15, w), np.float32)
     for y in range(h):
         P = 0
@@ -557,7 +572,7 @@ def stack_stats(
                 pm = _median_of_sorted(buf, n)
                 out_madd[y, x] = _mad_of_sorted(buf, n, pm)
         if P > 0:
-            _batch15(stack, y, xs15, P, d, out_med, out_madc, out_madd, V, U, D, Pj)
+            _batch15(stack, y, xs15, P, d, out_med, out_madc, out_madd, V, U, M, Pj)
 
 
 @njit(cache=True, nogil=True)
