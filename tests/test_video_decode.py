@@ -20,6 +20,7 @@ from pipeline.vision import TrackOptions, track_video
 from pipeline.vision.video import (
     AvFrameStream,
     FrameStream,
+    ProcFrameStream,
     WindowSampler,
     YuvFrame,
     open_stream,
@@ -99,6 +100,29 @@ def test_pyav_reader_matches_opencv(video):
     assert a.n_decoded == a.n_slots == 60 and not a.truncated and not a.problems
 
 
+def test_process_reader_gives_the_threaded_readers_frames(video):
+    """The decoder process hands out exactly the thread reader's frames and slots through
+    its shared ring; a ring frame made to last (:meth:`own`) is a copy and frees its
+    slot; the ring and the process are gone after :meth:`close`."""
+    a, b = AvFrameStream(video), open_stream(video, process=True, queue_size=4)
+    assert isinstance(b, ProcFrameStream) and b.ring == 4 + 32
+    kept = []
+    for (sa, fa), (sb, fb) in zip(a, b, strict=True):
+        assert sa == sb
+        np.testing.assert_array_equal(fa.buf, fb.buf)
+        kept.append((sb, b.own(fb)))  # all 60 kept: more than the ring holds
+    assert len(kept) == 60 and b.n_decoded == b.n_slots == 60 and not b.problems
+    seq = [f for _, f in AvFrameStream(video)]
+    for s, f in kept:
+        np.testing.assert_array_equal(f.buf, seq[s].buf)
+    name = b._shm.name
+    b.close()
+    from multiprocessing import shared_memory
+
+    with pytest.raises(FileNotFoundError):
+        shared_memory.SharedMemory(name=name)
+
+
 def test_released_buffers_are_reused(video):
     """The reader decodes into buffers handed back (no new 4:2:0 buffer per frame)."""
     stream = AvFrameStream(video, queue_size=2)
@@ -176,10 +200,14 @@ def test_frames_dropped_inside_the_file_are_lost_slots(tmp_path):
                 continue
             p.stream = ost
             oc.mux(p)
-    s = AvFrameStream(cut)
-    slots = [slot for slot, _ in s]
-    assert slots == list(range(15)) + list(range(20, 40))
-    assert any("frames 15-19 missing" in p for p in s.problems)
+    for s in (AvFrameStream(cut), open_stream(cut, process=True)):
+        slots = []
+        for slot, f in s:
+            slots.append(slot)
+            s.release(f)
+        assert slots == list(range(15)) + list(range(20, 40)), type(s)
+        assert any("frames 15-19 missing" in p for p in s.problems), type(s)
+        s.close()
 
 
 def test_learning_from_the_sampler_and_from_the_buffer(tmp_path):
@@ -209,7 +237,10 @@ def test_learning_from_the_sampler_and_from_the_buffer(tmp_path):
                 c.mux(p)
         (folder / "x.json").write_text(json.dumps(dict(clip.sidecar, trial_id="x")))
         for decoder in ("pyav", "opencv"):
-            res = track_video(video, folder / "x.json", options=TrackOptions(decoder=decoder))
+            # the process reader with its ring smaller than the buffer the OpenCV path
+            # holds: the learning must not wait for slots
+            res = track_video(video, folder / "x.json",
+                              options=TrackOptions(decoder=decoder, reader_queue_mb=1.0))
             err = _errors(res.to_pandas(), clip.truth)
             results[codec, decoder] = (res.summary["learn_source"], err["ok"].mean(),
                                        _rms(err["pos"][err["ok"]]))  # fmt: skip

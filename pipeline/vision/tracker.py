@@ -95,6 +95,7 @@ from pipeline.vision.template import FitPixels, HeadFit, HeadTemplate
 from pipeline.vision.video import (
     AvFrameStream,
     FrameStream,
+    ProcFrameStream,
     WindowSampler,
     YuvFrame,
     open_stream,
@@ -111,6 +112,7 @@ EXTRA_COLUMNS: list[str] = [
     "fit_resid", "fit_std_m", "fit_cover",
 ]  # fmt: skip
 
+Stream = FrameStream | AvFrameStream | ProcFrameStream
 _K3 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
 #: decoded frames the reader thread may hold ahead of the tracker
 _QUEUE = 16
@@ -265,6 +267,9 @@ class TrackOptions:
     reader_queue_mb : decoded 4:2:0 frames the PyAV reader may hold ahead of the
         tracker, in MB (130 frames at 1280x1024): it decodes ahead while the background
         is learnt, instead of idling on a full queue.
+    decoder_process : the PyAV reader decodes in a child process into shared memory
+        (:class:`~pipeline.vision.video.ProcFrameStream`) instead of a thread, which
+        waits for the GIL after every frame while the tracker runs Python.
     """
 
     n_samples: int = 15
@@ -316,6 +321,7 @@ class TrackOptions:
     decoder: str = "auto"
     sample_decoder: bool = True
     reader_queue_mb: float = 256.0
+    decoder_process: bool = True
 
 
 @dataclass
@@ -1261,6 +1267,7 @@ def track_video(
     stream = open_stream(video_path, decoder=opts.decoder, max_frames=opts.max_frames,
                          queue_size=_QUEUE, queue_mb=opts.reader_queue_mb,
                          decoder_threads=opts.decoder_threads, start=not sampled,
+                         process=opts.decoder_process,
                          prefault=0 if sampled else _expected_buffer(video_path, sidecar, opts)
                          + _QUEUE)  # fmt: skip
     try:
@@ -1269,14 +1276,14 @@ def track_video(
         stream.close()
 
 
-def _learn_from_sampler(tr: _Tracker, stream: FrameStream | AvFrameStream, fps: float,
+def _learn_from_sampler(tr: _Tracker, stream: Stream, fps: float,
                         need: float) -> int:  # fmt: skip
     """Learn from samples a second decoder takes from the first frames; the frames of
     the learning window, or 0 when the buffer must be used (OpenCV reader, option off).
 
     The window and its growth are the buffer's, frame for frame (see the caller)."""
     opts = tr.opts
-    if not opts.sample_decoder or not isinstance(stream, AvFrameStream):
+    if not opts.sample_decoder or isinstance(stream, FrameStream):
         return 0
     sampler = WindowSampler(stream.path, n=max(5, opts.n_samples))
     step_n = max(30, int(round(opts.buffer_s * fps)))
@@ -1316,7 +1323,7 @@ def _expected_buffer(video_path: Path, sidecar: Sidecar, opts: TrackOptions) -> 
     return max(0, min(want, 2000))
 
 
-def _track_stream(stream: FrameStream | AvFrameStream, sidecar: Sidecar, sidecar_path: Path,
+def _track_stream(stream: Stream, sidecar: Sidecar, sidecar_path: Path,
                   opts: TrackOptions, progress, t_start: float) -> TrackResult:  # fmt: skip
     check_frame_size(sidecar, stream.width, stream.height, path=sidecar_path)
     warnings: list[str] = []
@@ -1347,7 +1354,9 @@ def _track_stream(stream: FrameStream | AvFrameStream, sidecar: Sidecar, sidecar
     def fill(n: int) -> None:
         nonlocal exhausted
         for item in frames_iter:
-            buffer.append(item)
+            # a frame of a process reader's ring is copied: the buffer may hold more
+            # frames than the ring
+            buffer.append((item[0], stream.own(item[1])))
             if len(buffer) >= n:
                 return
         exhausted = True
@@ -1457,7 +1466,8 @@ def _track_stream(stream: FrameStream | AvFrameStream, sidecar: Sidecar, sidecar
     n_dec = stream.n_decoded
     result.summary["buffer_frames"] = n_buffer
     result.summary["learn_source"] = learn_source
-    result.summary["decoder"] = "pyav" if isinstance(stream, AvFrameStream) else "opencv"
+    result.summary["decoder"] = {AvFrameStream: "pyav", ProcFrameStream: "pyav-process"}.get(
+        type(stream), "opencv")
     result.summary["peak_rss_mb"] = peak_rss_mb()
     result.summary["timing"] = {
         "decode_s": stream.decode_seconds,

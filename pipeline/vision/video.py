@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -249,30 +250,14 @@ class FrameStream:
         self._thread.join()
         if self._error is not None:
             raise self._error
-        if self.n_decoded == 0:
-            raise PipelineError(
-                f"{self.path}: no frame could be decoded (zero-frame or corrupt video); "
-                f"re-export the video or check that the file is complete"
-            )
-        header = self.header_frames
-        missing = 0 if header is None else header - self.n_slots
-        if self.max_frames is None and missing > max(1, 0.01 * header if header else 0):
-            self.truncated = True
-            if header <= _HEADER_SANITY * self.n_slots + 100:
-                self.problems.append(
-                    f"decoding stopped after frame {self.n_slots - 1} but the header "
-                    f"announces {header} frames; frames {self.n_slots}-{header - 1} are "
-                    f"flagged lost"
-                )
-                self.n_slots = header
-            else:
-                self.problems.append(
-                    f"decoding stopped after frame {self.n_slots - 1}; the header announces "
-                    f"{header} frames (implausible, not padded)"
-                )
+        _finish_stream(self)
 
     def start(self) -> None:
         """Decoding starts on construction (for the interface of :class:`AvFrameStream`)."""
+
+    def own(self, frame: np.ndarray) -> np.ndarray:
+        """The frame itself: it stays valid until :meth:`release`."""
+        return frame
 
     def release(self, frame: np.ndarray) -> None:
         """Hand a frame's buffer back to the reader (the array must not be used after)."""
@@ -592,6 +577,8 @@ class AvFrameStream:
         self.start()
         return FrameStream.__iter__(self)
 
+    own = FrameStream.own
+
     def release(self, frame: np.ndarray | YuvFrame) -> None:
         """Hand a frame's buffer back to the reader (the frame must not be used after)."""
         if isinstance(frame, YuvFrame) and frame.buf.shape == (self.height * 3 // 2,
@@ -601,18 +588,251 @@ class AvFrameStream:
     close = FrameStream.close
 
 
+class ProcFrameStream:
+    """PyAV decoding in a child process into a ring of shared-memory 4:2:0 frames.
+
+    The interface of :class:`FrameStream`; frames are :class:`YuvFrame` views of the
+    ring, valid until :meth:`release` (as with the threaded readers' recycled buffers).
+    A decoder *thread* needs the GIL after every frame and waits for the tracker's
+    Python code: 2.0-2.5 s for a 575-frame trial while tracking, 1.0 s alone (measured);
+    a process does not.  See :mod:`pipeline.vision._decode_worker` for the protocol.
+
+    Parameters
+    ----------
+    path
+        the video (4:2:0, even size: checked by :func:`open_stream`).
+    max_frames : keyword-only
+        stop after this many frames.
+    ring : keyword-only
+        frames in the shared ring (the child decodes ahead into it).
+    """
+
+    def __init__(self, path: str | os.PathLike, *, max_frames: int | None = None,
+                 ring: int = 64, start: bool = True) -> None:  # fmt: skip
+        from multiprocessing import shared_memory
+
+        self.path = Path(path)
+        container, st = _open_av(self.path, 1)
+        try:
+            self.width = int(st.codec_context.width)
+            self.height = int(st.codec_context.height)
+            self.container_fps = _av_fps(st)
+            self.header_frames = int(st.frames) if st.frames and st.frames > 0 else None
+        finally:
+            container.close()
+        self.max_frames = max_frames
+        self.problems: list[str] = []
+        self.n_decoded = 0
+        self.n_slots = 0
+        self.truncated = False
+        self.decode_seconds = 0.0
+        self.ring = int(ring)
+        self._size = self.width * self.height * 3 // 2
+        self._shm = shared_memory.SharedMemory(create=True, size=self.ring * self._size)
+        self._views = [np.ndarray((self.height * 3 // 2, self.width), np.uint8,
+                                  buffer=self._shm.buf, offset=k * self._size)
+                       for k in range(self.ring)]  # fmt: skip
+        self._error: str | None = None
+        self._proc = None
+        if start:
+            self.start()
+
+    def start(self) -> None:
+        """Start the decoder process (``start=False`` defers it, as for
+        :class:`AvFrameStream`)."""
+        import subprocess
+
+        if self._proc is not None or self._shm is None:
+            return
+        worker = Path(__file__).with_name("_decode_worker.py")
+        self._proc = subprocess.Popen(
+            [sys.executable, str(worker), str(self.path), self._shm.name, str(self.ring),
+             str(-1 if self.max_frames is None else int(self.max_frames))],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, bufsize=0)  # fmt: skip
+
+    def _read(self, n: int) -> bytes:
+        out = self._proc.stdout
+        buf = b""
+        while len(buf) < n:
+            chunk = out.read(n - len(buf))
+            if not chunk:
+                raise EOFError
+            buf += chunk
+        return buf
+
+    def __iter__(self):
+        import struct
+
+        self.start()
+        try:
+            while True:
+                kind = struct.unpack("<i", self._read(4))[0]
+                if kind == 1:  # FRAME ring slot
+                    k, slot = struct.unpack("<2i", self._read(8))
+                    yield slot, _RingFrame(self._views[k], k)
+                elif kind in (2, 4):  # PROBLEM / ERROR text
+                    (n,) = struct.unpack("<i", self._read(4))
+                    msg = self._read(n).decode("utf-8", "replace")
+                    if kind == 2:
+                        self.problems.append(msg)
+                    else:
+                        self._error = msg
+                elif kind == 3:  # END
+                    self.n_decoded, self.n_slots = struct.unpack("<2i", self._read(8))
+                    (self.decode_seconds,) = struct.unpack("<d", self._read(8))
+                    break
+                else:
+                    raise EOFError
+        except EOFError:
+            raise PipelineError(
+                f"{self.path}: the decoder process stopped unexpectedly (exit code "
+                f"{self._proc.poll()}); retry with --decoder opencv and report the video"
+            ) from None
+        if self._error is not None and self.n_decoded == 0:
+            raise _av_error(self.path, RuntimeError(self._error))
+        _finish_stream(self)
+
+    def own(self, frame: YuvFrame) -> YuvFrame:
+        """A copy of a ring frame that stays valid, its slot handed back at once."""
+        if isinstance(frame, _RingFrame):
+            copy = YuvFrame(frame.buf.copy())
+            self.release(frame)
+            return copy
+        return frame
+
+    def release(self, frame: np.ndarray | YuvFrame) -> None:
+        """Hand a frame's ring slot back to the decoder (the frame must not be used after)."""
+        if isinstance(frame, _RingFrame) and frame.ring >= 0:
+            k, frame.ring = frame.ring, -1
+            try:
+                self._proc.stdin.write(k.to_bytes(4, "little", signed=True))
+            except (BrokenPipeError, OSError, ValueError):
+                pass
+
+    def close(self) -> None:
+        """Stop the decoder and free the ring (frames of it must not be used after)."""
+        proc = getattr(self, "_proc", None)
+        if proc is not None:
+            try:
+                proc.stdin.write((-1).to_bytes(4, "little", signed=True))
+                proc.stdin.close()
+            except (BrokenPipeError, OSError, ValueError):
+                pass
+            try:
+                proc.wait(timeout=2.0)
+            except Exception:  # noqa: BLE001 - it hangs: kill it
+                proc.kill()
+                proc.wait()
+            proc.stdout.close()
+            self._proc = None
+        shm = getattr(self, "_shm", None)
+        if shm is not None:
+            self._views = []
+            try:
+                shm.close()
+            except BufferError:  # a view is still alive: the segment goes with the process
+                pass
+            try:
+                shm.unlink()
+            except FileNotFoundError:
+                pass
+            self._shm = None
+
+    def __del__(self) -> None:  # pragma: no cover - safety net
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001
+            pass
+
+
+class _RingFrame(YuvFrame):
+    """A :class:`YuvFrame` that is a slot of a :class:`ProcFrameStream`'s ring."""
+
+    __slots__ = ("ring",)
+
+    def __init__(self, buf: np.ndarray, ring: int) -> None:
+        super().__init__(buf)
+        self.ring = ring
+
+
+def _finish_stream(stream) -> None:
+    """End-of-stream checks shared by the readers: nothing decoded, a truncated tail."""
+    if stream.n_decoded == 0:
+        raise PipelineError(
+            f"{stream.path}: no frame could be decoded (zero-frame or corrupt video); "
+            f"re-export the video or check that the file is complete"
+        )
+    header = stream.header_frames
+    missing = 0 if header is None else header - stream.n_slots
+    if stream.max_frames is None and missing > max(1, 0.01 * header if header else 0):
+        stream.truncated = True
+        if header <= _HEADER_SANITY * stream.n_slots + 100:
+            stream.problems.append(
+                f"decoding stopped after frame {stream.n_slots - 1} but the header "
+                f"announces {header} frames; frames {stream.n_slots}-{header - 1} are "
+                f"flagged lost"
+            )
+            stream.n_slots = header
+        else:
+            stream.problems.append(
+                f"decoding stopped after frame {stream.n_slots - 1}; the header announces "
+                f"{header} frames (implausible, not padded)"
+            )
+
+
+def _shm_free_bytes() -> int:
+    try:
+        st = os.statvfs("/dev/shm")
+        return st.f_bavail * st.f_frsize
+    except (OSError, AttributeError):
+        return 0
+
+
 def open_stream(path: str | os.PathLike, *, decoder: str = "auto", **kwargs
-                ) -> FrameStream | AvFrameStream:  # fmt: skip
+                ) -> FrameStream | AvFrameStream | ProcFrameStream:  # fmt: skip
     """A frame stream of ``path``: PyAV (``decoder="pyav"``, the default when installed)
-    or OpenCV (``"opencv"``); keyword arguments as for :class:`FrameStream`
-    (``queue_mb``: PyAV only)."""
+    or OpenCV (``"opencv"``); keyword arguments as for :class:`FrameStream`, and for
+    PyAV ``queue_mb`` (frames decoded ahead) and ``process`` (decode in a child process,
+    :class:`ProcFrameStream`, for 4:2:0 video when ``/dev/shm`` has room; else a
+    thread, :class:`AvFrameStream`)."""
     if decoder not in ("auto", "pyav", "opencv"):
         raise ValueError(f"decoder must be 'auto', 'pyav' or 'opencv', not {decoder!r}")
+    queue_mb = kwargs.pop("queue_mb", None)
+    process = kwargs.pop("process", False)
     if decoder == "pyav" or (decoder == "auto" and _av is not None):
-        return AvFrameStream(path, **kwargs)
-    kwargs.pop("queue_mb", None)
+        if process:
+            ring = _ring_for(path, queue_mb, kwargs.get("queue_size", 24))
+            if ring:
+                return ProcFrameStream(path, max_frames=kwargs.get("max_frames"), ring=ring,
+                                       start=kwargs.get("start", True))  # fmt: skip
+        return AvFrameStream(path, queue_mb=queue_mb, **kwargs)
     kwargs.pop("start", None)  # the OpenCV reader starts at once
     return FrameStream(path, **kwargs)
+
+
+def _ring_for(path: str | os.PathLike, queue_mb: float | None, queue_size: int) -> int:
+    """Ring frames for a :class:`ProcFrameStream` of ``path``, or 0 when it cannot be used
+    (not 4:2:0 or an odd size, not openable: the threaded reader reports why; too little
+    shared memory -- a container's /dev/shm is often 64 MB)."""
+    try:
+        container, st = _open_av(path, 1)
+    except PipelineError:
+        return 0
+    try:
+        w, h = int(st.codec_context.width), int(st.codec_context.height)
+        fmt = st.codec_context.pix_fmt or ""
+    finally:
+        container.close()
+    if not _i420_ok(fmt, w, h):
+        return 0
+    frame_b = w * h * 3 // 2
+    want = queue_size if queue_mb is None else int(queue_mb * 1e6 / frame_b)
+    # the tracker holds up to ~24 frames (its head-tail ring, the frame in hand) besides
+    # those decoded ahead
+    ring = int(np.clip(want, queue_size, 512)) + 32
+    if ring * frame_b > 0.5 * _shm_free_bytes():
+        return 0
+    return ring
 
 
 class WindowSampler:
