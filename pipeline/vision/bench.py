@@ -14,6 +14,8 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+import numpy as np
+
 from pipeline.vision._kernels import warm_up
 from pipeline.vision.tracker import TrackOptions, track_video
 from pipeline.vision.video import pure_decode_fps
@@ -24,13 +26,16 @@ def measure_throughput(
     sidecar_path: str | Path,
     *,
     options: TrackOptions | None = None,
-    repeats: int = 1,
+    repeats: int = 3,
 ) -> dict:
     """Decode fps (bare ``cv2.VideoCapture.read`` loop) vs tracking fps of one video.
 
-    The decode loop is timed before and after the tracking run and averaged, so a change
-    of machine load during the measurement affects both sides alike.  A short warm-up
-    call first loads the compiled kernels (a once-per-process cost, not per video).
+    ``repeats`` rounds, each a bare decode then a tracking run, and the ratio of the
+    medians: the same statistic on both sides, and a change of machine load during the
+    measurement affects both alike (on this 2-core VM one tracking run's time varies by
+    up to +-20 % from run to run).  A short warm-up call first loads the compiled
+    kernels, and one untimed tracking run warms the caches (once-per-process costs,
+    not per video).
 
     Parameters
     ----------
@@ -39,29 +44,30 @@ def measure_throughput(
     options : keyword-only
         tracker options (default :class:`~pipeline.vision.tracker.TrackOptions`).
     repeats : keyword-only
-        tracking runs; the fastest counts (as for the decode loop).
+        rounds of (decode, track).
 
     Returns
     -------
     dict
-        ``decode_fps``, ``tracking_fps``, ``ratio`` (= tracking / decode), ``frames``,
-        ``decode_s``, ``tracking_s``, and the tracker's own timing breakdown ``timing``.
+        ``decode_fps``, ``tracking_fps``, ``ratio`` (= tracking / decode, medians),
+        ``frames``, ``decode_s``, ``tracking_s`` (medians), ``ratios`` (per round), and
+        the tracker's own timing breakdown ``timing`` of the median run.
     """
     opts = options or TrackOptions()
     warm_up()
-    d1 = pure_decode_fps(video_path)
-    best = None
+    track_video(video_path, sidecar_path, options=opts)
+    dec, trk = [], []
     for _ in range(max(1, repeats)):
+        dec.append(pure_decode_fps(video_path))
         t0 = time.perf_counter()
         res = track_video(video_path, sidecar_path, options=opts)
-        dt = time.perf_counter() - t0
-        if best is None or dt < best[0]:
-            best = (dt, res)
-    d2 = pure_decode_fps(video_path)
-    dt, res = best
+        trk.append((time.perf_counter() - t0, res))
+    decode_s = float(np.median([d["seconds"] for d in dec]))
+    order = np.argsort([t for t, _ in trk])
+    dt, res = trk[int(order[len(order) // 2])]
+    dt = float(np.median([t for t, _ in trk]))
     n = res.summary["frames_decoded"]
-    decode_s = 0.5 * (d1["seconds"] + d2["seconds"])
-    decode_fps = d1["frames"] / decode_s if decode_s > 0 else float("nan")
+    decode_fps = dec[0]["frames"] / decode_s if decode_s > 0 else float("nan")
     tracking_fps = n / dt
     return {
         "video": str(video_path),
@@ -69,9 +75,11 @@ def measure_throughput(
         "decode_fps": decode_fps,
         "tracking_fps": tracking_fps,
         "ratio": tracking_fps / decode_fps,
+        "ratios": [d["seconds"] / t for d, (t, _) in zip(dec, trk, strict=True)],
         "decode_s": decode_s,
         "tracking_s": dt,
         "timing": res.summary["timing"],
+        "decoder": res.summary.get("decoder"),
         "work_scale": res.summary["work_scale"],
     }
 
@@ -83,7 +91,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("sidecar", type=Path, nargs="?", default=None,
                     help="default: the video's <trial_id>.json")
     ap.add_argument("--bin", choices=("auto", "1", "2"), default="auto")
-    ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--decoder-threads", type=int, default=None)
     args = ap.parse_args(argv)
     side = args.sidecar or args.video.with_suffix(".json")
