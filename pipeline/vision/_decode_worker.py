@@ -26,6 +26,10 @@ import struct
 import sys
 import time
 
+# run as a script, so its folder is on sys.path: the shared slot clock is imported from
+# there, not through the package (whose __init__ imports the tracker's dependencies)
+from _slots import SlotClock
+
 FRAME, PROBLEM, END, ERROR = 1, 2, 3, 4
 
 
@@ -99,9 +103,7 @@ def main(argv: list[str]) -> int:
             if math.isfinite(v) and 0 < v <= 1000:
                 fps = v
                 break
-        tb = float(st.time_base) if st.time_base else None
-        pts0 = None
-        pts_ok = fps is not None and tb is not None
+        clock = SlotClock(fps, float(st.time_base) if st.time_base else None)
         bad = 0
         stop = False
         demux = container.demux(st)
@@ -128,21 +130,9 @@ def main(argv: list[str]) -> int:
                     break
                 t0 = time.perf_counter()
                 _copy_planes(fr, mv, k * size, w, h)
-                slot = last_slot + 1
-                if pts_ok:
-                    if fr.pts is None:
-                        pts_ok = False
-                    else:
-                        if pts0 is None:
-                            pts0 = fr.pts
-                        expected = int(round((fr.pts - pts0) * tb * fps))
-                        if expected > slot:
-                            _text(out, PROBLEM,
-                                  f"frames {slot}-{expected - 1} missing inside the file "
-                                  f"(presentation time jumps to {fr.pts * tb:.3f} s)")  # fmt: skip
-                            slot = expected
-                        elif expected < last_slot:
-                            pts_ok = False
+                slot, problem = clock.next(fr.pts)
+                if problem:
+                    _text(out, PROBLEM, problem)
                 last_slot = slot
                 n += 1
                 t_dec += time.perf_counter() - t0

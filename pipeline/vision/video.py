@@ -24,6 +24,7 @@ import cv2
 import numpy as np
 
 from pipeline.io import PipelineError
+from pipeline.vision._slots import SlotClock
 
 #: header frame counts above this many times the decoded count (+100) are not padded.
 _HEADER_SANITY = 10.0
@@ -195,9 +196,8 @@ class FrameStream:
 
     def _run(self) -> None:
         cap = self.cap
-        fps = self.container_fps
-        pts0: float | None = None
-        pts_ok = fps is not None
+        # OpenCV's positions are in ms, and -1 when it has none
+        clock = SlotClock(self.container_fps, 1e-3, negative_ok=False)
         last_slot = -1
         n = 0
         t_read = 0.0
@@ -211,23 +211,10 @@ class FrameStream:
                     break
                 if frame.ndim == 2:  # a grey video: the tracker works on 3 channels
                     frame = cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR)
-                slot = last_slot + 1
-                if pts_ok:
-                    pts = float(cap.get(cv2.CAP_PROP_POS_MSEC))
-                    if not math.isfinite(pts) or pts < 0:
-                        pts_ok = False
-                    else:
-                        if pts0 is None:
-                            pts0 = pts
-                        expected = int(round((pts - pts0) * fps / 1000.0))
-                        if expected > slot:
-                            self.problems.append(
-                                f"frames {slot}-{expected - 1} missing inside the file "
-                                f"(presentation time jumps to {pts / 1000:.3f} s)"
-                            )
-                            slot = expected
-                        elif expected < last_slot:  # timestamps not usable
-                            pts_ok = False
+                slot, problem = clock.next(float(cap.get(cv2.CAP_PROP_POS_MSEC))
+                                           if clock.active else None)  # fmt: skip
+                if problem:
+                    self.problems.append(problem)
                 last_slot = slot
                 n += 1
                 self._q.put((slot, frame))
@@ -506,10 +493,8 @@ class AvFrameStream:
         # frame slots from presentation times at the stream's base rate (FFmpeg's
         # r_frame_rate: every timestamp is a multiple of it); the average rate, which
         # OpenCV reports, is lower when frames are missing inside the file
-        fps = _av_fps(st, prefer_base=True)
-        tb = float(st.time_base) if st.time_base else None
-        pts0: int | None = None
-        pts_ok = fps is not None and tb is not None
+        clock = SlotClock(_av_fps(st, prefer_base=True),
+                          float(st.time_base) if st.time_base else None)  # fmt: skip
         last_slot = -1
         n = 0
         bad_packets = 0
@@ -534,22 +519,9 @@ class AvFrameStream:
                 done = False
                 for fr in frames:
                     item = self._frame(fr)
-                    slot = last_slot + 1
-                    if pts_ok:
-                        if fr.pts is None:
-                            pts_ok = False
-                        else:
-                            if pts0 is None:
-                                pts0 = fr.pts
-                            expected = int(round((fr.pts - pts0) * tb * fps))
-                            if expected > slot:
-                                self.problems.append(
-                                    f"frames {slot}-{expected - 1} missing inside the file "
-                                    f"(presentation time jumps to {fr.pts * tb:.3f} s)"
-                                )
-                                slot = expected
-                            elif expected < last_slot:  # timestamps not usable
-                                pts_ok = False
+                    slot, problem = clock.next(fr.pts)
+                    if problem:
+                        self.problems.append(problem)
                     last_slot = slot
                     n += 1
                     t_dec += time.perf_counter() - t0
