@@ -6,7 +6,8 @@ the queue); on the default trials the threaded reader took 2.0-2.5 s for 575 fra
 while tracking where it takes 1.0 s alone (measured).  In its own process the decoder
 never waits for the tracker's GIL.
 
-Run as ``python _decode_worker.py VIDEO SHM_NAME RING MAX_FRAMES`` by the parent, which
+Run as ``python _decode_worker.py VIDEO SHM_NAME RING MAX_FRAMES [THREADS]`` by the
+parent, which
 owns the shared memory (``RING`` slots of one packed I420 frame each).  Only the standard
 library and PyAV are imported (numpy only when the planes are padded), so it starts in
 ~0.1 s.
@@ -63,6 +64,7 @@ def main(argv: list[str]) -> int:
     import av
 
     path, shm_name, ring, max_frames = argv[0], argv[1], int(argv[2]), int(argv[3])
+    threads = int(argv[4]) if len(argv) > 4 else 1
     out = os.fdopen(sys.stdout.fileno(), "wb", buffering=0)
     inp = os.fdopen(sys.stdin.fileno(), "rb", buffering=0)
     shm = shared_memory.SharedMemory(name=shm_name)
@@ -91,7 +93,11 @@ def main(argv: list[str]) -> int:
     try:
         container = av.open(path)
         st = container.streams.video[0]
-        st.thread_type = "NONE"
+        if threads > 1:  # frame threads: more CPU in all, done sooner when a core idles
+            st.thread_type = "FRAME"
+            st.thread_count = threads
+        else:
+            st.thread_type = "NONE"
         w, h = st.codec_context.width, st.codec_context.height
         size = w * h * 3 // 2
         fps = None

@@ -580,7 +580,7 @@ class ProcFrameStream:
     """
 
     def __init__(self, path: str | os.PathLike, *, max_frames: int | None = None,
-                 ring: int = 64, start: bool = True) -> None:  # fmt: skip
+                 ring: int = 64, start: bool = True, threads: int = 1) -> None:  # fmt: skip
         from multiprocessing import shared_memory
 
         self.path = Path(path)
@@ -599,6 +599,7 @@ class ProcFrameStream:
         self.truncated = False
         self.decode_seconds = 0.0
         self.ring = int(ring)
+        self.threads = max(1, int(threads))
         self._size = self.width * self.height * 3 // 2
         self._shm = shared_memory.SharedMemory(create=True, size=self.ring * self._size)
         self._views = [np.ndarray((self.height * 3 // 2, self.width), np.uint8,
@@ -619,7 +620,7 @@ class ProcFrameStream:
         worker = Path(__file__).with_name("_decode_worker.py")
         self._proc = subprocess.Popen(
             [sys.executable, str(worker), str(self.path), self._shm.name, str(self.ring),
-             str(-1 if self.max_frames is None else int(self.max_frames))],
+             str(-1 if self.max_frames is None else int(self.max_frames)), str(self.threads)],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, bufsize=0)  # fmt: skip
 
     def _read(self, n: int) -> bytes:
@@ -776,7 +777,8 @@ def open_stream(path: str | os.PathLike, *, decoder: str = "auto", **kwargs
             ring = _ring_for(path, queue_mb, kwargs.get("queue_size", 24))
             if ring:
                 return ProcFrameStream(path, max_frames=kwargs.get("max_frames"), ring=ring,
-                                       start=kwargs.get("start", True))  # fmt: skip
+                                       start=kwargs.get("start", True),
+                                       threads=kwargs.get("decoder_threads") or 1)  # fmt: skip
         return AvFrameStream(path, queue_mb=queue_mb, **kwargs)
     kwargs.pop("start", None)  # the OpenCV reader starts at once
     return FrameStream(path, **kwargs)
