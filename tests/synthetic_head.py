@@ -42,3 +42,34 @@ def render(cx: float, cy: float, th: float) -> tuple[np.ndarray, np.ndarray, np.
             acc += coverage(dx * c + dy * s_, -dx * s_ + dy * c)
     dx, dy = X - cx, Y - cy
     return acc / 16, dx * c + dy * s_, -dx * s_ + dy * c
+
+
+def pixels(cx: float, cy: float, soft: np.ndarray, valid: np.ndarray):
+    """The template fit's pixels (:class:`~pipeline.vision.template.FitPixels`) of a
+    rendered head within 0.23 m of (cx, cy)."""
+    from pipeline.vision.template import FitPixels
+
+    X, Y = grid(cx, cy)
+    near = np.hypot(X - cx, Y - cy) < 0.23
+    rows, cols = np.nonzero(near)
+    return FitPixels(x=X[near].astype(np.float32), y=Y[near].astype(np.float32),
+                     w=np.ones(int(near.sum()), np.float32),
+                     soft=np.clip(soft[near], 0, 1).astype(np.float32), valid=valid[near],
+                     rows=rows.astype(np.int16), cols=cols.astype(np.int16),
+                     shape=near.shape)  # fmt: skip
+
+
+def template_from_clean_heads(seed: int, n: int = 40):
+    """A head template taught by ``n`` clean renders at random poses near (2, 1.5) m."""
+    from pipeline.vision.template import HeadTemplate
+
+    rng = np.random.default_rng(seed)
+    tpl = HeadTemplate(MPP)
+    for _ in range(n):
+        cx, cy = 2.0 + rng.uniform(-0.01, 0.01), 1.5 + rng.uniform(-0.01, 0.01)
+        th = rng.uniform(-math.pi, math.pi)
+        soft, _, _ = render(cx, cy, th)
+        tpl.add(pixels(cx, cy, soft, np.ones_like(soft, bool)), cx, cy, math.cos(th),
+                math.sin(th))  # fmt: skip
+    return tpl
+

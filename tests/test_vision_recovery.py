@@ -14,35 +14,16 @@ import math
 
 import numpy as np
 import pytest
-from synthetic_head import HALF_W, MPP, NOSE
-from synthetic_head import grid as _grid
+from synthetic_head import HALF_W, MPP, NOSE, template_from_clean_heads
+from synthetic_head import pixels as _pixels
 from synthetic_head import render as _render
 
-from pipeline.vision.template import FitPixels, HeadTemplate
-
-
-def _pixels(cx: float, cy: float, soft: np.ndarray, valid: np.ndarray) -> FitPixels:
-    X, Y = _grid(cx, cy)
-    near = np.hypot(X - cx, Y - cy) < 0.23
-    rows, cols = np.nonzero(near)
-    return FitPixels(x=X[near].astype(np.float32), y=Y[near].astype(np.float32),
-                     w=np.ones(int(near.sum()), np.float32),
-                     soft=np.clip(soft[near], 0, 1).astype(np.float32), valid=valid[near],
-                     rows=rows.astype(np.int16), cols=cols.astype(np.int16),
-                     shape=near.shape)  # fmt: skip
+from pipeline.vision.template import HeadTemplate
 
 
 @pytest.fixture(scope="module")
 def template() -> HeadTemplate:
-    rng = np.random.default_rng(0)
-    tpl = HeadTemplate(MPP)
-    for _ in range(40):
-        cx, cy = 2.0 + rng.uniform(-0.01, 0.01), 1.5 + rng.uniform(-0.01, 0.01)
-        th = rng.uniform(-math.pi, math.pi)
-        soft, _, _ = _render(cx, cy, th)
-        tpl.add(_pixels(cx, cy, soft, np.ones_like(soft, bool)), cx, cy, math.cos(th),
-                math.sin(th))  # fmt: skip
-    return tpl
+    return template_from_clean_heads(0)
 
 
 POSE = (2.0031, 1.4987, 0.7)
