@@ -1266,7 +1266,7 @@ def track_video(
     # otherwise idle then).
     stream = open_stream(video_path, decoder=opts.decoder, max_frames=opts.max_frames,
                          queue_size=_QUEUE, queue_mb=opts.reader_queue_mb,
-                         decoder_threads=opts.decoder_threads, start=not sampled,
+                         decoder_threads=opts.decoder_threads,
                          process=opts.decoder_process,
                          prefault=0 if sampled else _expected_buffer(video_path, sidecar, opts)
                          + _QUEUE)  # fmt: skip
@@ -1288,12 +1288,10 @@ def _learn_from_sampler(tr: _Tracker, stream: Stream, fps: float,
     sampler = WindowSampler(stream.path, n=max(5, opts.n_samples))
     step_n = max(30, int(round(opts.buffer_s * fps)))
     limit = max(step_n, int(round(opts.max_buffer_s * fps)))
-    try:
-        samples, ended = sampler.take(step_n)
-    finally:
-        # the reader waited so that the sampler had both cores; it decodes ahead while
-        # the background is learnt
-        stream.start()
+    # the reader decodes ahead meanwhile (started at once: deferring it until the
+    # samples were in gave the sampler both cores but lost 0.02-0.1 of the throughput
+    # ratio on 2 trials x 2 x 3 rounds)
+    samples, ended = sampler.take(step_n)
     if len(samples) < 2:
         return 0  # nothing decodes: the reader says why
     n_now = sampler.decoded
