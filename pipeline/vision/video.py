@@ -102,7 +102,75 @@ def _idle_cores(cores: int) -> float:
         return 0.0
 
 
-class FrameStream:
+class _Reader:
+    """What the readers share: the counters the tracker reads and the end-of-stream
+    checks (nothing decoded; a tail shorter than the header announces)."""
+
+    def _init_counts(self, path: str | os.PathLike, max_frames: int | None) -> None:
+        self.path = Path(path)
+        self.max_frames = max_frames
+        self.problems: list[str] = []
+        self.n_decoded = 0
+        self.n_slots = 0
+        self.truncated = False
+        self.decode_seconds = 0.0
+
+    def own(self, frame):
+        """The frame itself: it stays valid until :meth:`release`."""
+        return frame
+
+    def _finish(self) -> None:
+        if self.n_decoded == 0:
+            raise PipelineError(
+                f"{self.path}: no frame could be decoded (zero-frame or corrupt video); "
+                f"re-export the video or check that the file is complete"
+            )
+        header = self.header_frames
+        missing = 0 if header is None else header - self.n_slots
+        if self.max_frames is None and missing > max(1, 0.01 * header if header else 0):
+            self.truncated = True
+            if header <= _HEADER_SANITY * self.n_slots + 100:
+                self.problems.append(
+                    f"decoding stopped after frame {self.n_slots - 1} but the header "
+                    f"announces {header} frames; frames {self.n_slots}-{header - 1} are "
+                    f"flagged lost"
+                )
+                self.n_slots = header
+            else:
+                self.problems.append(
+                    f"decoding stopped after frame {self.n_slots - 1}; the header announces "
+                    f"{header} frames (implausible, not padded)"
+                )
+
+
+class _QueueReader(_Reader):
+    """A reader thread feeding a bounded queue (:class:`FrameStream`,
+    :class:`AvFrameStream`): iteration, and :meth:`close` that stops the thread."""
+
+    def __iter__(self):
+        while True:
+            item = self._q.get()
+            if item is None:
+                break
+            yield item
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+        self._finish()
+
+    def close(self) -> None:
+        """Stop the reader early (the consumer gave up)."""
+        self._stop.set()
+        while self._thread.is_alive():
+            try:
+                while True:
+                    self._q.get_nowait()
+            except Exception:  # noqa: BLE001 - queue.Empty
+                pass
+            self._thread.join(timeout=0.05)
+
+
+class FrameStream(_QueueReader):
     """Decodes a video in a background thread into recycled buffers.
 
     Storing every decoded frame costs more than decoding it (each new 4 MB array is
@@ -144,7 +212,7 @@ class FrameStream:
         import queue
         import threading
 
-        self.path = Path(path)
+        self._init_counts(path, max_frames)
         # The tracker works in parallel with the decoder: on a 2-core machine a
         # 2-thread decoder plus the tracker oversubscribe the cores, so the decoder gets
         # one thread less than there are cores (OpenCV's default is one per core).
@@ -157,12 +225,6 @@ class FrameStream:
         self.container_fps = _container_fps(self.cap)
         hdr = self.cap.get(cv2.CAP_PROP_FRAME_COUNT)
         self.header_frames = int(hdr) if math.isfinite(hdr) and hdr > 0 else None
-        self.max_frames = max_frames
-        self.problems: list[str] = []
-        self.n_decoded = 0
-        self.n_slots = 0
-        self.truncated = False
-        self.decode_seconds = 0.0
         self._free: queue.SimpleQueue = queue.SimpleQueue()
         self._q: queue.Queue = queue.Queue(maxsize=queue_size)
         self._error: BaseException | None = None
@@ -228,39 +290,10 @@ class FrameStream:
             self._q.put(None)
 
     # ---- consumer -----------------------------------------------------------------------
-    def __iter__(self):
-        while True:
-            item = self._q.get()
-            if item is None:
-                break
-            yield item
-        self._thread.join()
-        if self._error is not None:
-            raise self._error
-        _finish_stream(self)
-
-    def start(self) -> None:
-        """Decoding starts on construction (for the interface of :class:`AvFrameStream`)."""
-
-    def own(self, frame: np.ndarray) -> np.ndarray:
-        """The frame itself: it stays valid until :meth:`release`."""
-        return frame
-
     def release(self, frame: np.ndarray) -> None:
         """Hand a frame's buffer back to the reader (the array must not be used after)."""
         if frame.shape == (self.height, self.width, 3) and frame.dtype == np.uint8:
             self._free.put(frame)
-
-    def close(self) -> None:
-        """Stop the reader early (the consumer gave up)."""
-        self._stop.set()
-        while self._thread.is_alive():
-            try:
-                while True:
-                    self._q.get_nowait()
-            except Exception:  # noqa: BLE001 - queue.Empty
-                pass
-            self._thread.join(timeout=0.05)
 
 
 # ======================================================================================
@@ -348,11 +381,6 @@ class YuvFrame:
         return cv2.cvtColor(self.buf, cv2.COLOR_YUV2BGR_I420)
 
 
-def as_bgr(frame: np.ndarray | YuvFrame) -> np.ndarray:
-    """A decoded frame as an (h, w, 3) uint8 BGR array."""
-    return frame.full() if isinstance(frame, YuvFrame) else frame
-
-
 def _av_error(path: Path, exc: BaseException) -> PipelineError:
     return PipelineError(
         f"{path}: cannot open as a video (not a video file, or an .mp4 truncated before its "
@@ -397,6 +425,14 @@ def _av_fps(st, *, prefer_base: bool = False) -> float | None:
     return None
 
 
+def _av_props(reader, st) -> None:
+    """Frame size, container frame rate and the header's frame count, from PyAV."""
+    reader.width = int(st.codec_context.width)
+    reader.height = int(st.codec_context.height)
+    reader.container_fps = _av_fps(st)
+    reader.header_frames = int(st.frames) if st.frames and st.frames > 0 else None
+
+
 def _i420_ok(fmt_name: str, width: int, height: int) -> bool:
     # yuvj420p is full-range (JPEG): OpenCV's I420 conversion assumes video range
     return fmt_name == "yuv420p" and width % 2 == 0 and height % 2 == 0
@@ -415,7 +451,7 @@ def _copy_i420(fr, buf: np.ndarray) -> YuvFrame:
     return YuvFrame(buf)
 
 
-class AvFrameStream:
+class AvFrameStream(_QueueReader):
     """Decodes a video with PyAV in a background thread; frames stay 4:2:0.
 
     The same interface as :class:`FrameStream` (iteration yields ``(slot, frame)``;
@@ -434,26 +470,15 @@ class AvFrameStream:
 
     def __init__(self, path: str | os.PathLike, *, max_frames: int | None = None,
                  queue_size: int = 24, decoder_threads: int | None = None,
-                 prefault: int = 0, queue_mb: float | None = None,
-                 start: bool = True) -> None:  # fmt: skip
+                 prefault: int = 0, queue_mb: float | None = None) -> None:  # fmt: skip
         import queue
         import threading
 
         if _av is None:  # pragma: no cover
             raise PipelineError("PyAV is not installed; pip install av, or use the OpenCV reader")
-        self.path = Path(path)
+        self._init_counts(path, max_frames)
         self.container, self._st = _open_av(self.path, decoder_threads or 1)
-        st = self._st
-        self.width = int(st.codec_context.width)
-        self.height = int(st.codec_context.height)
-        self.container_fps = _av_fps(st)
-        self.header_frames = int(st.frames) if st.frames and st.frames > 0 else None
-        self.max_frames = max_frames
-        self.problems: list[str] = []
-        self.n_decoded = 0
-        self.n_slots = 0
-        self.truncated = False
-        self.decode_seconds = 0.0
+        _av_props(self, self._st)
         if queue_mb is not None:  # as many 4:2:0 frames as fit in queue_mb
             frame_mb = 1.5 * self.width * self.height / 1e6
             queue_size = int(np.clip(queue_mb / max(frame_mb, 1e-6), queue_size, 512))
@@ -467,16 +492,7 @@ class AvFrameStream:
             b.fill(0)
             self._free.put(b)
         self._thread = threading.Thread(target=self._run, name="video-reader-av", daemon=True)
-        self._started = False
-        if start:
-            self.start()
-
-    def start(self) -> None:
-        """Start decoding (``start=False`` defers it: the background sampler first has
-        both cores; the frames are then decoded ahead while the background is learnt)."""
-        if not self._started:
-            self._started = True
-            self._thread.start()
+        self._thread.start()
 
     def _frame(self, fr) -> np.ndarray | YuvFrame:
         if _i420_ok(fr.format.name, fr.width, fr.height) and (fr.width, fr.height) == (
@@ -545,22 +561,14 @@ class AvFrameStream:
             self.container.close()
             self._q.put(None)
 
-    def __iter__(self):
-        self.start()
-        return FrameStream.__iter__(self)
-
-    own = FrameStream.own
-
     def release(self, frame: np.ndarray | YuvFrame) -> None:
         """Hand a frame's buffer back to the reader (the frame must not be used after)."""
         if isinstance(frame, YuvFrame) and frame.buf.shape == (self.height * 3 // 2,
                                                                 self.width):  # fmt: skip
             self._free.put(frame.buf)
 
-    close = FrameStream.close
 
-
-class ProcFrameStream:
+class ProcFrameStream(_Reader):
     """PyAV decoding in a child process into a ring of shared-memory 4:2:0 frames.
 
     The interface of :class:`FrameStream`; frames are :class:`YuvFrame` views of the
@@ -577,27 +585,21 @@ class ProcFrameStream:
         stop after this many frames.
     ring : keyword-only
         frames in the shared ring (the child decodes ahead into it).
+    threads : keyword-only
+        the child's decoder threads.
     """
 
     def __init__(self, path: str | os.PathLike, *, max_frames: int | None = None,
-                 ring: int = 64, start: bool = True, threads: int = 1) -> None:  # fmt: skip
+                 ring: int = 64, threads: int = 1) -> None:  # fmt: skip
+        import subprocess
         from multiprocessing import shared_memory
 
-        self.path = Path(path)
+        self._init_counts(path, max_frames)
         container, st = _open_av(self.path, 1)
         try:
-            self.width = int(st.codec_context.width)
-            self.height = int(st.codec_context.height)
-            self.container_fps = _av_fps(st)
-            self.header_frames = int(st.frames) if st.frames and st.frames > 0 else None
+            _av_props(self, st)
         finally:
             container.close()
-        self.max_frames = max_frames
-        self.problems: list[str] = []
-        self.n_decoded = 0
-        self.n_slots = 0
-        self.truncated = False
-        self.decode_seconds = 0.0
         self.ring = int(ring)
         self.threads = max(1, int(threads))
         self._size = self.width * self.height * 3 // 2
@@ -606,17 +608,6 @@ class ProcFrameStream:
                                   buffer=self._shm.buf, offset=k * self._size)
                        for k in range(self.ring)]  # fmt: skip
         self._error: str | None = None
-        self._proc = None
-        if start:
-            self.start()
-
-    def start(self) -> None:
-        """Start the decoder process (``start=False`` defers it, as for
-        :class:`AvFrameStream`)."""
-        import subprocess
-
-        if self._proc is not None or self._shm is None:
-            return
         worker = Path(__file__).with_name("_decode_worker.py")
         self._proc = subprocess.Popen(
             [sys.executable, str(worker), str(self.path), self._shm.name, str(self.ring),
@@ -636,7 +627,6 @@ class ProcFrameStream:
     def __iter__(self):
         import struct
 
-        self.start()
         try:
             while True:
                 kind = struct.unpack("<i", self._read(4))[0]
@@ -663,7 +653,7 @@ class ProcFrameStream:
             ) from None
         if self._error is not None and self.n_decoded == 0:
             raise _av_error(self.path, RuntimeError(self._error))
-        _finish_stream(self)
+        self._finish()
 
     def own(self, frame: YuvFrame) -> YuvFrame:
         """A copy of a ring frame that stays valid, its slot handed back at once."""
@@ -728,31 +718,6 @@ class _RingFrame(YuvFrame):
         self.ring = ring
 
 
-def _finish_stream(stream) -> None:
-    """End-of-stream checks shared by the readers: nothing decoded, a truncated tail."""
-    if stream.n_decoded == 0:
-        raise PipelineError(
-            f"{stream.path}: no frame could be decoded (zero-frame or corrupt video); "
-            f"re-export the video or check that the file is complete"
-        )
-    header = stream.header_frames
-    missing = 0 if header is None else header - stream.n_slots
-    if stream.max_frames is None and missing > max(1, 0.01 * header if header else 0):
-        stream.truncated = True
-        if header <= _HEADER_SANITY * stream.n_slots + 100:
-            stream.problems.append(
-                f"decoding stopped after frame {stream.n_slots - 1} but the header "
-                f"announces {header} frames; frames {stream.n_slots}-{header - 1} are "
-                f"flagged lost"
-            )
-            stream.n_slots = header
-        else:
-            stream.problems.append(
-                f"decoding stopped after frame {stream.n_slots - 1}; the header announces "
-                f"{header} frames (implausible, not padded)"
-            )
-
-
 def _shm_free_bytes() -> int:
     try:
         st = os.statvfs("/dev/shm")
@@ -777,10 +742,8 @@ def open_stream(path: str | os.PathLike, *, decoder: str = "auto", **kwargs
             ring = _ring_for(path, queue_mb, kwargs.get("queue_size", 24))
             if ring:
                 return ProcFrameStream(path, max_frames=kwargs.get("max_frames"), ring=ring,
-                                       start=kwargs.get("start", True),
                                        threads=kwargs.get("decoder_threads") or 1)  # fmt: skip
         return AvFrameStream(path, queue_mb=queue_mb, **kwargs)
-    kwargs.pop("start", None)  # the OpenCV reader starts at once
     return FrameStream(path, **kwargs)
 
 
