@@ -2,8 +2,9 @@
 
 Pipeline of one video (pure: reads the video and the sidecar, writes nothing)
 ---------------------------------------------------------------------------
-1. decode once, in a reader thread (:class:`pipeline.vision.video.AvFrameStream`:
-   frames stay 4:2:0 and only the crops looked at are converted to BGR; or OpenCV's
+1. decode once, in a child process (:class:`pipeline.vision.video.ProcFrameStream`) or a
+   reader thread (:class:`~pipeline.vision.video.AvFrameStream`): frames stay 4:2:0 and
+   only the crops looked at are converted to BGR; or OpenCV's
    :class:`~pipeline.vision.video.FrameStream`), counting frames by decoding;
    ``t = frame_index / fps`` with the sidecar's fps if given, else the container's;
 2. learn from the first seconds (``buffer_s``; samples from a second decoder, so the
@@ -65,7 +66,7 @@ import math
 import os
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Collection, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -1175,29 +1176,38 @@ def _head_tail_runs(tr: _Tracker, recs: dict[int, Measurement | None],
     return out
 
 
-def _remeasure_slots(tr: _Tracker, path: Path, slots: set[int],
-                     recs: dict[int, Measurement | None]) -> list[int]:  # fmt: skip
-    """Decode the video again and measure ``slots`` with the opposite head direction."""
-    done: list[int] = []
+def _decoded_slots(tr: _Tracker, path: Path, slots: Collection[int]):
+    """Decode the video again with the trial's reader; yield ``(slot, frame)`` for the
+    wanted slots in order (each frame is valid until the next step) and stop after the
+    last of them."""
     last = max(slots)
     stream = open_stream(path, decoder=tr.opts.decoder, max_frames=last + 1, queue_size=16,
                          decoder_threads=tr.opts.decoder_threads)  # fmt: skip
     try:
         for slot, raw in stream:
             slot = int(slot)
-            r = recs.get(slot)
-            if slot in slots and r is not None:
-                roi = _expand(r.bbox, max(6.0, 0.05 / tr.geo.mpp), tr.W, tr.H)
-                m = tr._measure(_work(raw, tr.bin), roi, r.centroid_px, (-r.ux, -r.uy), True)
-                if m is not None and m.ux * r.ux + m.uy * r.uy < 0.0:
-                    m.fit_src = None
-                    recs[slot] = m
-                    done.append(slot)
+            if slot in slots:
+                yield slot, raw
             stream.release(raw)
             if slot >= last:
                 break
     finally:
         stream.close()
+
+
+def _remeasure_slots(tr: _Tracker, path: Path, slots: set[int],
+                     recs: dict[int, Measurement | None]) -> list[int]:  # fmt: skip
+    """Decode the video again and measure ``slots`` with the opposite head direction."""
+    done: list[int] = []
+    for slot, raw in _decoded_slots(tr, path, slots):
+        r = recs.get(slot)
+        if r is not None:
+            roi = _expand(r.bbox, max(6.0, 0.05 / tr.geo.mpp), tr.W, tr.H)
+            m = tr._measure(_work(raw, tr.bin), roi, r.centroid_px, (-r.ux, -r.uy), True)
+            if m is not None and m.ux * r.ux + m.uy * r.uy < 0.0:
+                m.fit_src = None
+                recs[slot] = m
+                done.append(slot)
     return done
 
 
@@ -1845,40 +1855,29 @@ def _refind_lost(tr: _Tracker, path: Path, recs: dict[int, Measurement | None],
     if not todo:
         return []
     done: list[int] = []
-    last = max(todo)
     margin = opts.refind_margin_m / tr.geo.mpp
-    stream = open_stream(path, decoder=opts.decoder, max_frames=last + 1, queue_size=16,
-                         decoder_threads=opts.decoder_threads)  # fmt: skip
-    try:
-        for slot, raw in stream:
-            slot = int(slot)
-            if slot in todo:
-                rb, ra, w = todo[slot]
-                box = (min(rb.bbox[0], ra.bbox[0]), min(rb.bbox[1], ra.bbox[1]),
-                       max(rb.bbox[2], ra.bbox[2]), max(rb.bbox[3], ra.bbox[3]))  # fmt: skip
-                roi = _expand(box, margin, tr.W, tr.H)
-                pred = (rb.centroid_px[0] + w * (ra.centroid_px[0] - rb.centroid_px[0]),
-                        rb.centroid_px[1] + w * (ra.centroid_px[1] - rb.centroid_px[1]))
-                pc = (rb.cx + w * (ra.cx - rb.cx), rb.cy + w * (ra.cy - rb.cy))
-                frame = _work(raw, tr.bin)
-                m = tr._measure(frame, roi, pred, (rb.ux, rb.uy), True, pc)
-                if m is None:
-                    m, _ = measure_frame(frame, roi, tr.bg, tr._strict_app(), tr.X, tr.Y,
-                                         tr.geo, area=tr.area, prior_px=pred,
-                                         prior_u=(rb.ux, rb.uy), prior_c=pc,
-                                         ref_area_px=tr.ref_area, nose_offset_m=tr.nose_est,
-                                         keep_contour=True, sat_level=opts.sat_level)  # fmt: skip
-                if m is not None:
-                    src, m.fit_src = m.fit_src, None
-                    if src is not None and not m.touches_frame:
-                        m.fit_px = src(opts.fit_glare_rim_px)
-                    recs[slot] = m
-                    done.append(slot)
-            stream.release(raw)
-            if slot >= last:
-                break
-    finally:
-        stream.close()
+    for slot, raw in _decoded_slots(tr, path, todo):
+        rb, ra, w = todo[slot]
+        box = (min(rb.bbox[0], ra.bbox[0]), min(rb.bbox[1], ra.bbox[1]),
+               max(rb.bbox[2], ra.bbox[2]), max(rb.bbox[3], ra.bbox[3]))  # fmt: skip
+        roi = _expand(box, margin, tr.W, tr.H)
+        pred = (rb.centroid_px[0] + w * (ra.centroid_px[0] - rb.centroid_px[0]),
+                rb.centroid_px[1] + w * (ra.centroid_px[1] - rb.centroid_px[1]))
+        pc = (rb.cx + w * (ra.cx - rb.cx), rb.cy + w * (ra.cy - rb.cy))
+        frame = _work(raw, tr.bin)
+        m = tr._measure(frame, roi, pred, (rb.ux, rb.uy), True, pc)
+        if m is None:
+            m, _ = measure_frame(frame, roi, tr.bg, tr._strict_app(), tr.X, tr.Y,
+                                 tr.geo, area=tr.area, prior_px=pred,
+                                 prior_u=(rb.ux, rb.uy), prior_c=pc,
+                                 ref_area_px=tr.ref_area, nose_offset_m=tr.nose_est,
+                                 keep_contour=True, sat_level=opts.sat_level)  # fmt: skip
+        if m is not None:
+            src, m.fit_src = m.fit_src, None
+            if src is not None and not m.touches_frame:
+                m.fit_px = src(opts.fit_glare_rim_px)
+            recs[slot] = m
+            done.append(slot)
     return done
 
 
