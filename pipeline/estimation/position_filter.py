@@ -1180,19 +1180,14 @@ def offaxis_error_spectrum(
     level, power : ndarray, shape (2, n_lines)
         NaN at the on-axis harmonics and where the band does not fit below Nyquist.
     """
-    from scipy import signal
-
     level = np.full((2, n_lines), np.nan)
     power = np.full((2, n_lines), np.nan)
-    ok = np.asarray(ok, bool)
-    if not np.isfinite(f_ref) or f_ref <= 0 or ok.sum() < 2:
+    spectra = _residual_spectra(resid, ok, t, f_ref)
+    if spectra is None:
         return level, power
-    dt = float(np.median(np.diff(t)))
-    nper = min(len(t), max(8, int(round(LOCKED_SEGMENT_S / dt))))
+    fr, specs, dt, _ = spectra
     gait = gait_axes(n_lines, True)
-    for a in range(2):
-        x = np.interp(t, t[ok], resid[ok, a])
-        fr, spec = signal.welch(x, fs=1.0 / dt, nperseg=nper, detrend="linear")
+    for a, spec in enumerate(specs):
         for j in np.flatnonzero(~gait[a]):
             dist = np.abs(fr - (j + 1) * f_ref)
             centre = dist <= LOCKED_BAND_HZ
@@ -1272,6 +1267,27 @@ def absorbed_error_variance(J: np.ndarray, P: np.ndarray, levels: np.ndarray,
     return out
 
 
+def _residual_spectra(resid: np.ndarray, ok: np.ndarray, t: np.ndarray, f_ref: float
+                      ) -> tuple[np.ndarray, list[np.ndarray], float, int] | None:  # fmt: skip
+    """Welch spectra of the read-out residual per filter axis (the unused frames
+    interpolated over, :data:`LOCKED_SEGMENT_S` segments): (frequencies, spectra, frame
+    interval, segments), or None without a tail-beat frequency or two used frames."""
+    from scipy import signal
+
+    ok = np.asarray(ok, bool)
+    if not np.isfinite(f_ref) or f_ref <= 0 or ok.sum() < 2:
+        return None
+    dt = float(np.median(np.diff(t)))
+    nper = min(len(t), max(8, int(round(LOCKED_SEGMENT_S / dt))))
+    n_seg = (len(t) - nper) // (nper // 2) + 1
+    specs = []
+    for a in range(2):
+        x = np.interp(t, t[ok], resid[ok, a])
+        fr, spec = signal.welch(x, fs=1.0 / dt, nperseg=nper, detrend="linear")
+        specs.append(spec)
+    return fr, specs, dt, n_seg
+
+
 def line_powers(resid: np.ndarray, ok: np.ndarray, t: np.ndarray, f_ref: float,
                 n_lines: int = LOCKED_MAX_HARMONIC) -> np.ndarray:
     """Power (m^2, mean square) of the lines at ``f, 2f, ..`` in the read-out residual.
@@ -1301,18 +1317,12 @@ def line_powers(resid: np.ndarray, ok: np.ndarray, t: np.ndarray, f_ref: float,
     -------
     ndarray, shape (2, n_lines)
     """
-    from scipy import signal
-
     out = np.zeros((2, n_lines))
-    ok = np.asarray(ok, bool)
-    if not np.isfinite(f_ref) or f_ref <= 0 or ok.sum() < 2:
+    spectra = _residual_spectra(resid, ok, t, f_ref)
+    if spectra is None:
         return out
-    dt = float(np.median(np.diff(t)))
-    nper = min(len(t), max(8, int(round(LOCKED_SEGMENT_S / dt))))
-    n_seg = (len(t) - nper) // (nper // 2) + 1
-    for a in range(2):
-        x = np.interp(t, t[ok], resid[ok, a])
-        fr, spec = signal.welch(x, fs=1.0 / dt, nperseg=nper, detrend="linear")
+    fr, specs, _, n_seg = spectra
+    for a, spec in enumerate(specs):
         for j in range(n_lines):
             dist = np.abs(fr - (j + 1) * f_ref)
             centre = dist <= LOCKED_BAND_HZ
