@@ -109,12 +109,12 @@ def test_process_reader_gives_the_threaded_readers_frames(video):
     kept = []
     for (sa, fa), (sb, fb) in zip(a, b, strict=True):
         assert sa == sb
-        np.testing.assert_array_equal(fa.buf, fb.buf)
+        np.testing.assert_array_equal(fa.i420(), fb.i420())
         kept.append((sb, b.own(fb)))  # all 60 kept: more than the ring holds
     assert len(kept) == 60 and b.n_decoded == b.n_slots == 60 and not b.problems
     seq = [f for _, f in AvFrameStream(video)]
     for s, f in kept:
-        np.testing.assert_array_equal(f.buf, seq[s].buf)
+        np.testing.assert_array_equal(f.i420(), seq[s].i420())
     name = b._shm.name
     b.close()
     from multiprocessing import shared_memory
@@ -123,15 +123,20 @@ def test_process_reader_gives_the_threaded_readers_frames(video):
         shared_memory.SharedMemory(name=name)
 
 
-def test_released_buffers_are_reused(video):
-    """The reader decodes into buffers handed back (no new 4:2:0 buffer per frame)."""
-    stream = AvFrameStream(video, queue_size=2)
-    seen = set()
-    for _, frame in stream:
-        seen.add(id(frame.buf))
-        stream.release(frame)
-    assert stream.n_decoded == 60
-    assert len(seen) <= 8
+def test_thread_reader_frames_stay_intact_while_held(video):
+    """The thread reader hands out the decoder's own planes, without a copy: frames held
+    while the decoder goes on (all 60 here, as the learning buffer holds its seconds)
+    keep their pixels, equal to the process reader's copies, and are read-only."""
+    held = list(AvFrameStream(video, queue_size=2))
+    copies = open_stream(video, process=True, queue_size=4)
+    ref = [(s, copies.own(f)) for s, f in copies]
+    copies.close()
+    assert [s for s, _ in held] == [s for s, _ in ref] == list(range(60))
+    for (_, a), (_, b) in zip(held, ref, strict=True):
+        np.testing.assert_array_equal(a.i420(), b.i420())
+        np.testing.assert_array_equal(a[3:41, 5:60], b[3:41, 5:60])
+    with pytest.raises(ValueError):
+        held[0][1].planes[0][0, 0] = 1
 
 
 def test_sampler_takes_the_buffers_samples(video):
@@ -144,12 +149,12 @@ def test_sampler_takes_the_buffers_samples(video):
     assert not ended and sampler.decoded == 30
     assert [s for s, _ in first] == [0, 7, 14, 22, 29]
     for s, f in first:
-        np.testing.assert_array_equal(f.buf, seq[s].buf)
+        np.testing.assert_array_equal(f.i420(), seq[s].i420())
     more, ended = sampler.take(90)  # beyond the end (60 frames)
     assert ended and sampler.decoded == 60
     assert [s for s, _ in more] == [0, 15, 30, 44, 59]
     for s, f in more:
-        np.testing.assert_array_equal(f.buf, seq[s].buf)
+        np.testing.assert_array_equal(f.i420(), seq[s].i420())
 
 
 @pytest.mark.parametrize("codec", ["mpeg4", "libx264"])
@@ -167,7 +172,7 @@ def test_sampler_seeks_to_keyframes_when_cheaper(tmp_path, codec):
     assert [s for s, _ in got] == [s for s, _ in ref] == list(
         np.unique(np.linspace(0, 239, 15).round().astype(int)))  # fmt: skip
     for (_, a), (_, b) in zip(got, ref, strict=True):
-        np.testing.assert_array_equal(a.buf, b.buf)
+        np.testing.assert_array_equal(a.i420(), b.i420())
     # beyond the end of the video: decoded in sequence, spread over what there is
     short, ended = WindowSampler(video, n=15).take(400)
     assert ended and short[-1][0] == 299

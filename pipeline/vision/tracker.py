@@ -269,8 +269,11 @@ class TrackOptions:
         tracker, in MB (130 frames at 1280x1024): it decodes ahead while the background
         is learnt, instead of idling on a full queue.
     decoder_process : the PyAV reader decodes in a child process into shared memory
-        (:class:`~pipeline.vision.video.ProcFrameStream`) instead of a thread, which
-        waits for the GIL after every frame while the tracker runs Python.
+        (:class:`~pipeline.vision.video.ProcFrameStream`) instead of a thread.  Off by
+        default: the thread hands the decoder's own planes to the tracker, while the
+        process copies every frame into the ring (0.25-0.8 ms a frame at 1280x1024);
+        throughput ratio 0.78 / 0.72 / 0.81 (thread) against 0.69 / 0.67 / 0.73
+        (process) on three default trials, measured.
     """
 
     n_samples: int = 15
@@ -322,7 +325,7 @@ class TrackOptions:
     decoder: str = "auto"
     sample_decoder: bool = True
     reader_queue_mb: float = 256.0
-    decoder_process: bool = True
+    decoder_process: bool = False
 
 
 @dataclass

@@ -376,9 +376,44 @@ class YuvFrame:
             bgr = np.ascontiguousarray(bgr[y0 - ye0 : y1 - ye0, x0 - xe0 : x1 - xe0])
         return bgr
 
+    def i420(self) -> np.ndarray:
+        """The frame packed as (3 h / 2, w) I420 (``buf`` itself when it is packed)."""
+        return self.buf
+
     def full(self) -> np.ndarray:
         """The whole frame in BGR (a new (h, w, 3) uint8 array)."""
-        return cv2.cvtColor(self.buf, cv2.COLOR_YUV2BGR_I420)
+        return cv2.cvtColor(self.i420(), cv2.COLOR_YUV2BGR_I420)
+
+
+class _PlaneFrame(YuvFrame):
+    """A :class:`YuvFrame` over a decoded av.VideoFrame's own three planes (no copy).
+
+    The views keep the frame's reference-counted buffers alive (FFmpeg's decoder never
+    writes into a buffer still referenced), and are read-only.  ``buf`` is None: there
+    is no packed buffer to recycle.
+    """
+
+    __slots__ = ("planes",)
+
+    def __init__(self, fr) -> None:
+        h, w = fr.height, fr.width
+        planes = []
+        for pl, (pw, ph) in zip(fr.planes, ((w, h), (w // 2, h // 2), (w // 2, h // 2)),
+                                strict=True):  # fmt: skip
+            a = np.frombuffer(pl, np.uint8).reshape(ph, pl.line_size)[:, :pw]
+            a.flags.writeable = False
+            planes.append(a)
+        self.planes = tuple(planes)
+        self.shape = (h, w, 3)
+        self.buf = None
+
+    def _planes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self.planes
+
+    def i420(self) -> np.ndarray:
+        """A packed copy of the three planes."""
+        h, w = self.shape[:2]
+        return np.concatenate([p.reshape(-1) for p in self.planes]).reshape(h * 3 // 2, w)
 
 
 def _av_error(path: Path, exc: BaseException) -> PipelineError:
@@ -474,6 +509,7 @@ class AvFrameStream(_QueueReader):
         import queue
         import threading
 
+        del prefault  # FrameStream's option: this reader allocates no frame buffers
         if _av is None:  # pragma: no cover
             raise PipelineError("PyAV is not installed; pip install av, or use the OpenCV reader")
         self._init_counts(path, max_frames)
@@ -483,25 +519,18 @@ class AvFrameStream(_QueueReader):
             frame_mb = 1.5 * self.width * self.height / 1e6
             queue_size = int(np.clip(queue_mb / max(frame_mb, 1e-6), queue_size, 512))
         self.queue_size = int(queue_size)
-        self._free: queue.SimpleQueue = queue.SimpleQueue()
         self._q: queue.Queue = queue.Queue(maxsize=queue_size)
         self._error: BaseException | None = None
         self._stop = threading.Event()
-        for _ in range(max(0, int(prefault))):
-            b = np.empty((self.height * 3 // 2, self.width), np.uint8)
-            b.fill(0)
-            self._free.put(b)
         self._thread = threading.Thread(target=self._run, name="video-reader-av", daemon=True)
         self._thread.start()
 
     def _frame(self, fr) -> np.ndarray | YuvFrame:
         if _i420_ok(fr.format.name, fr.width, fr.height) and (fr.width, fr.height) == (
                 self.width, self.height):  # fmt: skip
-            try:
-                buf = self._free.get_nowait()
-            except Exception:  # noqa: BLE001 - queue.Empty: a new buffer
-                buf = np.empty((self.height * 3 // 2, self.width), np.uint8)
-            return _copy_i420(fr, buf)
+            # the decoder's own planes, no copy (a copy into a recycled buffer cost
+            # 0.25 ms a frame and the throughput ratio 0.07, measured)
+            return _PlaneFrame(fr)
         return fr.to_ndarray(format="bgr24")
 
     def _run(self) -> None:
@@ -562,10 +591,7 @@ class AvFrameStream(_QueueReader):
             self._q.put(None)
 
     def release(self, frame: np.ndarray | YuvFrame) -> None:
-        """Hand a frame's buffer back to the reader (the frame must not be used after)."""
-        if isinstance(frame, YuvFrame) and frame.buf.shape == (self.height * 3 // 2,
-                                                                self.width):  # fmt: skip
-            self._free.put(frame.buf)
+        """Nothing to hand back: a frame holds the decoder's planes until it is dropped."""
 
 
 class ProcFrameStream(_Reader):
