@@ -90,6 +90,7 @@ from pipeline.contract import (
 from pipeline.io import PipelineError
 from pipeline.model.params import BodyParams
 from pipeline.vision._kernels import foreground
+from pipeline.vision._speculative import SpeculativeFits, calibration_start, candidate_start
 from pipeline.vision.background import BackgroundModel, lowres_view
 from pipeline.vision.pose import Appearance, Geometry, Measurement, measure_frame, nose_offset
 from pipeline.vision.template import FitPixels, HeadFit, HeadTemplate
@@ -117,6 +118,9 @@ Stream = FrameStream | AvFrameStream | ProcFrameStream
 _K3 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
 #: decoded frames the reader thread may hold ahead of the tracker
 _QUEUE = 16
+# clear frames that teach the head template and that calibrate its fit, per trial
+_TEMPLATE_FRAMES = 80
+_CALIB_FRAMES = 40
 
 
 @dataclass(frozen=True)
@@ -274,6 +278,12 @@ class TrackOptions:
         process copies every frame into the ring (0.25-0.8 ms a frame at 1280x1024);
         throughput ratio 0.78 / 0.72 / 0.81 (thread) against 0.69 / 0.67 / 0.73
         (process) on three default trials, measured.
+    fits_while_tracking : the glare recovery's template fits whose inputs are known
+        before the end (the calibration frames; candidates from their own pose and
+        their first motion prediction) are computed while the tracker waits for the
+        decoder (:mod:`~pipeline.vision._speculative`), and reused when their inputs
+        turn out identical: the same tracks, sooner (post-processing 0.18 -> 0.08 s and
+        0.34 -> 0.21 s on two default trials, measured).  False: all after tracking.
     """
 
     n_samples: int = 15
@@ -326,6 +336,7 @@ class TrackOptions:
     sample_decoder: bool = True
     reader_queue_mb: float = 256.0
     decoder_process: bool = False
+    fits_while_tracking: bool = True
 
 
 @dataclass
@@ -707,6 +718,13 @@ class _Tracker:
         # measurement still stands (a head-tail correction replaces it)
         self.template_frames: list[tuple[int, Measurement, Callable[[], FitPixels]]] = []
         self.calib: list[tuple[int, Measurement, Callable[[], FitPixels]]] = []
+        # the recovery's fits whose inputs are known early, run while the decoder is
+        # behind (see :mod:`._speculative`)
+        max_gap = _max_gap(self.opts, self.fps)
+        self.spec = SpeculativeFits(
+            self.geo.mpp, _censored_fit(opts), horizon=max_gap + 1,
+            predict=lambda trusted, keys, i: _predict(trusted, keys, i, max_gap),
+            enabled=self.opts.fits_while_tracking)  # fmt: skip
 
     def _set_exclusions(self, chosen: list[_Candidate | None], *, only_found: bool) -> None:
         """Mask the fish (box + margin for the shadow) out of the samples where it was found.
@@ -962,7 +980,7 @@ class _Tracker:
         frame = _work(raw, self.bin)
         last = self.last
         gap = int(slot - self.last_slot)
-        max_gap = max(1, int(round(opts.max_gap_s * fps)))
+        max_gap = _max_gap(opts, fps)
         margin0 = max(5.0, 0.04 / self.geo.mpp)
         meas = None
         prior_u = (last.ux, last.uy) if last is not None and gap <= max_gap else None
@@ -1031,14 +1049,22 @@ class _Tracker:
         if affected:
             if max(meas.glare_frac, meas.washed_frac) <= opts.fit_max_glare:
                 meas.fit_px = src(opts.fit_glare_rim_px)
+                self.spec.candidate(slot, meas)
             return
+        self.spec.trusted(slot, meas)
         # clear view (a little glare is masked out of the pixels): every other such
         # frame teaches the template (up to 80), every other one is kept (up to 40) to
         # measure how well the fit does on clean frames
-        if slot % 2 == 0 and len(self.template_frames) < 80:
+        if slot % 2 == 0 and len(self.template_frames) < _TEMPLATE_FRAMES:
             self.template_frames.append((slot, meas, src(opts.fit_glare_rim_px)))
-        elif slot % 2 == 1 and len(self.calib) < 40:
+        elif slot % 2 == 1 and len(self.calib) < _CALIB_FRAMES:
             self.calib.append((slot, meas, src(opts.fit_glare_rim_px)))
+        else:
+            return
+        if (not self.spec.started and len(self.template_frames) == _TEMPLATE_FRAMES
+                and len(self.calib) == _CALIB_FRAMES):  # fmt: skip
+            # both lists are now fixed: the template and the calibration fits are known
+            self.spec.start(self.template_frames, self.calib)
 
     def remeasure_flipped(self, frames: list[tuple[int, np.ndarray]],
                           recs: dict[int, Measurement | None]) -> list[int]:  # fmt: skip
@@ -1125,7 +1151,7 @@ def _head_tail_runs(tr: _Tracker, recs: dict[int, Measurement | None],
         return set()
     ref_area = float(np.median([recs[i].area_px for i in slots]))
     lo_a, hi_a = opts.area_tolerance
-    max_gap = max(1, int(round(opts.max_gap_s * fps)))
+    max_gap = _max_gap(opts, fps)
     half = max(2, int(round(0.2 * fps)))  # swimming direction over ~0.4 s
     min_disp = 0.08 * 2 * half / fps  # at least ~8 cm/s
     runs: list[np.ndarray] = []
@@ -1426,6 +1452,7 @@ def _track_stream(stream: Stream, sidecar: Sidecar, sidecar_path: Path,
     def handle(slot: int, frame: np.ndarray, from_buffer: bool) -> None:
         meas = tr.track_frame(slot, frame)
         recs[slot] = meas
+        tr.spec.advance(slot)
         ring.append((slot, frame))
         if len(ring) > ring_len:
             retire(ring.popleft())
@@ -1459,8 +1486,12 @@ def _track_stream(stream: Stream, sidecar: Sidecar, sidecar_path: Path,
         handle(int(slot), frame, True)
     buffer.clear()  # the ring and the samples still hold what they need
     if not exhausted:
+        spec = tr.spec
         for slot, frame in frames_iter:
             handle(int(slot), frame, int(slot) < learn_frames)
+            # the decoder is behind: a template fit the recovery will want meanwhile
+            while spec.pending and not stream.ready():
+                spec.run_one()
     while ring:
         retire(ring.popleft())
     # ---- head-tail over whole runs: body shape and swimming direction ------------------
@@ -1554,19 +1585,28 @@ def _recover_glare(tr: _Tracker, recs: dict[int, Measurement | None], slots: np.
         # a clean trial pays nothing for the recovery (the template and its calibration
         # fits cost 0.7 s at 1280x1024 with the former scipy fit)
         return out, info
-    template = HeadTemplate(tr.geo.mpp)
-    for slot, m, px in template_frames:
-        if recs.get(slot) is m and quality[slot] == QUALITY_OK:
+    use = [(slot, m, px) for slot, m, px in template_frames
+           if recs.get(slot) is m and quality[slot] == QUALITY_OK]
+    spec = tr.spec
+    # the fits made while tracking count when the template is the one built here: from
+    # exactly these frames (the trial's flags may have dropped one)
+    reuse = spec.matches([(slot, m) for slot, m, _ in use])
+    if reuse:
+        template = spec.template
+    else:
+        template = HeadTemplate(tr.geo.mpp)
+        for _slot, m, px in use:
             template.add(px(), m.cx, m.cy, m.ux, m.uy)
     calib = [(m, px()) for slot, m, px in calib_frames
              if recs.get(slot) is m and quality[slot] == QUALITY_OK]
     summ.update(template_frames=template.n_frames, calibrated=True)
     if not template.ready or len(calib) < 8:
         return out, info
+    censored = _censored_fit(opts)
 
     def fit(px: FitPixels, start: tuple[float, float, float, float]) -> HeadFit:
-        return template.fit_censored(px, start, outlier=opts.fit_censor_outlier,
-                                     rim_px=opts.fit_censor_rim_px)  # fmt: skip
+        f = spec.get(px, start) if reuse else None
+        return censored(template, px, start) if f is None else f
 
     # The fits are independent within a step (calibration; each pass over the
     # candidates): they run on two threads (the fit's kernels release the GIL; the
@@ -1576,12 +1616,10 @@ def _recover_glare(tr: _Tracker, recs: dict[int, Measurement | None], slots: np.
 
     # calibration: clean frames, started 4 mm / 1 deg off their measured pose
     cal = []
-    c1, s1 = math.cos(0.0175), math.sin(0.0175)
 
     def fit_clean(item: tuple[Measurement, FitPixels]) -> HeadFit:
         m, px = item
-        u = (m.ux * c1 - m.uy * s1, m.ux * s1 + m.uy * c1)
-        return fit(px, (m.cx + 0.004 * m.ux, m.cy + 0.004 * m.uy, *u))
+        return fit(px, calibration_start(m))
 
     for (m, _), f in zip(calib, pmap(fit_clean, calib), strict=True):
         if f.success:
@@ -1626,7 +1664,7 @@ def _recover_glare(tr: _Tracker, recs: dict[int, Measurement | None], slots: np.
                     (st[0], st[1], th),
                     (best[0].cx, best[0].cy, math.atan2(best[0].uy, best[0].ux)), mpp):
                 continue  # it starts where the last fit converged
-            f = fit(pixels[i], (st[0], st[1], math.cos(th), math.sin(th)))
+            f = fit(pixels[i], candidate_start(st, r))
             if f.success and (best is None or f.resid < best[0].resid):
                 best = (f, (st[0], st[1], th))
         return best
@@ -1699,6 +1737,7 @@ def _recover_glare(tr: _Tracker, recs: dict[int, Measurement | None], slots: np.
                          opts.fit_motion_lat_mm * 1e-3, math.radians(opts.fit_motion_deg))
     done.update(gated)
     summ["motion_gated"] = sorted(int(i) for i in gated)
+    summ.update(fits_while_tracking=spec.computed, fits_reused=spec.reused)
     for i, f in done.items():
         out[i] = (f.cx, f.cy, f.ux, f.uy, True)
         if quality[i] == QUALITY_REFLECTION:
@@ -1709,6 +1748,21 @@ def _recover_glare(tr: _Tracker, recs: dict[int, Measurement | None], slots: np.
             info["pose_fit"][i] = 2
             summ["refined"] += 1
     return out, info
+
+
+def _max_gap(opts: TrackOptions, fps: float) -> int:
+    """``max_gap_s`` in frames (at least one)."""
+    return max(1, int(round(opts.max_gap_s * fps)))
+
+
+def _censored_fit(opts: TrackOptions) -> Callable[[HeadTemplate, FitPixels, tuple], HeadFit]:
+    """The recovery's template fit with the options' censoring."""
+
+    def fit(template: HeadTemplate, px: FitPixels, start: tuple) -> HeadFit:
+        return template.fit_censored(px, start, outlier=opts.fit_censor_outlier,
+                                     rim_px=opts.fit_censor_rim_px)  # fmt: skip
+
+    return fit
 
 
 def _parallel_map(n_jobs: int) -> Callable:
@@ -1912,7 +1966,7 @@ def _finish(tr: _Tracker, stream: FrameStream, recs: dict[int, Measurement | Non
             f"{stream.path}: fish never found in any frame (learned contrast "
             f"{tr.app.snr:.1f} floor sigmas); check the video and its sidecar"
         )
-    max_gap = max(1, int(round(opts.max_gap_s * fps)))
+    max_gap = _max_gap(opts, fps)
     # ---- head-tail report per segment: body shape (skew) and swimming direction --------
     seg_info = []
     for ev in events:
@@ -2017,6 +2071,7 @@ def _finish(tr: _Tracker, stream: FrameStream, recs: dict[int, Measurement | Non
         if quality[i] == QUALITY_OK:
             quality[i] = QUALITY_REFLECTION
     fit_cols, fit_info = _recover_glare(tr, recs, slots, quality, off, max_gap, affected)
+    tr.spec.clear()
     for i, (cx, cy, ux, uy, used) in fit_cols.items():
         if used:
             cols["x0"][i] = cx + off * ux

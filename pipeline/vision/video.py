@@ -119,6 +119,11 @@ class _Reader:
         """The frame itself: it stays valid until :meth:`release`."""
         return frame
 
+    def ready(self) -> bool:
+        """Whether the next frame (or the end) can be had without waiting; readers that
+        cannot tell say True (the tracker then does no work in between)."""
+        return True
+
     def _finish(self) -> None:
         if self.n_decoded == 0:
             raise PipelineError(
@@ -157,6 +162,9 @@ class _QueueReader(_Reader):
         if self._error is not None:
             raise self._error
         self._finish()
+
+    def ready(self) -> bool:
+        return not self._q.empty()
 
     def close(self) -> None:
         """Stop the reader early (the consumer gave up)."""
@@ -680,6 +688,14 @@ class ProcFrameStream(_Reader):
         if self._error is not None and self.n_decoded == 0:
             raise _av_error(self.path, RuntimeError(self._error))
         self._finish()
+
+    def ready(self) -> bool:
+        import select
+
+        try:
+            return bool(select.select([self._proc.stdout], [], [], 0)[0])
+        except (OSError, ValueError):
+            return True
 
     def own(self, frame: YuvFrame) -> YuvFrame:
         """A copy of a ring frame that stays valid, its slot handed back at once."""
