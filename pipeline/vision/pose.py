@@ -428,7 +428,8 @@ def _median(a: np.ndarray) -> float:
 def _fit_pixels(img: np.ndarray, alpha: np.ndarray, lev: np.ndarray, in2: np.ndarray,
                 out2: np.ndarray, origin: tuple[int, int], glare: np.ndarray, X: np.ndarray,
                 Y: np.ndarray, area: np.ndarray, centre: tuple[float, float], sat_level: float,
-                radius_m: float = 0.23, rim_px: int = 1) -> FitPixels:  # fmt: skip
+                radius_m: float = 0.23, rim_px: int = 1,
+                foreign_alpha: float = 0.3) -> FitPixels:  # fmt: skip
     """Soft coverage and visibility of the ROI pixels near the head (template fit).
 
     The soft coverage is the one the pose kernel uses (1 inside, the locally re-scaled
@@ -438,6 +439,13 @@ def _fit_pixels(img: np.ndarray, alpha: np.ndarray, lev: np.ndarray, in2: np.nda
     the glare test's threshold, and biases the coverage).  The pixels' places in the ROI
     grid are kept, for the censored fit's rim growth.  ``lev``, ``in2`` and ``out2``
     cover the blob's window only, placed at ``origin`` (row, column) of the ROI.
+
+    Away from the blob's outline band the coverage is 0: a floor pixel.  A pixel there
+    that looks like fish (soft alpha above ``foreign_alpha``) is not floor, though: the
+    nose cut off the blob by a dark floor line that hides the fish (the fit then slid the
+    template back until its nose ended at the line: 4-10 mm, and 27-84 mm under glare, on
+    the default trials), a shadow, another object.  Such pixels are not visible (not
+    grown by the rim: the band next to the blob keeps its outline).
     """
     h, w = alpha.shape
     near = np.empty((h, w), np.uint8)
@@ -449,6 +457,11 @@ def _fit_pixels(img: np.ndarray, alpha: np.ndarray, lev: np.ndarray, in2: np.nda
     if rim_px > 0:
         bad = cv2.dilate(bad, cv2.getStructuringElement(cv2.MORPH_ELLIPSE,
                                                         (2 * rim_px + 1,) * 2))  # fmt: skip
+    wh, ww = out2.shape
+    r0, c0 = int(origin[0]), int(origin[1])
+    band = np.zeros((h, w), np.uint8)
+    band[r0 : r0 + wh, c0 : c0 + ww] = out2
+    bad |= ((alpha > foreign_alpha) & (band == 0)).astype(np.uint8)
     # float32 storage: frames of a long glare stretch wait for the fit until the end
     x, y, a, soft, valid, rows, cols = gather_near(near, soft_map, bad, X, Y, area, n)
     wt = (a / max(_median(a) if a.size else 1.0, 1e-12)).astype(np.float32)
