@@ -1,0 +1,59 @@
+"""The head-template fit's pixels: fish-like pixels off the blob are not floor.
+
+A dark floor line across the nose hides the fish there (its alpha is undefined), so the
+silhouette -- the blob -- ends at the line and the nose's tip beyond it is a separate
+piece.  :func:`pipeline.vision.pose._fit_pixels` used to read every pixel away from the
+blob's outline band as floor (coverage 0), and the fit slid the template back until its
+nose ended at the line; the tip's pixels must carry no information instead.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+from synthetic_head import MPP, NOSE, N, grid, render, template_from_clean_heads
+
+from pipeline.vision._kernels import rings
+from pipeline.vision.pose import _fit_pixels
+
+K5 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
+K9 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (9, 9))
+
+
+def _pixels_with_line_across_nose(cx: float, cy: float, th: float):
+    alpha, s, t = render(cx, cy, th)
+    X, Y = grid(cx, cy)
+    # a dark floor line 2 px wide, across the axis 3 cm behind the nose: undefined alpha
+    # (glare class 2) on it; the blob is the part of the silhouette behind it
+    line = np.abs(s - (NOSE - 0.03)) < MPP
+    glare = np.where(line, 2, 0).astype(np.uint8)
+    fg = ((alpha >= 0.5) & ~line).astype(np.uint8)
+    _, lab = cv2.connectedComponents(fg, connectivity=8)
+    behind = lab[(s < 0) & (np.abs(t) < 0.01) & (fg > 0)]
+    solid = (lab == np.bincount(behind).argmax()).astype(np.uint8)
+    assert np.any((alpha > 0.9) & (solid == 0) & (s > NOSE - 0.02))  # the cut-off tip
+    out2, out4 = cv2.dilate(solid, K5), cv2.dilate(solid, K9)
+    in2, in4 = cv2.erode(solid, K5), cv2.erode(solid, K9)
+    a32 = alpha.astype(np.float32)
+    lev = np.empty((N, N, 4), np.float32)
+    rings(a32, out2, out4, in2, in4, glare, lev)
+    lev = cv2.blur(lev, (7, 7))
+    img = np.full((N, N, 3), 120, np.uint8)
+    area = np.ones((N, N), np.float32)
+    return _fit_pixels(img, a32, lev, in2, out2, (0, 0), glare, X.astype(np.float32),
+                       Y.astype(np.float32), area, (cx, cy), 235.0, rim_px=1)
+
+
+def test_nose_cut_off_by_a_floor_line_is_not_floor():
+    tpl = template_from_clean_heads(0)
+    cx, cy, th = 2.0017, 1.5009, 0.35
+    px = _pixels_with_line_across_nose(cx, cy, th)
+    st = th + math.radians(1)
+    f = tpl.fit_censored(px, (cx - 0.003, cy + 0.002, math.cos(st), math.sin(st)))
+    assert f.success
+    along = (f.cx - cx) * math.cos(th) + (f.cy - cy) * math.sin(th)
+    # read as floor, the tip put the fit 6 mm off along the axis
+    assert abs(along) < 1e-3, along * 1e3
+    assert math.hypot(f.cx - cx, f.cy - cy) < 1.5e-3
