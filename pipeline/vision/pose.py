@@ -442,10 +442,11 @@ def _fit_pixels(img: np.ndarray, alpha: np.ndarray, lev: np.ndarray, in2: np.nda
 
     Away from the blob's outline band the coverage is 0: a floor pixel.  A pixel there
     that looks like fish (soft alpha above ``foreign_alpha``) is not floor, though: the
-    nose cut off the blob by a dark floor line that hides the fish (the fit then slid the
-    template back until its nose ended at the line: 4-10 mm, and 27-84 mm under glare, on
-    the default trials), a shadow, another object.  Such pixels are not visible (not
-    grown by the rim: the band next to the blob keeps its outline).
+    nose cut off the blob by a dark floor line that hides the fish, a shadow, another
+    object.  Such pixels are not visible (not grown by the rim: the band next to the blob
+    keeps its outline).  Read as floor, they slid the fit back until its nose ended at
+    the line: started from the truth, JN2_w18_xi10 74-79 converged 3.7-10 mm behind it
+    (0.1-0.8 mm without them), JN3_w18_xi70 500-502 under glare 26-85 mm (0.3-34 mm).
     """
     h, w = alpha.shape
     near = np.empty((h, w), np.uint8)
