@@ -15,9 +15,10 @@ for the decoder ~0.3 s per trial (it tracks a frame in ~0.9 ms, the decoder need
 So the template's build, the calibration fits and the candidates' first-pass fits are
 run one at a time when no decoded frame is waiting, and kept with the exact inputs they
 used.  On two default trials 69 of 109 and 128 of 204 such fits were taken (the others:
-later passes start elsewhere, or the decoder was never behind long enough).  The recovery takes a kept fit only when its inputs are the same objects and the
-same start: a template built from exactly the frames it would use (the trial's flags
-may drop one, then nothing is reused) and a start equal to the float.  The results are
+later passes start elsewhere, or the decoder was never behind long enough).  The
+recovery takes a kept fit only when its inputs are the same objects and the same start:
+a template built from exactly the frames it would use (the trial's flags may drop one,
+then nothing is reused) and a start equal to the float.  The results are
 therefore those of the recovery computing every fit itself (tested); only when they are
 computed changes.
 """
