@@ -113,3 +113,6 @@ def test_predictions_wait_for_the_frames_after_the_candidate():
     start = spec._jobs[-1][1]
     assert start == candidate_start((0.04, 0.0, 0.0), cand)
     assert start[2] == pytest.approx(-1.0) and np.isclose(start[0], 0.04)
+    # its own pose comes later: the recovery needs that fit only when the predicted
+    # one lands elsewhere
+    assert [st for _, st in spec._later] == [own_start(cand)]

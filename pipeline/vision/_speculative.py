@@ -93,9 +93,10 @@ class SpeculativeFits:
         self.key: list[tuple[int, int]] = []  # (slot, id(measurement)) the template used
         self._keep: list[Any] = []  # the measurements of ``key`` (their ids stay valid)
         self._jobs: collections.deque = collections.deque()
+        self._later: collections.deque = collections.deque()
         self._fits: dict[tuple[int, Start], tuple[FitPixels, HeadFit]] = {}
         self._started = False
-        self._early: list[tuple[Callable[[], FitPixels], Start]] = []
+        self._early: list[tuple[Callable[[], FitPixels], Start, bool]] = []
         self._hits: set[tuple[int, Start]] = set()
         self.computed = 0
 
@@ -117,7 +118,8 @@ class SpeculativeFits:
         self._jobs.append((self._build, frames))
         for _slot, m, px in calib:
             self._jobs.append((px, calibration_start(m)))
-        self._jobs.extend(self._early)
+        for px, st, later in self._early:
+            (self._later if later else self._jobs).append((px, st))
         self._early = []
 
     def _build(self, frames: list[tuple[int, Any, Callable[[], FitPixels]]]) -> None:
@@ -130,9 +132,13 @@ class SpeculativeFits:
         else:  # too few frames: the recovery does without a template too
             self.clear()
 
-    def add(self, px: Callable[[], FitPixels], start: Start) -> None:
-        """Queue one fit (held back until :meth:`start` has queued the template)."""
-        (self._jobs if self._started else self._early).append((px, start))
+    def add(self, px: Callable[[], FitPixels], start: Start, *, later: bool = False) -> None:
+        """Queue one fit (held back until :meth:`start` has queued the template);
+        ``later``: only once every other queued fit is done."""
+        if not self._started:
+            self._early.append((px, start, later))
+        else:
+            (self._later if later else self._jobs).append((px, start))
 
     def trusted(self, slot: int, m: Any) -> None:
         """A frame in clear view was measured (pose ``m``)."""
@@ -140,12 +146,16 @@ class SpeculativeFits:
             self._trusted[int(slot)] = (m.cx, m.cy, math.atan2(m.uy, m.ux))
 
     def candidate(self, slot: int, m: Any) -> None:
-        """A frame whose pixels ``m.fit_px`` the recovery may fit: from its own pose
-        now, from its motion prediction once the frames around it are tracked."""
+        """A frame whose pixels ``m.fit_px`` the recovery may fit, once the frames
+        around it are tracked: from its motion prediction first and its own pose
+        later (the recovery starts from the prediction, and from the frame's own pose
+        only when that fit lands elsewhere), or from its own pose when nothing predicts
+        it."""
         if not self.enabled:
             return
-        self.add(m.fit_px, own_start(m))
-        if self._predict is not None:
+        if self._predict is None:
+            self.add(m.fit_px, own_start(m))
+        else:
             self._waiting.append((int(slot), m))
 
     def advance(self, slot: int) -> None:
@@ -156,18 +166,23 @@ class SpeculativeFits:
             near = {j: p for j, p in self._trusted.items() if abs(j - i) <= h}
             keys = np.array(sorted(near), dtype=int)
             pred = self._predict(near, keys, i) if keys.size else None
-            if pred is not None and m.fit_px is not None:
+            if m.fit_px is None:
+                continue
+            if pred is None:
+                self.add(m.fit_px, own_start(m))
+            else:
                 self.add(m.fit_px, candidate_start(pred, m))
+                self.add(m.fit_px, own_start(m), later=True)
         for j in [j for j in self._trusted if j < slot - 3 * h]:
             del self._trusted[j]
 
     @property
     def pending(self) -> bool:
-        return bool(self._jobs)
+        return bool(self._jobs or self._later)
 
     def run_one(self) -> None:
         """Do the oldest queued job (the template's build, or one fit)."""
-        px_fn, start = self._jobs.popleft()
+        px_fn, start = (self._jobs or self._later).popleft()
         if px_fn == self._build:
             self._build(start)
             return
@@ -200,6 +215,7 @@ class SpeculativeFits:
     def clear(self) -> None:
         """Drop the queue and the kept fits (the recovery is done with them)."""
         self._jobs.clear()
+        self._later.clear()
         self._fits.clear()
         self._waiting.clear()
         self._trusted.clear()
