@@ -175,16 +175,18 @@ def hard_variant(workers: int = 2, n_trials: int = 8) -> dict:
         return out
 
 
-def throughput(videos: Path, n_videos: int = 3) -> dict:
+def throughput(videos: Path, n_videos: int = 3, repeats: int = 5) -> dict:
     """Tracking fps over bare-decode fps: the median over ``n_videos`` spread over the set
-    (the first is a clean trial; trials with glare also pay for the template fits)."""
+    (the first is a clean trial; trials with glare also pay for the template fits), each
+    the ratio of medians over ``repeats`` rounds (one round's ratio varies by +-0.1 on
+    this 2-core VM, and now and then a round stalls to 0.3: measured)."""
     from pipeline.vision.bench import measure_throughput
 
     vids = sorted(videos.glob("*.mp4"))
     if not vids:
         return {}
     pick = sorted({vids[int(i)] for i in np.linspace(0, len(vids) - 1, n_videos).round()})
-    runs = [measure_throughput(v, v.with_suffix(".json")) for v in pick]
+    runs = [measure_throughput(v, v.with_suffix(".json"), repeats=repeats) for v in pick]
     ratios = [m["ratio"] for m in runs]
     return {"tracking_fps_over_decode_fps": float(np.median(ratios)),
             "throughput": {"median_ratio": float(np.median(ratios)), "min_ratio": min(ratios),
