@@ -150,6 +150,24 @@ def run_trial(video: Path, sidecar_path: Path, out: Path, options: TrackOptions,
     return result
 
 
+def _return_freed_memory() -> None:
+    """Hand the heap memory freed by a finished trial back to the system (glibc only).
+
+    The decoded frames (2 MB each at 1280x1024, ~130 queued) are freed when a trial
+    ends, but glibc keeps that memory for reuse and fragments it: tracking the 48
+    default trials in one process rose to 1.1 GB, against 0.7 GB for one trial, and
+    stays at 0.73 GB with ``malloc_trim`` after each trial (measured).
+    """
+    import ctypes
+    import gc
+
+    gc.collect()
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):  # not glibc: nothing to do
+        pass
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the tracking stage; returns the exit code (0 ok, 1 a trial failed or needs a look)."""
     args = build_parser().parse_args(argv)
@@ -231,6 +249,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         except Exception as exc:  # noqa: BLE001 - figures are a convenience, not the output
             print(f"warning: {trial.trial_id}: overlay/figure not written ({exc})", file=err)
         print(summary_line(s))
+        del result
+        _return_freed_memory()
     if bad:
         print(f"vision: {len(trials) - bad} of {len(trials)} trial(s) tracked cleanly into "
               f"{args.out}; {bad} failed or need a look (see above)", file=err)
