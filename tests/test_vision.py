@@ -495,3 +495,26 @@ def test_glints_on_the_head_recovered_within_a_pixel(tmp_path, clips):
     assert (pf == 1).sum() >= 2 and (pf == 2).sum() >= 2
     assert np.nanmax(e["pos"][pf > 0]) < 5.0 / W, np.nanmax(e["pos"][pf > 0])
     assert np.all(res.tracks.quality.to_numpy()[: len(pf)][pf == 1] == "ok")
+
+
+def test_peak_memory_is_the_trials_own():
+    """The peak reported per trial starts afresh with each trial (the folder CLI tracks
+    several in one process) and sees what the trial allocated."""
+    import sys
+
+    import numpy as np
+
+    from pipeline.vision.tracker import peak_rss_mb, reset_peak_rss
+
+    if not sys.platform.startswith("linux"):
+        pytest.skip("the per-trial reset is Linux's /proc/self/clear_refs")
+    big = np.ones(200_000_000 // 8)  # 200 MB, touched
+    high = peak_rss_mb()
+    del big
+    reset_peak_rss()
+    low = peak_rss_mb()
+    assert high is not None and low is not None
+    assert high - low > 150
+    small = np.ones(50_000_000 // 8)
+    assert 40 < peak_rss_mb() - low < 150
+    del small

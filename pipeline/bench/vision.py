@@ -11,8 +11,8 @@ Throughput: ``tracking_fps_over_decode_fps`` (>= 0.8) and
 is this process's CPU time for the same calls, and ``load_average_1min`` the machine's
 load: both figures depend on what else runs).  ``error_model`` is the measured error of
 the states (bias, std, correlation time) that the gap benchmark draws noise from.
-``peak_rss_mb``: the tracking's peak resident memory per trial (``getrusage``, recorded in
-each trial's tracks summary), its maximum and median.
+``peak_rss_mb``: the tracking's peak resident memory per trial (the trial's own
+high-water mark, recorded in each trial's tracks summary), its maximum and median.
 """
 
 from __future__ import annotations
@@ -121,8 +121,8 @@ def score(videos: Path, results: Path) -> dict:
 def memory(results: Path) -> dict:
     """Peak resident memory of the tracking per trial, from the tracks summaries.
 
-    Each summary records its process's ``getrusage`` high-water mark (``peak_rss_mb``):
-    per trial when every trial is tracked in its own process, as ``make tracks`` does.
+    Each summary records the trial's own high-water mark (``peak_rss_mb``, see
+    :func:`pipeline.vision.tracker.peak_rss_mb`), also when one process tracks several.
     """
     per = {}
     for p in sorted((results / "tracks").glob("*.json")):

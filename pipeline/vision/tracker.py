@@ -1288,6 +1288,7 @@ def track_video(
     and a bank of recent frames that keeps the background median current.
     """
     opts = options or TrackOptions()
+    reset_peak_rss()
     t_start = time.perf_counter()
     video_path = Path(video_path)
     if not isinstance(sidecar, Sidecar):
@@ -1938,12 +1939,35 @@ def _refind_lost(tr: _Tracker, path: Path, recs: dict[int, Measurement | None],
     return done
 
 
-def peak_rss_mb() -> float | None:
-    """Peak resident memory of this process so far, MB (None where not reported).
+def reset_peak_rss() -> None:
+    """Start this process's memory high-water mark afresh (Linux; elsewhere nothing).
 
-    The process's high-water mark (``getrusage``): the trial's own peak when each trial
-    runs in its own process (``make tracks``), an upper bound otherwise.
+    So :func:`peak_rss_mb` reports one trial's own peak when several are tracked in one
+    process (the folder CLI), not the largest so far.
     """
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+    except OSError:
+        pass
+
+
+def peak_rss_mb() -> float | None:
+    """Peak resident memory of this process, MB (None where not reported).
+
+    Linux: ``VmHWM`` of ``/proc/self/status``, since the last :func:`reset_peak_rss`.
+    ``getrusage``'s high-water mark is not used there: a process started by a larger
+    one (``subprocess`` from the bench) inherits its parent's size as a floor (the
+    hard variant's trials read 0.97 GB for a 0.43 GB peak, measured).  Elsewhere the
+    ``getrusage`` figure, an upper bound.
+    """
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return float(line.split()[1]) / 1024.0
+    except (OSError, ValueError, IndexError):
+        pass
     try:
         import resource
     except ImportError:  # pragma: no cover - not on POSIX
