@@ -90,8 +90,7 @@ class SpeculativeFits:
         self._trusted: dict[int, tuple[float, float, float]] = {}
         self._waiting: collections.deque = collections.deque()
         self.template: HeadTemplate | None = None
-        self.key: list[tuple[int, int]] = []  # (slot, id(measurement)) the template used
-        self._keep: list[Any] = []  # the measurements of ``key`` (their ids stay valid)
+        self._frames: list[tuple[int, Any]] = []  # (slot, measurement) the template used
         self._jobs: collections.deque = collections.deque()
         self._later: collections.deque = collections.deque()
         self._fits: dict[tuple[int, Start], tuple[FitPixels, HeadFit]] = {}
@@ -112,8 +111,7 @@ class SpeculativeFits:
         if not self.enabled:
             return
         frames = list(template_frames)
-        self.key = [(int(s), id(m)) for s, m, _ in frames]
-        self._keep = [m for _, m, _ in frames]
+        self._frames = [(int(s), m) for s, m, _ in frames]
         self._started = True
         self._jobs.append((self._build, frames))
         for _slot, m, px in calib:
@@ -163,11 +161,11 @@ class SpeculativeFits:
         h = self.horizon
         while self._waiting and self._waiting[0][0] + h <= slot:
             i, m = self._waiting.popleft()
+            if m.fit_px is None:  # its pixels already handed to the recovery
+                continue
             near = {j: p for j, p in self._trusted.items() if abs(j - i) <= h}
             keys = np.array(sorted(near), dtype=int)
             pred = self._predict(near, keys, i) if keys.size else None
-            if m.fit_px is None:
-                continue
             if pred is None:
                 self.add(m.fit_px, own_start(m))
             else:
@@ -195,8 +193,9 @@ class SpeculativeFits:
     def matches(self, template_frames: Sequence[tuple[int, Any]]) -> bool:
         """Whether the template the recovery would build, from ``template_frames``
         (slot, measurement), is this one."""
-        return self.template is not None and self.key == [
-            (int(s), id(m)) for s, m in template_frames]  # fmt: skip
+        return (self.template is not None and len(template_frames) == len(self._frames)
+                and all(int(s) == s0 and m is m0 for (s, m), (s0, m0)
+                        in zip(template_frames, self._frames, strict=True)))  # fmt: skip
 
     def get(self, px: FitPixels, start: Start) -> HeadFit | None:
         """The kept fit of exactly these pixels from exactly this start, or None."""
@@ -220,5 +219,5 @@ class SpeculativeFits:
         self._waiting.clear()
         self._trusted.clear()
         self._early = []
-        self._keep = []
+        self._frames = []
         self._started = False
