@@ -497,24 +497,33 @@ def test_glints_on_the_head_recovered_within_a_pixel(tmp_path, clips):
     assert np.all(res.tracks.quality.to_numpy()[: len(pf)][pf == 1] == "ok")
 
 
+_PEAK_CHECK = """
+import numpy as np
+from pipeline.vision.tracker import peak_rss_mb, reset_peak_rss
+big = np.ones(200_000_000 // 8)  # 200 MB, touched
+high = peak_rss_mb()
+del big
+reset_peak_rss()
+low = peak_rss_mb()
+assert high is not None and low is not None
+assert high - low > 150, (high, low)
+small = np.ones(50_000_000 // 8)
+assert 40 < peak_rss_mb() - low < 150, (peak_rss_mb(), low)
+"""
+
+
 def test_peak_memory_is_the_trials_own():
     """The peak reported per trial starts afresh with each trial (the folder CLI tracks
-    several in one process) and sees what the trial allocated."""
+    several in one process) and sees what the trial allocated.  Checked in a fresh
+    interpreter: in this one, memory freed by earlier tests may serve the allocation
+    without raising the resident size."""
+    import subprocess
     import sys
-
-    import numpy as np
-
-    from pipeline.vision.tracker import peak_rss_mb, reset_peak_rss
 
     if not sys.platform.startswith("linux"):
         pytest.skip("the per-trial reset is Linux's /proc/self/clear_refs")
-    big = np.ones(200_000_000 // 8)  # 200 MB, touched
-    high = peak_rss_mb()
-    del big
-    reset_peak_rss()
-    low = peak_rss_mb()
-    assert high is not None and low is not None
-    assert high - low > 150
-    small = np.ones(50_000_000 // 8)
-    assert 40 < peak_rss_mb() - low < 150
-    del small
+    from pathlib import Path
+
+    run = subprocess.run([sys.executable, "-c", _PEAK_CHECK], capture_output=True, text=True,
+                         cwd=Path(__file__).resolve().parents[1])  # fmt: skip
+    assert run.returncode == 0, run.stderr
