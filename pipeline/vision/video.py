@@ -481,17 +481,15 @@ def _i420_ok(fmt_name: str, width: int, height: int) -> bool:
     return fmt_name == "yuv420p" and width % 2 == 0 and height % 2 == 0
 
 
-def _copy_i420(fr, buf: np.ndarray) -> YuvFrame:
-    """Copy an av.VideoFrame's three planes into ``buf`` (packed I420, no allocation)."""
-    h, w = fr.height, fr.width
-    flat = buf.reshape(-1)
-    q = h * w // 4
-    dst = (buf[:h], flat[h * w : h * w + q].reshape(h // 2, w // 2),
-           flat[h * w + q :].reshape(h // 2, w // 2))  # fmt: skip
-    for plane, d in zip(fr.planes, dst, strict=True):
-        src = np.frombuffer(plane, np.uint8).reshape(d.shape[0], plane.line_size)
-        d[:] = src[:, : d.shape[1]]
-    return YuvFrame(buf)
+def _as_frame(fr, size: tuple[int, int] | None = None) -> np.ndarray | YuvFrame:
+    """A decoded av.VideoFrame as the tracker takes it: 4:2:0 (of ``size`` (w, h), when
+    given) as a :class:`YuvFrame` over the decoder's own planes, no copy (a copy into a
+    buffer cost 0.25 ms a frame and the throughput ratio 0.07, measured); any other
+    format converted whole to BGR by FFmpeg."""
+    if _i420_ok(fr.format.name, fr.width, fr.height) and (
+            size is None or (fr.width, fr.height) == size):  # fmt: skip
+        return _PlaneFrame(fr)
+    return fr.to_ndarray(format="bgr24")
 
 
 class AvFrameStream(_QueueReader):
@@ -533,14 +531,6 @@ class AvFrameStream(_QueueReader):
         self._thread = threading.Thread(target=self._run, name="video-reader-av", daemon=True)
         self._thread.start()
 
-    def _frame(self, fr) -> np.ndarray | YuvFrame:
-        if _i420_ok(fr.format.name, fr.width, fr.height) and (fr.width, fr.height) == (
-                self.width, self.height):  # fmt: skip
-            # the decoder's own planes, no copy (a copy into a recycled buffer cost
-            # 0.25 ms a frame and the throughput ratio 0.07, measured)
-            return _PlaneFrame(fr)
-        return fr.to_ndarray(format="bgr24")
-
     def _run(self) -> None:
         st = self._st
         # frame slots from presentation times at the stream's base rate (FFmpeg's
@@ -571,7 +561,7 @@ class AvFrameStream(_QueueReader):
                     frames = []
                 done = False
                 for fr in frames:
-                    item = self._frame(fr)
+                    item = _as_frame(fr, (self.width, self.height))
                     slot, problem = clock.next(fr.pts)
                     if problem:
                         self.problems.append(problem)
@@ -921,11 +911,7 @@ class WindowSampler:
                     continue
                 if slot > t:
                     return None  # the sample's frame is missing: decode in sequence
-                if _i420_ok(fr.format.name, fr.width, fr.height):
-                    buf = np.empty((fr.height * 3 // 2, fr.width), np.uint8)
-                    kept.append((t, _copy_i420(fr, buf)))
-                else:
-                    kept.append((t, fr.to_ndarray(format="bgr24")))
+                kept.append((t, _as_frame(fr)))
                 break
             else:
                 return None
@@ -989,11 +975,7 @@ class WindowSampler:
             for fr in container.decode(st):
                 slot += 1
                 if slot in slots:
-                    if _i420_ok(fr.format.name, fr.width, fr.height):
-                        buf = np.empty((fr.height * 3 // 2, fr.width), np.uint8)
-                        kept.append((slot, _copy_i420(fr, buf)))
-                    else:
-                        kept.append((slot, fr.to_ndarray(format="bgr24")))
+                    kept.append((slot, _as_frame(fr)))
                 if slot >= last:
                     ended = False
                     break
