@@ -464,6 +464,38 @@ def test_recovery_is_lazy_on_a_clean_clip(folder):
     assert rec["calibrated"] is (rec["candidates"] > 0)
 
 
+def test_tracked_frames_are_handed_back(folder, monkeypatch):
+    """Once a segment's heading is checked, the tracker holds no decoded frame it has
+    tracked (the last one aside): every frame held pushes the decoder's next frames into
+    memory out of cache (20 held cost the decoder 0.12 s on a 412-frame trial)."""
+    import weakref
+
+    from pipeline.vision import tracker as trk
+
+    seen: list[tuple[int, weakref.ref]] = []
+    held: list[tuple[int, int]] = []
+    track_frame = trk._Tracker.track_frame
+
+    def spy(self, slot, raw):
+        # frames tracked before this one and still alive: held by the tracker (the
+        # reader's queue holds only frames not yet tracked)
+        held.append((slot, sum(r() is not None for _, r in seen[:-1])))
+        out = track_frame(self, slot, raw)
+        plane = raw.planes[0] if hasattr(raw, "planes") else raw
+        seen.append((slot, weakref.ref(plane)))
+        return out
+
+    monkeypatch.setattr(trk._Tracker, "track_frame", spy)
+    res = track_video(folder / "dark.mp4", folder / "dark.json",
+                      options=TrackOptions(decoder="pyav"))  # fmt: skip
+    assert res.summary["decoder"] == "pyav"
+    counts = np.array([n for slot, n in held if slot >= 20])
+    assert counts.size > 50
+    # the ring of the head-tail check (6 frames of a new segment) at most
+    assert counts.max() <= 6, counts.max()
+    assert np.median(counts) <= 1
+
+
 def test_glints_on_the_head_recovered_within_a_pixel(tmp_path, clips):
     """Specular glints (small bright spots, blurred) sparkle on and around the robot's
     head for 40 frames.  The frames the censored head-template fit recovers (``pose_fit``

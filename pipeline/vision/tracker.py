@@ -1464,6 +1464,8 @@ def _track_stream(stream: Stream, sidecar: Sidecar, sidecar_path: Path,
         # ---- head-tail: the body shape checks the heading carried by continuity --------
         if tr._seg_start != seg["start"]:
             seg.update(start=tr._seg_start, skews=[], checked=False)
+            while ring and ring[0][0] < seg["start"]:
+                retire(ring.popleft())
         seg["skews"].append(meas.skew)
         # Continuity cannot swap head and tail from one frame to the next (the robot
         # does not turn by 180 deg in 1/30 s); only the start of a segment can be wrong.
@@ -1478,6 +1480,12 @@ def _track_stream(stream: Stream, sidecar: Sidecar, sidecar_path: Path,
                 if done:
                     events.append({"frames": [done[0], done[-1]], "reason": "body shape"})
                     seg["skews"] = [recs[sl].skew for sl in done if recs[sl] is not None]
+        if seg["checked"]:
+            # the ring serves only this check: held decoded frames push the decoder's
+            # next frames into memory out of cache (holding 20 cost it 0.12 s on a
+            # 412-frame trial, 0.62 -> 0.74 s, measured)
+            while ring:
+                retire(ring.popleft())
         # ---- bank: a recent frame replaces the oldest background sample ---------------
         if not from_buffer and slot % bank_every == 0 and tr.ref_area:
             if 0.7 <= meas.area_px / tr.ref_area <= 1.4:
