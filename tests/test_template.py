@@ -65,3 +65,54 @@ def test_hidden_head_is_reported_by_cover(template):
     # along the straight body the position along the axis is not determined: the
     # visible part carries little of the outline, so the caller rejects the fit
     assert f.cover < 0.6
+
+
+@pytest.mark.parametrize("bound_sign", [1, -1])
+def test_lightened_nose_bounded_not_read_as_floor(template, bound_sign):
+    """Faint glare over the nose lightens a dark robot towards the floor without looking
+    like glare: read as measured, the coverage there says "floor" and the fit slides
+    back; as a bound (the true coverage is at least the observed one) the fit stays put,
+    and the lightened pixels that still agree with the template count as seen."""
+    cx, cy, th = 2.0017, 1.5009, -0.4
+    soft, s_head, _ = render(cx, cy, th)
+    X, Y = grid(cx, cy)
+    near = np.hypot(X - cx, Y - cy) < 0.23
+    zone = s_head > 0.10  # the front 5 cm (the nose) under faint glare
+    seen = soft.copy()
+    if bound_sign > 0:
+        # a dark robot: glare lowers its coverage (towards the floor)
+        seen[zone] *= np.where((np.arange(zone.sum()) % 3) == 0, 1.0, 0.25)
+    else:
+        # a bright robot: glare raises the floor's "coverage" ahead of it
+        seen[zone] = np.maximum(seen[zone], np.where((np.arange(zone.sum()) % 3) == 0,
+                                                      0.0, 0.75))  # fmt: skip
+    start = (cx - 0.003 * math.cos(th), cy - 0.003 * math.sin(th), math.cos(th), math.sin(th))
+
+    def pixels(bounded: bool) -> FitPixels:
+        valid = ~zone if bounded else np.ones_like(zone)
+        bound = np.where(zone, bound_sign, 0).astype(np.int8) if bounded else None
+        return FitPixels(x=X[near].astype(np.float32), y=Y[near].astype(np.float32),
+                         w=np.ones(int(near.sum()), np.float32),
+                         soft=seen[near].astype(np.float32), valid=valid[near],
+                         bound=None if bound is None else bound[near])  # fmt: skip
+
+    def along(f) -> float:
+        return (f.cx - cx) * math.cos(th) + (f.cy - cy) * math.sin(th)
+
+    read = template.fit(pixels(False), start)
+    bounded = template.fit(pixels(True), start)
+    assert bounded.success
+    assert abs(along(read)) > 3e-3  # slid by more than 3/4 of a pixel (or failed)
+    # within half a pixel (the hinge's kink stops the optimiser a little early)
+    assert abs(along(bounded)) < min(2e-3, 0.5 * abs(along(read))), along(bounded)
+    # a third of the nose's pixels kept their coverage: seen, so the nose is not all lost
+    assert bounded.cover_nose > 0.2
+
+
+def test_glare_bound_sign():
+    from pipeline.vision.pose import glare_bound_sign
+
+    assert glare_bound_sign(np.array([-0.6, -0.6, -0.5])) == 1  # dark robot
+    assert glare_bound_sign(np.array([0.5, 0.6, 0.6])) == -1  # bright robot
+    assert glare_bound_sign(np.array([-0.55, 0.33, 0.77])) == 0  # coloured: no bound
+    assert glare_bound_sign(np.zeros(3)) == 0

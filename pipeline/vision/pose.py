@@ -38,6 +38,7 @@ is the numba kernel :func:`pipeline.vision._kernels.pose_core`.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -382,12 +383,13 @@ def measure_frame(
     cpx = (x0 + float(cents[k, 0]), y0 + float(cents[k, 1]))
     Xr, Yr, Ar = X[y0:y1, x0:x1], Y[y0:y1, x0:x1], area[y0:y1, x0:x1]
 
-    def fit_src(rim_px: int = 1) -> Callable[[], FitPixels]:
+    def fit_src(rim_px: int = 1, zone_px: int = 0) -> Callable[[], FitPixels]:
         # Made now, while the frame is in memory (one numba pass, ~0.4 ms at 1280x1024):
         # the compact pixels take a third of the memory of the crops they come from
         # (keeping the crops instead raised a trial's peak by ~110 MB).
         px = _fit_pixels(img, alpha, lev, in2, out2, (wy0, wx0), glare, Xr, Yr, Ar, (cx, cy),
-                         sat_level, rim_px=rim_px)  # fmt: skip
+                         sat_level, rim_px=rim_px, zone_px=zone_px,
+                         bound_sign=glare_bound_sign(app.d))  # fmt: skip
         return lambda: px
 
     cont = None
@@ -425,11 +427,30 @@ def _median(a: np.ndarray) -> float:
     return float((part[k - 1] + part[k]) / 2)
 
 
+def glare_bound_sign(d: np.ndarray, *, min_cos: float = 0.5) -> int:
+    """How glare moves the soft alpha of a robot with contrast direction ``d``.
+
+    Glare adds light to every channel alike, ``(1, 1, 1)``; along ``d`` that changes the
+    alpha by a multiple of ``sum(d)``.  A robot darker than the floor in every channel
+    (``d`` near ``-(1, 1, 1)``) is lightened towards the floor: its observed coverage is a
+    lower bound of the true one (+1).  A robot brighter than the floor: an upper bound
+    (-1).  A coloured robot (``d`` within ``acos(min_cos)`` of no such direction: glare
+    moves its alpha little or either way): 0, no bound.
+    """
+    d = np.asarray(d, float)
+    n = float(np.linalg.norm(d))
+    if n == 0:
+        return 0
+    c = float(np.sum(d)) / (n * math.sqrt(3.0))
+    return 1 if c <= -min_cos else (-1 if c >= min_cos else 0)
+
+
 def _fit_pixels(img: np.ndarray, alpha: np.ndarray, lev: np.ndarray, in2: np.ndarray,
                 out2: np.ndarray, origin: tuple[int, int], glare: np.ndarray, X: np.ndarray,
                 Y: np.ndarray, area: np.ndarray, centre: tuple[float, float], sat_level: float,
                 radius_m: float = 0.23, rim_px: int = 1,
-                foreign_alpha: float = 0.3) -> FitPixels:  # fmt: skip
+                foreign_alpha: float = 0.3, zone_px: int = 0,
+                bound_sign: int = 0) -> FitPixels:  # fmt: skip
     """Soft coverage and visibility of the ROI pixels near the head (template fit).
 
     The soft coverage is the one the pose kernel uses (1 inside, the locally re-scaled
@@ -447,6 +468,14 @@ def _fit_pixels(img: np.ndarray, alpha: np.ndarray, lev: np.ndarray, in2: np.nda
     keeps its outline).  Read as floor, they slid the fit back until its nose ended at
     the line: started from the truth, JN2_w18_xi10 74-79 converged 3.7-10 mm behind it
     (0.1-0.8 mm without them), JN3_w18_xi70 500-502 under glare 26-85 mm (0.3-34 mm).
+
+    Next to glare (``zone_px`` > 0: glare-like pixels grown by ``zone_px``) the glare's
+    fainter parts lighten the robot too, without being glare-like: read as
+    measured, a nose under them looked like floor and the fits slid back (JN3_w18_xi70
+    489-494 2-3 mm, JN3_w22_xi10 451-452 7-12 mm, started from the truth).  There the
+    coverage is only a bound (``bound_sign``, see :func:`glare_bound_sign`): those pixels
+    are not ``valid`` but ``bound`` (washed-out, undefined-alpha and foreign pixels stay
+    unusable).
     """
     h, w = alpha.shape
     near = np.empty((h, w), np.uint8)
@@ -462,12 +491,27 @@ def _fit_pixels(img: np.ndarray, alpha: np.ndarray, lev: np.ndarray, in2: np.nda
     r0, c0 = int(origin[0]), int(origin[1])
     band = np.zeros((h, w), np.uint8)
     band[r0 : r0 + wh, c0 : c0 + ww] = out2
-    bad |= ((alpha > foreign_alpha) & (band == 0)).astype(np.uint8)
+    foreign = (alpha > foreign_alpha) & (band == 0)
+    bound_map = None
+    if zone_px > 0 and bound_sign != 0:
+        washed = img.min(axis=2) >= sat_level
+        # (not next to washed-out pixels: a floor pixel just short of saturation is floor)
+        zone = cv2.dilate((glare == 1).astype(np.uint8),
+                          cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * zone_px + 1,) * 2))
+        bound_map = ((zone > 0) & ~washed & (glare != 2) & ~foreign).astype(np.int8)
+        bound_map *= np.int8(bound_sign)
+        bad |= zone
+    bad |= foreign.astype(np.uint8)
     # float32 storage: frames of a long glare stretch wait for the fit until the end
     x, y, a, soft, valid, rows, cols = gather_near(near, soft_map, bad, X, Y, area, n)
     wt = (a / max(_median(a) if a.size else 1.0, 1e-12)).astype(np.float32)
+    bound = None
+    if bound_map is not None:
+        bound = bound_map[rows, cols]
+        if not bound.any():
+            bound = None
     return FitPixels(x=x, y=y, w=wt, soft=soft, valid=valid, rows=rows, cols=cols,
-                     shape=(int(h), int(w)))  # fmt: skip
+                     shape=(int(h), int(w)), bound=bound)  # fmt: skip
 
 
 def _edge_crossing(s: np.ndarray, a: np.ndarray, bw: float) -> float:

@@ -18,6 +18,11 @@ is left out together with its blurred rim, after a first fit and again after eac
 Without that, fits of heads under glare were 2-28 mm off while their covariance claimed
 0.2-0.4 mm (the glint's unsaturated rim biases the soft mask).
 
+Next to glare a pixel's coverage is only a bound (``FitPixels.bound``): faint glare
+lightens a dark robot towards the floor without looking like glare, and read as measured
+a nose under it looked like floor, so the fit slid back (2-12 mm).  A bounded pixel has
+a one-sided (hinge) residual: it counts only where it is darker than the template says.
+
 The fit is only used when it is well-determined: the visible, uncensored pixels must
 carry enough of the template's outline (``cover``) and of its nose (``cover_nose``: it
 alone fixes the position along the axis), its residual must look like the residual of
@@ -26,13 +31,14 @@ clean frames, and the covariance of the pose must be small compared with clean f
 :func:`pipeline.vision.tracker._recover_glare`).  Otherwise the frame stays flagged: a
 pose is never invented.
 
-Measured on the default 48 trials of the virtual tank: the 326 recovered flagged frames
-are 1.1 mm rms off the truth (median 0.56 mm, max 4.8 mm; the ok frames never fitted
-1.66 mm rms, median 1.11 mm); the 2295 ok frames touched by glare and refined are
-1.85 mm rms where their measurements were 2.36 mm (medians 1.33 and 1.81 mm).  Fits
-that are not well-determined on their own (the nose hidden: they slide along the axis,
-0.3-63 mm) are used only when they agree with the motion of trusted frames on both sides
-(:func:`pipeline.vision.tracker._motion_gate`: 12 more frames, 0.4-3.3 mm off).  The
+Measured on the default 48 trials of the virtual tank: the 386 recovered flagged frames
+are 1.15 mm rms off the truth (median 0.61 mm, max 5.1 mm; the ok frames never fitted
+1.65 mm rms, median 1.10 mm); the 2321 ok frames touched by glare and refined are
+1.82 mm rms (median 1.31 mm; their measurements were 2.36 mm rms before the fits were
+first used).  Fits that are not well-determined on their own (too little of the outline
+seen: they may slide along the axis, 0.3-63 mm before the bounded pixels) are used
+only when they agree with the motion of trusted frames on both sides
+(:func:`pipeline.vision.tracker._motion_gate`: 3 more frames).  The
 fitter is a small Levenberg-Marquardt in numba (~0.5 ms per fit), so the censoring
 rounds and two starts per frame are cheap.
 """
@@ -46,6 +52,10 @@ import cv2
 import numpy as np
 from numba import njit
 
+#: a bounded pixel (next to glare) counts as seen where its coverage is within this of
+#: the template's: the glare left it as it would be without
+_BOUND_SEEN = 0.25
+
 
 @dataclass
 class FitPixels:
@@ -57,6 +67,10 @@ class FitPixels:
     w : pixel world area relative to the ROI's median (weights).
     soft : soft fish coverage in [0, 1].
     valid : pixel neither washed out nor glare-like (its coverage is measured).
+    bound : None, or per pixel (int8) where the coverage is only a bound (next to glare,
+        not ``valid``): +1 the true coverage is at least ``soft`` (glare adds light, and
+        lightens a robot darker than the floor towards the floor), -1 at most ``soft``
+        (a robot brighter than the floor), 0 not usable.
     rows, cols, shape : where each pixel lies in its (h, w) ROI grid (None: unknown);
         :meth:`HeadTemplate.fit_censored` needs them to grow a censored region by its
         blurred rim.
@@ -70,11 +84,17 @@ class FitPixels:
     rows: np.ndarray | None = None
     cols: np.ndarray | None = None
     shape: tuple[int, int] | None = None
+    bound: np.ndarray | None = None
 
-    def with_valid(self, valid: np.ndarray) -> FitPixels:
-        """The same pixels with another visibility mask."""
+    def with_valid(self, valid: np.ndarray, bound: np.ndarray | None = None) -> FitPixels:
+        """The same pixels with another visibility mask (and bounds: default the same)."""
         return FitPixels(x=self.x, y=self.y, w=self.w, soft=self.soft, valid=valid,
-                         rows=self.rows, cols=self.cols, shape=self.shape)  # fmt: skip
+                         rows=self.rows, cols=self.cols, shape=self.shape,
+                         bound=self.bound if bound is None else bound)  # fmt: skip
+
+    def usable(self) -> np.ndarray:
+        """Pixels whose coverage enters a fit: measured, or bounded."""
+        return self.valid if self.bound is None else self.valid | (self.bound != 0)
 
     def grow(self, mask: np.ndarray, radius_px: int) -> np.ndarray:
         """``mask`` (one value per pixel) grown by ``radius_px`` on the ROI grid."""
@@ -207,14 +227,16 @@ class HeadTemplate:
         assert self._T is not None and self._Ts is not None and self._Tt is not None
         assert self._G is not None
         cx0, cy0, ux0, uy0 = start
-        v = px.valid
+        v = px.usable()
         n_vis = int(np.count_nonzero(v))
         if n_vis < 20:
             return HeadFit(cx0, cy0, ux0, uy0, math.inf, math.inf, math.inf, 0.0, 0, False)
         x, y, w, soft = (np.ascontiguousarray(a[v], dtype=np.float64)
                          for a in (px.x, px.y, px.w, px.soft))  # fmt: skip
+        bound = (np.zeros(x.size, np.int8) if px.bound is None
+                 else np.ascontiguousarray(np.where(px.valid, 0, px.bound)[v], np.int8))
         out = np.empty(13)
-        _gauss_newton(x, y, w, soft, self._T, self._Ts, self._Tt, self._G, self.s0,
+        _gauss_newton(x, y, w, soft, bound, self._T, self._Ts, self._Tt, self._G, self.s0,
                       self.t_half, self.h, cx0, cy0, math.atan2(uy0, ux0), 30, out)
         cx, cy, th, rr, n_in_f, conv = out[0], out[1], out[2], out[3], out[4], out[5]
         seen = out[12]
@@ -232,13 +254,13 @@ class HeadTemplate:
         except np.linalg.LinAlgError:
             std_m = std_rad = math.inf
         # outline weight seen: visible pixels over all pixels of the domain at this pose
-        _, Ga, ina, sa = self._values(px, (cx, cy, ux, uy))
+        Ta, Ga, ina, sa = self._values(px, (cx, cy, ux, uy))
         wa = px.w * Ga * ina
         tot = float(np.sum(wa))
         cover = seen / tot if tot > 0 else 0.0
         nose = sa >= self.nose_s - self.nose_band_m
         tot_n = float(np.sum(wa[nose]))
-        cover_nose = float(np.sum(wa[nose & v])) / tot_n if tot_n > 0 else 0.0
+        cover_nose = float(np.sum(wa[nose & _seen(px, Ta)])) / tot_n if tot_n > 0 else 0.0
         return HeadFit(cx=float(cx), cy=float(cy), ux=ux, uy=uy,
                        resid=float(math.sqrt(rr / max(n_in, 1))), std_m=std_m,
                        std_rad=std_rad, cover=float(cover), n_px=n_in,
@@ -298,21 +320,38 @@ class HeadTemplate:
             with ``n_censored`` the pixels left out besides the invisible ones.
         """
         f = self.fit(px, start)
-        valid = px.valid
+        bound = px.bound
+        cur = px
         for _ in range(max(0, rounds)):
             if not f.success:
                 break
             T, inside = self.values(px, (f.cx, f.cy, f.ux, f.uy))
             soft = px.soft
-            seed = inside & (((T >= 1.0 - core) & (soft < T - outlier))
-                             | ((T <= core) & (soft > T + outlier)))  # fmt: skip
-            new = px.valid & ~(px.grow(seed, rim_px) & inside)
-            if np.array_equal(new, valid):
+            looks_floor = (T >= 1.0 - core) & (soft < T - outlier)
+            looks_fish = (T <= core) & (soft > T + outlier)
+            if bound is not None:
+                # a bounded pixel contradicts the template only against its bound (a
+                # robot pixel lightened by glare towards the floor is what it allows)
+                looks_floor &= ~(bound > 0)
+                looks_fish &= ~(bound < 0)
+            out = px.grow(inside & (looks_floor | looks_fish), rim_px) & inside
+            valid = px.valid & ~out
+            new_bound = None if bound is None else np.where(out, 0, bound).astype(np.int8)
+            if np.array_equal(valid, cur.valid) and (
+                    bound is None or np.array_equal(new_bound, cur.bound)):  # fmt: skip
                 break
-            valid = new
-            f = self.fit(px.with_valid(valid), (f.cx, f.cy, f.ux, f.uy))
-        f.n_censored = int(np.count_nonzero(px.valid & ~valid))
+            cur = px.with_valid(valid, new_bound)
+            f = self.fit(cur, (f.cx, f.cy, f.ux, f.uy))
+        f.n_censored = int(np.count_nonzero(px.usable() & ~cur.usable()))
         return f
+
+
+def _seen(px: FitPixels, T: np.ndarray) -> np.ndarray:
+    """Pixels whose coverage was seen at a pose (template values ``T``): measured, or
+    bounded and agreeing with the template."""
+    if px.bound is None:
+        return px.valid
+    return px.valid | ((px.bound != 0) & (np.abs(px.soft - T) < _BOUND_SEEN))
 
 
 @njit(cache=True, nogil=True)
@@ -324,12 +363,18 @@ def _bilinear(A: np.ndarray, i: int, j: int, a: float, b: float) -> float:
 
 @njit(cache=True, nogil=True)
 def _normal_equations(x: np.ndarray, y: np.ndarray, w: np.ndarray, soft: np.ndarray,
-                      T: np.ndarray, Ts: np.ndarray, Tt: np.ndarray, G: np.ndarray,
+                      bound: np.ndarray, T: np.ndarray, Ts: np.ndarray, Tt: np.ndarray,
+                      G: np.ndarray,
                       s0: float, t_half: float, h: float, cx: float, cy: float, th: float,
                       out: np.ndarray, seen: bool = False) -> None:  # fmt: skip
     """Residual sum, in-domain count, J^T J (6 entries), J^T r (3) and outline weight
     seen, at one pose; ``out`` (12,) = (rr, n_in, JtJ00, 01, 02, 11, 12, 22, g0, g1, g2)
-    and out[11] = seen outline weight (only with ``seen``: the final pose)."""
+    and out[11] = seen outline weight (only with ``seen``: the final pose).
+
+    A pixel with ``bound`` +1 (-1) has a residual only where its coverage is above
+    (below) the template's -- a one-sided (hinge) residual: the glare that lightened it
+    may hide the robot, it cannot add one; such a pixel counts as seen where it agrees
+    with the template (within ``_BOUND_SEEN``)."""
     ns, nt = T.shape
     ux, uy = np.cos(th), np.sin(th)
     for k in range(12):
@@ -347,6 +392,12 @@ def _normal_equations(x: np.ndarray, y: np.ndarray, w: np.ndarray, soft: np.ndar
         tv = _bilinear(T, i, j, a, b)
         ts = _bilinear(Ts, i, j, a, b)
         tt = _bilinear(Tt, i, j, a, b)
+        bk = bound[k]
+        if bk != 0 and bk * (soft[k] - tv) <= 0.0:
+            # inside its bound: no residual (it may be seen, though)
+            if seen and abs(soft[k] - tv) < _BOUND_SEEN:
+                out[11] += w[k] * _bilinear(G, i, j, a, b)
+            continue
         sw = np.sqrt(w[k])
         r = sw * (soft[k] - tv)
         # d(s, t)/d(cx, cy, theta) = (-ux, -uy, t), (uy, -ux, -s); dr = -sw dT
@@ -364,13 +415,13 @@ def _normal_equations(x: np.ndarray, y: np.ndarray, w: np.ndarray, soft: np.ndar
         out[8] += j0 * r
         out[9] += j1 * r
         out[10] += j2 * r
-        if seen:
+        if seen and (bk == 0 or abs(soft[k] - tv) < _BOUND_SEEN):
             out[11] += w[k] * _bilinear(G, i, j, a, b)
 
 
 @njit(cache=True, nogil=True)
 def _gauss_newton(x: np.ndarray, y: np.ndarray, w: np.ndarray, soft: np.ndarray,
-                  T: np.ndarray, Ts: np.ndarray, Tt: np.ndarray, G: np.ndarray,
+                  bound: np.ndarray, T: np.ndarray, Ts: np.ndarray, Tt: np.ndarray, G: np.ndarray,
                   s0: float, t_half: float, h: float, cx: float, cy: float, th: float,
                   max_iter: int, out: np.ndarray) -> None:  # fmt: skip
     """Levenberg-Marquardt pose (cx, cy, theta) of the template on the pixels.
@@ -379,7 +430,7 @@ def _gauss_newton(x: np.ndarray, y: np.ndarray, w: np.ndarray, soft: np.ndarray,
     entries 00, 01, 02, 11, 12, 22, seen outline weight) at the final pose.
     """
     ne = np.empty(12)
-    _normal_equations(x, y, w, soft, T, Ts, Tt, G, s0, t_half, h, cx, cy, th, ne)
+    _normal_equations(x, y, w, soft, bound, T, Ts, Tt, G, s0, t_half, h, cx, cy, th, ne)
     cost = ne[0]
     lam = 1e-3
     conv = 0.0
@@ -400,7 +451,7 @@ def _gauss_newton(x: np.ndarray, y: np.ndarray, w: np.ndarray, soft: np.ndarray,
                 lam *= 10.0
                 continue
             dp = -np.linalg.solve(M, g)
-            _normal_equations(x, y, w, soft, T, Ts, Tt, G, s0, t_half, h,
+            _normal_equations(x, y, w, soft, bound, T, Ts, Tt, G, s0, t_half, h,
                               cx + dp[0], cy + dp[1], th + dp[2], trial)  # fmt: skip
             if trial[1] >= 20 and trial[0] <= cost:
                 cx, cy, th = cx + dp[0], cy + dp[1], th + dp[2]
@@ -419,7 +470,8 @@ def _gauss_newton(x: np.ndarray, y: np.ndarray, w: np.ndarray, soft: np.ndarray,
             break
         if conv > 0.5:
             break
-    _normal_equations(x, y, w, soft, T, Ts, Tt, G, s0, t_half, h, cx, cy, th, ne, True)
+    _normal_equations(x, y, w, soft, bound, T, Ts, Tt, G, s0, t_half, h, cx, cy, th, ne,
+                      True)
     out[0], out[1], out[2], out[3], out[4], out[5] = cx, cy, th, ne[0], ne[1], conv
     out[6], out[7], out[8], out[9], out[10], out[11] = ne[2], ne[3], ne[4], ne[5], ne[6], ne[7]
     out[12] = ne[11]

@@ -175,16 +175,22 @@ class TrackOptions:
         weight.  With the censored fit (below) 0.6: on 8 glare / shadow trials of the
         virtual tank, fits that kept more than 60 % of the outline (and the nose, below)
         were within 3.4 mm of the truth (0.7 mm rms), the failures all had less.
-    fit_low_cover_min, fit_low_cover_factor : a fit that saw less than
-        ``fit_cover_min`` but at least ``fit_low_cover_min`` of the outline is used only
-        when it is as clean as a clean frame's: residual and standard deviations at most
-        ``fit_low_cover_factor`` times the clean frames' 90th percentiles (heads along a
-        floor line, 50-60 % of the outline seen, fitted to 0.2-1 mm; the wrong fits of
-        heads next to a hotspot had 1.7-2.2 times the clean residual).
+    fit_low_cover_min, fit_low_cover_factor, fit_low_cover_std_factor : a fit that saw
+        less than ``fit_cover_min`` but at least ``fit_low_cover_min`` of the outline is
+        used only when it is as clean as a clean frame's: residual at most
+        ``fit_low_cover_factor`` and standard deviations at most
+        ``fit_low_cover_std_factor`` times the clean frames' 90th percentiles (heads
+        along a floor line, 50-60 % of the outline seen, fitted to 0.2-1 mm; the wrong
+        fits of heads next to a hotspot had 1.7-2.2 times the clean residual; the
+        pixels bounded next to glare carry less information, so good fits' standard
+        deviations are larger: JN3_w18_xi70 467-472, 0.1-2.7 mm off, reached 1.6-2.2
+        times the clean ones).
     fit_nose_cover_min : ... and at least this fraction of the nose's outline (the front
-        ``nose_band_m`` of the template): it alone fixes the position along the axis.
-        Wrong fits (4-60 mm, the nose next to a washed-out hotspot and a floor line)
-        kept 0.4-0.6 of it.
+        ``nose_band_m`` of the template) seen.  It was 0.5 while a nose under faint glare
+        was read as floor (the fits slid back); with those pixels bounded
+        (``fit_glare_zone_px``) the fits of the default set's candidates that saw 0.1-0.5
+        of the nose and passed the other tests were within 2.1 mm of the truth (after the
+        trial's own bias), so only a nose seen hardly at all is refused.
     fit_agree_mm : the recovery is off for a trial whose clean frames, fitted the same
         way, land further than this (median, mm) from their measured poses.
     fit_max_glare : frames whose head window's outline ring is covered by glare or
@@ -198,9 +204,21 @@ class TrackOptions:
         heading standard deviations are at most these multiples of the 90th percentile
         of the same figures on this trial's clean frames fitted the same way.  Censoring
         leaves fewer pixels, so a good fit's standard deviation is larger than a clean
-        one's: 3 (it was 2 without censoring; good censored fits reached 2.5x).
+        one's: it was 2 without censoring (good censored fits reached 2.5x), 3 with it,
+        and is 5 with the bounded pixels next to glare (JN3_w22_xi10 455-461, 0.9-1.8 mm
+        off, had 3.3-3.9 times the clean figure; on the default set no fit more than
+        5 mm off was accepted by the larger factor).
     fit_glare_rim_px : glare-like and saturated pixels grown by this many work pixels
         are not visible to the fit (the glint's blurred rim).
+    fit_glare_zone_px : within this many work pixels of glare-like pixels a pixel's
+        coverage is only a bound for the fit (glare lightens a dark robot towards the
+        floor; see :func:`~pipeline.vision.pose.glare_bound_sign`); 0 = such pixels are
+        read as measured.  On the default set this took the flagged frames from 51 to
+        23 with the acceptance below (ok-frame position RMSE 1.663 -> 1.661 mm; hard
+        variant 94 -> 82 flagged, 2.411 -> 2.410 mm).  Not next to washed-out pixels:
+        there a floor pixel just short of saturation is floor, and bounded it let the
+        nose slide forward (JN3_w18_xi10 366-372 3-4.5 mm off, 0.2-1 mm read as
+        measured).
     fit_censor_outlier, fit_censor_rim_px : the censored fit
         (:meth:`~pipeline.vision.template.HeadTemplate.fit_censored`): a pixel the
         template is certain about whose coverage differs by more than
@@ -310,12 +328,14 @@ class TrackOptions:
     fit_cover_min: float = 0.6
     fit_low_cover_min: float = 0.5
     fit_low_cover_factor: float = 1.5
-    fit_nose_cover_min: float = 0.5
+    fit_low_cover_std_factor: float = 2.5
+    fit_nose_cover_min: float = 0.1
     fit_agree_mm: float = 2.0
     fit_max_glare: float = 0.5
     fit_resid_factor: float = 2.5
-    fit_std_factor: float = 3.0
+    fit_std_factor: float = 5.0
     fit_glare_rim_px: int = 1
+    fit_glare_zone_px: int = 3
     fit_censor_outlier: float = 0.4
     fit_censor_rim_px: int = 2
     fit_refine_ok: bool = True
@@ -1039,6 +1059,7 @@ class _Tracker:
             return
         dev = self._window_dev(meas)
         ratio = meas.area_px / self.ref_area if self.ref_area else 1.0
+        rims = (opts.fit_glare_rim_px, opts.fit_glare_zone_px)
         # a superset of the frames _finish may flag (its references are the trial's);
         # before the running window reference exists every frame may be (its shape
         # cannot be judged yet)
@@ -1048,7 +1069,7 @@ class _Tracker:
                     or not opts.area_tolerance[0] <= ratio <= opts.area_tolerance[1])
         if affected:
             if max(meas.glare_frac, meas.washed_frac) <= opts.fit_max_glare:
-                meas.fit_px = src(opts.fit_glare_rim_px)
+                meas.fit_px = src(*rims)
                 self.spec.candidate(slot, meas)
             return
         self.spec.trusted(slot, meas)
@@ -1056,9 +1077,9 @@ class _Tracker:
         # frame teaches the template (up to 80), every other one is kept (up to 40) to
         # measure how well the fit does on clean frames
         if slot % 2 == 0 and len(self.template_frames) < _TEMPLATE_FRAMES:
-            self.template_frames.append((slot, meas, src(opts.fit_glare_rim_px)))
+            self.template_frames.append((slot, meas, src(*rims)))
         elif slot % 2 == 1 and len(self.calib) < _CALIB_FRAMES:
-            self.calib.append((slot, meas, src(opts.fit_glare_rim_px)))
+            self.calib.append((slot, meas, src(*rims)))
         else:
             return
         if (not self.spec.started and len(self.template_frames) == _TEMPLATE_FRAMES
@@ -1713,10 +1734,10 @@ def _recover_glare(tr: _Tracker, recs: dict[int, Measurement | None], slots: np.
                     and f.resid <= resid_max and f.std_m <= std_max and f.std_rad <= rad_max
                     and near)  # fmt: skip
             if not well and opts.fit_low_cover_min <= f.cover < opts.fit_cover_min:
-                k = opts.fit_low_cover_factor
+                k, ks = opts.fit_low_cover_factor, opts.fit_low_cover_std_factor
                 well = (f.cover_nose >= opts.fit_nose_cover_min and near
-                        and f.resid <= k * q90[0] and f.std_m <= k * q90[1]
-                        and f.std_rad <= k * q90[2])  # fmt: skip
+                        and f.resid <= k * q90[0] and f.std_m <= ks * q90[1]
+                        and f.std_rad <= ks * q90[2])  # fmt: skip
             if well:
                 new[i] = f
         if not new:
@@ -1941,7 +1962,7 @@ def _refind_lost(tr: _Tracker, path: Path, recs: dict[int, Measurement | None],
         if m is not None:
             src, m.fit_src = m.fit_src, None
             if src is not None and not m.touches_frame:
-                m.fit_px = src(opts.fit_glare_rim_px)
+                m.fit_px = src(opts.fit_glare_rim_px, opts.fit_glare_zone_px)
             recs[slot] = m
             done.append(slot)
     return done
