@@ -19,7 +19,7 @@ from synthetic_head import pixels as _pixels
 from synthetic_head import render as _render
 
 from pipeline.vision.template import HeadFit, HeadTemplate
-from pipeline.vision.tracker import TrackOptions, _motion_gate, _predict_motion
+from pipeline.vision.tracker import TrackOptions, _motion_gate, _predict_motion, _stretch_gate
 
 FPS = 30.0
 
@@ -103,6 +103,52 @@ def test_accepted_fits_do_not_extend_the_reference(template):
     ref[13] = _path(13)  # a trusted frame in the middle: 10-16 now within 4 frames
     assert set(_gate(ref, {k: f for k, f in fits.items() if k != 13})) == {10, 11, 12, 14,
                                                                           15, 16}
+
+
+def _fit_at(k: int, along: float = 0.0, lateral: float = 0.0) -> HeadFit:
+    """A clean-looking fit of frame ``k`` of the swim, ``along`` / ``lateral`` m off."""
+    cx, cy, th = _path(k)
+    c, s = math.cos(th), math.sin(th)
+    return HeadFit(cx=cx + along * c - lateral * s, cy=cy + along * s + lateral * c, ux=c,
+                   uy=s, resid=0.05, std_m=2e-4, std_rad=5e-4, cover=0.45, n_px=500,
+                   success=True, cover_nose=0.2)  # fmt: skip
+
+
+def _stretch(reference, fits):
+    o = TrackOptions()
+    span = max(2, int(round(o.fit_motion_span_s * FPS)))
+    return _stretch_gate(reference, fits, min_gap=span,
+                         max_gap=int(o.fit_stretch_max_s * FPS),
+                         tol=o.fit_stretch_along_mm * 1e-3)  # fmt: skip
+
+
+def test_stretch_gate_along_the_axis_only():
+    """A 13-frame stretch without trusted frames (out of the motion gate's reach): fits
+    within a few mm along their axis are taken, a fit slid by 2 cm is not; the lateral
+    position is the fit's own (the sway at the tail-beat frequency makes a prediction
+    across a long gap worthless)."""
+    gap = range(20, 33)
+    ref = {k: _path(k) for k in range(60) if k not in gap}
+    fits = {k: _fit_at(k, along=0.002 * (-1) ** k) for k in gap}
+    fits[25] = _fit_at(25, along=-0.02)
+    fits[27] = _fit_at(27, lateral=0.006)
+    out = _stretch(ref, fits)
+    assert set(out) == set(gap) - {25}
+    assert out[27] is fits[27]  # the pose written is the fit's
+    assert _gate(ref, fits) == {}  # the motion gate alone takes none of them
+
+
+def test_stretch_gate_needs_both_sides_and_a_short_gap():
+    # trusted frames only before the stretch (the video's end): nothing
+    assert _stretch({k: _path(k) for k in range(20)}, {k: _fit_at(k) for k in (20, 21)}) == {}
+    # a gap longer than fit_stretch_max_s (0.5 s = 15 frames here): nothing
+    gap = range(20, 40)
+    ref = {k: _path(k) for k in range(60) if k not in gap}
+    assert _stretch(ref, {k: _fit_at(k) for k in gap}) == {}
+    # a short gap is the motion gate's: a fit 3 mm off it refused stays refused
+    ref = {k: _path(k) for k in range(60) if k != 20}
+    slid = {20: _fit_at(20, along=0.003)}
+    assert _gate(ref, slid) == {} and _stretch(ref, slid) == {}
 
 
 def test_predict_motion_quadratic_and_sides():

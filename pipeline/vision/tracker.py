@@ -230,6 +230,12 @@ class TrackOptions:
         ``reflection``: its measurement is contradicted.  On the default 48 trials, the
         10 such frames were 4.6-15 mm off (median 8.7 mm; the other touched frames'
         median 2.4 mm).
+    fit_stretch_max_s, fit_stretch_along_mm, fit_stretch_rate_mm_s, fit_stretch_cover_min :
+        flagged frames further from trusted frames than the motion gate reaches, up to
+        ``fit_stretch_max_s`` between trusted frames, whose fit saw at least
+        ``fit_stretch_cover_min`` of the outline and is as clean as the motion gate asks:
+        recovered when the position along the fit's axis agrees with the motion of the
+        trusted frames around (see :func:`_stretch_gate` for the tolerance's growth).
     fit_refine_ok : frames left ``ok`` although glare, a washed-out ring or a misshapen
         window touched the head take the fitted pose too when the fit is well-determined
         (tracks column ``pose_fit`` = 2; recovered flagged frames are 1).  On the
@@ -346,6 +352,9 @@ class TrackOptions:
     fit_motion_deg: float = 1.0
     fit_motion_cover_min: float = 0.5
     fit_motion_fit_factor: float = 1.5
+    fit_stretch_max_s: float = 0.5
+    fit_stretch_along_mm: float = 5.0
+    fit_stretch_cover_min: float = 0.35
     refind_gap_s: float = 0.1
     refind_margin_m: float = 0.2
     overlay_frames: tuple[int, ...] | None = None
@@ -1767,6 +1776,17 @@ def _recover_glare(tr: _Tracker, recs: dict[int, Measurement | None], slots: np.
                          opts.fit_motion_lat_mm * 1e-3, math.radians(opts.fit_motion_deg))
     done.update(gated)
     summ["motion_gated"] = sorted(int(i) for i in gated)
+    # longer stretches (the nose under glare for up to half a second): the along-axis
+    # position alone, against the motion from trusted frames on both sides
+    pool = {i: f for i, f in last.items()
+            if i not in done and quality[i] == QUALITY_REFLECTION
+            and f.cover >= opts.fit_stretch_cover_min and f.resid <= k * resid_max
+            and f.std_m <= k * std_max and f.std_rad <= k * rad_max}
+    stretched = _stretch_gate(reference, pool, min_gap=span,
+                              max_gap=int(opts.fit_stretch_max_s * tr.fps),
+                              tol=opts.fit_stretch_along_mm * 1e-3)  # fmt: skip
+    done.update(stretched)
+    summ["stretch_gated"] = sorted(int(i) for i in stretched)
     summ.update(fits_while_tracking=spec.computed, fits_reused=spec.reused)
     for i, f in done.items():
         out[i] = (f.cx, f.cy, f.ux, f.uy, True)
@@ -1881,6 +1901,49 @@ def _motion_gate(reference: dict[int, tuple[float, float, float]], fits: dict[in
         dth = math.remainder(math.atan2(f.uy, f.ux) - p[2], 2 * math.pi)
         if (abs(dx * c + dy * s) <= tol_along and abs(-dx * s + dy * c) <= tol_lat
                 and abs(dth) <= tol_rad):  # fmt: skip
+            out[i] = f
+    return out
+
+
+def _stretch_gate(reference: dict[int, tuple[float, float, float]],
+                  fits: dict[int, HeadFit], *, min_gap: int, max_gap: int, tol: float
+                  ) -> dict[int, HeadFit]:  # fmt: skip
+    """The ``fits`` inside a stretch without trusted frames whose position along their
+    own axis agrees with the motion of the trusted frames around the stretch.
+
+    Why: under a glitter of glare the nose may stay hidden for half a second; the fits
+    there (pixels next to glare bounded) fix the lateral position and the heading from
+    the flanks and are mostly within 3 mm along the axis, but a few slide by 1-7 cm
+    (JN3_w18_xi70 498-501), and :func:`_motion_gate` sees no trusted frame near enough.
+    Across such a gap a straight line (least squares, in time) through the two nearest
+    trusted frames on each side predicts the position along the axis to 3.7-4.8 mm
+    (99th percentile, default trials' truth with 1 mm of noise on the trusted poses, 5-15
+    frames between them at 30 fps); a quadratic, as for short gaps, to 5-13 mm, and the
+    lateral position is off by 10 mm and more beyond 9 frames (the sway at the tail-beat
+    frequency).  So only the position along the fit's axis is checked, within ``tol``,
+    for up to ``max_gap`` frames between the trusted frames; lateral position and
+    heading are the fit's own.  Gaps of up to ``min_gap`` frames are the motion gate's
+    (a fit it refused there is not taken with the wider tolerance).  As in
+    :func:`_motion_gate` accepted fits are not references, and the pose written is the
+    fit's.
+    """
+    out: dict[int, HeadFit] = {}
+    keys = np.array(sorted(reference), dtype=int)
+    for i in sorted(fits):
+        k = int(np.searchsorted(keys, i))
+        if k == 0 or k >= keys.size:
+            continue  # trusted frames on both sides, or nothing
+        b, a = int(keys[k - 1]), int(keys[k])
+        if not min_gap < a - b <= max_gap:
+            continue
+        js = [int(j) for j in keys[max(0, k - 2):k] if b - j <= 3]
+        js += [int(j) for j in keys[k:k + 2] if j - a <= 3]
+        t = np.array(js, dtype=float) - i
+        P = np.array([reference[j][:2] for j in js])
+        coef = np.linalg.lstsq(np.vander(t, 2), P, rcond=None)[0]
+        px, py = coef[-1]
+        f = fits[i]
+        if abs((f.cx - px) * f.ux + (f.cy - py) * f.uy) <= tol:
             out[i] = f
     return out
 
