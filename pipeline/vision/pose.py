@@ -38,6 +38,7 @@ is the numba kernel :func:`pipeline.vision._kernels.pose_core`.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -445,6 +446,11 @@ def glare_bound_sign(d: np.ndarray, *, min_cos: float = 0.5) -> int:
     return 1 if c <= -min_cos else (-1 if c >= min_cos else 0)
 
 
+@functools.lru_cache(maxsize=8)
+def _zone_kernel(zone_px: int) -> np.ndarray:
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * zone_px + 1,) * 2)
+
+
 def _fit_pixels(img: np.ndarray, alpha: np.ndarray, lev: np.ndarray, in2: np.ndarray,
                 out2: np.ndarray, origin: tuple[int, int], glare: np.ndarray, X: np.ndarray,
                 Y: np.ndarray, area: np.ndarray, centre: tuple[float, float], sat_level: float,
@@ -493,13 +499,14 @@ def _fit_pixels(img: np.ndarray, alpha: np.ndarray, lev: np.ndarray, in2: np.nda
     band[r0 : r0 + wh, c0 : c0 + ww] = out2
     foreign = (alpha > foreign_alpha) & (band == 0)
     bound_map = None
-    if zone_px > 0 and bound_sign != 0:
-        washed = img.min(axis=2) >= sat_level
+    glare_like = (glare == 1).view(np.uint8) if zone_px > 0 and bound_sign != 0 else None
+    if glare_like is not None and glare_like.any():
         # (not next to washed-out pixels: a floor pixel just short of saturation is floor)
-        zone = cv2.dilate((glare == 1).astype(np.uint8),
-                          cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * zone_px + 1,) * 2))
-        bound_map = ((zone > 0) & ~washed & (glare != 2) & ~foreign).astype(np.int8)
-        bound_map *= np.int8(bound_sign)
+        zone = cv2.dilate(glare_like, _zone_kernel(zone_px))
+        washed = cv2.inRange(img, (sat_level,) * 3, (255,) * 3)
+        bound_map = ((zone > washed) & (glare != 2) & ~foreign).view(np.int8)
+        if bound_sign < 0:
+            bound_map = -bound_map
         bad |= zone
     bad |= foreign.astype(np.uint8)
     # float32 storage: frames of a long glare stretch wait for the fit until the end
