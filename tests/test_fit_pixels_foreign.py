@@ -57,3 +57,46 @@ def test_nose_cut_off_by_a_floor_line_is_not_floor():
     # read as floor, the tip put the fit 6 mm off along the axis
     assert abs(along) < 1e-3, along * 1e3
     assert math.hypot(f.cx - cx, f.cy - cy) < 1.5e-3
+
+
+def test_pixels_next_to_glare_are_bounds():
+    """Next to glare-like pixels the coverage is a bound (sign from the robot's contrast),
+    not a measurement; washed-out pixels and their surroundings are not bounded; with no
+    zone or no sign the pixels are as before."""
+    cx, cy, th = 2.0017, 1.5009, 0.35
+    alpha, s, t = render(cx, cy, th)
+    X, Y = grid(cx, cy)
+    solid = (alpha >= 0.5).astype(np.uint8)
+    out2, out4 = cv2.dilate(solid, K5), cv2.dilate(solid, K9)
+    in2, in4 = cv2.erode(solid, K5), cv2.erode(solid, K9)
+    a32 = alpha.astype(np.float32)
+    glare = np.zeros((N, N), np.uint8)
+    spot = np.hypot(s - NOSE, t) < 1.5 * MPP  # a glint at the nose's tip
+    glare[spot] = 1
+    img = np.full((N, N, 3), 120, np.uint8)
+    washed = np.hypot(s + 0.05, t - 0.06) < 2 * MPP  # a washed-out patch off the flank
+    img[washed] = 250
+    lev = np.empty((N, N, 4), np.float32)
+    rings(a32, out2, out4, in2, in4, glare, lev)
+    lev = cv2.blur(lev, (7, 7))
+    args = (img, a32, lev, in2, out2, (0, 0), glare, X.astype(np.float32),
+            Y.astype(np.float32), np.ones((N, N), np.float32), (cx, cy), 235.0)
+
+    def at(px, mask):  # per-pixel values of the ROI mask at the fit's pixels
+        return mask[px.rows, px.cols]
+
+    plain = _fit_pixels(*args, rim_px=1)
+    assert plain.bound is None
+    for sign in (1, -1):
+        px = _fit_pixels(*args, rim_px=1, zone_px=3, bound_sign=sign)
+        assert px.bound is not None
+        zone = cv2.dilate(spot.astype(np.uint8), cv2.getStructuringElement(
+            cv2.MORPH_ELLIPSE, (7, 7))) > 0  # fmt: skip
+        z = at(px, zone)
+        assert np.all(px.bound[z & ~at(px, spot)] == sign)
+        assert np.all(px.bound[~z] == 0) and not np.any(px.valid & z)
+        assert np.all(px.bound[at(px, washed)] == 0)
+        # away from the glint nothing changes
+        assert np.array_equal(px.valid[~z], plain.valid[~z])
+    assert _fit_pixels(*args, rim_px=1, zone_px=3, bound_sign=0).bound is None
+    assert _fit_pixels(*args, rim_px=1, zone_px=0, bound_sign=1).bound is None
