@@ -230,12 +230,14 @@ class TrackOptions:
         ``reflection``: its measurement is contradicted.  On the default 48 trials, the
         10 such frames were 4.6-15 mm off (median 8.7 mm; the other touched frames'
         median 2.4 mm).
-    fit_stretch_max_s, fit_stretch_along_mm, fit_stretch_rate_mm_s, fit_stretch_cover_min :
-        flagged frames further from trusted frames than the motion gate reaches, up to
+    fit_stretch_max_s, fit_stretch_along_mm, fit_stretch_cover_min : flagged frames
+        further from trusted frames than the motion gate reaches, up to
         ``fit_stretch_max_s`` between trusted frames, whose fit saw at least
         ``fit_stretch_cover_min`` of the outline and is as clean as the motion gate asks:
-        recovered when the position along the fit's axis agrees with the motion of the
-        trusted frames around (see :func:`_stretch_gate` for the tolerance's growth).
+        recovered when the position along the fit's axis is within
+        ``fit_stretch_along_mm`` of the motion of the trusted frames around
+        (:func:`_stretch_gate`).  On the default set: 23 -> 5 flagged frames, the 18
+        recovered 0.2-3.6 mm off the truth; hard variant 82 -> 78.
     fit_refine_ok : frames left ``ok`` although glare, a washed-out ring or a misshapen
         window touched the head take the fitted pose too when the fit is well-determined
         (tracks column ``pose_fit`` = 2; recovered flagged frames are 1).  On the
@@ -1594,7 +1596,8 @@ def _recover_glare(tr: _Tracker, recs: dict[int, Measurement | None], slots: np.
     lands more than ``fit_disagree_mm`` from its measurement is flagged ``reflection``.
     Last, a ``reflection`` frame whose clean fit agrees with the motion of trusted frames
     on both sides (:func:`_motion_gate`) is recovered too (``pose_fit`` 1; listed in the
-    summary's ``motion_gated``).
+    summary's ``motion_gated``), and so is one further from them whose position along
+    its axis agrees with their motion (:func:`_stretch_gate`; ``stretch_gated``).
     ``quality`` is updated in place; returns
     ``{frame: (cx, cy, ux, uy, used)}`` and the extra columns.
     """
