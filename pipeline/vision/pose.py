@@ -504,7 +504,7 @@ def _fit_pixels(img: np.ndarray, alpha: np.ndarray, lev: np.ndarray, in2: np.nda
         # (not next to washed-out pixels: a floor pixel just short of saturation is floor)
         zone = cv2.dilate(glare_like, _zone_kernel(zone_px))
         washed = cv2.inRange(img, (sat_level,) * 3, (255,) * 3)
-        bound_map = ((zone > washed) & (glare != 2) & ~foreign).view(np.int8)
+        bound_map = ((zone > 0) & (washed == 0) & (glare != 2) & ~foreign).view(np.int8)
         if bound_sign < 0:
             bound_map = -bound_map
         bad |= zone

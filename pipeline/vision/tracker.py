@@ -1769,23 +1769,24 @@ def _recover_glare(tr: _Tracker, recs: dict[int, Measurement | None], slots: np.
     # flagged frames whose fit is clean but not well-determined on its own (the nose
     # hidden): accepted when it agrees with the motion of trusted frames on both sides
     k = opts.fit_motion_fit_factor
-    pool = {i: f for i, f in last.items()
-            if i not in done and quality[i] == QUALITY_REFLECTION
-            and f.cover >= opts.fit_motion_cover_min and f.resid <= k * resid_max
-            and f.std_m <= k * std_max and f.std_rad <= k * rad_max}
+
+    def clean_flagged(cover_min: float) -> dict[int, HeadFit]:
+        # the flagged frames not yet recovered whose last fit is clean
+        return {i: f for i, f in last.items()
+                if i not in done and quality[i] == QUALITY_REFLECTION
+                and f.cover >= cover_min and f.resid <= k * resid_max
+                and f.std_m <= k * std_max and f.std_rad <= k * rad_max}
+
     span = max(2, int(round(opts.fit_motion_span_s * tr.fps)))
-    reference = trusted
-    gated = _motion_gate(reference, pool, span, opts.fit_motion_along_mm * 1e-3,
-                         opts.fit_motion_lat_mm * 1e-3, math.radians(opts.fit_motion_deg))
+    gated = _motion_gate(trusted, clean_flagged(opts.fit_motion_cover_min), span,
+                         opts.fit_motion_along_mm * 1e-3, opts.fit_motion_lat_mm * 1e-3,
+                         math.radians(opts.fit_motion_deg))  # fmt: skip
     done.update(gated)
     summ["motion_gated"] = sorted(int(i) for i in gated)
     # longer stretches (the nose under glare for up to half a second): the along-axis
     # position alone, against the motion from trusted frames on both sides
-    pool = {i: f for i, f in last.items()
-            if i not in done and quality[i] == QUALITY_REFLECTION
-            and f.cover >= opts.fit_stretch_cover_min and f.resid <= k * resid_max
-            and f.std_m <= k * std_max and f.std_rad <= k * rad_max}
-    stretched = _stretch_gate(reference, pool, min_gap=span,
+    stretched = _stretch_gate(trusted, clean_flagged(opts.fit_stretch_cover_min),
+                              min_gap=span,
                               max_gap=int(opts.fit_stretch_max_s * tr.fps),
                               tol=opts.fit_stretch_along_mm * 1e-3)  # fmt: skip
     done.update(stretched)
