@@ -100,3 +100,91 @@ def test_pixels_next_to_glare_are_bounds():
         assert np.array_equal(px.valid[~z], plain.valid[~z])
     assert _fit_pixels(*args, rim_px=1, zone_px=3, bound_sign=0).bound is None
     assert _fit_pixels(*args, rim_px=1, zone_px=0, bound_sign=1).bound is None
+
+
+def _lightened_nose_pixels(cx: float, cy: float, th: float, **kw):
+    """The nose cut off by a floor line, lightened by glare and next to a washed-out
+    hotspot: the tip beyond the line still looks fish-like (alpha 0.6 of its coverage),
+    its front rim, next to the hotspot, as light as the floor (alpha 0.1 of it)."""
+    alpha, s, t = render(cx, cy, th)
+    X, Y = grid(cx, cy)
+    line = np.abs(s - (NOSE - 0.05)) < MPP
+    glare = np.where(line, 2, 0).astype(np.uint8)
+    fg = ((alpha >= 0.5) & ~line).astype(np.uint8)
+    _, lab = cv2.connectedComponents(fg, connectivity=8)
+    behind = lab[(s < 0) & (np.abs(t) < 0.01) & (fg > 0)]
+    solid = (lab == np.bincount(behind).argmax()).astype(np.uint8)
+    img = np.full((N, N, 3), 120, np.uint8)
+    hot = (s > NOSE + 1.5 * MPP) & (np.abs(t) < 0.05) & (s < NOSE + 0.03)
+    img[hot] = 250
+    rim = cv2.dilate(hot.astype(np.uint8), cv2.getStructuringElement(
+        cv2.MORPH_ELLIPSE, (7, 7))) > 0  # fmt: skip
+    tip = s > NOSE - 0.05 + MPP
+    seen = np.where(tip & rim, 0.1, np.where(tip, 0.6, 1.0)) * alpha
+    a32 = seen.astype(np.float32)
+    out2, out4 = cv2.dilate(solid, K5), cv2.dilate(solid, K9)
+    in2, in4 = cv2.erode(solid, K5), cv2.erode(solid, K9)
+    lev = np.empty((N, N, 4), np.float32)
+    rings(a32, out2, out4, in2, in4, glare, lev)
+    lev = cv2.blur(lev, (7, 7))
+    px = _fit_pixels(img, a32, lev, in2, out2, (0, 0), glare, X.astype(np.float32),
+                     Y.astype(np.float32), np.ones((N, N), np.float32), (cx, cy), 235.0,
+                     rim_px=1, **kw)  # fmt: skip
+    off_blob = (seen > 0.3) & (out2 == 0) & ~line
+    return px, {"foreign": tip & ~rim & off_blob, "rim": rim & ~hot,
+                "hot": hot, "alpha": seen}  # fmt: skip
+
+
+def test_relaxed_pixels_are_an_extra_only():
+    """The last-resort pixels: fish-like pixels off the blob are bounds at their alpha
+    (kind 1), the measured pixels next to them (2) and next to washed-out ones (3) bounds
+    at their coverage, all of the robot's sign; the first fit's pixels are exactly as
+    without them."""
+    cx, cy, th = 2.0017, 1.5009, 0.35
+    plain, _ = _lightened_nose_pixels(cx, cy, th, bound_sign=1)
+    assert plain.relaxed is None and plain.relax() is None
+    for sign in (1, -1):
+        px, m = _lightened_nose_pixels(cx, cy, th, bound_sign=sign, relax_px=3)
+        for name in ("x", "y", "w", "soft", "valid", "rows", "cols"):
+            assert np.array_equal(getattr(px, name), getattr(plain, name)), name
+        at = {k: v[px.rows, px.cols] for k, v in m.items()}
+        kind = np.abs(px.relaxed)
+        assert np.all(np.sign(px.relaxed[kind > 0]) == sign)
+        assert np.any(at["foreign"]) and np.all(kind[at["foreign"]] == 1)
+        assert np.allclose(px.relaxed_soft[at["foreign"]],
+                           np.clip(at["alpha"][at["foreign"]], 0, 1))  # fmt: skip
+        assert np.all(px.soft[at["foreign"]] == 0) and not np.any(px.valid[at["foreign"]])
+        assert np.all(kind[at["hot"]] == 0)
+        for k in (2, 3):
+            assert np.any(kind == k) and np.all(plain.valid[kind == k])
+            assert np.array_equal(px.relaxed_soft[kind == k], px.soft[kind == k])
+        assert np.all(at["rim"][kind == 3])
+        for level in (1, 2, 3):
+            r = px.relax(level)
+            on = (kind > 0) & (kind <= level)
+            assert np.all(r.bound[on] == sign) and not np.any(r.valid[on])
+            assert np.array_equal(r.valid[~on], px.valid[~on])
+            assert np.all(r.bound[(kind > level)] == 0)
+    assert _lightened_nose_pixels(cx, cy, th, bound_sign=0, relax_px=3)[0].relaxed is None
+
+
+def test_relaxed_fit_finds_a_lightened_cut_off_nose():
+    """Read as the first fit reads them, the lightened tip's rim looks like floor and the
+    fit slides back, seeing little of the nose; with the fish-like pixels off the blob and
+    the pixels next to them as bounds it finds the nose."""
+    tpl = template_from_clean_heads(0)
+    cx, cy, th = 2.0017, 1.5009, 0.35
+    px, _ = _lightened_nose_pixels(cx, cy, th, bound_sign=1, relax_px=3)
+
+    def along(f):
+        return (f.cx - cx) * math.cos(th) + (f.cy - cy) * math.sin(th)
+
+    for dth in (0.0, 1.0):
+        st = th + math.radians(dth)
+        start = (cx - 0.001 * dth, cy + 0.001 * dth, math.cos(st), math.sin(st))
+        first = tpl.fit_censored(px, start)
+        last = tpl.fit_censored(px.relax(2), start)
+        assert first.success and last.success
+        assert along(first) < -3e-3 and first.cover_nose < 0.1
+        # (0.1 mm from the truth, 1.4 mm from the start 1 mm / 1 deg off)
+        assert abs(along(last)) < 1.5e-3 and last.cover_nose > 0.3

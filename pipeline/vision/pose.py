@@ -384,13 +384,14 @@ def measure_frame(
     cpx = (x0 + float(cents[k, 0]), y0 + float(cents[k, 1]))
     Xr, Yr, Ar = X[y0:y1, x0:x1], Y[y0:y1, x0:x1], area[y0:y1, x0:x1]
 
-    def fit_src(rim_px: int = 1, zone_px: int = 0) -> Callable[[], FitPixels]:
+    def fit_src(rim_px: int = 1, zone_px: int = 0, relax_px: int = 0
+                ) -> Callable[[], FitPixels]:  # fmt: skip
         # Made now, while the frame is in memory (one numba pass, ~0.4 ms at 1280x1024):
         # the compact pixels take a third of the memory of the crops they come from
         # (keeping the crops instead raised a trial's peak by ~110 MB).
         px = _fit_pixels(img, alpha, lev, in2, out2, (wy0, wx0), glare, Xr, Yr, Ar, (cx, cy),
                          sat_level, rim_px=rim_px, zone_px=zone_px,
-                         bound_sign=glare_bound_sign(app.d))  # fmt: skip
+                         bound_sign=glare_bound_sign(app.d), relax_px=relax_px)  # fmt: skip
         return lambda: px
 
     cont = None
@@ -456,7 +457,7 @@ def _fit_pixels(img: np.ndarray, alpha: np.ndarray, lev: np.ndarray, in2: np.nda
                 Y: np.ndarray, area: np.ndarray, centre: tuple[float, float], sat_level: float,
                 radius_m: float = 0.23, rim_px: int = 1,
                 foreign_alpha: float = 0.3, zone_px: int = 0,
-                bound_sign: int = 0) -> FitPixels:  # fmt: skip
+                bound_sign: int = 0, relax_px: int = 0) -> FitPixels:  # fmt: skip
     """Soft coverage and visibility of the ROI pixels near the head (template fit).
 
     The soft coverage is the one the pose kernel uses (1 inside, the locally re-scaled
@@ -482,6 +483,17 @@ def _fit_pixels(img: np.ndarray, alpha: np.ndarray, lev: np.ndarray, in2: np.nda
     coverage is only a bound (``bound_sign``, see :func:`glare_bound_sign`): those pixels
     are not ``valid`` but ``bound`` (washed-out, undefined-alpha and foreign pixels stay
     unusable).
+
+    For a last-resort fit (``relax_px`` > 0, a robot with a ``bound_sign``; see
+    :meth:`~pipeline.vision.template.FitPixels.relax`) the foreign pixels that are
+    neither glare-like nor washed out are lower (upper) bounds at their clipped alpha:
+    a nose cut off by a floor line under glare is fish, at least as dark as it looks,
+    though read as such everywhere it made shadows and fins part of the head (clean
+    frames' residuals 3x).  So are the measured pixels within ``relax_px`` of them (the
+    lightened nose's rim looks like floor) and of washed-out ones (the glare's fainter
+    rim lightens a nose next to a hotspot to the floor's level).  Started from the
+    truth, JN3_w18_xi70 500-501 then converged 2-3 mm off it (16-37 mm as read for the
+    first fit), JN3_w22_xi10 451-452 0.1-2.5 mm (7-12 mm).
     """
     h, w = alpha.shape
     near = np.empty((h, w), np.uint8)
@@ -508,9 +520,34 @@ def _fit_pixels(img: np.ndarray, alpha: np.ndarray, lev: np.ndarray, in2: np.nda
         if bound_sign < 0:
             bound_map = -bound_map
         bad |= zone
+    relax_map = None
+    if relax_px > 0 and bound_sign != 0:
+        washed = cv2.inRange(img, (sat_level,) * 3, (255,) * 3)
+        lone = foreign & (glare == 0) & (washed == 0)
+        kz = _zone_kernel(relax_px)
+        measured = (washed == 0) & (glare != 2) & (bad == 0)
+        # kinds (times the sign; see FitPixels.relax): 1 foreign, 2 measured next to
+        # them (the rim of a lightened nose looks like floor), 3 next to washed-out
+        near_lone = (cv2.dilate(lone.view(np.uint8), kz) > 0) & measured
+        rim = (cv2.dilate(washed, kz) > 0) & measured
+        relax_map = np.where(lone, 1, np.where(near_lone, 2, np.where(rim, 3, 0))
+                             ).astype(np.int8)  # fmt: skip
+        relax_map *= np.int8(bound_sign)
+        if lone.any():
+            relax_soft_map = soft_map.copy()
+            relax_soft_map[lone] = np.clip(alpha[lone], 0.0, 1.0)
+        else:
+            relax_soft_map = soft_map
     bad |= foreign.astype(np.uint8)
     # float32 storage: frames of a long glare stretch wait for the fit until the end
     x, y, a, soft, valid, rows, cols = gather_near(near, soft_map, bad, X, Y, area, n)
+    relaxed = relaxed_soft = None
+    if relax_map is not None:
+        relaxed = relax_map[rows, cols]
+        if relaxed.any():
+            relaxed_soft = relax_soft_map[rows, cols] if relax_soft_map is not soft_map else soft
+        else:
+            relaxed = None
     wt = (a / max(_median(a) if a.size else 1.0, 1e-12)).astype(np.float32)
     bound = None
     if bound_map is not None:
@@ -518,7 +555,8 @@ def _fit_pixels(img: np.ndarray, alpha: np.ndarray, lev: np.ndarray, in2: np.nda
         if not bound.any():
             bound = None
     return FitPixels(x=x, y=y, w=wt, soft=soft, valid=valid, rows=rows, cols=cols,
-                     shape=(int(h), int(w)), bound=bound)  # fmt: skip
+                     shape=(int(h), int(w)), bound=bound, relaxed=relaxed,
+                     relaxed_soft=relaxed_soft)  # fmt: skip
 
 
 def _edge_crossing(s: np.ndarray, a: np.ndarray, bw: float) -> float:

@@ -74,6 +74,10 @@ class FitPixels:
     rows, cols, shape : where each pixel lies in its (h, w) ROI grid (None: unknown);
         :meth:`HeadTemplate.fit_censored` needs them to grow a censored region by its
         blurred rim.
+    relaxed, relaxed_soft : None, or per pixel (int8, float32) the kind of
+        :meth:`relax`'s last-resort pixels (1: fish-like off the blob, unusable and 0 in
+        ``soft``; 2: measured next to those; 3: measured next to washed-out pixels;
+        times the bound sign) and their coverage.
     """
 
     x: np.ndarray
@@ -85,6 +89,27 @@ class FitPixels:
     cols: np.ndarray | None = None
     shape: tuple[int, int] | None = None
     bound: np.ndarray | None = None
+    relaxed: np.ndarray | None = None
+    relaxed_soft: np.ndarray | None = None
+
+    def relax(self, level: int = 3) -> FitPixels | None:
+        """The last-resort pixels (the fit of a frame nothing else recovers): where
+        ``relaxed`` is non-zero, up to kind ``level``, the coverage is a bound of its
+        sign, of ``relaxed_soft``: 1 fish-like pixels off the blob, 2 the measured pixels
+        next to them, 3 the measured pixels next to washed-out ones.  None when no such
+        pixel is there.
+        """
+        if self.relaxed is None or self.relaxed_soft is None:
+            return None
+        kind = np.abs(self.relaxed)
+        r = (kind > 0) & (kind <= level)
+        if not r.any():
+            return None
+        sign = np.sign(self.relaxed).astype(np.int8)
+        bound = np.where(r, sign, 0 if self.bound is None else self.bound)
+        return FitPixels(x=self.x, y=self.y, w=self.w, soft=self.relaxed_soft,
+                         valid=self.valid & ~r, rows=self.rows, cols=self.cols,
+                         shape=self.shape, bound=bound.astype(np.int8))  # fmt: skip
 
     def with_valid(self, valid: np.ndarray, bound: np.ndarray | None = None) -> FitPixels:
         """The same pixels with another visibility mask (and bounds: default the same)."""

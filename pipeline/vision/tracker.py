@@ -238,6 +238,17 @@ class TrackOptions:
         ``fit_stretch_along_mm`` of the motion of the trusted frames around
         (:func:`_stretch_gate`).  On the default set: 23 -> 5 flagged frames, the 18
         recovered 0.2-3.6 mm off the truth; hard variant 82 -> 78.
+    fit_relaxed_px : the frames still flagged after both gates are refitted as a last
+        resort with more pixels taken as bounds (of a robot with a bound sign): the
+        fish-like pixels off the blob (a nose cut off by a floor line under glare), then
+        also the measured pixels within this many work pixels of them (the lightened
+        nose's rim), then also those next to washed-out pixels
+        (:meth:`~pipeline.vision.template.FitPixels.relax`), the less relaxed first;
+        a fit is accepted by the motion or the stretch gate on the same terms as above
+        (summary key ``relaxed_gated``).  0 = no last resort.  On the default set:
+        5 -> 1 flagged frames, the 4 recovered 1.2-2.5 mm off the truth (fits of the
+        same frames that slid 13-70 mm before); hard variant 78 -> 76 (1.3, 1.6 mm).
+        No other frame changed.
     fit_refine_ok : frames left ``ok`` although glare, a washed-out ring or a misshapen
         window touched the head take the fitted pose too when the fit is well-determined
         (tracks column ``pose_fit`` = 2; recovered flagged frames are 1).  On the
@@ -357,6 +368,7 @@ class TrackOptions:
     fit_stretch_max_s: float = 0.5
     fit_stretch_along_mm: float = 5.0
     fit_stretch_cover_min: float = 0.35
+    fit_relaxed_px: int = 3
     refind_gap_s: float = 0.1
     refind_margin_m: float = 0.2
     overlay_frames: tuple[int, ...] | None = None
@@ -1080,7 +1092,7 @@ class _Tracker:
                     or not opts.area_tolerance[0] <= ratio <= opts.area_tolerance[1])
         if affected:
             if max(meas.glare_frac, meas.washed_frac) <= opts.fit_max_glare:
-                meas.fit_px = src(*rims)
+                meas.fit_px = src(*rims, opts.fit_relaxed_px)
                 self.spec.candidate(slot, meas)
             return
         self.spec.trusted(slot, meas)
@@ -1791,6 +1803,47 @@ def _recover_glare(tr: _Tracker, recs: dict[int, Measurement | None], slots: np.
                               tol=opts.fit_stretch_along_mm * 1e-3)  # fmt: skip
     done.update(stretched)
     summ["stretch_gated"] = sorted(int(i) for i in stretched)
+    # last resort: the frames still flagged, refitted with the fish-like pixels off the
+    # blob as bounds, then also the pixels next to them, then also those next to
+    # washed-out pixels (FitPixels.relax: the less relaxed first, for the more bounds the
+    # less the fit is determined), accepted by the same two gates on the same terms only
+    keys = np.array(sorted(trusted), dtype=int)
+    max_stretch = int(opts.fit_stretch_max_s * tr.fps)
+
+    def fit_relaxed(job: tuple[int, FitPixels, list[tuple[float, float, float]]]
+                    ) -> HeadFit | None:  # fmt: skip
+        i, px, starts = job
+        fits = [censored(template, px, candidate_start(st, recs[i])) for st in starts]
+        fits = [f for f in fits if f.success]
+        return min(fits, key=lambda f: f.resid) if fits else None
+
+    summ.update(relaxed_fits=0, relaxed_gated=[])
+    for level in (1, 2, 3):
+        jobs = []
+        for i in cand:
+            px = (pixels[i].relax(level)
+                  if i not in done and quality[i] == QUALITY_REFLECTION else None)  # fmt: skip
+            if px is not None:
+                r = recs[i]
+                pred = _predict(trusted, keys, i, max_gap)
+                own = (r.cx, r.cy, math.atan2(r.uy, r.ux))
+                jobs.append((i, px, [own] if pred is None else [pred, own]))
+        clean = {}
+        for (i, _, _), f in zip(jobs, pmap(fit_relaxed, jobs), strict=True):
+            if f is not None and (f.resid <= k * resid_max and f.std_m <= k * std_max
+                                  and f.std_rad <= k * rad_max):  # fmt: skip
+                clean[i] = f
+        summ["relaxed_fits"] += len(jobs)
+        gated = _motion_gate(trusted, {i: f for i, f in clean.items()
+                                       if f.cover >= opts.fit_motion_cover_min}, span,
+                             opts.fit_motion_along_mm * 1e-3, opts.fit_motion_lat_mm * 1e-3,
+                             math.radians(opts.fit_motion_deg))  # fmt: skip
+        gated.update(_stretch_gate(trusted, {i: f for i, f in clean.items()
+                                             if f.cover >= opts.fit_stretch_cover_min},
+                                   min_gap=span, max_gap=max_stretch,
+                                   tol=opts.fit_stretch_along_mm * 1e-3))  # fmt: skip
+        done.update(gated)
+        summ["relaxed_gated"] = sorted(summ["relaxed_gated"] + [int(i) for i in gated])
     summ.update(fits_while_tracking=spec.computed, fits_reused=spec.reused)
     for i, f in done.items():
         out[i] = (f.cx, f.cy, f.ux, f.uy, True)
@@ -2029,7 +2082,8 @@ def _refind_lost(tr: _Tracker, path: Path, recs: dict[int, Measurement | None],
         if m is not None:
             src, m.fit_src = m.fit_src, None
             if src is not None and not m.touches_frame:
-                m.fit_px = src(opts.fit_glare_rim_px, opts.fit_glare_zone_px)
+                m.fit_px = src(opts.fit_glare_rim_px, opts.fit_glare_zone_px,
+                               opts.fit_relaxed_px)  # fmt: skip
             recs[slot] = m
             done.append(slot)
     return done
