@@ -22,17 +22,23 @@ K5 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
 K9 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (9, 9))
 
 
-def _pixels_with_line_across_nose(cx: float, cy: float, th: float):
-    alpha, s, t = render(cx, cy, th)
-    X, Y = grid(cx, cy)
-    # a dark floor line 2 px wide, across the axis 3 cm behind the nose: undefined alpha
-    # (glare class 2) on it; the blob is the part of the silhouette behind it
-    line = np.abs(s - (NOSE - 0.03)) < MPP
+def _blob_behind_line(alpha: np.ndarray, s: np.ndarray, t: np.ndarray, line_s: float):
+    """A dark floor line 2 px wide across the axis at ``line_s`` (head frame): undefined
+    alpha (glare class 2) on it; the blob is the part of the silhouette behind it.
+    Returns (line, glare, solid)."""
+    line = np.abs(s - line_s) < MPP
     glare = np.where(line, 2, 0).astype(np.uint8)
     fg = ((alpha >= 0.5) & ~line).astype(np.uint8)
     _, lab = cv2.connectedComponents(fg, connectivity=8)
     behind = lab[(s < 0) & (np.abs(t) < 0.01) & (fg > 0)]
-    solid = (lab == np.bincount(behind).argmax()).astype(np.uint8)
+    return line, glare, (lab == np.bincount(behind).argmax()).astype(np.uint8)
+
+
+def _pixels_with_line_across_nose(cx: float, cy: float, th: float):
+    alpha, s, t = render(cx, cy, th)
+    X, Y = grid(cx, cy)
+    # a dark floor line 3 cm behind the nose
+    _, glare, solid = _blob_behind_line(alpha, s, t, NOSE - 0.03)
     assert np.any((alpha > 0.9) & (solid == 0) & (s > NOSE - 0.02))  # the cut-off tip
     out2, out4 = cv2.dilate(solid, K5), cv2.dilate(solid, K9)
     in2, in4 = cv2.erode(solid, K5), cv2.erode(solid, K9)
@@ -108,12 +114,7 @@ def _lightened_nose_pixels(cx: float, cy: float, th: float, **kw):
     its front rim, next to the hotspot, as light as the floor (alpha 0.1 of it)."""
     alpha, s, t = render(cx, cy, th)
     X, Y = grid(cx, cy)
-    line = np.abs(s - (NOSE - 0.05)) < MPP
-    glare = np.where(line, 2, 0).astype(np.uint8)
-    fg = ((alpha >= 0.5) & ~line).astype(np.uint8)
-    _, lab = cv2.connectedComponents(fg, connectivity=8)
-    behind = lab[(s < 0) & (np.abs(t) < 0.01) & (fg > 0)]
-    solid = (lab == np.bincount(behind).argmax()).astype(np.uint8)
+    line, glare, solid = _blob_behind_line(alpha, s, t, NOSE - 0.05)
     img = np.full((N, N, 3), 120, np.uint8)
     hot = (s > NOSE + 1.5 * MPP) & (np.abs(t) < 0.05) & (s < NOSE + 0.03)
     img[hot] = 250
