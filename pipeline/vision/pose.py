@@ -512,17 +512,20 @@ def _fit_pixels(img: np.ndarray, alpha: np.ndarray, lev: np.ndarray, in2: np.nda
     foreign = (alpha > foreign_alpha) & (band == 0)
     bound_map = None
     glare_like = (glare == 1).view(np.uint8) if zone_px > 0 and bound_sign != 0 else None
-    if glare_like is not None and glare_like.any():
+    zoned = glare_like is not None and bool(glare_like.any())
+    relax = relax_px > 0 and bound_sign != 0
+    washed = cv2.inRange(img, (sat_level,) * 3, (255,) * 3) if zoned or relax else None
+    if zoned:
         # (not next to washed-out pixels: a floor pixel just short of saturation is floor)
         zone = cv2.dilate(glare_like, _zone_kernel(zone_px))
-        washed = cv2.inRange(img, (sat_level,) * 3, (255,) * 3)
+        assert washed is not None
         bound_map = ((zone > 0) & (washed == 0) & (glare != 2) & ~foreign).view(np.int8)
         if bound_sign < 0:
             bound_map = -bound_map
         bad |= zone
-    relax_map = None
-    if relax_px > 0 and bound_sign != 0:
-        washed = cv2.inRange(img, (sat_level,) * 3, (255,) * 3)
+    relax_map = relax_soft_map = None
+    if relax:
+        assert washed is not None
         lone = foreign & (glare == 0) & (washed == 0)
         kz = _zone_kernel(relax_px)
         measured = (washed == 0) & (glare != 2) & (bad == 0)
@@ -533,11 +536,9 @@ def _fit_pixels(img: np.ndarray, alpha: np.ndarray, lev: np.ndarray, in2: np.nda
         relax_map = np.where(lone, 1, np.where(near_lone, 2, np.where(rim, 3, 0))
                              ).astype(np.int8)  # fmt: skip
         relax_map *= np.int8(bound_sign)
-        if lone.any():
+        if lone.any():  # (else the relaxed coverage is the first fit's)
             relax_soft_map = soft_map.copy()
             relax_soft_map[lone] = np.clip(alpha[lone], 0.0, 1.0)
-        else:
-            relax_soft_map = soft_map
     bad |= foreign.astype(np.uint8)
     # float32 storage: frames of a long glare stretch wait for the fit until the end
     x, y, a, soft, valid, rows, cols = gather_near(near, soft_map, bad, X, Y, area, n)
@@ -545,7 +546,7 @@ def _fit_pixels(img: np.ndarray, alpha: np.ndarray, lev: np.ndarray, in2: np.nda
     if relax_map is not None:
         relaxed = relax_map[rows, cols]
         if relaxed.any():
-            relaxed_soft = relax_soft_map[rows, cols] if relax_soft_map is not soft_map else soft
+            relaxed_soft = soft if relax_soft_map is None else relax_soft_map[rows, cols]
         else:
             relaxed = None
     wt = (a / max(_median(a) if a.size else 1.0, 1e-12)).astype(np.float32)

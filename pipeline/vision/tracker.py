@@ -1705,9 +1705,10 @@ def _recover_glare(tr: _Tracker, recs: dict[int, Measurement | None], slots: np.
     last: dict[int, HeadFit] = {}
     tried: dict[int, tuple[float, float, float] | None] = {}
 
-    def fit_candidate(job: tuple[int, list[tuple[float, float, float]]]
+    def fit_candidate(job: tuple[int, list[tuple[float, float, float]], FitPixels]
                       ) -> tuple[HeadFit, tuple[float, float, float]] | None:  # fmt: skip
-        i, starts = job
+        # the best of the fits of the frame's pixels ``px`` from ``starts``
+        i, starts, px = job
         r = recs[i]
         th_m = math.atan2(r.uy, r.ux)
         best: tuple[HeadFit, tuple[float, float, float]] | None = None
@@ -1718,7 +1719,7 @@ def _recover_glare(tr: _Tracker, recs: dict[int, Measurement | None], slots: np.
                     (st[0], st[1], th),
                     (best[0].cx, best[0].cy, math.atan2(best[0].uy, best[0].ux)), mpp):
                 continue  # it starts where the last fit converged
-            f = fit(pixels[i], candidate_start(st, r))
+            f = fit(px, candidate_start(st, r))
             if f.success and (best is None or f.resid < best[0].resid):
                 best = (f, (st[0], st[1], th))
         return best
@@ -1726,7 +1727,7 @@ def _recover_glare(tr: _Tracker, recs: dict[int, Measurement | None], slots: np.
     for _pass in range(3):
         keys = np.array(sorted(trusted), dtype=int)
         new: dict[int, HeadFit] = {}
-        jobs: list[tuple[int, list[tuple[float, float, float]]]] = []
+        jobs: list[tuple[int, list[tuple[float, float, float]], FitPixels]] = []
         for i in cand:
             if i in done:
                 continue
@@ -1742,8 +1743,8 @@ def _recover_glare(tr: _Tracker, recs: dict[int, Measurement | None], slots: np.
                 own = (r.cx, r.cy, math.atan2(r.uy, r.ux))
                 starts = [own] if pred is None else [pred, own]
             tried[i] = pred
-            jobs.append((i, starts))
-        for (i, _), best in zip(jobs, pmap(fit_candidate, jobs), strict=True):
+            jobs.append((i, starts, pixels[i]))
+        for (i, _, _), best in zip(jobs, pmap(fit_candidate, jobs), strict=True):
             if best is None:
                 continue
             f, st = best
@@ -1781,42 +1782,35 @@ def _recover_glare(tr: _Tracker, recs: dict[int, Measurement | None], slots: np.
     # flagged frames whose fit is clean but not well-determined on its own (the nose
     # hidden): accepted when it agrees with the motion of trusted frames on both sides
     k = opts.fit_motion_fit_factor
-
-    def clean_flagged(cover_min: float) -> dict[int, HeadFit]:
-        # the flagged frames not yet recovered whose last fit is clean
-        return {i: f for i, f in last.items()
-                if i not in done and quality[i] == QUALITY_REFLECTION
-                and f.cover >= cover_min and f.resid <= k * resid_max
-                and f.std_m <= k * std_max and f.std_rad <= k * rad_max}
-
     span = max(2, int(round(opts.fit_motion_span_s * tr.fps)))
-    gated = _motion_gate(trusted, clean_flagged(opts.fit_motion_cover_min), span,
-                         opts.fit_motion_along_mm * 1e-3, opts.fit_motion_lat_mm * 1e-3,
-                         math.radians(opts.fit_motion_deg))  # fmt: skip
-    done.update(gated)
-    summ["motion_gated"] = sorted(int(i) for i in gated)
-    # longer stretches (the nose under glare for up to half a second): the along-axis
-    # position alone, against the motion from trusted frames on both sides
-    stretched = _stretch_gate(trusted, clean_flagged(opts.fit_stretch_cover_min),
-                              min_gap=span,
-                              max_gap=int(opts.fit_stretch_max_s * tr.fps),
-                              tol=opts.fit_stretch_along_mm * 1e-3)  # fmt: skip
+
+    def gates(fits: dict[int, HeadFit]) -> tuple[dict[int, HeadFit], dict[int, HeadFit]]:
+        # the clean ``fits`` the motion gate accepts, and of the others those the stretch
+        # gate accepts: longer stretches (the nose under glare for up to half a second),
+        # the along-axis position alone against the motion of trusted frames around
+        clean = {i: f for i, f in fits.items() if f.resid <= k * resid_max
+                 and f.std_m <= k * std_max and f.std_rad <= k * rad_max}
+        moved = _motion_gate(trusted, {i: f for i, f in clean.items()
+                                       if f.cover >= opts.fit_motion_cover_min}, span,
+                             opts.fit_motion_along_mm * 1e-3, opts.fit_motion_lat_mm * 1e-3,
+                             math.radians(opts.fit_motion_deg))  # fmt: skip
+        stretched = _stretch_gate(trusted, {i: f for i, f in clean.items() if i not in moved
+                                            and f.cover >= opts.fit_stretch_cover_min},
+                                  min_gap=span, max_gap=int(opts.fit_stretch_max_s * tr.fps),
+                                  tol=opts.fit_stretch_along_mm * 1e-3)  # fmt: skip
+        return moved, stretched
+
+    moved, stretched = gates({i: f for i, f in last.items()
+                              if i not in done and quality[i] == QUALITY_REFLECTION})
+    done.update(moved)
     done.update(stretched)
+    summ["motion_gated"] = sorted(int(i) for i in moved)
     summ["stretch_gated"] = sorted(int(i) for i in stretched)
     # last resort: the frames still flagged, refitted with the fish-like pixels off the
     # blob as bounds, then also the pixels next to them, then also those next to
     # washed-out pixels (FitPixels.relax: the less relaxed first, for the more bounds the
     # less the fit is determined), accepted by the same two gates on the same terms only
     keys = np.array(sorted(trusted), dtype=int)
-    max_stretch = int(opts.fit_stretch_max_s * tr.fps)
-
-    def fit_relaxed(job: tuple[int, FitPixels, list[tuple[float, float, float]]]
-                    ) -> HeadFit | None:  # fmt: skip
-        i, px, starts = job
-        fits = [censored(template, px, candidate_start(st, recs[i])) for st in starts]
-        fits = [f for f in fits if f.success]
-        return min(fits, key=lambda f: f.resid) if fits else None
-
     summ.update(relaxed_fits=0, relaxed_gated=[])
     for level in (1, 2, 3):
         jobs = []
@@ -1827,21 +1821,12 @@ def _recover_glare(tr: _Tracker, recs: dict[int, Measurement | None], slots: np.
                 r = recs[i]
                 pred = _predict(trusted, keys, i, max_gap)
                 own = (r.cx, r.cy, math.atan2(r.uy, r.ux))
-                jobs.append((i, px, [own] if pred is None else [pred, own]))
-        clean = {}
-        for (i, _, _), f in zip(jobs, pmap(fit_relaxed, jobs), strict=True):
-            if f is not None and (f.resid <= k * resid_max and f.std_m <= k * std_max
-                                  and f.std_rad <= k * rad_max):  # fmt: skip
-                clean[i] = f
+                jobs.append((i, [own] if pred is None else [pred, own], px))
         summ["relaxed_fits"] += len(jobs)
-        gated = _motion_gate(trusted, {i: f for i, f in clean.items()
-                                       if f.cover >= opts.fit_motion_cover_min}, span,
-                             opts.fit_motion_along_mm * 1e-3, opts.fit_motion_lat_mm * 1e-3,
-                             math.radians(opts.fit_motion_deg))  # fmt: skip
-        gated.update(_stretch_gate(trusted, {i: f for i, f in clean.items()
-                                             if f.cover >= opts.fit_stretch_cover_min},
-                                   min_gap=span, max_gap=max_stretch,
-                                   tol=opts.fit_stretch_along_mm * 1e-3))  # fmt: skip
+        moved, stretched = gates({i: best[0] for (i, _, _), best
+                                  in zip(jobs, pmap(fit_candidate, jobs), strict=True)
+                                  if best is not None})  # fmt: skip
+        gated = moved | stretched
         done.update(gated)
         summ["relaxed_gated"] = sorted(summ["relaxed_gated"] + [int(i) for i in gated])
     summ.update(fits_while_tracking=spec.computed, fits_reused=spec.reused)
