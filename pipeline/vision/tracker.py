@@ -1072,6 +1072,17 @@ class _Tracker:
         self._keep_fit_pixels(slot, meas)
         return meas
 
+    def _fit_rims(self) -> tuple[int, int]:
+        """A frame's fit pixels: glare rim and glare zone (work pixels)."""
+        return self.opts.fit_glare_rim_px, self.opts.fit_glare_zone_px
+
+    def candidate_pixels(self, src: Callable[..., Callable[[], FitPixels]]
+                         ) -> Callable[[], FitPixels]:  # fmt: skip
+        """The fit pixels of a frame the glare recovery may fit (``src`` is its
+        measurement's ``fit_src``): as the template's frames', plus the last-resort ones
+        (``fit_relaxed_px``)."""
+        return src(*self._fit_rims(), self.opts.fit_relaxed_px)
+
     def _keep_fit_pixels(self, slot: int, meas: Measurement) -> None:
         """Template learning and calibration from clear frames; the pixels of frames
         whose pose may be compromised (glare, a misshapen head window) are kept for a
@@ -1082,7 +1093,7 @@ class _Tracker:
             return
         dev = self._window_dev(meas)
         ratio = meas.area_px / self.ref_area if self.ref_area else 1.0
-        rims = (opts.fit_glare_rim_px, opts.fit_glare_zone_px)
+        rims = self._fit_rims()
         # a superset of the frames _finish may flag (its references are the trial's);
         # before the running window reference exists every frame may be (its shape
         # cannot be judged yet)
@@ -1092,7 +1103,7 @@ class _Tracker:
                     or not opts.area_tolerance[0] <= ratio <= opts.area_tolerance[1])
         if affected:
             if max(meas.glare_frac, meas.washed_frac) <= opts.fit_max_glare:
-                meas.fit_px = src(*rims, opts.fit_relaxed_px)
+                meas.fit_px = self.candidate_pixels(src)
                 self.spec.candidate(slot, meas)
             return
         self.spec.trusted(slot, meas)
@@ -2067,8 +2078,7 @@ def _refind_lost(tr: _Tracker, path: Path, recs: dict[int, Measurement | None],
         if m is not None:
             src, m.fit_src = m.fit_src, None
             if src is not None and not m.touches_frame:
-                m.fit_px = src(opts.fit_glare_rim_px, opts.fit_glare_zone_px,
-                               opts.fit_relaxed_px)  # fmt: skip
+                m.fit_px = tr.candidate_pixels(src)
             recs[slot] = m
             done.append(slot)
     return done
