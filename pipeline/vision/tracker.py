@@ -168,6 +168,14 @@ class TrackOptions:
         window's outline (ring): flag ``reflection`` even when the window's shape looks
         right (below it, only when the shape is also half-way off its tolerance).
     max_gap_s : the heading's sign is carried across lost frames up to this gap.
+    flip_split_evidence : a run of consistent heading (see :func:`_head_tail_runs`) is
+        split where its body-shape evidence changes sign, when it holds a stretch of
+        each sign carrying at least this much of it (clipped skew summed over
+        well-measured frames, ~0.3 a frame: ~0.5 s of frames at 30 fps; see
+        :func:`_shape_splits`); each part then takes its own sign.  A heading that
+        turns by 180 deg a little at a time through a bad stretch (a glare passage) was
+        carried tail-first through the rest of the trial: on an unseen virtual tank (seed
+        1), JN1_w28_xi70 was tracked tail-first for its last 150 frames.  0 = no split.
     exclusion_margin_m : margin around the fish masked out of background samples
         (covers its shadow).
     fit_cover_min : a compromised frame's head-template fit is used only when the
@@ -343,6 +351,7 @@ class TrackOptions:
     glare_strong_frac: float = 0.15
     sat_level: float = 235.0
     max_gap_s: float = 0.5
+    flip_split_evidence: float = 4.0
     exclusion_margin_m: float = 0.12
     fit_cover_min: float = 0.6
     fit_low_cover_min: float = 0.5
@@ -1199,6 +1208,11 @@ def _head_tail_runs(tr: _Tracker, recs: dict[int, Measurement | None],
     skews the mass backwards), and where that is unclear also the swimming direction
     (the robot swims head first); a run with little evidence takes the sign that is
     continuous with its neighbour's (corrected) heading.
+
+    A heading can also turn round a little at a time (a glare passage hides the body
+    for a while and the measured axis drifts), with no jump to cut at: a run is also
+    split where its body-shape evidence changes sign (:func:`_shape_splits`), so the
+    frames before and after are judged apart.
     """
     opts = tr.opts
     slots = np.array(sorted(i for i, r in recs.items() if r is not None), dtype=int)
@@ -1209,18 +1223,26 @@ def _head_tail_runs(tr: _Tracker, recs: dict[int, Measurement | None],
     max_gap = _max_gap(opts, fps)
     half = max(2, int(round(0.2 * fps)))  # swimming direction over ~0.4 s
     min_disp = 0.08 * 2 * half / fps  # at least ~8 cm/s
+
+    def shape_of(r: Measurement) -> float:
+        # a well-measured frame's vote: the tail's side of the mass (clipped skew)
+        if (r.glare_frac <= opts.reflection_glare_frac
+                and lo_a <= r.area_px / ref_area <= hi_a and not r.touches_frame):
+            return float(np.clip(r.skew, -0.5, 0.5))
+        return 0.0
+
     runs: list[np.ndarray] = []
     for seg in _segments(slots, max_gap):
         u = np.array([[recs[i].ux, recs[i].uy] for i in seg])
         cosd = np.sum(u[1:] * u[:-1], axis=1)
         cuts = np.flatnonzero(cosd < 0.0) + 1
-        runs.extend(np.split(seg, cuts))
+        for run in np.split(seg, cuts):
+            votes = np.array([shape_of(recs[i]) for i in run])
+            runs.extend(np.split(run, _shape_splits(votes, opts.flip_split_evidence)))
     evid = []
     for run in runs:
         rs = [recs[i] for i in run]
-        shape = sum(float(np.clip(r.skew, -0.5, 0.5)) for r in rs
-                    if r.glare_frac <= opts.reflection_glare_frac
-                    and lo_a <= r.area_px / ref_area <= hi_a and not r.touches_frame)  # fmt: skip
+        shape = sum(shape_of(r) for r in rs)
         c = np.array([[r.cx, r.cy] for r in rs])
         u = np.array([[r.ux, r.uy] for r in rs])
         motion = 0.0
@@ -1257,6 +1279,46 @@ def _head_tail_runs(tr: _Tracker, recs: dict[int, Measurement | None],
     for run, sg in zip(runs, sign, strict=True):
         if sg < 0:
             out.update(int(i) for i in run)
+    return out
+
+
+def _shape_splits(votes: np.ndarray, min_evidence: float) -> list[int]:
+    """Where a run's per-frame body-shape votes change sign: the split indices.
+
+    ``votes`` are positive where the head is where the heading points.  When the run
+    holds a stretch of each sign with at least ``min_evidence`` (the contiguous frames
+    with the largest sum, and those with the smallest), the stretch of the sign the
+    whole run disagrees with (the smallest sum when the run's total is positive) is cut
+    out, and each piece is split again the same way.  A short contrary wobble inside a
+    long run carries less than ``min_evidence`` and stays.  Returns the sorted indices
+    (``np.split`` convention); none when ``min_evidence`` <= 0 or nothing qualifies.
+    """
+    if min_evidence <= 0 or votes.size < 2:
+        return []
+
+    def extreme(w: np.ndarray) -> tuple[float, int, int]:
+        # the contiguous stretch [a, b) with the largest sum of w (Kadane, prefix sums)
+        c = np.concatenate([[0.0], np.cumsum(w)])
+        best, a_best, b_best, lo, a = -np.inf, 0, 0, np.inf, 0
+        for b in range(1, c.size):
+            if c[b - 1] < lo:
+                lo, a = c[b - 1], b - 1
+            if c[b] - lo > best:
+                best, a_best, b_best = c[b] - lo, a, b
+        return float(best), a_best, b_best
+
+    pos, neg = extreme(votes), extreme(-votes)
+    if pos[0] < min_evidence or neg[0] < min_evidence:
+        return []
+    _, a, b = neg if votes.sum() >= 0 else pos
+    cuts = [k for k in (a, b) if 0 < k < votes.size]
+    out: list[int] = []
+    lo = 0
+    for k in cuts + [votes.size]:
+        out += [lo + j for j in _shape_splits(votes[lo:k], min_evidence)]
+        if k < votes.size:
+            out.append(k)
+        lo = k
     return out
 
 
