@@ -5,7 +5,9 @@ folder (``make all``) against ``truth/`` (only benchmarks read truth):
 ``position_rmse_m`` (head-link CM; goal <= 0.002), ``heading_rmse_deg`` (<= 1.0),
 ``vx_rmse``/``vy_rmse`` (smoothed states; <= 0.005 m/s), ``f_tail_abs_error_hz``
 (<= 0.01), ``lost_frames_fraction`` (clean videos: 0).  The same metrics for a harder
-variant (more noise and blur, 640x512, 25 fps) under ``hard``, without goals.
+variant (more noise and blur, 640x512, 25 fps) under ``hard``, and for the same 48 trials
+in another virtual tank (``unseen_tank``: folder seed 1, other scenes, lights and
+glare than the default set the tracker was developed on), without goals.
 Throughput: ``tracking_fps_over_decode_fps`` (>= 0.8) and
 ``estimation_seconds_per_trial`` (<= 0.2, wall clock; ``estimation_cpu_seconds_per_trial``
 is this process's CPU time for the same calls, and ``load_average_1min`` the machine's
@@ -157,16 +159,47 @@ make_folder(specs, sys.argv[1], settings=HARD, workers=workers, progress=False)
 """
 
 
+#: Makes the unseen tank's folder (fresh interpreter, as for the hard variant).
+_MAKE_UNSEEN = """
+import sys
+from pipeline.synth.generate import make_folder
+from pipeline.synth.trials import default_trials
+seed, workers = int(sys.argv[2]), int(sys.argv[3])
+make_folder(default_trials(seed=seed), sys.argv[1], workers=workers, progress=False)
+"""
+
+
+def _track_and_score(v: Path, r: Path) -> dict:
+    """Track and estimate the folder ``v`` into ``r`` (fresh interpreters) and score it."""
+    _run_stage(["-m", "pipeline.vision", "--videos", str(v), "--out", str(r / "tracks")])
+    _run_stage(["-m", "pipeline.estimation", "--tracks", str(r / "tracks"), "--videos",
+                str(v), "--out", str(r / "states")])
+    out = score(v, r)
+    out.update(memory(r))
+    return out
+
+
+def unseen_tank(seed: int = 1, workers: int = 2) -> dict:
+    """Make, track and score the default 48 trials in another virtual tank (``seed``).
+
+    Why: the tracker's options were developed and measured on the default folder (seed
+    0); a lab's tank is none of them.  The same trials recorded in other scenes (floor,
+    lights, glare patches, caustics) show how far the default set's figures carry over.
+    """
+    with tempfile.TemporaryDirectory() as tmp:
+        v, r = Path(tmp) / "videos", Path(tmp) / "results"
+        _run_stage(["-c", _MAKE_UNSEEN, str(v), str(seed), str(workers)])
+        out = _track_and_score(v, r)
+        out["settings"] = {"seed": seed, "trials": sorted(out["per_trial"])}
+        return out
+
+
 def hard_variant(workers: int = 2, n_trials: int = 8) -> dict:
     """Make, track and score the harder variant on a subset of the default set."""
     with tempfile.TemporaryDirectory() as tmp:
         v, r = Path(tmp) / "videos", Path(tmp) / "results"
         _run_stage(["-c", _MAKE_HARD, str(v), str(n_trials), str(workers)])
-        _run_stage(["-m", "pipeline.vision", "--videos", str(v), "--out", str(r / "tracks")])
-        _run_stage(["-m", "pipeline.estimation", "--tracks", str(r / "tracks"), "--videos",
-                    str(v), "--out", str(r / "states")])
-        out = score(v, r)
-        out.update(memory(r))
+        out = _track_and_score(v, r)
         from pipeline.synth.generate import HARD
 
         out["settings"] = {"width": HARD.width, "height": HARD.height, "fps": HARD.fps,
@@ -224,6 +257,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--results", default="results")
     ap.add_argument("--out", default="results/bench/vision.json")
     ap.add_argument("--no-hard", action="store_true")
+    ap.add_argument("--no-unseen", action="store_true",
+                    help="skip the unseen tank (48 trials in another scene, ~5 min)")
     args = ap.parse_args(argv)
     videos, results = Path(args.videos), Path(args.results)
     out = score(videos, results)
@@ -236,6 +271,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         pass
     if not args.no_hard:
         out["hard"] = hard_variant()
+    if not args.no_unseen:
+        out["unseen_tank"] = unseen_tank()
     out["goals"] = GOALS
     out["pass"] = {k: (out[k] >= g if k in MIN_IS_GOOD else out[k] <= g)
                    for k, g in GOALS.items() if k in out}
