@@ -559,3 +559,34 @@ def test_peak_memory_is_the_trials_own():
     run = subprocess.run([sys.executable, "-c", _PEAK_CHECK], capture_output=True, text=True,
                          cwd=Path(__file__).resolve().parents[1])  # fmt: skip
     assert run.returncode == 0, run.stderr
+
+
+@pytest.mark.parametrize("backtrack_s", [1.5, 0.0])
+def test_lost_run_is_tracked_back_from_its_end(folder, clips, monkeypatch, backtrack_s):
+    """A run of lost frames that ends at a tracked frame is tracked backwards from it
+    (the forward pass loses a fish under a blown-out patch and finds it only once the
+    whole blob is back): the frames are found again near the truth, flagged until their
+    head-template fit recovers them.  Here the forward pass's measurements of frames
+    50-59 are dropped just before, so they are lost exactly as after such a passage."""
+    import pipeline.vision.tracker as tracker
+
+    run = range(50, 60)
+    real = tracker._refind_lost
+
+    def drop_then_refind(tr, path, recs, fps):
+        for i in run:
+            recs[i] = None
+        return real(tr, path, recs, fps)
+
+    monkeypatch.setattr(tracker, "_refind_lost", drop_then_refind)
+    res = track_video(folder / "dark.mp4", folder / "dark.json",
+                      options=TrackOptions(backtrack_max_s=backtrack_s))  # fmt: skip
+    q = res.tracks.quality.to_numpy()[list(run)]
+    if backtrack_s == 0:
+        assert np.all(q == "lost")
+        return
+    assert not np.any(q == "lost")
+    e = _errors(res.tracks, clips["dark"].truth)
+    pos = e["pos"][list(run)]
+    assert np.all(pos < 0.01), pos  # the measurement, before any template fit
+    assert set(run) <= set(res.summary["refound_lost"])

@@ -298,6 +298,13 @@ class TrackOptions:
         deviations are within ``fit_motion_fit_factor`` times the well-determined fits'
         limits (three accepted fits had 1.02-1.2 times a limit; the outline seen was
         0.55-0.99).
+    backtrack_max_s : a run of lost frames (at most this long) that ends at a tracked
+        frame is tracked again backwards from it (:func:`_track_back`), frame by frame
+        until the fish is not found; what it finds is flagged ``reflection`` until its
+        head-template fit recovers it.  Why: the forward pass loses the fish while it
+        passes under a blown-out glare patch and picks it up only once the blob is whole
+        again, though its head came out in front of the patch frames earlier (unseen
+        tank, seed 1: 4 runs of 14-35 lost frames).  0 = off.
     refind_gap_s, refind_margin_m : a lost frame whose nearest tracked frames on both
         sides are within ``refind_gap_s`` is searched again after tracking
         (:func:`_refind_lost`), in their boxes grown by ``refind_margin_m``; what it finds
@@ -392,6 +399,7 @@ class TrackOptions:
     fit_relaxed_px: int = 3
     refind_gap_s: float = 0.1
     refind_margin_m: float = 0.2
+    backtrack_max_s: float = 1.5
     overlay_frames: tuple[int, ...] | None = None
     max_frames: int | None = None
     bin_factor: int | None = None
@@ -2162,6 +2170,65 @@ def _refind_lost(tr: _Tracker, path: Path, recs: dict[int, Measurement | None],
     return done
 
 
+def _track_back(tr: _Tracker, path: Path, recs: dict[int, Measurement | None],
+                fps: float) -> list[int]:  # fmt: skip
+    """Track runs of lost frames backwards from the tracked frame after them; the slots
+    found.
+
+    Why: going forwards, the tracker loses the fish while its body is under a blown-out
+    glare patch and finds it again only when the whole blob is back in view; the head
+    came out in front of the patch frames earlier.  Each lost run of at most
+    ``backtrack_max_s`` whose next frame is tracked is decoded again (kept as BGR
+    frames) and measured from its end backwards, each frame in the previous one's box
+    grown as while tracking, seeded by its position and heading, until a frame gives
+    nothing.  The measurements keep their fit pixels; the caller flags them
+    ``reflection`` (recovered only by their head-template fit).
+    """
+    opts = tr.opts
+    max_run = int(round(opts.backtrack_max_s * fps))
+    if max_run < 1:
+        return []
+    runs: list[tuple[int, int]] = []  # [a, b) lost, b tracked
+    slots = sorted(recs)
+    lost = [i for i in slots if recs[i] is None]
+    k = 0
+    while k < len(lost):
+        a = lost[k]
+        b = a
+        while k < len(lost) and lost[k] == b:
+            b += 1
+            k += 1
+        if b - a <= max_run and recs.get(b) is not None:
+            runs.append((a, b))
+    if not runs:
+        return []
+    want = {i for a, b in runs for i in range(a, b)}
+    frames: dict[int, np.ndarray] = {}
+    for slot, raw in _decoded_slots(tr, path, want):
+        frames[slot] = raw.full() if isinstance(raw, YuvFrame) else np.array(raw)
+    margin0 = max(5.0, 0.04 / tr.geo.mpp)
+    done: list[int] = []
+    for a, b in runs:
+        prev = recs[b]
+        for i in range(b - 1, a - 1, -1):
+            if i not in frames or prev is None:
+                break
+            roi = _expand(prev.bbox, margin0, tr.W, tr.H)
+            m = tr._measure(_work(frames.pop(i), tr.bin), roi, prev.centroid_px,
+                            (prev.ux, prev.uy), True, (prev.cx, prev.cy))  # fmt: skip
+            if m is None:
+                break
+            src, m.fit_src = m.fit_src, None
+            if src is not None and not m.touches_frame:
+                m.fit_px = tr.candidate_pixels(src)
+            recs[i] = m
+            done.append(i)
+            prev = m
+        for i in range(a, b):
+            frames.pop(i, None)
+    return done
+
+
 def reset_peak_rss() -> None:
     """Start this process's memory high-water mark afresh (Linux; elsewhere nothing).
 
@@ -2207,6 +2274,7 @@ def _finish(tr: _Tracker, stream: FrameStream, recs: dict[int, Measurement | Non
     n = stream.n_slots
     warnings = warnings + list(stream.problems)
     refound = set(_refind_lost(tr, stream.path, recs, fps))
+    refound |= set(_track_back(tr, stream.path, recs, fps))
     slots = np.array(sorted(i for i, r in recs.items() if r is not None), dtype=int)
     if slots.size == 0:
         raise PipelineError(
