@@ -67,25 +67,6 @@ def test_hidden_head_is_reported_by_cover(template):
     assert f.cover < 0.6
 
 
-def test_nose_open_says_whether_the_nose_ends_against_floor(template):
-    """``nose_open``: the measured fraction of the floor just ahead of the fitted nose.
-    A nose that ends at a hidden (washed-out) region may go on under it."""
-    cx, cy, th = 2.0012, 1.5023, -0.4
-    u = (math.cos(th), math.sin(th))
-    clear = template.fit(_render(cx, cy, th), (cx + 0.004, cy, *u))
-    assert clear.nose_open > 0.99
-    # hidden from 3 cm behind the nose's tip (s = 0.15) on: the ring round the front of
-    # the nose lies mostly in the hidden part
-    hidden = template.fit(_render(cx, cy, th, hide=0.12), (cx + 0.004, cy, *u))
-    assert hidden.nose_open < 0.3
-    # hidden only from 2 cm ahead of the tip: the floor ring (3 px = 12 mm) is seen
-    ahead = template.fit(_render(cx, cy, th, hide=0.17), (cx + 0.004, cy, *u))
-    assert ahead.nose_open > 0.98
-    opens = [template.fit(_render(cx, cy, th, hide=h), (cx + 0.004, cy, *u)).nose_open
-             for h in (0.12, 0.135, 0.148, 0.16)]
-    assert np.all(np.diff(opens) > 0), opens
-
-
 @pytest.mark.parametrize("bound_sign", [1, -1])
 def test_lightened_nose_bounded_not_read_as_floor(template, bound_sign):
     """Faint glare over the nose lightens a dark robot towards the floor without looking

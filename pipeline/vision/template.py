@@ -147,9 +147,6 @@ class HeadFit:
     success: bool
     n_censored: int = 0  # pixels left out as inconsistent with the template (fit_censored)
     cover_nose: float = 0.0  # the same as ``cover`` for the nose's outline alone
-    # measured fraction of the floor just ahead of the nose (HeadTemplate.nose_ring_px):
-    # where it is hidden (washed out, glare) the head may go on under it
-    nose_open: float = 1.0
 
 
 class HeadTemplate:
@@ -167,18 +164,12 @@ class HeadTemplate:
     nose_band_m
         the nose's outline (for ``HeadFit.cover_nose``): the template's outline ahead of
         this distance behind its front along the axis.
-    nose_ring_px
-        the floor ring ahead of the nose (for ``HeadFit.nose_open``): template floor
-        (T < 0.05) within this many work pixels of the head (T >= 0.5), in the nose band.
     """
 
     def __init__(self, mpp: float, s_range: tuple[float, float] = (-0.17, 0.20),
-                 t_half: float = 0.075, nose_band_m: float = 0.04,
-                 nose_ring_px: float = 3.0) -> None:  # fmt: skip
+                 t_half: float = 0.075, nose_band_m: float = 0.04) -> None:  # fmt: skip
         self.h = 0.5 * mpp
         self.nose_band_m = nose_band_m
-        self.nose_ring_px = float(nose_ring_px)
-        self._R: np.ndarray | None = None
         self.nose_s = math.nan
         self.s0, self.s1 = s_range
         self.t_half = t_half
@@ -221,14 +212,6 @@ class HeadTemplate:
         axis = T[:, self.nt // 2]
         ahead = np.flatnonzero(axis >= 0.5)
         self.nose_s = self.s0 + float(ahead.max()) * self.h if ahead.size else math.nan
-        # the floor ring ahead of the nose: only where it is seen is the nose's end seen
-        # against the floor (a nose ending at a washed-out hotspot may go on under it)
-        r = max(1, int(round(2 * self.nose_ring_px)))  # grid cells are half a pixel
-        grown = cv2.dilate((T >= 0.5).astype(np.uint8),
-                           cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2))
-        s_cell = self.s0 + np.arange(self.ns) * self.h
-        front = (s_cell >= self.nose_s - self.nose_band_m)[:, None]
-        self._R = ((grown > 0) & (T < 0.05) & front).astype(np.float64)
 
     def build(self) -> None:
         """Make the template from the frames added so far (else done by the first fit;
@@ -307,20 +290,7 @@ class HeadTemplate:
                        resid=float(math.sqrt(rr / max(n_in, 1))), std_m=std_m,
                        std_rad=std_rad, cover=float(cover), n_px=n_in,
                        success=bool(conv > 0.5) and n_in >= 20,
-                       cover_nose=cover_nose,
-                       nose_open=self._nose_open(px, (cx, cy, ux, uy)))  # fmt: skip
-
-    def _nose_open(self, px: FitPixels, pose: tuple[float, float, float, float]) -> float:
-        """Measured (``valid``) fraction of the floor ring ahead of the nose at ``pose``
-        (1 when the ring holds no pixel)."""
-        assert self._R is not None
-        n = px.x.size
-        R, R2, inside = np.empty(n), np.empty(n), np.empty(n, np.bool_)
-        _sample_values(px.x, px.y, self._R, self._R, self.s0, self.t_half, self.h,
-                       *(float(v) for v in pose), R, R2, inside, np.empty(n))  # fmt: skip
-        wr = px.w * R * inside
-        tot = float(np.sum(wr))
-        return float(np.sum(wr[px.valid])) / tot if tot > 0 else 1.0
+                       cover_nose=cover_nose)  # fmt: skip
 
     def values(self, px: FitPixels, pose: tuple[float, float, float, float]
                ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip

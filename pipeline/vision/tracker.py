@@ -111,7 +111,7 @@ if TYPE_CHECKING:  # pragma: no cover
 EXTRA_COLUMNS: list[str] = [
     "frame", "u0", "v0", "ut", "vt", "area_px", "n_blobs", "contrast", "score", "glare_frac",
     "front_m", "win_width_m", "win_area_m2", "washed_frac", "pose_fit", "fit_x0", "fit_y0",
-    "fit_resid", "fit_std_m", "fit_cover", "fit_nose_open",
+    "fit_resid", "fit_std_m", "fit_cover",
 ]  # fmt: skip
 
 Stream = FrameStream | AvFrameStream | ProcFrameStream
@@ -199,16 +199,6 @@ class TrackOptions:
         (``fit_glare_zone_px``) the fits of the default set's candidates that saw 0.1-0.5
         of the nose and passed the other tests were within 2.1 mm of the truth (after the
         trial's own bias), so only a nose seen hardly at all is refused.
-    fit_nose_seen_cover, fit_nose_open_min : ... and, when less than
-        ``fit_nose_seen_cover`` of the nose's outline is seen, at least
-        ``fit_nose_open_min`` of the floor just ahead of the fitted nose
-        (``HeadFit.nose_open``): a nose that ends at a washed-out hotspot may go on under
-        it.  On an unseen virtual tank (seed 1) a nose entering a blown-out glare patch
-        was fitted 51 mm behind the truth at the patch's edge (nose seen 0.19, floor ahead
-        0.10) and passed every other test; the rule flags it, and 5 fits within 5 mm
-        with it (JN1 trials, same patch).  On the default set no fit is affected; on the
-        hard variant two frames are (one flagged, one 1.3 -> 5.0 mm, accepted by the
-        stretch gate instead).
     fit_agree_mm : the recovery is off for a trial whose clean frames, fitted the same
         way, land further than this (median, mm) from their measured poses.
     fit_max_glare : frames whose head window's outline ring is covered by glare or
@@ -375,8 +365,6 @@ class TrackOptions:
     fit_low_cover_factor: float = 1.5
     fit_low_cover_std_factor: float = 2.5
     fit_nose_cover_min: float = 0.1
-    fit_nose_seen_cover: float = 0.3
-    fit_nose_open_min: float = 0.2
     fit_agree_mm: float = 2.0
     fit_max_glare: float = 0.5
     fit_resid_factor: float = 2.5
@@ -1709,8 +1697,7 @@ def _recover_glare(tr: _Tracker, recs: dict[int, Measurement | None], slots: np.
     opts = tr.opts
     n = len(quality)
     info: dict[str, Any] = {c: np.full(n, np.nan) for c in
-                            ("fit_x0", "fit_y0", "fit_resid", "fit_std_m", "fit_cover",
-                             "fit_nose_open")}
+                            ("fit_x0", "fit_y0", "fit_resid", "fit_std_m", "fit_cover")}
     info["pose_fit"] = np.zeros(n, dtype=int)
     out: _Fitted = {}
     kept = [int(i) for i in slots if recs[i] is not None and recs[i].fit_px is not None]
@@ -1847,17 +1834,14 @@ def _recover_glare(tr: _Tracker, recs: dict[int, Measurement | None], slots: np.
             info["fit_y0"][i] = f.cy + off * f.uy
             info["fit_resid"][i], info["fit_std_m"][i], info["fit_cover"][i] = (
                 f.resid, f.std_m, f.cover)
-            info["fit_nose_open"][i] = f.nose_open
             near = (math.hypot(f.cx - st[0], f.cy - st[1]) < 0.03
                     and math.cos(math.atan2(f.uy, f.ux) - st[2]) > cos10)
-            nose_ok = f.cover_nose >= opts.fit_nose_cover_min and (
-                f.cover_nose >= opts.fit_nose_seen_cover or f.nose_open >= opts.fit_nose_open_min)
-            well = (f.cover >= opts.fit_cover_min and nose_ok
+            well = (f.cover >= opts.fit_cover_min and f.cover_nose >= opts.fit_nose_cover_min
                     and f.resid <= resid_max and f.std_m <= std_max and f.std_rad <= rad_max
                     and near)  # fmt: skip
             if not well and opts.fit_low_cover_min <= f.cover < opts.fit_cover_min:
                 k, ks = opts.fit_low_cover_factor, opts.fit_low_cover_std_factor
-                well = (nose_ok and near
+                well = (f.cover_nose >= opts.fit_nose_cover_min and near
                         and f.resid <= k * q90[0] and f.std_m <= ks * q90[1]
                         and f.std_rad <= ks * q90[2])  # fmt: skip
             if well:
@@ -2425,8 +2409,7 @@ def _finish(tr: _Tracker, stream: FrameStream, recs: dict[int, Measurement | Non
     df["score"] = cols["score"]
     for c in ("glare_frac", "front_m", "win_width_m", "win_area_m2", "washed_frac"):
         df[c] = cols[c]
-    for c in ("pose_fit", "fit_x0", "fit_y0", "fit_resid", "fit_std_m", "fit_cover",
-              "fit_nose_open"):
+    for c in ("pose_fit", "fit_x0", "fit_y0", "fit_resid", "fit_std_m", "fit_cover"):
         df[c] = fit_info[c]
     df = df[TRACK_COLUMNS + EXTRA_COLUMNS]
     counts = {q: int((df.quality == q).sum()) for q in (QUALITY_OK, QUALITY_LOST, QUALITY_WALL,
