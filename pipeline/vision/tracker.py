@@ -1041,7 +1041,7 @@ class _Tracker:
         last = self.last
         gap = int(slot - self.last_slot)
         max_gap = _max_gap(opts, fps)
-        margin0 = max(5.0, 0.04 / self.geo.mpp)
+        margin0 = self.roi_margin
         meas = None
         prior_u = (last.ux, last.uy) if last is not None and gap <= max_gap else None
         if last is not None and gap <= 3:
@@ -1088,6 +1088,18 @@ class _Tracker:
                 self.nose_est = est
         self._keep_fit_pixels(slot, meas)
         return meas
+
+    @property
+    def roi_margin(self) -> float:
+        """Margin (work pixels) by which the last box is grown into the next ROI."""
+        return max(5.0, 0.04 / self.geo.mpp)
+
+    def keep_refound(self, m: Measurement) -> None:
+        """Keep the fit pixels of a frame found after tracking (flagged until its
+        head-template fit recovers it); none when its blob touches the frame."""
+        src, m.fit_src = m.fit_src, None
+        if src is not None and not m.touches_frame:
+            m.fit_px = self.candidate_pixels(src)
 
     def _fit_rims(self) -> tuple[int, int]:
         """A frame's fit pixels: glare rim and glare zone (work pixels)."""
@@ -2146,9 +2158,7 @@ def _refind_lost(tr: _Tracker, path: Path, recs: dict[int, Measurement | None],
                                  ref_area_px=tr.ref_area, nose_offset_m=tr.nose_est,
                                  keep_contour=True, sat_level=opts.sat_level)  # fmt: skip
         if m is not None:
-            src, m.fit_src = m.fit_src, None
-            if src is not None and not m.touches_frame:
-                m.fit_px = tr.candidate_pixels(src)
+            tr.keep_refound(m)
             recs[slot] = m
             done.append(slot)
     return done
@@ -2172,39 +2182,28 @@ def _track_back(tr: _Tracker, path: Path, recs: dict[int, Measurement | None],
     max_run = int(round(opts.backtrack_max_s * fps))
     if max_run < 1:
         return []
-    runs: list[tuple[int, int]] = []  # [a, b) lost, b tracked
-    slots = sorted(recs)
-    lost = [i for i in slots if recs[i] is None]
-    k = 0
-    while k < len(lost):
-        a = lost[k]
-        b = a
-        while k < len(lost) and lost[k] == b:
-            b += 1
-            k += 1
-        if b - a <= max_run and recs.get(b) is not None:
-            runs.append((a, b))
+    # [a, b): lost frames, b tracked
+    runs = [(a, last + 1) for a, last in _runs_of([i for i, r in recs.items() if r is None])
+            if last + 1 - a <= max_run and recs.get(last + 1) is not None]
     if not runs:
         return []
     want = {i for a, b in runs for i in range(a, b)}
     frames: dict[int, np.ndarray] = {}
     for slot, raw in _decoded_slots(tr, path, want):
         frames[slot] = raw.full() if isinstance(raw, YuvFrame) else np.array(raw)
-    margin0 = max(5.0, 0.04 / tr.geo.mpp)
     done: list[int] = []
     for a, b in runs:
         prev = recs[b]
+        assert prev is not None
         for i in range(b - 1, a - 1, -1):
-            if i not in frames or prev is None:
+            if i not in frames:
                 break
-            roi = _expand(prev.bbox, margin0, tr.W, tr.H)
+            roi = _expand(prev.bbox, tr.roi_margin, tr.W, tr.H)
             m = tr._measure(_work(frames.pop(i), tr.bin), roi, prev.centroid_px,
                             (prev.ux, prev.uy), True, (prev.cx, prev.cy))  # fmt: skip
             if m is None:
                 break
-            src, m.fit_src = m.fit_src, None
-            if src is not None and not m.touches_frame:
-                m.fit_px = tr.candidate_pixels(src)
+            tr.keep_refound(m)
             recs[i] = m
             done.append(i)
             prev = m
