@@ -57,6 +57,12 @@ pose written is still the fit's, never the prediction.  A lost frame between fra
 tracked a few frames away is searched again around them after tracking; the fish found
 there is flagged ``reflection`` and recovered only by its own template fit.
 Nothing of this runs on a trial without such frames.
+
+Last, every ``ok`` frame is checked against the fish's own motion
+(:mod:`pipeline.vision.trajectory`): one lying more than ``trajectory_along_mm`` along
+the track from a least-median quadratic in time through the other ``ok`` frames of
+the second around it is flagged ``reflection`` (its columns, ``pose_fit`` included,
+still say where its pose came from).
 """
 
 from __future__ import annotations
@@ -94,6 +100,7 @@ from pipeline.vision._speculative import SpeculativeFits, calibration_start, can
 from pipeline.vision.background import BackgroundModel, lowres_view
 from pipeline.vision.pose import Appearance, Geometry, Measurement, measure_frame, nose_offset
 from pipeline.vision.template import FitPixels, HeadFit, HeadTemplate
+from pipeline.vision.trajectory import along_track_residuals
 from pipeline.vision.video import (
     AvFrameStream,
     FrameStream,
@@ -303,6 +310,19 @@ class TrackOptions:
         kept touching the region's edge) was found with the stricter silhouette in a
         region grown by 0.2 m (45 px; 10 px were not enough, 40 px were) and recovered
         0.4 mm off the truth.
+    trajectory_along_mm, trajectory_window_s : last, an ``ok`` frame whose head-link
+        position lies more than ``trajectory_along_mm`` along the track from a robust
+        (least-median) quadratic in time through the other ``ok`` frames within
+        ``trajectory_window_s`` is flagged ``reflection`` (:mod:`.trajectory`; listed in
+        the summary's ``trajectory_outliers_mm``).  Why: with the whole head under a
+        blown-out patch for longer than ``max_gap_s`` the template fitted the visible
+        rear body's end as a nose, well-determined by every per-frame test, and no
+        trusted frame was near enough to contradict it (seed-2 tank, JN1_w28_xi70
+        273-285: ``ok`` 150-263 mm behind the truth).  On the truth a quadratic over
+        +-1 s predicts the position along the track to 6.5 mm at most; good ``ok`` frames
+        (within 1 cm of the truth) of the default, seed-1, seed-2 and hard sets were
+        7.3, 8.3, 9.9 and 9.1 mm at most from it.  Lateral positions are not tested (the
+        head sways up to 15 mm from such a quadratic).  0 = off.
     overlay_frames : frame indices whose outline is kept for :meth:`TrackResult.overlay`
         (None: three frames spread over the trial).
     max_frames : decode at most this many frames (None: all).
@@ -388,6 +408,8 @@ class TrackOptions:
     refind_gap_s: float = 0.1
     refind_margin_m: float = 0.2
     backtrack_max_s: float = 1.5
+    trajectory_along_mm: float = 15.0
+    trajectory_window_s: float = 1.0
     overlay_frames: tuple[int, ...] | None = None
     max_frames: int | None = None
     bin_factor: int | None = None
@@ -2375,6 +2397,14 @@ def _finish(tr: _Tracker, stream: FrameStream, recs: dict[int, Measurement | Non
             cols["x0"][i] = cx + off * ux
             cols["y0"][i] = cy + off * uy
             cols["theta0"][i] = math.atan2(uy, ux)
+    outliers = _trajectory_outliers(opts, fps, quality, cols)
+    if outliers:
+        warnings.append(
+            f"frame(s) {', '.join(str(i) for i in list(outliers)[:5])}"
+            f"{' ...' if len(outliers) > 5 else ''} lie more than {opts.trajectory_along_mm:g} "
+            f"mm along the track from the motion of the ok frames around them: flagged "
+            f"reflection"
+        )
     # continuous heading within segments (no 2 pi jumps)
     th = cols["theta0"]
     for seg in _segments(slots, n):
@@ -2479,6 +2509,7 @@ def _finish(tr: _Tracker, stream: FrameStream, recs: dict[int, Measurement | Non
         "head_tail": {"segments": seg_info, "corrected": events},
         "glare_recovery": fit_info["summary"],
         "refound_lost": sorted(int(i) for i in refound),
+        "trajectory_outliers_mm": outliers,
         "options": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(opts).items()},
     }
     if tr.bg.uncertain_px:
@@ -2487,6 +2518,27 @@ def _finish(tr: _Tracker, stream: FrameStream, recs: dict[int, Measurement | Non
             f"samples (the fish rested there most of the video); tracking there is less precise"
         )
     return TrackResult(tracks=df, summary=summary, overlays=overlays)
+
+
+def _trajectory_outliers(opts: TrackOptions, fps: float, quality: np.ndarray,
+                         cols: dict[str, np.ndarray]) -> dict[int, float]:  # fmt: skip
+    """Flag (in place) the ``ok`` frames far along the track from their neighbours' motion.
+
+    The last check, after every per-frame test and the glare recovery: the head-link
+    positions of the ``ok`` frames against a least-median quadratic in time of the other
+    ``ok`` frames within ``trajectory_window_s``
+    (:func:`~pipeline.vision.trajectory.along_track_residuals`).  Returns ``{frame:
+    residual in mm}`` of the frames flagged ``reflection``.
+    """
+    tol = opts.trajectory_along_mm * 1e-3
+    if tol <= 0:
+        return {}
+    res = along_track_residuals(np.arange(quality.size) / fps, np.c_[cols["x0"], cols["y0"]],
+                                cols["theta0"], quality == QUALITY_OK,
+                                window_s=opts.trajectory_window_s, inlier_m=tol)  # fmt: skip
+    bad = np.flatnonzero(np.abs(res) > tol)  # NaN compares False: not tested
+    quality[bad] = QUALITY_REFLECTION
+    return {int(i): round(float(res[i]) * 1e3, 1) for i in bad}
 
 
 def summary_line(summary: dict[str, Any]) -> str:

@@ -1,0 +1,181 @@
+"""Gross pose errors seen against the fish's own motion: :func:`along_track_residuals`.
+
+Why
+---
+Every test of the tracker judges a frame by its own pixels (the blob's size and shape,
+the head window, glare on the outline, the head template's fit) or by trusted frames a
+few frames away.  Both fail together when the whole head is under a blown-out glare
+patch for longer than that: the visible rear body ends at the patch's rounded edge, the
+template fits that end as a nose and the fit looks well-determined, while no trusted
+frame is near enough to contradict it.  Such "heads" stand still at the patch while the
+robot swims on (a third virtual tank, seed 2, JN1_w28_xi70 273-285: written ``ok``
+150-263 mm behind the truth), and chains of them predicted one another.
+
+The robot's position along its track is smooth over a second: on the truth of the
+default 48 trials a quadratic in time through the other frames within +-1 s predicts
+it to 2.1 mm (99th percentile; 6.5 mm at most, at the start from rest), and on the
+tracked ``ok`` frames within 1 cm of the truth to 3.1-4.6 mm (99th percentile; 10.3 mm
+at most) on the default, two other tanks' and the hard variant's trials.  Across the
+track the head sways at the tail-beat frequency (up to 15 mm from such a quadratic in
+the truth), so the lateral position is not tested.
+
+How
+---
+For each ``ok`` frame the other ``ok`` frames within ``window_s`` give their positions
+along the window's median heading relative to the frame.  A quadratic in time is fitted
+to them by least median of squares: the exact quadratics through every triple of ~10
+frames spread over the window are tried, and the one with the smallest median absolute
+residual wins, so up to half of the window may be wrong -- a stretch of bad fits does
+not pull it.  (Most frames within a tolerance, as RANSAC, was tried: a one-sided window
+next to a stretch of bad fits then took a quadratic bent through both, 17 mm off at a
+good frame.)  It is refitted by least squares to the neighbours within ``inlier_m``,
+and the frame's residual is its distance along the heading from that fit at its own
+time.  One numba pass over the trial: 9 ms for 464 frames (a triple whose median cannot
+beat the best one's is dropped after one counting pass; numpy took 0.13 s).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+__all__ = ["along_track_residuals"]
+
+
+def along_track_residuals(
+    t: np.ndarray,
+    xy: np.ndarray,
+    heading: np.ndarray,
+    ok: np.ndarray,
+    *,
+    window_s: float = 1.0,
+    inlier_m: float = 0.015,
+    min_frames: int = 8,
+    anchors: int = 10,
+) -> np.ndarray:
+    """Each trusted frame's position along the track minus its neighbours' robust fit.
+
+    Parameters
+    ----------
+    t : (N,) times in s, increasing.
+    xy : (N, 2) positions in m (NaN where not measured).
+    heading : (N,) headings in rad.
+    ok : (N,) bool, the frames that are tested and serve as neighbours.
+    window_s : neighbours are the other ``ok`` frames within this time of the frame.
+    inlier_m : the neighbours within this distance along the track of the least-median
+        quadratic (its supporters) refit it by least squares.
+    min_frames : fewer neighbours (or supporters) than this: no residual.
+    anchors : the candidates are the quadratics through every triple of this many
+        neighbours spread evenly over the window (120 triples for 10).
+
+    Returns
+    -------
+    (N,) residuals in m, signed along the window's median heading (positive: ahead of
+    the motion); NaN for frames not ``ok``, with too few neighbours, or with supporters on one side
+    only and none within ``window_s / 2`` (no extrapolation far outside the data).
+    The inputs are not modified.
+    """
+    t = np.asarray(t, dtype=float)
+    xy = np.asarray(xy, dtype=float)
+    heading = np.asarray(heading, dtype=float)
+    if xy.shape != (t.size, 2) or heading.shape != t.shape or np.shape(ok) != t.shape:
+        raise ValueError("t, xy, heading and ok must describe the same frames")
+    ok = np.asarray(ok, dtype=bool) & np.isfinite(xy).all(axis=1) & np.isfinite(heading)
+    out = np.full(t.shape, np.nan)
+    idx = np.flatnonzero(ok)
+    if idx.size > min_frames:
+        res = _residuals(t[idx], xy[idx, 0].copy(), xy[idx, 1].copy(), heading[idx],
+                         float(window_s), float(inlier_m), int(min_frames), int(anchors))
+        out[idx] = res
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _residuals(t: np.ndarray, x: np.ndarray, y: np.ndarray, h: np.ndarray,
+               window_s: float, inlier_m: float, min_frames: int, anchors: int
+               ) -> np.ndarray:  # fmt: skip
+    n = t.size
+    out = np.full(n, np.nan)
+    lo = 0
+    hi = 0
+    for i in range(n):
+        while t[lo] < t[i] - window_s:
+            lo += 1
+        while hi < n and t[hi] <= t[i] + window_s:
+            hi += 1
+        m = hi - lo - 1
+        if m < min_frames:
+            continue
+        dt = np.empty(m)
+        al = np.empty(m)
+        s = np.empty(m)
+        c = np.empty(m)
+        k = 0
+        for j in range(lo, hi):
+            if j != i:
+                s[k] = math.sin(h[j])
+                c[k] = math.cos(h[j])
+                k += 1
+        hh = math.atan2(np.median(s), np.median(c))
+        ux, uy = math.cos(hh), math.sin(hh)
+        k = 0
+        for j in range(lo, hi):
+            if j != i:
+                dt[k] = t[j] - t[i]
+                al[k] = (x[j] - x[i]) * ux + (y[j] - y[i]) * uy
+                k += 1
+        na = min(anchors, m)
+        anc = np.empty(na, dtype=np.int64)
+        for q in range(na):
+            anc[q] = int(round(q * (m - 1) / max(1, na - 1)))
+        best = math.inf
+        b0, b1, b2 = 0.0, 0.0, 0.0  # the winner: al = b0 + b1 (dt - t1) + b2 (dt - t1)(dt - t2)
+        bt1, bt2 = 0.0, 0.0
+        err = np.empty(m)
+        half = m // 2  # the median: the (m // 2 + 1)-th smallest absolute residual
+        for p in range(na):
+            for q in range(p + 1, na):
+                for r in range(q + 1, na):
+                    t1, t2, t3 = dt[anc[p]], dt[anc[q]], dt[anc[r]]
+                    if t1 == t2 or t2 == t3:
+                        continue  # an anchor repeated (fewer neighbours than anchors)
+                    a1, a2, a3 = al[anc[p]], al[anc[q]], al[anc[r]]
+                    d12 = (a2 - a1) / (t2 - t1)
+                    c2 = ((a3 - a1) / (t3 - t1) - d12) / (t3 - t2)
+                    below = 0
+                    for j in range(m):
+                        err[j] = abs(a1 + (dt[j] - t1) * (d12 + (dt[j] - t2) * c2) - al[j])
+                        if err[j] < best:
+                            below += 1
+                    if below <= half:
+                        continue  # its median is not smaller than the best one's
+                    best = np.partition(err, half)[half]
+                    b0, b1, b2, bt1, bt2 = a1, d12, c2, t1, t2
+        # least squares on the supporters (normal equations; |dt| <= window_s: well
+        # conditioned), and how close the nearest one is in time
+        N = np.zeros((3, 3))
+        v = np.zeros(3)
+        before = math.inf
+        after = math.inf
+        cnt = 0
+        for j in range(m):
+            e = abs(b0 + (dt[j] - bt1) * (b1 + (dt[j] - bt2) * b2) - al[j])
+            if e <= inlier_m:
+                row = (1.0, dt[j], dt[j] * dt[j])
+                for a in range(3):
+                    v[a] += row[a] * al[j]
+                    for b in range(3):
+                        N[a, b] += row[a] * row[b]
+                if dt[j] < 0:
+                    before = min(before, -dt[j])
+                else:
+                    after = min(after, dt[j])
+                cnt += 1
+        one_sided = before == math.inf or after == math.inf
+        if cnt < min_frames or (one_sided and min(before, after) > window_s / 2):
+            continue  # no extrapolation far outside the supporters
+        coef = np.linalg.solve(N, v)
+        out[i] = -coef[0]  # the frame sits at 0 along the track, the fit at coef[0]
+    return out
