@@ -990,12 +990,19 @@ class _Tracker:
                  prior_px: tuple[float, float] | None, prior_u: tuple[float, float] | None,
                  keep: bool, prior_c: tuple[float, float] | None = None,
                  ) -> Measurement | None:  # fmt: skip
+        # Until the running reference exists (5 frames), the fish's area as seen in the
+        # background samples: without one, the pieces a floor line cut the fish into are
+        # not joined, the first frames measure the piece nearest the prediction, and that
+        # piece's area becomes the reference that keeps them unjoined (seed-2 tank,
+        # JN3_w22_xi10: 34 frames of the front half, tracked tail-first).
+        ref_area = self.ref_area or self.learn_area
+
         def run(app: Appearance, roi: tuple[int, int, int, int]
                 ) -> tuple[Measurement | None, str]:  # fmt: skip
             return measure_frame(frame, roi, self.bg, app, self.X, self.Y, self.geo,
                                  area=self.area, prior_px=prior_px, prior_u=prior_u,
                                  prior_c=prior_c,
-                                 ref_area_px=self.ref_area, nose_offset_m=self.nose_est,
+                                 ref_area_px=ref_area, nose_offset_m=self.nose_est,
                                  keep_contour=keep, sat_level=self.opts.sat_level)  # fmt: skip
 
         m, why = run(self.app, roi)
