@@ -236,3 +236,31 @@ def test_failed_frequency_estimate_refused_with_one_line():
         "f_tail_mean": info["tail_beat_frequency"], "commanded_frequency_hz": 1.91},
         source="x")
     assert ok.tail_beat_frequency == pytest.approx(info["tail_beat_frequency"])
+
+
+def test_rows_after_the_last_measurement_are_not_part_of_the_experiment():
+    """The filter only predicts after the fish's last measured frame: not measured data."""
+    spec = TrialSpec(trial_id="JN1_w24_xi10", joint="JN1", omega=24, xi_deg=10.0, seed=4)
+    dense, info = simulate_trial(spec, max_duration_s=5.0)
+    states = states_from_truth(truth_at_frames(dense, 30.0), seed=4)
+    from pipeline.contract import Sidecar
+
+    side = Sidecar.model_validate({
+        "trial_id": spec.trial_id, "joint": "JN1", "ks_gmm_per_deg": P.joint("JN1").ks_gmm_per_deg,
+        "omega": 24, "xi_deg": 10.0, "calibration": {"homography": np.eye(3).tolist()}})
+    summary = {"f_tail_mean": info["tail_beat_frequency"]}
+    n = len(states)
+    states["lost"] = False
+    states.loc[n - 40:, "lost"] = True  # hidden for the last 40 frames ...
+    states.loc[n - 60:n - 50, "lost"] = True  # ... and for 10 frames before that
+    drift = np.linspace(0.0, 0.4, 40)  # the extrapolation runs away
+    states.loc[n - 40:, "vy"] = states.vy.iloc[n - 40:].to_numpy() + drift
+    e = experiment_from_frames(states, side, summary=summary, source="x")
+    assert e.t.size == n - 40 and e.t[-1] == pytest.approx(states.t.iloc[n - 41])
+    assert np.all(np.abs(e.outputs["vy"]) < 0.3)
+    # an inner predict-only stretch (measurements on both sides) stays
+    assert np.allclose(e.outputs["vy"][n - 60:n - 50], states.vy.iloc[n - 60:n - 50])
+    # without a lost column (a states table from another tool) every row counts
+    full = experiment_from_frames(states.drop(columns="lost"), side, summary=summary,
+                                  source="x")
+    assert full.t.size == n

@@ -97,6 +97,17 @@ def experiment_from_frames(
     if missing:
         raise PipelineError(f"{source}: states lack column(s) {missing}; rerun `make states`")
     df = states.dropna(subset=["vx", "vy"])
+    if "lost" in df and len(df):
+        # After the last measurement the filter only predicts: the velocity there is the
+        # last estimate carried on with the last estimated acceleration, its std growing
+        # without bound (unseen virtual tanks: a robot hidden under a glare patch for the
+        # last 1.6 s of a trial had Vy 0.27 m/s RMS off the truth there).  Not measured,
+        # so not part of the experiment: eq. (18) and the steady speed (the last tail-beat
+        # cycles) would judge the model against an extrapolation.  Leading rows stay
+        # (the simulation starts from rest at t = 0, the initial pose is the first row's).
+        used = np.flatnonzero(~df["lost"].astype(bool).to_numpy())
+        if used.size:
+            df = df.iloc[: used[-1] + 1]
     if len(df) < 20:
         raise PipelineError(f"{source}: only {len(df)} valid state rows; the trial cannot "
                             "be used (check its tracks)")
