@@ -52,6 +52,8 @@ def _corr_time(err: np.ndarray, dt: float) -> float:
 def score(videos: Path, results: Path) -> dict:
     """Accuracy of ``results/tracks`` and ``results/states`` against ``videos/truth``."""
     pos, head, vx, vy, fer, lost, n_frames = [], [], [], [], [], 0, 0
+    span_v: list[np.ndarray] = []
+    after = 0
     flags: dict[str, int] = {}
     errs = {"vx": [], "vy": [], "x0": []}
     taus = {"vx": [], "x0": []}
@@ -81,6 +83,12 @@ def score(videos: Path, results: Path) -> dict:
         ey = (st.vy - tr2.vy).to_numpy()
         vx.append(ex)
         vy.append(ey)
+        # the span the filter measured: up to its last measured frame (after it, the
+        # states are an extrapolation, which the identification leaves out)
+        used = np.flatnonzero(~st.lost.astype(bool).to_numpy()) if "lost" in st else []
+        end = int(used[-1]) + 1 if len(used) else m
+        span_v.append(np.c_[ex[:end], ey[:end]])
+        after += m - end
         errs["vx"].append(ex)
         errs["vy"].append(ey)
         errs["x0"].append((st.x0 - tr2.x0).to_numpy())
@@ -107,6 +115,11 @@ def score(videos: Path, results: Path) -> dict:
         "vy_rmse": rms(vy), "f_tail_abs_error_hz": float(np.mean(fer)),
         "lost_frames_fraction": lost / max(n_frames, 1), "n_trials": len(per_trial),
         "frames": n_frames, "quality_counts": flags,
+        "measured_span": {
+            "vx_rmse": float(np.sqrt(np.nanmean(np.concatenate(span_v)[:, 0] ** 2))),
+            "vy_rmse": float(np.sqrt(np.nanmean(np.concatenate(span_v)[:, 1] ** 2))),
+            "frames_after_last_measurement": int(after),
+        },
         "per_trial": per_trial,
         "error_model": {
             "velocity_std": float(np.nanstd(allv)),
