@@ -23,19 +23,25 @@ P = FishParams()
 TRUE = P.hydro.values()
 
 
-def _experiment(joint, omega, xi, seed, duration=12.0, role="validation"):
-    spec = TrialSpec(trial_id=f"{joint}_w{omega}_xi{xi}", joint=joint, omega=omega, xi_deg=xi,
-                     seed=seed)
-    dense, info = simulate_trial(spec, max_duration_s=duration)
-    states = states_from_truth(truth_at_frames(dense, 30.0), seed=seed)
+def _states(joint, omega, xi, seed, duration, role="validation", trial_id=None):
+    """A simulated trial's states table (truth + drawn errors), its sidecar and info."""
     from pipeline.contract import Sidecar
 
+    spec = TrialSpec(trial_id=trial_id or f"{joint}_w{omega}_xi{xi}", joint=joint,
+                     omega=omega, xi_deg=xi, seed=seed)
+    dense, info = simulate_trial(spec, max_duration_s=duration)
+    states = states_from_truth(truth_at_frames(dense, 30.0), seed=seed)
     side = Sidecar.model_validate({
         "trial_id": spec.trial_id, "joint": joint,
         "ks_gmm_per_deg": P.joint(joint).ks_gmm_per_deg, "omega": omega, "xi_deg": xi,
         "calibration": {"homography": np.eye(3).tolist()}, "role": role})
+    return states, side, info
+
+
+def _experiment(joint, omega, xi, seed, duration=12.0, role="validation"):
+    states, side, info = _states(joint, omega, xi, seed, duration, role)
     return experiment_from_frames(states, side, summary={"f_tail_mean": info[
-        "tail_beat_frequency"]}, source=spec.trial_id)
+        "tail_beat_frequency"]}, source=side.trial_id)
 
 
 @pytest.fixture(scope="module")
@@ -220,14 +226,7 @@ def test_estimated_initial_heading_removes_a_start_heading_error(ident_exp):
 
 def test_failed_frequency_estimate_refused_with_one_line():
     """A trial whose measured f is far from the commanded one is refused (not fitted)."""
-    spec = TrialSpec(trial_id="JN3_w24_xi70", joint="JN3", omega=24, xi_deg=70.0, seed=3)
-    dense, info = simulate_trial(spec, max_duration_s=4.0)
-    states = states_from_truth(truth_at_frames(dense, 30.0), seed=3)
-    from pipeline.contract import Sidecar
-
-    side = Sidecar.model_validate({
-        "trial_id": spec.trial_id, "joint": "JN3", "ks_gmm_per_deg": P.joint("JN3").ks_gmm_per_deg,
-        "omega": 24, "xi_deg": 70.0, "calibration": {"homography": np.eye(3).tolist()}})
+    states, side, info = _states("JN3", 24, 70.0, 3, 4.0, trial_id="JN3_w24_xi70")
     summary = {"f_tail_mean": 0.025, "commanded_frequency_hz": 1.91, "lost_fraction": 0.6}
     with pytest.raises(PipelineError, match="far from the commanded") as err:
         experiment_from_frames(states, side, summary=summary, source="states/JN3_w24_xi70.csv")
@@ -240,14 +239,7 @@ def test_failed_frequency_estimate_refused_with_one_line():
 
 def test_rows_after_the_last_measurement_are_not_part_of_the_experiment():
     """The filter only predicts after the fish's last measured frame: not measured data."""
-    spec = TrialSpec(trial_id="JN1_w24_xi10", joint="JN1", omega=24, xi_deg=10.0, seed=4)
-    dense, info = simulate_trial(spec, max_duration_s=5.0)
-    states = states_from_truth(truth_at_frames(dense, 30.0), seed=4)
-    from pipeline.contract import Sidecar
-
-    side = Sidecar.model_validate({
-        "trial_id": spec.trial_id, "joint": "JN1", "ks_gmm_per_deg": P.joint("JN1").ks_gmm_per_deg,
-        "omega": 24, "xi_deg": 10.0, "calibration": {"homography": np.eye(3).tolist()}})
+    states, side, info = _states("JN1", 24, 10.0, 4, 5.0, trial_id="JN1_w24_xi10")
     summary = {"f_tail_mean": info["tail_beat_frequency"]}
     n = len(states)
     states["lost"] = False
