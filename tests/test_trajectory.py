@@ -37,7 +37,7 @@ def swim(n: int = 450, *, seed: int = 0, heading: float = 0.4):
 
 def test_a_smooth_swim_has_small_residuals_and_nothing_past_the_tolerance():
     t, xy, th = swim()
-    r = along_track_residuals(t, xy, th, np.ones(t.size, bool))
+    r = along_track_residuals(t, xy, th, np.ones(t.size, bool))[0]
     assert np.isfinite(r).all()
     # the sway (10 mm) is across the track: along it only the noise and the model remain
     assert np.sqrt(np.mean(r**2)) < 0.002
@@ -52,7 +52,7 @@ def test_a_stretch_standing_still_behind_the_robot_is_found():
     ok[bad] = True
     xy = xy.copy()
     xy[bad] = xy[259] + (xy[259] - xy[258]) * np.linspace(0.2, 2.0, len(bad))[:, None]
-    r = along_track_residuals(t, xy, th, ok)
+    r = along_track_residuals(t, xy, th, ok)[0]
     assert (np.abs(r[bad]) > 0.1).all()  # 10-25 cm behind: all of them
     assert (r[bad] < 0).all()  # behind the motion, not ahead of it
     good = np.flatnonzero(ok & ~np.isin(np.arange(t.size), bad))
@@ -76,7 +76,7 @@ def test_least_squares_alone_would_be_pulled():
     js = js[js != i]
     c = np.polyfit(t[js] - t[i], (xy[js] - xy[i]) @ u, 2)
     assert abs(c[-1]) > 0.015
-    r = along_track_residuals(t, xy, th, ok)
+    r = along_track_residuals(t, xy, th, ok)[0]
     assert abs(r[i]) < 0.008
 
 
@@ -87,7 +87,7 @@ def test_frames_not_ok_or_not_measured_are_neither_tested_nor_neighbours():
     ok[100] = False
     xy[100] += 0.5  # a wild flagged frame
     xy[120] = np.nan  # a lost one, left ok by mistake: not measured, not tested
-    r = along_track_residuals(t, xy, th, ok)
+    r = along_track_residuals(t, xy, th, ok)[0]
     assert np.isnan(r[[100, 120]]).all()
     assert np.abs(r[np.isfinite(r)]).max() < 0.006
 
@@ -98,12 +98,12 @@ def test_no_far_extrapolation_and_no_residual_without_neighbours():
     ok[:60] = True
     ok[90] = True  # 1 s past the last neighbour, beyond window_s / 2 of it: untested
     ok[75] = False
-    r = along_track_residuals(t, xy, th, ok)
+    r = along_track_residuals(t, xy, th, ok)[0]
     assert np.isnan(r[90])
     assert np.isfinite(r[:60]).all()
     few = np.zeros(t.size, bool)
     few[:5] = True
-    assert np.isnan(along_track_residuals(t, xy, th, few)).all()
+    assert np.isnan(along_track_residuals(t, xy, th, few)[0]).all()
 
 
 def test_across_a_gap_the_fit_interpolates():
@@ -112,7 +112,7 @@ def test_across_a_gap_the_fit_interpolates():
     ok = np.ones(t.size, bool)
     ok[200:238] = False
     ok[219] = True
-    r = along_track_residuals(t, xy, th, ok)
+    r = along_track_residuals(t, xy, th, ok)[0]
     assert abs(r[219]) < 0.008
 
 
@@ -146,3 +146,28 @@ def test_the_tracker_flags_the_outliers_and_the_option_turns_it_off():
     assert _trajectory_outliers(off, FPS, quality, cols) == {}
     assert _trajectory_outliers(TrackOptions(trajectory_along_mm=0.0), FPS, quality, cols) == {}
     assert (quality == QUALITY_OK).all()
+
+
+def test_frames_isolated_in_a_long_gap_are_judged_across_it():
+    # seed-4 tank, JN1_w20_xi10: flagged 120-186, three frames in the middle fitted at a
+    # patch's edge 0.2 m behind the robot
+    t, xy, th = swim()
+    ok = np.ones(t.size, bool)
+    ok[120:187] = False
+    mid = [148, 149, 150]
+    ok[mid] = True
+    r, window = along_track_residuals(t, xy, th, ok)
+    # good frames there: judged over a window reaching 8 neighbours past the gap
+    assert np.all(np.abs(r[mid]) < 0.008)
+    assert np.all(window[mid] > 1.4) and window[100] == 1.0
+    bad = xy.copy()
+    bad[mid] -= 0.2 * np.array([math.cos(0.4), math.sin(0.4)])
+    r, window = along_track_residuals(t, bad, th, ok)
+    assert np.all(r[mid] < -0.15)
+    # with the window kept at 1 s they had too few neighbours to be judged at all
+    r1, _ = along_track_residuals(t, bad, th, ok, max_window_s=1.0)
+    assert np.isnan(r1[mid]).all()
+    # the tracker scales its tolerance with the window and flags them
+    cols = {"x0": bad[:, 0], "y0": bad[:, 1], "theta0": th}
+    quality = np.where(ok, QUALITY_OK, QUALITY_REFLECTION).astype(object)
+    assert sorted(_trajectory_outliers(TrackOptions(), FPS, quality, cols)) == mid

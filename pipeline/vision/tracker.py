@@ -323,6 +323,11 @@ class TrackOptions:
         (within 1 cm of the truth) of the default, seed-1, seed-2 and hard sets were
         7.3, 8.3, 9.9 and 9.1 mm at most from it.  Lateral positions are not tested (the
         head sways up to 15 mm from such a quadratic).  0 = off.
+    trajectory_max_window_s : a frame next to a gap is judged over a window reaching its
+        8th ``ok`` neighbour on each side, up to this long, with the tolerance scaled by
+        the window (seed-4 tank, JN1_w20_xi10 148-150: a head fitted at a patch's edge
+        200 mm behind the truth, in the middle of a 2 s passage, had too few neighbours
+        within 1 s to be judged).
     overlay_frames : frame indices whose outline is kept for :meth:`TrackResult.overlay`
         (None: three frames spread over the trial).
     max_frames : decode at most this many frames (None: all).
@@ -410,6 +415,7 @@ class TrackOptions:
     backtrack_max_s: float = 1.5
     trajectory_along_mm: float = 15.0
     trajectory_window_s: float = 1.0
+    trajectory_max_window_s: float = 2.5
     overlay_frames: tuple[int, ...] | None = None
     max_frames: int | None = None
     bin_factor: int | None = None
@@ -2540,10 +2546,13 @@ def _trajectory_outliers(opts: TrackOptions, fps: float, quality: np.ndarray,
     tol = opts.trajectory_along_mm * 1e-3
     if tol <= 0:
         return {}
-    res = along_track_residuals(np.arange(quality.size) / fps, np.c_[cols["x0"], cols["y0"]],
-                                cols["theta0"], quality == QUALITY_OK,
-                                window_s=opts.trajectory_window_s, inlier_m=tol)  # fmt: skip
-    bad = np.flatnonzero(np.abs(res) > tol)  # NaN compares False: not tested
+    window = opts.trajectory_window_s
+    res, used = along_track_residuals(
+        np.arange(quality.size) / fps, np.c_[cols["x0"], cols["y0"]], cols["theta0"],
+        quality == QUALITY_OK, window_s=window,
+        max_window_s=opts.trajectory_max_window_s, inlier_m=tol)  # fmt: skip
+    # a window widened across a gap widens the tolerance with it; NaN: not tested
+    bad = np.flatnonzero(np.abs(res) > tol * used / window)
     quality[bad] = QUALITY_REFLECTION
     return {int(i): round(float(res[i]) * 1e3, 1) for i in bad}
 

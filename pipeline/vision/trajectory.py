@@ -30,8 +30,13 @@ not pull it.  (Most frames within a tolerance, as RANSAC, was tried: a one-sided
 next to a stretch of bad fits then took a quadratic bent through both, 17 mm off at a
 good frame.)  It is refitted by least squares to the neighbours within ``inlier_m``,
 and the frame's residual is its distance along the heading from that fit at its own
-time.  One numba pass over the trial: 9 ms for 464 frames (a triple whose median cannot
-beat the best one's is dropped after one counting pass; numpy took 0.13 s).
+time.  A frame next to a gap (a stretch of flagged frames) is judged over a window
+reaching its ``min_frames``-th neighbour on each side (up to ``max_window_s``), with the
+tolerances scaled by the window: a head fitted at a patch's edge in the middle of a 2 s
+passage (seed-4 tank, JN1_w20_xi10 148-150, 200 mm behind the truth) had too few
+neighbours within 1 s to be judged at all.  One numba pass over the trial: 9 ms for 464
+frames (a triple whose median cannot beat the best one's is dropped after one counting
+pass; numpy took 0.13 s).
 """
 
 from __future__ import annotations
@@ -51,10 +56,11 @@ def along_track_residuals(
     ok: np.ndarray,
     *,
     window_s: float = 1.0,
+    max_window_s: float = 2.5,
     inlier_m: float = 0.015,
     min_frames: int = 8,
     anchors: int = 10,
-) -> np.ndarray:
+) -> tuple[np.ndarray, np.ndarray]:
     """Each trusted frame's position along the track minus its neighbours' robust fit.
 
     Parameters
@@ -63,18 +69,27 @@ def along_track_residuals(
     xy : (N, 2) positions in m (NaN where not measured).
     heading : (N,) headings in rad.
     ok : (N,) bool, the frames that are tested and serve as neighbours.
-    window_s : neighbours are the other ``ok`` frames within this time of the frame.
+    window_s : neighbours are the other ``ok`` frames within this time of the frame ...
+    max_window_s : ... or, for a frame next to a gap, as far as its ``min_frames``-th
+        neighbour on either side (where the trial has that many there), up to this
+        time: a frame isolated in a long flagged stretch is judged against the motion
+        on both sides of it (on the default trials' truth, a quadratic over such a
+        window predicts frames in the middle of 0.5-3 s gaps to 17 mm at most, 4-8 mm at
+        the 99th percentile).
     inlier_m : the neighbours within this distance along the track of the least-median
-        quadratic (its supporters) refit it by least squares.
+        quadratic (its supporters) refit it by least squares; for a widened window,
+        scaled with it (``inlier_m * window / window_s``).
     min_frames : fewer neighbours (or supporters) than this: no residual.
     anchors : the candidates are the quadratics through every triple of this many
         neighbours spread evenly over the window (120 triples for 10).
 
     Returns
     -------
-    (N,) residuals in m, signed along the window's median heading (positive: ahead of
-    the motion); NaN for frames not ``ok``, with too few neighbours, or with supporters on one side
-    only and none within ``window_s / 2`` (no extrapolation far outside the data).
+    residuals : (N,) in m, signed along the window's median heading (positive: ahead of
+        the motion); NaN for frames not ``ok``, with too few neighbours, or with
+        supporters on one side only and none within ``window_s / 2`` (no extrapolation
+        far outside the data).
+    windows : (N,) the half-width of each frame's window, s (NaN where not ``ok``).
     The inputs are not modified.
     """
     t = np.asarray(t, dtype=float)
@@ -84,27 +99,37 @@ def along_track_residuals(
         raise ValueError("t, xy, heading and ok must describe the same frames")
     ok = np.asarray(ok, dtype=bool) & np.isfinite(xy).all(axis=1) & np.isfinite(heading)
     out = np.full(t.shape, np.nan)
+    win = np.full(t.shape, np.nan)
     idx = np.flatnonzero(ok)
     if idx.size > min_frames:
-        res = _residuals(t[idx], xy[idx, 0].copy(), xy[idx, 1].copy(), heading[idx],
-                         float(window_s), float(inlier_m), int(min_frames), int(anchors))
+        res, w = _residuals(t[idx], xy[idx, 0].copy(), xy[idx, 1].copy(), heading[idx],
+                            float(window_s), float(max(max_window_s, window_s)),
+                            float(inlier_m), int(min_frames), int(anchors))  # fmt: skip
         out[idx] = res
-    return out
+        win[idx] = w
+    return out, win
 
 
 @njit(cache=True, nogil=True)
 def _residuals(t: np.ndarray, x: np.ndarray, y: np.ndarray, h: np.ndarray,
-               window_s: float, inlier_m: float, min_frames: int, anchors: int
-               ) -> np.ndarray:  # fmt: skip
+               window_s: float, max_window_s: float, inlier_m: float, min_frames: int,
+               anchors: int) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     n = t.size
     out = np.full(n, np.nan)
-    lo = 0
-    hi = 0
+    wins = np.full(n, np.nan)
     for i in range(n):
-        while t[lo] < t[i] - window_s:
-            lo += 1
-        while hi < n and t[hi] <= t[i] + window_s:
-            hi += 1
+        # the window: window_s, or as far as the min_frames-th neighbour on either side
+        # (where the trial has that many there), up to max_window_s
+        far = 0.0
+        if i >= min_frames:
+            far = max(far, t[i] - t[i - min_frames])
+        if i + min_frames < n:
+            far = max(far, t[i + min_frames] - t[i])
+        w = min(max_window_s, max(window_s, far))
+        wins[i] = w
+        tol = inlier_m * w / window_s
+        lo = np.searchsorted(t, t[i] - w, side="left")
+        hi = np.searchsorted(t, t[i] + w, side="right")
         m = hi - lo - 1
         if m < min_frames:
             continue
@@ -162,7 +187,7 @@ def _residuals(t: np.ndarray, x: np.ndarray, y: np.ndarray, h: np.ndarray,
         cnt = 0
         for j in range(m):
             e = abs(b0 + (dt[j] - bt1) * (b1 + (dt[j] - bt2) * b2) - al[j])
-            if e <= inlier_m:
+            if e <= tol:
                 row = (1.0, dt[j], dt[j] * dt[j])
                 for a in range(3):
                     v[a] += row[a] * al[j]
@@ -178,4 +203,4 @@ def _residuals(t: np.ndarray, x: np.ndarray, y: np.ndarray, h: np.ndarray,
             continue  # no extrapolation far outside the supporters
         coef = np.linalg.solve(N, v)
         out[i] = -coef[0]  # the frame sits at 0 along the track, the fit at coef[0]
-    return out
+    return out, wins
