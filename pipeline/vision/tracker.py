@@ -323,7 +323,8 @@ class TrackOptions:
         (within 1 cm of the truth) of the default, seed-1, seed-2 and hard sets were
         7.3, 8.3, 9.9 and 9.1 mm at most from it.  Lateral positions are not tested (the
         head sways up to 15 mm from such a quadratic).  0 = off.
-    trajectory_max_window_s : a frame next to a gap is judged over a window reaching its
+    trajectory_max_window_s : a frame with too few ``ok`` neighbours within
+        ``trajectory_window_s`` (a gap next to it) is judged over a window reaching its
         8th ``ok`` neighbour on each side, up to this long, with the tolerance scaled by
         the window (seed-4 tank, JN1_w20_xi10 148-150: a head fitted at a patch's edge
         200 mm behind the truth, in the middle of a 2 s passage, had too few neighbours

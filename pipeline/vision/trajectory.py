@@ -30,13 +30,13 @@ not pull it.  (Most frames within a tolerance, as RANSAC, was tried: a one-sided
 next to a stretch of bad fits then took a quadratic bent through both, 17 mm off at a
 good frame.)  It is refitted by least squares to the neighbours within ``inlier_m``,
 and the frame's residual is its distance along the heading from that fit at its own
-time.  A frame next to a gap (a stretch of flagged frames) is judged over a window
-reaching its ``min_frames``-th neighbour on each side (up to ``max_window_s``), with the
-tolerances scaled by the window: a head fitted at a patch's edge in the middle of a 2 s
-passage (seed-4 tank, JN1_w20_xi10 148-150, 200 mm behind the truth) had too few
-neighbours within 1 s to be judged at all.  One numba pass over the trial: 9 ms for 464
-frames (a triple whose median cannot beat the best one's is dropped after one counting
-pass; numpy took 0.13 s).
+time.  A frame that has too few neighbours for that (a gap, a stretch of flagged frames,
+next to it) is judged over a window reaching its ``min_frames``-th neighbour on each
+side (up to ``max_window_s``), with the tolerances scaled by the window: a head fitted
+at a patch's edge in the middle of a 2 s passage (seed-4 tank, JN1_w20_xi10 148-150, 200
+mm behind the truth) had too few neighbours within 1 s to be judged at all.  One numba
+pass over the trial: 9 ms for 464 frames (a triple whose median cannot beat the best
+one's is dropped after one counting pass; numpy took 0.13 s).
 """
 
 from __future__ import annotations
@@ -70,12 +70,12 @@ def along_track_residuals(
     heading : (N,) headings in rad.
     ok : (N,) bool, the frames that are tested and serve as neighbours.
     window_s : neighbours are the other ``ok`` frames within this time of the frame ...
-    max_window_s : ... or, for a frame next to a gap, as far as its ``min_frames``-th
-        neighbour on either side (where the trial has that many there), up to this
-        time: a frame isolated in a long flagged stretch is judged against the motion
-        on both sides of it (on the default trials' truth, a quadratic over such a
-        window predicts frames in the middle of 0.5-3 s gaps to 17 mm at most, 4-8 mm at
-        the 99th percentile).
+    max_window_s : ... or, for a frame that cannot be judged so (too few of them: a gap
+        next to it), as far as its ``min_frames``-th neighbour on either side (where the
+        trial has that many there), up to this time: a frame isolated in a long flagged
+        stretch is judged against the motion on both sides of it (on the default trials'
+        truth, a quadratic over such a window predicts frames in the middle of 0.5-3 s
+        gaps to 17 mm at most, 4-8 mm at the 99th percentile).
     inlier_m : the neighbours within this distance along the track of the least-median
         quadratic (its supporters) refit it by least squares; for a widened window,
         scaled with it (``inlier_m * window / window_s``).
@@ -118,89 +118,105 @@ def _residuals(t: np.ndarray, x: np.ndarray, y: np.ndarray, h: np.ndarray,
     out = np.full(n, np.nan)
     wins = np.full(n, np.nan)
     for i in range(n):
-        # the window: window_s, or as far as the min_frames-th neighbour on either side
-        # (where the trial has that many there), up to max_window_s
-        far = 0.0
-        if i >= min_frames:
-            far = max(far, t[i] - t[i - min_frames])
-        if i + min_frames < n:
-            far = max(far, t[i + min_frames] - t[i])
-        w = min(max_window_s, max(window_s, far))
+        reach = 0.5 * window_s
+        r = _residual_at(t, x, y, h, i, window_s, inlier_m, reach, min_frames, anchors)
+        w = window_s
+        if math.isnan(r):
+            # too few neighbours within window_s (a gap next to the frame): as far as the
+            # min_frames-th neighbour on either side, where the trial has that many
+            far = 0.0
+            if i >= min_frames:
+                far = max(far, t[i] - t[i - min_frames])
+            if i + min_frames < n:
+                far = max(far, t[i + min_frames] - t[i])
+            wide = min(max_window_s, far)
+            if wide > window_s:
+                w = wide
+                r = _residual_at(t, x, y, h, i, w, inlier_m * w / window_s, reach,
+                                 min_frames, anchors)  # fmt: skip
+        out[i] = r
         wins[i] = w
-        tol = inlier_m * w / window_s
-        lo = np.searchsorted(t, t[i] - w, side="left")
-        hi = np.searchsorted(t, t[i] + w, side="right")
-        m = hi - lo - 1
-        if m < min_frames:
-            continue
-        dt = np.empty(m)
-        al = np.empty(m)
-        s = np.empty(m)
-        c = np.empty(m)
-        k = 0
-        for j in range(lo, hi):
-            if j != i:
-                s[k] = math.sin(h[j])
-                c[k] = math.cos(h[j])
-                k += 1
-        hh = math.atan2(np.median(s), np.median(c))
-        ux, uy = math.cos(hh), math.sin(hh)
-        k = 0
-        for j in range(lo, hi):
-            if j != i:
-                dt[k] = t[j] - t[i]
-                al[k] = (x[j] - x[i]) * ux + (y[j] - y[i]) * uy
-                k += 1
-        na = min(anchors, m)
-        anc = np.empty(na, dtype=np.int64)
-        for q in range(na):
-            anc[q] = int(round(q * (m - 1) / max(1, na - 1)))
-        best = math.inf
-        b0, b1, b2 = 0.0, 0.0, 0.0  # the winner: al = b0 + b1 (dt - t1) + b2 (dt - t1)(dt - t2)
-        bt1, bt2 = 0.0, 0.0
-        err = np.empty(m)
-        half = m // 2  # the median: the (m // 2 + 1)-th smallest absolute residual
-        for p in range(na):
-            for q in range(p + 1, na):
-                for r in range(q + 1, na):
-                    t1, t2, t3 = dt[anc[p]], dt[anc[q]], dt[anc[r]]
-                    if t1 == t2 or t2 == t3:
-                        continue  # an anchor repeated (fewer neighbours than anchors)
-                    a1, a2, a3 = al[anc[p]], al[anc[q]], al[anc[r]]
-                    d12 = (a2 - a1) / (t2 - t1)
-                    c2 = ((a3 - a1) / (t3 - t1) - d12) / (t3 - t2)
-                    below = 0
-                    for j in range(m):
-                        err[j] = abs(a1 + (dt[j] - t1) * (d12 + (dt[j] - t2) * c2) - al[j])
-                        if err[j] < best:
-                            below += 1
-                    if below <= half:
-                        continue  # its median is not smaller than the best one's
-                    best = np.partition(err, half)[half]
-                    b0, b1, b2, bt1, bt2 = a1, d12, c2, t1, t2
-        # least squares on the supporters (normal equations; |dt| <= window_s: well
-        # conditioned), and how close the nearest one is in time
-        N = np.zeros((3, 3))
-        v = np.zeros(3)
-        before = math.inf
-        after = math.inf
-        cnt = 0
-        for j in range(m):
-            e = abs(b0 + (dt[j] - bt1) * (b1 + (dt[j] - bt2) * b2) - al[j])
-            if e <= tol:
-                row = (1.0, dt[j], dt[j] * dt[j])
-                for a in range(3):
-                    v[a] += row[a] * al[j]
-                    for b in range(3):
-                        N[a, b] += row[a] * row[b]
-                if dt[j] < 0:
-                    before = min(before, -dt[j])
-                else:
-                    after = min(after, dt[j])
-                cnt += 1
-        one_sided = before == math.inf or after == math.inf
-        if cnt < min_frames or (one_sided and min(before, after) > window_s / 2):
-            continue  # no extrapolation far outside the supporters
-        coef = np.linalg.solve(N, v)
-        out[i] = -coef[0]  # the frame sits at 0 along the track, the fit at coef[0]
     return out, wins
+
+
+@njit(cache=True, nogil=True)
+def _residual_at(t: np.ndarray, x: np.ndarray, y: np.ndarray, h: np.ndarray, i: int,
+                 w: float, tol: float, reach: float, min_frames: int, anchors: int
+                 ) -> float:  # fmt: skip
+    # frame i against the least-median quadratic of the others within w (NaN: not judged;
+    # supporters on one side only must come within reach of it)
+    lo = np.searchsorted(t, t[i] - w, side="left")
+    hi = np.searchsorted(t, t[i] + w, side="right")
+    m = hi - lo - 1
+    if m < min_frames:
+        return math.nan
+    dt = np.empty(m)
+    al = np.empty(m)
+    s = np.empty(m)
+    c = np.empty(m)
+    k = 0
+    for j in range(lo, hi):
+        if j != i:
+            s[k] = math.sin(h[j])
+            c[k] = math.cos(h[j])
+            k += 1
+    hh = math.atan2(np.median(s), np.median(c))
+    ux, uy = math.cos(hh), math.sin(hh)
+    k = 0
+    for j in range(lo, hi):
+        if j != i:
+            dt[k] = t[j] - t[i]
+            al[k] = (x[j] - x[i]) * ux + (y[j] - y[i]) * uy
+            k += 1
+    na = min(anchors, m)
+    anc = np.empty(na, dtype=np.int64)
+    for q in range(na):
+        anc[q] = int(round(q * (m - 1) / max(1, na - 1)))
+    best = math.inf
+    b0, b1, b2 = 0.0, 0.0, 0.0  # the winner: al = b0 + b1 (dt - t1) + b2 (dt - t1)(dt - t2)
+    bt1, bt2 = 0.0, 0.0
+    err = np.empty(m)
+    half = m // 2  # the median: the (m // 2 + 1)-th smallest absolute residual
+    for p in range(na):
+        for q in range(p + 1, na):
+            for r in range(q + 1, na):
+                t1, t2, t3 = dt[anc[p]], dt[anc[q]], dt[anc[r]]
+                if t1 == t2 or t2 == t3:
+                    continue  # an anchor repeated (fewer neighbours than anchors)
+                a1, a2, a3 = al[anc[p]], al[anc[q]], al[anc[r]]
+                d12 = (a2 - a1) / (t2 - t1)
+                c2 = ((a3 - a1) / (t3 - t1) - d12) / (t3 - t2)
+                below = 0
+                for j in range(m):
+                    err[j] = abs(a1 + (dt[j] - t1) * (d12 + (dt[j] - t2) * c2) - al[j])
+                    if err[j] < best:
+                        below += 1
+                if below <= half:
+                    continue  # its median is not smaller than the best one's
+                best = np.partition(err, half)[half]
+                b0, b1, b2, bt1, bt2 = a1, d12, c2, t1, t2
+    # least squares on the supporters (normal equations; |dt| <= w: well
+    # conditioned), and how close the nearest one is in time
+    N = np.zeros((3, 3))
+    v = np.zeros(3)
+    before = math.inf
+    after = math.inf
+    cnt = 0
+    for j in range(m):
+        e = abs(b0 + (dt[j] - bt1) * (b1 + (dt[j] - bt2) * b2) - al[j])
+        if e <= tol:
+            row = (1.0, dt[j], dt[j] * dt[j])
+            for a in range(3):
+                v[a] += row[a] * al[j]
+                for b in range(3):
+                    N[a, b] += row[a] * row[b]
+            if dt[j] < 0:
+                before = min(before, -dt[j])
+            else:
+                after = min(after, dt[j])
+            cnt += 1
+    one_sided = before == math.inf or after == math.inf
+    if cnt < min_frames or (one_sided and min(before, after) > reach):
+        return math.nan  # no extrapolation far outside the supporters
+    coef = np.linalg.solve(N, v)
+    return -coef[0]  # the frame sits at 0 along the track, the fit at coef[0]
