@@ -1,5 +1,6 @@
 """Grey-box identification: truth recovery, identifiability report, error paths."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -250,8 +251,37 @@ def test_rows_after_the_last_measurement_are_not_part_of_the_experiment():
     e = experiment_from_frames(states, side, summary=summary, source="x")
     assert e.t.size == n - 40 and e.t[-1] == pytest.approx(states.t.iloc[n - 41])
     assert np.all(np.abs(e.outputs["vy"]) < 0.3)
-    # an inner predict-only stretch (measurements on both sides) stays
+    # an inner predict-only stretch (measurements on both sides) stays, and a short one
+    # counts as measured
     assert np.allclose(e.outputs["vy"][n - 60:n - 50], states.vy.iloc[n - 60:n - 50])
+    assert e.measured[n - 60:n - 50].all()
+
+
+def test_long_interpolated_stretches_do_not_count_in_eq18():
+    """Inside a predict-only stretch longer than 1 s the smoother only interpolates."""
+    from pipeline.identification.experiment import MAX_UNMEASURED_S
+    from pipeline.report import validate
+
+    states, side, info = _states("JN1", 24, 10.0, 4, 6.0, trial_id="JN1_w24_xi10")
+    summary = {"f_tail_mean": info["tail_beat_frequency"]}
+    n = len(states)
+    states["lost"] = False
+    states.loc[60:70, "lost"] = True  # 0.37 s: measured on both sides, kept
+    states.loc[100:159, "lost"] = True  # 2 s: interpolated, the error grows
+    states.loc[100:159, "vy"] = states.vy.iloc[100:160].to_numpy() + 0.1
+    e = experiment_from_frames(states, side, summary=summary, source="x")
+    assert MAX_UNMEASURED_S == 1.0
+    assert e.t.size == n
+    assert e.measured[60:71].all() and not e.measured[100:160].any()
+    assert e.measured.sum() == n - 60
+    coefs = P.hydro.values()
+    masked = validate([e], coefs)[0].dVy.iloc[0]
+    counted = validate([dataclasses.replace(e, measured=None)], coefs)[0].dVy.iloc[0]
+    # 60 of the samples 0.1 m/s off: counted, they dominate the RMSE
+    assert counted > masked + 0.02
+    # a longer limit counts the stretch as measured
+    e3 = experiment_from_frames(states, side, summary=summary, source="x", max_unmeasured_s=3.0)
+    assert e3.measured.all()
     # without a lost column (a states table from another tool) every row counts
     full = experiment_from_frames(states.drop(columns="lost"), side, summary=summary,
                                   source="x")

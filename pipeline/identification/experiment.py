@@ -25,6 +25,13 @@ OUTPUT_NAMES = ("vx", "vy", "x0", "y0", "v")
 #: scatter is a few percent, a factor of 1.5 means the frequency estimate failed (e.g. a
 #: track mostly lost) and the simulation would be driven at a wrong f
 MAX_FREQUENCY_DISAGREEMENT = 0.5
+#: Predict-only stretches (frames the Kalman filter did not measure, between measured
+#: ones) longer than this, s, are not counted as measured in eq. (18): the smoother's
+#: interpolation there is not a measurement.  Measured on five unseen virtual tanks
+#: (states against truth, speed error rms): stretches of 1-5 frames 8 mm/s, 6-60
+#: frames (up to 2 s) 12-15 mm/s, longer 45 mm/s -- as large as the model errors
+#: table 5 is to judge (0.019-0.074 m/s); measured frames 4-5 mm/s.
+MAX_UNMEASURED_S = 1.0
 
 
 @dataclass
@@ -45,6 +52,9 @@ class Experiment:
     omega : the robot's CPG setting (for reporting)
     heading : (N,) measured head heading theta0, rad, unwrapped (None when the states
         have none); not fitted, but the gap stage compares it with the model's
+    measured : (N,) bool, False inside stretches the Kalman filter only predicted for
+        longer than :data:`MAX_UNMEASURED_S` (None: every sample counts); eq. (18)
+        leaves those out (the fit weights them by their std already)
     """
 
     trial_id: str
@@ -60,6 +70,7 @@ class Experiment:
     omega: float = float("nan")
     extra: dict = field(default_factory=dict)
     heading: np.ndarray | None = None
+    measured: np.ndarray | None = None
 
     @property
     def dt(self) -> float:
@@ -88,10 +99,30 @@ def _measured_heading(df: pd.DataFrame, t: np.ndarray) -> np.ndarray | None:
     return np.interp(t, t[ok], np.unwrap(th[ok]))
 
 
+def _long_unmeasured(lost: np.ndarray, t: np.ndarray, max_s: float) -> np.ndarray:
+    """True inside runs of ``lost`` samples spanning more than ``max_s`` seconds."""
+    out = np.zeros(lost.size, dtype=bool)
+    edges = np.flatnonzero(np.diff(np.r_[0, lost.astype(np.int8), 0]))
+    for a, b in zip(edges[::2], edges[1::2], strict=True):
+        # the stretch between the measured samples around it
+        t0 = t[a - 1] if a > 0 else t[a]
+        t1 = t[b] if b < t.size else t[b - 1]
+        if t1 - t0 > max_s:
+            out[a:b] = True
+    return out
+
+
 def experiment_from_frames(
-    states: pd.DataFrame, sidecar: Sidecar, *, summary: dict | None = None, source: str = ""
+    states: pd.DataFrame, sidecar: Sidecar, *, summary: dict | None = None, source: str = "",
+    max_unmeasured_s: float = MAX_UNMEASURED_S,
 ) -> Experiment:
-    """Build an experiment from a states table and its sidecar."""
+    """Build an experiment from a states table and its sidecar.
+
+    Rows after the last measured one are dropped; inside predict-only stretches longer
+    than ``max_unmeasured_s`` the experiment's ``measured`` mask is False (see
+    :data:`MAX_UNMEASURED_S`).  Both need the estimation stage's ``lost`` column; a
+    states table without one counts every row as measured.
+    """
     need = ["t", "x0", "y0", "vx", "vy", "x0_std", "y0_std", "vx_std", "vy_std"]
     missing = [c for c in need if c not in states]
     if missing:
@@ -130,6 +161,9 @@ def experiment_from_frames(
             f"{source}: measured tail-beat frequency {f:.3g} Hz is far from the commanded "
             f"{commanded:.3g} Hz{why}; the model would be driven wrongly: check the "
             "trial's tracks, or fix omega in its sidecar")
+    measured = None
+    if "lost" in df:
+        measured = ~_long_unmeasured(df["lost"].astype(bool).to_numpy(), t, max_unmeasured_s)
     x, y = df.x0.to_numpy(float), df.y0.to_numpy(float)
     if "theta0" in df and np.isfinite(df.theta0.iloc[0]):
         theta = float(df.theta0.iloc[0])
@@ -158,6 +192,7 @@ def experiment_from_frames(
         omega=float(sidecar.omega),
         extra={"calibration": sidecar.calibration.model_dump(),
                "tank_size_m": list(sidecar.tank_size_m)},
+        measured=measured,
     )
 
 

@@ -73,8 +73,10 @@ def validate(
         row = {"trial_id": e.trial_id, "mode": paper_name(e.joint, e.omega, e.xi_deg),
                "joint": e.joint, "omega": e.omega, "xi_deg": e.xi_deg,
                "f_tail": e.tail_beat_frequency, "role": e.role, "diverged": diverged}
+        # long stretches the filter only interpolated are not measurements
+        use = np.ones(e.t.size, bool) if e.measured is None else e.measured
         for o, label in (("vx", "Vx"), ("vy", "Vy"), ("v", "V")):
-            r, rn = eq18(e.outputs[o], sim[o])
+            r, rn = eq18(e.outputs[o][use], sim[o][use])
             row[f"d{label}"] = r
             row[f"d{label}_norm"] = rn
             row[f"noise_{label}"] = float(np.sqrt(np.mean(e.stds[o] ** 2)))
