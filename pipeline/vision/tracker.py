@@ -2540,8 +2540,10 @@ def _trajectory_outliers(opts: TrackOptions, fps: float, quality: np.ndarray,
 
     The last check, after every per-frame test and the glare recovery: the head-link
     positions of the ``ok`` frames against a least-median quadratic in time of the other
-    ``ok`` frames within ``trajectory_window_s``
-    (:func:`~pipeline.vision.trajectory.along_track_residuals`).  Returns ``{frame:
+    ``ok`` frames within ``trajectory_window_s`` (a frame with too few of them: within a
+    window reaching its 8th neighbour on each side, up to ``trajectory_max_window_s``,
+    the tolerance scaled by the window;
+    :func:`~pipeline.vision.trajectory.along_track_residuals`).  Returns ``{frame:
     residual in mm}`` of the frames flagged ``reflection``.
     """
     tol = opts.trajectory_along_mm * 1e-3
