@@ -13,9 +13,10 @@ robot swims on (a third virtual tank, seed 2, JN1_w28_xi70 273-285: written ``ok
 
 The robot's position along its track is smooth over a second: on the truth of the
 default 48 trials a quadratic in time through the other frames within +-1 s predicts
-it to 2.1 mm (99th percentile; 6.5 mm at most, at the start from rest), and on the
-tracked ``ok`` frames within 1 cm of the truth to 3.1-4.6 mm (99th percentile; 10.3 mm
-at most) on the default, two other tanks' and the hard variant's trials.  Across the
+it to 2.1 mm (99th percentile; 5.2 mm at most, and 6.5 mm on another tank's trials, at
+the start from rest), and on the tracked ``ok`` frames within 1 cm of the truth to
+3.1-4.6 mm (99th percentile; 9.9 mm at most) on the default, two other tanks' and the
+hard variant's trials.  Across the
 track the head sways at the tail-beat frequency (up to 15 mm from such a quadratic in
 the truth), so the lateral position is not tested.
 
