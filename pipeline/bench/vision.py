@@ -263,6 +263,18 @@ def estimation_speed(results: Path) -> dict:
             "estimation_cpu_seconds_per_trial": med(cpu)}
 
 
+def _seed_list(text: str) -> list[int]:
+    """``"1,2,3"`` -> [1, 2, 3]: distinct non-negative folder seeds, at least one."""
+    try:
+        seeds = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: give seeds as integers, e.g. 1,2,3") from None
+    if not seeds or min(seeds) < 0 or len(set(seeds)) != len(seeds):
+        raise argparse.ArgumentTypeError(f"{text!r}: give distinct seeds >= 0, e.g. 1,2,3")
+    return seeds
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m pipeline.bench.vision",
                                  description=__doc__.splitlines()[0])
@@ -272,6 +284,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--no-hard", action="store_true")
     ap.add_argument("--no-unseen", action="store_true",
                     help="skip the unseen tank (48 trials in another scene, ~5 min)")
+    ap.add_argument("--unseen-seeds", type=_seed_list, default=[1], metavar="S[,S...]",
+                    help="folder seeds of the unseen tanks (default 1; ~5 min each): the "
+                         "first is reported as unseen_tank, all under unseen_tanks")
     args = ap.parse_args(argv)
     videos, results = Path(args.videos), Path(args.results)
     out = score(videos, results)
@@ -285,7 +300,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not args.no_hard:
         out["hard"] = hard_variant()
     if not args.no_unseen:
-        out["unseen_tank"] = unseen_tank()
+        tanks = {str(seed): unseen_tank(seed) for seed in args.unseen_seeds}
+        out["unseen_tank"] = tanks[str(args.unseen_seeds[0])]
+        if len(tanks) > 1:
+            out["unseen_tanks"] = tanks
     out["goals"] = GOALS
     out["pass"] = {k: (out[k] >= g if k in MIN_IS_GOOD else out[k] <= g)
                    for k, g in GOALS.items() if k in out}
