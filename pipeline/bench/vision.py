@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.identification.experiment import measured_end
 from pipeline.io import atomic_write_json, provenance, read_csv
 
 GOALS = {"position_rmse_m": 0.002, "heading_rmse_deg": 1.0, "vx_rmse": 0.005,
@@ -85,8 +86,7 @@ def score(videos: Path, results: Path) -> dict:
         vy.append(ey)
         # the span the filter measured: up to its last measured frame (after it, the
         # states are an extrapolation, which the identification leaves out)
-        used = np.flatnonzero(~st.lost.astype(bool).to_numpy()) if "lost" in st else []
-        end = int(used[-1]) + 1 if len(used) else m
+        end = measured_end(st.lost.to_numpy()) if "lost" in st else m
         span_v.append(np.c_[ex[:end], ey[:end]])
         after += m - end
         errs["vx"].append(ex)

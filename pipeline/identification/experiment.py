@@ -99,6 +99,13 @@ def _measured_heading(df: pd.DataFrame, t: np.ndarray) -> np.ndarray | None:
     return np.interp(t, t[ok], np.unwrap(th[ok]))
 
 
+def measured_end(lost: np.ndarray) -> int:
+    """Rows up to and including the last one the Kalman filter measured (``lost`` is
+    the estimation stage's column); all of them when none was."""
+    used = np.flatnonzero(~np.asarray(lost, dtype=bool))
+    return int(used[-1]) + 1 if used.size else int(np.size(lost))
+
+
 def _long_unmeasured(lost: np.ndarray, t: np.ndarray, max_s: float) -> np.ndarray:
     """True inside runs of ``lost`` samples spanning more than ``max_s`` seconds."""
     out = np.zeros(lost.size, dtype=bool)
@@ -128,7 +135,8 @@ def experiment_from_frames(
     if missing:
         raise PipelineError(f"{source}: states lack column(s) {missing}; rerun `make states`")
     df = states.dropna(subset=["vx", "vy"])
-    if "lost" in df and len(df):
+    lost = df["lost"].astype(bool).to_numpy() if "lost" in df else None
+    if lost is not None:
         # After the last measurement the filter only predicts: the velocity there is the
         # last estimate carried on with the last estimated acceleration, its std growing
         # without bound (unseen virtual tanks: a robot hidden under a glare patch for the
@@ -136,9 +144,8 @@ def experiment_from_frames(
         # so not part of the experiment: eq. (18) and the steady speed (the last tail-beat
         # cycles) would judge the model against an extrapolation.  Leading rows stay
         # (the simulation starts from rest at t = 0, the initial pose is the first row's).
-        used = np.flatnonzero(~df["lost"].astype(bool).to_numpy())
-        if used.size:
-            df = df.iloc[: used[-1] + 1]
+        end = measured_end(lost)
+        df, lost = df.iloc[:end], lost[:end]
     if len(df) < 20:
         raise PipelineError(f"{source}: only {len(df)} valid state rows; the trial cannot "
                             "be used (check its tracks)")
@@ -161,9 +168,7 @@ def experiment_from_frames(
             f"{source}: measured tail-beat frequency {f:.3g} Hz is far from the commanded "
             f"{commanded:.3g} Hz{why}; the model would be driven wrongly: check the "
             "trial's tracks, or fix omega in its sidecar")
-    measured = None
-    if "lost" in df:
-        measured = ~_long_unmeasured(df["lost"].astype(bool).to_numpy(), t, max_unmeasured_s)
+    measured = None if lost is None else ~_long_unmeasured(lost, t, max_unmeasured_s)
     x, y = df.x0.to_numpy(float), df.y0.to_numpy(float)
     if "theta0" in df and np.isfinite(df.theta0.iloc[0]):
         theta = float(df.theta0.iloc[0])
