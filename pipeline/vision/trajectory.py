@@ -118,8 +118,8 @@ def _residuals(t: np.ndarray, x: np.ndarray, y: np.ndarray, h: np.ndarray,
     n = t.size
     out = np.full(n, np.nan)
     wins = np.full(n, np.nan)
+    reach = 0.5 * window_s
     for i in range(n):
-        reach = 0.5 * window_s
         r = _residual_at(t, x, y, h, i, window_s, inlier_m, reach, min_frames, anchors)
         w = window_s
         if math.isnan(r):
@@ -160,13 +160,13 @@ def _residual_at(t: np.ndarray, x: np.ndarray, y: np.ndarray, h: np.ndarray, i: 
         if j != i:
             s[k] = math.sin(h[j])
             c[k] = math.cos(h[j])
+            dt[k] = t[j] - t[i]
             k += 1
     hh = math.atan2(np.median(s), np.median(c))
     ux, uy = math.cos(hh), math.sin(hh)
     k = 0
     for j in range(lo, hi):
         if j != i:
-            dt[k] = t[j] - t[i]
             al[k] = (x[j] - x[i]) * ux + (y[j] - y[i]) * uy
             k += 1
     na = min(anchors, m)
