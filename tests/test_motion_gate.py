@@ -19,7 +19,13 @@ from synthetic_head import pixels as _pixels
 from synthetic_head import render as _render
 
 from pipeline.vision.template import HeadFit, HeadTemplate
-from pipeline.vision.tracker import TrackOptions, _motion_gate, _predict_motion, _stretch_gate
+from pipeline.vision.tracker import (
+    TrackOptions,
+    _doubtful_reference,
+    _motion_gate,
+    _predict_motion,
+    _stretch_gate,
+)
 
 FPS = 30.0
 
@@ -64,7 +70,8 @@ def _gate(reference, fits):
     o = TrackOptions()
     span = max(2, int(round(o.fit_motion_span_s * FPS)))
     return _motion_gate(reference, fits, span, o.fit_motion_along_mm * 1e-3,
-                        o.fit_motion_lat_mm * 1e-3, math.radians(o.fit_motion_deg))
+                        o.fit_motion_lat_mm * 1e-3, math.radians(o.fit_motion_deg),
+                        tol_reference=o.fit_motion_reference_mm * 1e-3)
 
 
 def test_slid_fit_rejected_true_fit_accepted(template):
@@ -151,14 +158,23 @@ def test_stretch_gate_needs_both_sides_and_a_short_gap():
     assert _gate(ref, slid) == {} and _stretch(ref, slid) == {}
 
 
-def test_predict_motion_quadratic_and_sides():
+def test_predict_motion_quadratic_across_line_along():
     def p(k):
-        return 1.0 + 0.01 * k + 0.001 * k**2, 2.0 - 0.02 * k, 0.3 + 0.01 * k**2
+        return 1.0 + 0.01 * k + 0.001 * k**2, 2.0 - 0.02 * k + 0.0005 * k**2, 0.01 * k**2
 
     trusted = {k: p(k) for k in (3, 4, 7, 8)}
     got = _predict_motion(trusted, 5, 3)
     assert got is not None
-    assert np.allclose(got, p(5), atol=1e-9)
+    # heading: the quadratic through the four
+    assert got[2] == pytest.approx(p(5)[2], abs=1e-9)
+    # along that heading, the line between frames 4 and 7; across it, the quadratic
+    c, s = math.cos(got[2]), math.sin(got[2])
+    line = np.array(p(4)[:2]) + (np.array(p(7)[:2]) - np.array(p(4)[:2])) / 3
+    quad = np.array(p(5)[:2])
+    g = np.array(got[:2])
+    assert (g - line) @ (c, s) == pytest.approx(0.0, abs=1e-12)
+    assert (g - quad) @ (-s, c) == pytest.approx(0.0, abs=1e-12)
+    assert abs((quad - line) @ (c, s)) > 1e-4  # the two do differ along here
     # heading continuous across +-pi
     tw = {3: (0.0, 0.0, math.pi - 0.02), 4: (0.0, 0.0, math.pi - 0.01),
           6: (0.0, 0.0, -math.pi + 0.01), 7: (0.0, 0.0, -math.pi + 0.02)}
@@ -170,6 +186,24 @@ def test_predict_motion_quadratic_and_sides():
     assert _predict_motion(wide, 5, 4) is not None
     assert _predict_motion(wide, 5, 3) is None
     assert _predict_motion({k: p(k) for k in (1, 9)}, 5, 3) is None
+
+
+def test_predict_motion_along_does_not_overshoot_a_shared_bias():
+    """Next to a hotspot the nearest trusted fits share a bias along the axis (the
+    default set's JN3_w22_xi10 450 and 453: 2.7 and 2.5 mm behind the truth, 449 and 454
+    within 0.7 mm).  A quadratic through the four bends through the dip and predicts 451
+    further back than either neighbour (3.9 mm behind), so a good fit there (0.9 mm
+    behind) was refused; the line between the nearest two predicts within their range."""
+    v = 0.01  # m per frame, heading 0
+    bias = {2: -0.0007, 3: -0.0027, 6: -0.0025, 7: -0.0001}
+    trusted = {k: (v * k + b, 0.0, 0.0) for k, b in bias.items()}
+    got = _predict_motion(trusted, 4, 4)
+    assert got is not None
+    along_bias = got[0] - v * 4
+    assert -0.0027 <= along_bias <= -0.0025
+    js = np.array(sorted(bias), dtype=float)
+    quad = np.polyval(np.polyfit(js - 4, [bias[int(j)] for j in js], 2), 0.0)
+    assert quad < -0.0030  # what the quadratic alone would have predicted
 
 
 def test_transient_hotspot_on_the_nose_recovered_on_a_clip(tmp_path):
@@ -203,3 +237,36 @@ def test_transient_hotspot_on_the_nose_recovered_on_a_clip(tmp_path):
     off = track_video(video, tmp_path / "nose_hotspot.json",
                       options=TrackOptions(fit_motion_along_mm=0.0))  # fmt: skip
     assert all(off.tracks.quality[k] == "reflection" for k in hit)
+
+
+def _shifted(k: int, along: float) -> tuple[float, float, float]:
+    cx, cy, th = _path(k)
+    return cx + along * math.cos(th), cy + along * math.sin(th), th
+
+
+def test_a_reference_off_the_motion_vouches_for_nothing():
+    """The seed-3 tank's JN1_w20_xi70 405: a well-determined fit 17 mm behind the truth
+    was a reference; the line through it accepted a fit 11 mm behind (406).  A reference
+    that would not pass the along-axis gate against its own neighbours does not vouch."""
+    ref = {k: _path(k) for k in range(40) if k not in (20, 21, 22, 23, 24, 26, 27)}
+    ref.update({22: _path(22), 25: _shifted(25, -0.017), 28: _path(28)})
+    # 26 lies between 25 (off) and 28: a fit on the line through them would be accepted
+    w = 1 / 3
+    on_line = _fit_at(26, along=-0.017 * (1 - w))
+    assert _gate(ref, {26: on_line}) == {}
+    assert _doubtful_reference(ref, 26, 3, 0.005)
+    # the same neighbours, 25 right: a right fit is accepted; 25 off by 3 mm (within the
+    # reference tolerance) still vouches for a fit on the line through it
+    ref[25] = _path(25)
+    assert set(_gate(ref, {26: _fit_at(26)})) == {26}
+    ref[25] = _shifted(25, -0.003)
+    assert not _doubtful_reference(ref, 26, 3, 0.005)
+    assert set(_gate(ref, {26: _fit_at(26, along=-0.003 * (1 - w))})) == {26}
+
+
+def test_an_unjudged_reference_still_vouches():
+    # the nearest frame after has no trusted neighbour beyond it within reach: not judged
+    ref = {k: _path(k) for k in range(20)}
+    ref[22] = _path(22)
+    assert not _doubtful_reference(ref, 21, 3, 0.005)
+    assert set(_gate(ref, {21: _fit_at(21)})) == {21}

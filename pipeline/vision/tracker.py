@@ -289,7 +289,19 @@ class TrackOptions:
         the remaining fits had such a prediction: the 10 accepted (|along| <= 1.92,
         |across| <= 1.04 mm) are 0.5-3.3 mm off the truth (1.85 mm rms; the 3.3 mm one
         in a trial whose ok frames are 2.3 mm rms); rejected were 2.1-3.2 mm along (fits
-        2.7-3.7 mm off, one 0.9 mm) and one 1.5 mm across (3.3 mm off).
+        2.7-3.7 mm off, one 0.9 mm) and one 1.5 mm across (3.3 mm off).  (These figures
+        are for the quadratic prediction along the axis too; since the line, see
+        :func:`_predict_motion`, 96.9 % of the trusted frames of four folders pass the
+        along and across tolerances with their neighbours 1-3 frames away, 93.3 % of
+        those touched by glare; 96.4 and 91.9 % with the quadratic.)
+    fit_motion_reference_mm : ... and when neither of the two trusted frames that
+        prediction leans on (the nearest before, the nearest after) lies further than
+        this along its heading from the line between the other one and its own next
+        trusted neighbour (:func:`_doubtful_reference`).  Why: a fit taken as
+        well-determined can be off by centimetres (seed-3 tank JN1_w20_xi70 405, 17 mm)
+        and the line through it accepted fits 6-11 mm off.  Such a line spans twice the
+        gap, where trusted frames lie up to ~3.3 mm from it (99th percentile), so the
+        tolerance catches gross errors only; 5 mm, as ``fit_stretch_along_mm``.
     fit_motion_cover_min, fit_motion_fit_factor : ... and when that fit saw at least
         ``fit_motion_cover_min`` of the template's outline and its residual and standard
         deviations are within ``fit_motion_fit_factor`` times the well-determined fits'
@@ -405,6 +417,7 @@ class TrackOptions:
     fit_motion_along_mm: float = 2.0
     fit_motion_lat_mm: float = 1.2
     fit_motion_deg: float = 1.0
+    fit_motion_reference_mm: float = 5.0
     fit_motion_cover_min: float = 0.5
     fit_motion_fit_factor: float = 1.5
     fit_stretch_max_s: float = 0.5
@@ -1922,7 +1935,8 @@ def _recover_glare(tr: _Tracker, recs: dict[int, Measurement | None], slots: np.
         moved = _motion_gate(trusted, {i: f for i, f in clean.items()
                                        if f.cover >= opts.fit_motion_cover_min}, span,
                              opts.fit_motion_along_mm * 1e-3, opts.fit_motion_lat_mm * 1e-3,
-                             math.radians(opts.fit_motion_deg))  # fmt: skip
+                             math.radians(opts.fit_motion_deg),
+                             tol_reference=opts.fit_motion_reference_mm * 1e-3)  # fmt: skip
         stretched = _stretch_gate(trusted, {i: f for i, f in clean.items() if i not in moved
                                             and f.cover >= opts.fit_stretch_cover_min},
                                   min_gap=span, max_gap=int(opts.fit_stretch_max_s * tr.fps),
@@ -2043,8 +2057,8 @@ def _predict(trusted: dict[int, tuple[float, float, float]], keys: np.ndarray, i
 
 
 def _motion_gate(reference: dict[int, tuple[float, float, float]], fits: dict[int, HeadFit],
-                 span: int, tol_along: float, tol_lat: float, tol_rad: float
-                 ) -> dict[int, HeadFit]:  # fmt: skip
+                 span: int, tol_along: float, tol_lat: float, tol_rad: float, *,
+                 tol_reference: float) -> dict[int, HeadFit]:  # fmt: skip
     """The ``fits`` (window-centroid poses) that agree with the motion of their neighbours.
 
     Why: when the nose is hidden (a washed-out hotspot or a dark floor line next to it)
@@ -2055,7 +2069,9 @@ def _motion_gate(reference: dict[int, tuple[float, float, float]], fits: dict[in
     is accepted when its position along and across the predicted heading and its heading
     are within ``tol_along``, ``tol_lat``, ``tol_rad`` of :func:`_predict_motion` from the
     ``reference`` poses (trusted frames: unaffected ``ok`` frames, well-determined fits)
-    on *both* sides, the nearest two at most ``span`` frames apart.
+    on *both* sides, the nearest two at most ``span`` frames apart, neither of them
+    further than ``tol_reference`` from the motion of its own neighbours
+    (:func:`_doubtful_reference`).
     Accepted fits do not become references: neighbouring fits share their bias (two
     adjacent fits 2.7 and 3.0 mm behind the truth agreed with each other to 0.5 mm), so
     a chain would carry it into a long stretch.  The prediction only gates: the pose
@@ -2064,7 +2080,7 @@ def _motion_gate(reference: dict[int, tuple[float, float, float]], fits: dict[in
     out: dict[int, HeadFit] = {}
     for i in sorted(fits):
         p = _predict_motion(reference, i, span)
-        if p is None:
+        if p is None or _doubtful_reference(reference, i, span, tol_reference):
             continue
         f = fits[i]
         c, s = math.cos(p[2]), math.sin(p[2])
@@ -2119,13 +2135,58 @@ def _stretch_gate(reference: dict[int, tuple[float, float, float]],
     return out
 
 
+def _doubtful_reference(trusted: dict[int, tuple[float, float, float]], i: int, span: int,
+                        tol: float) -> bool:  # fmt: skip
+    """Whether a trusted frame that :func:`_predict_motion` leans on for frame ``i`` --
+    the nearest before or after -- itself disagrees with the motion: it lies more than
+    ``tol`` along its heading from the line between the nearest trusted frame on the
+    other side of ``i`` and its own next trusted neighbour beyond it (a frame without
+    such a neighbour is not judged).
+
+    Why: a fit taken as well-determined can still be off (seed-3 tank, JN1_w20_xi70 405:
+    17 mm behind the truth while 402 and 408 were within 0.6 mm), and a prediction
+    through it accepted fits 6-11 mm off (406, 407) and refused good ones (403, 404:
+    2.5 and 0.7 mm).  A reference is held to the test it is used for: one that would not
+    pass the along-axis gate against its neighbours does not vouch for another frame.
+    """
+    before = [j for j in range(i - 1, i - span - 3, -1) if j in trusted][:2]
+    after = [j for j in range(i + 1, i + span + 3) if j in trusted][:2]
+    if not before or not after:
+        return False
+    for j, far, near in ((before[0], before[1:], after[0]), (after[0], after[1:], before[0])):
+        if not far:
+            continue
+        k = far[0]
+        w = (j - k) / (near - k)
+        lx = trusted[k][0] + w * (trusted[near][0] - trusted[k][0])
+        ly = trusted[k][1] + w * (trusted[near][1] - trusted[k][1])
+        th = trusted[j][2]
+        if abs((trusted[j][0] - lx) * math.cos(th) + (trusted[j][1] - ly) * math.sin(th)) > tol:
+            return True
+    return False
+
+
 def _predict_motion(trusted: dict[int, tuple[float, float, float]], i: int, span: int
                     ) -> tuple[float, float, float] | None:  # fmt: skip
-    """Pose (cx, cy, theta) of frame ``i`` from the two nearest trusted frames on each
-    side (within ``span + 2`` frames of ``i``): a quadratic in time through them (least
-    squares; a line through two); None
-    unless there is one on each side and the nearest two are at most ``span`` frames
-    apart.  Two-sided only: extrapolated along-axis positions were off the truth by 2.0
+    """Pose (cx, cy, theta) of frame ``i`` from the trusted frames around it; None unless
+    there is one on each side (within ``span + 2`` frames of ``i``) and the nearest two
+    are at most ``span`` frames apart.
+
+    Heading and lateral position: a quadratic in time (least squares) through the two
+    nearest trusted frames on each side (a line through two).  Position along that
+    heading: the line between the nearest trusted frame before and the nearest after.
+    Why both: measured on the ``ok`` frames of the default and the seed-1, -2 and -3
+    folders (185021 cases, each frame predicted from the others across gaps of 1/1 to
+    3/1 frames before / after), the line predicts the along-axis position as well in
+    rms and better in the tail in every gap configuration: 99th percentiles 2.0-2.8 mm
+    against the quadratic's 2.2-3.0 mm, and 2.6-3.3 against 2.8-3.8 mm at frames
+    touched by glare, where more than 3.1 mm off were 0.84 % of the cases against
+    1.35 %.  A quadratic through two frames on each side bends through a dip that the
+    nearest two share (JN3_w22_xi10 450 and 453 2.7 and 2.5 mm behind the truth next to
+    a hotspot, 449 and 454 within 0.7 mm: 451 predicted 3.9 mm behind).  Across the
+    axis the quadratic follows the sway at the tail-beat frequency that a line misses
+    (rms 0.2-0.5 mm against 0.4-1.6 mm).
+    Two-sided only: extrapolated along-axis positions were off the truth by 2.0
     and 6.5 mm (rms, 99th percentile) one frame ahead, interpolated ones by 1.3 and
     3.4 mm with neighbours one frame away (10 default trials).
     """
@@ -2139,8 +2200,15 @@ def _predict_motion(trusted: dict[int, tuple[float, float, float]], i: int, span
     deg = 2 if js.size >= 3 else 1
     A = np.vander(js - i, deg + 1)
     coef = np.linalg.lstsq(A, P, rcond=None)[0]
-    cx, cy, th = coef[-1]
-    return float(cx), float(cy), float(th)
+    cx, cy, th = (float(v) for v in coef[-1])
+    # along the predicted heading, the line between the nearest frames on either side
+    b, a = before[0], after[0]
+    w = (i - b) / (a - b)
+    lx = trusted[b][0] + w * (trusted[a][0] - trusted[b][0])
+    ly = trusted[b][1] + w * (trusted[a][1] - trusted[b][1])
+    c, s = math.cos(th), math.sin(th)
+    d = (lx - cx) * c + (ly - cy) * s
+    return cx + d * c, cy + d * s, th
 
 
 def _refind_lost(tr: _Tracker, path: Path, recs: dict[int, Measurement | None],
