@@ -2135,6 +2135,15 @@ def _stretch_gate(reference: dict[int, tuple[float, float, float]],
     return out
 
 
+def _on_line(trusted: dict[int, tuple[float, float, float]], j0: int, j1: int, i: int
+             ) -> tuple[float, float]:  # fmt: skip
+    """Position (cx, cy) at frame ``i`` on the line in time through trusted frames ``j0``
+    and ``j1``."""
+    w = (i - j0) / (j1 - j0)
+    p, q = trusted[j0], trusted[j1]
+    return p[0] + w * (q[0] - p[0]), p[1] + w * (q[1] - p[1])
+
+
 def _doubtful_reference(trusted: dict[int, tuple[float, float, float]], i: int, span: int,
                         tol: float) -> bool:  # fmt: skip
     """Whether a trusted frame that :func:`_predict_motion` leans on for frame ``i`` --
@@ -2146,8 +2155,9 @@ def _doubtful_reference(trusted: dict[int, tuple[float, float, float]], i: int, 
     Why: a fit taken as well-determined can still be off (seed-3 tank, JN1_w20_xi70 405:
     17 mm behind the truth while 402 and 408 were within 0.6 mm), and a prediction
     through it accepted fits 6-11 mm off (406, 407) and refused good ones (403, 404:
-    2.5 and 0.7 mm).  A reference is held to the test it is used for: one that would not
-    pass the along-axis gate against its neighbours does not vouch for another frame.
+    2.5 and 0.7 mm).  A reference that far off the motion of its own neighbours does not
+    vouch for another frame; ``tol`` is wider than the gate's own tolerance (gross
+    errors only, see ``fit_motion_reference_mm``).
     """
     before = [j for j in range(i - 1, i - span - 3, -1) if j in trusted][:2]
     after = [j for j in range(i + 1, i + span + 3) if j in trusted][:2]
@@ -2156,10 +2166,7 @@ def _doubtful_reference(trusted: dict[int, tuple[float, float, float]], i: int, 
     for j, far, near in ((before[0], before[1:], after[0]), (after[0], after[1:], before[0])):
         if not far:
             continue
-        k = far[0]
-        w = (j - k) / (near - k)
-        lx = trusted[k][0] + w * (trusted[near][0] - trusted[k][0])
-        ly = trusted[k][1] + w * (trusted[near][1] - trusted[k][1])
+        lx, ly = _on_line(trusted, far[0], near, j)
         th = trusted[j][2]
         if abs((trusted[j][0] - lx) * math.cos(th) + (trusted[j][1] - ly) * math.sin(th)) > tol:
             return True
@@ -2202,10 +2209,7 @@ def _predict_motion(trusted: dict[int, tuple[float, float, float]], i: int, span
     coef = np.linalg.lstsq(A, P, rcond=None)[0]
     cx, cy, th = (float(v) for v in coef[-1])
     # along the predicted heading, the line between the nearest frames on either side
-    b, a = before[0], after[0]
-    w = (i - b) / (a - b)
-    lx = trusted[b][0] + w * (trusted[a][0] - trusted[b][0])
-    ly = trusted[b][1] + w * (trusted[a][1] - trusted[b][1])
+    lx, ly = _on_line(trusted, before[0], after[0], i)
     c, s = math.cos(th), math.sin(th)
     d = (lx - cx) * c + (ly - cy) * s
     return cx + d * c, cy + d * s, th
