@@ -2042,17 +2042,14 @@ def _predict(trusted: dict[int, tuple[float, float, float]], keys: np.ndarray, i
     if b is not None and a is not None:
         p, q = trusted[b], trusted[a]
         w = (i - b) / (a - b)
-        return (p[0] + w * (q[0] - p[0]), p[1] + w * (q[1] - p[1]),
+        return (*_on_line(trusted, b, a, i),
                 p[2] + w * math.remainder(q[2] - p[2], 2 * math.pi))  # fmt: skip
     for j, j2 in ((b, None if b is None else b - 1), (a, None if a is None else a + 1)):
         if j is None:
             continue
-        p = trusted[j]
         if j2 is not None and j2 in trusted:
-            q = trusted[j2]
-            f = (i - j) / (j - j2)
-            return p[0] + f * (p[0] - q[0]), p[1] + f * (p[1] - q[1]), p[2]
-        return p
+            return (*_on_line(trusted, j, j2, i), trusted[j][2])
+        return trusted[j]
     return None
 
 
@@ -2135,6 +2132,16 @@ def _stretch_gate(reference: dict[int, tuple[float, float, float]],
     return out
 
 
+def _nearest_trusted(trusted: dict[int, tuple[float, float, float]], i: int, span: int
+                     ) -> tuple[list[int], list[int]]:  # fmt: skip
+    """The (at most) two nearest trusted frames before and after frame ``i``, nearest
+    first, within ``span + 2`` frames of it: the frames :func:`_predict_motion` and
+    :func:`_doubtful_reference` look at."""
+    before = [j for j in range(i - 1, i - span - 3, -1) if j in trusted][:2]
+    after = [j for j in range(i + 1, i + span + 3) if j in trusted][:2]
+    return before, after
+
+
 def _on_line(trusted: dict[int, tuple[float, float, float]], j0: int, j1: int, i: int
              ) -> tuple[float, float]:  # fmt: skip
     """Position (cx, cy) at frame ``i`` on the line in time through trusted frames ``j0``
@@ -2159,8 +2166,7 @@ def _doubtful_reference(trusted: dict[int, tuple[float, float, float]], i: int, 
     vouch for another frame; ``tol`` is wider than the gate's own tolerance (gross
     errors only, see ``fit_motion_reference_mm``).
     """
-    before = [j for j in range(i - 1, i - span - 3, -1) if j in trusted][:2]
-    after = [j for j in range(i + 1, i + span + 3) if j in trusted][:2]
+    before, after = _nearest_trusted(trusted, i, span)
     if not before or not after:
         return False
     for j, far, near in ((before[0], before[1:], after[0]), (after[0], after[1:], before[0])):
@@ -2197,8 +2203,7 @@ def _predict_motion(trusted: dict[int, tuple[float, float, float]], i: int, span
     and 6.5 mm (rms, 99th percentile) one frame ahead, interpolated ones by 1.3 and
     3.4 mm with neighbours one frame away (10 default trials).
     """
-    before = [j for j in range(i - 1, i - span - 3, -1) if j in trusted][:2]
-    after = [j for j in range(i + 1, i + span + 3) if j in trusted][:2]
+    before, after = _nearest_trusted(trusted, i, span)
     if not before or not after or after[0] - before[0] > span:
         return None
     js = np.array(sorted(before + after), dtype=float)
