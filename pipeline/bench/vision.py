@@ -110,14 +110,15 @@ def score(videos: Path, results: Path) -> dict:
         return float(np.sqrt(np.nanmean(a**2)))
 
     allv = np.concatenate(errs["vx"] + errs["vy"])
+    span = np.concatenate(span_v)
     return {
         "position_rmse_m": rms(pos), "heading_rmse_deg": rms(head), "vx_rmse": rms(vx),
         "vy_rmse": rms(vy), "f_tail_abs_error_hz": float(np.mean(fer)),
         "lost_frames_fraction": lost / max(n_frames, 1), "n_trials": len(per_trial),
         "frames": n_frames, "quality_counts": flags,
         "measured_span": {
-            "vx_rmse": float(np.sqrt(np.nanmean(np.concatenate(span_v)[:, 0] ** 2))),
-            "vy_rmse": float(np.sqrt(np.nanmean(np.concatenate(span_v)[:, 1] ** 2))),
+            "vx_rmse": float(np.sqrt(np.nanmean(span[:, 0] ** 2))),
+            "vy_rmse": float(np.sqrt(np.nanmean(span[:, 1] ** 2))),
             "frames_after_last_measurement": int(after),
         },
         "per_trial": per_trial,
