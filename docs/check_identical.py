@@ -87,7 +87,7 @@ def compare(before: Path, after: Path) -> list[str]:
         if r.suffix == ".csv":
             la, lb = _csv_body(a), _csv_body(b)
             if la != lb:
-                n = next((i for i, (x, y) in enumerate(zip(la, lb)) if x != y),
+                n = next((i for i, (x, y) in enumerate(zip(la, lb, strict=False)) if x != y),
                          min(len(la), len(lb)))
                 problems.append(f"{r}: differs from data line {n} ({len(la)} vs {len(lb)} lines)")
         else:
