@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any, Literal, NamedTuple
 
 import numpy as np
+import pandas as pd
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from pipeline.io import PipelineError, atomic_write_json
@@ -54,6 +55,15 @@ VIDEO_SUFFIXES: tuple[str, ...] = (".mp4", ".avi", ".mkv")
 
 #: default tank floor size, metres (long side x, short side y).
 DEFAULT_TANK_SIZE_M: tuple[float, float] = (5.0, 4.0)
+
+#: documented ranges of the sidecar numbers (CONTRACT.md, "Ranges"): generous bounds
+#: that catch a typo or a wrong unit, never a real lab's value.
+MAX_OMEGA = 100.0  # rad/s (paper: 18...28)
+MAX_FPS = 1000.0  # frames per second
+MAX_KS_GMM_PER_DEG = 10000.0  # g*mm/deg (paper table 2: 100...300)
+MAX_SWIM_DEPTH_M = 2.0  # m below the corners' plane
+MAX_TANK_SIDE_M = 100.0  # m
+MAX_DIST_COEFF = 1000.0  # |k1|, |k2|, ... (OpenCV model)
 
 #: the trial the paper identifies on (JN1, omega = 28, xi = 70 deg); all others validate.
 IDENTIFICATION_TRIAL = {"joint": "JN1", "omega": 28.0, "xi_deg": 70.0}
@@ -100,7 +110,8 @@ class Calibration(_Closed):
     dist_coeffs: list[float] | None = Field(
         None, description="OpenCV order k1 k2 p1 p2 [k3 [k4 k5 k6 ...]]"
     )
-    swim_depth_m: float = Field(0.0, ge=0.0, description="tracked body below corner plane, m")
+    swim_depth_m: float = Field(0.0, ge=0.0, le=MAX_SWIM_DEPTH_M,
+                                description="tracked body below corner plane, m")
 
     @field_validator("tank_corners_px", "homography", "camera_matrix", "dist_coeffs", mode="before")
     @classmethod
@@ -144,6 +155,8 @@ class Calibration(_Closed):
             raise ValueError(
                 f"must hold 4, 5, 8, 12 or 14 numbers (k1 k2 p1 p2 k3 ...), got {len(v)}"
             )
+        if v is not None and max(abs(x) for x in v) > MAX_DIST_COEFF:
+            raise ValueError(f"each coefficient must lie within +-{MAX_DIST_COEFF:g}")
         return v
 
     @model_validator(mode="after")
@@ -160,11 +173,14 @@ class Sidecar(_Closed):
 
     trial_id: str = Field(min_length=1)
     joint: Literal["JN1", "JN2", "JN3", "JN4"]
-    ks_gmm_per_deg: float | None = Field(ge=0.0, description="one spring, g*mm/deg; None rigid")
-    omega: float = Field(gt=0.0, description="CPG intrinsic frequency as set on the robot")
-    xi_deg: float = Field(description="CPG phase difference, degrees")
+    ks_gmm_per_deg: float | None = Field(ge=0.0, le=MAX_KS_GMM_PER_DEG,
+                                         description="one spring, g*mm/deg; None rigid")
+    omega: float = Field(gt=0.0, le=MAX_OMEGA,
+                         description="CPG intrinsic frequency as set on the robot, rad/s")
+    xi_deg: float = Field(ge=-180.0, le=180.0, description="CPG phase difference, degrees")
     role: Literal["identification", "validation"] | None = None
-    fps: float | None = Field(None, gt=0.0, description="overrides the container's frame rate")
+    fps: float | None = Field(None, gt=0.0, le=MAX_FPS,
+                              description="overrides the container's frame rate")
     calibration: Calibration
     tank_size_m: list[float] = Field(default_factory=lambda: list(DEFAULT_TANK_SIZE_M))
 
@@ -176,8 +192,10 @@ class Sidecar(_Closed):
     @field_validator("tank_size_m")
     @classmethod
     def _tank_size(cls, v: list[float]) -> list[float]:
-        if len(v) != 2 or min(v) <= 0:
-            raise ValueError("must be [length, width] with two positive numbers")
+        if len(v) != 2 or min(v) <= 0 or max(v) > MAX_TANK_SIDE_M:
+            raise ValueError(
+                f"must be [length, width] with two numbers in (0, {MAX_TANK_SIDE_M:g}] m"
+            )
         return v
 
     @property
@@ -196,11 +214,16 @@ class Sidecar(_Closed):
 _FIX: dict[str, str] = {
     "trial_id": "set it to the video's file stem",
     "joint": 'use one of "JN1", "JN2", "JN3", "JN4" (paper table 2)',
-    "ks_gmm_per_deg": "give ONE torsion spring's constant in g*mm/deg, or null for rigid (JN4)",
-    "omega": "add the CPG omega set on the robot (paper: 18...28)",
-    "xi_deg": "add the CPG phase difference xi in degrees (paper: 10, 40, 70)",
+    "ks_gmm_per_deg": (
+        f"give ONE torsion spring's constant in g*mm/deg within 0...{MAX_KS_GMM_PER_DEG:g} "
+        "(paper table 2: JN1 100, JN2 200, JN3 300), or null for the rigid JN4"
+    ),
+    "omega": f"give the CPG omega set on the robot in rad/s within (0, {MAX_OMEGA:g}] "
+             "(paper: 18...28)",
+    "xi_deg": "give the CPG phase difference xi in degrees within -180...180 "
+              "(paper: 10, 40, 70)",
     "role": 'use "identification" or "validation", or leave the key out',
-    "fps": "give the frame rate as a positive number, or leave the key out",
+    "fps": f"give the frame rate within (0, {MAX_FPS:g}], or leave the key out",
     "calibration": (
         "add calibration.tank_corners_px (4 raw [u, v] pixels of the tank corners at the "
         "waterline, world order (0,0),(L,0),(L,W),(0,W)) or calibration.homography (3x3)"
@@ -211,9 +234,18 @@ _FIX: dict[str, str] = {
     ),
     "calibration.homography": "give a 3x3 list mapping undistorted pixels to world metres",
     "calibration.camera_matrix": "give the 3x3 intrinsics [[fx,0,cx],[0,fy,cy],[0,0,1]]",
-    "calibration.dist_coeffs": "give OpenCV distortion coefficients k1 k2 p1 p2 [k3]",
-    "calibration.swim_depth_m": "give the tracked body's depth below the corner plane in m (>= 0)",
-    "tank_size_m": "give [length, width] of the tank floor in metres, e.g. [5.0, 4.0]",
+    "calibration.dist_coeffs": (
+        f"give OpenCV distortion coefficients k1 k2 p1 p2 [k3], each within "
+        f"+-{MAX_DIST_COEFF:g}"
+    ),
+    "calibration.swim_depth_m": (
+        "give the tracked body's depth below the corner plane in m, within "
+        f"0...{MAX_SWIM_DEPTH_M:g}"
+    ),
+    "tank_size_m": (
+        f"give [length, width] of the tank floor in metres, each within (0, {MAX_TANK_SIDE_M:g}], "
+        "e.g. [5.0, 4.0]"
+    ),
 }
 
 _KEYS: set[str] = set(Sidecar.model_fields) | set(Calibration.model_fields)
@@ -327,6 +359,7 @@ def load_sidecar(path: str | os.PathLike, *, check_stem: bool = True) -> Sidecar
             f"{name}: key 'trial_id' is {sidecar.trial_id!r} but the file stem is {p.stem!r}; "
             f"set trial_id to {p.stem!r} or rename the files"
         )
+    check_sidecar(sidecar, name)
     return sidecar
 
 
@@ -355,6 +388,179 @@ def save_sidecar(sidecar: Sidecar, path: str | os.PathLike) -> Path:
             f"save it as {sidecar.trial_id}.json"
         )
     return atomic_write_json(p, sidecar_to_dict(sidecar))
+
+
+# --------------------------------------------------------------------------------------
+# Cross-key checks: joint and spring, handedness and aspect of the calibration
+# --------------------------------------------------------------------------------------
+
+#: the tank floor in the contract's world order (0,0), (L,0), (L,W), (0,W).
+def _world_rect(length: float, width: float) -> np.ndarray:
+    return np.array([[0, 0], [length, 0], [length, width], [0, width]], dtype=np.float64)
+
+
+def _ideal_corners(sidecar: Sidecar) -> np.ndarray:
+    """The tank corners in ideal pixels (lens distortion removed when a model is given).
+
+    From ``tank_corners_px`` when given, else the image of the tank rectangle under the
+    inverse of ``homography`` (which maps ideal pixels to world metres).
+    """
+    from pipeline.camera import apply_homography, undistort_pixels
+
+    cal = sidecar.calibration
+    if cal.tank_corners_px is not None:
+        c = np.asarray(cal.tank_corners_px, float)
+        if cal.camera_matrix is not None:
+            dist = None if cal.dist_coeffs is None else np.asarray(cal.dist_coeffs, float)
+            c = undistort_pixels(c, np.asarray(cal.camera_matrix, float), dist)
+        return c
+    h_inv = np.linalg.inv(np.asarray(cal.homography, float))
+    return apply_homography(h_inv, _world_rect(sidecar.tank_length_m, sidecar.tank_width_m))
+
+
+def _winding(c: np.ndarray) -> float:
+    """Signed area of a quadrilateral in image coordinates (u right, v down).
+
+    The contract's order seen from above (y to the left of x) gives a negative area:
+    counter-clockwise on the screen.  Whatever way the camera is turned about the
+    vertical, a view from above keeps this sign; a positive area is a mirrored world.
+    """
+    u, v = c[:, 0], c[:, 1]
+    return 0.5 * float(np.sum(u * np.roll(v, -1) - np.roll(u, -1) * v))
+
+
+def implied_aspect(sidecar: Sidecar) -> float:
+    """Length / width of the tank as the calibration's corners show it.
+
+    With ``camera_matrix`` this is exact under any perspective: the world -> image
+    homography ``G = s K [r1 r2 t]`` of the rectangle (L, W) scales its two columns
+    alike only when the corners really span L along (0,0)->(L,0); ``|K^-1 g1| /
+    |K^-1 g2|`` times L/W is the true aspect.  Without a camera model the mean lengths
+    of the opposite image sides stand in (exact for a camera looking straight down).
+    """
+    from pipeline.camera import homography_4pt
+
+    c = _ideal_corners(sidecar)
+    length, width = sidecar.tank_length_m, sidecar.tank_width_m
+    k = sidecar.calibration.camera_matrix
+    if k is not None:
+        g = np.linalg.solve(np.asarray(k, float),
+                            homography_4pt(_world_rect(length, width), c))
+        return float(np.linalg.norm(g[:, 0]) / np.linalg.norm(g[:, 1]) * length / width)
+    side = np.hypot(*(np.roll(c, -1, axis=0) - c).T)
+    return float((side[0] + side[2]) / (side[1] + side[3]))
+
+
+def _fmt_corners(c: np.ndarray) -> str:
+    return "[" + ", ".join(f"[{u:.1f}, {v:.1f}]" for u, v in c) + "]"
+
+
+def _calibration_problem(sidecar: Sidecar) -> tuple[str, str] | None:
+    """(key, problem; fix) of a mirrored or rotated calibration, or None."""
+    cal = sidecar.calibration
+    key = "calibration.tank_corners_px" if cal.tank_corners_px is not None \
+        else "calibration.homography"
+    c = _ideal_corners(sidecar)
+    if not np.all(np.isfinite(c)):
+        return key, "maps the tank outside the image plane; check the calibration"
+    length, width = sidecar.tank_length_m, sidecar.tank_width_m
+    if _winding(c) > 0:
+        if cal.tank_corners_px is None:
+            return key, (
+                "maps the image to a mirrored world (y to the right of x, seen from above); "
+                f"replace its second row by {width:g} x third row - second row (y -> W - y)"
+            )
+        raw = np.asarray(cal.tank_corners_px, float)
+        # the two relabelings that undo the mirror: origin at corner 1 keeps the first
+        # side as the long one, origin at corner 0 makes it the short one
+        fix = raw[[1, 0, 3, 2]]
+        if not math.isclose(length, width, rel_tol=1e-6):
+            trial = sidecar.model_copy(update={"calibration": cal.model_copy(
+                update={"tank_corners_px": fix.tolist()})})
+            aspect = implied_aspect(trial)
+            if abs(math.log(aspect * width / length)) > abs(math.log(length / width)):
+                fix = raw[[0, 3, 2, 1]]
+        return key, (
+            "runs clockwise on the screen, a mirrored world (y to the right of x, seen from "
+            f"above); list the corners counter-clockwise on the screen, e.g. {_fmt_corners(fix)} "
+            "(world (0,0),(L,0),(L,W),(0,W), y to the left of x)"
+        )
+    if cal.tank_corners_px is not None:
+        aspect = implied_aspect(sidecar)
+        given = length / width
+        # the midpoint between the given aspect and the swapped one (corners rotated by
+        # one), at least 20 % for a near-square tank
+        tol = max(abs(math.log(given)), math.log(1.2))
+        if abs(math.log(aspect / given)) > tol:
+            raw = np.asarray(cal.tank_corners_px, float)
+            return key, (
+                f"spans a tank of aspect {aspect:.2f} (side (0,0)->(L,0) over (L,0)->(L,W)) but "
+                f"tank_size_m {[length, width]} says {given:.2f}: the corners are rotated by one "
+                f"(L and W swapped); start the list one corner later, e.g. "
+                f"{_fmt_corners(raw[[1, 2, 3, 0]])}, or fix tank_size_m"
+                + ("" if cal.camera_matrix is not None else
+                   " (a view tilted more than ~35 deg from vertical needs camera_matrix)")
+            )
+    return None
+
+
+def check_sidecar(sidecar: Sidecar, path: str | os.PathLike) -> None:
+    """Checks across keys: the joint and its spring, the calibration's order and aspect.
+
+    Raises
+    ------
+    PipelineError
+        one line naming the file and the key: a spring joint (JN1-JN3) without
+        ``ks_gmm_per_deg``, the rigid JN4 with one, corners or a homography of a
+        mirrored world (clockwise on the screen), corners rotated by one against
+        ``tank_size_m``.
+    """
+    name = str(path)
+    rigid = sidecar.joint == "JN4"
+    if rigid and sidecar.ks_gmm_per_deg is not None:
+        raise PipelineError(
+            f"{name}: key 'ks_gmm_per_deg' is {sidecar.ks_gmm_per_deg:g} but joint JN4 is the "
+            "rigid build (paper table 2); set ks_gmm_per_deg to null, or fix the joint"
+        )
+    if not rigid and sidecar.ks_gmm_per_deg is None:
+        raise PipelineError(
+            f"{name}: key 'ks_gmm_per_deg' is null but joint {sidecar.joint} has a torsion "
+            "spring; give ONE spring's constant in g*mm/deg (paper table 2: JN1 100, JN2 200, "
+            "JN3 300), or set joint to JN4 for the rigid build"
+        )
+    problem = _calibration_problem(sidecar)
+    if problem is not None:
+        raise PipelineError(f"{name}: key '{problem[0]}' {problem[1]}")
+
+
+def check_tracks(frame: pd.DataFrame, path: str | os.PathLike) -> None:
+    """Check a tracks table: ``ok`` rows must hold a finite position.
+
+    A row flagged ``ok`` without ``x0``/``y0`` would enter the filter as a measurement
+    the tracker never made (or be dropped without a word): the flag and the numbers
+    contradict each other, so the file is refused.
+
+    Raises
+    ------
+    PipelineError
+        one line naming the file, how many rows and the first one.
+    """
+    need = {"t", "x0", "y0", "quality"}
+    missing = sorted(need - set(frame.columns))
+    if missing:
+        raise PipelineError(
+            f"{path}: tracks lack column(s) {', '.join(missing)} (contract columns: "
+            f"{', '.join(TRACK_COLUMNS)}); re-run the tracking stage"
+        )
+    ok = (frame["quality"] == QUALITY_OK).to_numpy()
+    xy = frame[["x0", "y0"]].to_numpy(dtype=float, na_value=np.nan)
+    bad = ok & ~np.isfinite(xy).all(axis=1)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise PipelineError(
+            f"{path}: {int(bad.sum())} row(s) flagged 'ok' without a finite x0, y0 (first: "
+            f"row {i}, t = {frame['t'].iloc[i]}); flag them 'lost' or re-run the tracking stage"
+        )
 
 
 # --------------------------------------------------------------------------------------

@@ -163,3 +163,133 @@ def test_columns():
     assert {"vx_std", "f_tail_std", "x0_std"} <= set(STATE_COLUMNS)
     assert TRUTH_COLUMNS[:7] == ["t", "x0", "y0", "theta0", "phi1", "phi2", "phi3"]
     assert set(QUALITY_FLAGS) == {"ok", "lost", "wall", "reflection"}
+
+
+# ---------------------------------------------------------------- ranges and cross-key checks
+@pytest.mark.parametrize(
+    ("edit", "key", "range_text"),
+    [
+        (lambda d: d.update(xi_deg=7000), "xi_deg", "-180...180"),
+        (lambda d: d.update(xi_deg=-181), "xi_deg", "-180...180"),
+        (lambda d: d.update(omega=280), "omega", "(0, 100]"),
+        (lambda d: d.update(fps=30000), "fps", "(0, 1000]"),
+        (lambda d: d.update(ks_gmm_per_deg=1e6), "ks_gmm_per_deg", "0...10000"),
+        (lambda d: d.update(ks_gmm_per_deg=-1), "ks_gmm_per_deg", "0...10000"),
+        (lambda d: d.update(tank_size_m=[500.0, 4.0]), "tank_size_m", "(0, 100]"),
+        (lambda d: d["calibration"].update(swim_depth_m=20.0), "calibration.swim_depth_m",
+         "0...2"),
+        (lambda d: d["calibration"].update(dist_coeffs=[1e5, 0, 0, 0, 0]),
+         "calibration.dist_coeffs", "1000"),
+    ],
+)
+def test_number_out_of_range_names_the_range(tmp_path, good, edit, key, range_text):
+    edit(good)
+    path = _write(tmp_path, good)
+    with pytest.raises(PipelineError) as exc:
+        load_sidecar(path)
+    msg = str(exc.value)
+    assert "\n" not in msg and str(path) in msg and f"'{key}'" in msg
+    assert range_text in msg, msg
+
+
+@pytest.mark.parametrize(("joint", "ks", "words"), [
+    ("JN1", None, "has a torsion spring"),
+    ("JN3", None, "has a torsion spring"),
+    ("JN4", 100.0, "rigid build"),
+    ("JN4", 0.0, "rigid build"),
+])
+def test_joint_and_spring_must_agree(tmp_path, good, joint, ks, words):
+    good.update(joint=joint, ks_gmm_per_deg=ks)
+    path = _write(tmp_path, good)
+    with pytest.raises(PipelineError, match=words) as exc:
+        load_sidecar(path)
+    assert str(path) in str(exc.value) and "'ks_gmm_per_deg'" in str(exc.value)
+
+
+def _ordered(good, order, *, camera_model=True):
+    cal = good["calibration"]
+    c = [cal["tank_corners_px"][i] for i in order]
+    good["calibration"] = ({**cal, "tank_corners_px": c} if camera_model
+                           else {"tank_corners_px": c})
+    return c
+
+
+@pytest.mark.parametrize("camera_model", [True, False])
+@pytest.mark.parametrize("order", [[3, 2, 1, 0], [0, 3, 2, 1], [1, 0, 3, 2]])
+def test_mirrored_corner_order_refused_with_a_fix(tmp_path, good, order, camera_model):
+    """Corners clockwise on the screen are a mirrored world: refused; the fix loads."""
+    _ordered(good, order, camera_model=camera_model)
+    path = _write(tmp_path, good)
+    with pytest.raises(PipelineError, match="mirrored world") as exc:
+        load_sidecar(path)
+    msg = str(exc.value)
+    assert "\n" not in msg and str(path) in msg and "'calibration.tank_corners_px'" in msg
+    fixed = json.loads(msg.split("e.g. ", 1)[1].split(" (world", 1)[0])
+    good["calibration"]["tank_corners_px"] = fixed
+    load_sidecar(_write(tmp_path, good))  # the suggested order passes every check
+
+
+@pytest.mark.parametrize("camera_model", [True, False])
+@pytest.mark.parametrize("order", [[1, 2, 3, 0], [3, 0, 1, 2]])
+def test_corners_rotated_by_one_refused(tmp_path, good, order, camera_model):
+    """L and W swapped (corners rotated by one) contradict tank_size_m: refused."""
+    _ordered(good, order, camera_model=camera_model)
+    path = _write(tmp_path, good)
+    with pytest.raises(PipelineError, match="rotated by one") as exc:
+        load_sidecar(path)
+    assert "tank_size_m [5.0, 4.0]" in str(exc.value) and "\n" not in str(exc.value)
+    # the same corners with the tank size swapped describe a consistent 4 x 5 tank
+    good["tank_size_m"] = [4.0, 5.0]
+    load_sidecar(_write(tmp_path, good))
+
+
+def test_mirrored_homography_refused(tmp_path, good):
+    side = Sidecar.model_validate(good)
+    from pipeline.camera import CameraModel
+
+    h = CameraModel.from_sidecar(side).H
+    good["calibration"] = {"homography": h.tolist(), "camera_matrix":
+                           good["calibration"]["camera_matrix"]}
+    load_sidecar(_write(tmp_path, good))
+    mirrored = h.copy()
+    mirrored[1] = -mirrored[1]
+    good["calibration"]["homography"] = mirrored.tolist()
+    with pytest.raises(PipelineError, match=r"'calibration\.homography' maps the image to a "
+                                            r"mirrored world"):
+        load_sidecar(_write(tmp_path, good))
+
+
+@pytest.mark.parametrize("seed", range(0, 40, 3))
+@pytest.mark.parametrize("size", [(1280, 1024), (640, 512), (320, 256)])
+def test_every_lab_camera_of_the_virtual_tank_passes(tmp_path, good, seed, size):
+    """The jittered cameras of the virtual tank (perspective, tilt, lens) all load."""
+    good["calibration"] = PinholeCamera.default(*size, seed=seed).to_sidecar_calibration()
+    load_sidecar(_write(tmp_path, good))
+    good["calibration"] = {"tank_corners_px": good["calibration"]["tank_corners_px"]}
+    load_sidecar(_write(tmp_path, good))
+
+
+@pytest.mark.parametrize("tilt", [(25.0, 0.0), (0.0, 25.0)])
+def test_tilted_view_without_camera_model_passes(tmp_path, good, tilt):
+    """Perspective of a camera 25 deg off vertical does not pass for swapped sides."""
+    cam = PinholeCamera.default(1280, 1024, tilt_deg=tilt, focal_px=600, camera_height_m=6)
+    good["calibration"] = {"tank_corners_px": cam.tank_corners_px().tolist()}
+    load_sidecar(_write(tmp_path, good))
+
+
+def test_check_tracks_refuses_ok_rows_without_position(tmp_path):
+    import numpy as np
+    import pandas as pd
+
+    from pipeline.contract import check_tracks
+
+    df = pd.DataFrame({"t": np.arange(5) / 30, "x0": [1.0, np.nan, 1.2, 1.3, np.nan],
+                       "y0": 2.0, "theta0": 0.0, "xt": np.nan, "yt": np.nan,
+                       "quality": ["ok", "ok", "ok", "ok", "lost"]})
+    with pytest.raises(PipelineError, match=r"tr\.csv: 1 row\(s\) flagged 'ok' without a "
+                                            r"finite x0, y0 \(first: row 1"):
+        check_tracks(df, tmp_path / "tr.csv")
+    df.loc[1, "quality"] = "lost"
+    check_tracks(df, tmp_path / "tr.csv")  # lost rows may lack a position; xt, yt may
+    with pytest.raises(PipelineError, match="lack column"):
+        check_tracks(df.drop(columns="quality"), tmp_path / "tr.csv")

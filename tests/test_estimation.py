@@ -324,7 +324,7 @@ def _sidecar(trial_id: str, omega: float) -> dict:
         "ks_gmm_per_deg": 100.0,
         "omega": omega,
         "xi_deg": 70.0,
-        "calibration": {"tank_corners_px": [[10, 10], [1010, 10], [1010, 810], [10, 810]]},
+        "calibration": {"tank_corners_px": [[10, 810], [1010, 810], [1010, 10], [10, 10]]},
     }
 
 
