@@ -15,6 +15,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from pipeline.contract import STATE_COLUMNS
 from pipeline.estimation import (
     estimate_tail_beat,
     estimate_trial,
@@ -25,7 +26,6 @@ from pipeline.estimation import (
     validate_tracks,
 )
 from pipeline.estimation import position_filter as pf
-from pipeline.estimation.core import STATE_COLUMNS
 from pipeline.io import PipelineError, read_csv
 
 NOISE = 1e-3
@@ -237,15 +237,6 @@ def test_harmonic_selection_reports_tests(result):
     assert result.position.noise.n_harm == 3 - sum(not t["added"] for t in tests)
     assert all(t["threshold"] == pf.HARMONIC_F_THRESHOLD for t in tests)
     assert result.summary["position"]["model"].startswith("ca+harmonic(f,2f")
-
-
-def test_columns_match_contract_module():
-    contract = pytest.importorskip("pipeline.contract")
-    from pipeline.estimation import core
-
-    assert list(core.STATE_COLUMNS) == list(contract.STATE_COLUMNS)
-    assert list(core.TRACK_COLUMNS) == list(contract.TRACK_COLUMNS)
-    assert tuple(core.QUALITY_VALUES) == tuple(contract.QUALITY_FLAGS)
 
 
 def test_cost_invariants(trial, monkeypatch):

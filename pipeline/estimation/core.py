@@ -32,6 +32,7 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 import pandas as pd
 
+from pipeline.contract import QUALITY_FLAGS, TRACK_COLUMNS
 from pipeline.estimation._threads import limit_blas_threads
 from pipeline.estimation.position_filter import (
     PositionEstimate,
@@ -49,10 +50,6 @@ from pipeline.io import PipelineError
 if TYPE_CHECKING:  # pragma: no cover
     from matplotlib.figure import Figure
 
-#: Columns the tracks table must have (contract).
-TRACK_COLUMNS = ("t", "x0", "y0", "theta0", "xt", "yt", "quality")
-#: Quality flags the tracking stage may write (contract).
-QUALITY_VALUES = ("ok", "lost", "wall", "reflection")
 #: Frames this close (s) to a ``reflection`` frame are predict-only too (see
 #: :func:`_near_reflection`); measured on the virtual tank's 48 trials: 0.17 s (5
 #: frames at 30 fps) lowers the vx RMSE from 0.011 to 0.0095 m/s (vy unchanged).
@@ -61,12 +58,7 @@ REFLECTION_GUARD_S = 0.17
 MIN_OK_FRAMES = 10
 MIN_OK_FRACTION = 0.2
 
-#: Output columns required by the contract, in order.
-STATE_COLUMNS = (
-    "t", "x0", "y0", "vx", "vy", "f_tail",
-    "x0_std", "y0_std", "vx_std", "vy_std", "f_tail_std",
-)
-#: Extra output columns.
+#: Output columns after the contract's :data:`~pipeline.contract.STATE_COLUMNS`.
 EXTRA_COLUMNS = (
     "ax", "ay", "ax_std", "ay_std", "theta0", "quality", "lost", "rejected", "nis",
     "f_tail_flag",
@@ -236,16 +228,16 @@ def validate_tracks(
         row = int(np.flatnonzero(q.isna().to_numpy())[0])
         raise PipelineError(
             f"{source}: column quality is empty (data row {row + 1}); expected one of "
-            f"{', '.join(QUALITY_VALUES)}; fix: {fix_track}"
+            f"{', '.join(QUALITY_FLAGS)}; fix: {fix_track}"
         )
     q = q.astype(str)
-    if not q.isin(QUALITY_VALUES).all():
+    if not q.isin(QUALITY_FLAGS).all():
         q = q.str.strip()
-    unknown = sorted(set(q.unique()) - set(QUALITY_VALUES))
+    unknown = sorted(set(q.unique()) - set(QUALITY_FLAGS))
     if unknown:
         raise PipelineError(
             f"{source}: unknown quality flag(s) {unknown}; expected one of "
-            f"{', '.join(QUALITY_VALUES)}; fix: {fix_track}"
+            f"{', '.join(QUALITY_FLAGS)}; fix: {fix_track}"
         )
     df["quality"] = q
     n = len(df)
