@@ -66,7 +66,7 @@ SRC_EST     := $(wildcard pipeline/estimation/*.py) $(SRC_COMMON)
 SRC_MODEL   := $(wildcard pipeline/model/*.py)
 SRC_IDENT   := $(wildcard pipeline/identification/*.py) $(SRC_MODEL) $(SRC_COMMON)
 SRC_REPORT  := $(wildcard pipeline/report/*.py) $(SRC_IDENT)
-SRC_GAP     := $(wildcard pipeline/gap/*.py) pipeline/synth/effects.py \
+SRC_GAP     := $(wildcard pipeline/gap/*.py) \
                pipeline/synth/measurement.py pipeline/cache.py $(SRC_IDENT)
 # identification trials: sidecar role, else JN1 omega=28 xi=70 (asked once per make run)
 IDENT_IDS    = $(shell $(PY) -m pipeline roles $(VIDEOS) 2>/dev/null)

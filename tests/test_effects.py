@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from pipeline.camera import PinholeCamera
+from pipeline.model.effects import EFFECTS, CameraDistortion, make_effect
 from pipeline.model.simulate import simulate
-from pipeline.synth.effects import EFFECTS, CameraDistortion, make_effect
 
 CONTRACT_NAMES = {"servo_lag", "joint_damping", "reynolds_drag", "reactive_thrust",
                   "wave_disturbance", "current_drift", "camera_distortion"}

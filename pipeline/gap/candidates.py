@@ -5,7 +5,7 @@ per trial, its in-sample residual (for the BIC) and its *held-out* residual (for
 ranking):
 
 * :class:`PhysicsCandidate` -- the base model (``effect=None``: the null candidate) or
-  the base model plus one contract effect from :mod:`pipeline.synth.effects`, its size
+  the base model plus one contract effect from :mod:`pipeline.model.effects`, its size
   fitted with the identifiable base coefficients and the per-trial frequency nuisance
   (:mod:`pipeline.gap.core`).  Held out: leave one trial (= one regime: build x xi)
   out, by the linearised refit :func:`pipeline.gap.core.loo_parameters`, then simulated.
@@ -830,10 +830,10 @@ def describe(candidate: Any) -> dict[str, Any]:
         out["coefficients"] = candidate.coefficients_
         out["refit"] = list(candidate.refit)
         if candidate.effect is not None:
-            from pipeline.synth.effects import make_effect
+            from pipeline.model.effects import make_effect
 
             if candidate.effect == "camera_distortion":
-                from pipeline.synth.effects import CameraDistortion
+                from pipeline.model.effects import CameraDistortion
 
                 ref = CameraDistortion.reference
                 out["physical"] = {k: candidate.size_ * v for k, v in ref.items()}

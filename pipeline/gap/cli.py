@@ -126,8 +126,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         key = content_key(
             [_experiment_content(e) for e in exps], coefs, ident, args.exclude_effect,
             args.max_nfev, args.max_trials, freq_prior, params,
-            source_digest("pipeline.gap", "pipeline.model", "pipeline.identification",
-                          "pipeline.synth.effects"))
+            source_digest("pipeline.gap", "pipeline.model", "pipeline.identification"))
         d = cache.get_or_compute(key, lambda: diagnose(
             exps, coefs, base_identifiable=ident, exclude=args.exclude_effect,
             workers=args.workers, scheduler=args.scheduler, max_nfev=args.max_nfev,

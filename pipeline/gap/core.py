@@ -37,8 +37,8 @@ from scipy.optimize import least_squares, lsq_linear
 
 from pipeline.identification.experiment import Experiment
 from pipeline.identification.greybox import simulate_experiment
+from pipeline.model.effects import make_effect
 from pipeline.model.params import HYDRO_NAMES, FishParams
-from pipeline.synth.effects import make_effect
 
 #: signals the diagnosis fits and scores
 SIGNALS = ("vx", "vy")
@@ -112,7 +112,7 @@ def _observe_camera(exp: Experiment, out: dict[str, np.ndarray], size: float) ->
     # 30 fps, which would make size -> 0 differ from the base model.
     if size == 0.0:
         return
-    from pipeline.synth.effects import CameraDistortion
+    from pipeline.model.effects import CameraDistortion
 
     ref = CameraDistortion.reference
     shift = size * np.array([ref["delta_k1"], ref["delta_k2"]])

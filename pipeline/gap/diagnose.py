@@ -51,8 +51,8 @@ from pipeline.gap.candidates import (
 from pipeline.gap.core import DEFAULT_FREQ_REL_STD, SIGNALS, camera_applicable
 from pipeline.identification.experiment import Experiment
 from pipeline.identification.greybox import simulate_experiment
+from pipeline.model.effects import EFFECTS
 from pipeline.model.params import HYDRO_NAMES, FishParams
-from pipeline.synth.effects import EFFECTS
 
 log = logging.getLogger(__name__)
 

@@ -1,10 +1,18 @@
-"""Unmodelled effects of the virtual tank, each a model extension (``pipeline.model`` hooks).
+"""Effects the base model lacks, each a model extension (``pipeline.model.extensions`` hooks).
 
-Registered under the contract's names.  Every effect has physical parameters and a
-``size`` knob that scales them from a reference value: ``size = 0`` reproduces the base
-model exactly (each kernel then adds exactly nothing), ``size = 1`` changes Vx or Vy by
-roughly 0.01 m/s RMS, i.e. a few times the vision measurement noise floor.  The gap
-diagnosis reuses these classes as its candidate library, fitting their parameters.
+They are physics shared by the virtual tank (``pipeline.synth`` injects them) and the gap
+diagnosis (``pipeline.gap`` fits them), registered under the contract's names in
+:data:`EFFECTS`.  Every effect has physical parameters and a ``size`` knob that scales
+them from a reference value: ``size = 0`` reproduces the base model exactly (each kernel
+then adds exactly nothing), ``size = 1`` changes Vx or Vy by roughly 0.01 m/s RMS, a few
+times the vision measurement noise floor.
+
+Each class carries its metadata: ``side`` (``"model"``: it changes the dynamics;
+``"measurement"``: it changes what the camera sees), ``size_bounds`` and ``size_scan``
+(the range a fit may give the size and the coarse start scan), ``min_simulated_size``
+(below it a fit interpolates towards size 0), :meth:`Effect.applicable` (when a trial
+can test it) and ``description``.  A new effect is one class here, decorated with
+:func:`register_effect`.
 
 =====================  ==========================================================
 name                   physics
@@ -22,6 +30,7 @@ name                   physics
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -161,13 +170,29 @@ def _drag_constants(context: SimulationContext) -> tuple[np.ndarray, np.ndarray]
 # ------------------------------------------------------------------ effects
 
 
+#: fitted range of an effect's size unless it says otherwise (its reference is size 1)
+DEFAULT_SIZE_BOUNDS = (0.0, 24.0)
+#: sizes scanned for the start of a size fit unless the effect says otherwise
+DEFAULT_SIZE_SCAN = (0.3, 1.0, 2.0, 4.0, 8.0, 16.0)
+
+
 @dataclass
 class Effect(ModelExtension):
-    """An unmodelled effect: reference parameters scaled by ``size``."""
+    """An unmodelled effect: reference parameters scaled by ``size``, and its metadata."""
 
     #: parameter values at size 1 (subclasses); size scales the ``scaled`` ones
     reference: ClassVar[dict[str, float]] = {}
     scaled: ClassVar[tuple[str, ...]] = ()
+    #: "model" (changes the dynamics) or "measurement" (changes what the camera sees)
+    side: ClassVar[str] = "model"
+    #: range a fit may give the size
+    size_bounds: ClassVar[tuple[float, float]] = DEFAULT_SIZE_BOUNDS
+    #: sizes a fit scans for its start (a few Gauss-Newton steps do not reach a large one)
+    size_scan: ClassVar[tuple[float, ...]] = DEFAULT_SIZE_SCAN
+    #: sizes in (0, this) are not simulated but interpolated from 0 and this (stiff there)
+    min_simulated_size: ClassVar[float] = 0.0
+    #: one line: what the effect is, physically
+    description: ClassVar[str] = ""
 
     params: dict[str, float] = field(default_factory=dict)
     size: float = 1.0
@@ -179,6 +204,11 @@ class Effect(ModelExtension):
                              f"known: {sorted(self.reference)}")
         if not (math.isfinite(self.size) and self.size >= 0):
             raise ValueError(f"{self.name}: size={self.size} must be >= 0")
+
+    @classmethod
+    def applicable(cls, calibration: Mapping[str, Any]) -> str | None:
+        """Why a trial with this sidecar calibration cannot test the effect (None: it can)."""
+        return None
 
     @property
     def values(self) -> dict[str, float]:
@@ -195,23 +225,38 @@ class Effect(ModelExtension):
         return {"size": self.size, **self.values}
 
 
+#: contract name -> effect class, in registration order
+EFFECTS: dict[str, type[Effect]] = {}
+
+
+def register_effect(cls: type[Effect]) -> type[Effect]:
+    """Class decorator: register an effect under its ``name`` (the dataclass default)."""
+    EFFECTS[cls.__dataclass_fields__["name"].default] = cls
+    return cls
+
+
+@register_effect
 @dataclass
 class ServoLag(Effect):
     name: str = "servo_lag"
     n_states: int = 2
     reference: ClassVar = {"tau_s": 0.03}
     scaled: ClassVar = ("tau_s",)
+    min_simulated_size: ClassVar = 0.2
+    description: ClassVar = "J1, J2 follow the CPG command through a first-order lag tau_s"
     drive_kernel = _servo_lag_drive
 
     def pack(self, context):
         return np.array([self.values["tau_s"]])
 
 
+@register_effect
 @dataclass
 class JointDamping(Effect):
     name: str = "joint_damping"
     reference: ClassVar = {"c_viscous": 8e-4, "c_coulomb": 3e-4, "epsilon": 0.05}
     scaled: ClassVar = ("c_viscous", "c_coulomb")
+    description: ClassVar = "viscous and Coulomb friction on the passive joint J3"
     force_kernel = _joint_damping_force
 
     def pack(self, context):
@@ -219,11 +264,14 @@ class JointDamping(Effect):
         return np.array([v["c_viscous"], v["c_coulomb"], v["epsilon"]])
 
 
+@register_effect
 @dataclass
 class ReynoldsDrag(Effect):
     name: str = "reynolds_drag"
     reference: ClassVar = {"alpha": 0.06, "v_ref": 0.3, "v_min": 0.02}
     scaled: ClassVar = ("alpha",)
+    description: ClassVar = ("drag coefficients scale as (|v| / v_ref)^-alpha (Reynolds-number "
+                              "dependence)")
     force_kernel = _reynolds_force
 
     def pack(self, context):
@@ -232,11 +280,13 @@ class ReynoldsDrag(Effect):
         return np.concatenate([[v["alpha"], v["v_ref"], v["v_min"]], kx, ky])
 
 
+@register_effect
 @dataclass
 class ReactiveThrust(Effect):
     name: str = "reactive_thrust"
     reference: ClassVar = {"c_thrust": 0.03}
     scaled: ClassVar = ("c_thrust",)
+    description: ClassVar = "Lighthill-type reactive thrust 1/2 C_T rho S_fin w^2 on the caudal fin"
     force_kernel = _reactive_force
 
     def pack(self, context):
@@ -244,12 +294,15 @@ class ReactiveThrust(Effect):
         return np.array([0.5 * context.fluid_density * area * self.values["c_thrust"]])
 
 
+@register_effect
 @dataclass
 class WaveDisturbance(Effect):
     name: str = "wave_disturbance"
     reference: ClassVar = {"torque_joint": 6e-3, "torque_yaw": 9e-3, "wall_length": 0.6,
                            "f_low": 0.4, "f_high": 1.2, "n_waves": 4}
     scaled: ClassVar = ("torque_joint", "torque_yaw")
+    description: ClassVar = ("wall-reflected waves: random-phase torques on J3 and the yaw, "
+                              "stronger near walls")
     force_kernel = _wave_force
     tank_size: tuple[float, float] = (5.0, 4.0)
 
@@ -263,11 +316,14 @@ class WaveDisturbance(Effect):
                                 v["wall_length"], n], freqs, ph])
 
 
+@register_effect
 @dataclass
 class CurrentDrift(Effect):
     name: str = "current_drift"
     reference: ClassVar = {"u_x": 0.0, "u_y": 0.004, "gyre": 0.008}
     scaled: ClassVar = ("u_x", "u_y", "gyre")
+    description: ClassVar = ("slow gyre-plus-drift water current: drag acts on the velocity "
+                              "relative to it")
     force_kernel = _current_force
     tank_size: tuple[float, float] = (5.0, 4.0)
 
@@ -277,6 +333,7 @@ class CurrentDrift(Effect):
         return np.concatenate([[v["u_x"], v["u_y"], v["gyre"], *self.tank_size], kx, ky])
 
 
+@register_effect
 @dataclass
 class CameraDistortion(Effect):
     """Measurement-side: the sidecar's k1, k2 differ from the true lens by delta_k1, k2.
@@ -290,7 +347,18 @@ class CameraDistortion(Effect):
     name: str = "camera_distortion"
     reference: ClassVar = {"delta_k1": 0.04, "delta_k2": -0.01}
     scaled: ClassVar = ("delta_k1", "delta_k2")
+    side: ClassVar = "measurement"
+    size_bounds: ClassVar = (-24.0, 24.0)
+    size_scan: ClassVar = (-4.0, -1.0, 0.5, 2.0, 6.0, 16.0)
+    description: ClassVar = "the sidecar's lens distortion (k1, k2) differs from the true camera's"
     cameras: tuple | None = None
+
+    @classmethod
+    def applicable(cls, calibration: Mapping[str, Any]) -> str | None:
+        """A lens error is testable only where the sidecar gives a lens (camera matrix)."""
+        if calibration.get("camera_matrix") is None:
+            return "no camera_matrix in the sidecars: lens error untestable"
+        return None
 
     def observe(self, frame):
         if self.cameras is None or self.size == 0:
@@ -305,15 +373,6 @@ class CameraDistortion(Effect):
                 uv = project(xy)
                 out[[xc, yc]] = assumed.pixel_to_world(uv)
         return out
-
-
-EFFECTS: dict[str, type[Effect]] = {
-    cls.name: cls
-    for cls in (ServoLag, JointDamping, ReynoldsDrag, ReactiveThrust, WaveDisturbance,
-                CurrentDrift, CameraDistortion)
-}
-# dataclass fields hold the default name; read it from an instance-free default
-EFFECTS = {cls.__dataclass_fields__["name"].default: cls for cls in EFFECTS.values()}
 
 
 def make_effect(name: str, size: float = 1.0, **params: float) -> Effect:

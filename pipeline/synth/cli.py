@@ -7,7 +7,7 @@ import sys
 import time
 from collections.abc import Sequence
 
-from pipeline.synth.effects import EFFECTS
+from pipeline.model.effects import EFFECTS
 from pipeline.synth.generate import HARD, RenderSettings, folder_has_videos, make_folder
 from pipeline.synth.trials import DEFAULT_XIS, EffectSpec, default_trials, quick_trials
 

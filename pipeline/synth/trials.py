@@ -16,9 +16,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
+from pipeline.model.effects import Effect, make_effect
 from pipeline.model.params import FishParams
 from pipeline.model.simulate import simulate
-from pipeline.synth.effects import Effect, make_effect
 
 DEFAULT_OMEGAS = (18, 20, 22, 24, 26, 28)
 DEFAULT_JOINTS = ("JN1", "JN2", "JN3", "JN4")
