@@ -7,14 +7,16 @@ leaves a partial file behind (the guide's "no partial output" rule).
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
 import subprocess
+import sys
 import tempfile
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import pandas as pd
 
@@ -43,18 +45,36 @@ def _tmp_in(path: Path) -> tuple[int, str]:
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
-    """Write ``data`` to ``path`` atomically (temporary file + ``os.replace``)."""
+    """Write ``data`` to ``path`` atomically (temporary file + ``os.replace``).
+
+    Raises
+    ------
+    OSError
+        with ``filename`` set to ``path`` (not the temporary file), so the one-line
+        message of :func:`run_main` names the file the user asked for.
+    """
     path = Path(path)
-    fd, tmp = _tmp_in(path)
+    try:
+        fd, tmp = _tmp_in(path)
+    except OSError as exc:
+        raise _naming(exc, path) from None
     try:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(exc, OSError):
+            raise _naming(exc, path) from None
         raise
     return path
+
+
+def _naming(exc: OSError, path: Path) -> OSError:
+    # a failed write() carries no file name; the temporary file's name means nothing
+    # to the user: name the destination
+    return type(exc)(exc.errno, exc.strerror or str(exc), str(path))
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
@@ -137,3 +157,52 @@ def provenance(inputs: Iterable[str | os.PathLike] = (), **parameters: Any) -> d
         "inputs": {str(p): file_sha256(p) for p in inputs if Path(p).is_file()},
         "parameters": parameters,
     }
+
+
+# --------------------------------------------------------------------------------------
+# Command-line entry: input and environment errors as one line
+# --------------------------------------------------------------------------------------
+
+#: errno values of "the disk is full" (EFBIG: a file-size limit such as RLIMIT_FSIZE).
+_FULL = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG}
+#: errno values of "this place cannot be written".
+_READ_ONLY = {errno.EROFS, errno.EACCES, errno.EPERM}
+
+
+def os_error_line(exc: OSError) -> str:
+    """One line for an environment error: the file, what happened, what to do."""
+    name = exc.filename if exc.filename is not None else "(file unknown)"
+    what = exc.strerror or str(exc)
+    if exc.errno in _FULL:
+        return (f"{name}: cannot write, disk full ({what}); free space on that disk or "
+                "pass RESULTS=<dir> on another one, then rerun")
+    if exc.errno in _READ_ONLY:
+        return (f"{name}: cannot write ({what}); make the folder writable or pass "
+                "RESULTS=<dir> (a writable folder), then rerun")
+    if exc.errno == errno.ENOENT:
+        return f"{name}: not found ({what}); check the path"
+    return f"{name}: {what}; check the file and its folder, then rerun"
+
+
+def run_main(main: Callable[..., int | None], *args: Any) -> NoReturn:
+    """Run a CLI ``main`` and exit with its status; errors as one line on stderr.
+
+    Every ``python -m pipeline...`` entry point ends here, so what the user sees for
+    an input or environment problem is the same everywhere: a :class:`PipelineError`
+    (exit 2), an :class:`OSError` such as a read-only folder or a full disk, named by
+    the file being written (exit 1), Ctrl-C (exit 130, no traceback; every output is
+    written atomically, so nothing half-written stays).
+    """
+    try:
+        code = main(*args)
+    except PipelineError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        code = 2
+    except KeyboardInterrupt:
+        print("error: interrupted (Ctrl-C); finished files are kept, nothing half-written; "
+              "rerun to complete", file=sys.stderr)
+        code = 130
+    except OSError as exc:
+        print(f"error: {os_error_line(exc)}", file=sys.stderr)
+        code = 1
+    raise SystemExit(int(code or 0))

@@ -1,5 +1,6 @@
 """``python -m pipeline.estimation``: see :mod:`pipeline.estimation.cli`."""
 
 from pipeline.estimation.cli import main
+from pipeline.io import run_main
 
-raise SystemExit(main())
+run_main(main)

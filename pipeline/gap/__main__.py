@@ -1,5 +1,6 @@
-import sys
+"""``python -m pipeline.gap``: see :mod:`pipeline.gap.cli`."""
 
 from pipeline.gap.cli import main
+from pipeline.io import run_main
 
-sys.exit(main())
+run_main(main)

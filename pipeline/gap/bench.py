@@ -568,4 +568,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from pipeline.io import run_main
+
+    run_main(main)

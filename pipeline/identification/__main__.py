@@ -1,3 +1,4 @@
 from pipeline.identification.cli import main
+from pipeline.io import run_main
 
-raise SystemExit(main())
+run_main(main)

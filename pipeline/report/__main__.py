@@ -1,3 +1,4 @@
+from pipeline.io import run_main
 from pipeline.report.cli import main
 
-raise SystemExit(main())
+run_main(main)
