@@ -4,6 +4,7 @@ built from a known trajectory projected with a distorted pinhole camera."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -210,7 +211,7 @@ def test_idtracker_npy_dict(tmp_path, cam, truth):
     df = import_idtracker(session / "with_gaps.npy", side, individual=1)
     _check(df, truth, heading=False)
     _check(import_idtracker(session.parent, side, individual=1), truth, heading=False)
-    with pytest.raises(PipelineError, match="out of range"):
+    with pytest.raises(PipelineError, match="not in the file"):
         import_idtracker(session / "with_gaps.npy", side, individual=2)
 
 
@@ -359,3 +360,264 @@ def test_cli_help(capsys):
         main(["--help"])
     assert exc.value.code == 0
     assert "trex" in capsys.readouterr().out
+
+
+# --------------------------------------------------------------------------------------
+# Real output files of the tools (tests/data/real, see its README)
+# --------------------------------------------------------------------------------------
+
+REAL = Path(__file__).parent / "data" / "real"
+TREX_CSV = REAL / "trex" / "test_fish0.csv"
+IDT_NPY = REAL / "idtracker" / "test_trajectories_idtrackerai.npy"
+DLC_STEM = "golden_mouseDLC_dlcrnetms5_golden_mouseOct19shuffle1_2000"
+DLC_H5 = REAL / "dlc" / f"{DLC_STEM}.h5"
+DLC_CSV = REAL / "dlc" / f"{DLC_STEM}.csv"
+MM_PER_PX = 1.0  # the real files' sidecar: 1 mm per pixel, image v down = world y down
+TANK = (2.0, 1.5)
+
+
+def _real_sidecar(folder, *, trial_id="real", tank=TANK, fps=None):
+    """A sidecar mapping pixels to metres by a plain scale (x = u mm, y = W - v mm)."""
+    s = MM_PER_PX * 1e-3
+    d = {
+        "trial_id": trial_id, "joint": "JN1", "ks_gmm_per_deg": 100, "omega": 28,
+        "xi_deg": 70, "tank_size_m": list(tank),
+        "calibration": {"homography": [[s, 0, 0], [0, -s, tank[1]], [0, 0, 1]]},
+    }  # fmt: skip
+    if fps is not None:
+        d["fps"] = fps
+    p = Path(folder) / f"{trial_id}.json"
+    p.write_text(json.dumps(d))
+    return p
+
+
+def _px_to_world(u, v, tank=TANK):
+    s = MM_PER_PX * 1e-3
+    return np.asarray(u, float) * s, tank[1] - np.asarray(v, float) * s
+
+
+def _run(argv, capsys):
+    rc = main([str(a) for a in argv])
+    cap = capsys.readouterr()
+    return rc, cap.out, cap.err
+
+
+def test_real_trex_csv_units_in_headers(tmp_path, capsys):
+    # TRex writes 'X#wcentroid (cm)', 'SPEED#wcentroid (cm/s)' and 'frame' twice
+    header = TREX_CSV.read_text().splitlines()[0].split(",")
+    assert "X#wcentroid (cm)" in header and header.count("frame") == 2
+    side = _real_sidecar(tmp_path)
+    with pytest.raises(PipelineError, match="cm-per-pixel"):
+        import_trex(TREX_CSV, side)  # cm, and a CSV does not store cm_per_pixel
+    cpp = 30.0 / 1024  # TRex's default meta_real_width (30 cm) over a 1024-px video
+    df = import_trex(TREX_CSV, side, cm_per_pixel=cpp)
+    raw = pd.read_csv(TREX_CSV)
+    assert len(df) == len(raw) == 120 and (df["quality"] == "ok").all()
+    # cm -> px -> m through the sidecar, to rounding
+    x, y = _px_to_world(raw["X#wcentroid (cm)"] / cpp, raw["Y#wcentroid (cm)"] / cpp)
+    np.testing.assert_allclose(df["x0"], x, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(df["y0"], y, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(df["t"], raw["time"], atol=1e-9)  # TRex's time, 25 fps
+    # TRex's image angle (y down) becomes a world heading (y up): the sign flips
+    d = np.angle(np.exp(1j * (df["theta0"].to_numpy() + raw["ANGLE"].to_numpy())))
+    assert np.abs(d).max() < 1e-6
+    # a header in px needs no cm_per_pixel; one contradicting --units is refused
+    px = tmp_path / "px_fish0.csv"
+    px.write_text(TREX_CSV.read_text().replace(" (cm)", " (px)"))
+    got = import_trex(px, side)
+    np.testing.assert_allclose(got["x0"], _px_to_world(raw["X#wcentroid (cm)"], 0)[0], atol=1e-9)
+    with pytest.raises(PipelineError, match="contradicts the header"):
+        import_trex(px, side, units="cm", cm_per_pixel=cpp)
+    # mm in the header: converted to cm before cm_per_pixel
+    mm = tmp_path / "mm_fish0.csv"
+    mm.write_text(TREX_CSV.read_text().replace("X#wcentroid (cm)", "X#wcentroid (mm)")
+                  .replace("Y#wcentroid (cm)", "Y#wcentroid (mm)"))  # fmt: skip
+    got = import_trex(mm, side, cm_per_pixel=cpp)
+    np.testing.assert_allclose(got["x0"], _px_to_world(raw["X#wcentroid (cm)"] / 10 / cpp, 0)[0],
+                               atol=1e-9)  # fmt: skip
+    # the CLI: exit 0, the file written
+    out = tmp_path / "tracks" / "real.csv"
+    rc, o, err = _run(["trex", TREX_CSV, "--sidecar", side, "--out", out,
+                       "--cm-per-pixel", cpp], capsys)  # fmt: skip
+    assert rc == 0 and err == "" and "120 ok" in o
+    np.testing.assert_allclose(read_csv(out)["x0"], x, atol=1e-8)
+
+
+def test_real_trex_csv_without_y_and_real_npz(tmp_path, capsys):
+    side = _real_sidecar(tmp_path)
+    out = tmp_path / "tracks" / "real.csv"
+    rc, _, err = _run(["trex", REAL / "trex" / "test_fish0_x_only.csv", "--sidecar", side,
+                       "--out", out, "--cm-per-pixel", 0.03], capsys)  # fmt: skip
+    assert rc == 2 and err.count("\n") == 1
+    assert "X#wcentroid but no Y#wcentroid" in err and "output_fields" in err
+    assert not out.exists()
+    # the npz: no cm_per_pixel stored, inf where TRex has no data, 'missing' flags
+    npz = np.load(REAL / "trex" / "test_fish0.npz")
+    df = import_trex(REAL / "trex" / "test_fish0.npz", side, cm_per_pixel=0.03)
+    have = (npz["missing"] == 0) & np.isfinite(npz["X#wcentroid"])
+    assert (df["quality"] == "ok").to_numpy().tolist() == have.tolist()
+    x, _ = _px_to_world(npz["X#wcentroid"].astype(float) / 0.03, 0)
+    np.testing.assert_allclose(df.loc[have, "x0"], x[have], atol=1e-9)
+
+
+def _idtracker_csv(path, traj, *, version4, drop=()):
+    """An idtracker.ai CSV export of ``traj`` written as its releases write it: <= 4
+    ``numpy.savetxt`` with the default comment mark (header ``# x1,y1,...``), >= 5 with
+    ``comments=""``; ``drop`` leaves out animals' column pairs (1-based)."""
+    keep = [i for i in range(traj.shape[1]) if i + 1 not in drop]
+    header = ",".join(f"{c}{i + 1}" for i in keep for c in ("x", "y"))
+    flat = traj[:, keep].reshape(len(traj), -1)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if version4:
+        np.savetxt(path, flat, delimiter=",", header=header)
+    else:
+        np.savetxt(path, flat, delimiter=",", header=header, fmt="%.3f", comments="")
+    return path
+
+
+def test_real_idtracker_npy_and_csv_select_animal_by_name(tmp_path, capsys):
+    real = np.load(IDT_NPY, allow_pickle=True).item()
+    traj, fps = real["trajectories"], real["frames_per_second"]
+    assert traj.shape == (508, 8, 2) and fps == 28
+    side = _real_sidecar(tmp_path)  # no fps: idtracker.ai's frames_per_second is used
+    df = import_idtracker(IDT_NPY, side, individual=3)
+    x, y = _px_to_world(traj[:, 3, 0], traj[:, 3, 1])
+    ok = np.isfinite(traj[:, 3, 0])
+    np.testing.assert_allclose(df.loc[ok, "x0"], x[ok], atol=1e-9)
+    np.testing.assert_allclose(df.loc[ok, "y0"], y[ok], atol=1e-9)
+    assert (df.loc[~ok, "quality"] == "lost").all() and (~ok).sum() > 0
+    np.testing.assert_allclose(df["t"], np.arange(508) / 28.0, atol=1e-12)
+    # <= 4: header '# x1,y1,...', animal 2's pair missing: animal 4 is still animal 4
+    old = _idtracker_csv(tmp_path / "v4" / "trajectories" / "with_gaps.trajectories.csv",
+                         traj, version4=True, drop=(2,))  # fmt: skip
+    assert old.read_text().startswith("# x1,y1,x3,y3,")
+    (old.parent / "with_gaps.attributes.json").write_text(json.dumps({"frames_per_second": 28}))
+    got = import_idtracker(old, side, individual=3)
+    np.testing.assert_allclose(got["x0"], df["x0"], atol=1e-9, equal_nan=True)
+    np.testing.assert_allclose(got["t"], df["t"], atol=1e-12)  # fps from the attributes
+    with pytest.raises(PipelineError, match=r"x2, y2\) not in the file.*1, 3-8"):
+        import_idtracker(old, side, individual=1)
+    # the session folder finds the <= 4 CSV beside where the .npy would be
+    got = import_idtracker(tmp_path / "v4", side, individual=0)
+    np.testing.assert_allclose(got["x0"].to_numpy()[ok], _px_to_world(traj[:, 0, 0], 0)[0][ok],
+                               atol=1e-9)  # fmt: skip
+
+
+def test_real_idtracker_5_layouts_and_truncated_npy(tmp_path, capsys):
+    real = np.load(IDT_NPY, allow_pickle=True).item()
+    traj = real["trajectories"]
+    side = _real_sidecar(tmp_path)
+    want = import_idtracker(IDT_NPY, side, individual=5)
+    # 5.0 / 5.1: trajectories/<stem>/<stem>.trajectories.csv + <stem>.attributes.json
+    sess = tmp_path / "session_x" / "trajectories"
+    csv5 = _idtracker_csv(sess / "with_gaps" / "with_gaps.trajectories.csv", traj,
+                          version4=False)  # fmt: skip
+    (csv5.parent / "with_gaps.attributes.json").write_text(
+        json.dumps({"frames_per_second": 28, "body_length": 58.0}))  # fmt: skip
+    for src in (csv5, csv5.parent, sess.parent):
+        got = import_idtracker(src, side, individual=5)
+        np.testing.assert_allclose(got["x0"], want["x0"], atol=1.5e-6, equal_nan=True)  # %.3f
+        np.testing.assert_allclose(got["t"], np.arange(508) / 28.0, atol=1e-12)
+    # >= 5.2: <stem>_csv/trajectories.csv + attributes.json
+    csv52 = _idtracker_csv(tmp_path / "s52" / "without_gaps_csv" / "trajectories.csv", traj,
+                           version4=False)  # fmt: skip
+    (csv52.parent / "attributes.json").write_text(json.dumps({"frames_per_second": 28}))
+    got = import_idtracker(tmp_path / "s52", side, individual=5)
+    np.testing.assert_allclose(got["t"], np.arange(508) / 28.0, atol=1e-12)
+    # a truncated .npy (a copy cut short): one line, exit 2, nothing written
+    cut = tmp_path / "with_gaps.npy"
+    cut.write_bytes(IDT_NPY.read_bytes()[: IDT_NPY.stat().st_size // 2])
+    out = tmp_path / "tracks" / "real.csv"
+    rc, _, err = _run(["idtracker", cut, "--sidecar", side, "--out", out], capsys)
+    assert rc == 2 and err.count("\n") == 1 and "with_gaps.npy" in err and "truncated" in err
+    assert not out.exists()
+
+
+def _dlc_world(raw, part, p_cutoff=0.6):
+    """World points of one body part of the real DLC table, NaN below the cutoff."""
+    sub = raw.xs(part, axis=1, level=1)
+    sub.columns = sub.columns.droplevel(0)
+    x, y = _px_to_world(sub["x"], sub["y"])
+    bad = ~(sub["likelihood"].to_numpy() >= p_cutoff)
+    x, y = np.where(bad, np.nan, x), np.where(bad, np.nan, y)
+    return np.c_[x, y]
+
+
+def test_real_dlc_h5_csv_and_chosen_parts(tmp_path, capsys):
+    pytest.importorskip("tables")  # pandas reads HDF5 through PyTables (extra 'hdf5')
+    side = _real_sidecar(tmp_path, fps=30)
+    h5 = import_dlc(DLC_H5, side)
+    csv = import_dlc(DLC_CSV, side)
+    pd.testing.assert_frame_equal(h5, csv, rtol=0, atol=1e-9)
+    # nose, neck (second head point) and tail_end chosen among the 27 parts by name
+    raw = pd.read_hdf(DLC_H5)
+    nose, neck = _dlc_world(raw, "nose"), _dlc_world(raw, "neck")
+    u = nose - neck
+    u /= np.hypot(u[:, 0], u[:, 1])[:, None]
+    cm = nose - 0.19 * u
+    ok = np.isfinite(cm).all(axis=1)
+    assert 0 < ok.sum() < len(ok)
+    assert (h5["quality"] == "ok").to_numpy().tolist() == ok.tolist()
+    np.testing.assert_allclose(h5.loc[ok, ["x0", "y0"]].to_numpy(), cm[ok], atol=1e-9)
+    tip = _dlc_world(raw, "tail_end")
+    np.testing.assert_allclose(h5.loc[ok, ["xt", "yt"]].to_numpy(), tip[ok], atol=1e-9)
+    out = tmp_path / "tracks" / "real.csv"
+    rc, _, err = _run(["dlc", DLC_H5, "--sidecar", side, "--out", out], capsys)
+    assert rc == 0 and err.count("\n") == 1
+    assert err.startswith("note: ") and "--nose nose, --head neck, --tail tail_end" in err
+
+
+def test_real_dlc_h5_without_pytables_is_one_line(tmp_path, capsys, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "tables", None)  # import tables -> ImportError
+    side = _real_sidecar(tmp_path, fps=30)
+    out = tmp_path / "tracks" / "real.csv"
+    rc, _, err = _run(["dlc", DLC_H5, "--sidecar", side, "--out", out], capsys)
+    assert rc == 2 and err.count("\n") == 1
+    assert "pip install tables" in err and "CSV" in err and not out.exists()
+
+
+def test_real_dlc_csv_bom_cutoff_and_truncation(tmp_path, capsys):
+    side = _real_sidecar(tmp_path, fps=30)
+    want = import_dlc(DLC_CSV, side)
+    bom = tmp_path / "bom.csv"
+    bom.write_bytes(b"\xef\xbb\xbf" + DLC_CSV.read_bytes())  # Excel's 'CSV UTF-8'
+    pd.testing.assert_frame_equal(import_dlc(bom, side), want)
+    # no frame at likelihood 1: the message names --p-cutoff
+    with pytest.raises(PipelineError, match="--p-cutoff"):
+        import_dlc(DLC_CSV, side, p_cutoff=1.0)
+    # cut in the middle of the last row's 10th number: that row dropped, a warning
+    text = DLC_CSV.read_text()
+    last = text.rstrip("\n").rsplit("\n", 1)[1]
+    cut_at = len(text.rstrip("\n")) - len(last) + len(",".join(last.split(",")[:10])) - 3
+    short = tmp_path / "short.csv"
+    short.write_text(text[:cut_at])
+    out = tmp_path / "tracks" / "real.csv"
+    rc, _, err = _run(["dlc", short, "--sidecar", side, "--out", out], capsys)
+    warn = [ln for ln in err.splitlines() if ln.startswith("warning: ")]
+    assert rc == 0 and len(warn) == 1 and "cut short" in warn[0] and "10 of 82 fields" in warn[0]
+    got = read_csv(out)
+    assert len(got) == len(want) - 1
+    np.testing.assert_allclose(got["x0"], want["x0"][:-1], atol=1e-8, equal_nan=True)
+
+
+def test_real_dlc_positions_outside_the_tank_warn_with_counts(tmp_path, capsys):
+    # a tank of 0.9 x 0.6 m at 1 mm/px: part of the mouse's path lies beyond it
+    side = _real_sidecar(tmp_path, tank=(0.9, 0.6), fps=30)
+    out = tmp_path / "tracks" / "real.csv"
+    rc, _, err = _run(["dlc", DLC_CSV, "--sidecar", side, "--out", out], capsys)
+    assert rc == 0
+    got = read_csv(out)
+    ok = got["quality"] == "ok"
+    x, y = got.loc[ok, "x0"], got.loc[ok, "y0"]
+    n_out = int(((x < 0) | (x > 0.9) | (y < 0) | (y > 0.6)).sum())
+    assert 0 < n_out < ok.sum()
+    warn = [ln for ln in err.splitlines() if ln.startswith("warning: ")]
+    assert len(warn) == 1 and "--nose-offset" in warn[0]
+    assert f"{n_out} of {int(ok.sum())} positions lie outside the tank" in warn[0]
+    # the whole path inside a larger tank: no warning
+    (tmp_path / "big").mkdir()
+    big = _real_sidecar(tmp_path / "big", tank=(2.0, 1.5), fps=30)
+    rc, _, err = _run(["dlc", DLC_CSV, "--sidecar", big, "--out", out], capsys)
+    assert rc == 0 and "outside the tank" not in err

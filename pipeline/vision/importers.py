@@ -15,31 +15,45 @@ Source layouts
 TRex (https://trex.run/docs/formats.html; ``mooch443/trex`` ``docs/formats.rst`` and
 ``tracking/Export.cpp``)
     one file per individual, ``data/<video>_fish<N>.npz`` (``_id<N>`` with the newer
-    default ``individual_prefix``), or the same columns as CSV (one leading ``frame``
-    column).  Arrays used: ``X#wcentroid``/``Y#wcentroid`` (body centre; also
+    default ``individual_prefix``), or the same columns as CSV (a leading ``frame``
+    column, often ``frame`` twice; headers carry the unit TRex's ``output_annotations``
+    give them, ``X#wcentroid (cm)``, ``SPEED#wcentroid (cm/s)``: read as name and unit,
+    cm/mm/m converted to cm, px taken as pixels).  Arrays used: ``X#wcentroid``/``Y#wcentroid`` (body centre; also
     ``#centroid``, ``#pcentroid``) or ``X``/``Y`` (head, needs postures), ``ANGLE`` (rad
     from the image x axis, image y down), ``frame``, ``time`` (s from the video start),
     ``missing`` (1 = no data).  X/Y are in **cm** = px * ``cm_per_pixel``; newer npz
     files store ``cm_per_pixel`` and ``frame_rate`` arrays, CSV files do not (give
-    ``cm_per_pixel`` or ``units="px"``).  Unavailable metrics are ``inf`` (or NaN).
+    ``cm_per_pixel``: TRex's ``meta_real_width`` / video width, or ``units="px"``).
+    Unavailable metrics are ``inf`` (or NaN).
 idtracker.ai (idtracker.ai docs "Trajectory files"; ``idtrackerai`` ``trajectories_to_csv``)
     ``session_<name>/trajectories/{with_gaps,without_gaps,validated}.npy`` (older
     releases: ``trajectories.npy``, ``trajectories_wo_gaps.npy``): a pickled dict
     (``np.load(..., allow_pickle=True).item()``) with ``trajectories`` of shape
     (n_frames, n_animals, 2) in px, NaN where an animal was not located, and
-    ``frames_per_second``, ``body_length``, ``id_probabilities``, ...  Its CSV export
-    ``<file>_csv/trajectories.csv`` (older: ``<file>/trajectories.csv``) has a header
-    ``x1,y1,x2,y2,...`` (optionally a leading ``seconds`` column), NaN written as
-    ``nan``, and ``attributes.json`` beside it with ``frames_per_second``.
+    ``frames_per_second``, ``body_length``, ``id_probabilities``, ...  Its CSV export:
+    idtracker.ai <= 4 ``<stem>.trajectories.csv`` beside the ``.npy``, header
+    ``# x1,y1,...`` (numpy's comment mark), ``<stem>.attributes.json``; 5.0/5.1
+    ``<stem>/<stem>.trajectories.csv`` and ``<stem>/<stem>.attributes.json``; >= 5.2
+    ``<stem>_csv/trajectories.csv`` (optionally a leading ``seconds`` column) and
+    ``attributes.json``; NaN written as ``nan``; the attributes hold
+    ``frames_per_second``.  Animal ``k`` is the columns ``xk, yk`` by name.
     idtracker.ai gives the blob centroid only: ``theta0``, ``xt``, ``yt`` are NaN.
 DeepLabCut (DLC docs "How do DLC video predictions look?")
-    ``<video>DLC_<net>.csv``: three header rows ``scorer`` / ``bodyparts`` / ``coords``
-    (``x, y, likelihood`` per body part; multi-animal projects add an ``individuals`` row
-    after ``scorer``) and the frame index in the first column, pixels.  The nose (or
+    ``<video>DLC_<net>.h5`` (the default output, key ``df_with_missing``; read through
+    pandas, which needs PyTables: ``pip install tables``) or ``.csv``: three header rows
+    ``scorer`` / ``bodyparts`` / ``coords`` (``x, y, likelihood`` per body part;
+    multi-animal projects add an ``individuals`` row after ``scorer``) and the frame
+    index in the first column, pixels.  The nose (or
     snout) gives, with a second head point behind it, the heading; the head-link centre
     of mass is the point ``nose_offset_m`` (0.19 m, paper table 3 ``l_c,0``) behind the
     nose along that axis; the tail tip gives the fin tip.  Points with likelihood below
-    ``p_cutoff`` are missing.
+    ``p_cutoff`` are missing.  The body parts chosen by name are reported.
+
+Checks
+    A CSV whose last line has no line end was cut short: that line is dropped and a
+    warning says so (a UTF-8 byte-order mark is accepted).  The CLI warns, with counts,
+    when imported positions lie outside the sidecar's tank (:func:`outside_tank`); notes
+    and warnings are one line each on stderr, errors one line and exit status 2.
 
 Heading
     ``theta0`` is always computed from two points mapped to the world (the pixel -> world
@@ -62,12 +76,10 @@ CLI::
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import re
 import sys
-import zipfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -78,6 +90,18 @@ import pandas as pd
 from pipeline.camera import CameraModel
 from pipeline.contract import QUALITY_LOST, QUALITY_OK, TRACK_COLUMNS, Sidecar, load_sidecar
 from pipeline.io import PipelineError, atomic_write_csv, provenance
+from pipeline.vision._import_files import (
+    DLC_HEAD2,
+    DLC_NOSE,
+    DLC_TAIL,
+    Notes,
+    idtracker_file,
+    pick_part,
+    read_dlc,
+    read_idtracker,
+    read_trex,
+    trex_to_cm,
+)
 
 __all__ = [
     "DEFAULT_NOSE_OFFSET_M",
@@ -86,6 +110,7 @@ __all__ = [
     "import_idtracker",
     "import_trex",
     "main",
+    "outside_tank",
 ]
 
 #: head-link CM behind the nose, m (paper table 3, ``l_c,0`` of L0).
@@ -201,11 +226,15 @@ def _assemble(
     src: str, cam: CameraModel, frame: np.ndarray, *, fps: float | None,
     source_time: np.ndarray | None, point_px: np.ndarray, theta: np.ndarray | None,
     offset_m: float = 0.0, tip_px: np.ndarray | None = None,
+    empty_fix: str = "check that the file holds the right individual and was exported after "
+    "tracking", notes: Notes = (),
 ) -> pd.DataFrame:  # fmt: skip
     """Tracks table from a reference point (px), a world heading and the fin tip (px).
 
     ``x0 = world(point) + offset_m * (cos theta, sin theta)``; a nonzero offset needs the
-    heading, so frames without one are lost then.  Frame gaps become lost rows.
+    heading, so frames without one are lost then.  Frame gaps become lost rows.  ``notes``
+    (the reader's, see :mod:`pipeline.vision._import_files`) go to ``df.attrs["notes"]``;
+    ``empty_fix`` is the fix the "no finite position" error names.
     """
     n = len(frame)
     p = _world(cam, point_px)
@@ -216,8 +245,7 @@ def _assemble(
     have = np.isfinite(p).all(axis=1)
     if not have.any():
         raise PipelineError(
-            f"{src}: no frame has a finite position (all missing, NaN or inf); check that "
-            "the file holds the right individual / body parts and was exported after tracking"
+            f"{src}: no frame has a finite position (all missing, NaN or inf); {empty_fix}"
         )
     th = np.where(have, th, np.nan)
     tip = np.where(have[:, None], tip, np.nan)
@@ -239,7 +267,22 @@ def _assemble(
     df["theta0"] = _unwrap_runs(df["theta0"].to_numpy(float), df["frame"].to_numpy())
     ok = np.isfinite(df["x0"]) & np.isfinite(df["y0"])
     df["quality"] = np.where(ok, QUALITY_OK, QUALITY_LOST)
-    return df[_OUT_COLUMNS].reset_index(drop=True)
+    out = df[_OUT_COLUMNS].reset_index(drop=True)
+    out.attrs["notes"] = list(notes)
+    return out
+
+
+def outside_tank(df: pd.DataFrame, side: Sidecar, *, tol_m: float = 1e-6) -> tuple[int, int]:
+    """(ok positions outside the tank, ok positions): ``x0, y0`` beyond the sidecar's
+    ``[0, L] x [0, W]`` (the rectangle its corners or homography map to) by more than
+    ``tol_m``.  Many outside point at a wrong calibration, cm_per_pixel, nose offset or
+    animal; the importer still writes them (it never invents or drops data).
+    """
+    ok = (df["quality"] == QUALITY_OK).to_numpy()
+    x, y = df["x0"].to_numpy(float)[ok], df["y0"].to_numpy(float)[ok]
+    out = ((x < -tol_m) | (x > side.tank_length_m + tol_m)
+           | (y < -tol_m) | (y > side.tank_width_m + tol_m))  # fmt: skip
+    return int(out.sum()), int(ok.sum())
 
 
 def _finite_or_nan(a: np.ndarray) -> np.ndarray:
@@ -275,38 +318,76 @@ def _trex_file(path: Path, individual: int | str) -> Path:
     return hits[0]
 
 
-def _read_trex(path: Path) -> dict[str, np.ndarray]:
-    src = str(path)
-    if not path.is_file():
-        raise PipelineError(f"{src}: file not found; give a TRex export (.npz or .csv)")
-    if path.suffix.lower() == ".npz":
-        try:
-            with np.load(path, allow_pickle=False) as npz:
-                return {k: np.asarray(npz[k]) for k in npz.files}
-        except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
-            raise PipelineError(
-                f"{src}: cannot read as .npz ({type(exc).__name__}: {exc}); export the "
-                "tracking data from TRex again (output_format npz)"
-            ) from None
-    try:
-        df = pd.read_csv(path, comment=None)
-    except (OSError, UnicodeDecodeError, pd.errors.ParserError, pd.errors.EmptyDataError) as exc:
-        raise PipelineError(
-            f"{src}: cannot read as CSV ({type(exc).__name__}); export the tracking data "
-            "from TRex again (output_format csv)"
-        ) from None
-    df.columns = [str(c).strip() for c in df.columns]
-    out: dict[str, np.ndarray] = {}
-    for c in df.columns:
-        out[c] = pd.to_numeric(df[c], errors="coerce").to_numpy(float)
-    return out
-
-
 def _scalar(d: dict[str, np.ndarray], key: str) -> float | None:
     if key not in d:
         return None
     a = np.asarray(d[key], float).ravel()
     return float(a[0]) if a.size and np.isfinite(a[0]) and a[0] > 0 else None
+
+
+def _trex_position(src: str, d: dict[str, np.ndarray], position: str) -> tuple[str, str, str]:
+    """(TRex point name, X field, Y field) to read, ``position`` or the first present."""
+    if position not in ("auto", *_TREX_SOURCES):
+        raise PipelineError(
+            f"{src}: unknown position {position!r}; use auto or one of {', '.join(_TREX_SOURCES)}"
+        )
+    names = list(_TREX_SOURCES) if position == "auto" else [position]
+    for name in names:
+        kx, ky = ("X", "Y") if name == "head" else (f"X#{name}", f"Y#{name}")
+        if name == "head" and "X#head" in d and "Y#head" in d:
+            kx, ky = "X#head", "Y#head"
+        if kx in d and ky in d:
+            return name, kx, ky
+    half = [k for k in d if re.fullmatch(r"[XY](#\w+)?", k)]
+    if half:
+        other = {"X": "Y", "Y": "X"}
+        k = half[0]
+        raise PipelineError(
+            f"{src}: the export has {k} but no {other[k[0]]}{k[1:]} (output_fields lists "
+            f"{k[0]} alone); add {other[k[0]]} to output_fields and export again"
+        )
+    raise PipelineError(
+        f"{src}: not a TRex export (no X#wcentroid/Y#wcentroid or X/Y fields; found "
+        f"{', '.join(sorted(d)[:8]) or 'nothing'}); export with X and Y in output_fields"
+    )
+
+
+def _trex_pixels(
+    src: str, keys: tuple[str, str], xy: tuple[np.ndarray, np.ndarray],
+    header: tuple[str | None, str | None], units: str, factor: float | None,
+    given: float | None,
+) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """TRex positions -> pixels: the header's unit (``X#wcentroid (cm)``) if any, else
+    ``units``; cm (TRex's px * ``cm_per_pixel``) divided by ``factor``."""
+    if given is not None and (not math.isfinite(given) or given <= 0):
+        raise PipelineError(f"{src}: cm_per_pixel {given!r} must be a positive number")
+    if units not in ("auto", "cm", "px"):
+        raise PipelineError(f"{src}: unknown units {units!r}; use auto, cm or px")
+    x, y = xy
+    if header[0] is not None or header[1] is not None:
+        per = [trex_to_cm(src, k, u) for k, u in zip(keys, header, strict=True)]
+        if (per[0] is None) != (per[1] is None):
+            raise PipelineError(
+                f"{src}: {keys[0]} is in {header[0]} but {keys[1]} in {header[1]}; export again"
+            )
+        said = "px" if per[0] is None else "cm"
+        if units != "auto" and units != said:
+            raise PipelineError(
+                f"{src}: --units {units} contradicts the header ({keys[0]} ({header[0]})); "
+                "drop --units"
+            )
+        units = said
+        if per[0] is not None:
+            x, y = x * per[0], y * per[1]  # to cm
+    if units == "px":
+        return x, y
+    if factor is None:
+        raise PipelineError(
+            f"{src}: TRex positions are in cm and this file does not store cm_per_pixel; "
+            "give --cm-per-pixel (TRex's setting: meta_real_width / video width in px, "
+            "meta_real_width 30 cm by default) or --units px if you exported pixels"
+        )
+    return x / factor, y / factor
 
 
 def import_trex(
@@ -356,48 +437,16 @@ def import_trex(
     side, _ = _as_sidecar(sidecar)
     file = _trex_file(Path(path), individual)
     src = str(file)
-    d = _read_trex(file)
-    if position not in ("auto", *_TREX_SOURCES):
-        raise PipelineError(
-            f"{src}: unknown position {position!r}; use auto or one of {', '.join(_TREX_SOURCES)}"
-        )
-    names = ["wcentroid", "centroid", "pcentroid", "head"] if position == "auto" else [position]
-    chosen = None
-    for name in names:
-        kx, ky = ("X", "Y") if name == "head" else (f"X#{name}", f"Y#{name}")
-        if name == "head" and "X#head" in d and "Y#head" in d:
-            kx, ky = "X#head", "Y#head"
-        if kx in d and ky in d:
-            chosen = (name, kx, ky)
-            break
-    if chosen is None:
-        raise PipelineError(
-            f"{src}: not a TRex export (no X#wcentroid/Y#wcentroid or X/Y arrays; found "
-            f"{', '.join(sorted(d)[:8]) or 'nothing'}); export with X and Y in output_fields"
-        )
-    name, kx, ky = chosen
+    d, header_units, notes = read_trex(file)
+    name, kx, ky = _trex_position(src, d, position)
     x = np.asarray(d[kx], float).ravel()
     y = np.asarray(d[ky], float).ravel()
     n = len(x)
     if len(y) != n:
         raise PipelineError(f"{src}: {kx} and {ky} differ in length; export again")
-    # units: cm -> px
     factor = cm_per_pixel if cm_per_pixel is not None else _scalar(d, "cm_per_pixel")
-    if cm_per_pixel is not None and (not math.isfinite(cm_per_pixel) or cm_per_pixel <= 0):
-        raise PipelineError(f"{src}: cm_per_pixel {cm_per_pixel!r} must be a positive number")
-    if units == "auto":
-        if factor is None:
-            raise PipelineError(
-                f"{src}: TRex positions are in cm but this file does not store cm_per_pixel; "
-                "give --cm-per-pixel (TRex's setting) or --units px if you exported pixels"
-            )
-        units = "cm"
-    if units == "cm":
-        if factor is None:
-            raise PipelineError(f"{src}: --units cm needs --cm-per-pixel (TRex's setting)")
-        x, y = x / factor, y / factor
-    elif units != "px":
-        raise PipelineError(f"{src}: unknown units {units!r}; use auto, cm or px")
+    x, y = _trex_pixels(src, (kx, ky), (x, y), (header_units[kx], header_units[ky]),
+                        units, factor, cm_per_pixel)  # fmt: skip
     uv = np.c_[_finite_or_nan(x), _finite_or_nan(y)]
     if "missing" in d and len(np.ravel(d["missing"])) == n:
         miss = np.asarray(d["missing"], float).ravel()
@@ -425,112 +474,16 @@ def import_trex(
     if st is not None:
         st = np.ravel(st)
     return _assemble(
-        src, cam, frame, fps=use_fps, source_time=st, point_px=uv, theta=theta, offset_m=offset
-    )
+        src, cam, frame, fps=use_fps, source_time=st, point_px=uv, theta=theta,
+        offset_m=offset, notes=notes,
+        empty_fix="check that the file holds the right individual and was exported after "
+        "tracking (TRex writes inf where it has no data)",
+    )  # fmt: skip
 
 
 # ======================================================================================
 # idtracker.ai
 # ======================================================================================
-
-_IDT_PREFERENCE = (
-    "validated.npy", "with_gaps.npy", "trajectories_validated.npy", "trajectories.npy",
-    "without_gaps.npy", "trajectories_wo_gaps.npy",
-)  # fmt: skip
-
-
-def _idtracker_file(path: Path) -> Path:
-    if not path.is_dir():
-        return path
-    folder = path / "trajectories" if (path / "trajectories").is_dir() else path
-    for name in _IDT_PREFERENCE:
-        if (folder / name).is_file():
-            return folder / name
-    if (folder / "trajectories.csv").is_file():
-        return folder / "trajectories.csv"
-    raise PipelineError(
-        f"{path}: no idtracker.ai trajectory file (looked for {', '.join(_IDT_PREFERENCE)}); "
-        "pass the .npy or trajectories.csv itself as SOURCE"
-    )
-
-
-def _read_idtracker(path: Path) -> tuple[np.ndarray, float | None, np.ndarray | None]:
-    """(trajectories (n, k, 2) px, frames_per_second or None, seconds or None)."""
-    src = str(path)
-    if not path.is_file():
-        raise PipelineError(f"{src}: file not found; give idtracker.ai's trajectories .npy/.csv")
-    if path.suffix.lower() == ".npy":
-        try:
-            obj = np.load(path, allow_pickle=True)
-        except (OSError, ValueError, EOFError) as exc:
-            raise PipelineError(
-                f"{src}: cannot read as .npy ({type(exc).__name__}); give the trajectories "
-                "file written by idtracker.ai"
-            ) from None
-        fps_meta = None
-        if obj.dtype == object and obj.shape == ():
-            obj = obj.item()
-        if isinstance(obj, dict):
-            if "trajectories" not in obj:
-                raise PipelineError(
-                    f"{src}: dict without key 'trajectories' (keys: "
-                    f"{', '.join(map(str, list(obj)[:8]))}); give idtracker.ai's trajectories file"
-                )
-            raw = obj.get("frames_per_second")
-            try:
-                fps_meta = float(np.ravel(raw)[0]) if raw is not None else None
-            except (TypeError, ValueError, IndexError):
-                fps_meta = None
-            obj = obj["trajectories"]
-        try:
-            traj = np.asarray(obj, dtype=float)
-        except (TypeError, ValueError):
-            raise PipelineError(
-                f"{src}: 'trajectories' is not numeric; give idtracker.ai's trajectories file"
-            ) from None
-        if traj.ndim == 2 and traj.shape[1] == 2:
-            traj = traj[:, None, :]
-        if traj.ndim != 3 or traj.shape[2] != 2:
-            raise PipelineError(
-                f"{src}: 'trajectories' has shape {traj.shape}, expected (n_frames, "
-                "n_animals, 2); give idtracker.ai's trajectories file"
-            )
-        return traj, fps_meta, None
-    # CSV export
-    try:
-        df = pd.read_csv(path)
-    except (OSError, UnicodeDecodeError, pd.errors.ParserError, pd.errors.EmptyDataError) as exc:
-        raise PipelineError(
-            f"{src}: cannot read as CSV ({type(exc).__name__}); give "
-            "idtracker.ai's trajectories.csv"
-        ) from None
-    cols = {str(c).strip().lower(): c for c in df.columns}
-    ids = sorted(int(m.group(1)) for c in cols if (m := re.fullmatch(r"x(\d+)", c)))
-    ids = [i for i in ids if f"y{i}" in cols]
-    if not ids:
-        raise PipelineError(
-            f"{src}: no x1,y1,... columns (found {', '.join(map(str, df.columns[:8]))}); "
-            "give idtracker.ai's trajectories.csv (idtrackerai_csv SESSION)"
-        )
-    traj = np.stack(
-        [np.c_[pd.to_numeric(df[cols[f"x{i}"]], errors="coerce"),
-               pd.to_numeric(df[cols[f"y{i}"]], errors="coerce")] for i in ids], axis=1,
-    )  # fmt: skip
-    seconds = None
-    for key in ("seconds", "time", "t"):
-        if key in cols:
-            seconds = pd.to_numeric(df[cols[key]], errors="coerce").to_numpy(float)
-            break
-    fps_meta = None
-    attrs = path.parent / "attributes.json"
-    if attrs.is_file():
-        try:
-            raw = json.loads(attrs.read_text(encoding="utf-8")).get("frames_per_second")
-            fps_meta = float(raw) if raw is not None else None
-        except (OSError, ValueError, TypeError, AttributeError):
-            fps_meta = None
-    return traj, fps_meta, seconds
-
 
 def import_idtracker(
     path: str | os.PathLike, sidecar: Sidecar | str | os.PathLike, *,
@@ -541,13 +494,16 @@ def import_idtracker(
     Parameters
     ----------
     path
-        a trajectories ``.npy`` (with or without gaps, validated), its CSV export, or the
-        ``session_<name>`` / ``trajectories`` folder (then, never-interpolated files
-        first: ``validated``, ``with_gaps``/``trajectories``, then ``without_gaps``).
+        a trajectories ``.npy`` (with or without gaps, validated), its CSV export (the
+        layouts of idtracker.ai <= 4, 5.0/5.1 and >= 5.2, see
+        :func:`pipeline.vision._import_files.idtracker_file`), or the ``session_<name>`` /
+        ``trajectories`` folder (then ``.npy`` before CSV, never-interpolated files first:
+        ``validated``, ``with_gaps``/``trajectories``, then ``without_gaps``).
     sidecar
         the trial's sidecar (path or validated :class:`~pipeline.contract.Sidecar`).
     individual : keyword-only
-        0-based animal index (column ``x<individual+1>`` of the CSV).
+        0-based animal index: animal ``individual + 1`` of idtracker.ai (CSV columns
+        ``x<individual+1>``, ``y<individual+1>`` by name).
     fps : keyword-only
         frame rate when the sidecar has none (see module doc, "Time base").
 
@@ -564,131 +520,44 @@ def import_idtracker(
         sidecar invalid.
     """
     side, _ = _as_sidecar(sidecar)
-    file = _idtracker_file(Path(path))
+    file = idtracker_file(Path(path))
     src = str(file)
-    traj, fps_meta, seconds = _read_idtracker(file)
-    k = traj.shape[1]
-    if not 0 <= int(individual) < k:
+    pos, fps_meta, seconds, notes = read_idtracker(file)
+    num = int(individual) + 1  # idtracker.ai numbers its animals from 1
+    if num not in pos:
+        have = sorted(pos)
         raise PipelineError(
-            f"{src}: individual {individual} out of range (the file has {k} "
-            f"animal(s), 0...{k - 1}); fix --individual"
+            f"{src}: individual {individual} (idtracker.ai's animal {num}, CSV columns x{num}, "
+            f"y{num}) not in the file (it has animal(s) {_ranges(have)}: --individual "
+            f"{_ranges([h - 1 for h in have])}); fix --individual"
         )
-    uv = np.where(np.isfinite(traj[:, int(individual)]), traj[:, int(individual)], np.nan)
+    uv = np.where(np.isfinite(pos[num]), pos[num], np.nan)
     n = len(uv)
     frame = np.arange(n, dtype=np.int64)
     # the CSV 'seconds' column is frame / frames_per_second rounded to 1 ms: the exact
     # frame rate wins when it is known
     use_fps, st = _fps_for(src, side, fps, fps_meta, seconds if fps_meta is None else None)
     cam = CameraModel.from_sidecar(side)
-    return _assemble(src, cam, frame, fps=use_fps, source_time=st, point_px=uv, theta=None)
+    return _assemble(
+        src, cam, frame, fps=use_fps, source_time=st, point_px=uv, theta=None, notes=notes,
+        empty_fix=f"animal {num} was never located; check --individual",
+    )  # fmt: skip
+
+
+def _ranges(nums: Sequence[int]) -> str:
+    """``[0, 1, 2, 4]`` -> ``"0-2, 4"``."""
+    out: list[str] = []
+    for v in nums:
+        if out and v == int(out[-1].split("-")[-1]) + 1:
+            out[-1] = f"{out[-1].split('-')[0]}-{v}"
+        else:
+            out.append(str(v))
+    return ", ".join(out)
 
 
 # ======================================================================================
 # DeepLabCut
 # ======================================================================================
-
-_DLC_NOSE = ("nose", "snout", "head_tip", "headtip", "rostrum", "mouth", "tip_of_head")
-_DLC_HEAD2 = (
-    "head",
-    "head_center",
-    "headcenter",
-    "head_back",
-    "neck",
-    "gills",
-    "gill",
-    "eye_midpoint",
-    "eyes",
-    "joint1",
-    "j1",
-    "pectoral",
-    "spine1",
-    "body1",
-)
-_DLC_TAIL = (
-    "tail_tip",
-    "tailtip",
-    "fin_tip",
-    "fintip",
-    "caudal_fin_tip",
-    "caudal_tip",
-    "tail_end",
-    "tailend",
-    "caudal_fin",
-    "fin",
-    "tail",
-)
-
-
-def _read_dlc(path: Path) -> pd.DataFrame:
-    """The DLC table with a (individual, bodypart, coord) column MultiIndex."""
-    src = str(path)
-    if not path.is_file():
-        raise PipelineError(f"{src}: file not found; give DeepLabCut's <video>DLC_<net>.csv")
-    try:
-        with open(path, encoding="utf-8") as fh:
-            head = [fh.readline().split(",", 1)[0].strip().lower() for _ in range(4)]
-    except (OSError, UnicodeDecodeError) as exc:
-        raise PipelineError(
-            f"{src}: cannot read ({type(exc).__name__}); give DeepLabCut's "
-            "CSV output (analyze_videos(..., save_as_csv=True))"
-        ) from None
-    if head[:3] == ["scorer", "bodyparts", "coords"]:
-        rows = [0, 1, 2]
-    elif head == ["scorer", "individuals", "bodyparts", "coords"]:
-        rows = [0, 1, 2, 3]
-    else:
-        raise PipelineError(
-            f"{src}: not a DeepLabCut CSV (first column of the header rows should read "
-            "scorer / bodyparts / coords, or scorer / individuals / bodyparts / coords); "
-            "export with analyze_videos(..., save_as_csv=True)"
-        )
-    try:
-        df = pd.read_csv(path, header=rows, index_col=0)
-    except (pd.errors.ParserError, ValueError) as exc:
-        raise PipelineError(f"{src}: malformed DeepLabCut CSV ({exc}); export it again") from None
-    if len(rows) == 3:
-        df.columns = pd.MultiIndex.from_tuples(
-            [("single", str(bp).strip(), str(c).strip().lower()) for _, bp, c in df.columns]
-        )
-    else:
-        df.columns = pd.MultiIndex.from_tuples(
-            [
-                (str(i).strip(), str(bp).strip(), str(c).strip().lower())
-                for _, i, bp, c in df.columns
-            ]
-        )
-    return df
-
-
-def _pick_part(
-    parts: list[str],
-    wanted: str | None,
-    candidates: Sequence[str],
-    role: str,
-    src: str,
-    *,
-    required: bool,
-    exclude: Sequence[str] = (),
-) -> str | None:
-    low = {p.lower(): p for p in parts}
-    if wanted is not None:
-        if wanted in parts:
-            return wanted
-        if wanted.lower() in low:
-            return low[wanted.lower()]
-        raise PipelineError(
-            f"{src}: body part {wanted!r} ({role}) not in the file (has "
-            f"{', '.join(parts)}); fix --{role}"
-        )
-    for c in candidates:
-        if c in low and low[c] not in exclude:
-            return low[c]
-    if required:
-        raise PipelineError(
-            f"{src}: no {role} body part found among {', '.join(parts)}; name it with --{role}"
-        )
-    return None
-
 
 def import_dlc(
     path: str | os.PathLike, sidecar: Sidecar | str | os.PathLike, *,
@@ -696,12 +565,13 @@ def import_dlc(
     nose: str | None = None, head: str | None = None, tail: str | None = None,
     p_cutoff: float = DEFAULT_P_CUTOFF, nose_offset_m: float = DEFAULT_NOSE_OFFSET_M,
 ) -> pd.DataFrame:  # fmt: skip
-    """Tracks table from a DeepLabCut CSV (single- or multi-animal).
+    """Tracks table from a DeepLabCut ``.h5`` or CSV (single- or multi-animal).
 
     Parameters
     ----------
     path
-        ``<video>DLC_<net>.csv`` (3 header rows; multi-animal: 4).
+        ``<video>DLC_<net>.h5`` (DeepLabCut's default output; read through pandas, needs
+        PyTables) or ``.csv`` (3 header rows; multi-animal: 4).
     sidecar
         the trial's sidecar (path or validated :class:`~pipeline.contract.Sidecar`).
     individual : keyword-only
@@ -722,6 +592,8 @@ def import_dlc(
     pandas.DataFrame
         ``t, x0, y0, theta0, xt, yt, quality, frame``; a frame is lost when the nose or
         the second head point is missing; the fin tip alone may be NaN in an ok frame.
+        ``df.attrs["notes"]`` says which body parts were chosen by name (and warns of a
+        file cut short).
 
     Raises
     ------
@@ -734,7 +606,7 @@ def import_dlc(
     src = str(file)
     if not 0.0 <= p_cutoff <= 1.0:
         raise PipelineError(f"{src}: p_cutoff {p_cutoff!r} must lie in [0, 1]")
-    df = _read_dlc(file)
+    df, notes = read_dlc(file)
     inds = list(dict.fromkeys(df.columns.get_level_values(0)))
     if isinstance(individual, str) and individual in inds:
         ind = individual
@@ -748,16 +620,23 @@ def import_dlc(
             ) from None
     sub = df[ind]
     parts = list(dict.fromkeys(sub.columns.get_level_values(0)))
-    p_nose = _pick_part(parts, nose, _DLC_NOSE, "nose", src, required=True)
-    p_head = _pick_part(parts, head, _DLC_HEAD2, "head", src, required=True, exclude=[p_nose])
-    p_tail = _pick_part(
-        parts, tail, _DLC_TAIL, "tail", src, required=False, exclude=[p_nose, p_head]
+    p_nose = pick_part(parts, nose, DLC_NOSE, "nose", src, required=True)
+    p_head = pick_part(parts, head, DLC_HEAD2, "head", src, required=True, exclude=[p_nose])
+    p_tail = pick_part(
+        parts, tail, DLC_TAIL, "tail", src, required=False, exclude=[p_nose, p_head]
     )
     if p_head == p_nose:
         raise PipelineError(
             f"{src}: --head must differ from --nose (both {p_nose!r}); name "
             "a second head point behind the nose"
         )
+    picked = [f"--{role} {part}" for role, part, given in
+              (("nose", p_nose, nose), ("head", p_head, head), ("tail", p_tail, tail))
+              if given is None and part is not None]  # fmt: skip
+    if picked:
+        notes = [*notes, ("note", f"{src}: body parts chosen by name: {', '.join(picked)}"
+                          f"{'' if p_tail else ' (no tail tip found)'} (the file has "
+                          f"{len(parts)}); name others with --nose/--head/--tail")]  # fmt: skip
 
     def points(part: str) -> np.ndarray:
         cols = sub[part]
@@ -793,6 +672,9 @@ def import_dlc(
         theta=theta,
         offset_m=-float(nose_offset_m),
         tip_px=uv_tail,
+        notes=notes,
+        empty_fix=f"{p_nose!r} and {p_head!r} are never both at likelihood >= --p-cutoff "
+        f"{p_cutoff:g}; lower --p-cutoff or name other parts with --nose/--head",
     )
 
 
@@ -833,7 +715,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("idtracker", help="idtracker.ai trajectories .npy / .csv")
     common(p)
     p.add_argument("--individual", type=int, default=0, help="0-based animal index")
-    p = sub.add_parser("dlc", help="DeepLabCut CSV")
+    p = sub.add_parser("dlc", help="DeepLabCut .h5 (needs PyTables) or .csv")
     common(p)
     p.add_argument("--individual", default="0", help="multi-animal: name or 0-based index")
     p.add_argument("--nose", default=None, help="nose/snout body part")
@@ -895,6 +777,18 @@ def main(argv: Sequence[str] | None = None) -> int:
             **params,
         )
         atomic_write_csv(out, df, prov)
+        for kind, text in df.attrs.get("notes", []):
+            print(f"{kind}: {text}", file=sys.stderr)
+        n_out, n_ok = outside_tank(df, side)
+        if n_out:
+            hint = "--nose-offset, " if args.tool == "dlc" else ""
+            hint += "--cm-per-pixel, " if args.tool == "trex" else ""
+            print(
+                f"warning: {out}: {n_out} of {n_ok} positions lie outside the tank (0-"
+                f"{side.tank_length_m:g} x 0-{side.tank_width_m:g} m of the sidecar's "
+                f"calibration); check the calibration, {hint}--individual",
+                file=sys.stderr,
+            )
     except PipelineError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
