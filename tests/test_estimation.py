@@ -26,6 +26,7 @@ from pipeline.estimation import (
     validate_tracks,
 )
 from pipeline.estimation import position_filter as pf
+from pipeline.estimation.ml_noise import ML_OPTIONS
 from pipeline.io import PipelineError, read_csv
 
 NOISE = 1e-3
@@ -264,7 +265,7 @@ def test_cost_invariants(trial, monkeypatch):
     noise = res.summary["position"]["noise"]
     assert noise["converged"]
     n_params = 2 + len(noise["q_harmonic_m2_s"])
-    cap = pf.ML_OPTIONS["maxiter"] * (n_params + 1)
+    cap = ML_OPTIONS["maxiter"] * (n_params + 1)
     assert noise["n_evals"] <= 0.5 * cap, (noise["n_evals"], cap)
 
 

@@ -99,14 +99,16 @@ unchanged.  Measured on the virtual tank's 48 trials (error / std rms, vx / vy):
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 from filterpy.kalman import KalmanFilter
-from scipy import optimize, stats
+from scipy import stats
 
 from pipeline.estimation import _kernels
+from pipeline.estimation.ml_noise import NOISE_BOUNDS, log_bounds, maximise_likelihood
 
 #: Updates left out of the likelihood and of the NIS statistics (diffuse start).
 N_BURN = 10
@@ -196,37 +198,11 @@ REST_MIN_GAP = 3
 REST_TEST_S = 0.2
 REST_MAX_SPEED = 0.05
 
-#: L-BFGS-B settings of the noise fits of this stage, position and tail beat
-#: (objective: NLL per frame).  A looser ``ftol`` (1e-5) needs ~30 % fewer likelihood
-#: evaluations but, measured on the virtual tank's 48 trials, raised the velocity RMSE
-#: from 0.009 to 0.012 m/s: the optimum matters.
-ML_OPTIONS = {"maxiter": 60, "ftol": 1e-6, "gtol": 1e-5, "eps": 1e-4}
-
 #: Start value of the phasor noise densities, m^2/s.
 Q_HARMONIC_START = 1e-10
 
-#: Bounds of the maximum-likelihood searches of this stage (natural units, searched in
-#: log space, :func:`log_bounds`), one table for both filters.
-NOISE_BOUNDS = {
-    "position": {
-        "r": (1e-5**2, 0.05**2),  # m^2: 10 um .. 5 cm position noise
-        "q_jerk": (1e-10, 1e5),  # m^2/s^5
-        "q_harmonic": (1e-14, 1e-1),  # m^2/s
-    },
-    "tail": {  # pipeline.estimation.tail_beat
-        "r": (1e-4**2, 0.05**2),  # m^2: lateral fin-tip noise incl. the beat's shape
-        "q_f": (1e-10, 1.0),  # Hz^2/s
-        "q_phi": (1e-10, 10.0),  # rad^2/s
-        "q_a": (1e-12, 1e-1),  # m^2/s
-    },
-}
 #: The position filter's bounds.
 BOUNDS = NOISE_BOUNDS["position"]
-
-
-def log_bounds(bounds: list[tuple[float, float]]) -> list[tuple[float, float]]:
-    """Natural-unit ``(lo, hi)`` bounds -> the log-space bounds the fits search in."""
-    return [(float(np.log(lo)), float(np.log(hi))) for lo, hi in bounds]
 
 
 @dataclass(frozen=True)
@@ -805,14 +781,11 @@ def fit_position_noise(
     x0, P0 = initial_state(z, ok, n_harm, dt, drive.from_rest)
     no_innov = np.empty((0, 2))
     no_rej = np.empty(0, bool)
-    n_evals = 0
 
-    def minimise(theta_start: np.ndarray, use: np.ndarray) -> optimize.OptimizeResult:
+    def objective(use: np.ndarray) -> Callable[[np.ndarray], float]:
         zz = np.where(use[:, None], z, 0.0)
 
         def nll(theta: np.ndarray) -> float:
-            nonlocal n_evals
-            n_evals += 1
             p = np.exp(theta)
             val, _, _ = _kernels.position_nll(
                 zz, use, dt, drive.omega_step, drive.scale, p[:2].copy(), p[2],
@@ -822,25 +795,14 @@ def fit_position_noise(
             # scale to O(1) per innovation: better conditioned finite differences
             return val / max(len(z), 1)
 
-        return optimize.minimize(
-            nll, theta_start, method="L-BFGS-B", bounds=lbounds,
-            options=dict(ML_OPTIONS),
-        )
+        return nll
 
     def outliers(theta: np.ndarray) -> np.ndarray:
         p = np.exp(theta)
         return find_outliers(z, ok, dt, drive, p[:2], p[2], p[3:], n_burn=n_burn)
 
-    # outliers are found with the dynamic gate, then removed, and the smooth (gate-free)
-    # likelihood is maximised; repeat if the optimum gates a different set
-    rejected = outliers(theta0)
-    res = minimise(theta0, ok & ~rejected)
-    for _ in range(2):
-        again = outliers(res.x)
-        if np.array_equal(again, rejected):
-            break
-        rejected = again
-        res = minimise(res.x, ok & ~rejected)
+    fit = maximise_likelihood(objective, outliers, theta0, ok, lbounds)
+    res, rejected = fit.result, fit.rejected
     use = ok & ~rejected
     p = np.exp(res.x)
     at_bound = tuple(
@@ -857,7 +819,7 @@ def fit_position_noise(
         q_harmonic=tuple(float(v) for v in p[3:]),
         nll=float(val),
         n_terms=n_terms,
-        n_evals=n_evals,
+        n_evals=fit.n_evals,
         converged=bool(res.success),
         at_bound=at_bound,
         rejected=rejected,

@@ -58,6 +58,7 @@ the trial where the mean frequency differs by more than ``tol_hz``.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal, NamedTuple
 
@@ -68,16 +69,11 @@ from filterpy.kalman import (
     MerweScaledSigmaPoints,
     UnscentedKalmanFilter,
 )
-from scipy import optimize, signal, stats
+from scipy import signal, stats
 
 from pipeline.estimation import _kernels
-from pipeline.estimation.position_filter import (
-    ML_OPTIONS,
-    NOISE_BOUNDS,
-    REST_MIN_GAP,
-    log_bounds,
-    nis_consistency,
-)
+from pipeline.estimation.ml_noise import NOISE_BOUNDS, log_bounds, maximise_likelihood
+from pipeline.estimation.position_filter import REST_MIN_GAP, nis_consistency
 
 #: Updates left out of the likelihood and NIS statistics.
 N_BURN = 10
@@ -107,7 +103,7 @@ MIN_PEAK_SNR = 20.0
 START_RAMP_BEATS = 1.0
 
 #: Bounds of the maximum-likelihood search (the stage's one table,
-#: :data:`pipeline.estimation.position_filter.NOISE_BOUNDS`).
+#: :data:`pipeline.estimation.ml_noise.NOISE_BOUNDS`).
 BOUNDS = NOISE_BOUNDS["tail"]
 
 
@@ -522,7 +518,6 @@ def fit_tail_noise(
     lbounds = log_bounds(bounds)
     theta0 = np.clip(theta0, [b[0] for b in lbounds], [b[1] for b in lbounds])
     no_rej = np.empty(0, bool)
-    n_evals = 0
 
     def evaluate(theta: np.ndarray, use: np.ndarray, gate: float,
                  rej: np.ndarray) -> tuple[float, int, int]:
@@ -536,26 +531,11 @@ def fit_tail_noise(
         evaluate(theta, ok, GATE_NIS, rej)
         return rej
 
-    def minimise(theta_start: np.ndarray, use: np.ndarray) -> optimize.OptimizeResult:
-        def nll(theta: np.ndarray) -> float:
-            nonlocal n_evals
-            n_evals += 1
-            return evaluate(theta, use, np.inf, no_rej)[0] / max(len(y), 1)
+    def objective(use: np.ndarray) -> Callable[[np.ndarray], float]:
+        return lambda theta: evaluate(theta, use, np.inf, no_rej)[0] / max(len(y), 1)
 
-        return optimize.minimize(
-            nll, theta_start, method="L-BFGS-B", bounds=lbounds,
-            options=dict(ML_OPTIONS),
-        )
-
-    # find outliers with the dynamic gate, remove them, maximise the smooth likelihood
-    rejected = outliers(theta0)
-    res = minimise(theta0, ok & ~rejected)
-    for _ in range(2):
-        again = outliers(res.x)
-        if np.array_equal(again, rejected):
-            break
-        rejected = again
-        res = minimise(res.x, ok & ~rejected)
+    fit = maximise_likelihood(objective, outliers, theta0, ok, lbounds)
+    res, rejected = fit.result, fit.rejected
     val, n_terms, _ = evaluate(res.x, ok & ~rejected, np.inf, no_rej)
     r, qf, qphi, qa = np.exp(res.x)
     return TailNoise(
@@ -564,7 +544,7 @@ def fit_tail_noise(
         q_phi=float(qphi),
         q_a=float(qa),
         nll=float(val + n_terms * np.log(2 * np.pi)),
-        n_evals=n_evals,
+        n_evals=fit.n_evals,
         converged=bool(res.success),
         rejected=rejected,
     )
