@@ -26,6 +26,8 @@ from pipeline.estimation import (
     validate_tracks,
 )
 from pipeline.estimation import position_filter as pf
+from pipeline.estimation import position_model as pm
+from pipeline.estimation import position_noise as pn
 from pipeline.estimation.ml_noise import ML_OPTIONS
 from pipeline.io import PipelineError, read_csv
 
@@ -234,9 +236,9 @@ def test_lateral_displacement_sign():
 def test_harmonic_selection_reports_tests(result):
     tests = result.position.extra["harmonic_tests"]
     # fitted with f, 2f, 3f (AUTO_MAX_HARMONICS), 3f tested first, dropped top down
-    assert tests[0]["harmonic"] == pf.AUTO_MAX_HARMONICS == 3
+    assert tests[0]["harmonic"] == pn.AUTO_MAX_HARMONICS == 3
     assert result.position.noise.n_harm == 3 - sum(not t["added"] for t in tests)
-    assert all(t["threshold"] == pf.HARMONIC_F_THRESHOLD for t in tests)
+    assert all(t["threshold"] == pn.HARMONIC_F_THRESHOLD for t in tests)
     assert result.summary["position"]["model"].startswith("ca+harmonic(f,2f")
 
 
@@ -409,7 +411,6 @@ def test_track_starting_hidden_uses_rest_prior(monkeypatch):
     """A track that begins with a gap (robot under glare at the start): the velocity in
     the unobserved lead-in is anchored by the trial's start from rest, instead of the
     first measured acceleration extrapolated backwards."""
-    from pipeline.estimation import position_filter as pf
 
     t, z, ok, v = _from_rest()
     lead = ~ok
@@ -419,7 +420,7 @@ def test_track_starting_hidden_uses_rest_prior(monkeypatch):
     assert abs(est.vel[0, 0]) < 0.04
     assert err < 0.07
     # the same data with the diffuse start: the lead-in is extrapolated
-    monkeypatch.setattr(pf, "REST_MIN_GAP", 10**9)
+    monkeypatch.setattr(pm, "REST_MIN_GAP", 10**9)
     diffuse = pf.estimate_positions(t, z, ok, None)
     err_d = np.sqrt(np.mean((diffuse.vel[lead, 0] - v[lead]) ** 2))
     assert err_d > 2 * err
@@ -427,7 +428,7 @@ def test_track_starting_hidden_uses_rest_prior(monkeypatch):
     ok_all = np.ones_like(ok)
     z_all = np.c_[1.0 + np.cumsum(v) / 30.0, np.full(len(t), 2.0)]
     a = pf.estimate_positions(t, z_all, ok_all, None)
-    monkeypatch.setattr(pf, "REST_MIN_GAP", 3)
+    monkeypatch.setattr(pm, "REST_MIN_GAP", 3)
     b = pf.estimate_positions(t, z_all, ok_all, None)
     np.testing.assert_allclose(a.vel, b.vel)
 

@@ -9,6 +9,9 @@ import pytest
 
 from pipeline.estimation import estimate_trial, synthetic_trial
 from pipeline.estimation import position_filter as pf
+from pipeline.estimation import position_model as pm
+from pipeline.estimation import position_noise as pn
+from pipeline.estimation import std_calibration as sc
 
 ALONG, LATERAL = 1.2e-3, 0.3e-3
 
@@ -39,10 +42,10 @@ def test_heading_axis_is_axial():
     """A head/tail swap (theta + pi) does not move the body axis."""
     th = np.full(100, 0.4)
     th[::7] += np.pi
-    assert pf.heading_axis(th, np.ones(100, bool)) == pytest.approx(0.4)
-    assert pf.heading_axis(None, np.ones(100, bool)) == 0.0
+    assert pm.heading_axis(th, np.ones(100, bool)) == pytest.approx(0.4)
+    assert pm.heading_axis(None, np.ones(100, bool)) == 0.0
     v = np.array([[0.3, -0.1]])
-    np.testing.assert_allclose(pf.from_frame(pf.to_frame(v, 0.7), 0.7), v)
+    np.testing.assert_allclose(pm.from_frame(pm.to_frame(v, 0.7), 0.7), v)
 
 
 def test_kernel_equals_filterpy_anisotropic_growing_envelope(body_noise_trial):
@@ -55,10 +58,10 @@ def test_kernel_equals_filterpy_anisotropic_growing_envelope(body_noise_trial):
     ok = (tr["quality"] == "ok").to_numpy()
     f = np.full(len(t), 2.0)
     gain = np.clip(t / 3.0, 0.05, 1.0)
-    drive = pf.Drive.from_tail(t, f, 2 * np.pi * 2.0 * t, gain)
+    drive = pm.Drive.from_tail(t, f, 2 * np.pi * 2.0 * t, gain)
     assert (drive.scale != 1.0).any()
-    angle = pf.heading_axis(tr["theta0"].to_numpy(), ok)
-    noise = pf.fit_position_noise(z, ok, dt, drive, n_harm=3, frame_angle=angle)
+    angle = pm.heading_axis(tr["theta0"].to_numpy(), ok)
+    noise = pn.fit_position_noise(z, ok, dt, drive, n_harm=3, frame_angle=angle)
     assert noise.measurement_std_along > 2 * noise.measurement_std_lateral
     est = pf.run_position_filter(z, ok, dt, noise, drive)
     assert noise.nll == pytest.approx(est.extra["nll_filterpy"], rel=1e-9)
@@ -84,10 +87,10 @@ def test_line_statistic_not_fooled_by_coloured_innovations():
     m = 300
     for _ in range(m):
         e = np.c_[_ar1(rng, n, -0.6), _ar1(rng, n, -0.6)]
-        white_hits += pf.line_statistic(e, ang) > pf.HARMONIC_WALD_THRESHOLD
-        side_hits += pf.line_statistic(e, ang, t, f) > pf.HARMONIC_F_THRESHOLD
+        white_hits += pn.line_statistic(e, ang) > pn.HARMONIC_WALD_THRESHOLD
+        side_hits += pn.line_statistic(e, ang, t, f) > pn.HARMONIC_F_THRESHOLD
         line = 0.35 * np.c_[np.cos(ang + 0.3), np.sin(ang - 0.2)]
-        found += pf.line_statistic(e + line, ang, t, f) > pf.HARMONIC_F_THRESHOLD
+        found += pn.line_statistic(e + line, ang, t, f) > pn.HARMONIC_F_THRESHOLD
     assert white_hits / m > 0.08
     assert side_hits / m < 0.03
     assert found / m > 0.9
@@ -160,14 +163,14 @@ def test_slow_path_deviation_ignores_the_yaw_of_the_gait():
     t = np.arange(600) / fps
     ok = np.ones(t.size, bool)
     yaw = 0.3 + np.deg2rad(4.0) * np.sin(2 * np.pi * f * t)
-    assert np.degrees(pf.slow_path_deviation(yaw, ok, t, f, 0.3)) < 0.2
+    assert np.degrees(pm.slow_path_deviation(yaw, ok, t, f, 0.3)) < 0.2
     turning = yaw + np.deg2rad(10.0) * np.sin(2 * np.pi * 0.1 * t)
-    angle = pf.heading_axis(turning, ok)
-    assert np.degrees(pf.slow_path_deviation(turning, ok, t, f, angle)) > pf.SYMMETRY_MAX_PATH_DEG
-    assert np.isinf(pf.slow_path_deviation(None, ok, t, f, 0.0))
-    np.testing.assert_array_equal(pf.gait_axes(3, True), [[False, True, False],
+    angle = pm.heading_axis(turning, ok)
+    assert np.degrees(pm.slow_path_deviation(turning, ok, t, f, angle)) > pf.SYMMETRY_MAX_PATH_DEG
+    assert np.isinf(pm.slow_path_deviation(None, ok, t, f, 0.0))
+    np.testing.assert_array_equal(pm.gait_axes(3, True), [[False, True, False],
                                                          [True, False, True]])
-    assert pf.gait_axes(3, False).all()
+    assert pm.gait_axes(3, False).all()
 
 
 def test_phase_locked_tracker_error_off_the_gait_axes_is_not_velocity(monkeypatch):
@@ -204,15 +207,15 @@ def test_starts_at_rest_from_a_still_head():
     t = np.arange(60) / 30.0
     still = np.c_[1.0 + 0.5 * t**3, np.full_like(t, 2.0)] + rng.normal(0, 1e-3, (60, 2))
     ok = np.ones(60, bool)
-    assert pf.starts_at_rest(t, still, ok)
+    assert pm.starts_at_rest(t, still, ok)
     moving = still + np.c_[0.1 * t, 0.0 * t]  # 0.1 m/s from the first frame
-    assert not pf.starts_at_rest(t, moving, ok)
+    assert not pm.starts_at_rest(t, moving, ok)
     hidden = ok.copy()
-    hidden[: pf.REST_MIN_GAP] = False
-    assert pf.starts_at_rest(t, moving, hidden)
+    hidden[: pm.REST_MIN_GAP] = False
+    assert pm.starts_at_rest(t, moving, hidden)
     sparse = np.zeros(60, bool)
     sparse[[0, 5, 30]] = True
-    assert not pf.starts_at_rest(t, still, sparse)
+    assert not pm.starts_at_rest(t, still, sparse)
 
 
 def _ar1_noise_trial(seed: int, rho: float, std: float = 1e-3):
@@ -239,15 +242,15 @@ def test_band_noise_levels_white_and_coloured():
     t = np.arange(n) / 30.0
     phase = 2 * np.pi * 2.0 * t
     white = rng.normal(size=(n, 2))
-    lv = pf.band_noise_levels(white, phase, t, 2.0, 2)
+    lv = sc.band_noise_levels(white, phase, t, 2.0, 2)
     assert lv.shape == (2, 3)
     np.testing.assert_allclose(lv, 1.0, atol=0.3)
     col = np.zeros((n, 2))
     for k in range(1, n):
         col[k] = 0.6 * col[k - 1] + white[k] * np.sqrt(1 - 0.36)
-    assert (pf.band_noise_levels(col, phase, t, 2.0, 2) > 1.3).all()
+    assert (sc.band_noise_levels(col, phase, t, 2.0, 2) > 1.3).all()
     # too few innovations: no calibration
-    assert (pf.band_noise_levels(white[:50], phase[:50], t[:50], 2.0, 2) == 1.0).all()
+    assert (sc.band_noise_levels(white[:50], phase[:50], t[:50], 2.0, 2) == 1.0).all()
 
 
 def test_velocity_std_covers_ar1_coloured_noise():
@@ -273,10 +276,10 @@ def test_line_powers_find_a_line_and_not_white_noise():
     t = np.arange(n) / 30.0
     ok = np.ones(n, bool)
     noise = rng.normal(0.0, 1e-3, (n, 2))
-    assert (pf.line_powers(noise, ok, t, 2.0) == 0.0).all()
+    assert (sc.line_powers(noise, ok, t, 2.0) == 0.0).all()
     resid = noise.copy()
     resid[:, 1] += 5e-4 * np.sin(2 * np.pi * 3 * 2.0 * t + 0.4)
-    p = pf.line_powers(resid, ok, t, 2.0)
+    p = sc.line_powers(resid, ok, t, 2.0)
     assert p[1, 2] == pytest.approx(1.25e-7, rel=0.3)
     assert p[0].max() == 0.0 and np.delete(p[1], 2).max() == 0.0
 
@@ -295,7 +298,7 @@ def test_line_power_grows_continuously_from_the_threshold():
     for amp in np.geomspace(2e-5, 6e-4, 40):
         resid = noise.copy()
         resid[:, 0] += amp * np.sin(2 * np.pi * 4 * 2.0 * t + 0.3)
-        p = pf.line_powers(resid, ok, t, 2.0)[0, 3]
+        p = sc.line_powers(resid, ok, t, 2.0)[0, 3]
         true = amp**2 / 2
         assert p <= 1.5 * true
         if p > 0 and first is None:
@@ -311,19 +314,19 @@ def test_line_readout_variance_follows_the_gait_axes():
     omega = np.full(4, 2 * np.pi * 2.0)
     periodic = np.array([True, True, True, False])
     powers = np.array([1e-8, 0.0, 3e-8, 6e-8, 2e-8])
-    motion = pf.gait_axes(3, True)
-    var = pf.line_readout_variance(powers, 3, motion[0], omega, periodic)
+    motion = pm.gait_axes(3, True)
+    var = sc.line_readout_variance(powers, 3, motion[0], omega, periodic)
     level = 2e-8
     w = omega[0]
     assert var[0, 0] == pytest.approx(level + (6e-8 - level))
     assert var[0, 1] == pytest.approx((2 * w) ** 2 * level + (4 * w) ** 2 * (6e-8 - level))
     assert (var[3] == 0.0).all()
     # across the body: odd harmonics are motion, 2f and 4f the tracker's level
-    var_l = pf.line_readout_variance(powers, 3, motion[1], omega, periodic)
+    var_l = sc.line_readout_variance(powers, 3, motion[1], omega, periodic)
     level_l = (0.0 + 6e-8) / 2
     assert var_l[0, 1] == pytest.approx(
         (w**2 + (3 * w) ** 2) * level_l + (5 * w) ** 2 * max(2e-8 - level_l, 0.0))
-    assert (pf.line_readout_variance(powers, 3, np.ones(3, bool), omega, periodic)
+    assert (sc.line_readout_variance(powers, 3, np.ones(3, bool), omega, periodic)
             == 0.0).all()
 
 
@@ -336,13 +339,13 @@ def test_offaxis_error_spectrum_reads_the_white_level_off_axis():
     t = np.arange(n) * dt
     ok = np.ones(n, bool)
     resid = rng.normal(0.0, np.sqrt(r), (n, 2))
-    level, power = pf.offaxis_error_spectrum(resid, ok, t, 2.0, np.array([r, r]))
-    off = ~pf.gait_axes(pf.LOCKED_MAX_HARMONIC, True)
-    off[:, 4] &= 5 * 2.0 + pf.ABSORBED_BAND_HZ <= 15.0
+    level, power = sc.offaxis_error_spectrum(resid, ok, t, 2.0, np.array([r, r]))
+    off = ~pm.gait_axes(sc.LOCKED_MAX_HARMONIC, True)
+    off[:, 4] &= 5 * 2.0 + sc.ABSORBED_BAND_HZ <= 15.0
     assert np.isnan(level[~off]).all()
     np.testing.assert_allclose(level[off], 1.0, atol=0.35)
-    np.testing.assert_allclose(power[off], 2 * r * dt * 2 * pf.ABSORBED_BAND_HZ, rtol=0.35)
-    level2, _ = pf.offaxis_error_spectrum(resid * np.sqrt(2), ok, t, 2.0, np.array([r, r]))
+    np.testing.assert_allclose(power[off], 2 * r * dt * 2 * sc.ABSORBED_BAND_HZ, rtol=0.35)
+    level2, _ = sc.offaxis_error_spectrum(resid * np.sqrt(2), ok, t, 2.0, np.array([r, r]))
     np.testing.assert_allclose(level2[off], 2.0, atol=0.7)
 
 
@@ -350,24 +353,24 @@ def test_absorbed_error_variance_grows_with_the_level_and_is_capped():
     """The on-axis 2f phasor along the body: the neighbours' level 4 over a band level
     1 adds 3x its block of J P J^T; a level of 1000 is capped by the neighbours' error
     power; below the band level nothing; nothing at the start-up frames."""
-    n, d = 5, pf.axis_dim(3)
+    n, d = 5, pm.axis_dim(3)
     omega = np.full(n, 2 * np.pi * 2.0)
-    J = np.stack([np.stack(pf.readout_rows(w, 3)) for w in omega])
+    J = np.stack([np.stack(pm.readout_rows(w, 3)) for w in omega])
     P = np.broadcast_to(np.eye(d) * 1e-10, (n, d, d)).copy()
-    motion = pf.gait_axes(3, True)[0]  # along: 2f only
+    motion = pm.gait_axes(3, True)[0]  # along: 2f only
     periodic = np.array([True] * 4 + [False])
     levels = np.ones(4)
     nan = np.nan
     power = np.array([1e-9, nan, 1e-9, nan, nan])
-    var = pf.absorbed_error_variance(J, P, levels, np.array([4.0, nan, 4.0, nan, nan]),
+    var = sc.absorbed_error_variance(J, P, levels, np.array([4.0, nan, 4.0, nan, nan]),
                                      power, motion, omega, periodic)
     w2 = (2 * omega[0]) ** 2
     assert var[0, 1] == pytest.approx(3 * w2 * 1e-10)  # velocity reads s only
     assert (var[4] == 0).all()
-    big = pf.absorbed_error_variance(J, P, levels, np.array([1e3, nan, 1e3, nan, nan]),
+    big = sc.absorbed_error_variance(J, P, levels, np.array([1e3, nan, 1e3, nan, nan]),
                                      power, motion, omega, periodic)
     assert big[0, 1] == pytest.approx(w2 * 1e-9)
-    low = pf.absorbed_error_variance(J, P, np.full(4, 5.0),
+    low = sc.absorbed_error_variance(J, P, np.full(4, 5.0),
                                      np.array([4.0, nan, 4.0, nan, nan]), power, motion,
                                      omega, periodic)
     assert (low == 0).all()

@@ -6,8 +6,10 @@ Public API
   (``.states``, ``.summary``, ``.to_pandas()``, ``.plot()``).
 * :func:`validate_tracks` -- contract checks of a tracks table.
 * :mod:`~pipeline.estimation.position_filter` -- head-CM Kalman filter / RTS smoother
-  with maximum-likelihood noise (:func:`estimate_positions`, :func:`fit_position_noise`,
-  :func:`run_position_filter`, :func:`nis_consistency`).
+  (:func:`estimate_positions`, :func:`run_position_filter`); its model
+  (:mod:`~.position_model`), maximum-likelihood noise (:mod:`~.position_noise`,
+  :func:`fit_position_noise`), read-out stds (:mod:`~.std_calibration`) and innovation
+  tests (:mod:`~.consistency`, :func:`nis_consistency`).
 * :mod:`~pipeline.estimation.tail_beat` -- tail-beat frequency EKF/UKF
   (:func:`estimate_tail_beat`, :func:`lateral_displacement`, :func:`welch_peak`).
 * :func:`main` -- the command line, ``python -m pipeline.estimation --help``.
@@ -15,15 +17,15 @@ Public API
 """
 
 from pipeline.estimation.cli import main
+from pipeline.estimation.consistency import nis_consistency
 from pipeline.estimation.core import EstimationResult, estimate_trial, validate_tracks
 from pipeline.estimation.position_filter import (
     PositionEstimate,
-    PositionNoise,
     estimate_positions,
-    fit_position_noise,
-    nis_consistency,
     run_position_filter,
 )
+from pipeline.estimation.position_model import PositionNoise
+from pipeline.estimation.position_noise import fit_position_noise
 from pipeline.estimation.synthetic import SyntheticTrial, synthetic_trial
 from pipeline.estimation.tail_beat import (
     TailBeatEstimate,

@@ -34,11 +34,8 @@ import pandas as pd
 
 from pipeline.contract import QUALITY_FLAGS, TRACK_COLUMNS
 from pipeline.estimation._threads import limit_blas_threads
-from pipeline.estimation.position_filter import (
-    PositionEstimate,
-    estimate_positions,
-    starts_at_rest,
-)
+from pipeline.estimation.position_filter import PositionEstimate, estimate_positions
+from pipeline.estimation.position_model import starts_at_rest
 from pipeline.estimation.tail_beat import (
     TOL_HZ,
     TailBeatEstimate,
@@ -299,7 +296,7 @@ def estimate_trial(
     n_harm : int, optional
         phasors at f, 2f, ... in the position model (0 = plain constant acceleration);
         ``None`` (default): selected per trial, 2 or 3
-        (:func:`pipeline.estimation.position_filter.select_harmonics`).
+        (:func:`pipeline.estimation.position_noise.select_harmonics`).
     tail_method : {"ekf", "ukf"}
         tail-beat filter (see :func:`pipeline.estimation.tail_beat.run_tail_filter`).
     tol_hz : float

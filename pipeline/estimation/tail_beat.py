@@ -72,8 +72,9 @@ from filterpy.kalman import (
 from scipy import signal, stats
 
 from pipeline.estimation import _kernels
+from pipeline.estimation.consistency import nis_consistency
 from pipeline.estimation.ml_noise import NOISE_BOUNDS, log_bounds, maximise_likelihood
-from pipeline.estimation.position_filter import REST_MIN_GAP, nis_consistency
+from pipeline.estimation.position_model import REST_MIN_GAP
 
 #: Updates left out of the likelihood and NIS statistics.
 N_BURN = 10
@@ -361,7 +362,7 @@ def envelope_gain(
     The first frames, which the half-period windows do not resolve, ramp up from
     ``floor`` when the trial starts from rest (a start-up in the first resolved
     envelope, or no measurement in the first
-    :data:`~pipeline.estimation.position_filter.REST_MIN_GAP` frames): up to the first
+    :data:`~pipeline.estimation.position_model.REST_MIN_GAP` frames): up to the first
     resolved value, over at most :data:`START_RAMP_BEATS` periods.
 
     Parameters
@@ -376,7 +377,7 @@ def envelope_gain(
         deviations from 1 smaller than this are ignored (soft threshold).
     from_rest : bool
         the trial is known to start from rest (e.g. the head is still,
-        :func:`pipeline.estimation.position_filter.starts_at_rest`): ramp the first
+        :func:`pipeline.estimation.position_model.starts_at_rest`): ramp the first
         frames even when the first resolved envelope is not below 1.
 
     Returns
