@@ -9,6 +9,7 @@ import pytest
 
 from pipeline.camera import CameraModel, PinholeCamera
 from pipeline.contract import load_sidecar
+from pipeline.io import PipelineError
 from pipeline.synth.cli import main as synth_main
 from pipeline.synth.generate import RenderSettings, make_folder, make_trial
 from pipeline.synth.trials import EffectSpec, TrialSpec, default_trials, simulate_trial
@@ -135,3 +136,100 @@ def test_parallel_folder_matches_single_trials(tmp_path):
         a = pd.read_csv(tmp_path / "par" / "truth" / f"{sp.trial_id}.csv", comment="#")
         b = pd.read_csv(tmp_path / "one" / "truth" / f"{sp.trial_id}.csv", comment="#")
         pd.testing.assert_frame_equal(a, b)
+
+
+# ---------------------------------------------------------------- never over a user's files
+_TINY = ["--joints", "JN4", "--omegas", "20,22", "--xi", "70", "--no-render", "--duration",
+         "1", "--workers", "1"]
+
+
+@pytest.mark.parametrize("user_file", ["JN1_w28_xi70.json", "CAM01.MP4", "notes.txt",
+                                       "truth/JN1_w28_xi70.csv"])
+def test_refuses_a_folder_holding_anything(tmp_path, capsys, user_file):
+    """A folder with any file of the user's is refused, the file left as it was."""
+    out = tmp_path / "v"
+    (out / user_file).parent.mkdir(parents=True, exist_ok=True)
+    (out / user_file).write_text("the user's")
+    assert synth_main(["--out", str(out), *_TINY]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith(f"error: {out}: holds ")
+    assert "OUT=<new dir>" in err
+    assert sorted(p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file()) == [
+        user_file]
+    assert (out / user_file).read_text() == "the user's"
+
+
+def test_refuses_a_finished_virtual_tank_folder(tmp_path, capsys):
+    """Even a folder the virtual tank made is not remade: its sidecars may be edited."""
+    out = tmp_path / "v"
+    assert synth_main(["--out", str(out), *_TINY]) == 0
+    side = out / "JN4_w20_xi70.json"
+    edited = side.read_text().replace('"fps": 30.0', '"fps": 30.0, "role": "identification"')
+    side.write_text(edited)
+    assert synth_main(["--out", str(out), *_TINY]) == 2
+    assert "holds 2 sidecar(s)" in capsys.readouterr().err
+    assert side.read_text() == edited
+    # --if-empty (make all on the default folder) leaves it alone, with exit 0
+    assert synth_main(["--out", str(out), "--if-empty", *_TINY]) == 0
+    assert side.read_text() == edited
+
+
+def test_if_empty_leaves_upper_case_videos_and_bare_sidecars_alone(tmp_path):
+    """.MP4 is a video; a folder of sidecars only is the user's too (the preflight
+    reports what is missing): --if-empty makes nothing in either."""
+    for name in ("CAM01.MP4", "JN1_w28_xi70.json"):
+        out = tmp_path / name.split(".")[0]
+        out.mkdir()
+        (out / name).write_text("x")
+        assert synth_main(["--out", str(out), "--if-empty", *_TINY]) == 0
+        assert [p.name for p in out.iterdir()] == [name]
+    from pipeline.synth.generate import folder_has_videos
+
+    assert folder_has_videos(tmp_path / "CAM01")
+    assert not folder_has_videos(tmp_path / "JN1_w28_xi70")
+
+
+def test_interrupted_folder_is_finished_by_the_same_command(tmp_path):
+    """A run stopped between trials leaves truth/.making.json; the same command makes
+    only what is missing, and the folder equals one made in one go."""
+    from pipeline.synth.generate import MARKER, is_unfinished
+
+    specs = [TrialSpec(trial_id=f"JN4_w2{k}_xi70", joint="JN4", omega=20 + k, xi_deg=70,
+                       seed=k) for k in range(3)]
+    s = RenderSettings(width=320, height=256)
+    kw = dict(settings=s, workers=1, render=False, max_duration_s=1.0, progress=False)
+    make_folder(specs, tmp_path / "one", **kw)
+    calls = []
+
+    def stop_after_first(*args, **kwargs):
+        if calls:
+            raise KeyboardInterrupt
+        calls.append(1)
+        return make_trial(*args, **kwargs)
+
+    import pipeline.synth.generate as gen
+
+    orig = gen.make_trial
+    gen.make_trial = stop_after_first
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            make_folder(specs, tmp_path / "two", **kw)
+    finally:
+        gen.make_trial = orig
+    two = tmp_path / "two"
+    assert is_unfinished(two) and sorted(p.name for p in two.glob("*.json")) == [
+        "JN4_w20_xi70.json"]
+    assert not list(two.rglob("*.tmp*"))
+    before = (two / "JN4_w20_xi70.json").stat().st_mtime_ns
+    # other settings are refused; the same ones finish the folder
+    with pytest.raises(PipelineError, match=r"\.making\.json: an unfinished virtual-tank"):
+        make_folder(specs, two, **{**kw, "max_duration_s": 2.0})
+    make_folder(specs, two, **kw)
+    assert not (two / "truth" / MARKER).exists()
+    assert (two / "JN4_w20_xi70.json").stat().st_mtime_ns == before  # not remade
+    for sp in specs:
+        assert (two / f"{sp.trial_id}.json").read_bytes() == (
+            tmp_path / "one" / f"{sp.trial_id}.json").read_bytes()
+    a = json.loads((two / "truth" / "folder.json").read_text())
+    b = json.loads((tmp_path / "one" / "truth" / "folder.json").read_text())
+    assert a["trials"] == b["trials"]

@@ -6,9 +6,17 @@ import argparse
 import sys
 import time
 from collections.abc import Sequence
+from pathlib import Path
 
+from pipeline.io import PipelineError
 from pipeline.model.effects import EFFECTS
-from pipeline.synth.generate import HARD, RenderSettings, folder_has_videos, make_folder
+from pipeline.synth.generate import (
+    HARD,
+    RenderSettings,
+    folder_has_videos,
+    is_unfinished,
+    make_folder,
+)
 from pipeline.synth.trials import DEFAULT_XIS, EffectSpec, default_trials, quick_trials
 
 
@@ -21,7 +29,9 @@ def build_parser() -> argparse.ArgumentParser:
             "JN1-JN4 x omega 18..28 x xi 10, 70 (48 trials)."
         ),
     )
-    ap.add_argument("--out", default="videos", help="output folder (default: videos)")
+    ap.add_argument("--out", default="videos",
+                    help="output folder, new or empty (default: videos); the virtual tank "
+                         "never writes over files it did not make")
     ap.add_argument("--quick", action="store_true", help="3 short trials for tests")
     ap.add_argument("--xi", default=None,
                     help="comma list of xi in degrees (default 10,70; add 40 on request)")
@@ -45,14 +55,23 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--no-render", action="store_true",
                     help="truth and sidecars only (no video)")
     ap.add_argument("--if-empty", action="store_true",
-                    help="do nothing when the folder already holds videos")
+                    help="do nothing when the folder already holds videos or sidecars "
+                         "(it is checked by the preflight instead); an interrupted "
+                         "virtual-tank folder is finished")
     return ap
+
+
+def _holds_trials(path: str) -> bool:
+    """True when ``path`` holds a video or a sidecar: a folder to check, not to fill."""
+    p = Path(path)
+    return folder_has_videos(p) or (p.is_dir() and any(
+        f.suffix.lower() == ".json" and not f.name.startswith(".") for f in p.iterdir()))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if args.if_empty and folder_has_videos(args.out):
-        print(f"{args.out}: already holds videos; nothing made")
+    if args.if_empty and not is_unfinished(args.out) and _holds_trials(args.out):
+        print(f"{args.out}: already holds videos or sidecars; nothing made")
         return 0
     effects = (EffectSpec(args.effect, args.size),) if args.effect else ()
     try:
@@ -76,7 +95,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         t0 = time.perf_counter()
         info = make_folder(specs, args.out, settings=settings, workers=args.workers,
                            render=not args.no_render, max_duration_s=duration)
-    except (ValueError, RuntimeError, OSError) as exc:
+    except PipelineError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except (ValueError, RuntimeError) as exc:
         print(f"error: {args.out}: {exc}", file=sys.stderr)
         return 2
     print(f"wrote {len(info['trials'])} trials to {args.out} in {time.perf_counter() - t0:.1f} s")

@@ -5,8 +5,11 @@ Pure core (:func:`make_trial`, :func:`make_folder`); the CLI is :mod:`pipeline.s
 
 from __future__ import annotations
 
+import hashlib
+import json
 import multiprocessing
 import os
+import signal
 import sys
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -19,7 +22,8 @@ import pandas as pd
 from tqdm import tqdm
 
 from pipeline.camera import PinholeCamera
-from pipeline.io import atomic_write_csv, atomic_write_json, provenance
+from pipeline.contract import VIDEO_SUFFIXES
+from pipeline.io import PipelineError, atomic_write_csv, atomic_write_json, provenance
 from pipeline.model.params import FishParams
 from pipeline.synth.trials import TrialSpec, simulate_trial, truth_at_frames
 
@@ -156,6 +160,127 @@ def _init_worker() -> None:
     import cv2
 
     cv2.setNumThreads(1)
+    # Ctrl-C in a terminal reaches the whole process group: the parent alone handles it
+    # (it terminates the workers), so no worker prints a traceback of its own
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+#: a generation in progress (or interrupted): its recipe and the trials finished so far.
+MARKER = ".making.json"
+
+
+def _recipe(specs: Sequence[TrialSpec], settings: RenderSettings, params: FishParams,
+            render: bool, max_duration_s: float | None) -> str:
+    """Digest of everything that decides a folder's files (to resume only the same run)."""
+    text = repr((list(specs), settings, params.model_dump(mode="json"), render, max_duration_s))
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def describe_folder(root: Path) -> str:
+    """What a folder holds, for an error message: counts of videos, sidecars, others."""
+    names = sorted(p.name for p in root.iterdir() if not p.name.startswith("."))
+    videos = [n for n in names if Path(n).suffix.lower() in VIDEO_SUFFIXES]
+    sidecars = [n for n in names if Path(n).suffix.lower() == ".json"]
+    other = [n for n in names if n not in videos and n not in sidecars]
+    parts = [f"{len(x)} {what}" for x, what in ((videos, "video(s)"), (sidecars, "sidecar(s)"),
+                                                 (other, "other file(s)/folder(s)")) if x]
+    return ", ".join(parts) + f" (e.g. {names[0]})"
+
+
+def _prepare_target(out: Path, recipe: str, specs: Sequence[TrialSpec],
+                    container: str) -> dict[str, dict]:
+    """Check that ``out`` may be written; returns the trials an interrupted run finished.
+
+    The virtual tank writes only into a new or empty folder, or into one it is still
+    making with the same recipe (``truth/.making.json``, left by an interrupted run):
+    nothing of a user's is ever overwritten, a previous finished virtual-tank folder
+    included (its sidecars may have been edited since).
+
+    Raises
+    ------
+    PipelineError
+        ``out`` is a file, or holds anything else.
+    """
+    if not out.exists():
+        return {}
+    if not out.is_dir():
+        raise PipelineError(f"{out}: is a file, not a folder; give a new folder to --out")
+    entries = [p for p in out.iterdir() if not p.name.startswith(".")]
+    marker = out / "truth" / MARKER
+    fix = ("the virtual tank writes only into a new or empty folder, never over files it "
+           "did not make: choose another folder (make videos OUT=<new dir>, or "
+           "python -m pipeline.synth --out <new dir>) or empty this one")
+    if marker.is_file():
+        try:
+            state = json.loads(marker.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            state = {}
+        if state.get("recipe") != recipe:
+            raise PipelineError(
+                f"{marker}: an unfinished virtual-tank folder made with other settings; "
+                "rerun the command that started it, or remove the folder")
+        ours = {"truth"} | {f"{s.trial_id}{e}" for s in specs for e in (container, ".json")}
+        foreign = sorted(p.name for p in entries if p.name not in ours)
+        if foreign:
+            raise PipelineError(f"{out / foreign[0]}: not made by the virtual tank; {fix}")
+        return {tid: info for tid, info in state.get("done", {}).items()
+                if (out / f"{tid}.json").is_file()}
+    if entries:
+        raise PipelineError(f"{out}: holds {describe_folder(out)}; {fix}")
+    return {}
+
+
+def _remove_temporaries(out: Path) -> None:
+    """Temporary files of writers that were stopped (terminated workers leave theirs)."""
+    for folder in (out, out / "truth"):
+        if folder.is_dir():
+            for p in folder.glob(".*.tmp*"):
+                try:
+                    p.unlink()
+                except OSError:
+                    pass
+
+
+def _stop_pool(pool: ProcessPoolExecutor) -> None:
+    """Cancel what is queued and terminate the workers now (Ctrl-C must not wait)."""
+    procs = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in procs:
+        proc.terminate()
+    for proc in procs:
+        proc.join(timeout=10)
+
+
+def _run_pool(jobs: list, specs: Sequence[TrialSpec], settings: RenderSettings,
+              params: FishParams, render: bool, max_duration_s: float | None,
+              workers: int, record) -> None:
+    # fresh ("spawn") workers: a forked child inherits the state of the caller's
+    # OpenCV/numba/encoder threads without the threads and can deadlock on their locks
+    ctx = multiprocessing.get_context("spawn")
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker)
+    try:
+        futs = []
+        if render:
+            # The simulator compiles its kernel in every process (~5 s; numba cannot
+            # cache kernels that take hook dispatchers), and simulating costs little
+            # after that: the parent simulates every trial once compiled, while the
+            # workers build the first session's scenes, and then only render.
+            first = {(s.look, s.scene_seed): s for s in specs if s.scene_seed is not None}
+            for s in list(first.values())[:workers]:
+                futs.append(pool.submit(_warm_scene, s, settings))
+            for j in jobs:
+                sim = simulate_trial(j[0], params, max_duration_s=max_duration_s or 20.0)
+                futs.append(pool.submit(_make_trial_job, (*j[:-1], sim)))
+        else:
+            futs = [pool.submit(_make_trial_job, j) for j in jobs]
+        for fut in as_completed(futs):
+            r = fut.result()
+            if r is not None:  # None: a scene warm-up
+                record(r)
+    except BaseException:
+        _stop_pool(pool)
+        raise
+    pool.shutdown(wait=True)
 
 
 def make_folder(
@@ -176,51 +301,50 @@ def make_folder(
     worker keeps the scenes of recent sessions (:class:`~pipeline.synth.render.Renderer`)
     and encodes in a background thread.  The files are the same as :func:`make_trial`'s.
 
+    ``out_dir`` must be new or empty (see :func:`_prepare_target`); while the folder is
+    being made ``truth/.making.json`` records the finished trials, so a rerun of the
+    same command after an interruption (Ctrl-C: the workers are terminated at once and
+    their temporary files removed) makes only the trials still missing.
+
     Returns the folder's info; ``truth/effects.json`` maps each trial to its injected
     effects (``{}`` when none) and ``truth/folder.json`` records how it was made.
+
+    Raises
+    ------
+    PipelineError
+        when ``out_dir`` holds files the virtual tank did not make.
     """
     params = params or FishParams()
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    recipe = _recipe(specs, settings, params, render, max_duration_s)
+    results: dict[str, dict] = _prepare_target(out, recipe, specs, settings.container)
+    marker = out / "truth" / MARKER
+
+    def record(r: dict) -> None:
+        results[r["trial_id"]] = r
+        atomic_write_json(marker, {"recipe": recipe, "done": results})
+        bar.update()
+
     # jobs go out in the given order: the default set's runs session by session (the
     # workers' scene caches then build each tank once) and ends on its fastest, shortest
     # swims (omega 28), so neither worker idles long at the end
-    jobs = [(s, out, settings, params, render, max_duration_s, None) for s in specs]
+    todo = [s for s in specs if s.trial_id not in results]
+    jobs = [(s, out, settings, params, render, max_duration_s, None) for s in todo]
     disable = (not sys.stderr.isatty()) if progress is None else (not progress)
-    results: dict[str, dict] = {}
-    bar = tqdm(total=len(jobs), desc="virtual tank", disable=disable)
-    if workers > 1 and len(jobs) > 1:
-        # fresh ("spawn") workers: a forked child inherits the state of the caller's
-        # OpenCV/numba/encoder threads without the threads and can deadlock on their locks
-        ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
-                                 initializer=_init_worker) as pool:  # fmt: skip
-            futs = []
-            if render:
-                # The simulator compiles its kernel in every process (~5 s; numba cannot
-                # cache kernels that take hook dispatchers), and simulating costs little
-                # after that: the parent simulates every trial once compiled, while the
-                # workers build the first session's scenes, and then only render.
-                first = {(s.look, s.scene_seed): s for s in specs if s.scene_seed is not None}
-                for s in list(first.values())[:workers]:
-                    futs.append(pool.submit(_warm_scene, s, settings))
-                for j in jobs:
-                    sim = simulate_trial(j[0], params, max_duration_s=max_duration_s or 20.0)
-                    futs.append(pool.submit(_make_trial_job, (*j[:-1], sim)))
-            else:
-                futs = [pool.submit(_make_trial_job, j) for j in jobs]
-            for fut in as_completed(futs):
-                r = fut.result()
-                if r is None:  # a scene warm-up
-                    continue
-                results[r["trial_id"]] = r
-                bar.update()
-    else:
-        for j in jobs:
-            r = _make_trial_job(j)
-            results[r["trial_id"]] = r
-            bar.update()
-    bar.close()
+    bar = tqdm(total=len(specs), initial=len(specs) - len(todo), desc="virtual tank",
+               disable=disable)
+    atomic_write_json(marker, {"recipe": recipe, "done": results})
+    try:
+        if workers > 1 and len(jobs) > 1:
+            _run_pool(jobs, todo, settings, params, render, max_duration_s, workers, record)
+        else:
+            for j in jobs:
+                record(_make_trial_job(j))
+    except BaseException:
+        _remove_temporaries(out)
+        raise
+    finally:
+        bar.close()
     effects = {tid: {k: v for k, v in r["effects"].items()} for tid, r in sorted(results.items())}
     atomic_write_json(out / "truth" / "effects.json", effects)
     folder = {
@@ -230,10 +354,18 @@ def make_folder(
         "provenance": provenance(),
     }
     atomic_write_json(out / "truth" / "folder.json", folder)
+    marker.unlink()
     return folder
 
 
+def is_unfinished(path: str | os.PathLike) -> bool:
+    """True when ``path`` is a virtual-tank folder whose making was interrupted."""
+    return (Path(path) / "truth" / MARKER).is_file()
+
+
 def folder_has_videos(path: str | os.PathLike) -> bool:
-    """True when ``path`` holds at least one contract video."""
+    """True when ``path`` holds at least one contract video (any case: ``.MP4`` too)."""
     p = Path(path)
-    return p.is_dir() and any(f.suffix in (".mp4", ".avi", ".mkv") for f in p.iterdir())
+    return p.is_dir() and any(
+        f.suffix.lower() in VIDEO_SUFFIXES and not f.name.startswith(".") for f in p.iterdir()
+    )
