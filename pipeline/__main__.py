@@ -1,8 +1,9 @@
 """``python -m pipeline <stage> ...``: one entry point for every stage.
 
 Stages: synth, vision, estimation, identification, report, gap, calibrate, sweep,
-paper, bench; plus ``roles DIR`` (prints the identification trial ids of a folder, used by
-the Makefile to know which states the fit depends on).
+paper, bench, check (the preflight of a run); plus ``roles DIR`` (prints the
+identification trial ids of a folder, used by the Makefile to know which states the fit
+depends on).
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ STAGES = {
     "calibrate": "pipeline.calibrate",
     "sweep": "pipeline.model.sweep",
     "paper": "pipeline.model.paper",
+    "check": "pipeline.preflight",
 }
 
 
