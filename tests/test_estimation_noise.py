@@ -110,7 +110,7 @@ def test_envelope_ramps_from_rest_only_at_a_start_up():
     """The CPG grows the beat from rest: the frames the envelope's windows cannot
     resolve ramp up from the floor when a start-up is seen (or the robot is hidden at
     the start), and stay at 1 for a beat already steady at the first frame."""
-    from pipeline.estimation.tail_beat import START_RAMP_BEATS, envelope_gain
+    from pipeline.estimation.tail_signal import START_RAMP_BEATS, envelope_gain
 
     fps, f = 30.0, 2.0
     t = np.arange(300) / fps

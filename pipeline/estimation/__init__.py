@@ -11,7 +11,8 @@ Public API
   :func:`fit_position_noise`), read-out stds (:mod:`~.std_calibration`) and innovation
   tests (:mod:`~.consistency`, :func:`nis_consistency`).
 * :mod:`~pipeline.estimation.tail_beat` -- tail-beat frequency EKF/UKF
-  (:func:`estimate_tail_beat`, :func:`lateral_displacement`, :func:`welch_peak`).
+  (:func:`estimate_tail_beat`); its signal (:mod:`~.tail_signal`:
+  :func:`lateral_displacement`, :func:`welch_peak`).
 * :func:`main` -- the command line, ``python -m pipeline.estimation --help``.
 * :func:`synthetic_trial` -- tracks with known truth, for tests and benchmarks.
 """
@@ -27,12 +28,8 @@ from pipeline.estimation.position_filter import (
 from pipeline.estimation.position_model import PositionNoise
 from pipeline.estimation.position_noise import fit_position_noise
 from pipeline.estimation.synthetic import SyntheticTrial, synthetic_trial
-from pipeline.estimation.tail_beat import (
-    TailBeatEstimate,
-    estimate_tail_beat,
-    lateral_displacement,
-    welch_peak,
-)
+from pipeline.estimation.tail_beat import TailBeatEstimate, estimate_tail_beat
+from pipeline.estimation.tail_signal import lateral_displacement, welch_peak
 
 __all__ = [
     "EstimationResult",

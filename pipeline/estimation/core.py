@@ -36,12 +36,8 @@ from pipeline.contract import QUALITY_FLAGS, TRACK_COLUMNS
 from pipeline.estimation._threads import limit_blas_threads
 from pipeline.estimation.position_filter import PositionEstimate, estimate_positions
 from pipeline.estimation.position_model import starts_at_rest
-from pipeline.estimation.tail_beat import (
-    TOL_HZ,
-    TailBeatEstimate,
-    estimate_tail_beat,
-    lateral_displacement,
-)
+from pipeline.estimation.tail_beat import TOL_HZ, TailBeatEstimate, estimate_tail_beat
+from pipeline.estimation.tail_signal import lateral_displacement
 from pipeline.io import PipelineError
 
 if TYPE_CHECKING:  # pragma: no cover

@@ -187,7 +187,7 @@ class Drive:
         mean of the two frames' ``omega``.
     scale : ndarray, shape (N,)
         phasor growth of the step k-1 -> k, ``g_k / g_{k-1}`` with ``g`` the tail-beat
-        envelope (:func:`pipeline.estimation.tail_beat.envelope_gain`): the sway grows
+        envelope (:func:`pipeline.estimation.tail_signal.envelope_gain`): the sway grows
         with the tail beat when the CPG starts from rest.
     growth : ndarray, shape (N,)
         ``d ln g / dt`` (1/s), for the velocity read-out ``dc/dt = growth c - omega s``.
