@@ -1,4 +1,4 @@
-"""Motion gate of the head-template recovery (:func:`pipeline.vision.tracker._motion_gate`).
+"""Motion gate of the head-template recovery (:func:`pipeline.vision.gates.motion_gate`).
 
 A head whose nose is hidden (washed out) still gives a clean-looking fit, but when the
 hotspot's unsaturated rim also dims the front of the head the fit slides back along the
@@ -18,14 +18,9 @@ from synthetic_head import NOSE, template_from_clean_heads
 from synthetic_head import pixels as _pixels
 from synthetic_head import render as _render
 
+from pipeline.vision.gates import doubtful_reference, motion_gate, predict_motion, stretch_gate
+from pipeline.vision.options import VisionOptions
 from pipeline.vision.template import HeadFit, HeadTemplate
-from pipeline.vision.tracker import (
-    TrackOptions,
-    _doubtful_reference,
-    _motion_gate,
-    _predict_motion,
-    _stretch_gate,
-)
 
 FPS = 30.0
 
@@ -67,11 +62,10 @@ def _along(f: HeadFit, k: int) -> float:
 
 
 def _gate(reference, fits):
-    o = TrackOptions()
-    span = max(2, int(round(o.fit_motion_span_s * FPS)))
-    return _motion_gate(reference, fits, span, o.fit_motion_along_mm * 1e-3,
-                        o.fit_motion_lat_mm * 1e-3, math.radians(o.fit_motion_deg),
-                        tol_reference=o.fit_motion_reference_mm * 1e-3)
+    o = VisionOptions().recovery.motion
+    span = max(2, int(round(o.span_s * FPS)))
+    return motion_gate(reference, fits, span, o.along_mm * 1e-3, o.lat_mm * 1e-3,
+                       math.radians(o.deg), tol_reference=o.reference_mm * 1e-3)
 
 
 def test_slid_fit_rejected_true_fit_accepted(template):
@@ -122,11 +116,10 @@ def _fit_at(k: int, along: float = 0.0, lateral: float = 0.0) -> HeadFit:
 
 
 def _stretch(reference, fits):
-    o = TrackOptions()
-    span = max(2, int(round(o.fit_motion_span_s * FPS)))
-    return _stretch_gate(reference, fits, min_gap=span,
-                         max_gap=int(o.fit_stretch_max_s * FPS),
-                         tol=o.fit_stretch_along_mm * 1e-3)  # fmt: skip
+    o = VisionOptions().recovery
+    span = max(2, int(round(o.motion.span_s * FPS)))
+    return stretch_gate(reference, fits, min_gap=span, max_gap=int(o.stretch.max_s * FPS),
+                        tol=o.stretch.along_mm * 1e-3)
 
 
 def test_stretch_gate_along_the_axis_only():
@@ -163,7 +156,7 @@ def test_predict_motion_quadratic_across_line_along():
         return 1.0 + 0.01 * k + 0.001 * k**2, 2.0 - 0.02 * k + 0.0005 * k**2, 0.01 * k**2
 
     trusted = {k: p(k) for k in (3, 4, 7, 8)}
-    got = _predict_motion(trusted, 5, 3)
+    got = predict_motion(trusted, 5, 3)
     assert got is not None
     # heading: the quadratic through the four
     assert got[2] == pytest.approx(p(5)[2], abs=1e-9)
@@ -178,14 +171,14 @@ def test_predict_motion_quadratic_across_line_along():
     # heading continuous across +-pi
     tw = {3: (0.0, 0.0, math.pi - 0.02), 4: (0.0, 0.0, math.pi - 0.01),
           6: (0.0, 0.0, -math.pi + 0.01), 7: (0.0, 0.0, -math.pi + 0.02)}
-    th = _predict_motion(tw, 5, 3)[2]
+    th = predict_motion(tw, 5, 3)[2]
     assert abs(math.remainder(th - math.pi, 2 * math.pi)) < 1e-9
-    assert _predict_motion({k: p(k) for k in (3, 4)}, 5, 3) is None
+    assert predict_motion({k: p(k) for k in (3, 4)}, 5, 3) is None
     # the span is between the nearest trusted frames on either side
     wide = {k: p(k) for k in (2, 3, 7, 8)}
-    assert _predict_motion(wide, 5, 4) is not None
-    assert _predict_motion(wide, 5, 3) is None
-    assert _predict_motion({k: p(k) for k in (1, 9)}, 5, 3) is None
+    assert predict_motion(wide, 5, 4) is not None
+    assert predict_motion(wide, 5, 3) is None
+    assert predict_motion({k: p(k) for k in (1, 9)}, 5, 3) is None
 
 
 def test_predict_motion_along_does_not_overshoot_a_shared_bias():
@@ -197,7 +190,7 @@ def test_predict_motion_along_does_not_overshoot_a_shared_bias():
     v = 0.01  # m per frame, heading 0
     bias = {2: -0.0007, 3: -0.0027, 6: -0.0025, 7: -0.0001}
     trusted = {k: (v * k + b, 0.0, 0.0) for k, b in bias.items()}
-    got = _predict_motion(trusted, 4, 4)
+    got = predict_motion(trusted, 4, 4)
     assert got is not None
     along_bias = got[0] - v * 4
     assert -0.0027 <= along_bias <= -0.0025
@@ -213,7 +206,7 @@ def test_transient_hotspot_on_the_nose_recovered_on_a_clip(tmp_path):
     recovers them within a pixel (8.7 mm); with the gate off they stay flagged."""
     from test_vision import Clip, _errors, _hotspot
 
-    from pipeline.vision import TrackOptions, track_video
+    from pipeline.vision import VisionOptions, track_video
 
     clip = Clip("dark_on_light", seed=3, seconds=3.0)
     tr = clip.truth
@@ -235,7 +228,7 @@ def test_transient_hotspot_on_the_nose_recovered_on_a_clip(tmp_path):
         assert tk.quality[k] == "ok" and tk.pose_fit[k] == 1
         assert e["pos"][k] < 0.004, e["pos"][k]
     off = track_video(video, tmp_path / "nose_hotspot.json",
-                      options=TrackOptions(fit_motion_along_mm=0.0))  # fmt: skip
+                      options=VisionOptions(recovery={"motion": {"along_mm": 0.0}}))  # fmt: skip
     assert all(off.tracks.quality[k] == "reflection" for k in hit)
 
 
@@ -254,13 +247,13 @@ def test_a_reference_off_the_motion_vouches_for_nothing():
     w = 1 / 3
     on_line = _fit_at(26, along=-0.017 * (1 - w))
     assert _gate(ref, {26: on_line}) == {}
-    assert _doubtful_reference(ref, 26, 3, 0.005)
+    assert doubtful_reference(ref, 26, 3, 0.005)
     # the same neighbours, 25 right: a right fit is accepted; 25 off by 3 mm (within the
     # reference tolerance) still vouches for a fit on the line through it
     ref[25] = _path(25)
     assert set(_gate(ref, {26: _fit_at(26)})) == {26}
     ref[25] = _shifted(25, -0.003)
-    assert not _doubtful_reference(ref, 26, 3, 0.005)
+    assert not doubtful_reference(ref, 26, 3, 0.005)
     assert set(_gate(ref, {26: _fit_at(26, along=-0.003 * (1 - w))})) == {26}
 
 
@@ -268,5 +261,5 @@ def test_an_unjudged_reference_still_vouches():
     # the nearest frame after has no trusted neighbour beyond it within reach: not judged
     ref = {k: _path(k) for k in range(20)}
     ref[22] = _path(22)
-    assert not _doubtful_reference(ref, 21, 3, 0.005)
+    assert not doubtful_reference(ref, 21, 3, 0.005)
     assert set(_gate(ref, {21: _fit_at(21)})) == {21}

@@ -1,4 +1,4 @@
-"""Lost frames searched again after tracking (:func:`pipeline.vision.tracker._refind_lost`).
+"""Lost frames searched again after tracking (:func:`pipeline.vision.refind.refind_lost`).
 
 The per-frame tracker can lose a frame in which the fish is plainly visible (on the
 virtual tank: the blob kept touching the edge of its region of interest).  After
@@ -14,7 +14,7 @@ import pytest
 from test_vision import Clip, _errors
 
 from pipeline.vision import track_video
-from pipeline.vision.tracker import _Tracker
+from pipeline.vision.follow import Follower
 
 
 @pytest.fixture(scope="module")
@@ -24,12 +24,12 @@ def clip() -> Clip:
 
 def test_dropped_frame_is_found_again(tmp_path, clip, monkeypatch):
     video = clip.write(tmp_path, "drop")
-    orig = _Tracker.track_frame
+    orig = Follower.track_frame
 
     def dropping(self, slot, raw):
         return None if slot == 50 else orig(self, slot, raw)
 
-    monkeypatch.setattr(_Tracker, "track_frame", dropping)
+    monkeypatch.setattr(Follower, "track_frame", dropping)
     res = track_video(video, tmp_path / "drop.json")
     tk = res.tracks
     assert res.summary["refound_lost"] == [50]

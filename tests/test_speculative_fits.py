@@ -17,6 +17,7 @@ from pipeline.vision._speculative import (
     candidate_start,
     own_start,
 )
+from pipeline.vision.options import VisionOptions
 from pipeline.vision.template import HeadFit
 
 
@@ -31,14 +32,13 @@ def test_tracks_are_the_same_with_and_without_fits_while_tracking(quick_videos, 
     recovery's figures are identical, and some fits made while tracking were taken."""
     import pipeline.vision.video as video_mod
 
-    monkeypatch.setattr(tracker, "_TEMPLATE_FRAMES", 14)
-    monkeypatch.setattr(tracker, "_CALIB_FRAMES", 10)
     monkeypatch.setattr(video_mod._QueueReader, "ready", lambda self: False)
     reused = 0
     for video in sorted(quick_videos.glob("*.mp4")):
         side = video.with_suffix(".json")
-        runs = [tracker.track_video(video, side, options=tracker.TrackOptions(
-            fits_while_tracking=on)) for on in (True, False)]  # fmt: skip
+        runs = [tracker.track_video(video, side, options=VisionOptions(
+            recovery={"template_frames": 14, "calib_frames": 10},
+            decoder={"fits_while_tracking": on})) for on in (True, False)]  # fmt: skip
         a, b = (r.tracks for r in runs)
         pd.testing.assert_frame_equal(a, b)
         ga, gb = (r.summary["glare_recovery"] for r in runs)

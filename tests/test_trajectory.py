@@ -4,7 +4,7 @@ A head wholly under a blown-out glare patch can be fitted at the patch's edge, p
 every per-frame test and stand still there while the robot swims on.  These tests
 drive :func:`along_track_residuals` with made-up tracks of that pattern (a swimming
 robot: speeding up from rest, its head swaying at the tail-beat frequency, 1 mm of
-measurement noise) and the tracker's last check, :func:`_trajectory_outliers`.
+measurement noise) and the tracker's last check, :func:`trajectory_outliers`.
 """
 
 from __future__ import annotations
@@ -15,9 +15,8 @@ import numpy as np
 import pytest
 
 from pipeline.contract import QUALITY_OK, QUALITY_REFLECTION
-from pipeline.vision import TrackOptions
-from pipeline.vision.tracker import _trajectory_outliers
-from pipeline.vision.trajectory import along_track_residuals
+from pipeline.vision import VisionOptions
+from pipeline.vision.trajectory import along_track_residuals, trajectory_outliers
 
 FPS = 30.0
 
@@ -131,20 +130,21 @@ def test_the_tracker_flags_the_outliers_and_the_option_turns_it_off():
     t, xy, th = swim()
     xy = xy.copy()
     xy[300:304] -= 0.05 * np.array([math.cos(0.4), math.sin(0.4)])  # 5 cm behind
-    cols = {"x0": xy[:, 0], "y0": xy[:, 1], "theta0": th}
+    cols = (xy[:, 0], xy[:, 1], th)
     quality = np.array([QUALITY_OK] * t.size, dtype=object)
-    opts = TrackOptions()
-    assert opts.trajectory_along_mm == 15.0 and opts.trajectory_window_s == 1.0
-    flagged = _trajectory_outliers(opts, FPS, quality, cols)
+    opts = VisionOptions().trajectory
+    assert opts.along_mm == 15.0 and opts.window_s == 1.0
+    flagged = trajectory_outliers(opts, FPS, quality, *cols)
     assert sorted(flagged) == [300, 301, 302, 303]
     assert all(-55 < v < -45 for v in flagged.values())  # residuals in mm
     assert (quality[300:304] == QUALITY_REFLECTION).all()
     assert (np.delete(quality, np.s_[300:304]) == QUALITY_OK).all()
     # 5 cm behind passes a 60 mm tolerance, and 0 turns the check off
     quality[:] = QUALITY_OK
-    off = TrackOptions(trajectory_along_mm=60.0)
-    assert _trajectory_outliers(off, FPS, quality, cols) == {}
-    assert _trajectory_outliers(TrackOptions(trajectory_along_mm=0.0), FPS, quality, cols) == {}
+    assert trajectory_outliers(opts.model_copy(update={"along_mm": 60.0}), FPS, quality,
+                               *cols) == {}
+    assert trajectory_outliers(opts.model_copy(update={"along_mm": 0.0}), FPS, quality,
+                               *cols) == {}
     assert (quality == QUALITY_OK).all()
 
 
@@ -168,6 +168,6 @@ def test_frames_isolated_in_a_long_gap_are_judged_across_it():
     r1, _ = along_track_residuals(t, bad, th, ok, max_window_s=1.0)
     assert np.isnan(r1[mid]).all()
     # the tracker scales its tolerance with the window and flags them
-    cols = {"x0": bad[:, 0], "y0": bad[:, 1], "theta0": th}
+    cols = (bad[:, 0], bad[:, 1], th)
     quality = np.where(ok, QUALITY_OK, QUALITY_REFLECTION).astype(object)
-    assert sorted(_trajectory_outliers(TrackOptions(), FPS, quality, cols)) == mid
+    assert sorted(trajectory_outliers(VisionOptions().trajectory, FPS, quality, *cols)) == mid

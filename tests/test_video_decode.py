@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from pipeline.io import PipelineError
-from pipeline.vision import TrackOptions, track_video
+from pipeline.vision import VisionOptions, track_video
 from pipeline.vision.video import (
     AvFrameStream,
     FrameStream,
@@ -245,7 +245,8 @@ def test_learning_from_the_sampler_and_from_the_buffer(tmp_path):
             # the process reader with its ring smaller than the buffer the OpenCV path
             # holds: the learning must not wait for slots
             res = track_video(video, folder / "x.json",
-                              options=TrackOptions(decoder=decoder, reader_queue_mb=1.0))
+                              options=VisionOptions(decoder={"decoder": decoder,
+                                                                    "reader_queue_mb": 1.0}))
             err = _errors(res.to_pandas(), clip.truth)
             results[codec, decoder] = (res.summary["learn_source"], err["ok"].mean(),
                                        _rms(err["pos"][err["ok"]]))  # fmt: skip

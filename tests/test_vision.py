@@ -24,7 +24,7 @@ from pipeline.io import read_csv
 from pipeline.model.kinematics import joint_positions
 from pipeline.synth.render import Renderer, frame_times, subframe_poses
 from pipeline.synth.video import write_video
-from pipeline.vision import TrackOptions, track_video
+from pipeline.vision import VisionOptions, track_video
 from pipeline.vision.bench import measure_throughput
 from pipeline.vision.cli import main as vision_main
 
@@ -393,7 +393,7 @@ def test_cli_help_and_outputs(folder, tmp_path, capsys):
 
 def test_result_api_plot_overlay_and_throughput(folder):
     res = track_video(folder / "dark.mp4", folder / "dark.json",
-                      options=TrackOptions(overlay_frames=(10,)))  # fmt: skip
+                      options=VisionOptions(work={"overlay_frames": (10,)}))  # fmt: skip
     df = res.to_pandas()
     df.loc[0, "x0"] = -1.0
     assert res.tracks.loc[0, "x0"] != -1.0  # a copy
@@ -453,7 +453,7 @@ def test_recovery_is_lazy_on_a_clean_clip(folder):
     cost 0.7 s per trial at 1280x1024 when it ran on every trial): with nothing flagged
     and no ok frame to refine, nothing runs."""
     res = track_video(folder / "dark.mp4", folder / "dark.json",
-                      options=TrackOptions(fit_refine_ok=False))  # fmt: skip
+                      options=VisionOptions(recovery={"refine_ok": False}))  # fmt: skip
     rec = res.summary["glare_recovery"]
     assert res.summary["quality_counts"]["reflection"] == 0
     assert rec["candidates"] == 0
@@ -470,11 +470,11 @@ def test_tracked_frames_are_handed_back(folder, monkeypatch):
     memory out of cache (20 held cost the decoder 0.12 s on a 412-frame trial)."""
     import weakref
 
-    from pipeline.vision import tracker as trk
+    from pipeline.vision.follow import Follower
 
     seen: list[tuple[int, weakref.ref]] = []
     held: list[tuple[int, int]] = []
-    track_frame = trk._Tracker.track_frame
+    track_frame = Follower.track_frame
 
     def spy(self, slot, raw):
         # frames tracked before this one and still alive: held by the tracker (the
@@ -485,9 +485,9 @@ def test_tracked_frames_are_handed_back(folder, monkeypatch):
         seen.append((slot, weakref.ref(plane)))
         return out
 
-    monkeypatch.setattr(trk._Tracker, "track_frame", spy)
+    monkeypatch.setattr(Follower, "track_frame", spy)
     res = track_video(folder / "dark.mp4", folder / "dark.json",
-                      options=TrackOptions(decoder="pyav"))  # fmt: skip
+                      options=VisionOptions(decoder={"decoder": "pyav"}))  # fmt: skip
     assert res.summary["decoder"] == "pyav"
     counts = np.array([n for slot, n in held if slot >= 20])
     assert counts.size > 50
@@ -531,7 +531,7 @@ def test_glints_on_the_head_recovered_within_a_pixel(tmp_path, clips):
 
 _PEAK_CHECK = """
 import numpy as np
-from pipeline.vision.tracker import peak_rss_mb, reset_peak_rss
+from pipeline.vision.stream import peak_rss_mb, reset_peak_rss
 big = np.ones(200_000_000 // 8)  # 200 MB, touched
 high = peak_rss_mb()
 del big
@@ -571,16 +571,17 @@ def test_lost_run_is_tracked_back_from_its_end(folder, clips, monkeypatch, backt
     import pipeline.vision.tracker as tracker
 
     run = range(50, 60)
-    real = tracker._refind_lost
+    real = tracker.refind_lost
 
     def drop_then_refind(tr, path, recs, fps):
         for i in run:
             recs[i] = None
         return real(tr, path, recs, fps)
 
-    monkeypatch.setattr(tracker, "_refind_lost", drop_then_refind)
+    monkeypatch.setattr(tracker, "refind_lost", drop_then_refind)
     res = track_video(folder / "dark.mp4", folder / "dark.json",
-                      options=TrackOptions(backtrack_max_s=backtrack_s))  # fmt: skip
+                      options=VisionOptions(
+                          recovery={"refind": {"backtrack_max_s": backtrack_s}}))
     q = res.tracks.quality.to_numpy()[list(run)]
     if backtrack_s == 0:
         assert np.all(q == "lost")

@@ -1,22 +1,21 @@
 """Head-template fits done while the tracker waits for the decoder, reused after it.
 
-Why: the glare recovery (:func:`pipeline.vision.tracker._recover_glare`) fits the head
-template to ~100-250 frames once the whole video is tracked, 0.1-0.35 s at 1280x1024
-after the last frame is decoded; meanwhile, during tracking, the tracker's thread waits
-for the decoder ~0.3 s per trial (it tracks a frame in ~0.9 ms, the decoder needs
-~1.5 ms).  The inputs of most of those fits are known long before the end:
+Why: the glare recovery (:func:`pipeline.vision.recovery.recover_glare`) fits the head
+template to a few hundred frames once the whole video is tracked, while during tracking
+the tracker's thread waits for the decoder (the measurements:
+``docs/decisions/vision-fits-while-tracking.md``).  The inputs of most of those fits are
+known long before the end:
 
-* the template: the first 80 clear even frames (and 40 clear odd frames calibrate the
-  fit), fixed once both lists are full;
+* the template: the first ``recovery.template_frames`` clear even frames (and
+  ``recovery.calib_frames`` clear odd frames calibrate the fit), fixed once both lists
+  are full;
 * a candidate frame's pixels and the starts of its first-pass fits: its own measured
   pose, and its motion prediction from the clear frames within ``max_gap`` of it
   (known once those frames are tracked).
 
 So the template's build, the calibration fits and the candidates' first-pass fits are
 run one at a time when no decoded frame is waiting, and kept with the exact inputs they
-used.  On two default trials 69 of 109 and 128 of 204 such fits were taken (the others:
-later passes start elsewhere, or the decoder was never behind long enough).  The
-recovery takes a kept fit only when its inputs are the same objects and the same start:
+used.  The recovery takes a kept fit only when its inputs are the same objects and the same start:
 a template built from exactly the frames it would use (the trial's flags may drop one,
 then nothing is reused) and a start equal to the float.  The results are
 therefore those of the recovery computing every fit itself (tested); only when they are

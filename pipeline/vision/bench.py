@@ -17,7 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.vision._kernels import warm_up
-from pipeline.vision.tracker import TrackOptions, track_video
+from pipeline.vision.options import VisionOptions
+from pipeline.vision.tracker import track_video
 from pipeline.vision.video import pure_decode_fps
 
 
@@ -25,7 +26,7 @@ def measure_throughput(
     video_path: str | Path,
     sidecar_path: str | Path,
     *,
-    options: TrackOptions | None = None,
+    options: VisionOptions | None = None,
     repeats: int = 3,
 ) -> dict:
     """Decode fps (bare ``cv2.VideoCapture.read`` loop) vs tracking fps of one video.
@@ -42,7 +43,7 @@ def measure_throughput(
     video_path, sidecar_path
         the video and its sidecar.
     options : keyword-only
-        tracker options (default :class:`~pipeline.vision.tracker.TrackOptions`).
+        tracker options (default :class:`~pipeline.vision.options.VisionOptions`).
     repeats : keyword-only
         rounds of (decode, track).
 
@@ -53,7 +54,7 @@ def measure_throughput(
         ``frames``, ``decode_s``, ``tracking_s`` (medians), ``ratios`` (per round), and
         the tracker's own timing breakdown ``timing`` of the median run.
     """
-    opts = options or TrackOptions()
+    opts = options or VisionOptions()
     warm_up()
     track_video(video_path, sidecar_path, options=opts)
     dec, trk = [], []
@@ -95,8 +96,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--decoder-threads", type=int, default=None)
     args = ap.parse_args(argv)
     side = args.sidecar or args.video.with_suffix(".json")
-    opts = TrackOptions(bin_factor=None if args.bin == "auto" else int(args.bin),
-                        decoder_threads=args.decoder_threads)  # fmt: skip
+    opts = VisionOptions().with_changes(
+        work={"bin_factor": None if args.bin == "auto" else int(args.bin)},
+        decoder={"threads": args.decoder_threads})
     out = measure_throughput(args.video, side, options=opts, repeats=args.repeats)
     json.dump(out, sys.stdout, indent=2)
     print()

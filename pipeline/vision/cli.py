@@ -20,7 +20,10 @@ from tqdm import tqdm
 
 from pipeline.contract import list_trials, load_sidecar
 from pipeline.io import PipelineError, atomic_write_csv, atomic_write_json, provenance
-from pipeline.vision.tracker import TrackOptions, TrackResult, summary_line, track_video
+from pipeline.options import add_options_arguments, options_from_args
+from pipeline.vision.options import VisionOptions
+from pipeline.vision.result import TrackResult, summary_line
+from pipeline.vision.tracker import track_video
 
 EPILOG = """\
 Exit status: 0 every trial tracked cleanly; 1 at least one trial failed (no output for
@@ -53,30 +56,51 @@ def build_parser() -> argparse.ArgumentParser:
                     help="contract video folder (default: %(default)s)")
     ap.add_argument("--out", type=Path, default=Path("results/tracks"),
                     help="output folder (default: %(default)s)")
-    ap.add_argument("--buffer-s", type=float, default=TrackOptions.buffer_s,
+    ap.add_argument("--buffer-s", type=float, default=None,
                     help="seconds of video the background and the robot's appearance are "
                          "learnt from (samples taken by a second decoder, or decoded frames held "
                          "in memory with --decoder opencv), extended while the robot "
-                         "has not swum away from where it rested (default: %(default)s)")
-    ap.add_argument("--bin", choices=("auto", "1", "2"), default="auto",
+                         "has not swum away from where it rested (background.buffer_s; "
+                         f"default: {VisionOptions().background.buffer_s:g})")
+    ap.add_argument("--bin", choices=("auto", "1", "2"), default=None,
                     help="work at full resolution (1) or on 2x2-binned images (2, faster, "
                          "a little less precise); auto bins only when the robot is "
-                         ">= 36 px wide (default: %(default)s)")
-    ap.add_argument("--samples", type=int, default=TrackOptions.n_samples,
-                    help="background sample frames per video (default: %(default)s)")
+                         ">= 36 px wide (work.bin_factor; default: auto)")
+    ap.add_argument("--samples", type=int, default=None,
+                    help="background sample frames per video (background.samples; "
+                         f"default: {VisionOptions().background.samples})")
     ap.add_argument("--overlays", type=Path, default=None,
                     help="also save <overlays>/<trial_id>_<frame>.png: outline, head axis, "
                          "CM and fin tip drawn on three frames of each trial")
     ap.add_argument("--figures", type=Path, default=None,
                     help="also save <figures>/tracks_<trial_id>.png (trajectory and flags)")
-    ap.add_argument("--decoder", choices=("auto", "pyav", "opencv"), default="auto",
+    ap.add_argument("--decoder", choices=("auto", "pyav", "opencv"), default=None,
                     help="pyav keeps frames in 4:2:0 and converts only the region around the "
                          "fish (faster, less memory); opencv converts every frame whole; "
-                         "auto = pyav when installed (default: %(default)s)")
+                         "auto = pyav when installed (decoder.decoder; default: auto)")
     ap.add_argument("--allow-fps-mismatch", action="store_true",
                     help="a container fps that disagrees with the sidecar's fps is only a "
                          "warning (the sidecar's value is used either way)")
+    add_options_arguments(ap)
     return ap
+
+
+def resolve_options(args: argparse.Namespace) -> VisionOptions | None:
+    """The options of ``--options FILE`` (or the defaults), overridden by the flags that
+    were given; None after ``--print-options``."""
+    opts = options_from_args(VisionOptions, args)
+    if opts is None:
+        return None
+    changes: dict[str, dict] = {}
+    if args.buffer_s is not None:
+        changes.setdefault("background", {})["buffer_s"] = args.buffer_s
+    if args.samples is not None:
+        changes.setdefault("background", {})["samples"] = args.samples
+    if args.bin is not None:
+        changes.setdefault("work", {})["bin_factor"] = None if args.bin == "auto" else int(args.bin)
+    if args.decoder is not None:
+        changes.setdefault("decoder", {})["decoder"] = args.decoder
+    return opts.with_changes(**changes) if changes else opts
 
 
 def _remove_quietly(path: Path) -> None:
@@ -87,13 +111,13 @@ def _remove_quietly(path: Path) -> None:
 
 
 def _write_outputs(result: TrackResult, out: Path, video: Path, sidecar: Path,
-                   options: TrackOptions) -> None:  # fmt: skip
+                   options: VisionOptions) -> None:  # fmt: skip
     tid = result.summary["trial_id"]
     csv_path, json_path = out / f"{tid}.csv", out / f"{tid}.json"
     prov = provenance([video, sidecar], stage="vision", trial_id=tid,
-                      bin=options.bin_factor, samples=options.n_samples,
                       decoder=result.summary.get("decoder"),
-                      learn_source=result.summary.get("learn_source"))  # fmt: skip
+                      learn_source=result.summary.get("learn_source"),
+                      options=options.to_dict())  # fmt: skip
     summary = dict(result.summary)
     summary["provenance"] = prov
     try:
@@ -134,7 +158,7 @@ def _extras(result: TrackResult, video: Path, overlays: Path | None,
                 atomic_write_bytes(overlays / f"{tid}_{i:05d}.png", png.tobytes())
 
 
-def run_trial(video: Path, sidecar_path: Path, out: Path, options: TrackOptions, *,
+def run_trial(video: Path, sidecar_path: Path, out: Path, options: VisionOptions, *,
               progress: Any = None) -> TrackResult:  # fmt: skip
     """Track one trial and write its outputs; returns the result.
 
@@ -173,6 +197,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     err = sys.stderr
     try:
+        options = resolve_options(args)
+    except PipelineError as exc:
+        print(f"error: {exc}", file=err)
+        return 2
+    if options is None:
+        return 0
+    try:
         trials = list_trials(args.videos)
     except PipelineError as exc:
         print(f"error: {exc}", file=err)
@@ -187,12 +218,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         bad = len(unknown)
     else:
         bad = 0
-    options = TrackOptions(
-        buffer_s=args.buffer_s,
-        n_samples=args.samples,
-        bin_factor=None if args.bin == "auto" else int(args.bin),
-        decoder=args.decoder,
-    )
     tty = err.isatty()
     for trial in trials:
         out_csv, out_json = args.out / f"{trial.trial_id}.csv", args.out / f"{trial.trial_id}.json"

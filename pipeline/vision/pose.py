@@ -56,11 +56,14 @@ from pipeline.vision._kernels import (
     pose_core,
     rings,
 )
+from pipeline.vision.kernel_params import ForegroundParams, PoseGeometry, PoseResult, pack_prior
 from pipeline.vision.template import FitPixels
 
 _K3 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
 _K5 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
 _K9 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (9, 9))
+#: nose samples one frame may give (the kernel's buffer; a head has a few hundred)
+NOSE_SAMPLES_MAX = 512
 
 
 @dataclass
@@ -72,7 +75,8 @@ class Appearance:
     d : (3,) unit contrast direction (BGR, whitened by the floor's variability).
     fish : (3,) typical fish colour (BGR).
     delta : (3,) typical fish-minus-floor difference (BGR).
-    params : (10,) kernel parameters (see :func:`pipeline.vision._kernels.foreground`).
+    params : (11,) packed kernel parameters (:class:`~.kernel_params.ForegroundParams`,
+        read back as :attr:`settings`).
     area_m2 : typical silhouette area (m^2).
     snr : contrast along d in floor-noise standard deviations.
     """
@@ -83,6 +87,11 @@ class Appearance:
     params: np.ndarray
     area_m2: float
     snr: float = float("nan")
+
+    @property
+    def settings(self) -> ForegroundParams:
+        """The kernel parameters by name."""
+        return ForegroundParams.unpack(self.params)
 
 
 @dataclass
@@ -337,15 +346,12 @@ def measure_frame(
     lev = cv2.blur(lev, (7, 7))
     if area is None:
         area = np.ones_like(X)
-    prior = np.zeros(6)
-    if prior_u is not None:
-        prior[:3] = (1.0, prior_u[0], prior_u[1])
-        if prior_c is not None:
-            prior[3:] = (1.0, prior_c[0], prior_c[1])
-    geo_v = np.array([geo.mpp, geo.head_cut_m, geo.head_length_m, geo.mid_length_m,
-                      geo.fin_length_m, nose_offset_m, 0.0])  # fmt: skip
-    nose_buf = np.empty((512, 3), np.float32)
-    res = np.empty(21)
+    prior = pack_prior(prior_u, prior_c)
+    geo_v = PoseGeometry(mpp=geo.mpp, head_cut_m=geo.head_cut_m,
+                         head_length_m=geo.head_length_m, mid_length_m=geo.mid_length_m,
+                         fin_length_m=geo.fin_length_m, nose_offset_m=nose_offset_m).pack()
+    nose_buf = np.empty((NOSE_SAMPLES_MAX, 3), np.float32)
+    res = PoseResult.buffer()
     status = pose_core(alpha_w, solid, in2, out2, glare_w, lev, tail,
                        X[gy0:gy1, gx0:gx1], Y[gy0:gy1, gx0:gx1], area[gy0:gy1, gx0:gx1], prior,
                        geo_v, nose_buf, res)  # fmt: skip
@@ -366,10 +372,9 @@ def measure_frame(
                      solid=roi_sized(solid), soft=soft, a_out=lo, a_in=hi)  # fmt: skip
     if status != 0:
         return None, "no_blob" if status == 1 else "no_head"
-    cx, cy, ux, uy, tipx, tipy, skew, mass = (float(v) for v in res[:8])
-    n_band, n_band_glare, it, nn = (int(v) for v in res[8:12])
-    xmin, xmax, ymin, ymax = (float(v) for v in res[12:16])
-    nose = nose_buf[:nn]
+    pr = PoseResult.unpack(res)
+    cx, cy, ux, uy = pr.cx, pr.cy, pr.ux, pr.uy
+    nose = nose_buf[:pr.n_nose]
 
     # contrast along d of the fully covered pixels, in robust floor sigmas, and the
     # washed-out part of the ring around the front of the head (one numba pass; see
@@ -377,10 +382,10 @@ def measure_frame(
     contrast, washed = contrast_washed(img[wy0:wy1, wx0:wx1], med[wy0:wy1, wx0:wx1],
                                        madd[wy0:wy1, wx0:wx1], alpha_w, solid, in2, out4,
                                        X[gy0:gy1, gx0:gx1], Y[gy0:gy1, gx0:gx1], app.fish, app.d,
-                                       float(app.params[1]), cx, cy, ux, uy,
+                                       app.settings.noise_floor_d, cx, cy, ux, uy,
                                        -0.5 * geo.head_cut_m, float(sat_level))  # fmt: skip
     L, Wt = geo.tank_size_m
-    wall = float(min(xmin, L - xmax, ymin, Wt - ymax))
+    wall = float(min(pr.x_min, L - pr.x_max, pr.y_min, Wt - pr.y_max))
     cpx = (x0 + float(cents[k, 0]), y0 + float(cents[k, 1]))
     Xr, Yr, Ar = X[y0:y1, x0:x1], Y[y0:y1, x0:x1], area[y0:y1, x0:x1]
 
@@ -399,15 +404,15 @@ def measure_frame(
         cont = contour.reshape(-1, 2) + np.array([x0 + sx, y0 + sy])
     return (
         Measurement(
-            cx=cx, cy=cy, ux=ux, uy=uy, tipx=tipx, tipy=tipy,
-            area_px=float(stats[k, cv2.CC_STAT_AREA]), area_m2=mass, n_blobs=n_big,
-            contrast=contrast, glare_frac=n_band_glare / max(n_band, 1), skew=skew,
+            cx=cx, cy=cy, ux=ux, uy=uy, tipx=pr.tipx, tipy=pr.tipy,
+            area_px=float(stats[k, cv2.CC_STAT_AREA]), area_m2=pr.mass, n_blobs=n_big,
+            contrast=contrast, glare_frac=pr.n_band_glare / max(pr.n_band, 1), skew=pr.skew,
             touches_frame=bool(touches_frame), wall_dist=wall,
             bbox=(x0 + int(sx), y0 + int(sy), x0 + int(sx + sw), y0 + int(sy + sh)),
             centroid_px=(float(cpx[0]), float(cpx[1])),
             nose_s=nose[:, 0].copy(), nose_t=nose[:, 1].copy(), nose_a=nose[:, 2].copy(),
-            contour=cont, iterations=it, front_m=float(res[18]),
-            win_area_m2=float(res[19]), win_width_m=float(res[20]), washed_frac=washed,
+            contour=cont, iterations=pr.iterations, front_m=pr.front_m,
+            win_area_m2=pr.win_area_m2, win_width_m=pr.win_width_m, washed_frac=washed,
             fit_src=fit_src,
         ),  # fmt: skip
         "ok",

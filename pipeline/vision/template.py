@@ -15,12 +15,13 @@ The fit is censored (:meth:`HeadTemplate.fit_censored`): a pixel the template is
 certain about (deep inside or outside the head) whose coverage contradicts it -- a
 specular glint on the robot's back, a shadow or dark floor line joined to a flank --
 is left out together with its blurred rim, after a first fit and again after each refit.
-Without that, fits of heads under glare were 2-28 mm off while their covariance claimed
-0.2-0.4 mm (the glint's unsaturated rim biases the soft mask).
+Without that, fits of heads under glare are biased while their covariance looks small
+(the glint's unsaturated rim biases the soft mask; docs/decisions/vision-fit-max-glare.md).
 
 Next to glare a pixel's coverage is only a bound (``FitPixels.bound``): faint glare
 lightens a dark robot towards the floor without looking like glare, and read as measured
-a nose under it looked like floor, so the fit slid back (2-12 mm).  A bounded pixel has
+a nose under it looked like floor, so the fit slid back
+(docs/decisions/vision-fit-glare-zone.md).  A bounded pixel has
 a one-sided (hinge) residual: it counts only where it is darker than the template says.
 
 The fit is only used when it is well-determined: the visible, uncensored pixels must
@@ -28,18 +29,11 @@ carry enough of the template's outline (``cover``) and of its nose (``cover_nose
 alone fixes the position along the axis), its residual must look like the residual of
 clean frames, and the covariance of the pose must be small compared with clean frames
 (the thresholds are calibrated per trial on clean frames fitted the same way, see
-:func:`pipeline.vision.tracker._recover_glare`).  Otherwise the frame stays flagged: a
-pose is never invented.
-
-Measured on the default 48 trials of the virtual tank: the 386 recovered flagged frames
-are 1.15 mm rms off the truth (median 0.61 mm, max 5.1 mm; the ok frames never fitted
-1.65 mm rms, median 1.10 mm); the 2321 ok frames touched by glare and refined are
-1.82 mm rms (median 1.31 mm; their measurements were 2.36 mm rms before the fits were
-first used).  Fits that are not well-determined on their own (too little of the outline
-seen: they may slide along the axis, 0.3-63 mm before the bounded pixels) are used
-only when they agree with the motion of trusted frames on both sides
-(:func:`pipeline.vision.tracker._motion_gate`: 3 more frames).  The
-fitter is a small Levenberg-Marquardt in numba (~0.5 ms per fit), so the censoring
+:mod:`pipeline.vision.recovery`).  Otherwise the frame stays flagged: a pose is never
+invented.  Fits that are not well-determined on their own (too little of the outline
+seen: they may slide along the axis) are used only when they agree with the motion of
+trusted frames (:mod:`pipeline.vision.gates`).  The accuracy of the recovered frames:
+``docs/decisions/vision-fit-refine-ok.md``.  The fitter is a small Levenberg-Marquardt in numba (~0.5 ms per fit), so the censoring
 rounds and two starts per frame are cheap.
 """
 

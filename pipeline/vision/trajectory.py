@@ -8,17 +8,12 @@ few frames away.  Both fail together when the whole head is under a blown-out gl
 patch for longer than that: the visible rear body ends at the patch's rounded edge, the
 template fits that end as a nose and the fit looks well-determined, while no trusted
 frame is near enough to contradict it.  Such "heads" stand still at the patch while the
-robot swims on (a third virtual tank, seed 2, JN1_w28_xi70 273-285: written ``ok``
-150-263 mm behind the truth), and chains of them predicted one another.
+robot swims on.
 
-The robot's position along its track is smooth over a second: on the truth of the
-default 48 trials a quadratic in time through the other frames within +-1 s predicts
-it to 2.1 mm (99th percentile; 5.2 mm at most, and 6.5 mm on another tank's trials, at
-the start from rest), and on the tracked ``ok`` frames within 1 cm of the truth to
-3.1-4.6 mm (99th percentile; 9.9 mm at most) on the default, two other tanks' and the
-hard variant's trials.  Across the
-track the head sways at the tail-beat frequency (up to 15 mm from such a quadratic in
-the truth), so the lateral position is not tested.
+The robot's position along its track is smooth over a second (a quadratic in time
+predicts it to a few mm), across the track the head sways at the tail-beat frequency,
+so only the position along the track is tested (the measurements:
+``docs/decisions/vision-trajectory-check.md``).
 
 How
 ---
@@ -27,17 +22,13 @@ along the window's median heading relative to the frame.  A quadratic in time is
 to them by least median of squares: the exact quadratics through every triple of ~10
 frames spread over the window are tried, and the one with the smallest median absolute
 residual wins, so up to half of the window may be wrong -- a stretch of bad fits does
-not pull it.  (Most frames within a tolerance, as RANSAC, was tried: a one-sided window
-next to a stretch of bad fits then took a quadratic bent through both, 17 mm off at a
-good frame.)  It is refitted by least squares to the neighbours within ``inlier_m``,
+not pull it.  It is refitted by least squares to the neighbours within ``inlier_m``,
 and the frame's residual is its distance along the heading from that fit at its own
 time.  A frame that has too few neighbours for that (a gap, a stretch of flagged frames,
 next to it) is judged over a window reaching its ``min_frames``-th neighbour on each
-side (up to ``max_window_s``), with the tolerances scaled by the window: a head fitted
-at a patch's edge in the middle of a 2 s passage (seed-4 tank, JN1_w20_xi10 148-150, 200
-mm behind the truth) had too few neighbours within 1 s to be judged at all.  One numba
-pass over the trial: 9 ms for 464 frames (a triple whose median cannot beat the best
-one's is dropped after one counting pass; numpy took 0.13 s).
+side (up to ``max_window_s``), with the tolerances scaled by the window.  One numba pass
+over the trial (a triple whose median cannot beat the best one's is dropped after one
+counting pass).
 """
 
 from __future__ import annotations
@@ -47,7 +38,10 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["along_track_residuals"]
+from pipeline.contract import QUALITY_OK, QUALITY_REFLECTION
+from pipeline.vision.options import TrajectoryOptions
+
+__all__ = ["along_track_residuals", "trajectory_outliers"]
 
 
 def along_track_residuals(
@@ -221,3 +215,30 @@ def _residual_at(t: np.ndarray, x: np.ndarray, y: np.ndarray, h: np.ndarray, i: 
         return math.nan  # no extrapolation far outside the supporters
     coef = np.linalg.solve(N, v)
     return -coef[0]  # the frame sits at 0 along the track, the fit at coef[0]
+
+
+def trajectory_outliers(opts: TrajectoryOptions, fps: float, quality: np.ndarray,
+                        x0: np.ndarray, y0: np.ndarray, theta0: np.ndarray
+                        ) -> dict[int, float]:  # fmt: skip
+    """Flag (in place) the ``ok`` frames far along the track from their neighbours' motion.
+
+    The last check, after every per-frame test and the glare recovery: the head-link
+    positions ``x0, y0`` (m) of the ``ok`` frames against a least-median quadratic in
+    time of the other ``ok`` frames within ``opts.window_s`` (a frame with too few of
+    them: within a window reaching its 8th neighbour on each side, up to
+    ``opts.max_window_s``, the tolerance scaled by the window;
+    :func:`along_track_residuals`).  Returns ``{frame: residual in mm}`` of the frames
+    flagged ``reflection``; nothing when ``opts.along_mm`` is 0.
+    """
+    tol = opts.along_mm * 1e-3
+    if tol <= 0:
+        return {}
+    window = opts.window_s
+    res, used = along_track_residuals(
+        np.arange(quality.size) / fps, np.c_[x0, y0], theta0,
+        quality == QUALITY_OK, window_s=window,
+        max_window_s=opts.max_window_s, inlier_m=tol)  # fmt: skip
+    # a window widened across a gap widens the tolerance with it; NaN: not tested
+    bad = np.flatnonzero(np.abs(res) > tol * used / window)
+    quality[bad] = QUALITY_REFLECTION
+    return {int(i): round(float(res[i]) * 1e3, 1) for i in bad}
