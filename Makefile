@@ -1,14 +1,20 @@
 # Robotic-fish video-to-model pipeline.  `make all` and `make test` are all you need.
 #
-#   make all   [VIDEOS=dir] [RESULTS=dir]    every stage; makes the default synthetic
-#                                            videos first when VIDEOS holds none
+#   make all   [VIDEOS=dir] [RESULTS=dir]    the preflight, then every stage; without
+#                                            VIDEOS= the default folder videos/ is filled
+#                                            with the virtual tank's set when empty (a
+#                                            folder given as VIDEOS= is never written)
+#   make check [VIDEOS=dir] [RESULTS=dir]    the preflight alone: every problem, one line each
 #   make test                                the test suite
 #   make bench / bench-gap                   benchmarks -> $(RESULTS)/bench/*.json
-#   make videos [EFFECT=name SIZE=s SEED=n]  a virtual-tank folder (default set, 48 trials)
+#   make videos [OUT=dir EFFECT=name SIZE=s SEED=n]  a virtual-tank folder (default set,
+#                                            48 trials) in a new or empty folder
 #   make tracks | states | identify | validate | gap | report    one stage (and what it needs)
+#   VISION_ARGS="--allow-fps-mismatch ..."   extra options of the tracking stage
 #
 # Stages are files in, files out: touching one sidecar re-runs that trial's tracks and
 # states and the aggregate stages that read them, nothing else.  `make -j2` is safe.
+# Video suffixes count in any case (.mp4, .MP4, .Avi, ...); the sidecar is <trial_id>.json.
 SHELL := /bin/bash
 .DELETE_ON_ERROR:
 .SUFFIXES:
@@ -34,10 +40,15 @@ EFFECT  ?=
 SIZE    ?= 1
 SEED    ?= 0
 SYNTH_ARGS ?=
+# where `make videos` writes (new or empty folder; default: the videos folder)
+OUT     ?= $(VIDEOS)
+# extra options of the tracking stage, e.g. VISION_ARGS=--allow-fps-mismatch (not a
+# prerequisite: changing them does not re-run tracks already made)
+VISION_ARGS ?=
 export PYTHONDONTWRITEBYTECODE := 1
 export MPLBACKEND := Agg
 
-.PHONY: all test bench bench-gap venv lint videos trials results tracks states identify \
+.PHONY: all check test bench bench-gap venv lint videos trials results tracks states identify \
         validate gap report model-paper sweep clean-results
 
 # ---------------------------------------------------------------- environment
@@ -56,8 +67,15 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check pipeline tests
 
 # ---------------------------------------------------------------- inputs
-VIDEO_FILES := $(wildcard $(VIDEOS)/*.mp4 $(VIDEOS)/*.avi $(VIDEOS)/*.mkv)
-TRIALS      := $(sort $(basename $(notdir $(VIDEO_FILES))))
+# every casing of mp4, avi, mkv (mp4 MP4 Mp4 ...): cameras name their files either way
+VIDEO_EXTS  := $(sort $(foreach a,m M,$(foreach b,p P,$(a)$(b)4)) \
+                 $(foreach a,a A,$(foreach b,v V,$(foreach c,i I,$(a)$(b)$(c)))) \
+                 $(foreach a,m M,$(foreach b,k K,$(foreach c,v V,$(a)$(b)$(c)))))
+VIDEO_FILES := $(wildcard $(addprefix $(VIDEOS)/*.,$(VIDEO_EXTS)))
+SIDECARS    := $(wildcard $(VIDEOS)/*.json)
+# trials with a video and a sidecar; a video without its sidecar (or the reverse) is the
+# preflight's to report, in one line, not Make's "No rule to make target"
+TRIALS      := $(sort $(filter $(basename $(notdir $(SIDECARS))),$(basename $(notdir $(VIDEO_FILES)))))
 TRACKS      := $(TRIALS:%=$(RESULTS)/tracks/%.csv)
 STATES      := $(TRIALS:%=$(RESULTS)/states/%.csv)
 SRC_COMMON  := pipeline/io.py pipeline/contract.py pipeline/camera.py
@@ -72,15 +90,36 @@ SRC_GAP     := $(wildcard pipeline/gap/*.py) \
 IDENT_IDS    = $(shell $(PY) -m pipeline roles $(VIDEOS) 2>/dev/null)
 IDENT_STATES = $(IDENT_IDS:%=$(RESULTS)/states/%.csv)
 
-# a virtual-tank folder; `make all` calls it when $(VIDEOS) holds no video
+# a virtual-tank folder (refused when OUT holds anything it did not make)
 videos: $(STAMP)
-	$(PY) -m pipeline.synth --out $(VIDEOS) --seed $(SEED) --workers $(WORKERS) \
+	$(PY) -m pipeline.synth --out $(OUT) --seed $(SEED) --workers $(WORKERS) \
 	  $(if $(EFFECT),--effect $(EFFECT) --size $(SIZE)) $(SYNTH_ARGS)
 
+# ---------------------------------------------------------------- preflight
+# `make check`: every problem of VIDEOS and RESULTS, one line each (exit 1: some trials
+# cannot run, 2: the run cannot start).  `make all` runs it first; a stage target run
+# alone runs it while the Makefile is read, so before any recipe even under -j (and,
+# unlike a prerequisite, it never makes a target out of date).
+PREFLIGHT = $(PY) -m pipeline check --videos '$(VIDEOS)' --results '$(RESULTS)'
+check: $(STAMP)
+	@$(PREFLIGHT)
+
+STAGE_GOALS := tracks states trials identify validate gap report results
+ifneq ($(filter $(STAGE_GOALS) $(RESULTS)/%,$(MAKECMDGOALS)),)
+ifndef PREFLIGHT_DONE
+ifneq ($(wildcard $(STAMP)),)
+PREFLIGHT_RC := $(shell $(PREFLIGHT) >&2; echo $$?)
+ifeq ($(PREFLIGHT_RC),2)
+$(error preflight: the run cannot start, see the lines above)
+endif
+endif
+endif
+endif
+
 # ---------------------------------------------------------------- per-trial stages
-$(RESULTS)/tracks/%.csv: $$(wildcard $(VIDEOS)/%.mp4 $(VIDEOS)/%.avi $(VIDEOS)/%.mkv) \
+$(RESULTS)/tracks/%.csv: $$(wildcard $(addprefix $(VIDEOS)/%.,$(VIDEO_EXTS))) \
                          $(VIDEOS)/%.json $(SRC_VISION) | $(STAMP)
-	$(PY) -m pipeline.vision --videos $(VIDEOS) --out $(RESULTS)/tracks $*
+	$(PY) -m pipeline.vision --videos $(VIDEOS) --out $(RESULTS)/tracks $(VISION_ARGS) $*
 
 $(RESULTS)/states/%.csv: $(RESULTS)/tracks/%.csv $(VIDEOS)/%.json $(SRC_EST) | $(STAMP)
 	$(PY) -m pipeline.estimation --tracks $(RESULTS)/tracks --videos $(VIDEOS) \
@@ -121,15 +160,22 @@ report: $(RESULTS)/report.md
 results: $(RESULTS)/report.md $(RESULTS)/model_vs_paper.md
 
 # ---------------------------------------------------------------- everything
-# 1) default videos when the folder is empty; 2) every trial (-k: one bad video does
-# not stop the others); 3) the aggregate stages on what succeeded; exit non-zero if
-# any trial failed.
+# 1) the default videos when VIDEOS is the default folder and holds none (a folder given
+# as VIDEOS= is never written); 2) the preflight: stop when the run cannot start; 3)
+# every trial (-k: one bad video does not stop the others); 4) the aggregate stages on
+# what succeeded; 5) the status of every trial: exit non-zero if any failed.
+DEFAULT_VIDEOS := $(if $(filter file,$(origin VIDEOS)),yes,$(filter videos videos/ ./videos,$(VIDEOS)))
+SUB_MAKE = $(MAKE) --no-print-directory $(JOBS_FLAG) PREFLIGHT_DONE=1
 all: $(STAMP)
-	$(PY) -m pipeline.synth --out $(VIDEOS) --if-empty --seed $(SEED) --workers $(WORKERS)
-	@$(MAKE) --no-print-directory $(JOBS_FLAG) -k trials; rc=$$?; \
-	 $(MAKE) --no-print-directory $(JOBS_FLAG) results || exit $$?; \
-	 if [ $$rc -ne 0 ]; then echo "make all: some trials failed (see above); results use the rest" >&2; fi; \
-	 exit $$rc
+	$(if $(DEFAULT_VIDEOS),$(PY) -m pipeline.synth --out $(VIDEOS) --if-empty --seed $(SEED) \
+	  --workers $(WORKERS))
+	@$(PREFLIGHT); pre=$$?; if [ $$pre -ge 2 ]; then exit $$pre; fi; \
+	 $(SUB_MAKE) -k trials; rc=$$?; \
+	 $(SUB_MAKE) results || exit $$?; \
+	 $(PY) -m pipeline status --videos '$(VIDEOS)' --results '$(RESULTS)'; st=$$?; \
+	 if [ $$rc -ne 0 ] || [ $$pre -ne 0 ] || [ $$st -ne 0 ]; then \
+	   echo "make all: some trials failed (listed above); the results use the rest" >&2; \
+	   exit 1; fi
 
 # ---------------------------------------------------------------- model side
 $(RESULTS)/model/sweep.csv: $(SRC_MODEL) | $(STAMP)

@@ -1,9 +1,9 @@
 """``python -m pipeline <stage> ...``: one entry point for every stage.
 
 Stages: synth, vision, estimation, identification, report, gap, calibrate, sweep,
-paper, bench, check (the preflight of a run); plus ``roles DIR`` (prints the
-identification trial ids of a folder, used by the Makefile to know which states the fit
-depends on).
+paper, bench, check (the preflight of a run), status (which trials failed, and
+where); plus ``roles DIR`` (prints the identification trial ids of a folder, used by the
+Makefile to know which states the fit depends on).
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ STAGES = {
     "sweep": "pipeline.model.sweep",
     "paper": "pipeline.model.paper",
     "check": "pipeline.preflight",
+    "status": "pipeline.status",
 }
 
 

@@ -243,6 +243,14 @@ def preflight(videos: str | os.PathLike, results: str | os.PathLike) -> Report:
     """
     report = Report()
     root = Path(videos)
+    for what, path in (("VIDEOS", root), ("RESULTS", Path(results))):
+        if _BAD_CHARS.search(str(path)):
+            report.problems.append(Problem(
+                f"{path}: the {what} path holds a space or a character Make cannot handle; "
+                f"rename the folder, or link it from a plain path (ln -s '{path}' "
+                f"{safe_name(path.name) or 'folder'}) and pass that", True))
+    if report.problems:
+        return report
     found = _check_videos_folder(root, report)
     if found is not None:
         report.video_bytes = sum(p.stat().st_size for ps in found.values() for p in ps)
