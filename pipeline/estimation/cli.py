@@ -59,6 +59,9 @@ def load_tracks(path: str | os.PathLike) -> pd.DataFrame:
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise PipelineError(f"{p}: cannot parse the tracks CSV ({msg}); fix: re-run the "
                             f"tracking stage") from None
+    from pipeline.contract import check_tracks  # 'ok' rows need a finite position
+
+    check_tracks(df, p)
     return df
 
 
