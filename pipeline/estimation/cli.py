@@ -249,6 +249,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         except PipelineError as exc:
             failed += 1
             tqdm.write(f"error: {exc}", file=err)
+        except OSError:  # the environment (read-only folder, disk full), not the trial:
+            raise  # one line naming the file from pipeline.io.run_main, exit 1
         except Exception as exc:  # noqa: BLE001 - report, keep going with other trials
             failed += 1
             first = str(exc).splitlines()[0] if str(exc) else ""

@@ -238,6 +238,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             _remove_quietly(out_csv)
             _remove_quietly(out_json)
             continue
+        except OSError:  # the environment (read-only folder, disk full), not the trial:
+            raise  # one line naming the file from pipeline.io.run_main, exit 1
         except Exception as exc:  # noqa: BLE001 - report, keep going with other trials
             bar.close()
             first = str(exc).splitlines()[0] if str(exc) else ""
