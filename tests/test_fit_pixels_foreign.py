@@ -2,7 +2,7 @@
 
 A dark floor line across the nose hides the fish there (its alpha is undefined), so the
 silhouette -- the blob -- ends at the line and the nose's tip beyond it is a separate
-piece.  :func:`pipeline.vision.pose._fit_pixels` used to read every pixel away from the
+piece.  :func:`pipeline.vision.pose.fit_pixels` used to read every pixel away from the
 blob's outline band as floor (coverage 0), and the fit slid the template back until its
 nose ended at the line; the tip's pixels must carry no information instead.
 """
@@ -16,7 +16,7 @@ import numpy as np
 from synthetic_head import MPP, NOSE, N, grid, render, template_from_clean_heads
 
 from pipeline.vision._kernels import rings
-from pipeline.vision.pose import _fit_pixels
+from pipeline.vision.pose import fit_pixels
 
 K5 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
 K9 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (9, 9))
@@ -48,7 +48,7 @@ def _pixels_with_line_across_nose(cx: float, cy: float, th: float):
     lev = cv2.blur(lev, (7, 7))
     img = np.full((N, N, 3), 120, np.uint8)
     area = np.ones((N, N), np.float32)
-    return _fit_pixels(img, a32, lev, in2, out2, (0, 0), glare, X.astype(np.float32),
+    return fit_pixels(img, a32, lev, in2, out2, (0, 0), glare, X.astype(np.float32),
                        Y.astype(np.float32), area, (cx, cy), 235.0, rim_px=1)
 
 
@@ -91,10 +91,10 @@ def test_pixels_next_to_glare_are_bounds():
     def at(px, mask):  # per-pixel values of the ROI mask at the fit's pixels
         return mask[px.rows, px.cols]
 
-    plain = _fit_pixels(*args, rim_px=1)
+    plain = fit_pixels(*args, rim_px=1)
     assert plain.bound is None
     for sign in (1, -1):
-        px = _fit_pixels(*args, rim_px=1, zone_px=3, bound_sign=sign)
+        px = fit_pixels(*args, rim_px=1, zone_px=3, bound_sign=sign)
         assert px.bound is not None
         zone = cv2.dilate(spot.astype(np.uint8), cv2.getStructuringElement(
             cv2.MORPH_ELLIPSE, (7, 7))) > 0  # fmt: skip
@@ -104,8 +104,8 @@ def test_pixels_next_to_glare_are_bounds():
         assert np.all(px.bound[at(px, washed)] == 0)
         # away from the glint nothing changes
         assert np.array_equal(px.valid[~z], plain.valid[~z])
-    assert _fit_pixels(*args, rim_px=1, zone_px=3, bound_sign=0).bound is None
-    assert _fit_pixels(*args, rim_px=1, zone_px=0, bound_sign=1).bound is None
+    assert fit_pixels(*args, rim_px=1, zone_px=3, bound_sign=0).bound is None
+    assert fit_pixels(*args, rim_px=1, zone_px=0, bound_sign=1).bound is None
 
 
 def _lightened_nose_pixels(cx: float, cy: float, th: float, **kw):
@@ -128,7 +128,7 @@ def _lightened_nose_pixels(cx: float, cy: float, th: float, **kw):
     lev = np.empty((N, N, 4), np.float32)
     rings(a32, out2, out4, in2, in4, glare, lev)
     lev = cv2.blur(lev, (7, 7))
-    px = _fit_pixels(img, a32, lev, in2, out2, (0, 0), glare, X.astype(np.float32),
+    px = fit_pixels(img, a32, lev, in2, out2, (0, 0), glare, X.astype(np.float32),
                      Y.astype(np.float32), np.ones((N, N), np.float32), (cx, cy), 235.0,
                      rim_px=1, **kw)  # fmt: skip
     off_blob = (seen > 0.3) & (out2 == 0) & ~line

@@ -12,6 +12,7 @@ import numpy as np
 from numba import njit
 
 from pipeline.vision import _kernels as K
+from pipeline.vision import _kernels_stats as KS
 
 
 # ---- reference: the former insertion-sort tile statistics ---------------------------------
@@ -69,14 +70,14 @@ def _ref_stack_stats(stack, valid, d, min_valid, out_med, out_madc, out_madd, ou
                 for k in range(n):
                     buf[k] = stack[idx[k], y, x, c]
                 _ref_sort(buf, n)
-                med = K._median_of_sorted(buf, n)
+                med = KS.median_of_sorted(buf, n)
                 out_med[y, x, c] = med
-                out_madc[y, x, c] = K._mad_of_sorted(buf, n, med)
+                out_madc[y, x, c] = KS.mad_of_sorted(buf, n, med)
                 for k in range(n):
                     proj[k] += (stack[idx[k], y, x, c] - med) * d[c]
             _ref_sort(proj, n)
-            pm = K._median_of_sorted(proj, n)
-            out_madd[y, x] = K._mad_of_sorted(proj, n, pm)
+            pm = KS.median_of_sorted(proj, n)
+            out_madd[y, x] = KS.mad_of_sorted(proj, n, pm)
 
 
 def _stats(fn, stack, valid, d, min_valid):
@@ -356,7 +357,7 @@ def test_background_blocks_equal_single_tiles():
 
 
 def test_median_equals_numpy():
-    from pipeline.vision.pose import _median
+    from pipeline.vision.pose import fast_median
 
     rng = np.random.default_rng(7)
     for n in list(range(1, 12)) + [999, 1000, 9001, 9002]:
@@ -364,7 +365,7 @@ def test_median_equals_numpy():
             a = rng.uniform(1e-5, 2e-5, n).astype(dt)
             if n > 4:
                 a[: n // 3] = a[0]  # ties
-            assert _median(a) == float(np.median(a))
+            assert fast_median(a) == float(np.median(a))
 
 
 def test_gather_near_equals_fancy_indexing():

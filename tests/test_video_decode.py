@@ -17,11 +17,11 @@ import pytest
 
 from pipeline.io import PipelineError
 from pipeline.vision import VisionOptions, track_video
+from pipeline.vision.sampler import WindowSampler
 from pipeline.vision.video import (
     AvFrameStream,
     FrameStream,
     ProcFrameStream,
-    WindowSampler,
     YuvFrame,
     open_stream,
 )

@@ -2,9 +2,8 @@
 
 Why a process: the tracker's main thread runs Python between its compiled kernels, and a
 reader *thread* needs the GIL after every decoded frame (frame objects, plane copies,
-the queue); on the default trials the threaded reader took 2.0-2.5 s for 575 frames
-while tracking where it takes 1.0 s alone (measured).  In its own process the decoder
-never waits for the tracker's GIL.
+the queue) and waits for the tracker (docs/decisions/vision-pyav-decoder.md).  In its own
+process the decoder never waits for the tracker's GIL.
 
 Run as ``python _decode_worker.py VIDEO SHM_NAME RING MAX_FRAMES [THREADS]`` by the
 parent, which
@@ -58,6 +57,18 @@ def _copy_planes(fr, mv: memoryview, off: int, w: int, h: int) -> None:
         off += pw * ph
 
 
+def _stream_fps(st) -> float | None:
+    """The stream's frame rate (base, average or guessed rate; None: none plausible)."""
+    for rate in (st.base_rate, st.average_rate, st.guessed_rate):
+        try:
+            v = float(rate) if rate else float("nan")
+        except (TypeError, ZeroDivisionError):
+            continue
+        if math.isfinite(v) and 0 < v <= 1000:
+            return v
+    return None
+
+
 def main(argv: list[str]) -> int:
     from multiprocessing import resource_tracker, shared_memory
 
@@ -100,16 +111,7 @@ def main(argv: list[str]) -> int:
             st.thread_type = "NONE"
         w, h = st.codec_context.width, st.codec_context.height
         size = w * h * 3 // 2
-        fps = None
-        for rate in (st.base_rate, st.average_rate, st.guessed_rate):
-            try:
-                v = float(rate) if rate else float("nan")
-            except (TypeError, ZeroDivisionError):
-                continue
-            if math.isfinite(v) and 0 < v <= 1000:
-                fps = v
-                break
-        clock = SlotClock(fps, float(st.time_base) if st.time_base else None)
+        clock = SlotClock(_stream_fps(st), float(st.time_base) if st.time_base else None)
         bad = 0
         stop = False
         demux = container.demux(st)

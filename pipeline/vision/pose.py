@@ -228,47 +228,33 @@ def measure_frame(
 
     Parameters
     ----------
-    frame
-        (H, W, 3) uint8 frame (stored resolution).
-    roi
-        (x0, y0, x1, y1) frame pixels.
-    bg
-        :class:`~pipeline.vision.background.BackgroundModel`.
-    app
-        learned :class:`Appearance`.
+    frame, roi
+        (H, W, 3) uint8 frame (work resolution); (x0, y0, x1, y1) frame pixels.
+    bg, app, geo
+        :class:`~pipeline.vision.background.BackgroundModel`, learned
+        :class:`Appearance`, scale and window constants.
     X, Y
         (H, W) float32 world coordinates (m) of every pixel centre (swim-depth plane).
     area : keyword-only
         (H, W) float32 world area of every pixel (m^2): moments are world-area moments
         (lens distortion and perspective make pixels unequal in the tank plane).
-    geo
-        scale and window constants.
-    prior_px : keyword-only
-        predicted blob centroid (frame px): the component nearest to it is taken.
-    prior_u : keyword-only
-        previous head axis (world, unit): keeps the heading's sign continuous.
-    prior_c : keyword-only
-        predicted head-window centroid (world m), used with ``prior_u`` as the start of
-        the fixed-point iteration.
+    prior_px, prior_u, prior_c : keyword-only
+        predicted blob centroid (frame px: the component nearest to it is taken),
+        previous head axis (world, unit: keeps the heading's sign continuous), predicted
+        head-window centroid (world m; with ``prior_u`` the start of the fixed point).
     ref_area_px : keyword-only
         typical blob area; components below 15 % of it are ignored.
     nose_offset_m : keyword-only
-        current estimate of the window centroid -> nose distance (places J1 for the
-        fin-tip search).
-    keep_contour : keyword-only
-        store the outline (overlays).
-    sat_level : keyword-only
-        a pixel whose every channel is at least this bright is washed out (saturated
-        glare: the fish cannot be told from the floor there).
-    debug : keyword-only
-        if a dict, the intermediate images (alpha, masks, soft mask) are stored in it.
+        window centroid -> nose estimate, m (places J1 for the fin-tip search).
+    keep_contour, sat_level, debug : keyword-only
+        store the outline (overlays); brightness (DN, every channel) of a washed-out
+        pixel; a dict to receive the intermediate images.
 
     Returns
     -------
     (Measurement or None, reason)
-        ``reason`` is ``"ok"``, ``"roi_border"`` (the blob touches the ROI's inner edge:
-        retry with a larger ROI) or why nothing was measured.
-    """
+        ``reason``: ``"ok"``, ``"roi_border"`` (the blob touches the ROI's inner edge:
+        retry with a larger ROI) or why nothing was measured."""
     H, W = frame.shape[:2]
     x0, y0, x1, y1 = roi
     x0, y0, x1, y1 = max(0, x0), max(0, y0), min(W, x1), min(H, y1)
@@ -281,31 +267,14 @@ def measure_frame(
     fg = np.empty((h, w), np.uint8)
     glare = np.empty((h, w), np.uint8)
     n_fg = foreground(img, med, madc, madd, app.d, app.fish, app.params, alpha, fg, glare)
+    rimg = _RoiImages(x0=x0, y0=y0, x1=x1, y1=y1, img=img, med=med, madd=madd, alpha=alpha,
+                      glare=glare)  # fmt: skip
     min_area = max(geo.min_area_px, 0.15 * ref_area_px) if ref_area_px else geo.min_area_px
     if n_fg < min_area:
         return None, "no_blob"
-    # bridge 1-px gaps (thin peduncle, compression noise) before labelling
-    fgc = cv2.morphologyEx((fg == 2).astype(np.uint8), cv2.MORPH_CLOSE, _K3)
-    # 16-bit labels when they cannot overflow (8-connected components are at least one
-    # 2x2 block apart): OpenCV labels them exactly as with 32-bit labels (checked on 3000
-    # random masks up to 800x800: labels, stats, centroids) but 2.5x faster on the
-    # tracker's ROIs (32 vs 79 us; the 32-bit call takes a slower path)
-    ltype = cv2.CV_16U if ((h + 1) // 2) * ((w + 1) // 2) < 65535 else cv2.CV_32S
-    n_lab, lab, stats, cents = cv2.connectedComponentsWithStats(fgc, connectivity=8, ltype=ltype)
-    # the blob: among those of at least min_area, the nearest to the prediction (but
-    # never a speck when a fish-sized blob is near), else the largest
-    use_prior = prior_px is not None
-    px, py = (prior_px[0] - x0, prior_px[1] - y0) if use_prior else (0.0, 0.0)
-    k, n_big = pick_blob(stats, cents, float(min_area), use_prior, float(px), float(py))
+    k, n_big, lab, stats, cents = _find_blob(fg, min_area, prior_px, x0, y0, ref_area_px, geo)
     if n_big == 0:
         return None, "no_blob"
-    if ref_area_px and n_lab > 2:
-        # pieces of any size: one cut by the ROI's edge is small, and once joined the
-        # blob touches the edge, so the ROI is grown and the whole fish seen
-        areas = stats[1:, cv2.CC_STAT_AREA].astype(float)
-        pieces = np.flatnonzero(areas >= max(8.0, 0.01 * ref_area_px)) + 1
-        reach = int(np.clip(round(0.025 / geo.mpp), 3, 15))
-        k = _merge_split(lab, stats, cents, pieces, k, ref_area_px, reach)
     sx, sy, sw, sh = (int(v) for v in stats[k, :4])
     touches_roi = (
         (sx == 0 and x0 > 0) or (sy == 0 and y0 > 0)
@@ -314,6 +283,174 @@ def measure_frame(
     if touches_roi:
         return None, "roi_border"
     touches_frame = sx == 0 or sy == 0 or sx + sw == w or sy + sh == h
+    win, contour = _blob_window(fg, alpha, glare, lab, k, (sx, sy, sw, sh))
+    gy0, gy1, gx0, gx1 = y0 + win.y0, y0 + win.y1, x0 + win.x0, x0 + win.x1  # frame px
+    if area is None:
+        area = np.ones_like(X)
+    geo_v = PoseGeometry(mpp=geo.mpp, head_cut_m=geo.head_cut_m,
+                         head_length_m=geo.head_length_m, mid_length_m=geo.mid_length_m,
+                         fin_length_m=geo.fin_length_m, nose_offset_m=nose_offset_m).pack()
+    nose_buf = np.empty((NOSE_SAMPLES_MAX, 3), np.float32)
+    res = PoseResult.buffer()
+    status = pose_core(win.alpha, win.solid, win.in2, win.out2, win.glare, win.lev, win.tail,
+                       X[gy0:gy1, gx0:gx1], Y[gy0:gy1, gx0:gx1], area[gy0:gy1, gx0:gx1],
+                       pack_prior(prior_u, prior_c), geo_v, nose_buf, res)  # fmt: skip
+    if debug is not None:
+        _store_debug(debug, res, win, alpha, fg, glare, (x0, y0, x1, y1))
+    if status != 0:
+        return None, "no_blob" if status == 1 else "no_head"
+    blob = _Blob(k=k, n_big=n_big, area_px=float(stats[k, cv2.CC_STAT_AREA]),
+                 centroid=(x0 + float(cents[k, 0]), y0 + float(cents[k, 1])),
+                 box=(sx, sy, sw, sh), touches_frame=bool(touches_frame),
+                 contour=contour if keep_contour else None)  # fmt: skip
+    return _to_measurement(PoseResult.unpack(res), nose_buf, rimg, win, blob, X, Y, area,
+                           app, geo, sat_level), "ok"
+
+
+@dataclass
+class _RoiImages:
+    """The ROI (frame px ``x0:x1``, ``y0:y1``), its pixels, background and maps."""
+
+    x0: int
+    y0: int
+    x1: int
+    y1: int
+    img: np.ndarray
+    med: np.ndarray
+    madd: np.ndarray
+    alpha: np.ndarray
+    glare: np.ndarray
+
+
+@dataclass
+class _Blob:
+    """The fish's blob in the ROI: label, blobs seen, area (px), centroid (frame px),
+    box (ROI px), whether it touches the frame, outline (None: not kept)."""
+
+    k: int
+    n_big: int
+    area_px: float
+    centroid: tuple[float, float]
+    box: tuple[int, int, int, int]
+    touches_frame: bool
+    contour: np.ndarray | None
+
+
+def _to_measurement(pr: PoseResult, nose_buf: np.ndarray, r: _RoiImages, win: _BlobWindow,
+                    blob: _Blob, X: np.ndarray, Y: np.ndarray, area: np.ndarray,
+                    app: Appearance, geo: Geometry, sat_level: float) -> Measurement:  # fmt: skip
+    """The frame's :class:`Measurement` from the pose kernel's result."""
+    x0, y0, x1, y1 = r.x0, r.y0, r.x1, r.y1
+    img, alpha, glare = r.img, r.alpha, r.glare
+    sx, sy, sw, sh = blob.box
+    cx, cy, ux, uy = pr.cx, pr.cy, pr.ux, pr.uy
+    nose = nose_buf[:pr.n_nose]
+    wy0, wy1, wx0, wx1 = win.y0, win.y1, win.x0, win.x1
+    gy0, gy1, gx0, gx1 = y0 + wy0, y0 + wy1, x0 + wx0, x0 + wx1  # window in frame px
+    # contrast along d of the fully covered pixels, in robust floor sigmas, and the
+    # washed-out part of the ring around the front of the head (one numba pass; see
+    # :func:`~pipeline.vision._kernels.contrast_washed` for why a saturated ring matters)
+    contrast, washed = contrast_washed(img[wy0:wy1, wx0:wx1], r.med[wy0:wy1, wx0:wx1],
+                                       r.madd[wy0:wy1, wx0:wx1], win.alpha, win.solid, win.in2,
+                                       win.out4, X[gy0:gy1, gx0:gx1], Y[gy0:gy1, gx0:gx1],
+                                       app.fish, app.d, app.settings.noise_floor_d, cx, cy, ux,
+                                       uy, -0.5 * geo.head_cut_m, float(sat_level))  # fmt: skip
+    L, Wt = geo.tank_size_m
+    wall = float(min(pr.x_min, L - pr.x_max, pr.y_min, Wt - pr.y_max))
+    Xr, Yr, Ar = X[y0:y1, x0:x1], Y[y0:y1, x0:x1], area[y0:y1, x0:x1]
+    lev, in2, out2 = win.lev, win.in2, win.out2
+
+    def fit_src(rim_px: int = 1, zone_px: int = 0, relax_px: int = 0
+                ) -> Callable[[], FitPixels]:  # fmt: skip
+        # Made now, while the frame is in memory (one numba pass): the compact pixels
+        # take a third of the memory of the crops they come from.
+        px = fit_pixels(img, alpha, lev, in2, out2, (wy0, wx0), glare, Xr, Yr, Ar, (cx, cy),
+                        sat_level, rim_px=rim_px, zone_px=zone_px,
+                        bound_sign=glare_bound_sign(app.d), relax_px=relax_px)  # fmt: skip
+        return lambda: px
+
+    cont = None
+    if blob.contour is not None and blob.contour.size:
+        cont = blob.contour.reshape(-1, 2) + np.array([x0 + sx, y0 + sy])
+    return Measurement(
+        cx=cx, cy=cy, ux=ux, uy=uy, tipx=pr.tipx, tipy=pr.tipy,
+        area_px=blob.area_px, area_m2=pr.mass, n_blobs=blob.n_big,
+        contrast=contrast, glare_frac=pr.n_band_glare / max(pr.n_band, 1), skew=pr.skew,
+        touches_frame=blob.touches_frame, wall_dist=wall,
+        bbox=(x0 + int(sx), y0 + int(sy), x0 + int(sx + sw), y0 + int(sy + sh)),
+        centroid_px=(float(blob.centroid[0]), float(blob.centroid[1])),
+        nose_s=nose[:, 0].copy(), nose_t=nose[:, 1].copy(), nose_a=nose[:, 2].copy(),
+        contour=cont, iterations=pr.iterations, front_m=pr.front_m,
+        win_area_m2=pr.win_area_m2, win_width_m=pr.win_width_m, washed_frac=washed,
+        fit_src=fit_src,
+    )  # fmt: skip
+
+
+def _find_blob(fg: np.ndarray, min_area: float, prior_px: tuple[float, float] | None,
+               x0: int, y0: int, ref_area_px: float | None, geo: Geometry
+               ) -> tuple[int, int, np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """The fish's component of the clearly fish-like pixels: its label, the number of
+    blobs of at least ``min_area`` (0: none), and the labels, stats and centroids.
+
+    Among those of at least ``min_area``, the nearest to the prediction (but never a
+    speck when a fish-sized blob is near), else the largest; pieces the fish was split
+    into are joined to it (:func:`_merge_split`).
+    """
+    h, w = fg.shape
+    # bridge 1-px gaps (thin peduncle, compression noise) before labelling
+    fgc = cv2.morphologyEx((fg == 2).astype(np.uint8), cv2.MORPH_CLOSE, _K3)
+    # 16-bit labels when they cannot overflow (8-connected components are at least one
+    # 2x2 block apart): OpenCV labels them exactly as with 32-bit labels (checked on 3000
+    # random masks up to 800x800: labels, stats, centroids) but 2.5x faster on the
+    # tracker's ROIs (the 32-bit call takes a slower path)
+    ltype = cv2.CV_16U if ((h + 1) // 2) * ((w + 1) // 2) < 65535 else cv2.CV_32S
+    n_lab, lab, stats, cents = cv2.connectedComponentsWithStats(fgc, connectivity=8, ltype=ltype)
+    use_prior = prior_px is not None
+    px, py = (prior_px[0] - x0, prior_px[1] - y0) if use_prior else (0.0, 0.0)
+    k, n_big = pick_blob(stats, cents, float(min_area), use_prior, float(px), float(py))
+    if n_big and ref_area_px and n_lab > 2:
+        # pieces of any size: one cut by the ROI's edge is small, and once joined the
+        # blob touches the edge, so the ROI is grown and the whole fish seen
+        areas = stats[1:, cv2.CC_STAT_AREA].astype(float)
+        pieces = np.flatnonzero(areas >= max(8.0, 0.01 * ref_area_px)) + 1
+        reach = int(np.clip(round(0.025 / geo.mpp), 3, 15))
+        k = _merge_split(lab, stats, cents, pieces, k, ref_area_px, reach)
+    return k, n_big, lab, stats, cents
+
+
+@dataclass
+class _BlobWindow:
+    """The part of the ROI the soft mask and pose look at, rows ``y0:y1``, columns
+    ``x0:x1`` of the ROI, and its masks: hole-free blob, the blob grown by weak pixels
+    (fin tip only), blob dilated / eroded by 2 px, dilated by 4 px, the rings' local
+    levels, and the ROI's alpha and glare maps over the window."""
+
+    y0: int
+    x0: int
+    y1: int
+    x1: int
+    solid: np.ndarray
+    tail: np.ndarray
+    out2: np.ndarray
+    out4: np.ndarray
+    in2: np.ndarray
+    lev: np.ndarray
+    alpha: np.ndarray
+    glare: np.ndarray
+
+
+def _blob_window(fg: np.ndarray, alpha: np.ndarray, glare: np.ndarray, lab: np.ndarray,
+                 k: int, box: tuple[int, int, int, int]) -> tuple[_BlobWindow, np.ndarray]:
+    """The blob's window and masks (see :class:`_BlobWindow`) and its outer contour.
+
+    Everything the pose looks at is the blob, its outline band and rings (<= 4 px out)
+    and the rings' 7x7 local means (3 px more), and the grown blob: the window of the
+    blob's box + 5 px and the grown blob's box (clipped to the ROI, where the morphology
+    and the box filter then see the same border as on the whole ROI) gives the same
+    values as the whole ROI, and is ~half its pixels.
+    """
+    sx, sy, sw, sh = box
+    h, w = fg.shape
     # hole-free blob, made in its own bounding box (the same outline as in the whole ROI,
     # at a fraction of the pixels)
     solid_b, contour = _solid_from_component(lab[sy : sy + sh, sx : sx + sw], k)
@@ -322,20 +459,11 @@ def measure_frame(
     weak = cv2.morphologyEx((fg > 0).astype(np.uint8), cv2.MORPH_CLOSE, _K3)
     tail_r = np.empty((h, w), np.uint8)
     ty0, tx0, ty1, tx1 = grow_tail(weak, solid_b, sy, sx, tail_r)
-
-    # ---- soft mask and pose (numba kernels; see the module docstring) ---------------------
-    # Everything below looks only at the blob, its outline band and rings (<= 4 px out)
-    # and the rings' 7x7 local means (3 px more), and at the grown blob: the window of
-    # the blob's box + 5 px and the grown blob's box (clipped to the ROI, where the
-    # morphology and the box filter then see the same border as on the whole ROI) gives
-    # the same values as the whole ROI, and is ~half its pixels.
     wy0, wx0 = max(0, min(sy - 5, ty0)), max(0, min(sx - 5, tx0))
     wy1, wx1 = min(h, max(sy + sh + 5, ty1)), min(w, max(sx + sw + 5, tx1))
     solid = np.zeros((wy1 - wy0, wx1 - wx0), np.uint8)
     solid[sy - wy0 : sy - wy0 + sh, sx - wx0 : sx - wx0 + sw] = solid_b
-    tail = tail_r[wy0:wy1, wx0:wx1]
     alpha_w, glare_w = alpha[wy0:wy1, wx0:wx1], glare[wy0:wy1, wx0:wx1]
-    gy0, gy1, gx0, gx1 = y0 + wy0, y0 + wy1, x0 + wx0, x0 + wx1  # window in frame px
     out2 = cv2.dilate(solid, _K5)
     out4 = cv2.dilate(solid, _K9)
     in2 = cv2.erode(solid, _K5)
@@ -344,82 +472,32 @@ def measure_frame(
     rings(alpha_w, out2, out4, in2, in4, glare_w, lev)
     # local levels: mean over ~7 px along the outline (shadows and caustics vary slowly)
     lev = cv2.blur(lev, (7, 7))
-    if area is None:
-        area = np.ones_like(X)
-    prior = pack_prior(prior_u, prior_c)
-    geo_v = PoseGeometry(mpp=geo.mpp, head_cut_m=geo.head_cut_m,
-                         head_length_m=geo.head_length_m, mid_length_m=geo.mid_length_m,
-                         fin_length_m=geo.fin_length_m, nose_offset_m=nose_offset_m).pack()
-    nose_buf = np.empty((NOSE_SAMPLES_MAX, 3), np.float32)
-    res = PoseResult.buffer()
-    status = pose_core(alpha_w, solid, in2, out2, glare_w, lev, tail,
-                       X[gy0:gy1, gx0:gx1], Y[gy0:gy1, gx0:gx1], area[gy0:gy1, gx0:gx1], prior,
-                       geo_v, nose_buf, res)  # fmt: skip
-    if debug is not None:
-        debug["res"] = res
-
-        def roi_sized(a: np.ndarray) -> np.ndarray:  # a window array placed in the ROI
-            out = np.zeros((h, w) + a.shape[2:], a.dtype)
-            out[wy0:wy1, wx0:wx1] = a
-            return out
-
-        lev_r, in2_r, out2_r = roi_sized(lev), roi_sized(in2), roi_sized(out2)
-        lo = np.where(lev_r[..., 0] > 0.02, lev_r[..., 1] / np.maximum(lev_r[..., 0], 1e-6), 0.0)
-        hi = np.where(lev_r[..., 2] > 0.02, lev_r[..., 3] / np.maximum(lev_r[..., 2], 1e-6), 1.0)
-        soft = np.clip((alpha - lo) / np.maximum(hi - lo, 0.3), -0.5, 1.5)
-        soft = np.where(in2_r > 0, 1.0, np.where(out2_r > 0, soft, 0.0))
-        debug.update(roi=(x0, y0, x1, y1), alpha=alpha, fg=fg, glare=glare,
-                     solid=roi_sized(solid), soft=soft, a_out=lo, a_in=hi)  # fmt: skip
-    if status != 0:
-        return None, "no_blob" if status == 1 else "no_head"
-    pr = PoseResult.unpack(res)
-    cx, cy, ux, uy = pr.cx, pr.cy, pr.ux, pr.uy
-    nose = nose_buf[:pr.n_nose]
-
-    # contrast along d of the fully covered pixels, in robust floor sigmas, and the
-    # washed-out part of the ring around the front of the head (one numba pass; see
-    # :func:`~pipeline.vision._kernels.contrast_washed` for why a saturated ring matters)
-    contrast, washed = contrast_washed(img[wy0:wy1, wx0:wx1], med[wy0:wy1, wx0:wx1],
-                                       madd[wy0:wy1, wx0:wx1], alpha_w, solid, in2, out4,
-                                       X[gy0:gy1, gx0:gx1], Y[gy0:gy1, gx0:gx1], app.fish, app.d,
-                                       app.settings.noise_floor_d, cx, cy, ux, uy,
-                                       -0.5 * geo.head_cut_m, float(sat_level))  # fmt: skip
-    L, Wt = geo.tank_size_m
-    wall = float(min(pr.x_min, L - pr.x_max, pr.y_min, Wt - pr.y_max))
-    cpx = (x0 + float(cents[k, 0]), y0 + float(cents[k, 1]))
-    Xr, Yr, Ar = X[y0:y1, x0:x1], Y[y0:y1, x0:x1], area[y0:y1, x0:x1]
-
-    def fit_src(rim_px: int = 1, zone_px: int = 0, relax_px: int = 0
-                ) -> Callable[[], FitPixels]:  # fmt: skip
-        # Made now, while the frame is in memory (one numba pass, ~0.4 ms at 1280x1024):
-        # the compact pixels take a third of the memory of the crops they come from
-        # (keeping the crops instead raised a trial's peak by ~110 MB).
-        px = _fit_pixels(img, alpha, lev, in2, out2, (wy0, wx0), glare, Xr, Yr, Ar, (cx, cy),
-                         sat_level, rim_px=rim_px, zone_px=zone_px,
-                         bound_sign=glare_bound_sign(app.d), relax_px=relax_px)  # fmt: skip
-        return lambda: px
-
-    cont = None
-    if keep_contour and contour.size:
-        cont = contour.reshape(-1, 2) + np.array([x0 + sx, y0 + sy])
-    return (
-        Measurement(
-            cx=cx, cy=cy, ux=ux, uy=uy, tipx=pr.tipx, tipy=pr.tipy,
-            area_px=float(stats[k, cv2.CC_STAT_AREA]), area_m2=pr.mass, n_blobs=n_big,
-            contrast=contrast, glare_frac=pr.n_band_glare / max(pr.n_band, 1), skew=pr.skew,
-            touches_frame=bool(touches_frame), wall_dist=wall,
-            bbox=(x0 + int(sx), y0 + int(sy), x0 + int(sx + sw), y0 + int(sy + sh)),
-            centroid_px=(float(cpx[0]), float(cpx[1])),
-            nose_s=nose[:, 0].copy(), nose_t=nose[:, 1].copy(), nose_a=nose[:, 2].copy(),
-            contour=cont, iterations=pr.iterations, front_m=pr.front_m,
-            win_area_m2=pr.win_area_m2, win_width_m=pr.win_width_m, washed_frac=washed,
-            fit_src=fit_src,
-        ),  # fmt: skip
-        "ok",
-    )
+    return _BlobWindow(y0=wy0, x0=wx0, y1=wy1, x1=wx1, solid=solid,
+                       tail=tail_r[wy0:wy1, wx0:wx1], out2=out2, out4=out4, in2=in2,
+                       lev=lev, alpha=alpha_w, glare=glare_w), contour  # fmt: skip
 
 
-def _median(a: np.ndarray) -> float:
+def _store_debug(debug: dict, res: np.ndarray, win: _BlobWindow, alpha: np.ndarray,
+                 fg: np.ndarray, glare: np.ndarray, roi: tuple[int, int, int, int]) -> None:
+    """The intermediate images of :func:`measure_frame`, ROI-sized, into ``debug``."""
+    h, w = alpha.shape
+    debug["res"] = res
+
+    def roi_sized(a: np.ndarray) -> np.ndarray:  # a window array placed in the ROI
+        out = np.zeros((h, w) + a.shape[2:], a.dtype)
+        out[win.y0 : win.y1, win.x0 : win.x1] = a
+        return out
+
+    lev_r, in2_r, out2_r = roi_sized(win.lev), roi_sized(win.in2), roi_sized(win.out2)
+    lo = np.where(lev_r[..., 0] > 0.02, lev_r[..., 1] / np.maximum(lev_r[..., 0], 1e-6), 0.0)
+    hi = np.where(lev_r[..., 2] > 0.02, lev_r[..., 3] / np.maximum(lev_r[..., 2], 1e-6), 1.0)
+    soft = np.clip((alpha - lo) / np.maximum(hi - lo, 0.3), -0.5, 1.5)
+    soft = np.where(in2_r > 0, 1.0, np.where(out2_r > 0, soft, 0.0))
+    debug.update(roi=roi, alpha=alpha, fg=fg, glare=glare,
+                 solid=roi_sized(win.solid), soft=soft, a_out=lo, a_in=hi)  # fmt: skip
+
+
+def fast_median(a: np.ndarray) -> float:
     """``float(np.median(a))`` of a non-empty float array without NaN, at a third of the cost.
 
     The same partition and the same arithmetic (an even count: the two middle values
@@ -457,12 +535,12 @@ def _zone_kernel(zone_px: int) -> np.ndarray:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * zone_px + 1,) * 2)
 
 
-def _fit_pixels(img: np.ndarray, alpha: np.ndarray, lev: np.ndarray, in2: np.ndarray,
-                out2: np.ndarray, origin: tuple[int, int], glare: np.ndarray, X: np.ndarray,
-                Y: np.ndarray, area: np.ndarray, centre: tuple[float, float], sat_level: float,
-                radius_m: float = 0.23, rim_px: int = 1,
-                foreign_alpha: float = 0.3, zone_px: int = 0,
-                bound_sign: int = 0, relax_px: int = 0) -> FitPixels:  # fmt: skip
+def fit_pixels(img: np.ndarray, alpha: np.ndarray, lev: np.ndarray, in2: np.ndarray,
+               out2: np.ndarray, origin: tuple[int, int], glare: np.ndarray, X: np.ndarray,
+               Y: np.ndarray, area: np.ndarray, centre: tuple[float, float], sat_level: float,
+               radius_m: float = 0.23, rim_px: int = 1,
+               foreign_alpha: float = 0.3, zone_px: int = 0,
+               bound_sign: int = 0, relax_px: int = 0) -> FitPixels:  # fmt: skip
     """Soft coverage and visibility of the ROI pixels near the head (template fit).
 
     The soft coverage is the one the pose kernel uses (1 inside, the locally re-scaled
@@ -476,29 +554,16 @@ def _fit_pixels(img: np.ndarray, alpha: np.ndarray, lev: np.ndarray, in2: np.nda
     Away from the blob's outline band the coverage is 0: a floor pixel.  A pixel there
     that looks like fish (soft alpha above ``foreign_alpha``) is not floor, though: the
     nose cut off the blob by a dark floor line that hides the fish, a shadow, another
-    object.  Such pixels are not visible (not grown by the rim: the band next to the blob
-    keeps its outline).  Read as floor, they slid the fit back until its nose ended at
-    the line: started from the truth, JN2_w18_xi10 74-79 converged 3.7-10 mm behind it
-    (0.1-0.8 mm without them), JN3_w18_xi70 500-502 under glare 26-85 mm (0.3-34 mm).
+    object.  Such *foreign* pixels are not visible (not grown by the rim: the band next
+    to the blob keeps its outline); read as floor, they slid the fit back.
 
-    Next to glare (``zone_px`` > 0: glare-like pixels grown by ``zone_px``) the glare's
-    fainter parts lighten the robot too, without being glare-like: read as
-    measured, a nose under them looked like floor and the fits slid back (JN3_w18_xi70
-    489-494 2-3 mm, JN3_w22_xi10 451-452 7-12 mm, started from the truth).  There the
-    coverage is only a bound (``bound_sign``, see :func:`glare_bound_sign`): those pixels
-    are not ``valid`` but ``bound`` (washed-out, undefined-alpha and foreign pixels stay
-    unusable).
-
-    For a last-resort fit (``relax_px`` > 0, a robot with a ``bound_sign``; see
-    :meth:`~pipeline.vision.template.FitPixels.relax`) the foreign pixels that are
-    neither glare-like nor washed out are lower (upper) bounds at their clipped alpha:
-    a nose cut off by a floor line under glare is fish, at least as dark as it looks,
-    though read as such everywhere it made shadows and fins part of the head (clean
-    frames' residuals 3x).  So are the measured pixels within ``relax_px`` of them (the
-    lightened nose's rim looks like floor) and of washed-out ones (the glare's fainter
-    rim lightens a nose next to a hotspot to the floor's level).  Started from the
-    truth, JN3_w18_xi70 500-501 then converged 2-3 mm off it (16-37 mm as read for the
-    first fit), JN3_w22_xi10 451-452 0.1-2.5 mm (7-12 mm).
+    Next to glare (``zone_px`` > 0) the coverage is only a bound (``bound_sign``, see
+    :func:`glare_bound_sign`): those pixels are not ``valid`` but ``bound``
+    (:func:`_glare_zone_bounds`).  For a last-resort fit (``relax_px`` > 0) the kinds of
+    :meth:`~pipeline.vision.template.FitPixels.relax` are marked
+    (:func:`_relax_kinds`).  The measurements behind these choices:
+    ``docs/decisions/vision-fit-glare-zone.md``, ``vision-fit-foreign-pixels.md`` and
+    ``vision-fit-relaxed.md``.
     """
     h, w = alpha.shape
     near = np.empty((h, w), np.uint8)
@@ -521,29 +586,13 @@ def _fit_pixels(img: np.ndarray, alpha: np.ndarray, lev: np.ndarray, in2: np.nda
     relax = relax_px > 0 and bound_sign != 0
     washed = cv2.inRange(img, (sat_level,) * 3, (255,) * 3) if zoned or relax else None
     if zoned:
-        # (not next to washed-out pixels: a floor pixel just short of saturation is floor)
-        zone = cv2.dilate(glare_like, _zone_kernel(zone_px))
-        assert washed is not None
-        bound_map = ((zone > 0) & (washed == 0) & (glare != 2) & ~foreign).view(np.int8)
-        if bound_sign < 0:
-            bound_map = -bound_map
+        bound_map, zone = _glare_zone_bounds(glare_like, glare, washed, foreign, zone_px,
+                                             bound_sign)  # fmt: skip
         bad |= zone
     relax_map = relax_soft_map = None
     if relax:
-        assert washed is not None
-        lone = foreign & (glare == 0) & (washed == 0)
-        kz = _zone_kernel(relax_px)
-        measured = (washed == 0) & (glare != 2) & (bad == 0)
-        # kinds (times the sign; see FitPixels.relax): 1 foreign, 2 measured next to
-        # them (the rim of a lightened nose looks like floor), 3 next to washed-out
-        near_lone = (cv2.dilate(lone.view(np.uint8), kz) > 0) & measured
-        rim = (cv2.dilate(washed, kz) > 0) & measured
-        relax_map = np.where(lone, 1, np.where(near_lone, 2, np.where(rim, 3, 0))
-                             ).astype(np.int8)  # fmt: skip
-        relax_map *= np.int8(bound_sign)
-        if lone.any():  # (else the relaxed coverage is the first fit's)
-            relax_soft_map = soft_map.copy()
-            relax_soft_map[lone] = np.clip(alpha[lone], 0.0, 1.0)
+        relax_map, relax_soft_map = _relax_kinds(foreign, glare, washed, bad, alpha, soft_map,
+                                                 relax_px, bound_sign)  # fmt: skip
     bad |= foreign.astype(np.uint8)
     # float32 storage: frames of a long glare stretch wait for the fit until the end
     x, y, a, soft, valid, rows, cols = gather_near(near, soft_map, bad, X, Y, area, n)
@@ -554,7 +603,7 @@ def _fit_pixels(img: np.ndarray, alpha: np.ndarray, lev: np.ndarray, in2: np.nda
             relaxed_soft = soft if relax_soft_map is None else relax_soft_map[rows, cols]
         else:
             relaxed = None
-    wt = (a / max(_median(a) if a.size else 1.0, 1e-12)).astype(np.float32)
+    wt = (a / max(fast_median(a) if a.size else 1.0, 1e-12)).astype(np.float32)
     bound = None
     if bound_map is not None:
         bound = bound_map[rows, cols]
@@ -563,6 +612,52 @@ def _fit_pixels(img: np.ndarray, alpha: np.ndarray, lev: np.ndarray, in2: np.nda
     return FitPixels(x=x, y=y, w=wt, soft=soft, valid=valid, rows=rows, cols=cols,
                      shape=(int(h), int(w)), bound=bound, relaxed=relaxed,
                      relaxed_soft=relaxed_soft)  # fmt: skip
+
+
+def _glare_zone_bounds(glare_like: np.ndarray, glare: np.ndarray, washed: np.ndarray,
+                       foreign: np.ndarray, zone_px: int, bound_sign: int
+                       ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """The bound map (int8, times ``bound_sign``) of the pixels within ``zone_px`` of
+    glare-like ones, and that zone (uint8).
+
+    Next to glare the glare's fainter parts lighten the robot too, without being
+    glare-like: there the coverage is only a bound.  Not next to washed-out pixels (a
+    floor pixel just short of saturation is floor); washed-out, undefined-alpha and
+    foreign pixels stay unusable.
+    """
+    zone = cv2.dilate(glare_like, _zone_kernel(zone_px))
+    bound_map = ((zone > 0) & (washed == 0) & (glare != 2) & ~foreign).view(np.int8)
+    if bound_sign < 0:
+        bound_map = -bound_map
+    return bound_map, zone
+
+
+def _relax_kinds(foreign: np.ndarray, glare: np.ndarray, washed: np.ndarray, bad: np.ndarray,
+                 alpha: np.ndarray, soft_map: np.ndarray, relax_px: int, bound_sign: int
+                 ) -> tuple[np.ndarray, np.ndarray | None]:  # fmt: skip
+    """The last-resort fit's pixel kinds (int8, times ``bound_sign``; see
+    :meth:`~pipeline.vision.template.FitPixels.relax`) and its coverage (None: the first
+    fit's).
+
+    1: the foreign pixels that are neither glare-like nor washed out -- a nose cut off by
+    a floor line under glare is fish, at least as dark as it looks (their coverage: the
+    clipped alpha); 2: measured pixels within ``relax_px`` of them (the lightened nose's
+    rim looks like floor); 3: measured pixels within ``relax_px`` of washed-out ones (the
+    glare's fainter rim lightens a nose next to a hotspot to the floor's level).
+    """
+    lone = foreign & (glare == 0) & (washed == 0)
+    kz = _zone_kernel(relax_px)
+    measured = (washed == 0) & (glare != 2) & (bad == 0)
+    near_lone = (cv2.dilate(lone.view(np.uint8), kz) > 0) & measured
+    rim = (cv2.dilate(washed, kz) > 0) & measured
+    relax_map = np.where(lone, 1, np.where(near_lone, 2, np.where(rim, 3, 0))
+                         ).astype(np.int8)  # fmt: skip
+    relax_map *= np.int8(bound_sign)
+    relax_soft_map = None
+    if lone.any():  # (else the relaxed coverage is the first fit's)
+        relax_soft_map = soft_map.copy()
+        relax_soft_map[lone] = np.clip(alpha[lone], 0.0, 1.0)
+    return relax_map, relax_soft_map
 
 
 def _edge_crossing(s: np.ndarray, a: np.ndarray, bw: float) -> float:

@@ -36,12 +36,12 @@ from pipeline.vision.learn import Learned, learn
 from pipeline.vision.options import VisionOptions
 from pipeline.vision.pose import Measurement
 from pipeline.vision.recovery import censored_fit
+from pipeline.vision.sampler import WindowSampler
 from pipeline.vision.scene import Scene
 from pipeline.vision.video import (
     AvFrameStream,
     FrameStream,
     ProcFrameStream,
-    WindowSampler,
     open_stream,
     pyav_available,
 )

@@ -33,8 +33,8 @@ clean frames, and the covariance of the pose must be small compared with clean f
 invented.  Fits that are not well-determined on their own (too little of the outline
 seen: they may slide along the axis) are used only when they agree with the motion of
 trusted frames (:mod:`pipeline.vision.gates`).  The accuracy of the recovered frames:
-``docs/decisions/vision-fit-refine-ok.md``.  The fitter is a small Levenberg-Marquardt in numba (~0.5 ms per fit), so the censoring
-rounds and two starts per frame are cheap.
+``docs/decisions/vision-fit-refine-ok.md``.  The fitter is a small Levenberg-Marquardt in
+numba (~0.5 ms per fit), so the censoring rounds and two starts per frame are cheap.
 """
 
 from __future__ import annotations

@@ -9,7 +9,8 @@ header's frame count, the missing tail is reported (and flagged lost by the trac
 never silently dropped.
 
 :class:`FrameStream` decodes in a background thread into recycled buffers;
-:func:`pure_decode_fps` times the bare ``read`` loop (the throughput yardstick).
+:func:`pure_decode_fps` times the bare ``read`` loop (the throughput yardstick).  The
+learning window's second decoder is :class:`pipeline.vision.sampler.WindowSampler`.
 """
 
 from __future__ import annotations
@@ -195,14 +196,11 @@ class FrameStream(_QueueReader):
 
     Parameters
     ----------
-    path
-        video file.
-    max_frames : keyword-only
-        stop after this many frames.
-    queue_size : keyword-only
-        decoded frames the reader may run ahead of the consumer.
-    decoder_threads : keyword-only
-        FFmpeg decoder threads; default: one less than the usable cores (at least 1).
+    path, max_frames
+        video file; stop after this many frames (keyword-only).
+    queue_size, decoder_threads : keyword-only
+        decoded frames the reader may run ahead of the consumer; FFmpeg decoder threads
+        (default: one less than the usable cores, at least 1).
     prefault : keyword-only
         frame buffers to allocate and touch ahead of the reader in a helper thread (the
         frames the consumer will keep); 0 = none.
@@ -322,9 +320,8 @@ def pyav_available() -> bool:
 class YuvFrame:
     """A decoded 4:2:0 (I420) frame, converted to BGR only where it is looked at.
 
-    ``cv2.VideoCapture.read`` converts every whole frame to BGR: at 1280x1024 that is
-    40 % of its time (0.8 s of 1.4 s for a 575-frame trial, measured), while the tracker
-    looks at a crop of ~3 % of the frame.  ``frame[y0:y1, x0:x1]`` converts just that
+    ``cv2.VideoCapture.read`` converts every whole frame to BGR (at 1280x1024 40 % of
+    its time), while the tracker looks at a crop of ~3 % of the frame.  ``frame[y0:y1, x0:x1]`` converts just that
     crop, :meth:`full` the whole frame (background samples, the global search).
 
     The crop is widened to even rows and columns (a chroma sample covers 2 x 2 pixels),
@@ -432,7 +429,7 @@ def _av_error(path: Path, exc: BaseException) -> PipelineError:
     )
 
 
-def _open_av(path: str | os.PathLike, threads: int | None):
+def open_av(path: str | os.PathLike, threads: int | None):
     """Open ``path`` with PyAV: (container, video stream); one-line errors like
     :func:`open_capture`."""
     p = Path(path)
@@ -456,7 +453,7 @@ def _open_av(path: str | os.PathLike, threads: int | None):
     return container, st
 
 
-def _av_fps(st, *, prefer_base: bool = False) -> float | None:
+def av_fps(st, *, prefer_base: bool = False) -> float | None:
     rates = (st.average_rate, st.guessed_rate, st.base_rate)
     for rate in (st.base_rate, *rates) if prefer_base else rates:
         try:
@@ -472,7 +469,7 @@ def _av_props(reader, st) -> None:
     """Frame size, container frame rate and the header's frame count, from PyAV."""
     reader.width = int(st.codec_context.width)
     reader.height = int(st.codec_context.height)
-    reader.container_fps = _av_fps(st)
+    reader.container_fps = av_fps(st)
     reader.header_frames = int(st.frames) if st.frames and st.frames > 0 else None
 
 
@@ -481,11 +478,10 @@ def _i420_ok(fmt_name: str, width: int, height: int) -> bool:
     return fmt_name == "yuv420p" and width % 2 == 0 and height % 2 == 0
 
 
-def _as_frame(fr, size: tuple[int, int] | None = None) -> np.ndarray | YuvFrame:
+def as_frame(fr, size: tuple[int, int] | None = None) -> np.ndarray | YuvFrame:
     """A decoded av.VideoFrame as the tracker takes it: 4:2:0 (of ``size`` (w, h), when
-    given) as a :class:`YuvFrame` over the decoder's own planes, no copy (a copy into a
-    buffer cost 0.25 ms a frame and the throughput ratio 0.07, measured); any other
-    format converted whole to BGR by FFmpeg."""
+    given) as a :class:`YuvFrame` over the decoder's own planes, no copy (a copy costs
+    throughput); any other format converted whole to BGR by FFmpeg."""
     if _i420_ok(fr.format.name, fr.width, fr.height) and (
             size is None or (fr.width, fr.height) == size):  # fmt: skip
         return _PlaneFrame(fr)
@@ -500,9 +496,8 @@ class AvFrameStream(_QueueReader):
     ``header_frames``, ``problems``, ``n_decoded``, ``n_slots``, ``truncated``,
     ``decode_seconds``), but a frame is a :class:`YuvFrame` (for 4:2:0 video) that
     converts to BGR only the crops the tracker looks at, and the decode itself runs on
-    one thread: on the default 1280x1024 trials 0.84 s for 575 frames where
-    ``VideoCapture.read`` takes 1.2-1.4 s on two threads (measured).  Other pixel
-    formats (full-range JPEG, grey, 4:2:2, odd sizes) are converted whole by FFmpeg.
+    one thread, faster than ``VideoCapture.read`` on two (docs/decisions/
+    vision-pyav-decoder.md).  Other pixel formats (full-range JPEG, grey, 4:2:2, odd sizes) are converted whole by FFmpeg.
 
     A packet that fails to decode is skipped and reported (the frames it held become
     lost slots via the presentation times); decoding stops at a demuxer error (a
@@ -519,7 +514,7 @@ class AvFrameStream(_QueueReader):
         if _av is None:  # pragma: no cover
             raise PipelineError("PyAV is not installed; pip install av, or use the OpenCV reader")
         self._init_counts(path, max_frames)
-        self.container, self._st = _open_av(self.path, decoder_threads or 1)
+        self.container, self._st = open_av(self.path, decoder_threads or 1)
         _av_props(self, self._st)
         if queue_mb is not None:  # as many 4:2:0 frames as fit in queue_mb
             frame_mb = 1.5 * self.width * self.height / 1e6
@@ -536,7 +531,7 @@ class AvFrameStream(_QueueReader):
         # frame slots from presentation times at the stream's base rate (FFmpeg's
         # r_frame_rate: every timestamp is a multiple of it); the average rate, which
         # OpenCV reports, is lower when frames are missing inside the file
-        clock = SlotClock(_av_fps(st, prefer_base=True),
+        clock = SlotClock(av_fps(st, prefer_base=True),
                           float(st.time_base) if st.time_base else None)  # fmt: skip
         last_slot = -1
         n = 0
@@ -561,7 +556,7 @@ class AvFrameStream(_QueueReader):
                     frames = []
                 done = False
                 for fr in frames:
-                    item = _as_frame(fr, (self.width, self.height))
+                    item = as_frame(fr, (self.width, self.height))
                     slot, problem = clock.next(fr.pts)
                     if problem:
                         self.problems.append(problem)
@@ -598,8 +593,8 @@ class ProcFrameStream(_Reader):
     The interface of :class:`FrameStream`; frames are :class:`YuvFrame` views of the
     ring, valid until :meth:`release` (as with the threaded readers' recycled buffers).
     A decoder *thread* needs the GIL after every frame and waits for the tracker's
-    Python code: 2.0-2.5 s for a 575-frame trial while tracking, 1.0 s alone (measured);
-    a process does not.  See :mod:`pipeline.vision._decode_worker` for the protocol.
+    Python code; a process does not (but copies every frame: slower overall,
+    docs/decisions/vision-decoder-process.md).  See :mod:`pipeline.vision._decode_worker` for the protocol.
 
     Parameters
     ----------
@@ -619,7 +614,7 @@ class ProcFrameStream(_Reader):
         from multiprocessing import shared_memory
 
         self._init_counts(path, max_frames)
-        container, st = _open_av(self.path, 1)
+        container, st = open_av(self.path, 1)
         try:
             _av_props(self, st)
         finally:
@@ -784,7 +779,7 @@ def _ring_for(path: str | os.PathLike, queue_mb: float | None, queue_size: int) 
     (not 4:2:0 or an odd size, not openable: the threaded reader reports why; too little
     shared memory -- a container's /dev/shm is often 64 MB)."""
     try:
-        container, st = _open_av(path, 1)
+        container, st = open_av(path, 1)
     except PipelineError:
         return 0
     try:
@@ -802,201 +797,3 @@ def _ring_for(path: str | os.PathLike, queue_mb: float | None, queue_size: int) 
     if ring * frame_b > 0.5 * _shm_free_bytes():
         return 0
     return ring
-
-
-class WindowSampler:
-    """Background samples spread over the first frames, from a second decoder.
-
-    The tracker learns the background from ``n`` frames spread evenly over the first
-    seconds of a trial.  Holding every decoded frame until the last sample arrives costs
-    ~1 GB at 1280x1024 and leaves the tracker idle; keyframes decoded alone are cheap
-    but differ from the frames tracked (intra-coded: other noise and blocking; on the
-    hard variant the velocity RMSE rose 30-40 %, measured).  This decoder runs through
-    the window on two threads (while the tracker waits and the reader's queue is full)
-    and keeps only the sample frames: the same slots as from a buffer of the window
-    (``linspace(0, frames - 1, n)`` rounded), so the background is the same.  When the
-    keyframes are frequent it seeks to the one before each sample instead (``seek``).
-    A longer window decodes again (rare: a fish that rests for long).
-
-    Parameters
-    ----------
-    path
-        the video.
-    n
-        samples per window.
-    threads
-        decoder threads (sequential decoding).
-    seek
-        seek to keyframes when that decodes at most 60 % of the window's frames.
-    """
-
-    def __init__(self, path: str | os.PathLike, *, n: int, threads: int = 2,
-                 seek: bool = True) -> None:  # fmt: skip
-        self.path = Path(path)
-        self.n = int(n)
-        self.threads = int(threads)
-        self.seek = bool(seek)
-        self.seeks = 0  # windows taken by seeking (the rest: decoded in sequence)
-        self.decoded = 0  # frames of the last window (the window, or the video if shorter)
-
-    def _seek_plan(self, container, st, slots: list[int], last: int
-                   ) -> tuple[list[tuple[int, int | None]], float, float] | None:  # fmt: skip
-        """Where to seek for each sample, when seeking decodes fewer frames.
-
-        From the packets alone (no decoding): the keyframes' slots.  A sample is decoded
-        from the last keyframe before it (seek), or onward from the sample before it
-        when that is nearer.  None (decode in sequence) when it would not save 40 % of
-        the frames (long groups of pictures), or the timestamps do not allow it.
-
-        Returns (plan, pts0, ticks per frame); plan = [(slot, keyframe slot, seek)].
-        """
-        fps = _av_fps(st, prefer_base=True)
-        tb = float(st.time_base) if st.time_base else 0.0
-        if not fps or tb <= 0:
-            return None
-        ticks = 1.0 / (fps * tb)
-        pts0 = None
-        keys: list[int] = []
-        reached = False
-        for p in container.demux(st):
-            if p.size == 0:
-                continue
-            if p.pts is None:
-                return None
-            if pts0 is None:
-                if not p.is_keyframe:
-                    return None
-                pts0 = p.pts
-            slot = int(round((p.pts - pts0) / ticks))
-            if p.is_keyframe and slot <= last:
-                keys.append(slot)
-            t_dec = p.dts if p.dts is not None else p.pts
-            if (t_dec - pts0) / ticks > last + 4:  # past the window in decoding order
-                reached = True
-                break
-        if not reached or not keys:
-            return None  # the video ends inside the window: decode it in sequence
-        keys = sorted(set(keys))
-        plan: list[tuple[int, int, bool]] = []
-        cost, pos = 0, -1
-        for t in slots:
-            k = keys[int(np.searchsorted(keys, t, side="right")) - 1] if keys[0] <= t else None
-            if k is None:
-                return None
-            if 0 <= pos <= t and pos >= k:
-                plan.append((t, k, False))  # decode on from the previous sample
-                cost += t - pos + 1
-            else:
-                plan.append((t, k, True))
-                cost += t - k + 1
-            pos = t + 1
-        if cost > 0.6 * (last + 1):
-            return None
-        return plan, float(pts0), ticks
-
-    def _decode_seeking(self, container, st, plan, pts0: float, ticks: float
-                        ) -> list[tuple[int, np.ndarray]] | None:  # fmt: skip
-        kept: list[tuple[int, YuvFrame | np.ndarray]] = []
-        frames = None
-        for n, (t, k, seek) in enumerate(plan):
-            if seek or n == 0:
-                container.seek(int(round(pts0 + k * ticks)), stream=st, backward=True,
-                               any_frame=False)  # fmt: skip
-                frames = container.decode(st)
-            for fr in frames:
-                if fr.pts is None:
-                    return None
-                slot = int(round((fr.pts - pts0) / ticks))
-                if slot < t:
-                    continue
-                if slot > t:
-                    return None  # the sample's frame is missing: decode in sequence
-                kept.append((t, _as_frame(fr)))
-                break
-            else:
-                return None
-        return kept
-
-    def _seek_parts(self, container, st, plan, pts0: float, ticks: float
-                    ) -> list[tuple[int, np.ndarray]] | None:  # fmt: skip
-        """The plan in ``threads`` parts, each on its own demuxer and decoder (PyAV
-        decodes without the GIL; the tracker is waiting for the samples)."""
-        parts = max(1, min(self.threads, len(plan) // 4))
-        if parts == 1:
-            return self._decode_seeking(container, st, plan, pts0, ticks)
-        import threading
-
-        cuts = np.linspace(0, len(plan), parts + 1).round().astype(int)
-        chunks = [plan[a:b] for a, b in zip(cuts[:-1], cuts[1:], strict=True)]
-        results: list[list | None] = [None] * parts
-
-        def run(j: int) -> None:
-            c, s2 = _open_av(self.path, 1)
-            try:
-                results[j] = self._decode_seeking(c, s2, chunks[j], pts0, ticks)
-            except Exception:  # noqa: BLE001 - that part decodes in sequence
-                results[j] = None
-            finally:
-                c.close()
-
-        workers = [threading.Thread(target=run, args=(j,), daemon=True) for j in range(1, parts)]
-        for w in workers:
-            w.start()
-        results[0] = self._decode_seeking(container, st, chunks[0], pts0, ticks)
-        for w in workers:
-            w.join()
-        if any(r is None for r in results):
-            return None
-        return [x for r in results for x in r]
-
-    def _decode(self, slots: set[int], last: int) -> tuple[list[tuple[int, np.ndarray]], bool]:
-        # seeking to the keyframe before each sample decodes fewer frames (92 instead of
-        # 240 for 15 samples of 8 s at 30 fps with a keyframe every 12 frames: 0.15-0.19 s
-        # instead of 0.34-0.40 s on one thread, measured), on ``threads`` threads
-        if self.seek:
-            container, st = _open_av(self.path, 1)
-            try:
-                planned = self._seek_plan(container, st, sorted(slots), last)
-                if planned is not None:
-                    kept = self._seek_parts(container, st, *planned)
-                    if kept is not None and len(kept) == len(slots):
-                        self.decoded = last + 1
-                        self.seeks += 1
-                        return kept, False
-            except Exception:  # noqa: BLE001 - any trouble: decode in sequence
-                pass
-            finally:
-                container.close()
-        container, st = _open_av(self.path, self.threads)
-        kept: list[tuple[int, YuvFrame | np.ndarray]] = []
-        ended = True
-        slot = -1
-        try:
-            for fr in container.decode(st):
-                slot += 1
-                if slot in slots:
-                    kept.append((slot, _as_frame(fr)))
-                if slot >= last:
-                    ended = False
-                    break
-        except Exception:  # noqa: BLE001 - corrupt data: the reader reports it
-            pass
-        finally:
-            container.close()
-        self.decoded = slot + 1
-        return kept, ended
-
-    def take(self, frames: int) -> tuple[list[tuple[int, YuvFrame | np.ndarray]], bool]:
-        """Samples of the first ``frames`` frames: (slot, frame) pairs, and whether the
-        video ended inside the window (then they are spread over the frames it has)."""
-        last = max(0, int(frames) - 1)
-        n = max(1, min(self.n, last + 1))
-        slots = set(np.unique(np.linspace(0, last, n).round().astype(int)).tolist())
-        kept, ended = self._decode(slots, last)
-        if ended and 0 < self.decoded < last + 1:
-            # a shorter video: spread the samples over the frames it has
-            last = self.decoded - 1
-            n = max(1, min(self.n, last + 1))
-            slots = set(np.unique(np.linspace(0, last, n).round().astype(int)).tolist())
-            kept, _ = self._decode(slots, last)
-        return kept, ended
