@@ -4,8 +4,9 @@ Reads ``<tracks>/<trial_id>.csv`` (and, when present, the video sidecar
 ``<videos>/<trial_id>.json`` for the commanded CPG ``omega``), writes
 ``<out>/<trial_id>.csv`` (states, provenance header) and ``<out>/<trial_id>.json``
 (summary), both atomically.  A failing trial prints one line on stderr naming the file
-and the fix, leaves no output for that trial, and the others are still processed; the
-exit code is 1 if any trial failed.
+and the fix, leaves no output for that trial (an earlier run's states are removed) but
+the record ``<out>/<trial_id>.error`` holding that line (removed again on success), and
+the others are still processed; the exit code is 1 if any trial failed.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from pipeline.io import (
     read_csv,
 )
 from pipeline.model.params import FishParams
+from pipeline.status import clear_failure, record_failure
 
 FIX_TRACKS = "run the tracking stage first (python -m pipeline.vision) or check the trial id"
 
@@ -246,20 +248,26 @@ def main(argv: Sequence[str] | None = None) -> int:
                 n_harm=None if args.harmonics == "auto" else int(args.harmonics),
                 tail_method=args.tail_filter, tol_hz=args.tol_hz, figures_dir=args.figures,
             )
+            clear_failure(args.out, tid)
+            continue
         except PipelineError as exc:
-            failed += 1
-            tqdm.write(f"error: {exc}", file=err)
+            message = f"error: {exc}"
         except OSError:  # the environment (read-only folder, disk full), not the trial:
             raise  # one line naming the file from pipeline.io.run_main, exit 1
         except Exception as exc:  # noqa: BLE001 - report, keep going with other trials
-            failed += 1
             first = str(exc).splitlines()[0] if str(exc) else ""
-            tqdm.write(
-                f"error: {args.tracks / (tid + '.csv')}: estimation failed "
-                f"({type(exc).__name__}: {first}); fix: check the tracks for this trial, "
-                f"and report a bug with the file attached if they look right",
-                file=err,
-            )
+            message = (f"error: {args.tracks / (tid + '.csv')}: estimation failed "
+                       f"({type(exc).__name__}: {first}); fix: check the tracks for this "
+                       "trial, and report a bug with the file attached if they look right")
+        failed += 1
+        tqdm.write(message, file=err)
+        # the states of an earlier run are not of these inputs: remove them, and record
+        # why, so the aggregate stages list the trial as failed (pipeline.status)
+        for stale in (args.out / f"{tid}.csv", args.out / f"{tid}.json"):
+            _remove_quietly(stale)
+        if args.figures is not None:
+            _remove_quietly(args.figures / f"states_{tid}.png")
+        record_failure(args.out, tid, message)
     if failed:
         print(f"estimation: {len(ids) - failed} of {len(ids)} trial(s) written to "
               f"{args.out}, {failed} failed", file=err)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import sys
@@ -15,6 +16,7 @@ from pipeline.cache import ResultCache, content_key, source_digest
 from pipeline.identification.experiment import load_experiments
 from pipeline.io import PipelineError, atomic_write_json, atomic_write_text, provenance, read_csv
 from pipeline.model.params import HYDRO_NAMES, FishParams
+from pipeline.status import left_out_line
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -109,12 +111,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not states.is_dir() or not any(states.glob("*.csv")):
             raise PipelineError(f"{states}: no states (<trial_id>.csv); run the estimation "
                                 "stage first (python -m pipeline.estimation)")
-        exps, errors = load_experiments(states, args.videos)
-        for err in errors:
-            print(f"warning: {err}", file=sys.stderr)
+        exps, failures = load_experiments(states, args.videos)
+        if failures:
+            print(left_out_line("gap", failures, len(exps) + len(failures), args.videos,
+                                states.parent), file=sys.stderr)
         if len(exps) < 2:
-            raise PipelineError(f"{states}: {len(exps)} trial(s) with states and sidecar in "
-                                f"{args.videos}; the diagnosis needs >= 2 (held-out trials)")
+            raise PipelineError(f"{states}: {len(exps)} trial(s) passed ({len(failures)} "
+                                f"failed); the diagnosis needs >= 2 (held-out trials)")
         params = FishParams.load(args.model_params) if args.model_params else FishParams()
         from pipeline.gap.diagnose import diagnose
 
@@ -136,6 +139,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                   file=sys.stderr)
     except (PipelineError, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
+        # an earlier diagnosis would describe trials that may now fail
+        for p in (out / "diagnosis.json", out / "report_section.md"):
+            with contextlib.suppress(OSError):
+                p.unlink(missing_ok=True)
         return 2
     figures: list[str] = []
     if not args.no_figures:

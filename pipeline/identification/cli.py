@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import sys
 from collections.abc import Sequence
@@ -12,6 +13,7 @@ from pipeline.identification.experiment import load_experiments, select_identifi
 from pipeline.identification.greybox import GreyBoxIdentifier
 from pipeline.io import PipelineError, atomic_write_json, provenance
 from pipeline.model.params import HYDRO_NAMES, FishParams
+from pipeline.status import left_out_line
 
 
 def _parse_fix(items: Sequence[str]) -> dict[str, float]:
@@ -77,10 +79,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         fixed = _parse_fix(args.fix)
         start = {**_parse_fix(args.start), **fixed}
         free = [n for n in args.free if n not in fixed]
-        exps, errors = load_experiments(args.states, args.videos)
-        for err in errors:
-            print(f"warning: {err}", file=sys.stderr)
-        ident, _ = select_identification(exps, args.trials)
+        exps, failures = load_experiments(args.states, args.videos)
+        if failures:
+            print(left_out_line("identification", failures, len(exps) + len(failures),
+                                args.videos, Path(args.states).parent), file=sys.stderr)
+        ident, _ = select_identification(exps, args.trials, failures)
         est = GreyBoxIdentifier(free, start=start, outputs=args.outputs,
                                 multi_start=args.multi_start, max_nfev=args.max_nfev,
                                 n_jobs=args.workers, scheduler=args.scheduler, params=params,
@@ -95,6 +98,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                              scheduler=args.scheduler)
     except (PipelineError, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
+        # the old coefficients were fitted on trials that may now fail: never leave them
+        # for the validation and gap stages to read
+        with contextlib.suppress(OSError):
+            Path(args.out).unlink(missing_ok=True)
         return 2
     out = est.to_dict()
     if boot is not None:

@@ -10,14 +10,22 @@ from __future__ import annotations
 import json
 import math
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import pandas as pd
 
 from pipeline.contract import Sidecar, default_role, load_sidecar
 from pipeline.io import PipelineError, read_csv
+from pipeline.status import (
+    TrialFailure,
+    default_tracks_dir,
+    upstream_failure,
+    videos_without_sidecar,
+)
 
 OUTPUT_NAMES = ("vx", "vy", "x0", "y0", "v")
 #: relative disagreement between the measured tail-beat frequency and the commanded one
@@ -133,7 +141,9 @@ def experiment_from_frames(
     need = ["t", "x0", "y0", "vx", "vy", "x0_std", "y0_std", "vx_std", "vy_std"]
     missing = [c for c in need if c not in states]
     if missing:
-        raise PipelineError(f"{source}: states lack column(s) {missing}; rerun `make states`")
+        raise PipelineError(f"{source}: states lack column(s) {missing} (CONTRACT.md, "
+                            "states); make them with the estimation stage (`make states`), "
+                            "or add the columns if another tool made the file")
     df = states.dropna(subset=["vx", "vy"])
     lost = df["lost"].astype(bool).to_numpy() if "lost" in df else None
     if lost is not None:
@@ -151,15 +161,21 @@ def experiment_from_frames(
                             "be used (check its tracks)")
     t = df.t.to_numpy(float)
     if np.any(np.diff(t) <= 0):
-        raise PipelineError(f"{source}: time column not increasing; rerun `make states`")
+        raise PipelineError(f"{source}: time column not increasing (duplicate or "
+                            "out-of-order rows); the tracks' t column must increase: check "
+                            "the video's timestamps or the tool that made the file")
     f = None
     if summary:
         f = summary.get("f_tail_mean") or summary.get("tail_beat_frequency")
-    if f is None and "f_tail" in df:
+    if f is None and "f_tail" in df and np.isfinite(df.f_tail.to_numpy(float)).any():
         f = float(np.nanmedian(df.f_tail))
     if f is None or not math.isfinite(f) or f <= 0:
-        raise PipelineError(f"{source}: no tail-beat frequency in the states; rerun "
-                            "`make states`")
+        why = ((summary or {}).get("tail_beat") or {}).get("reason")
+        raise PipelineError(
+            f"{source}: no tail-beat frequency" + (f" ({why})" if why else "") + "; the "
+            "model cannot be driven without one and rerunning gives the same: the fin tip "
+            "must be tracked in more frames (a longer video, or one where the fin is "
+            "visible; check the trial's tracks xt, yt)")
     commanded = (summary or {}).get("commanded_frequency_hz")
     if commanded and abs(f / commanded - 1.0) > MAX_FREQUENCY_DISAGREEMENT:
         lost = (summary or {}).get("lost_fraction")
@@ -207,7 +223,9 @@ def load_experiment(
     """Read ``results/states/<id>.csv`` (+ its ``.json`` summary) and the sidecar."""
     states_path = Path(states_path)
     if not states_path.is_file():
-        raise PipelineError(f"{states_path}: no states for this trial; run `make states`")
+        raise PipelineError(f"{states_path}: no states for this trial; its tracking or "
+                            "estimation failed or has not run (`python -m pipeline status` "
+                            "says which)")
     side = load_sidecar(sidecar_path)
     summary = None
     sj = states_path.with_suffix(".json")
@@ -220,42 +238,105 @@ def load_experiment(
                                   source=str(states_path))
 
 
+def _failure(tid: str, stage: str, reason: str, sidecar: Sidecar | None = None
+             ) -> TrialFailure:
+    if sidecar is None:
+        return TrialFailure(tid, stage, reason)
+    return TrialFailure(tid, stage, reason, role=default_role(sidecar), joint=sidecar.joint,
+                        omega=float(sidecar.omega), xi_deg=float(sidecar.xi_deg))
+
+
+def load_trial(
+    tid: str, states_dir: Path, videos_dir: Path, tracks_dir: Path | None
+) -> Experiment | TrialFailure:
+    """One trial's experiment, or the stage it failed at and why (see :mod:`pipeline.status`).
+
+    Its states are used only when the trial's sidecar loads, neither its tracking nor its
+    estimation recorded a failure, and the states are not older than the tracks and the
+    sidecar they were made from.
+    """
+    side_path = videos_dir / f"{tid}.json"
+    states = states_dir / f"{tid}.csv"
+    if not side_path.is_file():
+        video = videos_without_sidecar(videos_dir).get(tid, videos_dir / tid)
+        return _failure(tid, "input", f"{video}: no sidecar; write {tid}.json next to it "
+                                      "(see CONTRACT.md, 'Sidecar')")
+    try:
+        side = load_sidecar(side_path)
+    except PipelineError as exc:
+        if states.is_file():
+            return _failure(tid, "stale", f"sidecar no longer loads: {exc} (its old states "
+                                          "are not used)")
+        return _failure(tid, "sidecar", str(exc))
+    upstream = upstream_failure(tid, states_dir, tracks_dir, side_path)
+    if upstream is not None:
+        return _failure(tid, *upstream, side)
+    try:
+        return load_experiment(states, side_path)
+    except PipelineError as exc:
+        return _failure(tid, "experiment", str(exc), side)
+
+
 def load_experiments(
     states_dir: str | os.PathLike,
     videos_dir: str | os.PathLike,
     trial_ids: list[str] | None = None,
-) -> tuple[list[Experiment], list[str]]:
-    """All experiments with states and a sidecar; returns (experiments, errors)."""
+    *,
+    tracks_dir: str | os.PathLike | None | Literal["auto"] = "auto",
+) -> tuple[list[Experiment], list[TrialFailure]]:
+    """The experiments of the trials that pass and the failures of the others.
+
+    Trials are the folder's sidecars and its videos without one (unless ``trial_ids``
+    names them); each goes through :func:`load_trial`.  ``tracks_dir="auto"`` is the
+    ``tracks`` folder next to ``states_dir`` when there is one (``R/states`` ->
+    ``R/tracks``); None skips the tracks checks.
+    """
     states_dir, videos_dir = Path(states_dir), Path(videos_dir)
+    tracks = default_tracks_dir(states_dir) if tracks_dir == "auto" else tracks_dir
+    tracks = None if tracks is None else Path(tracks)
     if trial_ids is None:
-        trial_ids = sorted(p.stem for p in videos_dir.glob("*.json"))
-    exps, errors = [], []
+        trial_ids = sorted({p.stem for p in videos_dir.glob("*.json")
+                            if not p.name.startswith(".")}
+                           | set(videos_without_sidecar(videos_dir)))
+    exps, failures = [], []
     for tid in trial_ids:
-        try:
-            exps.append(load_experiment(states_dir / f"{tid}.csv", videos_dir / f"{tid}.json"))
-        except PipelineError as exc:
-            errors.append(str(exc))
-    return exps, errors
+        got = load_trial(tid, states_dir, videos_dir, tracks)
+        (failures if isinstance(got, TrialFailure) else exps).append(got)
+    return exps, failures
 
 
-def select_identification(experiments: list[Experiment], names: list[str] | None = None
-                          ) -> tuple[list[Experiment], list[Experiment]]:
+def select_identification(
+    experiments: list[Experiment], names: list[str] | None = None,
+    failures: Sequence[TrialFailure] = (),
+) -> tuple[list[Experiment], list[Experiment]]:
     """Split into (identification, validation) by ``names`` or by each trial's role.
+
+    An identification trial that failed upstream (``failures``, see
+    :func:`load_experiments`) is left out; the split fails only when none passes.
 
     Raises
     ------
     PipelineError
-        when no identification trial is present; the message lists the available ones.
+        when no identification trial passes: the message names the ones that failed and
+        why, or lists the available trials when there is none.
     """
+    failed = {f.trial_id: f for f in failures}
     if names:
         ident = [e for e in experiments if e.trial_id in names]
-        absent = sorted(set(names) - {e.trial_id for e in ident})
-        if absent:
+        unknown = sorted(set(names) - {e.trial_id for e in ident} - set(failed))
+        if unknown:
             avail = ", ".join(e.trial_id for e in experiments) or "none"
-            raise PipelineError(f"identification trial(s) {absent} have no states; available: "
+            raise PipelineError(f"identification trial(s) {unknown} have no states; available: "
                                 f"{avail}")
+        wanted = [failed[n] for n in names if n in failed]
     else:
         ident = [e for e in experiments if e.role == "identification"]
+        wanted = [f for f in failures if f.role in ("identification", None)]
+    if not ident and wanted:
+        why = "; ".join(f"{f.trial_id}{'' if f.role else ' (role unknown)'} failed at "
+                        f"{f.stage}: {f.reason}" for f in wanted)
+        raise PipelineError(f"no identification trial passed: {why}; fix that trial (see its "
+                            "reason) or name a passing one with --trials")
     if not ident:
         avail = ", ".join(e.trial_id for e in experiments) or "none"
         raise PipelineError(

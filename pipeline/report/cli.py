@@ -13,6 +13,7 @@ Two steps, each files in / files out:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import sys
@@ -34,7 +35,8 @@ from pipeline.io import (
 from pipeline.model.params import HYDRO_NAMES, FishParams
 from pipeline.model.sweep import steady_metrics
 from pipeline.report import figures
-from pipeline.report.validation import table5_markdown, validate
+from pipeline.report.validation import STATUS_OK, table5_markdown, validate
+from pipeline.status import left_out_line
 
 CURVE_FREQUENCIES = tuple(np.round(np.arange(1.2, 3.21, 0.2), 2))
 CURVE_XIS = (10.0, 40.0, 70.0)
@@ -70,18 +72,37 @@ def model_curves(
     return pd.DataFrame(rows)
 
 
+def _remove_stale_series(folder: Path, keep: set[str]) -> None:
+    """Delete ``series/<id>.csv`` of every trial not validated this time (a trial that
+    now fails, or is gone): no figure may be drawn from an old series."""
+    if folder.is_dir():
+        for p in folder.glob("*.csv"):
+            if p.stem not in keep:
+                p.unlink(missing_ok=True)
+
+
 def cmd_validate(args) -> int:
-    params = FishParams.load(args.model_params) if args.model_params else FishParams()
-    fit = _load_params_json(Path(args.params))
-    coefs = params.hydro.check(fit["coefficients"])
-    exps, errors = load_experiments(args.states, args.videos)
-    for err in errors:
-        print(f"warning: {err}", file=sys.stderr)
-    if not exps:
-        raise PipelineError(f"{args.states}: no trial has states; run `make states`")
-    table, series = validate(exps, coefs, params=params)
     out = Path(args.out)
+    try:
+        params = FishParams.load(args.model_params) if args.model_params else FishParams()
+        fit = _load_params_json(Path(args.params))
+        coefs = params.hydro.check(fit["coefficients"])
+        exps, failures = load_experiments(args.states, args.videos)
+        if failures:
+            print(left_out_line("validate", failures, len(exps) + len(failures), args.videos,
+                                Path(args.states).parent), file=sys.stderr)
+        if not exps:
+            why = "; ".join(str(f) for f in failures) or "no sidecar found"
+            raise PipelineError(f"{args.states}: no trial passed ({why})")
+    except PipelineError:
+        # a table of an earlier run would describe trials that now fail
+        for p in (out / "table5.csv", out / "table5.md"):
+            p.unlink(missing_ok=True)
+        _remove_stale_series(out / "series", set())
+        raise
+    table, series = validate(exps, coefs, params=params, failures=failures)
     prov = provenance([args.params], coefficients=coefs)
+    _remove_stale_series(out / "series", set(series))
     for tid, df in series.items():
         atomic_write_csv(out / "series" / f"{tid}.csv", df)
     freqs = [float(v) for v in args.curve_frequencies.split(",")] if args.curve_frequencies \
@@ -89,12 +110,17 @@ def cmd_validate(args) -> int:
     curves = model_curves(params, coefs, frequencies=freqs)
     atomic_write_csv(out / "model_curves.csv", curves, prov)
     atomic_write_text(out / "table5.md", table5_markdown(table))
-    atomic_write_json(out / "summary.json", {"errors": errors, "n_trials": len(table),
-                                             "provenance": prov})
+    atomic_write_json(out / "summary.json", {
+        "errors": [str(f) for f in failures], "n_trials": len(table),
+        "n_failed": len(failures), "failed": [vars(f) for f in failures], "provenance": prov})
     atomic_write_csv(out / "table5.csv", table, prov)  # last: the Make target
-    print(f"{out / 'table5.csv'}: {len(table)} trials; mean ΔVx {table.dVx.mean():.4f}, "
-          f"ΔVy {table.dVy.mean():.4f} m/s")
-    return 1 if errors else 0
+    ok = table[table.status == STATUS_OK]
+    failed = f", {len(failures)} failed (listed with their status)" if failures else ""
+    print(f"{out / 'table5.csv'}: {len(ok)} trials{failed}; mean ΔVx {ok.dVx.mean():.4f}, "
+          f"ΔVy {ok.dVy.mean():.4f} m/s")
+    # a failed trial is the status command's to report (make all ends with it): the
+    # table is complete for the trials that passed
+    return 0
 
 
 def _pick(table: pd.DataFrame, joint: str, omega: float, xi: float, role: str | None = None):
@@ -156,14 +182,51 @@ def _fmt(v, nd=4):
     return f"{v:.{nd}g}"
 
 
-def cmd_report(args) -> int:
-    params = FishParams.load(args.model_params) if args.model_params else FishParams()
-    vdir, fdir = Path(args.validation), Path(args.figures)
-    fit = _load_params_json(Path(args.params))
+def status_section(table: pd.DataFrame) -> list[str]:
+    """The report's first section: how many trials failed, each with its stage and reason."""
+    failed = table[table.status != STATUS_OK]
+    n, k = len(table), len(failed)
+    lines = ["## Trial status", ""]
+    if not k:
+        return lines + [f"All {n} trials passed (tracking, estimation, experiment checks).", ""]
+    lines += [f"**{k} of {n} trials failed**; everything below uses the other {n - k}. "
+              "Fix each as its reason says, then rerun `make all`.", ""]
+    for _, r in failed.iterrows():
+        _, stage, reason = (str(r.status).split(":", 2) + ["", ""])[:3]
+        role = f" ({r.role})" if isinstance(r.role, str) else ""
+        lines.append(f"- `{r.trial_id}`{role} failed at **{stage.strip()}**: {reason.strip()}")
+    return lines + [""]
+
+
+def _load_table(vdir: Path) -> pd.DataFrame:
     tpath = vdir / "table5.csv"
     if not tpath.is_file():
         raise PipelineError(f"{tpath}: no validation table; run `make validate` first")
     table = read_csv(tpath)
+    if "status" not in table:  # a table from before the column existed: every row passed
+        table["status"] = STATUS_OK
+    table["status"] = table.status.fillna(STATUS_OK).astype(str)
+    return table
+
+
+def cmd_report(args) -> int:
+    try:
+        return _report(args)
+    except BaseException:
+        # the report of an earlier run would describe results that are no longer there
+        with contextlib.suppress(OSError):
+            Path(args.out).unlink(missing_ok=True)
+        raise
+
+
+def _report(args) -> int:
+    params = FishParams.load(args.model_params) if args.model_params else FishParams()
+    vdir, fdir = Path(args.validation), Path(args.figures)
+    fit = _load_params_json(Path(args.params))
+    full = _load_table(vdir)
+    table = full[full.status == STATUS_OK].reset_index(drop=True)
+    if not len(table):
+        raise PipelineError(f"{vdir / 'table5.csv'}: no trial passed; see its status column")
     curves = read_csv(vdir / "model_curves.csv")
     warnings = []
     figs = {}
@@ -180,6 +243,9 @@ def cmd_report(args) -> int:
             s, title=f"{title} — {row.trial_id}, f = {row.f_tail:.2f} Hz "
                      f"(ΔVx {row.dVx:.3f}, ΔVy {row.dVy:.3f} m/s)")
         figs[key] = figures.save(fig, fdir / f"{key}.png")
+    for key, *_ in picks:  # a figure of a trial that now fails must not stay
+        if key not in figs:
+            (fdir / f"{key}.png").unlink(missing_ok=True)
     figs["fig7"] = figures.save(figures.steady_speed_vs_frequency(
         table, curves, joints=["JN1"], title="Fig. 7: JN1 steady speed vs tail-beat frequency"),
         fdir / "fig7.png")
@@ -196,16 +262,15 @@ def cmd_report(args) -> int:
         warnings.append(w)
     for w in fit.get("messages", []):
         warnings.append(w)
-    if table.diverged.any():
-        warnings.append(f"simulation diverged for {', '.join(table.trial_id[table.diverged])}")
-    summ = vdir / "summary.json"
-    if summ.is_file():
-        warnings += [f"trial skipped: {e}" for e in json.loads(summ.read_text())["errors"]]
+    diverged = table.diverged.astype(str).str.lower().eq("true").to_numpy()
+    if diverged.any():
+        warnings.append(f"simulation diverged for {', '.join(table.trial_id[diverged])}")
     # ---- markdown
     ident = fit.get("identifiability", {})
     lines = ["# Robotic-fish pipeline report", ""]
+    lines += status_section(full)
     lines += ["## Data", "",
-              f"- video folder: `{args.videos}`; {len(table)} trials with states",
+              f"- video folder: `{args.videos}`; {len(table)} of {len(full)} trials passed",
               f"- identification on: {', '.join(fit.get('experiments', []))}; "
               f"outputs {', '.join(fit.get('outputs', []))}",
               f"- fit: {'converged' if fit.get('converged') else '**NOT converged**'} "
@@ -264,7 +329,7 @@ def cmd_report(args) -> int:
               f"Paper: ΔVx, ΔVy between {PAPER_TABLE5_RANGE[0]} and {PAPER_TABLE5_RANGE[1]} "
               "m/s. Measurement noise (Kalman std) of this data: "
               f"{table.noise_Vx.mean():.4f} m/s (Vx), {table.noise_Vy.mean():.4f} m/s (Vy).", ""]
-    lines += [table5_markdown(table), f"![table 5](figures/{figs['table5'].name})", ""]
+    lines += [table5_markdown(full), f"![table 5](figures/{figs['table5'].name})", ""]
     lines += ["## Figures", ""]
     for key in ("fig5", "fig6", "fig8", "fig7", "fig9", "fig10"):
         if key in figs:

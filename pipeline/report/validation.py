@@ -9,6 +9,10 @@ the trial's time grid:
 
 for Vx, Vy and the speed V = |(Vx, Vy)|.  Rows are named as the paper's v_{i,j} for JN1
 (i = 1, 2 for xi = 10, 70 deg; j = (omega - 16) / 2) and "JNk v_{i,j}" for the others.
+
+A trial that failed upstream (:class:`pipeline.status.TrialFailure`) keeps its row, its
+numbers empty and its ``status`` column ``failed: <stage>: <reason>`` (``ok`` for the
+others), so the table lists every trial of the folder.
 """
 
 from __future__ import annotations
@@ -22,6 +26,10 @@ import pandas as pd
 from pipeline.identification.experiment import Experiment
 from pipeline.identification.greybox import simulate_experiment
 from pipeline.model.params import FishParams
+from pipeline.status import TrialFailure
+
+#: the column that says whether a row of table 5 holds numbers (``ok``) or why not
+STATUS_OK = "ok"
 
 
 def paper_name(joint: str, omega: float, xi_deg: float) -> str:
@@ -64,8 +72,10 @@ def validate(
     *,
     params: FishParams | None = None,
     extensions: Sequence = (),
+    failures: Sequence[TrialFailure] = (),
 ) -> tuple[pd.DataFrame, dict[str, pd.DataFrame]]:
-    """Table 5 rows and each trial's measured-vs-model time series."""
+    """Table 5 rows (the failed trials' too, without numbers) and each passing trial's
+    measured-vs-model time series."""
     rows, series = [], {}
     for e in experiments:
         sim, diverged = simulate_experiment(e, coefficients, params=params,
@@ -84,6 +94,7 @@ def validate(
                                                     e.tail_beat_frequency)
         row["steady_speed_model"] = steady_speed(e.t, sim["x0"], sim["y0"],
                                                  e.tail_beat_frequency)
+        row["status"] = STATUS_OK
         rows.append(row)
         df = pd.DataFrame({"t": e.t})
         for o in ("vx", "vy", "v", "x0", "y0"):
@@ -91,7 +102,14 @@ def validate(
             df[f"{o}_std"] = e.stds[o]
             df[f"{o}_model"] = sim[o]
         series[e.trial_id] = df
+    for f in failures:
+        mode = paper_name(f.joint, f.omega, f.xi_deg) if f.joint else ""
+        rows.append({"trial_id": f.trial_id, "mode": mode, "joint": f.joint,
+                     "omega": f.omega, "xi_deg": f.xi_deg, "role": f.role,
+                     "status": f.status})
     table = pd.DataFrame(rows)
+    if "status" in table:  # last: a compatible extension of the table's columns
+        table = table[[c for c in table.columns if c != "status"] + ["status"]]
     if len(table):
         order = {"JN1": 0, "JN2": 1, "JN3": 2, "JN4": 3}
         table["_k"] = table.joint.map(order).fillna(9)
@@ -106,6 +124,12 @@ def table5_markdown(table: pd.DataFrame) -> str:
         "|---|---|---|---|---|---|---|---|",
     ]
     for _, r in table.iterrows():
+        status = r.get("status", STATUS_OK)
+        if isinstance(status, str) and status != STATUS_OK:
+            stage = status.split(":")[1].strip() if status.count(":") >= 2 else status
+            lines.append(f"| {r['mode'] or '—'} | {r['trial_id']} | failed ({stage}) "
+                         "| — | — | — | — | — |")
+            continue
         lines.append(
             f"| {r['mode']}{' (ident.)' if r['role'] == 'identification' else ''} | "
             f"{r['trial_id']} | {r.dVx:.3f} | {r.dVy:.3f} | {r.dV:.3f} | "

@@ -21,6 +21,7 @@ from tqdm import tqdm
 from pipeline.contract import list_trials, load_sidecar
 from pipeline.io import PipelineError, atomic_write_csv, atomic_write_json, provenance
 from pipeline.options import add_options_arguments, options_from_args
+from pipeline.status import clear_failure, record_failure
 from pipeline.vision.options import VisionOptions
 from pipeline.vision.result import TrackResult, summary_line
 from pipeline.vision.tracker import track_video
@@ -32,7 +33,8 @@ with a problem that needs a look (truncated/corrupt video: the frames that decod
 tracked and the rest flagged lost; container fps disagrees with the sidecar's fps: the
 sidecar wins, unless --allow-fps-mismatch); 2 usage error.  Every problem is one line on
 stderr naming the file and the fix.  Outputs of a trial that now fails are removed, so
-no stale tracks survive a changed input.
+no stale tracks survive a changed input, and its line is kept in <out>/<trial_id>.error
+(removed when the trial tracks cleanly) for the aggregate stages to list the trial.
 """
 
 
@@ -108,6 +110,15 @@ def _remove_quietly(path: Path) -> None:
         path.unlink()
     except FileNotFoundError:
         pass
+
+
+def _fail(out: Path, trial_id: str, message: str) -> None:
+    """Report a failed trial: its line on stderr, its earlier tracks removed, and the
+    record ``<out>/<trial_id>.error`` the aggregate stages read (pipeline.status)."""
+    print(f"error: {message}", file=sys.stderr)
+    _remove_quietly(out / f"{trial_id}.csv")
+    _remove_quietly(out / f"{trial_id}.json")
+    record_failure(out, trial_id, message)
 
 
 def _write_outputs(result: TrackResult, out: Path, video: Path, sidecar: Path,
@@ -220,12 +231,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         bad = 0
     tty = err.isatty()
     for trial in trials:
-        out_csv, out_json = args.out / f"{trial.trial_id}.csv", args.out / f"{trial.trial_id}.json"
         if trial.error is not None:
-            print(f"error: {trial.error}", file=err)
+            _fail(args.out, trial.trial_id, trial.error)
             bad += 1
-            _remove_quietly(out_csv)
-            _remove_quietly(out_json)
             continue
         bar = tqdm(desc=trial.trial_id, unit="frame", file=err, disable=not tty, leave=False)
         try:
@@ -233,44 +241,47 @@ def main(argv: Sequence[str] | None = None) -> int:
                                progress=bar)  # fmt: skip
         except PipelineError as exc:
             bar.close()
-            print(f"error: {exc}", file=err)
+            _fail(args.out, trial.trial_id, str(exc))
             bad += 1
-            _remove_quietly(out_csv)
-            _remove_quietly(out_json)
             continue
         except OSError:  # the environment (read-only folder, disk full), not the trial:
             raise  # one line naming the file from pipeline.io.run_main, exit 1
         except Exception as exc:  # noqa: BLE001 - report, keep going with other trials
             bar.close()
             first = str(exc).splitlines()[0] if str(exc) else ""
-            print(f"error: {trial.video_path}: tracking failed ({type(exc).__name__}: "
-                  f"{first}); fix: check the video and its sidecar, and report a bug with "
-                  f"the files attached if they look right", file=err)
+            _fail(args.out, trial.trial_id,
+                  f"{trial.video_path}: tracking failed ({type(exc).__name__}: {first}); fix: "
+                  "check the video and its sidecar, and report a bug with the files attached "
+                  "if they look right")
             bad += 1
-            _remove_quietly(out_csv)
-            _remove_quietly(out_json)
             continue
         bar.close()
         s = result.summary
-        needs_look = False
+        problems = []  # a trial tracked with a problem that needs a look fails too
         for w in s["warnings"]:
             if w.startswith("fps mismatch"):
                 fix = ("fix: correct 'fps' in the sidecar, or re-mux the video with the "
                        "right frame rate, or pass --allow-fps-mismatch")
-                level = "warning" if args.allow_fps_mismatch else "error"
-                needs_look |= not args.allow_fps_mismatch
-                print(f"{level}: {trial.sidecar_path}: {w}; {fix}", file=err)
+                line = f"{trial.sidecar_path}: {w}; {fix}"
+                if args.allow_fps_mismatch:
+                    print(f"warning: {line}", file=err)
+                else:
+                    problems.append(line)
         if s["truncated"] or s["frames_undecoded"]:
-            needs_look = True
             where = "; ".join(p for p in s["warnings"] if "decod" in p or "missing" in p)
-            print(f"error: {trial.video_path}: video truncated or corrupt ({where}); tracks "
-                  f"written for the decodable frames; fix: copy or export the video again",
-                  file=err)
+            problems.append(f"{trial.video_path}: video truncated or corrupt ({where}); tracks "
+                            "written for the decodable frames; fix: copy or export the video "
+                            "again")
         if s["quality_counts"]["ok"] == 0:
-            needs_look = True
-            print(f"error: {trial.video_path}: no frame with quality 'ok'; fix: check the "
-                  f"video and the sidecar's calibration", file=err)
-        bad += int(needs_look)
+            problems.append(f"{trial.video_path}: no frame with quality 'ok'; fix: check the "
+                            "video and the sidecar's calibration")
+        for line in problems:
+            print(f"error: {line}", file=err)
+        if problems:
+            record_failure(args.out, trial.trial_id, " | ".join(problems))
+        else:
+            clear_failure(args.out, trial.trial_id)
+        bad += int(bool(problems))
         try:
             _extras(result, trial.video_path, args.overlays, args.figures)
         except Exception as exc:  # noqa: BLE001 - figures are a convenience, not the output
