@@ -78,7 +78,7 @@ SIDECARS    := $(wildcard $(VIDEOS)/*.json)
 TRIALS      := $(sort $(filter $(basename $(notdir $(SIDECARS))),$(basename $(notdir $(VIDEO_FILES)))))
 TRACKS      := $(TRIALS:%=$(RESULTS)/tracks/%.csv)
 STATES      := $(TRIALS:%=$(RESULTS)/states/%.csv)
-SRC_COMMON  := pipeline/io.py pipeline/contract.py pipeline/camera.py
+SRC_COMMON  := pipeline/io.py pipeline/contract.py pipeline/camera.py pipeline/status.py
 SRC_VISION  := $(wildcard pipeline/vision/*.py) $(SRC_COMMON)
 SRC_EST     := $(wildcard pipeline/estimation/*.py) $(SRC_COMMON)
 SRC_MODEL   := $(wildcard pipeline/model/*.py)
@@ -132,18 +132,23 @@ trials: $(STATES)
 # ---------------------------------------------------------------- aggregate stages
 # (they read whatever states exist: a trial that failed upstream is reported, not fatal)
 EXISTING_STATES = $(wildcard $(RESULTS)/states/*.csv)
+# a trial whose tracking or estimation now fails writes <id>.error (old states may stay on
+# disk under -k): its appearance reruns the aggregate stages, which then leave it out
+FAILURE_RECORDS = $(wildcard $(RESULTS)/tracks/*.error $(RESULTS)/states/*.error)
+IDENT_RECORDS   = $(wildcard $(IDENT_IDS:%=$(RESULTS)/tracks/%.error) \
+                             $(IDENT_IDS:%=$(RESULTS)/states/%.error))
 
-$(RESULTS)/identification/params.json: $$(IDENT_STATES) $(SRC_IDENT) | $(STAMP)
+$(RESULTS)/identification/params.json: $$(IDENT_STATES) $$(IDENT_RECORDS) $(SRC_IDENT) | $(STAMP)
 	$(PY) -m pipeline.identification --states $(RESULTS)/states --videos $(VIDEOS) \
 	  --out $@ --workers $(IDENT_WORKERS) $(IDENT_ARGS)
 
 $(RESULTS)/validation/table5.csv: $(RESULTS)/identification/params.json $$(EXISTING_STATES) \
-                                  $(SRC_REPORT) | $(STAMP)
+                                  $$(FAILURE_RECORDS) $(SRC_REPORT) | $(STAMP)
 	$(PY) -m pipeline.report validate --states $(RESULTS)/states --videos $(VIDEOS) \
 	  --params $< --out $(RESULTS)/validation
 
 $(RESULTS)/gap/diagnosis.json: $(RESULTS)/identification/params.json $$(EXISTING_STATES) \
-                               $(SRC_GAP) | $(STAMP)
+                               $$(FAILURE_RECORDS) $(SRC_GAP) | $(STAMP)
 	$(PY) -m pipeline.gap --states $(RESULTS)/states --videos $(VIDEOS) --params $< \
 	  --out $(RESULTS)/gap --workers $(WORKERS) --max-trials $(GAP_MAX_TRIALS)
 
