@@ -5,18 +5,18 @@ import pytest
 
 from pipeline.camera import PinholeCamera
 from pipeline.model.effects import EFFECTS, CameraDistortion, make_effect
-from pipeline.model.simulate import simulate
+from pipeline.model.simulate import TrialSetting, simulate
 
 CONTRACT_NAMES = {"servo_lag", "joint_damping", "reynolds_drag", "reactive_thrust",
                   "wave_disturbance", "current_drift", "camera_distortion"}
-KW = dict(joint="JN1", tail_beat_frequency=2.0, xi_deg=40.0, duration=12.0,
-          initial_pose=(0.8, 1.6, 0.0))
+SETTING = TrialSetting(joint="JN1", tail_beat_frequency=2.0, xi_deg=40.0, duration=12.0,
+                       initial_pose=(0.8, 1.6, 0.0))
 MODEL_EFFECTS = sorted(CONTRACT_NAMES - {"camera_distortion"})
 
 
 @pytest.fixture(scope="module")
 def base():
-    return simulate(**KW)
+    return simulate(SETTING)
 
 
 def test_registry_has_contract_names():
@@ -25,23 +25,23 @@ def test_registry_has_contract_names():
 
 @pytest.mark.parametrize("name", MODEL_EFFECTS)
 def test_size_zero_is_base_physics_exactly(base, name):
-    res = simulate(**KW, extensions=[make_effect(name, 0.0)])
+    res = simulate(SETTING, extensions=[make_effect(name, 0.0)])
     np.testing.assert_array_equal(res.q_dot[:, :2], base.q_dot[:, :2])
 
 
 @pytest.mark.parametrize("name", MODEL_EFFECTS)
 def test_size_one_changes_velocity_measurably(base, name):
-    res = simulate(**KW, extensions=[make_effect(name, 1.0)])
+    res = simulate(SETTING, extensions=[make_effect(name, 1.0)])
     rms = np.sqrt(np.mean((res.q_dot[:, :2] - base.q_dot[:, :2]) ** 2, axis=0))
     assert rms.max() > 0.005  # m/s: above the vision noise floor
-    res2 = simulate(**KW, extensions=[make_effect(name, 2.0)])
+    res2 = simulate(SETTING, extensions=[make_effect(name, 2.0)])
     rms2 = np.sqrt(np.mean((res2.q_dot[:, :2] - base.q_dot[:, :2]) ** 2, axis=0))
     assert rms2.max() > 1.3 * rms.max()  # size is a real knob
 
 
 def test_two_effects_compose(base):
-    one = simulate(**KW, extensions=[make_effect("joint_damping", 1.0)])
-    both = simulate(**KW, extensions=[make_effect("joint_damping", 1.0),
+    one = simulate(SETTING, extensions=[make_effect("joint_damping", 1.0)])
+    both = simulate(SETTING, extensions=[make_effect("joint_damping", 1.0),
                                       make_effect("current_drift", 1.0)])
     assert np.max(np.abs(both.vy - one.vy)) > 1e-3
 

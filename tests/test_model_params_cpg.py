@@ -9,7 +9,7 @@ from scipy.integrate import solve_ivp
 
 from pipeline.model.cpg import cpg_initial_state, cpg_joint_command, cpg_parameter_vector, cpg_rhs
 from pipeline.model.params import FishParams, ModelConventions
-from pipeline.model.simulate import simulate
+from pipeline.model.simulate import TrialSetting, simulate
 
 P = FishParams()
 
@@ -33,7 +33,7 @@ def test_omega_to_frequency_ratio_configurable():
     assert P.tail_beat_frequency(28) == pytest.approx(28 / (4 * math.pi))
     other = FishParams(conventions=ModelConventions(omega_to_frequency_ratio=0.081))
     assert other.tail_beat_frequency(28) == pytest.approx(2.268)
-    a = simulate(P, omega=28, xi_deg=70, duration=2.0)
+    a = simulate(TrialSetting(omega=28, xi_deg=70, duration=2.0), P)
     assert a.tail_beat_frequency == pytest.approx(P.tail_beat_frequency(28))
 
 
@@ -60,7 +60,9 @@ def test_coefficients_checked_against_bounds():
     with pytest.raises(ValueError, match="cxx"):
         P.hydro.check({**P.hydro.values(), "cxx": 1.0})
     with pytest.raises(ValueError, match="cd3"):
-        simulate(P, tail_beat_frequency=2, coefficients={**P.hydro.values(), "cd3": 99.0})
+        simulate(
+            TrialSetting(tail_beat_frequency=2), P, coefficients={**P.hydro.values(), "cd3": 99.0}
+        )
 
 
 @pytest.mark.parametrize("suffix", [".json", ".yaml"])
@@ -124,7 +126,7 @@ def test_cpg_derivatives_are_consistent():
 
 
 def test_smooth_start_from_rest():
-    res = simulate(P, tail_beat_frequency=2.0, xi_deg=40, duration=3.0, dt=0.005)
+    res = simulate(TrialSetting(tail_beat_frequency=2.0, xi_deg=40, duration=3.0, dt=0.005), P)
     assert np.max(np.abs(res.phi[0, :2])) < math.radians(1.0)
     assert np.max(np.abs(res.phi_dot[0, :2])) < 0.5  # rad/s, vs ~6 rad/s when swimming
     assert np.max(np.abs(res.phi[-200:, 0])) == pytest.approx(math.radians(26.2), rel=0.01)
@@ -136,6 +138,6 @@ def test_inertia_convention_changes_dynamics():
     np.testing.assert_allclose(joint, geo["inertia"] - geo["mass"] * geo["lc"] ** 2)
     assert np.all(joint > 0)
     alt = FishParams(conventions=ModelConventions(inertia_about="joint"))
-    a = simulate(P, tail_beat_frequency=2.0, xi_deg=40, duration=6.0)
-    b = simulate(alt, tail_beat_frequency=2.0, xi_deg=40, duration=6.0)
+    a = simulate(TrialSetting(tail_beat_frequency=2.0, xi_deg=40, duration=6.0), P)
+    b = simulate(TrialSetting(tail_beat_frequency=2.0, xi_deg=40, duration=6.0), alt)
     assert abs(a.steady_speed() - b.steady_speed()) > 1e-3

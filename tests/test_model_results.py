@@ -8,12 +8,12 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 import pytest  # noqa: E402
 
-from pipeline.model.simulate import simulate  # noqa: E402
+from pipeline.model.simulate import TrialSetting, simulate  # noqa: E402
 from pipeline.model.sweep import main as sweep_main  # noqa: E402
 
 
 def test_result_to_pandas_and_plot(tmp_path):
-    res = simulate(joint="JN2", tail_beat_frequency=2.0, xi_deg=40, duration=6.0)
+    res = simulate(TrialSetting(joint="JN2", tail_beat_frequency=2.0, xi_deg=40, duration=6.0))
     df = res.to_pandas()
     for col in ("t", "x0", "y0", "theta0", "phi1", "phi2", "phi3", "vx", "vy", "f_tail",
                 "tau1", "tau2"):
@@ -25,10 +25,13 @@ def test_result_to_pandas_and_plot(tmp_path):
 
 
 def test_efficiency_definition():
-    res = simulate(joint="JN1", tail_beat_frequency=2.0, xi_deg=40, duration=10.0, dt=1 / 240)
+    res = simulate(
+        TrialSetting(joint="JN1", tail_beat_frequency=2.0, xi_deg=40, duration=10.0, dt=1 / 240)
+    )
     m = res.whole_cycles(5)
     w = np.trapezoid(np.abs(res.torque[m] * res.phi_dot[m, :2]).sum(1), res.t[m]) / (
-        res.t[m][-1] - res.t[m][0])
+        res.t[m][-1] - res.t[m][0]
+    )
     assert res.mean_abs_power(5) == pytest.approx(w)
     assert res.efficiency(5) == pytest.approx(res.steady_speed(5) / w)
     assert 0 < res.steady_speed(5) < 1.0

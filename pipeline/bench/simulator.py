@@ -19,7 +19,7 @@ import numpy as np
 
 from pipeline.io import atomic_write_json, provenance
 from pipeline.model.params import FishParams
-from pipeline.model.simulate import simulate
+from pipeline.model.simulate import SimulationOptions, TrialSetting, simulate
 
 GOALS = {"sim_20s_seconds": 0.040, "speedup_vs_reference": 50.0, "max_velocity_diff": 1e-4}
 
@@ -27,14 +27,15 @@ GOALS = {"sim_20s_seconds": 0.040, "speedup_vs_reference": 50.0, "max_velocity_d
 def run(repeats: int = 15) -> dict:
     params = FishParams()
     kw = dict(joint="JN1", tail_beat_frequency=2.27, xi_deg=70.0, duration=20.0)
-    simulate(params, **kw)  # JIT warm-up (and cache load)
+    setting = TrialSetting(**kw)
+    simulate(setting, params)  # JIT warm-up (and cache load)
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        fast = simulate(params, **kw)
+        fast = simulate(setting, params)
         times.append(time.perf_counter() - t0)
     t0 = time.perf_counter()
-    ref = simulate(params, **kw, method="reference", rtol=1e-9)
+    ref = simulate(setting, params, options=SimulationOptions(method="reference", rtol=1e-9))
     t_ref = time.perf_counter() - t0
     sim = statistics.median(times)
     diff = float(np.max(np.abs(fast.q_dot[:, :2] - ref.q_dot[:, :2])))

@@ -44,11 +44,13 @@ from scipy.optimize import least_squares
 
 from pipeline.identification.experiment import Experiment
 from pipeline.model.params import HYDRO_NAMES, FishParams
-from pipeline.model.simulate import simulate
+from pipeline.model.simulate import SimulationOptions, TrialSetting, simulate
 from pipeline.parallel import SerialExecutor, executor
 
 log = logging.getLogger(__name__)
 
+#: the fit explores coefficients outside table 4's bounds only within its own bounds
+UNCHECKED = SimulationOptions(check_bounds=False)
 #: residual (in measured-sigma units, per sample) standing in for a diverged simulation
 DIVERGED_RESIDUAL_MPS = 1.0
 
@@ -64,19 +66,17 @@ def simulate_experiment(
     """Model outputs of ``exp`` on its time grid; returns (outputs, diverged)."""
     params = params or FishParams()
     dt = exp.dt
-    res = simulate(
-        params,
+    setting = TrialSetting(
         joint=None,
         ks_gmm_per_deg=exp.ks_gmm_per_deg,
         tail_beat_frequency=exp.tail_beat_frequency,
         xi_deg=exp.xi_deg,
         duration=float(exp.t[-1]) + dt,  # one sample past the end: interp never runs out
         dt=dt,
-        coefficients=coefficients,
         initial_pose=exp.initial_pose,
-        extensions=extensions,
-        check_bounds=False,
     )
+    res = simulate(setting, params, coefficients=coefficients, extensions=extensions,
+                   options=UNCHECKED)
     out = {}
     n_ok = res.t.size
     # theta0 (the head heading) is not fitted by the identification, but the gap stage

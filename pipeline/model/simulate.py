@@ -1,8 +1,12 @@
 """``simulate``: one straight-swimming trial of the model, fast (numba RK4) or reference.
 
 The model is driven at the trial's *measured* tail-beat frequency f with the CPG
-amplitudes and phase lag xi (DEVELOPERS.md): pass ``tail_beat_frequency``; passing the
-robot's ``omega`` instead converts through ``ModelConventions.omega_to_frequency_ratio``.
+amplitudes and phase lag xi (DEVELOPERS.md): a :class:`TrialSetting` gives
+``tail_beat_frequency``, or the robot's ``omega``, converted through
+``ModelConventions.omega_to_frequency_ratio``; :class:`SimulationOptions` says how it is
+integrated::
+
+    simulate(TrialSetting(joint="JN1", tail_beat_frequency=2.27, xi_deg=70, duration=20))
 """
 
 from __future__ import annotations
@@ -29,6 +33,7 @@ from pipeline.model.dynamics import (
 from pipeline.model.extensions import ModelExtension, SimulationContext, compose_hooks
 from pipeline.model.kinematics import cm_offsets, joint_positions
 from pipeline.model.params import HYDRO_NAMES, FishParams
+from pipeline.options import OptionGroup
 
 #: head speed (m/s) above which a simulation is declared diverged
 DIVERGENCE_SPEED = 20.0
@@ -235,79 +240,160 @@ def _default_substeps(params: FishParams, stiffness: float | None, f: float, dt:
     return max(1, math.ceil(dt / h - 1e-9))
 
 
+@dataclass(frozen=True)
+class TrialSetting:
+    """One trial of the robot: its build, drive, start and length.
+
+    Attributes
+    ----------
+    tail_beat_frequency : float, optional
+        measured tail-beat frequency the model is driven at, Hz.
+    omega : float, optional
+        the robot's CPG omega instead (converted by
+        ``ModelConventions.omega_to_frequency_ratio``); give exactly one of the two.
+    joint : str or None
+        passive-joint build ("JN1" .. "JN4"), whose table-2 Ks is used unless
+        ``ks_gmm_per_deg`` is given.
+    ks_gmm_per_deg : float, None or "from_joint"
+        one spring's Ks, g mm/deg (``None``: rigid).
+    xi_deg : float
+        CPG phase lag of the rear joint, degrees.
+    duration, dt : float
+        length and output sampling, s (both > 0).
+    initial_pose, initial_velocity : sequence of 3 floats
+        (x0, y0, theta0) in m, m, rad and their rates at t = 0.
+    initial_phi3 : float
+        passive-joint angle at t = 0, rad (physics tests).
+    cpg_state0 : sequence of 4 floats, optional
+        initial CPG state [zeta1, psi1, zeta2, psi2] (default: the small seed of
+        :func:`~pipeline.model.cpg.cpg_initial_state`); its negative mirrors the gait.
+    seed : int
+        seed of the random effects (e.g. a wave disturbance).
+    """
+
+    tail_beat_frequency: float | None = None
+    omega: float | None = None
+    joint: str | None = "JN1"
+    ks_gmm_per_deg: float | None | Literal["from_joint"] = "from_joint"
+    xi_deg: float = 70.0
+    duration: float = 20.0
+    dt: float = 1.0 / 30.0
+    initial_pose: Sequence[float] = (0.0, 0.0, 0.0)
+    initial_velocity: Sequence[float] = (0.0, 0.0, 0.0)
+    initial_phi3: float = 0.0
+    cpg_state0: Sequence[float] | None = None
+    seed: int = 0
+
+
+class SimulationOptions(OptionGroup):
+    """How a trial is integrated, and the physics-test switches.
+
+    Attributes
+    ----------
+    method : "fast" or "reference"
+        numba RK4, or numpy + solve_ivp RK45 at ``rtol``.
+    substeps : int, optional
+        RK4 steps per output sample (default: from the step limits of
+        :func:`_default_substeps`).
+    rtol : float
+        relative tolerance of the reference integrator.
+    check_bounds : bool
+        check the hydrodynamic coefficients against their table-4 bounds.
+    fluid : bool
+        False: vacuum (no added mass, no drag), for the conservation tests.
+    actuated : bool
+        False: joints frozen at the CPG bias (no motion from the CPG).
+    """
+
+    method: Literal["fast", "reference"] = "fast"
+    substeps: int | None = None
+    rtol: float = 1e-9
+    check_bounds: bool = True
+    fluid: bool = True
+    actuated: bool = True
+
+
+#: The default integration (fast RK4, bounds checked, fluid on, actuated).
+DEFAULT_OPTIONS = SimulationOptions()
+
+
+def _drive_frequency(params: FishParams, setting: TrialSetting) -> float:
+    """The tail-beat frequency (Hz) the setting drives the model at."""
+    if (setting.tail_beat_frequency is None) == (setting.omega is None):
+        raise ValueError("give exactly one of tail_beat_frequency (Hz) or omega")
+    if setting.tail_beat_frequency is not None:
+        return float(setting.tail_beat_frequency)
+    return params.tail_beat_frequency(setting.omega)
+
+
+def _spring(params: FishParams, setting: TrialSetting) -> tuple[float | None, float | None]:
+    """(Ks in g mm/deg, spring stiffness in N m/rad) of the setting; None = rigid."""
+    ks_gmm_per_deg = setting.ks_gmm_per_deg
+    if ks_gmm_per_deg == "from_joint":
+        if setting.joint is None:
+            raise ValueError("give joint or ks_gmm_per_deg")
+        ks_gmm_per_deg = params.joint(setting.joint).ks_gmm_per_deg
+    return ks_gmm_per_deg, params.spring_stiffness(ks_gmm_per_deg)
+
+
+def _checked_coefficients(params: FishParams, coefficients: dict[str, float] | None,
+                          check_bounds: bool) -> dict[str, float]:  # fmt: skip
+    """The 8 hydrodynamic coefficients (default: table 4's identified values)."""
+    coefs = dict(params.hydro.values("identified") if coefficients is None else coefficients)
+    if check_bounds:
+        return params.hydro.check(coefs)
+    unknown = set(coefs) - set(HYDRO_NAMES)
+    if unknown:
+        raise ValueError(f"unknown hydrodynamic coefficient(s) {sorted(unknown)}")
+    return coefs
+
+
+def _initial_state(params: FishParams, setting: TrialSetting, options: SimulationOptions,
+                   stiffness: float | None, es0: np.ndarray) -> np.ndarray:  # fmt: skip
+    """State vector at t = 0 (layout in :mod:`.dynamics`)."""
+    y0 = np.zeros(N_BASE + es0.size)
+    if setting.cpg_state0 is not None:
+        y0[0:4] = setting.cpg_state0
+    elif options.actuated:
+        y0[0:4] = cpg_initial_state(params.cpg, params.conventions)
+    else:
+        y0[0:4] = [0.0, params.cpg.b, 0.0, params.cpg.b]
+    y0[IDX_Q : IDX_Q + 3] = setting.initial_pose
+    y0[IDX_Q + 3] = 0.0 if stiffness is None else setting.initial_phi3
+    y0[IDX_QD : IDX_QD + 3] = setting.initial_velocity
+    y0[N_BASE:] = es0
+    return y0
+
+
 def simulate(
+    setting: TrialSetting,
     params: FishParams | None = None,
     *,
-    joint: str | None = "JN1",
-    ks_gmm_per_deg: float | None | Literal["from_joint"] = "from_joint",
-    tail_beat_frequency: float | None = None,
-    omega: float | None = None,
-    xi_deg: float = 70.0,
-    duration: float = 20.0,
-    dt: float = 1.0 / 30.0,
-    substeps: int | None = None,
     coefficients: dict[str, float] | None = None,
-    initial_pose: Sequence[float] = (0.0, 0.0, 0.0),
-    initial_velocity: Sequence[float] = (0.0, 0.0, 0.0),
     extensions: Sequence[ModelExtension] = (),
-    fluid: bool = True,
-    actuated: bool = True,
-    initial_phi3: float = 0.0,
-    cpg_state0: Sequence[float] | None = None,
-    method: Literal["fast", "reference"] = "fast",
-    rtol: float = 1e-9,
-    check_bounds: bool = True,
-    seed: int = 0,
+    options: SimulationOptions = DEFAULT_OPTIONS,
 ) -> SimulationResult:
     """Simulate one trial from rest.
 
     Parameters
     ----------
+    setting
+        the trial: build, drive frequency, phase lag, start pose, length, sampling.
     params
         parameter set (table 1-4 defaults).
-    joint, ks_gmm_per_deg
-        passive-joint build; ``ks_gmm_per_deg`` (one spring, g*mm/deg, ``None`` = rigid)
-        overrides the build's table-2 value.
-    tail_beat_frequency, omega
-        the measured tail-beat frequency in Hz, or the robot's CPG omega (converted by
-        the documented ratio); exactly one.
-    xi_deg
-        CPG phase lag of the rear joint, degrees.
-    duration, dt, substeps
-        length (s), output sampling (s) and RK4 steps per output sample (auto).
     coefficients
         the 8 hydrodynamic coefficients (default: table-4 identified values), checked
-        against their bounds unless ``check_bounds=False``.
-    initial_pose, initial_velocity
-        (x0, y0, theta0) and their rates at t = 0.
+        against their bounds unless ``options.check_bounds`` is False.
     extensions
         :class:`~pipeline.model.extensions.ModelExtension` objects (unmodelled effects).
-    fluid, actuated, initial_phi3
-        physics-test switches: vacuum, joints frozen at the CPG bias, phi3 offset.
-    cpg_state0
-        initial CPG state [zeta1, psi1, zeta2, psi2] (default: the small seed of
-        :func:`~pipeline.model.cpg.cpg_initial_state`); its negative mirrors the gait.
-    method
-        ``"fast"`` (numba RK4) or ``"reference"`` (numpy + solve_ivp RK45, ``rtol``).
+    options
+        integrator and physics-test switches (:class:`SimulationOptions`).
     """
     params = params or FishParams()
-    if (tail_beat_frequency is None) == (omega is None):
-        raise ValueError("give exactly one of tail_beat_frequency (Hz) or omega")
-    f = float(tail_beat_frequency) if tail_beat_frequency is not None else (
-        params.tail_beat_frequency(omega)
-    )
-    if ks_gmm_per_deg == "from_joint":
-        if joint is None:
-            raise ValueError("give joint or ks_gmm_per_deg")
-        ks_gmm_per_deg = params.joint(joint).ks_gmm_per_deg
-    stiffness = params.spring_stiffness(ks_gmm_per_deg)
-    coefs = dict(params.hydro.values("identified") if coefficients is None else coefficients)
-    if check_bounds:
-        coefs = params.hydro.check(coefs)
-    else:
-        unknown = set(coefs) - set(HYDRO_NAMES)
-        if unknown:
-            raise ValueError(f"unknown hydrodynamic coefficient(s) {sorted(unknown)}")
+    f = _drive_frequency(params, setting)
+    ks_gmm_per_deg, stiffness = _spring(params, setting)
+    coefs = _checked_coefficients(params, coefficients, options.check_bounds)
+    xi_deg, duration, dt = setting.xi_deg, setting.duration, setting.dt
     context = SimulationContext(
         coefficients=coefs,
         tail_beat_frequency=f,
@@ -315,34 +401,25 @@ def simulate(
         stiffness=stiffness,
         fluid_density=params.conventions.fluid_density,
         body=params.body,
-        seed=seed,
+        seed=setting.seed,
     )
     for ext in extensions:
         coefs = ext.modify_coefficients(coefs)
     context.coefficients = coefs
     if not (duration > 0 and dt > 0):
         raise ValueError(f"duration={duration} and dt={dt} must be > 0")
-    phys = pack_physics(params, coefs, stiffness, fluid=fluid)
+    phys = pack_physics(params, coefs, stiffness, fluid=options.fluid)
     cpg_prm = cpg_parameter_vector(params.cpg, params.conventions, f, xi_deg)
-    if not actuated:
+    if not options.actuated:
         cpg_prm[[0, 1, 6]] = 1e-12, 1e-12, 0.0  # oscillators collapse: phi = bias, no motion
     drive, force, hp, es0 = compose_hooks(extensions, context)
-    y0 = np.zeros(N_BASE + es0.size)
-    if cpg_state0 is not None:
-        y0[0:4] = cpg_state0
-    elif actuated:
-        y0[0:4] = cpg_initial_state(params.cpg, params.conventions)
-    else:
-        y0[0:4] = [0.0, params.cpg.b, 0.0, params.cpg.b]
-    y0[IDX_Q : IDX_Q + 3] = initial_pose
-    y0[IDX_Q + 3] = 0.0 if stiffness is None else initial_phi3
-    y0[IDX_QD : IDX_QD + 3] = initial_velocity
-    y0[N_BASE:] = es0
+    y0 = _initial_state(params, setting, options, stiffness, es0)
     n_out = int(math.floor(duration / dt + 1e-9)) + 1
     t = np.arange(n_out) * dt
     diverged = False
+    method = options.method
     if method == "fast":
-        sub = substeps or _default_substeps(params, stiffness, f, dt)
+        sub = options.substeps or _default_substeps(params, stiffness, f, dt)
         Y, D, n_done = integrate_rk4(y0, 0.0, dt, n_out, sub, phys, cpg_prm, hp, drive, force,
                                      DIVERGENCE_SPEED)
         if n_done < n_out:
@@ -351,7 +428,7 @@ def simulate(
     elif method == "reference":
         from pipeline.model.reference import integrate_reference
 
-        Y = integrate_reference(y0, t, phys, cpg_prm, hp, drive, force, rtol=rtol)
+        Y = integrate_reference(y0, t, phys, cpg_prm, hp, drive, force, rtol=options.rtol)
         D = _diagnostics(t, Y, phys, cpg_prm, hp, drive, force)
         sub = None
     else:
@@ -376,7 +453,7 @@ def simulate(
         stiffness=stiffness,
         diverged=diverged,
         settings={
-            "joint": joint,
+            "joint": setting.joint,
             "ks_gmm_per_deg": ks_gmm_per_deg,
             "coefficients": coefs,
             "method": method,

@@ -17,7 +17,7 @@ from tqdm import tqdm
 
 from pipeline.io import atomic_write_csv, provenance
 from pipeline.model.params import FishParams
-from pipeline.model.simulate import simulate
+from pipeline.model.simulate import TrialSetting, simulate
 
 
 def steady_metrics(
@@ -31,16 +31,15 @@ def steady_metrics(
     coefficients: dict[str, float] | None = None,
 ) -> dict[str, float]:
     """Steady speed (m/s), W_T (W) and efficiency (m/J) of one setting."""
-    res = simulate(
-        params,
+    setting = TrialSetting(
         joint=None,
         ks_gmm_per_deg=ks_gmm_per_deg,
         tail_beat_frequency=tail_beat_frequency,
         xi_deg=xi_deg,
         duration=duration,
         dt=1.0 / 120.0,  # power is a 2f signal: sample it finely for the cycle mean
-        coefficients=coefficients,
     )
+    res = simulate(setting, params, coefficients=coefficients)
     if res.diverged:
         return {"steady_speed": np.nan, "mean_abs_power": np.nan, "efficiency": np.nan}
     v = res.steady_speed(n_cycles)

@@ -18,7 +18,7 @@ import pandas as pd
 
 from pipeline.model.effects import Effect, make_effect
 from pipeline.model.params import FishParams
-from pipeline.model.simulate import simulate
+from pipeline.model.simulate import TrialSetting, simulate
 
 DEFAULT_OMEGAS = (18, 20, 22, 24, 26, 28)
 DEFAULT_JOINTS = ("JN1", "JN2", "JN3", "JN4")
@@ -162,11 +162,9 @@ def simulate_trial(
     pose = spec.start_pose(tank_size_m, params.body.body_length)
     effects = [e.build() for e in spec.effects] + list(extra_effects)
     model_effects = [e for e in effects if e.name != "camera_distortion"]
-    res = simulate(
-        params, joint=spec.joint, tail_beat_frequency=f, xi_deg=spec.xi_deg,
-        duration=max_duration_s, dt=dt, initial_pose=pose, extensions=model_effects,
-        seed=spec.seed,
-    )
+    setting = TrialSetting(joint=spec.joint, tail_beat_frequency=f, xi_deg=spec.xi_deg,
+                           duration=max_duration_s, dt=dt, initial_pose=pose, seed=spec.seed)
+    res = simulate(setting, params, extensions=model_effects)
     if res.diverged:
         raise RuntimeError(f"{spec.trial_id}: simulation diverged at t={res.t[-1]:.2f} s")
     pts = res.link_points()
