@@ -38,7 +38,8 @@ _BAD_CHARS = re.compile(r"[\s:#%$*?\[\]\\;'\"`|&<>(){}=]")
 #: results sub-folders the stages write into (checked for writability when present)
 RESULT_FOLDERS = ("tracks", "states", "identification", "validation", "gap", "figures")
 #: room the results need: a fraction of the videos' bytes plus a fixed part (figures,
-#: gap caches, report); the default set's results are ~1 % of its 835 MB of video
+#: gap caches, report); the default set's results through validation are 16 MB, 2 % of
+#: its 835 MB of video
 RESULT_FRACTION = 0.05
 RESULT_FIXED_BYTES = 50 * 2**20
 #: the virtual tank's marker of a folder it is still making
