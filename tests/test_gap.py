@@ -14,6 +14,7 @@ DURATION_S = 6.0
 def _folder(root, effect, size, seed):
     """A state-space-route folder: sidecars, truth, states; and the base identification."""
     from pipeline.identification import GreyBoxIdentifier, load_experiments, select_identification
+    from pipeline.identification.options import FitOptions
     from pipeline.io import atomic_write_json
     from pipeline.synth.generate import make_folder
     from pipeline.synth.measurement import MeasurementErrorModel
@@ -24,7 +25,7 @@ def _folder(root, effect, size, seed):
     _state_space_states(root, specs, MeasurementErrorModel())
     exps, _ = load_experiments(root / "states", root)
     ident, _ = select_identification(exps)
-    base = GreyBoxIdentifier(max_nfev=10).fit(ident)
+    base = GreyBoxIdentifier(FitOptions(max_nfev=10)).fit(ident)
     atomic_write_json(root / "params.json", base.to_dict())
     return exps, base
 

@@ -14,6 +14,7 @@ from pipeline.identification import (
     select_identification,
 )
 from pipeline.identification.cli import main as ident_main
+from pipeline.identification.options import BootstrapOptions, FitOptions, ParallelOptions
 from pipeline.io import PipelineError, atomic_write_csv
 from pipeline.model.params import FishParams
 from pipeline.synth.generate import RenderSettings, make_trial
@@ -85,29 +86,31 @@ def test_identifiability_report_flags_lower_bound_frictions(fitted):
 
 
 def test_fixed_coefficients_stay_fixed(ident_exp):
-    est = GreyBoxIdentifier(["cd3", "cma"], start=TRUE | {"cd3": 3.0}).fit([ident_exp])
+    fit = FitOptions(free=("cd3", "cma"), start=TRUE | {"cd3": 3.0})
+    est = GreyBoxIdentifier(fit).fit([ident_exp])
     assert set(est.coef_) == {"cd3", "cma"}
     assert est.coefficients_["cd0"] == 5.69
     assert est.coef_["cd3"] == pytest.approx(TRUE["cd3"], rel=0.1)
 
 
 def test_start_on_bound_moved_inside_with_message(ident_exp):
-    est = GreyBoxIdentifier(["cd3"], start={"cd3": 0.1}, max_nfev=3).fit([ident_exp])
+    fit = FitOptions(free=("cd3",), start={"cd3": 0.1}, max_nfev=3)
+    est = GreyBoxIdentifier(fit).fit([ident_exp])
     assert any("cd3" in m and "moved" in m for m in est.messages_)
     assert est.start_[0] > 0.1
 
 
 def test_joint_fit_of_two_experiments(ident_exp):
     other = _experiment("JN4", 22, 10.0, 12, duration=8.0)
-    est = GreyBoxIdentifier(["cd3", "cd0"], start=TRUE | {"cd3": 3.0, "cd0": 3.0}).fit(
-        [ident_exp, other])
+    fit = FitOptions(free=("cd3", "cd0"), start=TRUE | {"cd3": 3.0, "cd0": 3.0})
+    est = GreyBoxIdentifier(fit).fit([ident_exp, other])
     assert est.coef_["cd3"] == pytest.approx(TRUE["cd3"], rel=0.1)
     assert set(est.report_["per_experiment"]) == {ident_exp.trial_id, other.trial_id}
 
 
 def test_diverging_simulation_is_penalised_not_fatal(ident_exp):
-    est = GreyBoxIdentifier(["cd3"], bounds={"cd3": (-60.0, 15.0)}, start={"cd3": -55.0},
-                            max_nfev=4)
+    est = GreyBoxIdentifier(FitOptions(free=("cd3",), bounds={"cd3": (-60.0, 15.0)},
+                                       start={"cd3": -55.0}, max_nfev=4))
     est.fit([ident_exp])
     assert est.history_.n_diverged > 0
     assert np.isfinite(est.cost_)
@@ -116,9 +119,9 @@ def test_diverging_simulation_is_penalised_not_fatal(ident_exp):
 
 def test_bad_coefficients_rejected(ident_exp):
     with pytest.raises(ValueError, match="cxx"):
-        GreyBoxIdentifier(["cxx"]).fit([ident_exp])
+        GreyBoxIdentifier(FitOptions(free=("cxx",))).fit([ident_exp])
     with pytest.raises(ValueError, match="cd0"):
-        GreyBoxIdentifier(["cd3"], start={"cd0": 99.0}).fit([ident_exp])
+        GreyBoxIdentifier(FitOptions(free=("cd3",), start={"cd0": 99.0})).fit([ident_exp])
 
 
 def test_no_identification_trial_lists_available():
@@ -154,9 +157,9 @@ def test_cli_end_to_end_and_errors(tmp_path):
 
 def test_parallel_fit_on_dask_matches_serial(ident_exp):
     other = _experiment("JN4", 22, 10.0, 12, duration=6.0)
-    kw = dict(start=TRUE | {"cd3": 3.0}, max_nfev=6)
-    serial = GreyBoxIdentifier(["cd3"], **kw).fit([ident_exp, other])
-    dask = GreyBoxIdentifier(["cd3"], scheduler="inprocess", n_jobs=2, **kw).fit(
+    fit = FitOptions(free=("cd3",), start=TRUE | {"cd3": 3.0}, max_nfev=6)
+    serial = GreyBoxIdentifier(fit).fit([ident_exp, other])
+    dask = GreyBoxIdentifier(fit, parallel=ParallelOptions(scheduler="inprocess", workers=2)).fit(
         [ident_exp, other])
     assert dask.coef_["cd3"] == pytest.approx(serial.coef_["cd3"], rel=1e-9)
 
@@ -170,9 +173,9 @@ def test_get_params_round_trips(fitted):
 def test_block_bootstrap_interval_covers_truth_and_is_honest(ident_exp):
     from pipeline.identification.bootstrap import bootstrap
 
-    est = GreyBoxIdentifier(["cd3", "cd0"], start=TRUE | {"cd3": 3.0, "cd0": 3.0}).fit(
-        [ident_exp])
-    boot = bootstrap(est, [ident_exp], n_replicates=12, random_state=1)
+    fit = FitOptions(free=("cd3", "cd0"), start=TRUE | {"cd3": 3.0, "cd0": 3.0})
+    est = GreyBoxIdentifier(fit).fit([ident_exp])
+    boot = bootstrap(est, [ident_exp], BootstrapOptions(replicates=12, random_state=1))
     assert boot.method == "blocks" and boot.samples.shape == (12, 2)
     assert boot.n_failed == 0
     lo, hi = boot.interval["cd3"]
@@ -194,14 +197,15 @@ def test_bootstrap_over_trials_resamples_experiments(ident_exp):
 
     others = [_experiment("JN1", w, 70.0, 20 + w, duration=6.0) for w in (20, 24)]
     exps = [ident_exp, *others]
-    est = GreyBoxIdentifier(["cd3"], max_nfev=10).fit(exps)
-    boot = bootstrap(est, exps, n_replicates=6, random_state=2)
+    est = GreyBoxIdentifier(FitOptions(free=("cd3",), max_nfev=10)).fit(exps)
+    boot = bootstrap(est, exps, BootstrapOptions(replicates=6, random_state=2))
     assert boot.method == "trials"
     assert np.isfinite(boot.samples).all()
     with pytest.raises(ValueError, match="blocks"):
-        bootstrap(est, [ident_exp], method="trials", n_replicates=4)
+        bootstrap(est, [ident_exp], BootstrapOptions(method="trials", replicates=4))
     with pytest.raises(ValueError, match="fitted"):
-        bootstrap(GreyBoxIdentifier(["cd3"]), exps, n_replicates=4)
+        bootstrap(GreyBoxIdentifier(FitOptions(free=("cd3",))), exps,
+                  BootstrapOptions(replicates=4))
 
 
 def test_estimated_initial_heading_removes_a_start_heading_error(ident_exp):
@@ -212,9 +216,9 @@ def test_estimated_initial_heading_removes_a_start_heading_error(ident_exp):
     x, y, th = ident_exp.initial_pose
     wrong = dataclasses.replace(ident_exp, initial_pose=(x, y, th + 0.02))
     start = TRUE | {"cd3": 3.0}
-    measured = GreyBoxIdentifier(["cd3"], start=start).fit([wrong])
-    estimated = GreyBoxIdentifier(["cd3"], start=start, initial_heading="estimated").fit(
-        [wrong])
+    measured = GreyBoxIdentifier(FitOptions(free=("cd3",), start=start)).fit([wrong])
+    estimated = GreyBoxIdentifier(FitOptions(free=("cd3",), start=start,
+                                             initial_heading="estimated")).fit([wrong])
     name = heading_name(ident_exp.trial_id)
     assert estimated.coef_[name] == pytest.approx(-0.02, abs=0.004)
     assert name not in estimated.coefficients_
@@ -222,7 +226,7 @@ def test_estimated_initial_heading_removes_a_start_heading_error(ident_exp):
     assert estimated.cost_ < 0.5 * measured.cost_
     assert abs(estimated.coef_["cd3"] - TRUE["cd3"]) <= abs(measured.coef_["cd3"] - TRUE["cd3"])
     with pytest.raises(ValueError, match="initial_heading"):
-        GreyBoxIdentifier(["cd3"], initial_heading="guess").fit([wrong])
+        GreyBoxIdentifier(FitOptions(free=("cd3",), initial_heading="guess")).fit([wrong])
 
 
 def test_failed_frequency_estimate_refused_with_one_line():
@@ -286,3 +290,27 @@ def test_long_interpolated_stretches_do_not_count_in_eq18():
     full = experiment_from_frames(states.drop(columns="lost"), side, summary=summary,
                                   source="x")
     assert full.t.size == n
+
+
+# ----------------------------------------------------------------------------- options
+def test_options_file_then_flags_on_top(tmp_path, capsys):
+    from pipeline.identification.cli import build_parser, resolve_options
+    from pipeline.identification.options import IdentificationOptions
+
+    opts = tmp_path / "ident.yaml"
+    opts.write_text("fit: {max_nfev: 7, fixed: {cf0: 0.02}}\nbootstrap: {replicates: 5}\n")
+    args = build_parser().parse_args(["--options", str(opts), "--max-nfev", "9",
+                                      "--fix", "cd0=1.5", "--workers", "2"])
+    o = resolve_options(args)
+    assert (o.fit.max_nfev, o.bootstrap.replicates, o.parallel.workers) == (9, 5, 2)
+    assert o.fit.fixed == {"cf0": 0.02, "cd0": 1.5}
+    free, start = o.fit.resolved()
+    assert "cf0" not in free and "cd0" not in free and start["cd0"] == 1.5
+    # --print-options prints the defaults, which read back as the defaults
+    assert resolve_options(build_parser().parse_args(["--print-options"])) is None
+    printed = tmp_path / "defaults.yaml"
+    printed.write_text(capsys.readouterr().out)
+    assert IdentificationOptions.load(printed) == IdentificationOptions()
+    opts.write_text("fit: {max_nfevs: 7}\n")
+    with pytest.raises(PipelineError, match="fit.max_nfevs"):
+        resolve_options(build_parser().parse_args(["--options", str(opts)]))

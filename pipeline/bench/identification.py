@@ -24,6 +24,7 @@ import pandas as pd
 
 from pipeline.identification import GreyBoxIdentifier, load_experiments, select_identification
 from pipeline.identification.bootstrap import bootstrap
+from pipeline.identification.options import BootstrapOptions, FitOptions, ParallelOptions
 from pipeline.io import atomic_write_json, provenance
 from pipeline.model.params import FishParams
 from pipeline.report.validation import validate
@@ -53,7 +54,7 @@ def run(videos: Path, results: Path, *, n_bootstrap: int = 20) -> dict:
         raise SystemExit(f"{results / 'states'}: no states; run `make all` first")
     ident, valid = select_identification(exps)
     # warm-up: JIT compile outside the timed fit
-    GreyBoxIdentifier(["cd3"], max_nfev=1).fit(ident)
+    GreyBoxIdentifier(FitOptions(free=("cd3",), max_nfev=1)).fit(ident)
     t0 = time.perf_counter()
     est = GreyBoxIdentifier().fit(ident)
     t_one = time.perf_counter() - t0
@@ -62,7 +63,8 @@ def run(videos: Path, results: Path, *, n_bootstrap: int = 20) -> dict:
     identifiable = [k for k in est.report_["identifiable"] if k in truth_coefs]
     # bootstrap of the single-trial fit: do its intervals cover the truth?
     t0 = time.perf_counter()
-    boot = bootstrap(est, ident, n_replicates=n_bootstrap, n_jobs=2)
+    boot = bootstrap(est, ident, BootstrapOptions(replicates=n_bootstrap),
+                     parallel=ParallelOptions(workers=2))
     t_boot = time.perf_counter() - t0
     # a relative tolerance: a true value on a bound (cIa, the frictions) must count as
     # covered by an interval that starts at that bound up to round-off
@@ -73,7 +75,7 @@ def run(videos: Path, results: Path, *, n_bootstrap: int = 20) -> dict:
     ratios = _rmse_over_floor(videos, valid, est.coefficients_)
     jn1 = [e for e in exps if e.joint == "JN1" and e.xi_deg in (10.0, 70.0)][:12]
     t0 = time.perf_counter()
-    est12 = GreyBoxIdentifier(n_jobs=2).fit(jn1)
+    est12 = GreyBoxIdentifier(parallel=ParallelOptions(workers=2)).fit(jn1)
     t_12 = time.perf_counter() - t0
     rel12 = {k: abs(v - truth_coefs[k]) / abs(truth_coefs[k]) for k, v in est12.coef_.items()
              if k in truth_coefs}

@@ -239,6 +239,7 @@ def run_folder(job: dict) -> dict[str, Any]:
     """Generate, identify, diagnose (blind), then score one folder."""
     from pipeline.gap.diagnose import summarise
     from pipeline.identification import GreyBoxIdentifier, load_experiments, select_identification
+    from pipeline.identification.options import FitOptions
     from pipeline.synth.generate import RenderSettings, make_folder
     from pipeline.synth.measurement import MeasurementErrorModel
 
@@ -269,7 +270,7 @@ def run_folder(job: dict) -> dict[str, Any]:
         exps, errors = load_experiments(states, work)
         ident, _ = select_identification(exps)
         t1 = time.perf_counter()
-        base = GreyBoxIdentifier(max_nfev=job["base_nfev"]).fit(ident)
+        base = GreyBoxIdentifier(FitOptions(max_nfev=job["base_nfev"])).fit(ident)
         t_base = time.perf_counter() - t1
         from pipeline.gap.diagnose import diagnose
 

@@ -13,9 +13,19 @@ from pipeline.identification.greybox import (
     rmse,
     simulate_experiment,
 )
+from pipeline.identification.options import (
+    BootstrapOptions,
+    FitOptions,
+    IdentificationOptions,
+    ParallelOptions,
+)
 
 __all__ = [
+    "BootstrapOptions",
     "Experiment",
+    "FitOptions",
+    "IdentificationOptions",
+    "ParallelOptions",
     "GreyBoxIdentifier",
     "experiment_from_frames",
     "fit_percent",

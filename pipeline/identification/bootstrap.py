@@ -32,18 +32,16 @@ from __future__ import annotations
 import dataclasses
 import logging
 from collections.abc import Sequence
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import pandas as pd
 
 from pipeline.identification.experiment import Experiment
+from pipeline.identification.options import BootstrapOptions, ParallelOptions
 from pipeline.parallel import executor
 
 log = logging.getLogger(__name__)
-
-BootstrapMethod = Literal["auto", "trials", "blocks"]
-
 
 @dataclasses.dataclass
 class BootstrapResult:
@@ -157,14 +155,9 @@ def _refit_task(args: tuple) -> tuple[np.ndarray, bool]:
 def bootstrap(
     estimator: Any,
     experiments: Sequence[Experiment],
+    options: BootstrapOptions,
     *,
-    n_replicates: int = 50,
-    method: BootstrapMethod = "auto",
-    level: float = 0.95,
-    max_nfev: int = 20,
-    random_state: int = 0,
-    n_jobs: int = 1,
-    scheduler: str | None = None,
+    parallel: ParallelOptions | None = None,
 ) -> BootstrapResult:
     """Bootstrap the fitted :class:`GreyBoxIdentifier` ``estimator`` on ``experiments``.
 
@@ -172,14 +165,13 @@ def bootstrap(
     ----------
     estimator : a fitted GreyBoxIdentifier (it is not modified)
     experiments : the experiments it was fitted on
-    n_replicates : number of refits
-    method : "trials" (resample trials), "blocks" (moving-block residual bootstrap) or
-        "auto" (trials when there are at least 3, else blocks)
-    level : central interval probability
-    max_nfev : iteration cap of each refit (they start from the solution)
-    random_state : seed of the resampling
-    n_jobs, scheduler : where the replicates run (see :mod:`pipeline.parallel`)
+    options : replicates (>= 2), method ("trials": resample trials, "blocks":
+        moving-block residual bootstrap, "auto": trials when there are at least 3, else
+        blocks), interval level, each refit's iteration cap, resampling seed
+    parallel : where the replicates run (see :mod:`pipeline.parallel`; default serial)
     """
+    parallel = parallel or ParallelOptions()
+    n_replicates, method, level = options.replicates, options.method, options.level
     if not hasattr(estimator, "x_"):
         raise ValueError("bootstrap needs a fitted estimator (call fit first)")
     experiments = list(experiments)
@@ -193,9 +185,13 @@ def bootstrap(
         raise ValueError("bootstrap over trials needs >= 2 experiments; use method='blocks'")
     if method not in ("trials", "blocks"):
         raise ValueError(f"unknown bootstrap method {method!r}")
-    rng = np.random.default_rng(random_state)
+    rng = np.random.default_rng(options.random_state)
     settings = estimator.get_params()
-    settings.update(n_jobs=1, scheduler="serial", multi_start=0, max_nfev=max_nfev)
+    settings.update(
+        options=settings["options"].model_copy(
+            update={"multi_start": 0, "max_nfev": options.max_nfev}),
+        parallel=ParallelOptions(workers=1, scheduler="serial"),
+    )
     # the per-trial heading nuisances are refitted in each replicate but not reported:
     # under trial resampling they are not the same parameters from one replicate to another
     names = [n for n in estimator.names_ if not n.startswith("heading_offset[")]
@@ -212,6 +208,7 @@ def bootstrap(
         tasks.append((settings, x0, names, data))
     from tqdm.auto import tqdm
 
+    n_jobs, scheduler = parallel.workers, parallel.scheduler
     with executor(scheduler, workers=n_jobs) as pool:
         if n_jobs == 1 and scheduler in (None, "serial"):
             results = [_refit_task(t) for t in tqdm(tasks, desc="bootstrap", leave=False,

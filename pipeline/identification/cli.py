@@ -11,8 +11,10 @@ from pathlib import Path
 
 from pipeline.identification.experiment import load_experiments, select_identification
 from pipeline.identification.greybox import GreyBoxIdentifier
+from pipeline.identification.options import FitOptions, IdentificationOptions
 from pipeline.io import PipelineError, atomic_write_json, provenance
-from pipeline.model.params import HYDRO_NAMES, FishParams
+from pipeline.model.params import FishParams
+from pipeline.options import add_options_arguments, options_from_args
 from pipeline.status import left_out_line
 
 
@@ -24,6 +26,35 @@ def _parse_fix(items: Sequence[str]) -> dict[str, float]:
         k, v = item.split("=", 1)
         out[k.strip()] = float(v)
     return out
+
+
+def resolve_options(args: argparse.Namespace) -> IdentificationOptions | None:
+    """The options file (``--options``) with the command line's flags on top.
+
+    Returns None after ``--print-options`` has printed the defaults.
+    """
+    opts = options_from_args(IdentificationOptions, args)
+    if opts is None:
+        return None
+    fit: dict = {}
+    if args.free is not None:
+        fit["free"] = tuple(args.free)
+    if args.fix is not None:
+        fit["fixed"] = {**opts.fit.fixed, **_parse_fix(args.fix)}
+    if args.start is not None:
+        fit["start"] = {**opts.fit.start, **_parse_fix(args.start)}
+    for key in ("outputs", "multi_start", "max_nfev", "initial_heading"):
+        if getattr(args, key) is not None:
+            fit[key] = getattr(args, key)
+    boot = {k: v for k, v in (("replicates", args.bootstrap),
+                              ("method", args.bootstrap_method)) if v is not None}
+    par = {k: v for k, v in (("workers", args.workers), ("scheduler", args.scheduler))
+           if v is not None}
+    return IdentificationOptions.from_dict(
+        {"fit": {**opts.fit.model_dump(), **fit},
+         "bootstrap": {**opts.bootstrap.model_dump(), **boot},
+         "parallel": {**opts.parallel.model_dump(), **par}},
+        source="command line")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -42,29 +73,37 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--out", default="results/identification/params.json")
     ap.add_argument("--trials", nargs="*", default=None,
                     help="identification trial ids (default: by role)")
-    ap.add_argument("--free", nargs="*", default=list(HYDRO_NAMES),
-                    help="coefficients to estimate (others fixed at their start values)")
-    ap.add_argument("--fix", nargs="*", default=[], metavar="NAME=VALUE",
+    fit = FitOptions()
+    ap.add_argument("--free", nargs="*", default=None,
+                    help="coefficients to estimate (others fixed at their start values; "
+                         "default: all eight)")
+    ap.add_argument("--fix", nargs="*", default=None, metavar="NAME=VALUE",
                     help="fix coefficients at values (removes them from --free)")
-    ap.add_argument("--start", nargs="*", default=[], metavar="NAME=VALUE",
+    ap.add_argument("--start", nargs="*", default=None, metavar="NAME=VALUE",
                     help="start values (default: table 4 initial values)")
-    ap.add_argument("--outputs", nargs="*", default=["vx", "vy"],
-                    choices=["vx", "vy", "x0", "y0", "v"])
-    ap.add_argument("--multi-start", type=int, default=0, help="extra random starts")
-    ap.add_argument("--max-nfev", type=int, default=60)
-    ap.add_argument("--initial-heading", default="measured", choices=["measured", "estimated"],
+    ap.add_argument("--outputs", nargs="*", default=None,
+                    choices=["vx", "vy", "x0", "y0", "v"],
+                    help=f"signals fitted (default: {' '.join(fit.outputs)})")
+    ap.add_argument("--multi-start", type=int, default=None,
+                    help=f"extra random starts (default: {fit.multi_start})")
+    ap.add_argument("--max-nfev", type=int, default=None,
+                    help=f"least-squares evaluations at most (default: {fit.max_nfev})")
+    ap.add_argument("--initial-heading", default=None, choices=["measured", "estimated"],
                     help="start heading of each simulation: the trial's first measured "
-                         "heading, or that plus a fitted per-trial offset (nuisance)")
-    ap.add_argument("--bootstrap", type=int, default=0, metavar="N",
-                    help="bootstrap replicates for intervals (0 = off; 50 is a usual "
-                         "choice; each refit costs a few fits' worth of simulations)")
-    ap.add_argument("--bootstrap-method", default="auto", choices=["auto", "trials", "blocks"],
+                         "heading, or that plus a fitted per-trial offset (nuisance; "
+                         f"default: {fit.initial_heading})")
+    ap.add_argument("--bootstrap", type=int, default=None, metavar="N",
+                    help="bootstrap replicates for intervals (0 = off, the default; 50 is a "
+                         "usual choice; each refit costs a few fits' worth of simulations)")
+    ap.add_argument("--bootstrap-method", default=None, choices=["auto", "trials", "blocks"],
                     help="resample trials (>= 3 trials) or residual blocks of one tail-beat "
-                         "cycle (any number, default for 1-2 trials)")
-    ap.add_argument("--workers", type=int, default=1, help="parallel simulation processes")
+                         "cycle (any number, default for 1-2 trials; default: auto)")
+    ap.add_argument("--workers", type=int, default=None,
+                    help="parallel simulation processes (default: 1)")
     ap.add_argument("--scheduler", default=None,
                     help="Dask scheduler address (tcp://host:port) for the simulations; "
                          "default: $DASK_SCHEDULER_ADDRESS or local processes")
+    add_options_arguments(ap)
     ap.add_argument("--params", default=None, help="model parameter file (JSON/YAML)")
     ap.add_argument("-v", "--verbose", action="store_true")
     return ap
@@ -72,30 +111,29 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    try:
+        opts = resolve_options(args)
+    except PipelineError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if opts is None:  # --print-options
+        return 0
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s: %(message)s")
     try:
         params = FishParams.load(args.params) if args.params else FishParams()
-        fixed = _parse_fix(args.fix)
-        start = {**_parse_fix(args.start), **fixed}
-        free = [n for n in args.free if n not in fixed]
         exps, failures = load_experiments(args.states, args.videos)
         if failures:
             print(left_out_line("identification", failures, len(exps) + len(failures),
                                 args.videos, Path(args.states).parent), file=sys.stderr)
         ident, _ = select_identification(exps, args.trials, failures)
-        est = GreyBoxIdentifier(free, start=start, outputs=args.outputs,
-                                multi_start=args.multi_start, max_nfev=args.max_nfev,
-                                n_jobs=args.workers, scheduler=args.scheduler, params=params,
-                                initial_heading=args.initial_heading)
+        est = GreyBoxIdentifier(opts.fit, parallel=opts.parallel, params=params)
         est.fit(ident)
         boot = None
-        if args.bootstrap:
+        if opts.bootstrap.replicates:
             from pipeline.identification.bootstrap import bootstrap
 
-            boot = bootstrap(est, ident, n_replicates=args.bootstrap,
-                             method=args.bootstrap_method, n_jobs=args.workers,
-                             scheduler=args.scheduler)
+            boot = bootstrap(est, ident, opts.bootstrap, parallel=opts.parallel)
     except (PipelineError, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         # the old coefficients were fitted on trials that may now fail: never leave them
@@ -108,10 +146,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         out["bootstrap"] = boot.to_dict()
     inputs = [Path(args.states) / f"{e.trial_id}.csv" for e in ident]
     inputs += [Path(args.videos) / f"{e.trial_id}.json" for e in ident]
-    out["provenance"] = provenance(inputs, free=free, fixed=fixed, outputs=args.outputs,
-                                   multi_start=args.multi_start,
-                                   initial_heading=args.initial_heading, bootstrap=args.bootstrap,
-                                   bootstrap_method=args.bootstrap_method)
+    out["provenance"] = provenance(inputs, options=opts.to_dict())
     out["experiment_settings"] = {
         e.trial_id: {"joint": e.joint, "ks_gmm_per_deg": e.ks_gmm_per_deg, "xi_deg": e.xi_deg,
                      "omega": e.omega, "tail_beat_frequency": e.tail_beat_frequency}

@@ -43,6 +43,7 @@ import pandas as pd
 from scipy.optimize import least_squares
 
 from pipeline.identification.experiment import Experiment
+from pipeline.identification.options import FitOptions, ParallelOptions
 from pipeline.model.params import HYDRO_NAMES, FishParams
 from pipeline.model.simulate import SimulationOptions, TrialSetting, simulate
 from pipeline.parallel import SerialExecutor, executor
@@ -138,28 +139,15 @@ class GreyBoxIdentifier:
 
     Parameters
     ----------
-    free : sequence of str
-        coefficients to estimate (default all eight); the others stay at ``start``.
-    start : dict, optional
-        start values (default: table 4's initial values λ0); also the fixed values.
-    bounds : dict name -> (lower, upper), optional
-        default table 4's λl, λu.
-    outputs : sequence of str
-        measured signals fitted ("vx", "vy" by default; also "x0", "y0", "v").
-    sigma_floor : float
-        added in quadrature to the measurement std (m/s), 0 = the Kalman std alone.
-    diff_step : float
-        relative forward-difference step of the Jacobian.
-    max_nfev : int
-        cap on least-squares iterations (function evaluations).
-    multi_start : int
-        extra random starts (log-uniform inside the bounds); the best fit is kept.
-    n_jobs : int
-        parallel worker processes for the simulations (1 = serial).
-    scheduler : str, optional
-        Dask scheduler for the simulations: ``None`` (local processes when
-        ``n_jobs > 1``, or ``$DASK_SCHEDULER_ADDRESS``), ``"tcp://host:port"`` for an
-        existing cluster, ``"inprocess"`` or ``"serial"`` (see :mod:`pipeline.parallel`).
+    options : FitOptions, optional
+        the fit: free and fixed coefficients, start values, bounds, outputs, sigma
+        floor, Jacobian step, iteration cap, random starts, start heading (the first
+        heading is one noisy sample of the pose; an error of 0.5 deg turns a 0.3 m/s
+        swim into a 2.6 mm/s Vy offset, which the drag coefficients would otherwise
+        absorb: ``initial_heading="estimated"`` fits a per-trial offset, a nuisance in
+        ``coef_`` as ``heading_offset[<id>]`` (rad), never in ``coefficients_``).
+    parallel : ParallelOptions, optional
+        where the simulations run.
     extensions : sequence
         model extensions active during the fit (gap candidates); their free
         parameters are fitted through ``extension_params``.
@@ -167,55 +155,27 @@ class GreyBoxIdentifier:
         extra free parameters; ``setter(extensions, value)`` applies one.
     params : FishParams, optional
         the model's fixed physical parameters and conventions.
-    initial_heading : "measured" or "estimated"
-        start heading of each simulation: the measured first heading of the trial, or
-        that plus a per-trial offset fitted with the coefficients (bounded by
-        ``heading_bound_rad``).  The first heading is one noisy sample of the pose; an
-        error of 0.5 deg turns a 0.3 m/s swim into a 2.6 mm/s Vy offset, comparable to
-        the measurement noise, which the drag coefficients would otherwise absorb.
-        The offsets are nuisance parameters: in ``coef_`` as ``heading_offset[<id>]``
-        (rad), never in ``coefficients_``.
-    heading_bound_rad : float
-        bound of the fitted heading offsets (rad).
-    random_state : int
     """
 
     def __init__(
         self,
-        free: Sequence[str] = HYDRO_NAMES,
+        options: FitOptions | None = None,
         *,
-        start: dict[str, float] | None = None,
-        bounds: dict[str, tuple[float, float]] | None = None,
-        outputs: Sequence[str] = ("vx", "vy"),
-        sigma_floor: float = 0.0,
-        diff_step: float = 1e-4,
-        max_nfev: int = 60,
-        multi_start: int = 0,
-        n_jobs: int = 1,
-        scheduler: str | None = None,
+        parallel: ParallelOptions | None = None,
         extensions: Sequence[Any] = (),
         extension_params: dict[str, tuple[float, float, float, Callable]] | None = None,
         params: FishParams | None = None,
-        initial_heading: str = "measured",
-        heading_bound_rad: float = 0.05,
-        random_state: int = 0,
     ) -> None:
-        self.free = tuple(free)
-        self.start = start
-        self.bounds = bounds
-        self.outputs = tuple(outputs)
-        self.sigma_floor = sigma_floor
-        self.diff_step = diff_step
-        self.max_nfev = max_nfev
-        self.multi_start = multi_start
-        self.n_jobs = n_jobs
-        self.scheduler = scheduler
+        self.options = options or FitOptions()
+        self.parallel = parallel or ParallelOptions()
         self.extensions = tuple(extensions)
         self.extension_params = extension_params
         self.params = params
-        self.initial_heading = initial_heading
-        self.heading_bound_rad = heading_bound_rad
-        self.random_state = random_state
+        free, start = self.options.resolved()
+        self.free = free
+        self.start = start or None
+        self.bounds = dict(self.options.bounds) or None
+        self.outputs = tuple(self.options.outputs)
 
     # ---- set-up --------------------------------------------------------------------------
     def _setup(self, experiments: Sequence[Experiment] = ()) -> None:
@@ -224,9 +184,9 @@ class GreyBoxIdentifier:
         unknown = [n for n in self.free if n not in HYDRO_NAMES]
         if unknown:
             raise ValueError(f"unknown coefficient(s) {unknown}; known: {list(HYDRO_NAMES)}")
-        if self.initial_heading not in ("measured", "estimated"):
+        if self.options.initial_heading not in ("measured", "estimated"):
             raise ValueError(f"initial_heading must be 'measured' or 'estimated', got "
-                             f"{self.initial_heading!r}")
+                             f"{self.options.initial_heading!r}")
         bad_out = [o for o in self.outputs if o not in ("vx", "vy", "x0", "y0", "v")]
         if bad_out:
             raise ValueError(f"unknown output(s) {bad_out}")
@@ -261,14 +221,14 @@ class GreyBoxIdentifier:
             hi.append(b)
         # per-trial start-heading nuisances (one per distinct trial, shared by repeats)
         self._heading_index: dict[str, int] = {}
-        if self.initial_heading == "estimated":
+        if self.options.initial_heading == "estimated":
             for e in experiments:
                 if e.trial_id not in self._heading_index:
                     self._heading_index[e.trial_id] = len(names)
                     names.append(heading_name(e.trial_id))
                     x0.append(0.0)
-                    lo.append(-self.heading_bound_rad)
-                    hi.append(self.heading_bound_rad)
+                    lo.append(-self.options.heading_bound_rad)
+                    hi.append(self.options.heading_bound_rad)
         self.names_ = names
         self._lo = np.asarray(lo, float)
         self._hi = np.asarray(hi, float)
@@ -324,7 +284,7 @@ class GreyBoxIdentifier:
 
     def _tasks(self, x: np.ndarray, experiments: Sequence[Experiment]) -> list:
         coefs, exts = self._coefficients(x)
-        return [(e, coefs, self.outputs, self.sigma_floor, self._params, exts,
+        return [(e, coefs, self.outputs, self.options.sigma_floor, self._params, exts,
                  self._heading_offset(x, e)) for e in experiments]
 
     def _residuals(self, x: np.ndarray, experiments: Sequence[Experiment]) -> np.ndarray:
@@ -337,8 +297,8 @@ class GreyBoxIdentifier:
 
     def _jacobian(self, x: np.ndarray, experiments: Sequence[Experiment]) -> np.ndarray:
         r0 = self._residuals(x, experiments)
-        steps = self.diff_step * np.maximum(np.abs(x), 1e-2 * (self._hi - self._lo))
-        heading_steps = 1e-3 * self.heading_bound_rad
+        steps = self.options.diff_step * np.maximum(np.abs(x), 1e-2 * (self._hi - self._lo))
+        heading_steps = 1e-3 * self.options.heading_bound_rad
         # row range of each experiment's block in the residual vector
         sizes = [e.t.size * len(self.outputs) for e in experiments]
         offs = np.concatenate([[0], np.cumsum(sizes)])
@@ -366,19 +326,16 @@ class GreyBoxIdentifier:
     def _solve(self, x0: np.ndarray, experiments: list[Experiment]) -> Any:
         return least_squares(
             self._residuals, x0, jac=self._jacobian, bounds=(self._lo, self._hi),
-            method="trf", x_scale="jac", max_nfev=self.max_nfev,
+            method="trf", x_scale="jac", max_nfev=self.options.max_nfev,
             args=(experiments,), ftol=1e-8, xtol=1e-8, gtol=1e-8,
         )
 
     # ---- public API ---------------------------------------------------------------------
-    _PARAM_NAMES = ("free", "start", "bounds", "outputs", "sigma_floor", "diff_step",
-                    "max_nfev", "multi_start", "n_jobs", "scheduler", "extensions",
-                    "extension_params", "params", "initial_heading", "heading_bound_rad",
-                    "random_state")
-
     def get_params(self) -> dict[str, Any]:
-        """The ``__init__`` parameters (scikit-learn convention)."""
-        return {k: getattr(self, k) for k in self._PARAM_NAMES}
+        """The ``__init__`` arguments (scikit-learn convention)."""
+        return {"options": self.options, "parallel": self.parallel,
+                "extensions": self.extensions, "extension_params": self.extension_params,
+                "params": self.params}
 
     def fit_values(
         self, experiments: Sequence[Experiment], x0: dict[str, float] | None = None
@@ -410,7 +367,7 @@ class GreyBoxIdentifier:
         self.history_ = FitHistory()
         self._cache = None
         t0 = time.perf_counter()
-        with executor(self.scheduler, workers=self.n_jobs) as pool:
+        with executor(self.parallel.scheduler, workers=self.parallel.workers) as pool:
             self._pool = None if isinstance(pool, SerialExecutor) else pool
             self._fit_all(experiments)
         self._pool = None
@@ -419,8 +376,8 @@ class GreyBoxIdentifier:
     def _fit_all(self, experiments: list[Experiment]) -> None:
         """Least squares from each start; keeps the best, with its Jacobian."""
         starts = [self.start_]
-        rng = np.random.default_rng(self.random_state)
-        for _ in range(self.multi_start):
+        rng = np.random.default_rng(self.options.random_state)
+        for _ in range(self.options.multi_start):
             lo = np.maximum(self._lo, 1e-6)
             u = np.exp(rng.uniform(np.log(lo), np.log(np.maximum(self._hi, 2e-6))))
             for i in self._heading_index.values():
