@@ -219,33 +219,25 @@ def cmd_report(args) -> int:
         raise
 
 
-def _report(args) -> int:
-    params = FishParams.load(args.model_params) if args.model_params else FishParams()
-    vdir, fdir = Path(args.validation), Path(args.figures)
-    fit = _load_params_json(Path(args.params))
-    full = _load_table(vdir)
-    table = full[full.status == STATUS_OK].reset_index(drop=True)
-    if not len(table):
-        raise PipelineError(f"{vdir / 'table5.csv'}: no trial passed; see its status column")
-    curves = read_csv(vdir / "model_curves.csv")
-    warnings = []
+#: figs 5, 6, 8: identification trial, JN1 w22 xi10, JN2 w20 xi70 (or the nearest)
+SERIES_FIGURES = (("fig5", "JN1", 28, 70, "identification", "Fig. 5: identification trial"),
+                  ("fig6", "JN1", 22, 10, "validation", "Fig. 6: validation"),
+                  ("fig8", "JN2", 20, 70, "validation", "Fig. 8: validation"))
+
+
+def _figures(table: pd.DataFrame, curves: pd.DataFrame, vdir: Path, fdir: Path) -> dict:
+    """Figures 5-10 and the table-5 overview from the trials that passed."""
     figs = {}
-    # figs 5, 6, 8: identification trial, JN1 w22 xi10, JN2 w20 xi70 (or the nearest)
-    picks = (("fig5", "JN1", 28, 70, "identification", "Fig. 5: identification trial"),
-             ("fig6", "JN1", 22, 10, "validation", "Fig. 6: validation"),
-             ("fig8", "JN2", 20, 70, "validation", "Fig. 8: validation"))
-    for key, j, w, xi, role, title in picks:
+    for key, j, w, xi, role, title in SERIES_FIGURES:
         row = _pick(table, j, w, xi, role)
         if row is None:
+            (fdir / f"{key}.png").unlink(missing_ok=True)  # of a trial that now fails
             continue
         s = read_csv(vdir / "series" / f"{row.trial_id}.csv")
         fig = figures.time_series(
             s, title=f"{title} — {row.trial_id}, f = {row.f_tail:.2f} Hz "
                      f"(ΔVx {row.dVx:.3f}, ΔVy {row.dVy:.3f} m/s)")
         figs[key] = figures.save(fig, fdir / f"{key}.png")
-    for key, *_ in picks:  # a figure of a trial that now fails must not stay
-        if key not in figs:
-            (fdir / f"{key}.png").unlink(missing_ok=True)
     figs["fig7"] = figures.save(figures.steady_speed_vs_frequency(
         table, curves, joints=["JN1"], title="Fig. 7: JN1 steady speed vs tail-beat frequency"),
         fdir / "fig7.png")
@@ -254,8 +246,11 @@ def _report(args) -> int:
         title="Fig. 9: steady speed vs tail-beat frequency, JN1–JN4"), fdir / "fig9.png")
     figs["fig10"] = figures.save(figures.efficiency_map(curves), fdir / "fig10.png")
     figs["table5"] = figures.save(figures.rmse_overview(table), fdir / "table5_rmse.png")
-    heads = headline_numbers(table, curves, params.body.body_length)
-    # ---- warnings
+    return figs
+
+
+def _warnings(fit: dict, table: pd.DataFrame) -> list[str]:
+    warnings = []
     if not fit.get("converged", False):
         warnings.append(f"the identification did NOT converge: {fit.get('message')}")
     for w in fit.get("identifiability", {}).get("warnings", []):
@@ -265,37 +260,27 @@ def _report(args) -> int:
     diverged = table.diverged.astype(str).str.lower().eq("true").to_numpy()
     if diverged.any():
         warnings.append(f"simulation diverged for {', '.join(table.trial_id[diverged])}")
-    # ---- markdown
+    return warnings
+
+
+def _coefficient_lines(fit: dict, params: FishParams) -> list[str]:
+    """Table 4 (bounds, start, fit, std devs, paper value, notes), the bootstrap intervals,
+    flat directions and correlated pairs."""
     ident = fit.get("identifiability", {})
-    lines = ["# Robotic-fish pipeline report", ""]
-    lines += status_section(full)
-    lines += ["## Data", "",
-              f"- video folder: `{args.videos}`; {len(table)} of {len(full)} trials passed",
-              f"- identification on: {', '.join(fit.get('experiments', []))}; "
-              f"outputs {', '.join(fit.get('outputs', []))}",
-              f"- fit: {'converged' if fit.get('converged') else '**NOT converged**'} "
-              f"({fit.get('message')}), cost {_fmt(fit.get('cost'))}, "
-              f"{fit.get('n_samples')} samples, {fit.get('n_simulations')} simulations, "
-              f"{_fmt(fit.get('seconds'), 3)} s", ""]
-    lines += ["## Identified hydrodynamic coefficients (like table 4)", "",
-              "Std devs are local (Jacobian at the solution), the second column corrected for "
-              "residual autocorrelation; '—' = at a bound or not free; 'identifiable' = the "
-              "data pin it to ±10 % at about 95 % (corrected std ≤ 5 % of the value).", "",
-              "| coefficient | λl | λu | λ0 (start) | λ* (this fit) | std | std (corr.) | "
-              "paper λ* | note |", "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["## Identified hydrodynamic coefficients (like table 4)", "",
+             "Std devs are local (Jacobian at the solution), the second column corrected for "
+             "residual autocorrelation; '—' = at a bound or not free; 'identifiable' = the "
+             "data pin it to ±10 % at about 95 % (corrected std ≤ 5 % of the value).", "",
+             "| coefficient | λl | λu | λ0 (start) | λ* (this fit) | std | std (corr.) | "
+             "paper λ* | note |", "|---|---|---|---|---|---|---|---|---|"]
     paper = params.hydro.values("identified")
     for n in HYDRO_NAMES:
         lo, hi = fit["bounds"].get(n, (params.hydro.coefficients[n].lower,
                                        params.hydro.coefficients[n].upper))
-        note = []
-        if n in ident.get("at_lower_bound", []):
-            note.append("at lower bound")
-        if n in ident.get("at_upper_bound", []):
-            note.append("at upper bound")
-        if n in ident.get("dead", []):
-            note.append("dead")
-        if n in ident.get("identifiable", []):
-            note.append("identifiable")
+        note = [label for key, label in (("at_lower_bound", "at lower bound"),
+                                         ("at_upper_bound", "at upper bound"),
+                                         ("dead", "dead"), ("identifiable", "identifiable"))
+                if n in ident.get(key, [])]
         if n not in fit.get("free", []):
             note.append("fixed")
         lines.append(
@@ -325,16 +310,11 @@ def _report(args) -> int:
         lines += ["Highly correlated pairs: " + ", ".join(
             f"{p['pair'][0]}–{p['pair'][1]} ({p['corr']:+.3f})"
             for p in ident["high_correlation_pairs"]), ""]
-    lines += ["## Table 5: model vs experiment (eq. 18)", "",
-              f"Paper: ΔVx, ΔVy between {PAPER_TABLE5_RANGE[0]} and {PAPER_TABLE5_RANGE[1]} "
-              "m/s. Measurement noise (Kalman std) of this data: "
-              f"{table.noise_Vx.mean():.4f} m/s (Vx), {table.noise_Vy.mean():.4f} m/s (Vy).", ""]
-    lines += [table5_markdown(full), f"![table 5](figures/{figs['table5'].name})", ""]
-    lines += ["## Figures", ""]
-    for key in ("fig5", "fig6", "fig8", "fig7", "fig9", "fig10"):
-        if key in figs:
-            lines += [f"![{key}](figures/{figs[key].name})", ""]
-    lines += ["## Headline numbers (as the abstract states them)", ""]
+    return lines
+
+
+def _headline_lines(heads: dict) -> list[str]:
+    lines = ["## Headline numbers (as the abstract states them)", ""]
     ms = heads.get("measured_max_speed")
     if ms:
         lines.append(f"- max steady speed, compliant (measured): {ms['m_per_s']:.3f} m/s = "
@@ -355,8 +335,43 @@ def _report(args) -> int:
         lines.append(f"- max efficiency improvement of compliance (model): "
                      f"{ge['percent']:.0f} % at {ge['joint']}, ξ = {ge['xi_deg']:g}°, "
                      f"f = {ge['f_tail']:.1f} Hz; paper 89 % (JN1, ξ = 10°, largest f)")
+    return lines
+
+
+def _report(args) -> int:
+    params = FishParams.load(args.model_params) if args.model_params else FishParams()
+    vdir, fdir = Path(args.validation), Path(args.figures)
+    fit = _load_params_json(Path(args.params))
+    full = _load_table(vdir)
+    table = full[full.status == STATUS_OK].reset_index(drop=True)
+    if not len(table):
+        raise PipelineError(f"{vdir / 'table5.csv'}: no trial passed; see its status column")
+    curves = read_csv(vdir / "model_curves.csv")
+    figs = _figures(table, curves, vdir, fdir)
+    heads = headline_numbers(table, curves, params.body.body_length)
+    lines = ["# Robotic-fish pipeline report", ""]
+    lines += status_section(full)  # first: which trials failed, and why
+    lines += ["## Data", "",
+              f"- video folder: `{args.videos}`; {len(table)} of {len(full)} trials passed",
+              f"- identification on: {', '.join(fit.get('experiments', []))}; "
+              f"outputs {', '.join(fit.get('outputs', []))}",
+              f"- fit: {'converged' if fit.get('converged') else '**NOT converged**'} "
+              f"({fit.get('message')}), cost {_fmt(fit.get('cost'))}, "
+              f"{fit.get('n_samples')} samples, {fit.get('n_simulations')} simulations, "
+              f"{_fmt(fit.get('seconds'), 3)} s", ""]
+    lines += _coefficient_lines(fit, params)
+    lines += ["## Table 5: model vs experiment (eq. 18)", "",
+              f"Paper: ΔVx, ΔVy between {PAPER_TABLE5_RANGE[0]} and {PAPER_TABLE5_RANGE[1]} "
+              "m/s. Measurement noise (Kalman std) of this data: "
+              f"{table.noise_Vx.mean():.4f} m/s (Vx), {table.noise_Vy.mean():.4f} m/s (Vy).", ""]
+    lines += [table5_markdown(full), f"![table 5](figures/{figs['table5'].name})", ""]
+    lines += ["## Figures", ""]
+    for key in ("fig5", "fig6", "fig8", "fig7", "fig9", "fig10"):
+        if key in figs:
+            lines += [f"![{key}](figures/{figs[key].name})", ""]
+    lines += _headline_lines(heads)
     lines += ["", "## Warnings", ""]
-    lines += [f"- {w}" for w in warnings] or ["- none"]
+    lines += [f"- {w}" for w in _warnings(fit, table)] or ["- none"]
     gap = Path(args.gap_section) if args.gap_section else None
     if gap is not None and gap.is_file():
         lines += ["", gap.read_text()]
