@@ -4,6 +4,8 @@
 #                                            VIDEOS= the default folder videos/ is filled
 #                                            with the virtual tank's set when empty (a
 #                                            folder given as VIDEOS= is never written)
+#   make all DASK_SCHEDULER=tcp://host:port  the same, tracking and estimation sent to a Dask
+#                                            cluster's workers (or DASK_SCHEDULER_ADDRESS set)
 #   make check [VIDEOS=dir] [RESULTS=dir]    the preflight alone: every problem, one line each
 #   make test                                the test suite
 #   make bench / bench-gap                   benchmarks -> $(RESULTS)/bench/*.json
@@ -171,11 +173,18 @@ results: $(RESULTS)/report.md $(RESULTS)/model_vs_paper.md
 # what succeeded; 5) the status of every trial: exit non-zero if any failed.
 DEFAULT_VIDEOS := $(if $(filter file,$(origin VIDEOS)),yes,$(filter videos videos/ ./videos,$(VIDEOS)))
 SUB_MAKE = $(MAKE) --no-print-directory $(JOBS_FLAG) PREFLIGHT_DONE=1
+# the trial layer on a Dask cluster's workers instead (pipeline.cluster: each worker runs
+# this Makefile for one trial, over a folder every node sees) when DASK_SCHEDULER_ADDRESS
+# is set or DASK_SCHEDULER=tcp://host:port|scheduler-file is given
+DASK_SCHEDULER ?= $(DASK_SCHEDULER_ADDRESS)
+TRIAL_LAYER = $(if $(DASK_SCHEDULER),$(PY) -m pipeline.cluster --no-preflight \
+  --scheduler '$(DASK_SCHEDULER)' --videos '$(VIDEOS)' --results '$(RESULTS)' --venv '$(VENV)' \
+  $(if $(VISION_ARGS),--make-var 'VISION_ARGS=$(VISION_ARGS)'),$(SUB_MAKE) -k trials)
 all: $(STAMP)
 	$(if $(DEFAULT_VIDEOS),$(PY) -m pipeline.synth --out $(VIDEOS) --if-empty --seed $(SEED) \
 	  --workers $(WORKERS))
 	@$(PREFLIGHT); pre=$$?; if [ $$pre -ge 2 ]; then exit $$pre; fi; \
-	 $(SUB_MAKE) -k trials; rc=$$?; \
+	 $(TRIAL_LAYER); rc=$$?; \
 	 $(SUB_MAKE) results || exit $$?; \
 	 $(PY) -m pipeline status --videos '$(VIDEOS)' --results '$(RESULTS)'; st=$$?; \
 	 if [ $$rc -ne 0 ] || [ $$pre -ne 0 ] || [ $$st -ne 0 ]; then \
