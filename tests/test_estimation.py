@@ -26,9 +26,9 @@ from pipeline.estimation import (
     validate_tracks,
 )
 from pipeline.estimation import position_filter as pf
-from pipeline.estimation import position_model as pm
 from pipeline.estimation import position_noise as pn
 from pipeline.estimation.ml_noise import ML_OPTIONS
+from pipeline.estimation.options import DEFAULTS, EstimationOptions, PriorOptions
 from pipeline.io import PipelineError, read_csv
 
 NOISE = 1e-3
@@ -140,7 +140,8 @@ def test_commanded_frequency_disagreement_is_flagged(trial):
 
 def test_harmonic_model_beats_plain_ca(trial, result):
     """The reason for the phasor states: plain CA misses the 0.005 m/s goal here."""
-    ca = estimate_trial(trial.tracks, n_harm=0, compare_ca=False)
+    plain = EstimationOptions.from_dict({"harmonics": {"n_harm": 0, "compare_ca": False}})
+    ca = estimate_trial(trial.tracks, options=plain)
     rmse_ca = _rmse(ca.states[["vx", "vy"]], trial.truth[["vx", "vy"]])
     rmse = _rmse(result.states[["vx", "vy"]], trial.truth[["vx", "vy"]])
     assert rmse_ca.max() > 0.005
@@ -236,7 +237,7 @@ def test_lateral_displacement_sign():
 def test_harmonic_selection_reports_tests(result):
     tests = result.position.extra["harmonic_tests"]
     # fitted with f, 2f, 3f (AUTO_MAX_HARMONICS), 3f tested first, dropped top down
-    assert tests[0]["harmonic"] == pn.AUTO_MAX_HARMONICS == 3
+    assert tests[0]["harmonic"] == DEFAULTS.harmonics.auto_max == 3
     assert result.position.noise.n_harm == 3 - sum(not t["added"] for t in tests)
     assert all(t["threshold"] == pn.HARMONIC_F_THRESHOLD for t in tests)
     assert result.summary["position"]["model"].startswith("ca+harmonic(f,2f")
@@ -366,7 +367,10 @@ def test_cli_failures_continue_and_leave_nothing(tmp_path, trial, capsys):
     assert any("reversed.csv" in ln and "strictly increasing" in ln for ln in lines)
     assert any("empty.csv" in ln and "empty" in ln for ln in lines)
     assert any("badside.json" in ln and "omega" in ln for ln in lines)
-    assert sorted(p.name for p in out.iterdir()) == ["good.csv", "good.json"]
+    # states for the good trial only; a failure record (pipeline.status) for each other
+    assert sorted(p.name for p in out.iterdir() if p.suffix != ".error") == [
+        "good.csv", "good.json"]
+    assert {p.stem for p in out.glob("*.error")} == {"missing", "reversed", "empty", "badside"}
     summary = json.loads((out / "good.json").read_text())
     assert "no_sidecar" in summary["flags"]
 
@@ -376,7 +380,7 @@ def test_cli_missing_file_only_writes_nothing(tmp_path, capsys):
     code = main(["--tracks", str(tmp_path / "tracks"), "--out", str(out), "T1"])
     assert code == 1
     assert "T1.csv" in capsys.readouterr().err
-    assert not out.exists()
+    assert [p.name for p in out.iterdir()] == ["T1.error"]  # the failure record only
 
 
 def test_cli_empty_tracks_folder(tmp_path, capsys):
@@ -407,7 +411,7 @@ def _from_rest(seconds: float = 8.0, fps: float = 30.0, hidden_s: float = 1.5, s
     return t, z, ok, v
 
 
-def test_track_starting_hidden_uses_rest_prior(monkeypatch):
+def test_track_starting_hidden_uses_rest_prior():
     """A track that begins with a gap (robot under glare at the start): the velocity in
     the unobserved lead-in is anchored by the trial's start from rest, instead of the
     first measured acceleration extrapolated backwards."""
@@ -420,38 +424,37 @@ def test_track_starting_hidden_uses_rest_prior(monkeypatch):
     assert abs(est.vel[0, 0]) < 0.04
     assert err < 0.07
     # the same data with the diffuse start: the lead-in is extrapolated
-    monkeypatch.setattr(pm, "REST_MIN_GAP", 10**9)
-    diffuse = pf.estimate_positions(t, z, ok, None)
+    never = PriorOptions(rest_min_gap=10**9)
+    diffuse = pf.estimate_positions(t, z, ok, None, prior=never)
     err_d = np.sqrt(np.mean((diffuse.vel[lead, 0] - v[lead]) ** 2))
     assert err_d > 2 * err
     # where the data start at frame 0 the prior stays diffuse: same result either way
     ok_all = np.ones_like(ok)
     z_all = np.c_[1.0 + np.cumsum(v) / 30.0, np.full(len(t), 2.0)]
-    a = pf.estimate_positions(t, z_all, ok_all, None)
-    monkeypatch.setattr(pm, "REST_MIN_GAP", 3)
+    a = pf.estimate_positions(t, z_all, ok_all, None, prior=never)
     b = pf.estimate_positions(t, z_all, ok_all, None)
     np.testing.assert_allclose(a.vel, b.vel)
 
 
 def test_frames_next_to_a_reflection_stretch_are_not_trusted(trial):
     """Glare creeps over the robot: frames 200-229 are ``reflection``; the ``ok`` frames
-    within ``REFLECTION_GUARD_S`` of them are predict-only steps too (counted as lost),
+    within ``reflection_guard_s`` of them are predict-only steps too (counted as lost),
     frames farther away are still measurements, and ``reflection_guard_s=0`` uses
-    them all (the gain, vx RMSE 0.011 -> 0.0095 m/s on the virtual tank's 48 trials, is
-    a benchmark figure: gradual glare onsets are not reproduced by this toy trial)."""
-    from pipeline.estimation.core import REFLECTION_GUARD_S
+    them all (the gain is a benchmark figure, docs/decisions/estimation-reflection-guard.md:
+    gradual glare onsets are not reproduced by this toy trial)."""
+    guard = DEFAULTS.measurements.reflection_guard_s
 
     tracks = trial.tracks.copy()
     q = tracks["quality"].to_numpy().copy()
     q[200:230] = "reflection"
     tracks["quality"] = q
     t = tracks["t"].to_numpy()
-    near = (np.abs(t - t[200]) <= REFLECTION_GUARD_S + 1e-9) | (
-        np.abs(t - t[229]) <= REFLECTION_GUARD_S + 1e-9)
+    near = (np.abs(t - t[200]) <= guard + 1e-9) | (np.abs(t - t[229]) <= guard + 1e-9)
     near &= q == "ok"
     assert near.sum() >= 6
     guarded = estimate_trial(tracks, trial_id="g")
-    plain = estimate_trial(tracks, trial_id="p", reflection_guard_s=0.0)
+    unguarded = EstimationOptions.from_dict({"measurements": {"reflection_guard_s": 0.0}})
+    plain = estimate_trial(tracks, trial_id="p", options=unguarded)
     lost_g = guarded.states["lost"].to_numpy()
     lost_p = plain.states["lost"].to_numpy()
     assert lost_g[near].all()
@@ -461,3 +464,44 @@ def test_frames_next_to_a_reflection_stretch_are_not_trusted(trial):
     far[150:280] = False
     np.testing.assert_array_equal(lost_g[far], lost_p[far])
     assert guarded.summary["n_lost"] == int(lost_g.sum())
+
+
+# ----------------------------------------------------------------------------- options
+def test_noise_spec_fixes_and_bounds_the_fits(trial):
+    """A fixed noise value is used as given, a bound is kept, a bad spec names its key."""
+    opts = EstimationOptions.from_dict({"noise": {
+        "position": {"r_along": {"bounds": [1e-10, 2.5e-3], "fixed": 4e-6},
+                     "q_jerk": {"bounds": [1e-3, 1e-1]}},
+        "tail": {"q_f": {"bounds": [1e-10, 1.0], "fixed": 1e-4}}}})
+    res = estimate_trial(trial.tracks, commanded_frequency=2.0, options=opts)
+    noise = res.position.noise
+    assert noise.measurement_std_along == pytest.approx(2e-3)
+    assert 1e-3 <= noise.q_jerk <= 1e-1
+    assert "r_along" not in noise.at_bound
+    assert res.tail.noise.q_f == pytest.approx(1e-4)
+    free = estimate_trial(trial.tracks, commanded_frequency=2.0)
+    assert free.position.noise.measurement_std_along != pytest.approx(2e-3, rel=1e-3)
+    with pytest.raises(PipelineError, match="noise.position.q_jerk"):
+        EstimationOptions.from_dict({"noise": {"position": {"q_jerk": {"bounds": [1, 0.5]}}}})
+
+
+def test_cli_options_file_flags_on_top_and_provenance(tmp_path, trial, capsys):
+    tracks = tmp_path / "tracks"
+    tracks.mkdir()
+    trial.tracks.to_csv(tracks / "A.csv", index=False)
+    opts = tmp_path / "est.json"
+    opts.write_text(json.dumps({"harmonics": {"n_harm": 0}, "tail_beat": {"tol_hz": 0.2}}))
+    base = ["--tracks", str(tracks), "--videos", str(tmp_path / "none"), "--options", str(opts)]
+    assert main([*base, "--out", str(tmp_path / "a")]) == 0
+    summary = json.loads((tmp_path / "a" / "A.json").read_text())
+    assert summary["position"]["model"] == "ca"
+    assert summary["tail_beat"]["tolerance_hz"] == 0.2
+    assert summary["provenance"]["parameters"]["options"]["harmonics"]["n_harm"] == 0
+    assert main([*base, "--out", str(tmp_path / "b"), "--harmonics", "2"]) == 0
+    summary = json.loads((tmp_path / "b" / "A.json").read_text())
+    assert summary["position"]["model"] == "ca+harmonic(f,2f)"
+    capsys.readouterr()
+    assert main(["--print-options"]) == 0
+    printed = tmp_path / "defaults.yaml"
+    printed.write_text(capsys.readouterr().out)
+    assert EstimationOptions.load(printed) == EstimationOptions()

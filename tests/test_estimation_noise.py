@@ -12,6 +12,7 @@ from pipeline.estimation import position_filter as pf
 from pipeline.estimation import position_model as pm
 from pipeline.estimation import position_noise as pn
 from pipeline.estimation import std_calibration as sc
+from pipeline.estimation.options import DEFAULTS
 
 ALONG, LATERAL = 1.2e-3, 0.3e-3
 
@@ -201,7 +202,7 @@ def test_phase_locked_tracker_error_off_the_gait_axes_is_not_velocity(monkeypatc
 
 
 def test_starts_at_rest_from_a_still_head():
-    """A still head over the first REST_TEST_S means a start from rest; a swimming
+    """A still head over the first ``rest_test_s`` means a start from rest; a swimming
     head (or too few measurements) does not; a hidden start does."""
     rng = np.random.default_rng(8)
     t = np.arange(60) / 30.0
@@ -211,7 +212,7 @@ def test_starts_at_rest_from_a_still_head():
     moving = still + np.c_[0.1 * t, 0.0 * t]  # 0.1 m/s from the first frame
     assert not pm.starts_at_rest(t, moving, ok)
     hidden = ok.copy()
-    hidden[: pm.REST_MIN_GAP] = False
+    hidden[: DEFAULTS.priors.rest_min_gap] = False
     assert pm.starts_at_rest(t, moving, hidden)
     sparse = np.zeros(60, bool)
     sparse[[0, 5, 30]] = True

@@ -24,7 +24,7 @@ import pandas as pd
 from tqdm import tqdm
 
 from pipeline.estimation.core import estimate_trial
-from pipeline.estimation.tail_beat import TOL_HZ
+from pipeline.estimation.options import DEFAULTS, EstimationOptions
 from pipeline.io import (
     PipelineError,
     atomic_write_bytes,
@@ -34,6 +34,7 @@ from pipeline.io import (
     read_csv,
 )
 from pipeline.model.params import FishParams
+from pipeline.options import add_options_arguments, options_from_args
 from pipeline.status import clear_failure, record_failure
 
 FIX_TRACKS = "run the tracking stage first (python -m pipeline.vision) or check the trial id"
@@ -120,12 +121,10 @@ def process_trial(
     videos_dir: Path | None,
     out_dir: Path,
     *,
-    n_harm: int | None = None,
-    tail_method: str = "ekf",
-    tol_hz: float = TOL_HZ,
+    options: EstimationOptions = DEFAULTS,
     figures_dir: Path | None = None,
 ) -> dict[str, Any]:
-    """Estimate one trial and write its outputs; returns the summary.
+    """Estimate one trial with ``options`` and write its outputs; returns the summary.
 
     Raises
     ------
@@ -144,9 +143,7 @@ def process_trial(
         commanded_frequency=None if commanded is None else commanded["frequency_hz"],
         trial_id=trial_id,
         source=str(tracks_path),
-        n_harm=n_harm,
-        tail_method=tail_method,  # type: ignore[arg-type]
-        tol_hz=tol_hz,
+        options=options,
     )
     summary = result.summary
     summary["commanded"] = commanded
@@ -156,9 +153,7 @@ def process_trial(
         [p for p in (tracks_path, sidecar) if p is not None],
         stage="estimation",
         trial_id=trial_id,
-        n_harm=n_harm,
-        tail_method=tail_method,
-        tol_hz=tol_hz,
+        options=options.to_dict(),
     )
     summary["provenance"] = prov
     csv_path = out_dir / f"{trial_id}.csv"
@@ -216,18 +211,37 @@ def build_parser() -> argparse.ArgumentParser:
                              "(default: %(default)s)")
     parser.add_argument("--out", type=Path, default=Path("results/states"),
                         help="output folder (default: %(default)s)")
-    parser.add_argument("--harmonics", default="auto", choices=("auto", "0", "1", "2", "3", "4"),
+    parser.add_argument("--harmonics", default=None, choices=("auto", "0", "1", "2", "3", "4"),
                         help="tail-beat harmonics (f, 2f, ...) in the head-position model: "
                              "auto = 2 or 3, chosen per trial by the innovations' harmonic "
-                             "content; 0 = plain constant acceleration (default: %(default)s)")
-    parser.add_argument("--tail-filter", choices=("ekf", "ukf"), default="ekf",
-                        help="tail-beat filter (default: %(default)s; ukf is ~4x slower)")
-    parser.add_argument("--tol-hz", type=float, default=TOL_HZ,
+                             "content; 0 = plain constant acceleration (default: auto)")
+    parser.add_argument("--tail-filter", choices=("ekf", "ukf"), default=None,
+                        help="tail-beat filter (default: ekf; ukf is ~4x slower)")
+    parser.add_argument("--tol-hz", type=float, default=None,
                         help="f_tail disagreement tolerance vs Welch peak / commanded, Hz "
-                             "(default: %(default)s)")
+                             f"(default: {DEFAULTS.tail_beat.tol_hz})")
     parser.add_argument("--figures", type=Path, default=None,
                         help="also save <figures>/states_<trial_id>.png")
+    add_options_arguments(parser)
     return parser
+
+
+def resolve_options(args: argparse.Namespace) -> EstimationOptions | None:
+    """The options file (``--options``) with the command line's flags on top.
+
+    Returns None after ``--print-options`` has printed the defaults.
+    """
+    opts = options_from_args(EstimationOptions, args)
+    if opts is None:
+        return None
+    data = opts.to_dict()
+    if args.harmonics is not None:
+        data["harmonics"]["n_harm"] = None if args.harmonics == "auto" else int(args.harmonics)
+    if args.tail_filter is not None:
+        data["tail_beat"]["method"] = args.tail_filter
+    if args.tol_hz is not None:
+        data["tail_beat"]["tol_hz"] = args.tol_hz
+    return EstimationOptions.from_dict(data, source="command line")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -235,6 +249,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     err = sys.stderr
     try:
+        options = resolve_options(args)
+        if options is None:  # --print-options
+            return 0
         ids = _trial_ids(args.tracks, args.trial_ids)
     except PipelineError as exc:
         print(f"error: {exc}", file=err)
@@ -243,11 +260,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     bar = tqdm(ids, desc="estimation", unit="trial", file=err, disable=not err.isatty())
     for tid in bar:
         try:
-            process_trial(
-                tid, args.tracks, args.videos, args.out,
-                n_harm=None if args.harmonics == "auto" else int(args.harmonics),
-                tail_method=args.tail_filter, tol_hz=args.tol_hz, figures_dir=args.figures,
-            )
+            process_trial(tid, args.tracks, args.videos, args.out, options=options,
+                          figures_dir=args.figures)
             clear_failure(args.out, tid)
             continue
         except PipelineError as exc:

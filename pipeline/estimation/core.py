@@ -27,29 +27,22 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pandas as pd
 
 from pipeline.contract import QUALITY_FLAGS, TRACK_COLUMNS
 from pipeline.estimation._threads import limit_blas_threads
+from pipeline.estimation.options import DEFAULTS, EstimationOptions
 from pipeline.estimation.position_filter import PositionEstimate, estimate_positions
 from pipeline.estimation.position_model import starts_at_rest
-from pipeline.estimation.tail_beat import TOL_HZ, TailBeatEstimate, estimate_tail_beat
+from pipeline.estimation.tail_beat import TailBeatEstimate, estimate_tail_beat
 from pipeline.estimation.tail_signal import lateral_displacement
 from pipeline.io import PipelineError
 
 if TYPE_CHECKING:  # pragma: no cover
     from matplotlib.figure import Figure
-
-#: Frames this close (s) to a ``reflection`` frame are predict-only too (see
-#: :func:`_near_reflection`); measured on the virtual tank's 48 trials: 0.17 s (5
-#: frames at 30 fps) lowers the vx RMSE from 0.011 to 0.0095 m/s (vy unchanged).
-REFLECTION_GUARD_S = 0.17
-#: Minimum usable position frames: absolute count and fraction of all frames.
-MIN_OK_FRAMES = 10
-MIN_OK_FRACTION = 0.2
 
 #: Output columns after the contract's :data:`~pipeline.contract.STATE_COLUMNS`.
 EXTRA_COLUMNS = (
@@ -146,8 +139,8 @@ def validate_tracks(
     tracks: pd.DataFrame,
     *,
     source: str = "tracks",
-    min_ok_frames: int = MIN_OK_FRAMES,
-    min_ok_fraction: float = MIN_OK_FRACTION,
+    min_ok_frames: int = DEFAULTS.measurements.min_ok_frames,
+    min_ok_fraction: float = DEFAULTS.measurements.min_ok_fraction,
 ) -> pd.DataFrame:
     """Check a tracks table against the contract and return a cleaned copy.
 
@@ -269,12 +262,8 @@ def estimate_trial(
     commanded_frequency: float | None = None,
     trial_id: str | None = None,
     source: str | None = None,
-    n_harm: int | None = None,
-    tail_method: Literal["ekf", "ukf"] = "ekf",
-    tol_hz: float = TOL_HZ,
-    compare_ca: bool = True,
+    options: EstimationOptions | None = None,
     blas_threads: int | None = 1,
-    reflection_guard_s: float = REFLECTION_GUARD_S,
 ) -> EstimationResult:
     """Estimate the states of one trial from its tracks.
 
@@ -289,22 +278,15 @@ def estimate_trial(
         recorded in the summary.
     source : str, optional
         name of the input used in error messages (default: the trial id).
-    n_harm : int, optional
-        phasors at f, 2f, ... in the position model (0 = plain constant acceleration);
-        ``None`` (default): selected per trial, 2 or 3
-        (:func:`pipeline.estimation.position_noise.select_harmonics`).
-    tail_method : {"ekf", "ukf"}
-        tail-beat filter (see :func:`pipeline.estimation.tail_beat.run_tail_filter`).
-    tol_hz : float
-        f_tail disagreement tolerance, Hz.
-    compare_ca : bool
-        also fit the plain CA model and report the likelihood comparison.
+    options : EstimationOptions, optional
+        the stage's options (default :data:`~pipeline.estimation.options.DEFAULTS`):
+        noise bounds or fixed values (:class:`~pipeline.estimation.options.NoiseSpec`),
+        priors, harmonics (``n_harm`` None: 2 or 3 per trial,
+        :func:`pipeline.estimation.position_noise.select_harmonics`), tail-beat filter
+        and tolerance, which frames are measurements.
     blas_threads : int or None
         OpenBLAS threads while estimating (``None``: leave the process setting);
         one is fastest for these small matrices (see :mod:`._threads`).
-    reflection_guard_s : float
-        ``ok`` frames this close (s) to a ``reflection`` frame are not used as
-        measurements either (the edges of a glare stretch; 0 = use them).
 
     Returns
     -------
@@ -316,11 +298,9 @@ def estimate_trial(
         invalid tracks (see :func:`validate_tracks`).
     """
     with limit_blas_threads(blas_threads):
-        return _estimate_trial(
-            tracks, commanded_frequency=commanded_frequency, trial_id=trial_id,
-            source=source, n_harm=n_harm, tail_method=tail_method, tol_hz=tol_hz,
-            compare_ca=compare_ca, reflection_guard_s=reflection_guard_s,
-        )
+        return _estimate_trial(tracks, commanded_frequency=commanded_frequency,
+                               trial_id=trial_id, source=source,
+                               options=options or DEFAULTS)
 
 
 def _near_reflection(quality: np.ndarray, t: np.ndarray, guard_s: float,
@@ -350,27 +330,60 @@ def _near_reflection(quality: np.ndarray, t: np.ndarray, guard_s: float,
     return out
 
 
+def _flags(pos: PositionEstimate, tail: TailBeatEstimate, tail_summary: dict[str, Any],
+           lost_fraction: float, nan_in_ok: int) -> list[str]:  # fmt: skip
+    """The summary's warning flags: filter consistency, fits, lost frames, tail beat."""
+    nis = pos.nis_stats
+    flags: list[str] = []
+    if not nis["consistent"]:
+        flags.append("nis_inconsistent")
+    p_white = nis.get("whiteness", {}).get("p_value")
+    if p_white is not None and p_white < 0.01:
+        flags.append("innovations_not_white")
+    if not pos.noise.converged:
+        flags.append("position_fit_not_converged")
+    if {"r_along", "r_lateral"} & set(pos.noise.at_bound):
+        flags.append("measurement_noise_at_bound")
+    if lost_fraction > 0.1:
+        flags.append("many_lost_frames")
+    if pos.rejected.sum() > 0.01 * len(pos.rejected):
+        flags.append("many_outliers")
+    if nan_in_ok:
+        flags.append("nan_coordinates_in_ok_rows")
+    if not tail.available:
+        flags.append("tail_beat_unavailable")
+    else:
+        if not tail_summary["agrees_with_welch"]:
+            flags.append("f_tail_vs_welch")
+        if tail_summary["agrees_with_commanded"] is False:
+            flags.append("f_tail_vs_commanded")
+        if not tail.nis_stats["consistent"]:
+            flags.append("tail_nis_inconsistent")
+        if tail.noise is not None and not tail.noise.converged:
+            flags.append("tail_fit_not_converged")
+    return flags
+
+
 def _estimate_trial(
     tracks: pd.DataFrame,
     *,
     commanded_frequency: float | None,
     trial_id: str | None,
     source: str | None,
-    n_harm: int | None,
-    tail_method: Literal["ekf", "ukf"],
-    tol_hz: float,
-    compare_ca: bool,
-    reflection_guard_s: float,
+    options: EstimationOptions,
 ) -> EstimationResult:
     started = time.perf_counter()
     src = source or trial_id or "tracks"
-    df = validate_tracks(tracks, source=src)
+    meas, harm, tb = options.measurements, options.harmonics, options.tail_beat
+    df = validate_tracks(tracks, source=src, min_ok_frames=meas.min_ok_frames,
+                         min_ok_fraction=meas.min_ok_fraction)
     n = len(df)
     t = df["t"].to_numpy()
     z = df[["x0", "y0"]].to_numpy()
     good = (df["quality"] == "ok").to_numpy()
     recovered = (df["pose_fit"].to_numpy() == 1) if "pose_fit" in df.columns else None
-    guarded = _near_reflection(df["quality"].to_numpy(), t, reflection_guard_s, recovered)
+    guarded = _near_reflection(df["quality"].to_numpy(), t, meas.reflection_guard_s,
+                               recovered)
     good = good & ~guarded
     ok_pos = good & np.isfinite(z).all(axis=1)
     lateral = lateral_displacement(df["x0"], df["y0"], df["theta0"], df["xt"], df["yt"])
@@ -379,17 +392,20 @@ def _estimate_trial(
     if commanded_frequency is not None and not np.isfinite(commanded_frequency):
         commanded_frequency = None
     # a still head at the start: the CPG starts from rest (envelope ramp, rest prior)
-    at_rest = starts_at_rest(t, z, ok_pos)
+    at_rest = starts_at_rest(t, z, ok_pos, options.priors)
     tail = estimate_tail_beat(
-        t, lateral, ok_lat, commanded_frequency=commanded_frequency, method=tail_method,
-        tol_hz=tol_hz, from_rest=at_rest,
+        t, lateral, ok_lat, commanded_frequency=commanded_frequency, method=tb.method,
+        tol_hz=tb.tol_hz, use_envelope=tb.use_envelope, from_rest=at_rest,
+        noise=options.noise.tail, rest_min_gap=options.priors.rest_min_gap,
     )
     pos = estimate_positions(
         t, z, ok_pos, tail.f if tail.available else None,
         phase=tail.phase if tail.available else None,
-        gain=tail.gain if tail.available else None, n_harm=n_harm, compare_ca=compare_ca,
-        heading=df["theta0"].to_numpy(),
+        gain=tail.gain if tail.available else None, n_harm=harm.n_harm, n_max=harm.auto_max,
+        compare_ca=harm.compare_ca, heading=df["theta0"].to_numpy(),
+        noise=options.noise.position, prior=options.priors,
     )
+    tol_hz = tb.tol_hz
 
     states = pd.DataFrame(
         {
@@ -422,35 +438,9 @@ def _estimate_trial(
     gap_len, gap_start = _longest_run(lost)
     dt_med = float(np.median(np.diff(t))) if n > 1 else float("nan")
     nis = pos.nis_stats
-    flags: list[str] = []
-    if not nis["consistent"]:
-        flags.append("nis_inconsistent")
-    p_white = nis.get("whiteness", {}).get("p_value")
-    if p_white is not None and p_white < 0.01:
-        flags.append("innovations_not_white")
-    if not pos.noise.converged:
-        flags.append("position_fit_not_converged")
-    if {"r_along", "r_lateral"} & set(pos.noise.at_bound):
-        flags.append("measurement_noise_at_bound")
-    if n_lost / n > 0.1:
-        flags.append("many_lost_frames")
-    if pos.rejected.sum() > 0.01 * n:
-        flags.append("many_outliers")
     nan_in_ok = int((good & ~np.isfinite(z).all(axis=1)).sum())
-    if nan_in_ok:
-        flags.append("nan_coordinates_in_ok_rows")
     tail_summary = tail.summary(tol_hz)
-    if not tail.available:
-        flags.append("tail_beat_unavailable")
-    else:
-        if not tail_summary["agrees_with_welch"]:
-            flags.append("f_tail_vs_welch")
-        if tail_summary["agrees_with_commanded"] is False:
-            flags.append("f_tail_vs_commanded")
-        if not tail.nis_stats["consistent"]:
-            flags.append("tail_nis_inconsistent")
-        if tail.noise is not None and not tail.noise.converged:
-            flags.append("tail_fit_not_converged")
+    flags = _flags(pos, tail, tail_summary, n_lost / n, nan_in_ok)
 
     speed = np.hypot(pos.vel[:, 0], pos.vel[:, 1])
     summary: dict[str, Any] = {

@@ -53,15 +53,18 @@ class MLFit:
 
     Attributes
     ----------
-    result : scipy.optimize.OptimizeResult
-        the last L-BFGS-B run (``x``: log-parameters at the optimum).
+    theta : ndarray
+        log-parameters at the optimum, the fixed ones included.
+    converged : bool
+        the optimiser's success flag (True when every parameter is fixed).
     rejected : ndarray of bool, shape (N,)
         measurements the gate rejects at the optimum (treated as missing).
     n_evals : int
         likelihood evaluations over all runs.
     """
 
-    result: optimize.OptimizeResult
+    theta: np.ndarray
+    converged: bool
     rejected: np.ndarray
     n_evals: int
 
@@ -72,6 +75,7 @@ def maximise_likelihood(
     theta0: np.ndarray,
     ok: np.ndarray,
     lbounds: list[tuple[float, float]],
+    free: np.ndarray | None = None,
 ) -> MLFit:
     """Maximise a gate-free likelihood, the outliers found with the dynamic gate.
 
@@ -83,17 +87,28 @@ def maximise_likelihood(
     outliers : callable
         ``outliers(theta)``: the measurements the dynamic gate rejects at ``theta``.
     theta0 : ndarray
-        start log-parameters (inside ``lbounds``).
+        start log-parameters (inside ``lbounds``); the fixed ones at their values.
     ok : ndarray of bool, shape (N,)
         frames with a measurement.
     lbounds : list of (float, float)
-        log-space bounds (:func:`log_bounds`).
+        log-space bounds (:func:`log_bounds`), one per parameter.
+    free : ndarray of bool, optional
+        the parameters searched (default all); the others keep their ``theta0``.
 
     Returns
     -------
     MLFit
     """
     n_evals = 0
+    free = np.ones(len(theta0), bool) if free is None else np.asarray(free, bool)
+    partial = not free.all()
+
+    def full(theta_free: np.ndarray) -> np.ndarray:
+        if not partial:
+            return theta_free
+        theta = np.array(theta0, dtype=float)
+        theta[free] = theta_free
+        return theta
 
     def minimise(theta_start: np.ndarray, use: np.ndarray) -> optimize.OptimizeResult:
         fun = objective(use)
@@ -101,17 +116,21 @@ def maximise_likelihood(
         def counted(theta: np.ndarray) -> float:
             nonlocal n_evals
             n_evals += 1
-            return fun(theta)
+            return fun(full(theta))
 
-        return optimize.minimize(counted, theta_start, method="L-BFGS-B", bounds=lbounds,
+        return optimize.minimize(counted, theta_start, method="L-BFGS-B",
+                                 bounds=[b for b, f in zip(lbounds, free, strict=True) if f],
                                  options=dict(ML_OPTIONS))
 
-    rejected = outliers(theta0)
-    res = minimise(theta0, ok & ~rejected)
+    theta = np.asarray(theta0, dtype=float)
+    rejected = outliers(theta)
+    if not free.any():
+        return MLFit(theta, True, rejected, 0)
+    res = minimise(theta[free] if partial else theta0, ok & ~rejected)
     for _ in range(MAX_OUTLIER_REFITS):
-        again = outliers(res.x)
+        again = outliers(full(res.x))
         if np.array_equal(again, rejected):
             break
         rejected = again
         res = minimise(res.x, ok & ~rejected)
-    return MLFit(res, rejected, n_evals)
+    return MLFit(full(res.x), bool(res.success), rejected, n_evals)

@@ -19,6 +19,7 @@ import numpy as np
 from filterpy.kalman import KalmanFilter
 
 from pipeline.estimation.consistency import nis_consistency, whiteness
+from pipeline.estimation.options import DEFAULTS, PositionNoiseSpec, PriorOptions
 from pipeline.estimation.position_model import (
     N_BURN,
     Drive,
@@ -33,11 +34,7 @@ from pipeline.estimation.position_model import (
     slow_path_deviation,
     to_frame,
 )
-from pipeline.estimation.position_noise import (
-    AUTO_MAX_HARMONICS,
-    fit_position_noise,
-    select_harmonics,
-)
+from pipeline.estimation.position_noise import fit_position_noise, select_harmonics
 from pipeline.estimation.std_calibration import (
     LOCKED_MAX_HARMONIC,
     absorbed_error_variance,
@@ -105,6 +102,7 @@ def run_position_filter(
     drive: Drive | None = None,
     *,
     symmetric: bool = False,
+    prior: PriorOptions = DEFAULTS.priors,
 ) -> PositionEstimate:
     """Run filterpy's KalmanFilter forward and its RTS smoother backward.
 
@@ -124,6 +122,8 @@ def run_position_filter(
         read out only the phasors a symmetric gait moves the head with
         (:func:`gait_axes`; not in ``drive.startup``): the others are the tracker's
         error, locked to the tail phase.
+    prior : PriorOptions
+        the filter's prior (:func:`~pipeline.estimation.position_model.initial_state`).
 
     Returns
     -------
@@ -166,7 +166,7 @@ def run_position_filter(
     kf.H[0, :d] = h
     kf.H[1, d:] = h
     kf.R = np.diag(noise.r)
-    x0, P0 = initial_state(z, ok, n_harm, dt, drive.from_rest)
+    x0, P0 = initial_state(z, ok, n_harm, dt, drive.from_rest, prior)
     kf.x = np.concatenate([x0[:, 0], x0[:, 1]])
     kf.P = np.zeros((D, D))
     kf.P[:d, :d] = kf.P[d:, d:] = P0
@@ -283,9 +283,11 @@ def estimate_positions(
     phase: np.ndarray | None = None,
     gain: np.ndarray | None = None,
     n_harm: int | None = None,
-    n_max: int = AUTO_MAX_HARMONICS,
+    n_max: int = DEFAULTS.harmonics.auto_max,
     compare_ca: bool = True,
     heading: np.ndarray | None = None,
+    noise: PositionNoiseSpec = DEFAULTS.noise.position,
+    prior: PriorOptions = DEFAULTS.priors,
 ) -> PositionEstimate:
     """Fit the noise by maximum likelihood, then filter and smooth.
 
@@ -313,6 +315,10 @@ def estimate_positions(
     heading : ndarray, shape (N,), optional
         tracked heading per frame, rad: the measurement noise is fitted along and
         across the trial's mean heading (:func:`heading_axis`); ``None``: world axes.
+    noise : PositionNoiseSpec
+        bounds or fixed value of each noise parameter.
+    prior : PriorOptions
+        the filter's prior.
 
     Returns
     -------
@@ -325,31 +331,32 @@ def estimate_positions(
     if f_tail is not None and np.isfinite(f_tail).all() and n_harm != 0:
         drive = Drive.from_tail(t, f_tail, phase, gain)
     tests: list[dict[str, Any]] = []
+    spec = {"noise": noise, "prior": prior}
     if drive is None:
-        noise = fit_position_noise(z, ok, dt, None, frame_angle=angle)
+        fitted = fit_position_noise(z, ok, dt, None, frame_angle=angle, **spec)
     elif n_harm is None:
-        noise, tests = select_harmonics(z, ok, dt, drive, n_min=min(2, n_max), n_max=n_max,
-                                        frame_angle=angle, t=t)
+        fitted, tests = select_harmonics(z, ok, dt, drive, n_min=min(2, n_max), n_max=n_max,
+                                         frame_angle=angle, t=t, spec=noise, prior=prior)
     else:
-        noise = fit_position_noise(z, ok, dt, drive, n_harm=n_harm, frame_angle=angle)
+        fitted = fit_position_noise(z, ok, dt, drive, n_harm=n_harm, frame_angle=angle, **spec)
     # the symmetric-gait read-out needs the filter frame on the body axis and a path
     # that keeps to it
     path_dev = float("inf")
     if drive is not None:
         path_dev = slow_path_deviation(heading, ok, t, float(np.median(f_tail)), angle)
     symmetric = bool(path_dev <= np.deg2rad(SYMMETRY_MAX_PATH_DEG))
-    est = run_position_filter(z, ok, dt, noise, drive, symmetric=symmetric)
+    est = run_position_filter(z, ok, dt, fitted, drive, symmetric=symmetric, prior=prior)
     est.extra["harmonic_tests"] = tests
     est.extra["slow_path_deviation_deg"] = (float(np.degrees(path_dev))
                                             if np.isfinite(path_dev) else None)
-    if compare_ca and noise.n_harm:
-        ca = fit_position_noise(z, ok, dt, None, frame_angle=angle)
-        k_full = 3 + noise.n_harm
+    if compare_ca and fitted.n_harm:
+        ca = fit_position_noise(z, ok, dt, None, frame_angle=angle, **spec)
+        k_full = 3 + fitted.n_harm
         est.extra["ca_only"] = {
             "nll": ca.nll,
             "measurement_std_m": ca.measurement_std,
             "q_jerk_m2_s5": ca.q_jerk,
             # AIC = 2 k + 2 NLL; positive = the harmonic model is better
-            "delta_aic_vs_harmonic": (2 * 3 + 2 * ca.nll) - (2 * k_full + 2 * noise.nll),
+            "delta_aic_vs_harmonic": (2 * 3 + 2 * ca.nll) - (2 * k_full + 2 * fitted.nll),
         }
     return est

@@ -42,6 +42,7 @@ import numpy as np
 from scipy import stats
 
 from pipeline.estimation import _kernels
+from pipeline.estimation.options import DEFAULTS, PriorOptions
 
 #: Updates left out of the likelihood and of the NIS statistics (diffuse start).
 N_BURN = 10
@@ -49,33 +50,10 @@ N_BURN = 10
 #: Outlier gate: a measurement whose 2-dof NIS has chi-square tail probability below
 #: 1e-6 (NIS > 27.6) is not used (see :mod:`pipeline.estimation._kernels`).
 GATE_PROBABILITY = 1e-6
-
 GATE_NIS = float(stats.chi2.isf(GATE_PROBABILITY, 2))
 
 #: After this many consecutive rejections the next measurement is accepted.
 MAX_REJECT = 3
-
-#: Prior standard deviations of the state, per axis: p (m), v (m/s), a (m/s^2),
-#: phasor at f (m), phasor at 2f (m).  Weak compared with a second of data.
-PRIOR_STD = {"p": 0.02, "v": 1.0, "a": 3.0, "h1": 0.02, "h2": 0.005}
-
-#: Prior of a trial that starts from rest (see :func:`initial_state`): v (m/s) and
-#: a (m/s^2) at rest, and the speed (m/s) bounding how far the robot got unseen.  At
-#: rest in still water the head does not move (v: a 2 mm/s drift at most); the thrust
-#: builds within the first frame (a).  Measured on the virtual tank's 48 trials, v std
-#: 0.02 -> 0.002 m/s: vx RMSE 0.0061 -> 0.0058 m/s (a std 0.3 or 0.05: the same).
-REST_STD = {"v": 0.002, "a": 0.3, "reach_m_s": 0.3}
-
-#: Leading frames without a measurement from which the rest prior applies.
-REST_MIN_GAP = 3
-
-#: A head seen from the first frames starts at rest when its least-squares speed over
-#: the first REST_TEST_S of measurements is below REST_MAX_SPEED (m/s): the robot swims
-#: at 0.1-0.3 m/s, a still head's fitted speed is the tracking noise (~0.01 m/s at
-#: 1 mm and 30 fps).  Virtual tank, 47 trials seen from frame 0: 0.002-0.037 m/s.
-REST_TEST_S = 0.2
-
-REST_MAX_SPEED = 0.05
 
 
 @dataclass(frozen=True)
@@ -291,23 +269,24 @@ def axis_transition(
     return F, Q
 
 
-def initial_state(z: np.ndarray, ok: np.ndarray, n_harm: int,
-                  dt: np.ndarray | None = None,
-                  at_rest: bool = False) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+def initial_state(
+    z: np.ndarray,
+    ok: np.ndarray,
+    n_harm: int,
+    dt: np.ndarray | None = None,
+    at_rest: bool = False,
+    prior: PriorOptions = DEFAULTS.priors,
+) -> tuple[np.ndarray, np.ndarray]:
     """Initial state at frame 0: ``p`` at the first measurement, all else zero.
 
     With a measurement at frame 0 and a steady tail beat the prior is diffuse
-    (:data:`PRIOR_STD`): the data decide.  When the track begins with a gap (the robot
-    starts hidden, e.g. under a glare hotspot) nothing observes the first frames, and
-    a diffuse prior lets the smoother extrapolate the first measured acceleration
-    backwards (on the virtual tank: -0.2 m/s at frame 0 for a robot at rest).  A trial
-    starts from rest (the CPG starts from rest, as the tail-beat envelope of
-    :class:`Drive` also assumes), so then ``v`` and ``a`` start at 0 with
-    :data:`REST_STD`, and ``p`` is widened by how far the robot may have swum before
-    it was first seen.  The same rest prior applies when the tail beat is seen to
-    start up (``at_rest``, :attr:`Drive.from_rest`): the first frames' velocity is
-    poorly observed at the edge of the record, where the diffuse prior left
-    -0.04 m/s (7 std) at frame 0 of a robot at rest on the virtual tank.
+    (``prior``): the data decide.  A trial starts from rest (the CPG starts from rest,
+    as the tail-beat envelope of :class:`Drive` also assumes): when the track begins
+    with a gap of ``prior.rest_min_gap`` frames or more (nothing observes the first
+    frames), or the tail beat is seen to start up (``at_rest``,
+    :attr:`Drive.from_rest`), ``v`` and ``a`` start at 0 with the rest stds of
+    ``prior`` and ``p`` is widened by how far the robot may have swum before it was
+    first seen (docs/decisions/estimation-rest-prior.md).
 
     Parameters
     ----------
@@ -319,6 +298,8 @@ def initial_state(z: np.ndarray, ok: np.ndarray, n_harm: int,
         time steps (``dt[0]`` unused), for the reach before the first measurement.
     at_rest : bool
         the trial is known to start from rest (tail-beat start-up).
+    prior : PriorOptions
+        the prior stds and the rest rule.
 
     Returns
     -------
@@ -331,13 +312,13 @@ def initial_state(z: np.ndarray, ok: np.ndarray, n_harm: int,
     x0 = np.zeros((d, 2))
     first = int(np.flatnonzero(ok)[0])
     x0[0] = z[first]
-    std = [PRIOR_STD["p"], PRIOR_STD["v"], PRIOR_STD["a"]]
-    if first >= REST_MIN_GAP or at_rest:
+    std = [prior.p_std, prior.v_std, prior.a_std]
+    if first >= prior.rest_min_gap or at_rest:
         t_first = float(np.sum(dt[1 : first + 1])) if dt is not None else 0.0
-        std = [PRIOR_STD["p"] + REST_STD["reach_m_s"] * t_first, REST_STD["v"],
-               REST_STD["a"]]  # fmt: skip
+        std = [prior.p_std + prior.rest_reach_m_s * t_first, prior.rest_v_std,
+               prior.rest_a_std]  # fmt: skip
     for h in range(n_harm):
-        std += [PRIOR_STD["h1"] if h == 0 else PRIOR_STD["h2"]] * 2
+        std += [prior.phasor_f_std if h == 0 else prior.phasor_std] * 2
     return x0, np.diag(np.square(std))
 
 
@@ -427,12 +408,13 @@ def slow_path_deviation(theta: np.ndarray | None, ok: np.ndarray, t: np.ndarray,
     return float(np.sqrt(np.mean(slow[use] ** 2)))
 
 
-def starts_at_rest(t: np.ndarray, z: np.ndarray, ok: np.ndarray) -> bool:
+def starts_at_rest(t: np.ndarray, z: np.ndarray, ok: np.ndarray,
+                   prior: PriorOptions = DEFAULTS.priors) -> bool:
     """Whether the trial starts with the robot at rest, from its head positions.
 
-    True when the track begins unobserved (:data:`REST_MIN_GAP`: a trial starts from
-    rest, the robot hidden at first) or when the head's least-squares speed over the
-    first :data:`REST_TEST_S` of measurements is below :data:`REST_MAX_SPEED` (needs
+    True when the track begins unobserved (``prior.rest_min_gap`` frames: a trial starts
+    from rest, the robot hidden at first) or when the head's least-squares speed over the
+    first ``prior.rest_test_s`` of measurements is below ``prior.rest_max_speed`` (needs
     four measurements there).  A still head is evidence the tail envelope's first
     frames cannot give: when the CPG's first beats overshoot, the envelope is above
     its median from the start (virtual tank: 1.18 at frame 0 of a robot at rest).
@@ -442,11 +424,11 @@ def starts_at_rest(t: np.ndarray, z: np.ndarray, ok: np.ndarray) -> bool:
     if not ok.any():
         return False
     first = int(np.flatnonzero(ok)[0])
-    if first >= REST_MIN_GAP:
+    if first >= prior.rest_min_gap:
         return True
-    w = ok & (t <= t[first] + REST_TEST_S + 1e-9)
+    w = ok & (t <= t[first] + prior.rest_test_s + 1e-9)
     if w.sum() < 4:
         return False
     tt = t[w] - t[w].mean()
     speed = np.hypot(*(tt @ (z[w] - z[w].mean(axis=0)) / (tt @ tt)))
-    return bool(speed < REST_MAX_SPEED)
+    return bool(speed < prior.rest_max_speed)

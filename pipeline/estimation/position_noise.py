@@ -17,7 +17,7 @@ f and 2f always; 3f when the innovations call for it (:func:`select_harmonics`: 
 with f, 2f, 3f, then a 1 % test of the 3f line in the innovations of the model without
 it, referred to the innovations' own level at side bands of 3f so that coloured
 tracking noise cannot pass for a line).  4f only on request (``n_harm=4``; see
-:data:`AUTO_MAX_HARMONICS`).  Why phasors at all, rather than the plain CA model:
+``estimation.harmonics.auto_max``).  Why phasors at all, rather than the plain CA model:
 docs/decisions/estimation-harmonic-phasors.md.
 """
 
@@ -31,7 +31,14 @@ import numpy as np
 from scipy import stats
 
 from pipeline.estimation import _kernels
-from pipeline.estimation.ml_noise import NOISE_BOUNDS, log_bounds, maximise_likelihood
+from pipeline.estimation.ml_noise import maximise_likelihood
+from pipeline.estimation.options import (
+    DEFAULTS,
+    NoiseParameter,
+    PositionNoiseSpec,
+    PriorOptions,
+    search_space,
+)
 from pipeline.estimation.position_model import (
     GATE_NIS,
     MAX_REJECT,
@@ -56,27 +63,19 @@ HARMONIC_SIDEBANDS = (0.1, 0.2, 0.3, 0.4)
 #: at 1 % (15.9).
 HARMONIC_F_THRESHOLD = float(4 * stats.f.isf(0.01, 4, 8 * len(HARMONIC_SIDEBANDS)))
 
-#: Harmonics the automatic selection starts from (and drops top down, see
-#: :func:`select_harmonics`).  Not 4: on the virtual tank's 48 trials the 4f lines of
-#: the innovations (statistic up to 47) are the tracker's silhouette error, locked to
-#: the tail phase (0.05-0.24 mm along the body at 4f against ~0.02 mm of true head
-#: surge), which a position-only filter cannot tell from motion; a 4f phasor raised
-#: the vx RMSE in 35 of the 48 trials (all: 0.0066 -> 0.0072 m/s).
-AUTO_MAX_HARMONICS = 3
 
 #: Start value of the phasor noise densities, m^2/s.
 Q_HARMONIC_START = 1e-10
 
-#: The position filter's bounds.
-BOUNDS = NOISE_BOUNDS["position"]
 
 
-def _robust_noise_var(z: np.ndarray, ok: np.ndarray) -> np.ndarray:
+def _robust_noise_var(z: np.ndarray, ok: np.ndarray,
+                      bounds: list[tuple[float, float]]) -> np.ndarray:  # fmt: skip
     """Start value for the measurement variance from third differences.
 
     For a smooth signal sampled fast, ``d3 = z_k - 3 z_{k-1} + 3 z_{k-2} - z_{k-3}``
     is dominated by white noise of variance ``20 sigma^2``; the MAD makes it robust.
-    One value per axis of ``z``.
+    One value per axis of ``z``, kept a factor 4 inside that axis' ``bounds``.
     """
     out = np.full(2, 1e-6)
     for a in range(2):
@@ -86,7 +85,8 @@ def _robust_noise_var(z: np.ndarray, ok: np.ndarray) -> np.ndarray:
         if d.size >= 5:
             mad = np.median(np.abs(d - np.median(d))) * 1.4826
             out[a] = mad**2 / 20.0
-    return np.clip(out, BOUNDS["r"][0] * 4, BOUNDS["r"][1] / 4)
+    lo, hi = np.array(bounds, dtype=float).T
+    return np.clip(out, lo * 4, hi / 4)
 
 
 def position_nll(
@@ -102,6 +102,7 @@ def position_nll(
     gate: float = GATE_NIS,
     innovations: np.ndarray | None = None,
     rejected: np.ndarray | None = None,
+    prior: PriorOptions = DEFAULTS.priors,
 ) -> tuple[float, int, int]:
     """Negative log-likelihood of the innovations (``log 2 pi`` terms included).
 
@@ -126,6 +127,8 @@ def position_nll(
         the burn-in (other rows are left as they are: pass NaN).
     rejected : ndarray of bool, shape (N,), optional
         set True at the measurements the gate rejects.
+    prior : PriorOptions
+        the filter's prior (:func:`initial_state`).
 
     Returns
     -------
@@ -134,7 +137,7 @@ def position_nll(
     n_rejected : int
     """
     qh = np.asarray(q_harmonic, dtype=float)
-    x0, P0 = initial_state(z, ok, len(qh), dt, drive.from_rest)
+    x0, P0 = initial_state(z, ok, len(qh), dt, drive.from_rest, prior)
     zz = np.where(ok[:, None], z, 0.0)
     innov = np.empty((0, 2)) if innovations is None else innovations
     rej = np.empty(0, bool) if rejected is None else rejected
@@ -156,12 +159,40 @@ def find_outliers(
     q_harmonic: tuple[float, ...] | np.ndarray,
     *,
     n_burn: int = N_BURN,
+    prior: PriorOptions = DEFAULTS.priors,
 ) -> np.ndarray:
     """Measurements the gate rejects (2-dof NIS > :data:`GATE_NIS`, re-acquiring after
     :data:`MAX_REJECT` in a row), as a boolean mask (``z`` in the filter frame)."""
     rej = np.zeros(len(z), bool)
-    position_nll(z, ok, dt, drive, r, q_jerk, q_harmonic, n_burn=n_burn, rejected=rej)
+    position_nll(z, ok, dt, drive, r, q_jerk, q_harmonic, n_burn=n_burn, rejected=rej,
+                 prior=prior)
     return rej
+
+
+def _start_theta(z: np.ndarray, ok: np.ndarray, n_harm: int, start: PositionNoise | None,
+                 params: list[NoiseParameter]) -> np.ndarray:  # fmt: skip
+    """Start log-parameters of :func:`fit_position_noise` (``z`` in the filter frame).
+
+    The robust noise variance; the slow CA part 1e-2 m^2/s^5 (acceleration changing by
+    ~0.1 m/s^2 per second); phasors :data:`Q_HARMONIC_START` (a steady gait: the sway
+    amplitude drifts by ~10 um/sqrt(s)); plain CA must absorb the sway as jerk, so it
+    starts much higher.  (Start values matter: the likelihood is flat over decades of a
+    phasor's q, and a start far above its optimum can stop the search early.)  A warm
+    ``start`` replaces them, then they are clipped into the bounds; fixed parameters
+    take their values.
+    """
+    q0 = [1e-2] if n_harm else [100.0]
+    q0 += [Q_HARMONIC_START] * n_harm
+    theta0 = np.log([*_robust_noise_var(z, ok, [p.bounds for p in params[:2]]), *q0])
+    if start is not None and n_harm >= start.n_harm and (n_harm > 0) == (start.n_harm > 0):
+        known = [*start.r, start.q_jerk, *start.q_harmonic]
+        theta0[: len(known)] = np.log(known)
+    lbounds, _ = search_space(params)
+    theta0 = np.clip(theta0, [b[0] for b in lbounds], [b[1] for b in lbounds])
+    for i, p in enumerate(params):
+        if p.fixed is not None:
+            theta0[i] = np.log(p.fixed)
+    return theta0
 
 
 def fit_position_noise(
@@ -174,6 +205,8 @@ def fit_position_noise(
     n_burn: int = N_BURN,
     start: PositionNoise | None = None,
     frame_angle: float = 0.0,
+    noise: PositionNoiseSpec = DEFAULTS.noise.position,
+    prior: PriorOptions = DEFAULTS.priors,
 ) -> PositionNoise:
     """Maximum-likelihood measurement and process noise of the position filter.
 
@@ -201,6 +234,10 @@ def fit_position_noise(
     frame_angle : float
         world direction of the filter frame's first axis, rad (:func:`heading_axis`);
         the measurement noise is fitted per axis of that frame.
+    noise : PositionNoiseSpec
+        bounds or fixed value of each parameter.
+    prior : PriorOptions
+        the filter's prior (:func:`initial_state`).
 
     Returns
     -------
@@ -209,23 +246,12 @@ def fit_position_noise(
     if drive is None:
         n_harm = 0
         drive = Drive.none(len(z))
-    # start values: robust noise variance; slow CA part 1e-2 m^2/s^5 (acceleration
-    # changing by ~0.1 m/s^2 per second); phasors 1e-10 m^2/s (a steady gait: the sway
-    # amplitude drifts by ~10 um/sqrt(s)); plain CA must absorb the sway as jerk, so it
-    # starts much higher.  (Start values matter: the likelihood is flat over decades
-    # of a phasor's q, and a start far above its optimum can stop the search early.)
     z = to_frame(z, frame_angle)
-    q0 = [1e-2] if n_harm else [100.0]
-    q0 += [Q_HARMONIC_START] * n_harm
-    theta0 = np.log([*_robust_noise_var(z, ok), *q0])
-    if start is not None and n_harm >= start.n_harm and (n_harm > 0) == (start.n_harm > 0):
-        known = [*start.r, start.q_jerk, *start.q_harmonic]
-        theta0[: len(known)] = np.log(known)
     names = ["r_along", "r_lateral", "q_jerk"] + [f"q_harmonic{j + 1}" for j in range(n_harm)]
-    bounds = [BOUNDS["r"], BOUNDS["r"], BOUNDS["q_jerk"]] + [BOUNDS["q_harmonic"]] * n_harm
-    lbounds = log_bounds(bounds)
-    theta0 = np.clip(theta0, [b[0] for b in lbounds], [b[1] for b in lbounds])
-    x0, P0 = initial_state(z, ok, n_harm, dt, drive.from_rest)
+    params = noise.parameters(n_harm)
+    lbounds, free = search_space(params)
+    theta0 = _start_theta(z, ok, n_harm, start, params)
+    x0, P0 = initial_state(z, ok, n_harm, dt, drive.from_rest, prior)
     no_innov = np.empty((0, 2))
     no_rej = np.empty(0, bool)
 
@@ -246,19 +272,20 @@ def fit_position_noise(
 
     def outliers(theta: np.ndarray) -> np.ndarray:
         p = np.exp(theta)
-        return find_outliers(z, ok, dt, drive, p[:2], p[2], p[3:], n_burn=n_burn)
+        return find_outliers(z, ok, dt, drive, p[:2], p[2], p[3:], n_burn=n_burn,
+                             prior=prior)
 
-    fit = maximise_likelihood(objective, outliers, theta0, ok, lbounds)
-    res, rejected = fit.result, fit.rejected
+    fit = maximise_likelihood(objective, outliers, theta0, ok, lbounds, free)
+    rejected = fit.rejected
     use = ok & ~rejected
-    p = np.exp(res.x)
+    p = np.exp(fit.theta)
     at_bound = tuple(
         name
-        for name, v, (lo, hi) in zip(names, res.x, lbounds, strict=True)
-        if v <= lo + 1e-3 or v >= hi - 1e-3
+        for name, v, (lo, hi), f in zip(names, fit.theta, lbounds, free, strict=True)
+        if f and (v <= lo + 1e-3 or v >= hi - 1e-3)
     )
     val, n_terms, _ = position_nll(z, use, dt, drive, p[:2], p[2], p[3:], n_burn=n_burn,
-                                   gate=np.inf)
+                                   gate=np.inf, prior=prior)
     return PositionNoise(
         measurement_std_along=float(np.sqrt(p[0])),
         measurement_std_lateral=float(np.sqrt(p[1])),
@@ -267,7 +294,7 @@ def fit_position_noise(
         nll=float(val),
         n_terms=n_terms,
         n_evals=fit.n_evals,
-        converged=bool(res.success),
+        converged=fit.converged,
         at_bound=at_bound,
         rejected=rejected,
         frame_angle=float(frame_angle),
@@ -290,6 +317,7 @@ def harmonic_wald(
     harmonic: int,
     *,
     t: np.ndarray | None = None,
+    prior: PriorOptions = DEFAULTS.priors,
 ) -> float:
     """Wald statistic of a harmonic ``j`` missing from the model, from its innovations.
 
@@ -311,7 +339,7 @@ def harmonic_wald(
     innov = np.full((len(z), 2), np.nan)
     use = ok if noise.rejected is None else ok & ~noise.rejected
     position_nll(to_frame(z, noise.frame_angle), use, dt, drive, noise.r, noise.q_jerk,
-                 noise.q_harmonic, gate=np.inf, innovations=innov)
+                 noise.q_harmonic, gate=np.inf, innovations=innov, prior=prior)
     use = np.isfinite(innov).all(axis=1)
     if use.sum() < 10:
         return 0.0
@@ -349,9 +377,11 @@ def select_harmonics(
     drive: Drive,
     *,
     n_min: int = 2,
-    n_max: int = AUTO_MAX_HARMONICS,
+    n_max: int = DEFAULTS.harmonics.auto_max,
     frame_angle: float = 0.0,
     t: np.ndarray | None = None,
+    spec: PositionNoiseSpec = DEFAULTS.noise.position,
+    prior: PriorOptions = DEFAULTS.priors,
 ) -> tuple[PositionNoise, list[dict[str, Any]]]:
     """Fit with ``n_max`` harmonics, then drop ``jf`` (top down) where the data do not
     call for it.
@@ -383,12 +413,14 @@ def select_harmonics(
         ``harmonic, wald, threshold, added`` for each harmonic tested (``added``: kept
         in the model).
     """
-    noise = fit_position_noise(z, ok, dt, drive, n_harm=n_max, frame_angle=frame_angle)
+    noise = fit_position_noise(z, ok, dt, drive, n_harm=n_max, frame_angle=frame_angle,
+                               noise=spec, prior=prior)
     tests: list[dict[str, Any]] = []
     threshold = HARMONIC_WALD_THRESHOLD if t is None else HARMONIC_F_THRESHOLD
     while noise.n_harm > n_min:
         j = noise.n_harm
-        w = harmonic_wald(z, ok, dt, drive, restrict_harmonics(noise, j - 1), j, t=t)
+        w = harmonic_wald(z, ok, dt, drive, restrict_harmonics(noise, j - 1), j, t=t,
+                          prior=prior)
         keep = w > threshold
         tests.append({"harmonic": j, "wald": w, "threshold": threshold,
                       "added": bool(keep)})
@@ -396,5 +428,5 @@ def select_harmonics(
             break
         noise = fit_position_noise(z, ok, dt, drive, n_harm=j - 1,
                                    start=restrict_harmonics(noise, j - 1),
-                                   frame_angle=frame_angle)
+                                   frame_angle=frame_angle, noise=spec, prior=prior)
     return noise, tests

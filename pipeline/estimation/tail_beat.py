@@ -67,7 +67,8 @@ from scipy import stats
 
 from pipeline.estimation import _kernels
 from pipeline.estimation.consistency import nis_consistency
-from pipeline.estimation.ml_noise import NOISE_BOUNDS, log_bounds, maximise_likelihood
+from pipeline.estimation.ml_noise import maximise_likelihood
+from pipeline.estimation.options import DEFAULTS, TailNoiseSpec, search_space
 from pipeline.estimation.tail_signal import WelchPeak, envelope_gain, welch_peak
 
 #: Updates left out of the likelihood and NIS statistics.
@@ -80,20 +81,11 @@ MAX_REJECT = 3
 
 LOG_2PI = float(np.log(2 * np.pi))
 
-
-#: Default disagreement tolerance between f_tail and a reference, Hz.
-TOL_HZ = 0.1
-
 #: Length of the initial window whose spectral peak starts the filter, s.
 INIT_WINDOW_S = 4.0
 
 #: Minimum Welch peak-to-median power ratio for a usable tail beat.
 MIN_PEAK_SNR = 20.0
-
-
-#: Bounds of the maximum-likelihood search (the stage's one table,
-#: :data:`pipeline.estimation.ml_noise.NOISE_BOUNDS`).
-BOUNDS = NOISE_BOUNDS["tail"]
 
 
 @dataclass(frozen=True)
@@ -189,7 +181,7 @@ class TailBeatEstimate:
     reason: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
 
-    def summary(self, tol_hz: float = TOL_HZ) -> dict[str, Any]:
+    def summary(self, tol_hz: float = DEFAULTS.tail_beat.tol_hz) -> dict[str, Any]:
         """Per-trial summary: mean/std of f, Welch peak, commanded, agreement."""
         out: dict[str, Any] = {
             "available": self.available,
@@ -262,6 +254,7 @@ def fit_tail_noise(
     *,
     gain: np.ndarray | None = None,
     n_burn: int = N_BURN,
+    noise: TailNoiseSpec = DEFAULTS.noise.tail,
 ) -> TailNoise:
     """Maximum-likelihood ``R, q_f, q_phi, q_A`` of the tail-beat EKF.
 
@@ -278,6 +271,8 @@ def fit_tail_noise(
         envelope gain ``g_k`` (:func:`envelope_gain`; default 1).
     n_burn : int
         initial updates left out of the likelihood.
+    noise : TailNoiseSpec
+        bounds or fixed value of each parameter.
 
     Returns
     -------
@@ -288,9 +283,12 @@ def fit_tail_noise(
     # start: 5 % of the amplitude as noise, frequency drifting by 0.01 Hz/sqrt(s),
     # phase by 0.03 rad/sqrt(s), amplitude by 1 %/sqrt(s)
     theta0 = np.log([(0.05 * amp) ** 2, 1e-4, 1e-3, (0.01 * amp) ** 2])
-    bounds = [BOUNDS["r"], BOUNDS["q_f"], BOUNDS["q_phi"], BOUNDS["q_a"]]
-    lbounds = log_bounds(bounds)
+    params = noise.parameters()
+    lbounds, free = search_space(params)
     theta0 = np.clip(theta0, [b[0] for b in lbounds], [b[1] for b in lbounds])
+    for i, p in enumerate(params):
+        if p.fixed is not None:
+            theta0[i] = np.log(p.fixed)
     no_rej = np.empty(0, bool)
 
     def evaluate(theta: np.ndarray, use: np.ndarray, gate: float,
@@ -308,10 +306,10 @@ def fit_tail_noise(
     def objective(use: np.ndarray) -> Callable[[np.ndarray], float]:
         return lambda theta: evaluate(theta, use, np.inf, no_rej)[0] / max(len(y), 1)
 
-    fit = maximise_likelihood(objective, outliers, theta0, ok, lbounds)
-    res, rejected = fit.result, fit.rejected
-    val, n_terms, _ = evaluate(res.x, ok & ~rejected, np.inf, no_rej)
-    r, qf, qphi, qa = np.exp(res.x)
+    fit = maximise_likelihood(objective, outliers, theta0, ok, lbounds, free)
+    rejected = fit.rejected
+    val, n_terms, _ = evaluate(fit.theta, ok & ~rejected, np.inf, no_rej)
+    r, qf, qphi, qa = np.exp(fit.theta)
     return TailNoise(
         measurement_std=float(np.sqrt(r)),
         q_f=float(qf),
@@ -319,7 +317,7 @@ def fit_tail_noise(
         q_a=float(qa),
         nll=float(val + n_terms * np.log(2 * np.pi)),
         n_evals=fit.n_evals,
-        converged=bool(res.success),
+        converged=fit.converged,
         rejected=rejected,
     )
 
@@ -499,11 +497,13 @@ def estimate_tail_beat(
     *,
     commanded_frequency: float | None = None,
     method: Literal["ekf", "ukf"] = "ekf",
-    tol_hz: float = TOL_HZ,
+    tol_hz: float = DEFAULTS.tail_beat.tol_hz,
     min_frames: int = 10,
     min_fraction: float = 0.2,
-    use_envelope: bool = True,
+    use_envelope: bool = DEFAULTS.tail_beat.use_envelope,
     from_rest: bool = False,
+    noise: TailNoiseSpec = DEFAULTS.noise.tail,
+    rest_min_gap: int = DEFAULTS.priors.rest_min_gap,
 ) -> TailBeatEstimate:
     """Tail-beat frequency f(t) with its std, smoothed, and its cross-checks.
 
@@ -529,6 +529,11 @@ def estimate_tail_beat(
         docs/decisions/estimation-tail-envelope.md).
     from_rest : bool
         the trial is known to start from rest (:func:`envelope_gain`).
+    noise : TailNoiseSpec
+        bounds or fixed value of each noise parameter (:func:`fit_tail_noise`).
+    rest_min_gap : int
+        leading frames without a measurement that mark a start from rest
+        (:func:`envelope_gain`).
 
     Returns
     -------
@@ -558,11 +563,12 @@ def estimate_tail_beat(
         local = welch_peak(t[head], y[head], ok[head], segment_s=INIT_WINDOW_S)
         if np.isfinite(local.frequency) and local.snr >= MIN_PEAK_SNR:
             f0 = local.frequency
-    gain = envelope_gain(t, y, ok, f0, from_rest=from_rest) if use_envelope else np.ones(n)
+    gain = (envelope_gain(t, y, ok, f0, from_rest=from_rest, rest_min_gap=rest_min_gap)
+            if use_envelope else np.ones(n))
     x0, P0 = _initial_state(t, y, ok, f0, gain)
-    noise = fit_tail_noise(y, ok, dt, x0, P0, gain=gain)
+    fitted = fit_tail_noise(y, ok, dt, x0, P0, gain=gain, noise=noise)
     xs, ps, nis, rejected, nll_fp = run_tail_filter(
-        y, ok, dt, noise, x0, P0, gain=gain, method=method
+        y, ok, dt, fitted, x0, P0, gain=gain, method=method
     )
     f = xs[:, 1].copy()
     f_std = np.sqrt(np.maximum(ps[:, 1, 1], 0.0))
@@ -578,7 +584,7 @@ def estimate_tail_beat(
     est = TailBeatEstimate(
         f=f, f_std=f_std, phase=xs[:, 0].copy(), amplitude=gain * xs[:, 2],
         gain=gain,
-        offset=xs[:, 3].copy(), flag=flag_welch | flag_cmd, ok=ok, welch=welch, noise=noise,
+        offset=xs[:, 3].copy(), flag=flag_welch | flag_cmd, ok=ok, welch=welch, noise=fitted,
         commanded=commanded_frequency, nis_stats=nis_consistency(nis, 1),
     )
     est.extra.update(

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import signal
 
-from pipeline.estimation.position_model import REST_MIN_GAP
+from pipeline.estimation.options import DEFAULTS
 
 #: Search band of the tail-beat frequency, Hz (robot: 1.3-2.5 Hz; simulations to 3.2).
 F_BAND = (0.3, 6.0)
@@ -134,6 +134,7 @@ def envelope_gain(
     floor: float = 0.02,
     deadband: float = 0.08,
     from_rest: bool = False,
+    rest_min_gap: int = DEFAULTS.priors.rest_min_gap,
 ) -> np.ndarray:
     """Relative oscillation envelope ``g(t)`` of ``y`` (1 = the trial's median amplitude).
 
@@ -151,8 +152,7 @@ def envelope_gain(
     amplitude ``A`` follows the rest (docs/decisions/estimation-tail-envelope.md).
     The first frames, which the half-period windows do not resolve, ramp up from
     ``floor`` when the trial starts from rest (a start-up in the first resolved
-    envelope, or no measurement in the first
-    :data:`~pipeline.estimation.position_model.REST_MIN_GAP` frames): up to the first
+    envelope, or no measurement in the first ``rest_min_gap`` frames): up to the first
     resolved value, over at most :data:`START_RAMP_BEATS` periods.
 
     Parameters
@@ -169,6 +169,8 @@ def envelope_gain(
         the trial is known to start from rest (e.g. the head is still,
         :func:`pipeline.estimation.position_model.starts_at_rest`): ramp the first
         frames even when the first resolved envelope is not below 1.
+    rest_min_gap : int
+        leading frames without a measurement that mark a start from rest.
 
     Returns
     -------
@@ -234,7 +236,7 @@ def envelope_gain(
     k0 = int(np.searchsorted(idx, j0))
     if 0 < k0 < len(t):
         first = int(np.flatnonzero(good)[0])
-        if from_rest or g[k0] < 1.0 or first >= REST_MIN_GAP:
+        if from_rest or g[k0] < 1.0 or first >= rest_min_gap:
             ramp_s = min(float(t[k0] - t[0]), START_RAMP_BEATS / f0)
             frac = np.clip((t[:k0] - t[0]) / max(ramp_s, 1e-9), 0.0, 1.0)
             g[:k0] = floor + (g[k0] - floor) * frac
