@@ -36,6 +36,10 @@ IDENT_WORKERS ?= 1
 IDENT_ARGS ?= --bootstrap 20
 # trials the gap candidates are refitted on (stratified subset; 0 = all)
 GAP_MAX_TRIALS ?= 12
+# extra options of the validation and gap stages, e.g. VALIDATE_ARGS="--curve-frequencies
+# 1.6,2.4" GAP_ARGS="--max-nfev 2" (a quick run: the end-to-end test uses them)
+VALIDATE_ARGS ?=
+GAP_ARGS ?=
 # `make all` runs its trial layer on WORKERS jobs unless a -j was given on the command line
 JOBS_FLAG = $(if $(filter -j%,$(MAKEFLAGS)),,-j$(WORKERS))
 EFFECT  ?=
@@ -147,12 +151,12 @@ $(RESULTS)/identification/params.json: $$(IDENT_STATES) $$(IDENT_RECORDS) $(SRC_
 $(RESULTS)/validation/table5.csv: $(RESULTS)/identification/params.json $$(EXISTING_STATES) \
                                   $$(FAILURE_RECORDS) $(SRC_REPORT) | $(STAMP)
 	$(PY) -m pipeline.report validate --states $(RESULTS)/states --videos $(VIDEOS) \
-	  --params $< --out $(RESULTS)/validation
+	  --params $< --out $(RESULTS)/validation $(VALIDATE_ARGS)
 
 $(RESULTS)/gap/diagnosis.json: $(RESULTS)/identification/params.json $$(EXISTING_STATES) \
                                $$(FAILURE_RECORDS) $(SRC_GAP) | $(STAMP)
 	$(PY) -m pipeline.gap --states $(RESULTS)/states --videos $(VIDEOS) --params $< \
-	  --out $(RESULTS)/gap --workers $(WORKERS) --max-trials $(GAP_MAX_TRIALS)
+	  --out $(RESULTS)/gap --workers $(WORKERS) --max-trials $(GAP_MAX_TRIALS) $(GAP_ARGS)
 
 $(RESULTS)/report.md: $(RESULTS)/validation/table5.csv $(RESULTS)/gap/diagnosis.json \
                       $(SRC_REPORT) | $(STAMP)

@@ -306,3 +306,48 @@ def test_status_cli_through_the_entry_point(good_run, tmp_path):
     assert proc.returncode == 1
     assert proc.stdout.startswith(f"failed: {BAD}: estimation: ")
     assert "1 of 3 trial(s) failed" in proc.stderr
+
+
+REPO = Path(__file__).resolve().parents[1]
+#: lighter aggregate settings than the default run (no bootstrap, two model-curve
+#: frequencies, two iterations per gap candidate): the same stages and files, in minutes
+QUICK_MAKE_ARGS = ["IDENT_ARGS=--bootstrap 0", "VALIDATE_ARGS=--curve-frequencies 1.6,2.4",
+                   "GAP_ARGS=--max-nfev 2"]
+
+
+def test_quick_folder_make_all_end_to_end(tmp_path):
+    """`python -m pipeline.synth --quick` then `make all`: the report is written whatever
+    fails, every failed trial is listed in it and in table 5, and the exit status says
+    whether any trial failed (on this folder a blue-floor trial has its fin tip in 9 of
+    91 frames: no tail-beat frequency)."""
+    videos, res = tmp_path / "v", tmp_path / "r"
+    env = {**os.environ, "PYTHONDONTWRITEBYTECODE": "1", "MPLBACKEND": "Agg"}
+    subprocess.run([sys.executable, "-m", "pipeline.synth", "--quick", "--out", str(videos)],
+                   check=True, capture_output=True, cwd=REPO, env=env, timeout=600)
+    proc = subprocess.run(["make", "--no-print-directory", "all", f"VIDEOS={videos}",
+                           f"RESULTS={res}", f"VENV={Path(sys.executable).parents[1]}",
+                           *QUICK_MAKE_ARGS], capture_output=True, text=True, cwd=REPO,
+                          env=env, timeout=1800)
+    status = subprocess.run([sys.executable, "-m", "pipeline", "status", "--videos",
+                             str(videos), "--results", str(res)], capture_output=True,
+                            text=True, cwd=REPO, env=env, timeout=300)
+    failed = [ln.split(": ")[1] for ln in status.stdout.splitlines()]
+    assert status.returncode == (1 if failed else 0), status.stderr
+    # make exits 2 when a recipe (here make all's, exit 1) fails
+    assert (proc.returncode != 0) == bool(failed), proc.stderr[-3000:]
+    table = read_csv(res / "validation" / "table5.csv").set_index("trial_id")
+    assert len(table) == 3 and (res / "gap" / "diagnosis.json").is_file()
+    assert sorted(table.index[table.status != "ok"]) == sorted(failed)
+    assert table.loc[table.status == "ok", NUMBERS].notna().all().all()
+    report = (res / "report.md").read_text()
+    first = report.split("## Trial status", 1)[1].split("\n## ", 1)[0]
+    assert report.index("## Trial status") < report.index("## Data")
+    if failed:
+        assert f"**{len(failed)} of 3 trials failed**" in first
+        assert "make all: some trials failed" in proc.stderr
+        for tid in failed:
+            assert f"- `{tid}`" in first
+            assert not (res / "validation" / "series" / f"{tid}.csv").exists()
+    else:
+        assert "All 3 trials passed" in first
+    assert not list(res.rglob("*.tmp"))
