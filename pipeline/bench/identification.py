@@ -99,7 +99,7 @@ def run(videos: Path, results: Path, *, n_bootstrap: int = 20) -> dict:
                                                  "seconds": t_boot},
         "n_trials_12": len(jn1),
         "converged": est.success_,
-        "errors": errors,
+        "errors": [str(e) for e in errors],  # TrialFailure -> "<id>: failed: <stage>: <why>"
     }
     out["goals"] = GOALS
     out["pass"] = {k: (out[k] is not None and out[k] <= g) for k, g in GOALS.items()}

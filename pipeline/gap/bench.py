@@ -305,7 +305,7 @@ def run_folder(job: dict) -> dict[str, Any]:
             "noise_floor": d["noise_floor"]["pooled"]["combined"],
             "published_rmse": d["baseline"]["rmse"]["combined"],
             "refit": d["refit_coefficients"],
-            "errors": errors,
+            "errors": [str(e) for e in errors],  # TrialFailure -> "<id>: failed: <stage>: <why>"
             "seconds": {"total": time.perf_counter() - t0, "generate": t_gen,
                         "base_identification": t_base, "diagnosis": d["seconds"]},
         }

@@ -29,6 +29,7 @@ from pipeline.io import (
     atomic_write_csv,
     atomic_write_json,
     atomic_write_text,
+    os_error_line,
     provenance,
     read_csv,
 )
@@ -408,6 +409,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return cmd_validate(args) if args.command == "validate" else cmd_report(args)
-    except (PipelineError, ValueError, OSError) as exc:
+    except (PipelineError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # read-only folder, disk full: the file and what to do
+        print(f"error: {os_error_line(exc)}", file=sys.stderr)
+        return 1
