@@ -6,15 +6,15 @@ import argparse
 
 import pytest
 
-from pipeline.bench.vision import _seed_list, main
+from pipeline.bench.vision import main, seed_list
 
 
 def test_seed_lists_parse():
-    assert _seed_list("1") == [1]
-    assert _seed_list("1,2, 5") == [1, 2, 5]
+    assert seed_list("1") == [1]
+    assert seed_list("1,2, 5") == [1, 2, 5]
     for bad in ("", "1,x", "1,1", "-1"):
         with pytest.raises(argparse.ArgumentTypeError, match="seeds"):
-            _seed_list(bad)
+            seed_list(bad)
 
 
 def test_a_bad_seed_list_is_a_one_line_usage_error(capsys):

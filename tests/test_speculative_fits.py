@@ -32,7 +32,8 @@ def test_tracks_are_the_same_with_and_without_fits_while_tracking(quick_videos, 
     recovery's figures are identical, and some fits made while tracking were taken."""
     import pipeline.vision.video as video_mod
 
-    monkeypatch.setattr(video_mod._QueueReader, "ready", lambda self: False)
+    for reader in (video_mod.AvFrameStream, video_mod.FrameStream):
+        monkeypatch.setattr(reader, "ready", lambda self: False)
     reused = 0
     for video in sorted(quick_videos.glob("*.mp4")):
         side = video.with_suffix(".json")

@@ -138,7 +138,7 @@ def memory(results: Path) -> dict:
     """Peak resident memory of the tracking per trial, from the tracks summaries.
 
     Each summary records the trial's own high-water mark (``peak_rss_mb``, see
-    :func:`pipeline.vision.tracker.peak_rss_mb`), also when one process tracks several.
+    :func:`pipeline.vision.stream.peak_rss_mb`), also when one process tracks several.
     """
     per = {}
     for p in sorted((results / "tracks").glob("*.json")):
@@ -264,7 +264,7 @@ def estimation_speed(results: Path) -> dict:
             "estimation_cpu_seconds_per_trial": med(cpu)}
 
 
-def _seed_list(text: str) -> list[int]:
+def seed_list(text: str) -> list[int]:
     """``"1,2,3"`` -> [1, 2, 3]: distinct non-negative folder seeds, at least one."""
     try:
         seeds = [int(v) for v in text.split(",") if v.strip()]
@@ -285,7 +285,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--no-hard", action="store_true")
     ap.add_argument("--no-unseen", action="store_true",
                     help="skip the unseen tank (48 trials in another scene, ~5 min)")
-    ap.add_argument("--unseen-seeds", type=_seed_list, default=[1], metavar="S[,S...]",
+    ap.add_argument("--unseen-seeds", type=seed_list, default=[1], metavar="S[,S...]",
                     help="folder seeds of the unseen tanks (default 1; ~5 min each): the "
                          "first is reported as unseen_tank, all under unseen_tanks")
     args = ap.parse_args(argv)

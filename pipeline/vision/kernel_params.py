@@ -3,7 +3,8 @@
 The kernels of :mod:`pipeline.vision._kernels` take and return plain float64 arrays
 (numba compiles one specialisation for them, and a frame's call costs nothing to set up).
 Each array has one named class here that packs it (``pack``) or unpacks it
-(``unpack``), so no other code indexes them by position.
+(``unpack``), so no other code indexes them by position.  The per-frame ones are slotted
+dataclasses (cheaper to make than frozen ones: they are made once per frame).
 """
 
 from __future__ import annotations
@@ -65,7 +66,7 @@ class ForegroundParams:
                    den_min=float(p[9]), veto_dark=bool(p[10] > 0.5))  # fmt: skip
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class PoseGeometry:
     """The ``geo`` array of :func:`~pipeline.vision._kernels.pose_core`.
 
@@ -103,7 +104,7 @@ def pack_prior(prior_u: tuple[float, float] | None,
     return prior
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class PoseResult:
     """The ``res`` array :func:`~pipeline.vision._kernels.pose_core` fills.
 
@@ -154,5 +155,5 @@ class PoseResult:
     @classmethod
     def unpack(cls, res: np.ndarray) -> PoseResult:
         """Read the kernel's filled array."""
-        f = [float(v) for v in res[:POSE_RESULT_SIZE]]
+        f = res[:POSE_RESULT_SIZE].tolist()  # Python floats, as float() of each
         return cls(*f[:8], int(f[8]), int(f[9]), int(f[10]), int(f[11]), *f[12:])

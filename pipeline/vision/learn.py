@@ -78,7 +78,7 @@ class Learned:
     sample_idx: np.ndarray | None = None
     n_sample_fish: int = 0
     sample_ids: set[int] = field(default_factory=set)
-    _strict: Appearance | None = None
+    _strict: Appearance | None = field(default=None, init=False, repr=False)
 
     def strict_app(self, opts: VisionOptions) -> Appearance:
         """The appearance with a stricter silhouette level (cuts off a joined shadow)."""

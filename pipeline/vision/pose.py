@@ -88,9 +88,9 @@ class Appearance:
     area_m2: float
     snr: float = float("nan")
 
-    @property
+    @functools.cached_property
     def settings(self) -> ForegroundParams:
-        """The kernel parameters by name."""
+        """The kernel parameters by name (``params`` is not changed after construction)."""
         return ForegroundParams.unpack(self.params)
 
 
@@ -307,7 +307,7 @@ def measure_frame(
                            app, geo, sat_level), "ok"
 
 
-@dataclass
+@dataclass(slots=True)
 class _RoiImages:
     """The ROI (frame px ``x0:x1``, ``y0:y1``), its pixels, background and maps."""
 
@@ -322,7 +322,7 @@ class _RoiImages:
     glare: np.ndarray
 
 
-@dataclass
+@dataclass(slots=True)
 class _Blob:
     """The fish's blob in the ROI: label, blobs seen, area (px), centroid (frame px),
     box (ROI px), whether it touches the frame, outline (None: not kept)."""
@@ -418,7 +418,7 @@ def _find_blob(fg: np.ndarray, min_area: float, prior_px: tuple[float, float] | 
     return k, n_big, lab, stats, cents
 
 
-@dataclass
+@dataclass(slots=True)
 class _BlobWindow:
     """The part of the ROI the soft mask and pose look at, rows ``y0:y1``, columns
     ``x0:x1`` of the ROI, and its masks: hole-free blob, the blob grown by weak pixels

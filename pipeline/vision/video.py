@@ -68,13 +68,8 @@ def _container_fps(cap: cv2.VideoCapture) -> float | None:
 
 
 def pure_decode_fps(path: str | os.PathLike, *, max_frames: int | None = None) -> dict:
-    """Frames per second of a bare ``cv2.VideoCapture.read`` loop (the throughput yardstick).
-
-    Returns
-    -------
-    dict
-        ``frames``, ``seconds``, ``fps``.
-    """
+    """Frames per second of a bare ``cv2.VideoCapture.read`` loop (the throughput
+    yardstick): ``{"frames", "seconds", "fps"}``."""
     cap = open_capture(path)
     n = 0
     t0 = time.perf_counter()
@@ -90,9 +85,7 @@ def pure_decode_fps(path: str | os.PathLike, *, max_frames: int | None = None) -
     return {"frames": n, "seconds": dt, "fps": n / dt if dt > 0 else float("nan")}
 
 
-# ======================================================================================
-# streaming decoder
-# ======================================================================================
+# ---- streaming decoder ---------------------------------------------------------------
 
 
 def _idle_cores(cores: int) -> float:
@@ -321,8 +314,9 @@ class YuvFrame:
     """A decoded 4:2:0 (I420) frame, converted to BGR only where it is looked at.
 
     ``cv2.VideoCapture.read`` converts every whole frame to BGR (at 1280x1024 40 % of
-    its time), while the tracker looks at a crop of ~3 % of the frame.  ``frame[y0:y1, x0:x1]`` converts just that
-    crop, :meth:`full` the whole frame (background samples, the global search).
+    its time), while the tracker looks at a crop of ~3 % of the frame.
+    ``frame[y0:y1, x0:x1]`` converts just that crop, :meth:`full` the whole frame
+    (background samples, the global search).
 
     The crop is widened to even rows and columns (a chroma sample covers 2 x 2 pixels),
     converted with ``cv2.cvtColor(COLOR_YUV2BGR_I420)`` and trimmed, so a crop equals
@@ -496,8 +490,9 @@ class AvFrameStream(_QueueReader):
     ``header_frames``, ``problems``, ``n_decoded``, ``n_slots``, ``truncated``,
     ``decode_seconds``), but a frame is a :class:`YuvFrame` (for 4:2:0 video) that
     converts to BGR only the crops the tracker looks at, and the decode itself runs on
-    one thread, faster than ``VideoCapture.read`` on two (docs/decisions/
-    vision-pyav-decoder.md).  Other pixel formats (full-range JPEG, grey, 4:2:2, odd sizes) are converted whole by FFmpeg.
+    one thread, faster than ``VideoCapture.read`` on two
+    (docs/decisions/vision-pyav-decoder.md).  Other pixel formats (full-range JPEG, grey,
+    4:2:2, odd sizes) are converted whole by FFmpeg.
 
     A packet that fails to decode is skipped and reported (the frames it held become
     lost slots via the presentation times); decoding stops at a demuxer error (a
@@ -594,7 +589,8 @@ class ProcFrameStream(_Reader):
     ring, valid until :meth:`release` (as with the threaded readers' recycled buffers).
     A decoder *thread* needs the GIL after every frame and waits for the tracker's
     Python code; a process does not (but copies every frame: slower overall,
-    docs/decisions/vision-decoder-process.md).  See :mod:`pipeline.vision._decode_worker` for the protocol.
+    docs/decisions/vision-decoder-process.md).  See :mod:`pipeline.vision._decode_worker`
+    for the protocol.
 
     Parameters
     ----------
