@@ -88,3 +88,26 @@ def test_report_without_inputs_fails_cleanly(tmp_path):
     rc = report_main(["validate", "--states", str(tmp_path), "--videos", str(tmp_path),
                       "--params", str(tmp_path / "params.json"), "--out", str(tmp_path / "v")])
     assert rc == 2 and not (tmp_path / "v" / "table5.csv").exists()
+
+
+def test_failed_rows_in_table5_and_the_status_section():
+    from pipeline.report.cli import status_section
+    from pipeline.report.validation import table5_markdown
+    from pipeline.status import TrialFailure
+
+    ok = {"trial_id": "JN1_w28_xi70", "mode": "v2,6", "role": "identification", "dVx": 0.02,
+          "dVy": 0.01, "dV": 0.015, "dVx_norm": 0.1, "dVy_norm": 0.2, "dV_norm": 0.3,
+          "status": "ok"}
+    f = TrialFailure("JN4_w24_xi70", "tracking", "a.mp4: not a video; export it again",
+                     role="validation", joint="JN4", omega=24.0, xi_deg=70.0)
+    assert f.status == "failed: tracking: a.mp4: not a video; export it again"
+    table = pd.DataFrame([ok, {"trial_id": f.trial_id, "mode": paper_name("JN4", 24, 70),
+                               "role": f.role, "status": f.status}])
+    md = table5_markdown(table)
+    assert "| JN4 v2,4 | JN4_w24_xi70 | failed (tracking) | — |" in md
+    assert "| v2,6 (ident.) | JN1_w28_xi70 | 0.020 | 0.010 | 0.015 |" in md
+    lines = status_section(table)
+    assert lines[0] == "## Trial status" and "**1 of 2 trials failed**" in lines[2]
+    assert lines[4] == ("- `JN4_w24_xi70` (validation) failed at **tracking**: a.mp4: not a "
+                        "video; export it again")
+    assert "All 1 trials passed" in status_section(table.iloc[:1])[2]
