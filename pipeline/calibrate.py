@@ -23,11 +23,15 @@ corners at the waterline, in raw pixels, in the contract's order (world (0,0), (
    is counter-clockwise seen from above (in the image, whose v axis points down, that is
    clockwise); the first corner is the one at the image's bottom-left;
 7. writes the sidecar (with the trial settings given on the command line) and an
-   overlay PNG to check the proposal by eye, and prints a confidence.  When another
-   edge sequence fits almost as well, or the corners do not map to an L:W rectangle, or
-   (without a camera model) the edges' bend near the corners is uncertain, it writes
-   nothing and asks, in one line, for the corners by hand (``--force`` writes the best
-   guess anyway).
+   overlay PNG ``<stem>.corners.png`` to check the proposal by eye, and prints a
+   confidence.  When another edge sequence fits almost as well, or the corners do not
+   map to an L:W rectangle, or (without a camera model) the edges' bend near the corners
+   is uncertain, or no tank is found at all, it writes no sidecar and asks, in one line,
+   for the corners by hand (``--force`` writes the best guess anyway); the picture of
+   what it found and why it refuses goes to ``<stem>.corners.rejected.png``.
+
+``--roi X Y W H`` restricts the search to one rectangle of the frame (one arena of a
+multi-arena setup); the corners are still written in the frame's pixels.
 """
 
 from __future__ import annotations
@@ -454,6 +458,10 @@ def _side(img: np.ndarray, lens: _Lens, p0: np.ndarray, p1: np.ndarray, centre: 
     off = np.where(np.abs(den) > 1e-12, 0.5 * (ga - gc) / np.where(np.abs(den) > 1e-12, den, 1),
                    0.0)
     cand = st.r[pk] + np.clip(off, -0.5, 0.5) * dr
+    if len(cand) == 0:
+        # a uniform band (a field, a frame edge, one arena's floor of several): no wall
+        raise PipelineError("no edge across the wall band of one side (is a tank in view, "
+                            "whole?); give calibration.tank_corners_px by hand")
     d0 = float((p0 - pp) @ n)
     return _Side(strip=st, d0=d0, r=st.r, snr=snr, cand=np.sort(cand), smp=smp, valid=valid)
 
@@ -817,6 +825,58 @@ def _corner(pa: np.ndarray, pb: np.ndarray, straight: bool) -> np.ndarray:
 MIN_MARGIN = 1.0
 
 
+def _separators(gray_u: np.ndarray, quad_u: np.ndarray, *, margin: float = 0.08,
+                min_width: float = 0.015, min_contrast: float = 12.0) -> list[str]:
+    """Walls crossing the found tank from side to side: signs of several arenas in view.
+
+    The quadrilateral's interior is rectified to a rectangle; along each axis the median
+    across it (a stripe that crosses the whole tank survives the median) minus its
+    running median gives bands that differ from the floor.  A band wider than
+    ``min_width`` of the tank that differs by more than ``min_contrast`` grey levels (and
+    6 noise sigmas) and still does so next to both walls is a wall between arenas; floor
+    grid lines (narrow) and pool lane stripes (they stop short of the walls) are not.
+    Returns where, e.g. ``["50 % of its length"]``.
+    """
+    from scipy.ndimage import median_filter
+
+    q = np.asarray(quad_u, np.float32)
+    lx = float(np.linalg.norm(q[1] - q[0]) + np.linalg.norm(q[2] - q[3])) / 2
+    ly = float(np.linalg.norm(q[3] - q[0]) + np.linalg.norm(q[2] - q[1])) / 2
+    k = min(1.0, 800 / max(lx, ly, 1.0))
+    nx, ny = max(32, int(lx * k)), max(32, int(ly * k))
+    dst = np.array([[0, 0], [nx - 1, 0], [nx - 1, ny - 1], [0, ny - 1]], np.float32)
+    R = cv2.warpPerspective(gray_u.astype(np.float32), cv2.getPerspectiveTransform(q, dst),
+                            (nx, ny), flags=cv2.INTER_AREA)  # fmt: skip
+    found = []
+    for img, name in ((R, "length"), (R.T, "width")):
+        m, n = img.shape  # rows across, columns along this axis
+        a, b = int(margin * m), int((1 - margin) * m)
+        prof = np.median(img[a:b], axis=0)
+        base = median_filter(prof, size=max(5, int(0.3 * n)) | 1, mode="nearest")
+        dev = prof - base
+        lo, hi = int(0.1 * n), int(0.9 * n)
+        noise = 1.4826 * float(np.median(np.abs(dev[lo:hi] - np.median(dev[lo:hi]))))
+        strong = np.abs(dev) > max(6 * noise, min_contrast)
+        i = lo
+        while i < hi:
+            if not strong[i]:
+                i += 1
+                continue
+            j = i
+            while j < hi and strong[j]:
+                j += 1
+            if j - i >= min_width * n:
+                # per row along the band: its mean difference from the floor (a wall's
+                # bright rim and dark wet wall must not cancel)
+                along = np.abs(img[a:b, i:j] - base[i:j]).mean(axis=1)
+                hit = along > 0.5 * float(np.abs(dev[i:j]).mean())
+                end = max(3, int(0.05 * m))
+                if hit[:end].mean() > 0.8 and hit[-end:].mean() > 0.8 and hit.mean() > 0.9:
+                    found.append(f"{100 * (i + j) / 2 / n:.0f} % of its {name}")
+            i = j
+    return found
+
+
 def propose_corners(
     image: np.ndarray,
     *,
@@ -932,6 +992,17 @@ def detect_corners(
     if margin < MIN_MARGIN:
         weakest = _SIDE_NAMES[int(np.argmin(model["side_margin"]))]
         why.append(f"another edge sequence fits almost as well, e.g. on the {weakest} side")
+    walls = _separators(gray_u, corners_w)
+    if walls:
+        why.append(f"the frame seems to hold several arenas (a wall crosses the tank at "
+                   f"{', '.join(walls[:3])}): give one arena's corners by hand or search one "
+                   "with --roi")
+    edge = np.minimum(np.minimum(corners[:, 0], w - 1 - corners[:, 0]),
+                      np.minimum(corners[:, 1], h - 1 - corners[:, 1]))  # fmt: skip
+    if np.min(edge) < 0.01 * s:
+        # the rim lies outward of the waterline: a corner on the frame's border has no rim
+        # in view, and what ends there is more likely the frame than a tank
+        why.append("a corner lies on the frame's border (is the whole tank in view?)")
     bent = [i for i in range(4) if spreads[i] > 2.0]
     if not straight:
         # in raw pixels the corners rest on the traced edges' bend; when tracing moved a
@@ -961,16 +1032,68 @@ def detect_corners(
     return ordered, area / (w * h), info
 
 
-def overlay(image: np.ndarray, corners: np.ndarray) -> np.ndarray:
-    out = image.copy()
-    pts = np.round(corners).astype(np.int32)
-    cv2.polylines(out, [pts.reshape(-1, 1, 2)], True, (0, 0, 255), 2, cv2.LINE_AA)
-    for i, (u, v) in enumerate(pts):
-        label = ["(0,0)", "(L,0)", "(L,W)", "(0,W)"][i]
-        cv2.circle(out, (int(u), int(v)), 6, (0, 255, 255), -1)
-        cv2.putText(out, label, (int(u) + 8, int(v) - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.8,
-                    (0, 255, 255), 2, cv2.LINE_AA)
+def overlay(image: np.ndarray, corners: np.ndarray | None, *, status: str = "",
+            refused: bool = False, sides: dict | None = None,
+            roi: Sequence[int] | None = None) -> np.ndarray:  # fmt: skip
+    """The frame with what calibration found, to check it by eye.
+
+    The corners' quadrilateral (red when accepted, orange when refused) with the corners
+    labelled in contract order, the waterline found on each side (cyan), the ``--roi``
+    searched (white), drawn at a size that reads at any resolution; above the frame a
+    banner with ``status`` (the confidence, or why it refuses).
+    """
+    out = image.copy() if image.ndim == 3 else cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+    h, w = out.shape[:2]
+    k = max(1.0, min(h, w) / 540)  # drawing scale: 1 at 540 px
+    lw = max(1, int(round(2 * k)))
+    colour = (0, 140, 255) if refused else (0, 0, 255)
+    if roi is not None:
+        x, y, rw, rh = (int(v) for v in roi)
+        cv2.rectangle(out, (x, y), (x + rw - 1, y + rh - 1), (255, 255, 255), lw, cv2.LINE_AA)
+    for info in (sides or {}).values():
+        pts = np.asarray(info.get("points", []), float)
+        if len(pts) > 1 and np.isfinite(pts).all():
+            cv2.polylines(out, [np.round(pts).astype(np.int32).reshape(-1, 1, 2)], False,
+                          (255, 255, 0), max(1, lw // 2), cv2.LINE_AA)  # fmt: skip
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    if corners is not None:
+        pts = np.round(corners).astype(np.int32)
+        cv2.polylines(out, [pts.reshape(-1, 1, 2)], True, colour, lw, cv2.LINE_AA)
+        centre = corners.mean(axis=0)
+        for i, (u, v) in enumerate(corners):
+            label = ["(0,0)", "(L,0)", "(L,W)", "(0,W)"][i]
+            cv2.circle(out, (int(round(u)), int(round(v))), int(4 * k), (0, 255, 255), -1)
+            (tw, th), _ = cv2.getTextSize(label, font, 0.7 * k, lw)
+            d = centre - (u, v)
+            d = d / (np.hypot(*d) + 1e-9)  # labels inside the quadrilateral
+            lu = int(np.clip(u + d[0] * 14 * k - (tw if d[0] < 0 else 0), 2, w - tw - 2))
+            lv = int(np.clip(v + d[1] * 14 * k + (th if d[1] > 0 else 0), th + 2, h - 2))
+            cv2.putText(out, label, (lu, lv), font, 0.7 * k, (0, 0, 0), lw + 2, cv2.LINE_AA)
+            cv2.putText(out, label, (lu, lv), font, 0.7 * k, (0, 255, 255), lw, cv2.LINE_AA)
+    if status:
+        band = _banner(w, ("REFUSED: " if refused else "") + status,
+                       colour if refused else (80, 220, 80), k)  # fmt: skip
+        out = np.vstack([band, out])
     return out
+
+
+def _banner(w: int, text: str, colour: tuple, k: float) -> np.ndarray:
+    """Word-wrapped text on a dark band ``w`` px wide (set above the frame)."""
+    font, scale, lw = cv2.FONT_HERSHEY_SIMPLEX, 0.55 * k, max(1, int(round(1.2 * k)))
+    lines, cur = [], ""
+    for word in text.split():
+        trial = f"{cur} {word}".strip()
+        if cur and cv2.getTextSize(trial, font, scale, lw)[0][0] > w - 16:
+            lines.append(cur)
+            cur = word
+        else:
+            cur = trial
+    lines.append(cur)
+    step = int(cv2.getTextSize("Ag", font, scale, lw)[0][1] * 1.8)
+    band = np.full((step * len(lines) + step // 2, w, 3), 25, np.uint8)
+    for i, ln in enumerate(lines):
+        cv2.putText(band, ln, (8, step * (i + 1)), font, scale, colour, lw, cv2.LINE_AA)
+    return band
 
 
 def _load_camera(path: Path) -> dict:
@@ -1015,22 +1138,26 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="write the best proposal even when it is ambiguous")
     ap.add_argument("--overwrite", action="store_true",
                     help="replace an existing sidecar (refused by default)")
+    ap.add_argument("--roi", type=int, nargs=4, default=None, metavar=("X", "Y", "W", "H"),
+                    help="search only this rectangle of the frame (px): one arena of several")
     args = ap.parse_args(argv)
     video = Path(args.video)
     out = Path(args.out) if args.out else video.with_suffix(".json")
+    rejected = out.with_suffix(".corners.rejected.png")
+    frame = None
     try:
         if out.exists() and not args.overwrite:
             raise PipelineError(f"{out} exists; pass --overwrite to replace it or --out "
                                 "to write elsewhere")
         cam = _load_camera(Path(args.camera)) if args.camera else None
         frame = median_frame(video)
-        corners, frac, info = detect_corners(
-            frame, camera_matrix=cam["camera_matrix"] if cam else None,
-            dist_coeffs=cam["dist_coeffs"] if cam else None, tank_size_m=args.tank)
+        corners, frac, info = _detect_cli(frame, cam, args.tank, args.roi, rejected)
         if info["ambiguous"] and not args.force:
-            raise PipelineError(f"the tank corners are ambiguous ({info['why']}); check the "
-                                "frame and give calibration.tank_corners_px by hand (or "
-                                "--force to write the best guess)")
+            _write_png(rejected, overlay(frame, corners, status=info["why"], refused=True,
+                                         sides=info["sides"], roi=args.roi))  # fmt: skip
+            raise PipelineError(f"the tank corners are ambiguous ({info['why']}); check "
+                                f"{rejected} and give calibration.tank_corners_px by hand "
+                                "(or --force to write the best guess)")
         cal = {"tank_corners_px": corners.round(2).tolist(), "swim_depth_m": args.swim_depth}
         if cam:
             cal["camera_matrix"] = cam["camera_matrix"]
@@ -1040,15 +1167,58 @@ def main(argv: Sequence[str] | None = None) -> int:
             "omega": args.omega, "xi_deg": args.xi, "calibration": cal,
             "tank_size_m": list(args.tank)})
         save_sidecar(side, out)
-        ok, png = cv2.imencode(".png", overlay(frame, corners))
-        atomic_write_bytes(out.with_suffix(".corners.png"), png.tobytes())
+        rejected.unlink(missing_ok=True)  # an earlier refusal's picture no longer applies
+        note = " AMBIGUOUS (--force): " + info["why"] if info["ambiguous"] else ""
+        _write_png(out.with_suffix(".corners.png"), overlay(
+            frame, corners, status=f"confidence {info['confidence']:.2f}{note}",
+            sides=info["sides"], roi=args.roi))  # fmt: skip
     except (PipelineError, ValueError, KeyError, OSError) as exc:
         print(f"error: {video}: {exc}", file=sys.stderr)
         return 2
     note = " AMBIGUOUS (--force)" if info["ambiguous"] else ""
     print(f"wrote {out} (confidence {info['confidence']:.2f}{note}; tank covers "
-          f"{100 * frac:.0f} % of the frame); check {out.with_suffix('.corners.png')}")
+          f"{100 * frac:.0f} % of the {'ROI' if args.roi else 'frame'}); check "
+          f"{out.with_suffix('.corners.png')}")
     return 0
+
+
+def _write_png(path: Path, img: np.ndarray) -> None:
+    ok, png = cv2.imencode(".png", img)
+    if ok:
+        atomic_write_bytes(path, png.tobytes())
+
+
+def _detect_cli(frame: np.ndarray, cam: dict | None, tank: Sequence[float],
+                roi: Sequence[int] | None, rejected: Path) -> tuple[np.ndarray, float, dict]:
+    """:func:`detect_corners` on the frame (or its ``roi``), corners in frame pixels.
+
+    When detection itself fails, the frame (with the ROI) and the reason go to
+    ``rejected`` before the one-line error: there is always a picture to check.
+    """
+    K = np.asarray(cam["camera_matrix"], float) if cam else None
+    dist = np.asarray(cam["dist_coeffs"], float) if cam and cam["dist_coeffs"] else None
+    img, off = frame, np.zeros(2)
+    if roi is not None:
+        x, y, w, h = (int(v) for v in roi)
+        if w < 32 or h < 32 or x < 0 or y < 0 or x + w > frame.shape[1] or y + h > frame.shape[0]:
+            raise PipelineError(f"--roi {x} {y} {w} {h} is not a rectangle of at least 32 x 32 "
+                                f"px inside the {frame.shape[1]} x {frame.shape[0]} frame")
+        img, off = frame[y : y + h, x : x + w], np.array([x, y], float)
+        if K is not None:  # the crop moves the principal point
+            K = K.copy()
+            K[:2, 2] -= off
+    try:
+        corners, frac, info = detect_corners(img, camera_matrix=K, dist_coeffs=dist,
+                                             tank_size_m=tank)  # fmt: skip
+    except (PipelineError, ValueError, IndexError, np.linalg.LinAlgError) as exc:
+        why = str(exc) if isinstance(exc, PipelineError) else (
+            f"corner detection failed on this frame ({type(exc).__name__}: {exc}); give "
+            "calibration.tank_corners_px by hand")  # fmt: skip
+        _write_png(rejected, overlay(frame, None, status=why, refused=True, roi=roi))
+        raise PipelineError(f"{why} (frame: {rejected})") from None
+    for v in info["sides"].values():
+        v["points"] = np.asarray(v["points"], float) + off
+    return corners + off, frac, info
 
 
 if __name__ == "__main__":

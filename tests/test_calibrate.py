@@ -97,10 +97,12 @@ def test_cli_writes_valid_sidecar_and_overlay(tmp_path, capsys):
     got = np.array(side.calibration.tank_corners_px)
     assert np.hypot(*(got - truth).T).max() <= 2.0  # through MJPG compression and noise
     png = cv2.imread(str(tmp_path / "JN1_w28_xi70.corners.png"))
-    assert png is not None and png.shape == frame.shape
+    # the frame at its own size below a banner with the confidence
+    assert png is not None and png.shape[1:] == frame.shape[1:]
+    assert frame.shape[0] < png.shape[0] < 1.3 * frame.shape[0]
 
 
-def test_cli_ambiguous_writes_nothing(tmp_path, capsys):
+def test_cli_refusal_writes_only_its_overlay(tmp_path, capsys):
     img = np.full((512, 640, 3), 60, np.uint8)
     cv2.rectangle(img, (80, 60), (560, 450), (200, 200, 200), -1)
     video = tmp_path / "JN2_w20_xi10.avi"
@@ -111,6 +113,74 @@ def test_cli_ambiguous_writes_nothing(tmp_path, capsys):
     assert err.count("\n") == 1 and "JN2_w20_xi10" in err and "by hand" in err
     assert not (tmp_path / "JN2_w20_xi10.json").exists()
     assert not (tmp_path / "JN2_w20_xi10.corners.png").exists()
+    # the picture of what was found and why it refuses, for a person to check
+    rejected = tmp_path / "JN2_w20_xi10.corners.rejected.png"
+    assert rejected.name in err
+    png = cv2.imread(str(rejected))
+    assert png is not None and png.shape[1:] == img.shape[1:] and png.shape[0] > img.shape[0]
+    # the refusal banner above the frame: orange text on a dark band
+    top = png[: png.shape[0] - img.shape[0]].astype(int)
+    orange = (top[..., 2] > 200) & (top[..., 1] > 90) & (top[..., 1] < 190) & (top[..., 0] < 60)
+    assert orange.sum() > 50
+
+
+def _arenas(nx: int, ny: int, w: int = 1280, h: int = 1024, gap: int = 10) -> np.ndarray:
+    """A frame holding nx x ny rectangular arenas (rim, dry wall, wet wall, floor)."""
+    img = np.full((h, w, 3), 70, np.uint8)
+    mx, my = w // 16, h // 16
+    cw, ch = (w - 2 * mx) // nx, (h - 2 * my) // ny
+    for i in range(nx):
+        for j in range(ny):
+            x0, y0 = mx + i * cw + gap, my + j * ch + gap
+            x1, y1 = x0 + cw - 2 * gap, y0 + ch - 2 * gap
+            for inset, colour in ((0, (215, 215, 215)), (12, (170, 170, 175)),
+                                  (20, (150, 120, 90)), (30, (190, 160, 120))):
+                cv2.rectangle(img, (x0 + inset, y0 + inset), (x1 - inset, y1 - inset), colour, -1)
+    rng = np.random.default_rng(0)
+    return np.clip(img + rng.normal(0, 3, img.shape), 0, 255).astype(np.uint8)
+
+
+@pytest.mark.parametrize("nx,ny", [(2, 2), (4, 1)])
+def test_several_arenas_are_refused_not_outlined(nx, ny):
+    # the outer box around all arenas has tank-like edges on its four sides; the walls
+    # crossing it give it away
+    _, _, info = detect_corners(_arenas(nx, ny))
+    assert info["ambiguous"] and "several arenas" in info["why"] and "--roi" in info["why"]
+    # one arena alone is not flagged so
+    _, _, info = detect_corners(_arenas(1, 1))
+    assert "several arenas" not in info["why"]
+
+
+def test_cli_four_arenas_one_line_and_roi(tmp_path, capsys):
+    video = tmp_path / "JN1_w28_xi70.avi"
+    _write_clip(video, _arenas(2, 2), n=3)
+    args = [str(video), "--joint", "JN1", "--omega", "28", "--xi", "70", "--ks", "100"]
+    rc = main(args)
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1 and "several arenas" in err and "by hand" in err
+    assert (tmp_path / "JN1_w28_xi70.corners.rejected.png").exists()
+    assert not (tmp_path / "JN1_w28_xi70.json").exists()
+    # --roi on the top-left arena: the corners found lie in it, in frame pixels
+    rc = main([*args, "--roi", "60", "40", "600", "470", "--force"])
+    out = capsys.readouterr()
+    assert rc == 0, out.err
+    got = np.array(load_sidecar(tmp_path / "JN1_w28_xi70.json").calibration.tank_corners_px)
+    assert (got[:, 0] > 60).all() and (got[:, 0] < 660).all()
+    assert (got[:, 1] > 40).all() and (got[:, 1] < 510).all()
+    assert not (tmp_path / "JN1_w28_xi70.corners.rejected.png").exists()  # stale refusal gone
+
+
+def test_side_without_any_edge_is_a_refusal_not_a_numpy_error():
+    # a band with no edge at all (a field, one arena's floor of several) once reached
+    # np.max over an empty axis: "zero-size array to reduction operation maximum"
+    from pipeline.calibrate import _Lens, _side
+
+    img = np.full((512, 640, 3), 120.0, np.float32)
+    img += np.random.default_rng(0).normal(0, 0.5, img.shape).astype(np.float32)
+    c = np.array([320.0, 256.0])
+    with pytest.raises(PipelineError, match="no edge across the wall band.*by hand"):
+        _side(img, _Lens(None, None), np.array([80.0, 450.0]), np.array([560.0, 450.0]), c, c,
+              512)
 
 
 def test_cli_rejects_non_video(tmp_path, capsys):
