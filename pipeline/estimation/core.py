@@ -135,6 +135,27 @@ class EstimationResult:
 # --------------------------------------------------------------------------------------
 # validation
 # --------------------------------------------------------------------------------------
+def _checked_quality(q: pd.Series, source: str, fix_track: str) -> pd.Series:
+    """The quality column as str, stripped when needed; one-line error on a missing or
+    unknown flag."""
+    if q.isna().any():
+        row = int(np.flatnonzero(q.isna().to_numpy())[0])
+        raise PipelineError(
+            f"{source}: column quality is empty (data row {row + 1}); expected one of "
+            f"{', '.join(QUALITY_FLAGS)}; fix: {fix_track}"
+        )
+    q = q.astype(str)
+    if not q.isin(QUALITY_FLAGS).all():
+        q = q.str.strip()
+    unknown = sorted(set(q.unique()) - set(QUALITY_FLAGS))
+    if unknown:
+        raise PipelineError(
+            f"{source}: unknown quality flag(s) {unknown}; expected one of "
+            f"{', '.join(QUALITY_FLAGS)}; fix: {fix_track}"
+        )
+    return q
+
+
 def validate_tracks(
     tracks: pd.DataFrame,
     *,
@@ -209,24 +230,9 @@ def validate_tracks(
             f"{source}: infinite coordinate values; write NaN and a quality flag for "
             f"frames without a measurement; fix: {fix_track}"
         )
-    q = df["quality"]
-    if q.isna().any():
-        row = int(np.flatnonzero(q.isna().to_numpy())[0])
-        raise PipelineError(
-            f"{source}: column quality is empty (data row {row + 1}); expected one of "
-            f"{', '.join(QUALITY_FLAGS)}; fix: {fix_track}"
-        )
-    q = q.astype(str)
-    if not q.isin(QUALITY_FLAGS).all():
-        q = q.str.strip()
-    unknown = sorted(set(q.unique()) - set(QUALITY_FLAGS))
-    if unknown:
-        raise PipelineError(
-            f"{source}: unknown quality flag(s) {unknown}; expected one of "
-            f"{', '.join(QUALITY_FLAGS)}; fix: {fix_track}"
-        )
-    df["quality"] = q
+    df["quality"] = _checked_quality(df["quality"], source, fix_track)
     n = len(df)
+    q = df["quality"]
     n_ok = int(((q == "ok") & np.isfinite(df["x0"]) & np.isfinite(df["y0"])).sum())
     need = max(min_ok_frames, int(np.ceil(min_ok_fraction * n)))
     if n_ok < need:
@@ -364,6 +370,55 @@ def _flags(pos: PositionEstimate, tail: TailBeatEstimate, tail_summary: dict[str
     return flags
 
 
+def _states_table(t: np.ndarray, df: pd.DataFrame, pos: PositionEstimate,
+                  tail: TailBeatEstimate, ok_pos: np.ndarray) -> pd.DataFrame:  # fmt: skip
+    """The states table: :data:`~pipeline.contract.STATE_COLUMNS` then
+    :data:`EXTRA_COLUMNS`."""
+    return pd.DataFrame(
+        {
+            "t": t,
+            "x0": pos.pos[:, 0],
+            "y0": pos.pos[:, 1],
+            "vx": pos.vel[:, 0],
+            "vy": pos.vel[:, 1],
+            "f_tail": tail.f,
+            "x0_std": pos.pos_std[:, 0],
+            "y0_std": pos.pos_std[:, 1],
+            "vx_std": pos.vel_std[:, 0],
+            "vy_std": pos.vel_std[:, 1],
+            "f_tail_std": tail.f_std,
+            "ax": pos.acc[:, 0],
+            "ay": pos.acc[:, 1],
+            "ax_std": pos.acc_std[:, 0],
+            "ay_std": pos.acc_std[:, 1],
+            "theta0": df["theta0"].to_numpy(),
+            "quality": df["quality"].to_numpy(),
+            "lost": ~ok_pos | pos.rejected,
+            "rejected": pos.rejected,
+            "nis": pos.nis,
+            "f_tail_flag": tail.flag,
+        }
+    )
+
+
+def _position_summary(pos: PositionEstimate) -> dict[str, Any]:
+    """The summary's ``position`` entry: model, noise, NIS and mean read-outs."""
+    nis = pos.nis_stats
+    speed = np.hypot(pos.vel[:, 0], pos.vel[:, 1])
+    return {
+        "model": pos.model,
+        "noise": pos.noise.to_dict(),
+        "nis": nis,
+        "nis_verdict": "consistent" if nis["consistent"] else "inconsistent",
+        **pos.extra,
+        "vx_mean": float(np.mean(pos.vel[:, 0])),
+        "vy_mean": float(np.mean(pos.vel[:, 1])),
+        "speed_mean": float(np.mean(speed)),
+        "vx_std_median": float(np.median(pos.vel_std[:, 0])),
+        "vy_std_median": float(np.median(pos.vel_std[:, 1])),
+    }
+
+
 def _estimate_trial(
     tracks: pd.DataFrame,
     *,
@@ -406,43 +461,15 @@ def _estimate_trial(
         noise=options.noise.position, prior=options.priors,
     )
     tol_hz = tb.tol_hz
-
-    states = pd.DataFrame(
-        {
-            "t": t,
-            "x0": pos.pos[:, 0],
-            "y0": pos.pos[:, 1],
-            "vx": pos.vel[:, 0],
-            "vy": pos.vel[:, 1],
-            "f_tail": tail.f,
-            "x0_std": pos.pos_std[:, 0],
-            "y0_std": pos.pos_std[:, 1],
-            "vx_std": pos.vel_std[:, 0],
-            "vy_std": pos.vel_std[:, 1],
-            "f_tail_std": tail.f_std,
-            "ax": pos.acc[:, 0],
-            "ay": pos.acc[:, 1],
-            "ax_std": pos.acc_std[:, 0],
-            "ay_std": pos.acc_std[:, 1],
-            "theta0": df["theta0"].to_numpy(),
-            "quality": df["quality"].to_numpy(),
-            "lost": ~ok_pos | pos.rejected,
-            "rejected": pos.rejected,
-            "nis": pos.nis,
-            "f_tail_flag": tail.flag,
-        }
-    )
-
+    states = _states_table(t, df, pos, tail, ok_pos)
     lost = ~ok_pos | pos.rejected
     n_lost = int(lost.sum())
     gap_len, gap_start = _longest_run(lost)
     dt_med = float(np.median(np.diff(t))) if n > 1 else float("nan")
-    nis = pos.nis_stats
     nan_in_ok = int((good & ~np.isfinite(z).all(axis=1)).sum())
     tail_summary = tail.summary(tol_hz)
     flags = _flags(pos, tail, tail_summary, n_lost / n, nan_in_ok)
 
-    speed = np.hypot(pos.vel[:, 0], pos.vel[:, 1])
     summary: dict[str, Any] = {
         "trial_id": trial_id,
         "stage": "estimation",
@@ -458,18 +485,7 @@ def _estimate_trial(
         "duration_s": float(t[-1] - t[0]),
         "frame_interval_s": dt_med,
         "fps": 1.0 / dt_med if dt_med > 0 else None,
-        "position": {
-            "model": pos.model,
-            "noise": pos.noise.to_dict(),
-            "nis": nis,
-            "nis_verdict": "consistent" if nis["consistent"] else "inconsistent",
-            **pos.extra,
-            "vx_mean": float(np.mean(pos.vel[:, 0])),
-            "vy_mean": float(np.mean(pos.vel[:, 1])),
-            "speed_mean": float(np.mean(speed)),
-            "vx_std_median": float(np.median(pos.vel_std[:, 0])),
-            "vy_std_median": float(np.median(pos.vel_std[:, 1])),
-        },
+        "position": _position_summary(pos),
         "tail_beat": tail_summary,
         "f_tail_mean": tail_summary.get("f_mean_hz"),
         "f_tail_std": tail_summary.get("f_std_hz"),

@@ -94,6 +94,136 @@ class PositionEstimate:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
+def _transitions(dt: np.ndarray, drive: Drive, noise: PositionNoise
+                 ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """Per-frame ``F_k, Q_k`` of both axes (``[x-block, y-block]``), ``F_0 = I``."""
+    n = len(dt)
+    d = axis_dim(noise.n_harm)
+    D = 2 * d
+    Fs = np.zeros((n, D, D))
+    Qs = np.zeros((n, D, D))
+    Fs[0] = np.eye(D)
+    for k in range(1, n):
+        F, Q = axis_transition(
+            dt[k], drive.omega_step[k], noise.q_jerk, noise.q_harmonic, drive.scale[k]
+        )
+        Fs[k, :d, :d] = Fs[k, d:, d:] = F
+        Qs[k, :d, :d] = Qs[k, d:, d:] = Q
+    return Fs, Qs
+
+
+def _forward(z: np.ndarray, use: np.ndarray, Fs: np.ndarray, Qs: np.ndarray,
+             noise: PositionNoise, x0: np.ndarray, P0: np.ndarray) -> tuple:  # fmt: skip
+    """filterpy's forward filter over the frames, updating at ``use`` (``z`` in the
+    filter frame): (filter, states, covariances, NIS, normalised innovations, NLL)."""
+    n = len(z)
+    n_harm = noise.n_harm
+    d = axis_dim(n_harm)
+    D = 2 * d
+    h = measurement_row(n_harm)
+    kf = KalmanFilter(dim_x=D, dim_z=2)
+    kf.H = np.zeros((2, D))
+    kf.H[0, :d] = h
+    kf.H[1, d:] = h
+    kf.R = np.diag(noise.r)
+    kf.x = np.concatenate([x0[:, 0], x0[:, 1]])
+    kf.P = np.zeros((D, D))
+    kf.P[:d, :d] = kf.P[d:, d:] = P0
+
+    Xs = np.zeros((n, D))
+    Ps = np.zeros((n, D, D))
+    nis = np.full(n, np.nan)
+    nu_norm = np.full((n, 2), np.nan)
+    n_upd = 0
+    nll_fp = 0.0
+    log2pi = np.log(2 * np.pi)
+    for k in range(n):
+        if k > 0:
+            kf.predict(F=Fs[k], Q=Qs[k])
+        if use[k]:
+            kf.update(z[k])
+            if n_upd >= N_BURN:
+                y = np.ravel(kf.y)
+                nis[k] = float(y @ kf.SI @ y)
+                nu_norm[k] = y / np.sqrt(np.diag(kf.S))
+                nll_fp += np.log(np.linalg.det(kf.S)) + nis[k] + 2 * log2pi
+            n_upd += 1
+        Xs[k] = kf.x
+        Ps[k] = kf.P
+    return kf, Xs, Ps, nis, nu_norm, nll_fp
+
+
+def _readout_matrices(drive: Drive, n_harm: int, symmetric: bool
+                      ) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:  # fmt: skip
+    """Read-out rows ``J`` (N, 3, d) per filter axis, the gait's motion mask and the
+    frames of the symmetric read-out (:func:`gait_axes`)."""
+    n = len(drive.omega)
+    d = axis_dim(n_harm)
+    # read-outs J x and sqrt(diag(J P J^T)) per frame and axis, J = [jp; jv; ja](omega_k)
+    J = np.stack(
+        [np.stack(readout_rows(wk, n_harm, gk))
+         for wk, gk in zip(drive.omega, drive.growth, strict=True)]
+    ) if n_harm else np.broadcast_to(np.stack(readout_rows(0.0, 0)), (n, 3, d))
+    # per axis: the read-out of the phasors that are head motion (:func:`gait_axes`),
+    # except during a start-up from rest (the first beats are not yet periodic)
+    motion = gait_axes(n_harm, symmetric)
+    periodic = np.ones(n, bool) if drive.startup is None else ~drive.startup
+    Js = []
+    for a in range(2):
+        Ja = np.array(J)
+        for j in np.flatnonzero(~motion[a]):
+            Ja[periodic, :, 3 + 2 * j : 5 + 2 * j] = 0.0
+        Js.append(Ja)
+    return Js, motion, periodic
+
+
+def _readout_moments(z: np.ndarray, use: np.ndarray, dt: np.ndarray, nu_norm: np.ndarray,
+                     xs: np.ndarray, ps: np.ndarray, Js: list[np.ndarray],
+                     motion: np.ndarray, periodic: np.ndarray, drive: Drive,
+                     noise: PositionNoise) -> tuple:  # fmt: skip
+    """Mean (N, 3, 2) and covariance (N, 3, 2, 2) of the position, velocity and
+    acceleration read-outs in the filter frame, the covariance calibrated for the
+    tracker's coloured error (:mod:`~pipeline.estimation.std_calibration`), and the
+    calibration's diagnostics."""
+    n = len(z)
+    n_harm = noise.n_harm
+    d = axis_dim(n_harm)
+    # the std of the read-outs allows for the tracker's coloured error, which the
+    # white-noise model's covariance misses (see :func:`calibrated_covariance`)
+    t_rel = np.concatenate([[0.0], np.cumsum(dt[1:])])
+    f_ref = float(np.median(drive.omega)) / (2 * np.pi)
+    levels = band_noise_levels(nu_norm, drive.phase, t_rel, f_ref, n_harm)
+    ps_cal = calibrated_covariance(ps, levels, n_harm)
+    mean = np.zeros((n, 3, 2))  # (frame, p|v|a, filter axis)
+    cov = np.zeros((n, 3, 2, 2))
+    for a in range(2):
+        blk = slice(a * d, (a + 1) * d)
+        mean[:, :, a] = np.einsum("nij,nj->ni", Js[a], xs[:, blk])
+        for b in range(2):
+            blk_b = slice(b * d, (b + 1) * d)
+            cov[:, :, a, b] = np.einsum("nij,njk,nik->ni", Js[a], ps_cal[:, blk, blk_b],
+                                        Js[b])
+    # the tracker's phase-locked error in the phasors read out as motion
+    resid = np.where(use[:, None], z - mean[:, 0, :], np.nan)
+    locked = (line_powers(resid, use, t_rel, f_ref) if n_harm
+              else np.zeros((2, LOCKED_MAX_HARMONIC)))
+    for a in range(2):
+        cov[:, :, a, a] += line_readout_variance(locked[a], n_harm, motion[a], drive.omega,
+                                                 periodic)
+    # the tracker's error that the on-axis phasors absorb as motion, measured off axis
+    off_level, off_power = offaxis_error_spectrum(resid, use, t_rel, f_ref, noise.r)
+    if not motion.all():
+        for a in range(2):
+            blk = slice(a * d, (a + 1) * d)
+            cov[:, :, a, a] += absorbed_error_variance(
+                Js[a], ps[:, blk, blk], levels[a], off_level[a], off_power[a], motion[a],
+                drive.omega, periodic)
+    calibration = {"band_noise_levels": levels.tolist(),
+                   "offaxis_level": np.nan_to_num(off_level, nan=-1).tolist(),
+                   "line_power_m2": locked.tolist()}
+    return mean, cov, calibration
+
+
 def run_position_filter(
     z: np.ndarray,
     ok: np.ndarray,
@@ -143,103 +273,22 @@ def run_position_filter(
         raise ValueError("a Drive is required for a model with harmonic oscillators")
     if drive is None or not n_harm:
         drive = Drive.none(n)
-    d = axis_dim(n_harm)
-    D = 2 * d
     # the filter runs in the noise's frame (along / across the mean heading), where the
     # measurement noise is uncorrelated; the read-outs are rotated back to the world
     angle = noise.frame_angle
     z = to_frame(z, angle)
 
-    Fs = np.zeros((n, D, D))
-    Qs = np.zeros((n, D, D))
-    Fs[0] = np.eye(D)
-    for k in range(1, n):
-        F, Q = axis_transition(
-            dt[k], drive.omega_step[k], noise.q_jerk, noise.q_harmonic, drive.scale[k]
-        )
-        Fs[k, :d, :d] = Fs[k, d:, d:] = F
-        Qs[k, :d, :d] = Qs[k, d:, d:] = Q
-
-    h = measurement_row(n_harm)
-    kf = KalmanFilter(dim_x=D, dim_z=2)
-    kf.H = np.zeros((2, D))
-    kf.H[0, :d] = h
-    kf.H[1, d:] = h
-    kf.R = np.diag(noise.r)
-    x0, P0 = initial_state(z, ok, n_harm, dt, drive.from_rest, prior)
-    kf.x = np.concatenate([x0[:, 0], x0[:, 1]])
-    kf.P = np.zeros((D, D))
-    kf.P[:d, :d] = kf.P[d:, d:] = P0
+    Fs, Qs = _transitions(dt, drive, noise)
 
     rejected = np.zeros(n, bool) if noise.rejected is None else noise.rejected.copy()
     use = np.asarray(ok, bool) & ~rejected
-    Xs = np.zeros((n, D))
-    Ps = np.zeros((n, D, D))
-    nis = np.full(n, np.nan)
-    nu_norm = np.full((n, 2), np.nan)
-    n_upd = 0
-    nll_fp = 0.0
-    log2pi = np.log(2 * np.pi)
-    for k in range(n):
-        if k > 0:
-            kf.predict(F=Fs[k], Q=Qs[k])
-        if use[k]:
-            kf.update(z[k])
-            if n_upd >= N_BURN:
-                y = np.ravel(kf.y)
-                nis[k] = float(y @ kf.SI @ y)
-                nu_norm[k] = y / np.sqrt(np.diag(kf.S))
-                nll_fp += np.log(np.linalg.det(kf.S)) + nis[k] + 2 * log2pi
-            n_upd += 1
-        Xs[k] = kf.x
-        Ps[k] = kf.P
+    x0, P0 = initial_state(z, ok, n_harm, dt, drive.from_rest, prior)
+    kf, Xs, Ps, nis, nu_norm, nll_fp = _forward(z, use, Fs, Qs, noise, x0, P0)
     xs, ps, _, _ = kf.rts_smoother(Xs, Ps, Fs=Fs, Qs=Qs)
 
-    # read-outs J x and sqrt(diag(J P J^T)) per frame and axis, J = [jp; jv; ja](omega_k)
-    J = np.stack(
-        [np.stack(readout_rows(wk, n_harm, gk))
-         for wk, gk in zip(drive.omega, drive.growth, strict=True)]
-    ) if n_harm else np.broadcast_to(np.stack(readout_rows(0.0, 0)), (n, 3, d))
-    # per axis: the read-out of the phasors that are head motion (:func:`gait_axes`),
-    # except during a start-up from rest (the first beats are not yet periodic)
-    motion = gait_axes(n_harm, symmetric)
-    periodic = np.ones(n, bool) if drive.startup is None else ~drive.startup
-    Js = []
-    for a in range(2):
-        Ja = np.array(J)
-        for j in np.flatnonzero(~motion[a]):
-            Ja[periodic, :, 3 + 2 * j : 5 + 2 * j] = 0.0
-        Js.append(Ja)
-    # the std of the read-outs allows for the tracker's coloured error, which the
-    # white-noise model's covariance misses (see :func:`calibrated_covariance`)
-    t_rel = np.concatenate([[0.0], np.cumsum(dt[1:])])
-    f_ref = float(np.median(drive.omega)) / (2 * np.pi)
-    levels = band_noise_levels(nu_norm, drive.phase, t_rel, f_ref, n_harm)
-    ps_cal = calibrated_covariance(ps, levels, n_harm)
-    mean = np.zeros((n, 3, 2))  # (frame, p|v|a, filter axis)
-    cov = np.zeros((n, 3, 2, 2))
-    for a in range(2):
-        blk = slice(a * d, (a + 1) * d)
-        mean[:, :, a] = np.einsum("nij,nj->ni", Js[a], xs[:, blk])
-        for b in range(2):
-            blk_b = slice(b * d, (b + 1) * d)
-            cov[:, :, a, b] = np.einsum("nij,njk,nik->ni", Js[a], ps_cal[:, blk, blk_b],
-                                        Js[b])
-    # the tracker's phase-locked error in the phasors read out as motion
-    resid = np.where(use[:, None], z - mean[:, 0, :], np.nan)
-    locked = (line_powers(resid, use, t_rel, f_ref) if n_harm
-              else np.zeros((2, LOCKED_MAX_HARMONIC)))
-    for a in range(2):
-        cov[:, :, a, a] += line_readout_variance(locked[a], n_harm, motion[a], drive.omega,
-                                                 periodic)
-    # the tracker's error that the on-axis phasors absorb as motion, measured off axis
-    off_level, off_power = offaxis_error_spectrum(resid, use, t_rel, f_ref, noise.r)
-    if not motion.all():
-        for a in range(2):
-            blk = slice(a * d, (a + 1) * d)
-            cov[:, :, a, a] += absorbed_error_variance(
-                Js[a], ps[:, blk, blk], levels[a], off_level[a], off_power[a], motion[a],
-                drive.omega, periodic)
+    Js, motion, periodic = _readout_matrices(drive, n_harm, symmetric)
+    mean, cov, calibration = _readout_moments(z, use, dt, nu_norm, xs, ps, Js, motion,
+                                              periodic, drive, noise)
     # back to world axes: mean Rot m, covariance Rot C Rot^T
     c, s = np.cos(angle), np.sin(angle)
     rot = np.array([[c, -s], [s, c]])
@@ -268,9 +317,7 @@ def run_position_filter(
         # the filterpy run's own innovation likelihood: equals noise.nll when the noise
         # came from fit_position_noise (the kernel replicates this filter)
         extra={"nll_filterpy": float(nll_fp), "symmetric_gait": bool(symmetric and n_harm),
-               "std_calibration": {"band_noise_levels": levels.tolist(),
-                                   "offaxis_level": np.nan_to_num(off_level, nan=-1).tolist(),
-                                   "line_power_m2": locked.tolist()}},
+               "std_calibration": calibration},
     )
 
 

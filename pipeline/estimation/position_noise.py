@@ -217,12 +217,9 @@ def fit_position_noise(
 
     Parameters
     ----------
-    z : ndarray, shape (N, 2)
-        measured head-CM positions, m.
-    ok : ndarray of bool, shape (N,)
-        frames with a measurement.
-    dt : ndarray, shape (N,)
-        time steps (``dt[0]`` unused).
+    z, ok, dt : ndarray, shapes (N, 2), (N,), (N,)
+        measured head-CM positions (m), frames with a measurement, time steps (s,
+        ``dt[0]`` unused).
     drive : Drive, optional
         tail-beat timing of the phasors; ``None`` -> plain CA model.
     n_harm : int
@@ -234,10 +231,8 @@ def fit_position_noise(
     frame_angle : float
         world direction of the filter frame's first axis, rad (:func:`heading_axis`);
         the measurement noise is fitted per axis of that frame.
-    noise : PositionNoiseSpec
-        bounds or fixed value of each parameter.
-    prior : PriorOptions
-        the filter's prior (:func:`initial_state`).
+    noise, prior : PositionNoiseSpec, PriorOptions
+        bounds or fixed value of each parameter; the filter's prior (:func:`initial_state`).
 
     Returns
     -------

@@ -128,40 +128,28 @@ def synthetic_trial(
     s_perp = a_n * np.sin(psi)
     v_par = speed + 2 * a_s * dpsi * np.cos(2 * psi + d_s)
     if speed_wobble:
-        nu = np.array([0.1, 0.23, 0.37, 0.6])
-        b = speed_wobble * np.array([0.4, 0.3, 0.2, 0.1])
-        ph = rng.uniform(0, 2 * np.pi, nu.size)
-        arg = 2 * np.pi * nu[:, None] * t[None, :] + ph[:, None]
-        v_par = v_par + (b[:, None] * np.sin(arg)).sum(axis=0)
-        s_par = s_par - (b[:, None] / (2 * np.pi * nu[:, None]) * (np.cos(arg) - np.cos(
-            ph[:, None]))).sum(axis=0)
+        v_par, s_par = _wobble(t, v_par, s_par, speed_wobble, rng)
     v_perp = a_n * dpsi * np.cos(psi)
     p0 = np.array([1.0, 1.2])
     pos = p0 + s_par[:, None] * e_par + s_perp[:, None] * e_perp
     vel = v_par[:, None] * e_par + v_perp[:, None] * e_perp
     # heading yaws a quarter period ahead of the sway
     theta0 = heading + np.deg2rad(yaw_amp_deg) * np.sin(psi + np.pi / 2)
-    a1, a2, a3 = np.deg2rad(joint_amp_deg)
-    l2, l3 = np.deg2rad(joint_lag_deg)
-    phi1 = a1 * np.sin(psi)
-    phi2 = a2 * np.sin(psi - l2)
-    phi3 = a3 * np.sin(psi - l2 - l3)
-    tip = joint_positions(pos[:, 0], pos[:, 1], theta0, phi1, phi2, phi3)["tip"]
+    truth, tip = _truth_table(t, pos, vel, theta0, psi, f, joint_amp_deg, joint_lag_deg)
+    meas = _measured(truth, tip, rng, noise_m=noise_m, noise_body_m=noise_body_m,
+                     heading_noise_rad=heading_noise_rad, n_lost=n_lost, gap=gap)
+    return SyntheticTrial(tracks=meas, truth=truth)
 
-    truth = pd.DataFrame(
-        {
-            "t": t,
-            "x0": pos[:, 0],
-            "y0": pos[:, 1],
-            "theta0": theta0,
-            "phi1": phi1,
-            "phi2": phi2,
-            "phi3": phi3,
-            "vx": vel[:, 0],
-            "vy": vel[:, 1],
-            "f_tail": f,
-        }
-    )
+
+def _measured(truth: pd.DataFrame, tip: np.ndarray, rng: np.random.Generator, *,
+              noise_m: float, noise_body_m: tuple[float, float] | None,
+              heading_noise_rad: float, n_lost: int,
+              gap: tuple[int, int] | None) -> pd.DataFrame:  # fmt: skip
+    """The tracks a tracker would report for ``truth`` (see :func:`synthetic_trial`)."""
+    n = len(truth)
+    t = truth["t"].to_numpy()
+    pos = truth[["x0", "y0"]].to_numpy()
+    theta0 = truth["theta0"].to_numpy()
     # (drawn in the same order with either noise model: same stream for the rest)
     err = np.c_[rng.standard_normal(n), rng.standard_normal(n)]
     if noise_body_m is None:
@@ -188,4 +176,46 @@ def synthetic_trial(
         lost[gap[0] : gap[0] + gap[1]] = True
     meas.loc[lost, "quality"] = "lost"
     meas.loc[lost, ["x0", "y0", "theta0", "xt", "yt"]] = np.nan
-    return SyntheticTrial(tracks=meas, truth=truth)
+    return meas
+
+
+def _wobble(t: np.ndarray, v_par: np.ndarray, s_par: np.ndarray, speed_wobble: float,
+            rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """Add the slow speed variation of :func:`synthetic_trial` (four sinusoids at
+    0.1-0.6 Hz, random phases, exact integral) to the along-track speed and path."""
+    nu = np.array([0.1, 0.23, 0.37, 0.6])
+    b = speed_wobble * np.array([0.4, 0.3, 0.2, 0.1])
+    ph = rng.uniform(0, 2 * np.pi, nu.size)
+    arg = 2 * np.pi * nu[:, None] * t[None, :] + ph[:, None]
+    v_par = v_par + (b[:, None] * np.sin(arg)).sum(axis=0)
+    s_par = s_par - (b[:, None] / (2 * np.pi * nu[:, None]) * (np.cos(arg) - np.cos(
+        ph[:, None]))).sum(axis=0)
+    return v_par, s_par
+
+
+def _truth_table(t: np.ndarray, pos: np.ndarray, vel: np.ndarray, theta0: np.ndarray,
+                 psi: np.ndarray, f: np.ndarray, joint_amp_deg: tuple[float, float, float],
+                 joint_lag_deg: tuple[float, float]
+                 ) -> tuple[pd.DataFrame, np.ndarray]:  # fmt: skip
+    """Truth table (sinusoidal joint angles behind the tail phase ``psi``) and fin tip."""
+    a1, a2, a3 = np.deg2rad(joint_amp_deg)
+    l2, l3 = np.deg2rad(joint_lag_deg)
+    phi1 = a1 * np.sin(psi)
+    phi2 = a2 * np.sin(psi - l2)
+    phi3 = a3 * np.sin(psi - l2 - l3)
+    tip = joint_positions(pos[:, 0], pos[:, 1], theta0, phi1, phi2, phi3)["tip"]
+    truth = pd.DataFrame(
+        {
+            "t": t,
+            "x0": pos[:, 0],
+            "y0": pos[:, 1],
+            "theta0": theta0,
+            "phi1": phi1,
+            "phi2": phi2,
+            "phi3": phi3,
+            "vx": vel[:, 0],
+            "vy": vel[:, 1],
+            "f_tail": f,
+        }
+    )
+    return truth, tip

@@ -490,6 +490,29 @@ def _unavailable(n: int, ok: np.ndarray, welch: WelchPeak, commanded: float | No
     )
 
 
+def _start_frequency(t: np.ndarray, y: np.ndarray, ok: np.ndarray, welch: WelchPeak,
+                     min_frames: int) -> float:  # fmt: skip
+    """Start frequency of the filter, Hz: the spectral peak of the first
+    :data:`INIT_WINDOW_S` (the whole-trial peak can belong to a later part when the
+    frequency changes), else the whole trial's."""
+    f0 = welch.frequency
+    head = t <= t[0] + INIT_WINDOW_S
+    if t[-1] - t[0] > 1.5 * INIT_WINDOW_S and ok[head].sum() >= max(min_frames, 0.5 * head.sum()):
+        local = welch_peak(t[head], y[head], ok[head], segment_s=INIT_WINDOW_S)
+        if np.isfinite(local.frequency) and local.snr >= MIN_PEAK_SNR:
+            f0 = local.frequency
+    return f0
+
+
+def _disagree(f: np.ndarray, f_std: np.ndarray, ref: float | None, tol_hz: float) -> np.ndarray:
+    """Frames where ``f`` differs from ``ref`` materially (> ``tol_hz``) and
+    significantly (> 3 sigma); none without a reference."""
+    if ref is None or not np.isfinite(ref):
+        return np.zeros(len(f), bool)
+    d = np.abs(f - ref)
+    return (d > tol_hz) & (d > 3 * f_std)
+
+
 def estimate_tail_beat(
     t: np.ndarray,
     lateral: np.ndarray,
@@ -555,14 +578,7 @@ def estimate_tail_beat(
                             f"no clear tail-beat peak (Welch peak/median power {welch.snr:.1f} "
                             f"< {MIN_PEAK_SNR:g})")
     dt = np.concatenate([[0.0], np.diff(t)])
-    # start frequency: the spectral peak of the first few seconds (the whole-trial peak
-    # can belong to a later part when the frequency changes), else the whole trial's
-    f0 = welch.frequency
-    head = t <= t[0] + INIT_WINDOW_S
-    if t[-1] - t[0] > 1.5 * INIT_WINDOW_S and ok[head].sum() >= max(min_frames, 0.5 * head.sum()):
-        local = welch_peak(t[head], y[head], ok[head], segment_s=INIT_WINDOW_S)
-        if np.isfinite(local.frequency) and local.snr >= MIN_PEAK_SNR:
-            f0 = local.frequency
+    f0 = _start_frequency(t, y, ok, welch, min_frames)
     gain = (envelope_gain(t, y, ok, f0, from_rest=from_rest, rest_min_gap=rest_min_gap)
             if use_envelope else np.ones(n))
     x0, P0 = _initial_state(t, y, ok, f0, gain)
@@ -572,15 +588,8 @@ def estimate_tail_beat(
     )
     f = xs[:, 1].copy()
     f_std = np.sqrt(np.maximum(ps[:, 1, 1], 0.0))
-
-    def disagree(ref: float | None) -> np.ndarray:
-        if ref is None or not np.isfinite(ref):
-            return np.zeros(n, bool)
-        d = np.abs(f - ref)
-        return (d > tol_hz) & (d > 3 * f_std)
-
-    flag_welch = disagree(welch.frequency)
-    flag_cmd = disagree(commanded_frequency)
+    flag_welch = _disagree(f, f_std, welch.frequency, tol_hz)
+    flag_cmd = _disagree(f, f_std, commanded_frequency, tol_hz)
     est = TailBeatEstimate(
         f=f, f_std=f_std, phase=xs[:, 0].copy(), amplitude=gain * xs[:, 2],
         gain=gain,

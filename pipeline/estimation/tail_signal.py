@@ -176,7 +176,6 @@ def envelope_gain(
     -------
     ndarray, shape (N,)
     """
-    from scipy.ndimage import uniform_filter1d
 
     t = np.asarray(t, dtype=float)
     fs = 1.0 / float(np.median(np.diff(t)))
@@ -189,34 +188,25 @@ def envelope_gain(
     yy[idx[good]] = y[good]
     w[idx[good]] = 1.0
 
-    def box(v: np.ndarray, size: int) -> np.ndarray:
-        return uniform_filter1d(v, size, mode="constant", cval=0.0)
-
-    def inside(size: int) -> np.ndarray:
-        # centres whose whole window lies inside the record
-        c = np.zeros(m, bool)
-        c[size // 2 : m - (size - 1 - size // 2)] = True
-        return c
-
     # normalised convolution over windows that are whole and >= 75 % filled: gaps and
     # the ends of the record neither bias the offset nor the RMS (an RMS over part of a
     # half period depends on the phase); other frames take the nearest valid value
     n1 = max(3, int(round(2 * fs / f0)))  # offset: two periods
     n2 = max(2, int(round(fs / (2 * f0))))  # RMS: half a period (sin^2 has period T/2)
-    frac1 = box(w, n1)
-    ok1 = inside(n1) & (frac1 >= 0.75)
+    frac1 = _box(w, n1)
+    ok1 = _inside(m, n1) & (frac1 >= 0.75)
     if not ok1.any():
         return np.ones(len(t))
-    mean = box(w * yy, n1) / np.maximum(frac1, 1e-12)
+    mean = _box(w * yy, n1) / np.maximum(frac1, 1e-12)
     mean = np.interp(np.arange(m), np.flatnonzero(ok1), mean[ok1])
-    frac2 = box(w, n2)
-    ok2 = inside(n2) & (frac2 >= 0.75)
+    frac2 = _box(w, n2)
+    ok2 = _inside(m, n2) & (frac2 >= 0.75)
     if not ok2.any():
         return np.ones(len(t))
-    var = box(w * (yy - mean) ** 2, n2) / np.maximum(frac2, 1e-12)
+    var = _box(w * (yy - mean) ** 2, n2) / np.maximum(frac2, 1e-12)
     rms = np.interp(np.arange(m), np.flatnonzero(ok2), np.sqrt(np.maximum(var[ok2], 0.0)))
-    env = np.sqrt(2.0) * box(rms, n2) / np.maximum(box(np.ones(m), n2), 1e-12)
-    ok3 = inside(n2)
+    env = np.sqrt(2.0) * _box(rms, n2) / np.maximum(_box(np.ones(m), n2), 1e-12)
+    ok3 = _inside(m, n2)
     if ok3.any():
         env = np.interp(np.arange(m), np.flatnonzero(ok3), env[ok3])
     med = float(np.median(env[idx[good]]))
@@ -229,15 +219,34 @@ def envelope_gain(
     g = 1.0 + np.sign(dev) * np.maximum(np.abs(dev) - deadband, 0.0)
     g = np.clip(g, floor, 3.0)
     # the start from rest: before the first envelope value the windows resolve (half a
-    # window after the first whole RMS window) the value is only held; when the trial
-    # starts from rest (a start-up seen there, or the robot hidden at the start) the
-    # beat grew from zero instead, over at most START_RAMP_BEATS periods
-    j0 = int(np.flatnonzero(ok2)[0]) + n2 // 2
-    k0 = int(np.searchsorted(idx, j0))
-    if 0 < k0 < len(t):
-        first = int(np.flatnonzero(good)[0])
-        if from_rest or g[k0] < 1.0 or first >= rest_min_gap:
-            ramp_s = min(float(t[k0] - t[0]), START_RAMP_BEATS / f0)
-            frac = np.clip((t[:k0] - t[0]) / max(ramp_s, 1e-9), 0.0, 1.0)
-            g[:k0] = floor + (g[k0] - floor) * frac
+    # window after the first whole RMS window) the value is only held
+    k0 = int(np.searchsorted(idx, int(np.flatnonzero(ok2)[0]) + n2 // 2))
+    first = int(np.flatnonzero(good)[0])
+    if 0 < k0 < len(t) and (from_rest or g[k0] < 1.0 or first >= rest_min_gap):
+        _ramp_from_rest(g, t, k0, f0, floor)
     return g
+
+
+def _box(v: np.ndarray, size: int) -> np.ndarray:
+    """Running sum over ``size`` samples, zero outside the record."""
+    from scipy.ndimage import uniform_filter1d
+
+    return uniform_filter1d(v, size, mode="constant", cval=0.0)
+
+
+def _inside(m: int, size: int) -> np.ndarray:
+    """Centres (of ``m`` samples) whose whole window of ``size`` lies inside the record."""
+    c = np.zeros(m, bool)
+    c[size // 2 : m - (size - 1 - size // 2)] = True
+    return c
+
+
+def _ramp_from_rest(g: np.ndarray, t: np.ndarray, k0: int, f0: float, floor: float) -> None:
+    """Replace the held gain of the frames before ``k0`` by a ramp from ``floor``.
+
+    The trial starts from rest (a start-up seen there, or the robot hidden at the
+    start): the beat grew from zero, over at most :data:`START_RAMP_BEATS` periods.
+    """
+    ramp_s = min(float(t[k0] - t[0]), START_RAMP_BEATS / f0)
+    frac = np.clip((t[:k0] - t[0]) / max(ramp_s, 1e-9), 0.0, 1.0)
+    g[:k0] = floor + (g[k0] - floor) * frac
