@@ -2,8 +2,7 @@
 
 The filters of this stage work on matrices of at most 14 x 14: BLAS threads bring no
 speed, but after a LAPACK call (``np.linalg.inv`` in filterpy) idle OpenBLAS workers
-busy-wait and take the CPU from the filter loops.  Measured on a 2-core machine: one
-600-frame trial takes 0.11 s with one BLAS thread and 0.3-0.5 s with the default pool.
+busy-wait and take the CPU from the filter loops (docs/decisions/estimation-blas-threads.md).
 """
 
 from __future__ import annotations

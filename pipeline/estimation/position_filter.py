@@ -47,8 +47,8 @@ from pipeline.estimation.std_calibration import (
 
 #: Largest rms deviation (deg) of the trial's slow heading (one-beat running mean)
 #: from its mean axis for the symmetric-gait read-out (:func:`gait_axes`): the sway
-#: then leaks at most sin(3 deg) = 5 % of itself into the along axis (virtual tank:
-#: 0.2-1.3 deg on all 48 trials).
+#: then leaks at most sin(3 deg) = 5 % of itself into the along axis
+#: (docs/decisions/estimation-symmetric-gait.md).
 SYMMETRY_MAX_PATH_DEG = 3.0
 
 

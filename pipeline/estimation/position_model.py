@@ -332,14 +332,9 @@ def heading_axis(theta: np.ndarray | None, ok: np.ndarray) -> float:
     measured frames (a heading and its reverse give the same axis; the tracker's
     occasional head/tail swap does not move it).  0 (world axes) without headings.
 
-    The tracker's error is anisotropic in the body frame (virtual tank, 48 trials, vs
-    truth: along the body 0.5-1.6 mm std, across it 0.1-0.7 mm); with the noise
-    uncorrelated between the axes of a frame aligned with the body the filter keeps one
-    covariance per axis (twice the cost of the isotropic filter, against four for a
-    per-frame ``Rot(theta_k) diag Rot(theta_k)^T``).  The robot's heading stays within
-    +-10 deg of its mean on these trials, where the two models differ little (a turn of
-    ``delta`` leaks ``sin^2(delta)`` of the along-axis variance into the lateral one: 3 %
-    at 10 deg).
+    The tracker's error is anisotropic in the body frame; with the noise uncorrelated
+    between the axes of a frame aligned with the body the filter keeps one covariance
+    per axis (docs/decisions/estimation-body-frame-noise.md).
     """
     if theta is None:
         return 0.0
@@ -369,15 +364,12 @@ def gait_axes(n_harm: int, symmetric: bool) -> np.ndarray:
     A symmetric gait (the CPG's beat to the left mirrors the beat to the right) moves
     the head along the body at the even harmonics of the tail beat and across it at
     the odd ones: the body at phase ``psi + pi`` is the mirror image of the body at
-    ``psi``.  Measured on the virtual tank's truth, in the frame of the mean heading:
-    along 0.024-0.037 m/s at 2f, <= 0.0007 at f and 3f; across 0.07-0.12 m/s at f,
-    0.005-0.012 at 3f, <= 0.0014 at 2f and 4f.  The tracks do carry lines there: the
-    tracker's error, locked to the tail phase (along the body at f 0.03-0.38 mm, i.e.
-    0.4-5 mm/s of velocity).  So both axes keep all phasors in the filter (dropping
-    them left those lines to distort the noise fit: along-axis noise at its bound, a
-    2f phasor 700x noisier), but with ``symmetric`` the read-out of the along axis
-    takes only the even phasors and that of the lateral axis only the odd ones: the
-    others are measurement error.  Without ``symmetric`` every phasor is motion.
+    ``psi``.  The tracks do carry lines off those axes: the tracker's error, locked to
+    the tail phase.  So both axes keep all phasors in the filter (the lines would
+    otherwise distort the noise fit), but with ``symmetric`` the read-out of the along
+    axis takes only the even phasors and that of the lateral axis only the odd ones: the
+    others are measurement error (docs/decisions/estimation-symmetric-gait.md).  Without
+    ``symmetric`` every phasor is motion.
     """
     j = np.arange(1, n_harm + 1)
     if not symmetric:
@@ -417,7 +409,7 @@ def starts_at_rest(t: np.ndarray, z: np.ndarray, ok: np.ndarray,
     first ``prior.rest_test_s`` of measurements is below ``prior.rest_max_speed`` (needs
     four measurements there).  A still head is evidence the tail envelope's first
     frames cannot give: when the CPG's first beats overshoot, the envelope is above
-    its median from the start (virtual tank: 1.18 at frame 0 of a robot at rest).
+    its median from the start (docs/decisions/estimation-rest-prior.md).
     """
     t = np.asarray(t, dtype=float)
     ok = np.asarray(ok, bool) & np.isfinite(z).all(axis=1)

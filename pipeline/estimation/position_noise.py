@@ -387,18 +387,16 @@ def select_harmonics(
     amplitude ``A`` costs ``(j omega A)^2 / 2``.  Including it pays on average when its
     noncentrality ``lambda = A^2 N / (2 sigma^2)`` per component exceeds ~1, i.e. (with
     ``E[W] = lambda + dof``) when the Wald statistic of :func:`harmonic_wald` exceeds
-    ``2 dof = 8`` (Akaike).  A spurious phasor is expensive, though (on a synthetic
-    trial without any 3f motion, a chance W = 10.5 raised the vy RMSE from 0.002 to
-    0.007 m/s), so the threshold is the 1 % significance level.  (The likelihood
+    ``2 dof = 8`` (Akaike).  A spurious phasor is expensive, though, so the threshold
+    is the 1 % significance level (docs/decisions/estimation-harmonic-phasors.md).  (The likelihood
     itself, with its diffuse-prior Occam factor, behaves like BIC and rejects weak
     harmonics that still improve the velocity: with sigma = 1 mm the 3f sway of a
     2.2 Hz beat, 0.14 mm, is such a case.)
 
     The test of ``jf`` runs on the innovations of the fitted model without its ``jf``
     phasor (:func:`restrict_harmonics`, same noise otherwise): one filter run instead
-    of a fit per candidate, and a refit only when a phasor is dropped.  (Fitting the
-    smaller model first and adding upwards cost ~340 likelihood evaluations per trial
-    for the f, 2f model alone, which without its 3f phasor wanders over a poor fit.)
+    of a fit per candidate, and a refit only when a phasor is dropped (the f, 2f model
+    fitted first wanders over a poor fit without its 3f phasor).
 
     Returns
     -------

@@ -44,8 +44,7 @@ LOCKED_FLOOR_HZ = (0.2, 0.5)
 #: the 2 axes x :data:`LOCKED_MAX_HARMONIC` lines): a band's mean spectrum must exceed
 #: the floor's by the F quantile of the two bands' dof (2 per segment and independent
 #: bin) before its excess counts; a chance excess of white noise would otherwise be
-#: read as a tracker error of 0.1 mm at 1 mm noise (seen on a synthetic trial at 1 %
-#: per line).
+#: read as a tracker error (docs/decisions/estimation-std-calibration.md).
 LOCKED_ALPHA = 0.05
 
 #: Equivalent noise bandwidth of the Hann window of :func:`scipy.signal.welch`, in
@@ -77,8 +76,6 @@ def band_noise_levels(nu_norm: np.ndarray, phase: np.ndarray, t: np.ndarray,
     frequencies ``delta f_ref`` themselves), divided by its white-noise mean 2: 1 for
     white innovations, ``S(f) / S_white`` for coloured ones.  The side bands, not the
     centre, because the phasor at ``j f`` whitens the innovations at its own line.
-    (Virtual tank, 24 of the 48 trials: along the body 1.4 near 0 Hz and 1.8-1.9 at
-    f, 2f; across it 0.1 near 0 Hz and 0.7-1.1 at f, 2f, 3f.)
 
     Parameters
     ----------
@@ -213,20 +210,17 @@ def absorbed_error_variance(J: np.ndarray, P: np.ndarray, levels: np.ndarray,
     absorb as motion, for one filter axis.
 
     The read-out error of a phasor on the gait's axes is the tracker's error in the
-    phasor's pass band (virtual tank, against truth: the read-out's error at 2f along
-    the body and at f, 3f across it correlates 0.5-1.0 with the tracker's error there,
-    in one-second windows).  The innovations cannot show it (the phasor absorbs it),
+    phasor's pass band.  The innovations cannot show it (the phasor absorbs it),
     but :func:`offaxis_error_spectrum` measures the same error next door, off the
     gait's axes; its level at an on-axis harmonic is taken as the geometric mean of
     the off-axis neighbours' (:func:`neighbour_mean`; the spectrum is smooth over one
-    harmonic: virtual tank, along the body 0.2-0.8 mm at f, 0.2-0.5 at 2f, 0.13-0.37
-    at 3f).  The phasor's read-out variance then grows with the level not yet allowed
+    harmonic).  The phasor's read-out variance then grows with the level not yet allowed
     for (``max(level - band level, 0)`` times its block of ``J P J^T``, the band
     level from :func:`band_noise_levels` as in :func:`calibrated_covariance`), but by
     no more than the neighbours' error power within :data:`ABSORBED_BAND_HZ`
     (``(j omega)^2`` of it in velocity): a phasor cannot absorb more of the tracker's
-    error than there is (without the cap, an axis whose white noise sits at its
-    10 um bound had a level of 1000).  At the periodic frames only.
+    error than there is.  At the periodic frames only
+    (docs/decisions/estimation-std-calibration.md).
 
     Parameters
     ----------
@@ -341,9 +335,8 @@ def line_powers(resid: np.ndarray, ok: np.ndarray, t: np.ndarray, f_ref: float,
                 continue  # no line above the floor
             # A line just at the threshold is as likely chance as a line: its excess
             # counts in proportion to how far it clears the threshold, fully once by the
-            # threshold's own margin over the floor.  All or nothing, a 4f line of
-            # 3e-8 m^2 that crossed the threshold between two tracks of one trial
-            # tripled its vx std (3.3 -> 10.2 mm/s; its error is 4.8 mm/s).
+            # threshold's own margin over the floor (all or nothing, a line crossing the
+            # threshold would jump the std: docs/decisions/estimation-std-calibration.md)
             weight = min(1.0, (ratio - crit) / max(crit - 1.0, 1e-9))
             excess = float(np.sum(spec[centre] - level)) * float(fr[1] - fr[0])
             out[a, j] = weight * max(excess, 0.0)
@@ -360,8 +353,7 @@ def line_readout_variance(powers: np.ndarray, n_harm: int, motion: np.ndarray,
     position-only filter can tell it from motion, and the model's covariance knows
     nothing of it (a line, not white noise); its power there is taken as the mean
     power ``L`` of the off-axis lines of the axis (the tracker's silhouette error has
-    a flat amplitude spectrum over the harmonics: along the body 0.03-0.38 mm at f and
-    0.05-0.24 mm at 4f on the virtual tank).  An on-axis line the model has no phasor
+    a flat amplitude spectrum over the harmonics).  An on-axis line the model has no phasor
     for (``j > n_harm``) is motion the read-out misses, less that tracker error:
     ``max(P_j - L, 0)``.  A line of mean square ``P`` at ``j omega`` has mean square
     ``P`` in position, ``(j omega)^2 P`` in velocity, ``(j omega)^4 P`` in acceleration.

@@ -13,9 +13,8 @@ autocorrelation rho1 of the residuals.
 * pairs with |corr| > 0.95;
 * "identifiable": interior, live coefficients whose corrected std is <= 5 % of the
   value, i.e. the data pin them to +-10 % at about 95 % confidence (two std devs) -- a
-  correlated pair can still be pinned when the data are rich enough.  One std dev (the
-  first choice) was too generous: on a single video trial cd3 was called identifiable
-  at 8 % and was 13 % off.
+  correlated pair can still be pinned when the data are rich enough
+  (docs/decisions/identification-identifiable-threshold.md).
 """
 
 from __future__ import annotations
