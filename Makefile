@@ -140,11 +140,10 @@ trials: $(STATES)
 EXISTING_STATES = $(wildcard $(RESULTS)/states/*.csv)
 # a trial whose tracking or estimation now fails writes <id>.error (old states may stay on
 # disk under -k): its appearance reruns the aggregate stages, which then leave it out
+# (identification too: a trial whose sidecar broke is no longer among IDENT_IDS)
 FAILURE_RECORDS = $(wildcard $(RESULTS)/tracks/*.error $(RESULTS)/states/*.error)
-IDENT_RECORDS   = $(wildcard $(IDENT_IDS:%=$(RESULTS)/tracks/%.error) \
-                             $(IDENT_IDS:%=$(RESULTS)/states/%.error))
 
-$(RESULTS)/identification/params.json: $$(IDENT_STATES) $$(IDENT_RECORDS) $(SRC_IDENT) | $(STAMP)
+$(RESULTS)/identification/params.json: $$(IDENT_STATES) $$(FAILURE_RECORDS) $(SRC_IDENT) | $(STAMP)
 	$(PY) -m pipeline.identification --states $(RESULTS)/states --videos $(VIDEOS) \
 	  --out $@ --workers $(IDENT_WORKERS) $(IDENT_ARGS)
 

@@ -205,6 +205,18 @@ def videos_without_sidecar(videos_dir: str | os.PathLike) -> dict[str, Path]:
     return out
 
 
+def fitted_on_failed(fit_trials: Sequence[str], failures: Sequence[TrialFailure]
+                     ) -> str | None:
+    """Why identified coefficients are stale: the trials they were fitted on that now
+    fail (one line), or None when all of them still pass."""
+    bad = [f for f in failures if f.trial_id in set(fit_trials)]
+    if not bad:
+        return None
+    return ("fitted on " + "; ".join(f"{f.trial_id}, which now fails at {f.stage}: {f.reason}"
+                                     for f in bad)
+            + "; rerun the identification (`make identify`)")
+
+
 def left_out_line(stage: str, failures: Sequence[TrialFailure], n_trials: int,
                   videos: str | os.PathLike, results: str | os.PathLike) -> str:
     """The one warning an aggregate stage prints about the failed trials it leaves out."""

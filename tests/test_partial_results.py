@@ -242,6 +242,28 @@ def test_identification_trial_failed_named_with_reason(good_run, tmp_path, capsy
     assert _validate(videos, res) == 2
 
 
+def test_coefficients_of_a_trial_that_now_fails_are_not_used(good_run, tmp_path, capsys):
+    """params.json fitted on a trial that now fails (identification not rerun): validation
+    and gap refuse it, and the old table 5 goes."""
+    from pipeline.gap.cli import main as gap_main
+
+    videos, res = _copy(good_run, tmp_path)
+    (res / "tracks" / f"{IDENT}.csv").write_text("t,x0\n0,nan\n")
+    assert estimation_main(["--tracks", str(res / "tracks"), "--videos", str(videos),
+                            "--out", str(res / "states"), IDENT]) == 1
+    capsys.readouterr()
+    assert _validate(videos, res) == 2
+    err = capsys.readouterr().err
+    line = [ln for ln in err.splitlines() if ln.startswith("error")]
+    assert len(line) == 1 and f"fitted on {IDENT}, which now fails at estimation" in line[0]
+    assert "`make identify`" in line[0]
+    assert not (res / "validation" / "table5.csv").exists()
+    assert not list((res / "validation" / "series").glob("*.csv"))
+    rc = gap_main(["--states", str(res / "states"), "--videos", str(videos), "--params",
+                   str(res / "identification" / "params.json"), "--out", str(res / "gap")])
+    assert rc == 2 and f"fitted on {IDENT}" in capsys.readouterr().err
+
+
 def test_other_trial_failing_does_not_stop_identification(good_run, tmp_path, capsys):
     videos, res = _copy(good_run, tmp_path)
     _states_missing(videos, res, capsys)

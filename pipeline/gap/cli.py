@@ -16,7 +16,7 @@ from pipeline.cache import ResultCache, content_key, source_digest
 from pipeline.identification.experiment import load_experiments
 from pipeline.io import PipelineError, atomic_write_json, atomic_write_text, provenance, read_csv
 from pipeline.model.params import HYDRO_NAMES, FishParams
-from pipeline.status import left_out_line
+from pipeline.status import fitted_on_failed, left_out_line
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -118,6 +118,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if len(exps) < 2:
             raise PipelineError(f"{states}: {len(exps)} trial(s) passed ({len(failures)} "
                                 f"failed); the diagnosis needs >= 2 (held-out trials)")
+        fitted = json.loads(Path(args.params).read_text()).get("experiments", [])
+        if stale := fitted_on_failed(fitted, failures):
+            raise PipelineError(f"{args.params}: {stale}")
         params = FishParams.load(args.model_params) if args.model_params else FishParams()
         from pipeline.gap.diagnose import diagnose
 

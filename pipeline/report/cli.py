@@ -37,7 +37,7 @@ from pipeline.model.params import HYDRO_NAMES, FishParams
 from pipeline.model.sweep import steady_metrics
 from pipeline.report import figures
 from pipeline.report.validation import STATUS_OK, table5_markdown, validate
-from pipeline.status import left_out_line
+from pipeline.status import fitted_on_failed, left_out_line
 
 CURVE_FREQUENCIES = tuple(np.round(np.arange(1.2, 3.21, 0.2), 2))
 CURVE_XIS = (10.0, 40.0, 70.0)
@@ -95,6 +95,9 @@ def cmd_validate(args) -> int:
         if not exps:
             why = "; ".join(str(f) for f in failures) or "no sidecar found"
             raise PipelineError(f"{args.states}: no trial passed ({why})")
+        stale = fitted_on_failed(fit.get("experiments", []), failures)
+        if stale:
+            raise PipelineError(f"{args.params}: {stale}")
     except PipelineError:
         # a table of an earlier run would describe trials that now fail
         for p in (out / "table5.csv", out / "table5.md"):
