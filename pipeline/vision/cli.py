@@ -185,6 +185,19 @@ def run_trial(video: Path, sidecar_path: Path, out: Path, options: VisionOptions
     return result
 
 
+def _most_flagged(counts: dict[str, int]) -> str:
+    """What to say when more than half the frames are not ``ok`` ("" otherwise): such a
+    track is often of something else than the robot the tracker expects."""
+    n = sum(counts.values())
+    bad = {k: v for k, v in counts.items() if k != "ok" and v}
+    if not n or sum(bad.values()) <= 0.5 * n:
+        return ""
+    what = ", ".join(f"{v} {k}" for k, v in bad.items())
+    return (f"{sum(bad.values())} of {n} frames flagged ({what}); the track may follow the "
+            "wrong target or an animal unlike the robot the tracker expects: check it by eye "
+            "(python -m pipeline.vision.overlay) and the sidecar's calibration")
+
+
 def _return_freed_memory() -> None:
     """Hand the heap memory freed by a finished trial back to the system (glibc only).
 
@@ -275,6 +288,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if s["quality_counts"]["ok"] == 0:
             problems.append(f"{trial.video_path}: no frame with quality 'ok'; fix: check the "
                             "video and the sidecar's calibration")
+        elif _most_flagged(s["quality_counts"]):
+            print(f"warning: {trial.video_path}: {_most_flagged(s['quality_counts'])}", file=err)
         for line in problems:
             print(f"error: {line}", file=err)
         if problems:

@@ -164,9 +164,13 @@ def finish_trial(follower: Follower, stream: Stream, recs: dict[int, Measurement
     refound |= set(track_back(follower, stream.path, recs, fps))
     slots = np.array(sorted(i for i, r in recs.items() if r is not None), dtype=int)
     if slots.size == 0:
+        mpp = sc.cam.metres_per_pixel()
         raise PipelineError(
             f"{stream.path}: fish never found in any frame (learned contrast "
-            f"{follower.learned.app.snr:.1f} floor sigmas); check the video and its sidecar"
+            f"{follower.learned.app.snr:.1f} floor sigmas; it looks for the paper's robot, "
+            f"{sc.body_length:.2f} m = {sc.body_length / mpp:.0f} px long at the sidecar's "
+            f"{1e3 * mpp:.2f} mm/px); check the video and that the sidecar's tank corners and "
+            "tank_size_m belong to it (a smaller animal or robot is not supported yet)"
         )
     max_gap = max_gap_frames(opts, fps)
     seg_info = segment_report(recs, slots, max_gap, events, warnings)
