@@ -2,12 +2,16 @@
 
 Two steps, each files in / files out:
 
-* ``validate``: simulate every trial with the identified coefficients, write
-  ``validation/table5.csv`` + ``.md``, per-trial series and the model curves of
-  figs 7, 9, 10 (steady speed and efficiency vs frequency, Ks, xi);
-* ``report``: figures 5-10 and ``report.md`` (data, parameter table like table 4 with
-  std devs, identifiability, table 5, figures, headline numbers, warnings), plus the
-  gap section when ``gap/report_section.md`` exists.
+* ``validate``: simulate every trial that passed with the identified coefficients, write
+  ``validation/table5.csv`` + ``.md`` (every trial of the folder: a failed one with its
+  ``status`` and no numbers), per-trial series and the model curves of figs 7, 9, 10
+  (steady speed and efficiency vs frequency, Ks, xi); exit 0 when some trials failed
+  (``python -m pipeline status`` reports them), 2 when none passed or the coefficients
+  were fitted on a trial that now fails;
+* ``report``: figures 5-10 and ``report.md`` (first the trial status: how many failed,
+  each with stage and reason; then data, parameter table like table 4 with std devs,
+  identifiability, table 5, figures, headline numbers, warnings), plus the gap section
+  when ``gap/report_section.md`` exists.
 """
 
 from __future__ import annotations
