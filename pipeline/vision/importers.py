@@ -18,11 +18,12 @@ TRex (https://trex.run/docs/formats.html; ``mooch443/trex`` ``docs/formats.rst``
     default ``individual_prefix``), or the same columns as CSV (a leading ``frame``
     column, often ``frame`` twice; headers carry the unit TRex's ``output_annotations``
     give them, ``X#wcentroid (cm)``, ``SPEED#wcentroid (cm/s)``: read as name and unit,
-    cm/mm/m converted to cm, px taken as pixels).  Arrays used: ``X#wcentroid``/``Y#wcentroid`` (body centre; also
-    ``#centroid``, ``#pcentroid``) or ``X``/``Y`` (head, needs postures), ``ANGLE`` (rad
-    from the image x axis, image y down), ``frame``, ``time`` (s from the video start),
-    ``missing`` (1 = no data).  X/Y are in **cm** = px * ``cm_per_pixel``; newer npz
-    files store ``cm_per_pixel`` and ``frame_rate`` arrays, CSV files do not (give
+    cm/mm/m converted to cm, px taken as pixels).  Arrays used: ``X#wcentroid``/
+    ``Y#wcentroid`` (body centre; also ``#centroid``, ``#pcentroid``) or ``X``/``Y``
+    (head, needs postures), ``ANGLE`` (rad from the image x axis, image y down),
+    ``frame``, ``time`` (s from the video start), ``missing`` (1 = no data).  X/Y are
+    in **cm** = px * ``cm_per_pixel``; newer npz files store ``cm_per_pixel`` and
+    ``frame_rate`` arrays, CSV files do not (give
     ``cm_per_pixel``: TRex's ``meta_real_width`` / video width, or ``units="px"``).
     Unavailable metrics are ``inf`` (or NaN).
 idtracker.ai (idtracker.ai docs "Trajectory files"; ``idtrackerai`` ``trajectories_to_csv``)
