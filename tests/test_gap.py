@@ -30,6 +30,15 @@ def _folder(root, effect, size, seed):
     return exps, base
 
 
+def _options(n_boot: int, max_trials: int = 12):
+    """Small fit budgets, no WHERE analysis: the options the fast tests diagnose with."""
+    from pipeline.gap.options import GapOptions
+
+    return GapOptions.from_dict({"fit": {"max_nfev": 4, "max_nfev_null": 6},
+                                 "verdict": {"n_boot": n_boot}, "where": {"run": False},
+                                 "trials": {"max_trials": max_trials}})
+
+
 @pytest.fixture(scope="module")
 def effect_folder(tmp_path_factory):
     root = tmp_path_factory.mktemp("gap_effect")
@@ -48,7 +57,7 @@ def test_injected_effect_ranked_first_and_gap_closed(effect_folder):
 
     exps, base = effect_folder
     d = diagnose(exps, base.coefficients_, base_identifiable=base.report_["identifiable"],
-                 max_nfev=4, max_nfev_null=6, n_boot=100, where=False)
+                 options=_options(n_boot=100))
     assert d["verdict"]["effect"] == "servo_lag", d["named_ranking"]
     assert d["named_ranking"][0] == "servo_lag"
     top = next(r for r in d["ranking"] if r["effect"] == "servo_lag")
@@ -66,6 +75,11 @@ def test_clean_folder_verdict_none_and_schema(clean_folder):
     assert rc == 0
     d = json.loads((out / "diagnosis.json").read_text())
     assert d["verdict"]["effect"] == "none"
+    # the resolved options (the flag applied) are in the provenance
+    from pipeline.gap.options import GapOptions
+
+    assert d["provenance"]["parameters"]["options"] == GapOptions.from_dict(
+        {"fit": {"max_nfev": 4}}).to_dict()
     # contract minimum schema
     assert set(d["baseline"]["rmse"]) >= {"vx", "vy", "v"}
     assert set(d["baseline"]["per_trial"]) == set(d["trials"])
@@ -107,6 +121,39 @@ def test_cli_no_states_writes_nothing(tmp_path, clean_folder, capsys):
     assert not out.exists()
     err = capsys.readouterr().err
     assert "states" in err and "\n" not in err.strip()
+
+
+def test_print_options_gives_the_defaults_and_options_file_sets_them(tmp_path, capsys):
+    import yaml
+
+    from pipeline.gap.cli import _resolve_options, build_parser, main
+    from pipeline.gap.options import GapOptions
+
+    assert main(["--print-options"]) == 0
+    printed = yaml.safe_load(capsys.readouterr().out)
+    assert GapOptions.from_dict(printed) == GapOptions()
+    f = tmp_path / "gap.yaml"
+    f.write_text("verdict:\n  n_boot: 50\nlibrary:\n  exclude: [servo_lag]\n")
+    args = build_parser().parse_args(["--options", str(f), "--exclude-effect", "catch_all",
+                                      "--max-trials", "0"])
+    opts = _resolve_options(args)
+    assert opts.verdict.n_boot == 50 and opts.trials.max_trials == 0
+    assert opts.library.exclude == ("servo_lag", "catch_all")  # the flag adds to the file
+    assert opts.fit.max_nfev == GapOptions().fit.max_nfev
+
+
+def test_bad_options_file_is_one_line_and_writes_nothing(tmp_path, capsys):
+    from pipeline.gap.cli import main
+
+    out = tmp_path / "gap"
+    for text in ("verdict:\n  t_krit: 2\n", "library:\n  exclude: [magnetism]\n"):
+        f = tmp_path / "gap.yaml"
+        f.write_text(text)
+        assert main(["--options", str(f), "--out", str(out)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("error: ") and "\n" not in err
+        assert ("t_krit" in err) or ("magnetism" in err)
+    assert not out.exists()
 
 
 def test_verdict_rule_none_without_gap():
@@ -164,7 +211,7 @@ def test_subset_fit_scores_every_trial_held_out(effect_folder):
 
     exps, base = effect_folder
     d = diagnose(exps, base.coefficients_, base_identifiable=base.report_["identifiable"],
-                 max_nfev=4, max_nfev_null=6, n_boot=50, where=False, max_trials=3)
+                 options=_options(n_boot=50, max_trials=3))
     ct = d["candidate_trials"]
     assert len(ct["fitted"]) == 3 and len(ct["heldout_only"]) == 1
     assert sum(not v["fitted"] for v in d["trials"].values()) == 1
@@ -180,7 +227,7 @@ def test_lost_stretch_not_scored():
     or the RMSE; a constant std (state-space route) keeps every sample."""
     import numpy as np
 
-    from pipeline.gap.diagnose import _trial_stats, noise_floor, reliable
+    from pipeline.gap.metrics import noise_floor, reliable, trial_stats
 
     e = _stub_experiment("JN1", 28, 70)
     n = 200
@@ -194,7 +241,7 @@ def test_lost_stretch_not_scored():
     assert abs(fl["vx"] - 0.004) < 1e-12
     res = np.full(n, 0.004)
     res[50:80] = 0.5  # the lost stretch's residual is the gap in the track
-    st = _trial_stats([e], {e.trial_id: {"vx": res, "vy": res}})
+    st = trial_stats([e], {e.trial_id: {"vx": res, "vy": res}})
     assert st["n_vx"][0] == n - 30
     assert abs(np.sqrt(st["sse_vx"][0] / st["n_vx"][0]) - 0.004) < 1e-12
     e.stds = {k: np.full(n, 0.004) for k in ("vx", "vy", "v")}
@@ -202,7 +249,7 @@ def test_lost_stretch_not_scored():
 
 
 def test_rerun_on_unchanged_content_reuses_the_diagnosis(clean_folder, tmp_path, capsys):
-    """A touched input with the same numbers loads the cached diagnosis; a changed number
+    """A touched states file with the same numbers loads the cached diagnosis; a changed number
     gives a new key (so it would be recomputed)."""
     import dataclasses
     import os
@@ -219,9 +266,10 @@ def test_rerun_on_unchanged_content_reuses_the_diagnosis(clean_folder, tmp_path,
     assert main(argv) == 0
     first = json.loads((out / "diagnosis.json").read_text())
     capsys.readouterr()
-    side = sorted(clean_folder.glob("*.json"))[0]
+    # states rewritten with the same numbers (a touched sidecar would make them stale)
+    st = sorted((clean_folder / "states").glob("*.csv"))[0]
     time.sleep(0.01)
-    os.utime(side)  # what `touch` does: same content, newer file
+    os.utime(st)  # what `touch` does: same content, newer file
     assert main(argv) == 0
     assert "reused" in capsys.readouterr().err
     second = json.loads((out / "diagnosis.json").read_text())

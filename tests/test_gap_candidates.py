@@ -74,7 +74,7 @@ def _sse(cand, exps):
 
 
 def test_catchall_feature_names_match_the_columns():
-    from pipeline.gap.candidates import CATCHALL_FEATURE_NAMES, catchall_features
+    from pipeline.gap.catchall import CATCHALL_FEATURE_NAMES, catchall_features
 
     exps, sims = _turning_folder(np.random.default_rng(5), turn=True, k=1)
     X = catchall_features(exps[0], sims[exps[0].trial_id])
@@ -83,7 +83,7 @@ def test_catchall_feature_names_match_the_columns():
 
 
 def test_heading_deviation_removes_the_tail_beat_yaw_and_keeps_the_turn():
-    from pipeline.gap.candidates import heading_deviation
+    from pipeline.gap.wave import heading_deviation
 
     n = 300
     t = np.arange(n) * DT
@@ -102,7 +102,7 @@ def test_heading_deviation_removes_the_tail_beat_yaw_and_keeps_the_turn():
 
 
 def test_wave_candidate_explains_a_measured_turn_with_unit_gain():
-    from pipeline.gap.candidates import WaveCandidate
+    from pipeline.gap.wave import WaveCandidate
 
     exps, sims = _turning_folder(np.random.default_rng(0), turn=True)
     null = _Null(exps, sims, [e.trial_id for e in exps[:4]])
@@ -116,7 +116,7 @@ def test_wave_candidate_explains_a_measured_turn_with_unit_gain():
 
 
 def test_wave_candidate_cannot_take_a_current_that_does_not_turn_the_robot():
-    from pipeline.gap.candidates import WaveCandidate
+    from pipeline.gap.wave import WaveCandidate
 
     exps, sims = _turning_folder(np.random.default_rng(1), turn=False, drift=0.01)
     null = _Null(exps, sims, [e.trial_id for e in exps[:4]])
@@ -126,7 +126,7 @@ def test_wave_candidate_cannot_take_a_current_that_does_not_turn_the_robot():
 
 
 def test_wave_candidate_without_heading_changes_nothing():
-    from pipeline.gap.candidates import WaveCandidate
+    from pipeline.gap.wave import WaveCandidate
 
     exps, sims = _turning_folder(np.random.default_rng(2), turn=True)
     for e in exps:
@@ -137,7 +137,7 @@ def test_wave_candidate_without_heading_changes_nothing():
 
 
 def test_catch_all_selects_nothing_from_pure_noise():
-    from pipeline.gap.candidates import CatchAllCandidate
+    from pipeline.gap.catchall import CatchAllCandidate
 
     exps, sims = _turning_folder(np.random.default_rng(3), turn=False)
     null = _Null(exps, sims, [e.trial_id for e in exps[:4]])
@@ -150,7 +150,7 @@ def test_catch_all_selects_nothing_from_pure_noise():
 
 
 def test_catch_all_finds_a_turn_it_is_not_told_about():
-    from pipeline.gap.candidates import CatchAllCandidate
+    from pipeline.gap.catchall import CatchAllCandidate
 
     exps, sims = _turning_folder(np.random.default_rng(4), turn=True)
     null = _Null(exps, sims, [e.trial_id for e in exps[:4]])
@@ -191,7 +191,7 @@ def test_measured_heading_from_states_is_unwrapped_and_gap_filled():
 
 
 def test_trial_with_a_failed_track_is_left_out_of_the_diagnosis():
-    from pipeline.gap.diagnose import unreliable_trials
+    from pipeline.gap.metrics import unreliable_trials
 
     exps = [_experiment(f"JN1_w{20 + 2 * k}_xi40") for k in range(5)]
     exps[2].stds = {s: np.full(300, 0.05) for s in ("vx", "vy", "x0", "y0", "v")}
@@ -201,7 +201,7 @@ def test_trial_with_a_failed_track_is_left_out_of_the_diagnosis():
 
 
 def test_forward_selection_refuses_a_feature_that_helps_one_trial_only():
-    from pipeline.gap.candidates import forward_select
+    from pipeline.gap.catchall import forward_select
 
     rng = np.random.default_rng(7)
     n, K = 300, 4
@@ -220,7 +220,10 @@ def test_forward_selection_refuses_a_feature_that_helps_one_trial_only():
 
 
 def test_unknown_from_per_trial_harmonics_alone_needs_half_the_gap():
-    from pipeline.gap.diagnose import UNKNOWN_HARMONIC_ONLY_MIN_GAP, verdict_rule
+    from pipeline.gap.diagnose import verdict_rule
+    from pipeline.gap.options import VerdictOptions
+
+    min_gap = VerdictOptions().unknown_harmonic_only_min_gap
 
     n = np.full(8, 300.0)
     m_null = np.full(8, 3.4e-3**2)
@@ -230,6 +233,6 @@ def test_unknown_from_per_trial_harmonics_alone_needs_half_the_gap():
     st = {"null": {"sse_vx": m_null * n, "sse_vy": m_null * n, "n_vx": n, "n_vy": n},
           "catch_all": {"sse_vx": m_ca * n, "sse_vy": m_ca * n, "n_vx": n, "n_vy": n}}
     v, info = verdict_rule(["null", "catch_all"], st, {}, floor)
-    assert v == "unknown" and info["catch_all"]["gap_closed"] < UNKNOWN_HARMONIC_ONLY_MIN_GAP
+    assert v == "unknown" and info["catch_all"]["gap_closed"] < min_gap
     v, _ = verdict_rule(["null", "catch_all"], st, {}, floor, catch_all_harmonic_only=True)
     assert v == "none"

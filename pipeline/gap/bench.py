@@ -52,17 +52,15 @@ QUICK_PICKS = (("JN1", 28, 70), ("JN2", 20, 10), ("JN3", 24, 70), ("JN4", 26, 10
                ("JN1", 22, 10))
 #: effect sizes of the grid, as multiples of the noise floor (see :func:`calibrate_sizes`)
 SIZES = (1.0, 2.0, 4.0)
-#: the video route's folders (and their state-space twins): 4 trials each -- a rendered
-#: 10 s trial at 1280x1024 costs ~5 s, tracking ~3 s -- as long as the grid's trials:
-#: at 6 s (session 2) the tracker's 8 s background-learning buffer held a fish that had
-#: barely left its resting place, and one clean trial in four lost 40 % of its frames
+#: the video route's folders (and their state-space twins): 4 trials each, as long as the
+#: grid's trials (docs/decisions/gap-bench-video-route.md)
 VIDEO_PICKS = QUICK_PICKS[:4]
 VIDEO_DURATION_S = 10.0
 #: synth ``size`` values at which each effect's RMS velocity change is simulated; the
 #: size giving a wanted multiple of the noise floor is interpolated between them
 CALIBRATION_SIZES = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0)
 #: largest synth size the grid injects (the diagnosis fits sizes up to
-#: pipeline.gap.core.DEFAULT_SIZE_BOUNDS)
+#: pipeline.model.effects.DEFAULT_SIZE_BOUNDS)
 MAX_SYNTH_SIZE = 16.0
 
 
@@ -235,6 +233,34 @@ def _video_states(folder: Path) -> Path:
     return states
 
 
+def _score_size_and_coefficients(res: dict[str, Any], job: dict, d: dict[str, Any],
+                                 by: dict[str, dict], true_sizes: list[float],
+                                 published: dict[str, float]) -> None:
+    """Add the fitted size's and the refitted coefficients' errors against the truth."""
+    from pipeline.model.params import FishParams
+
+    truth_coefs = FishParams().hydro.values("identified")
+    if job["effect"]:
+        tr = by.get(job["effect"])
+        res["true_size"] = float(np.mean(true_sizes)) if true_sizes else job["size"]
+        if tr is not None:
+            res["gap_closed_true"] = tr["gap_closed"]
+            size = tr["params"].get("size")
+            res["fitted_size"] = size
+            if size is not None and res["true_size"] > 0:
+                res["size_rel_error"] = abs(size - res["true_size"]) / res["true_size"]
+            coefs = tr["params"].get("coefficients") or d["null"]["coefficients"]
+        else:
+            coefs = d["null"]["coefficients"]
+    else:
+        coefs = d["null"]["coefficients"]
+    res["base_coef_rel_error"] = {k: abs(coefs[k] - truth_coefs[k]) / abs(truth_coefs[k])
+                                  for k in d["refit_coefficients"]}
+    res["published_coef_rel_error"] = {
+        k: abs(published[k] - truth_coefs[k]) / abs(truth_coefs[k])
+        for k in d["refit_coefficients"]}
+
+
 def run_folder(job: dict) -> dict[str, Any]:
     """Generate, identify, diagnose (blind), then score one folder."""
     from pipeline.gap.diagnose import summarise
@@ -254,8 +280,7 @@ def run_folder(job: dict) -> dict[str, Any]:
     try:
         video = job.get("route") == "video"
         # the video route renders like the default set, whose vision benchmark gave the
-        # error model the state-space twins draw from: at 640x512 (session 2) the video
-        # states were ~2x noisier than their twins', so the routes could not agree
+        # error model the state-space twins draw from (docs/decisions/gap-bench-video-route.md)
         settings = RenderSettings()
         make_folder(specs, work, settings=settings, workers=1, render=video, progress=False,
                     max_duration_s=duration)
@@ -273,10 +298,14 @@ def run_folder(job: dict) -> dict[str, Any]:
         base = GreyBoxIdentifier(FitOptions(max_nfev=job["base_nfev"])).fit(ident)
         t_base = time.perf_counter() - t1
         from pipeline.gap.diagnose import diagnose
+        from pipeline.gap.options import GapOptions
 
+        opts = GapOptions.from_dict({"fit": {"max_nfev": job["max_nfev"],
+                                             "max_nfev_null": job["max_nfev_null"]},
+                                     "verdict": {"n_boot": job["n_boot"]},
+                                     "where": {"run": False}}, source="bench job")
         d = diagnose(exps, base.coefficients_, base_identifiable=base.report_["identifiable"],
-                     workers=1, max_nfev=job["max_nfev"], max_nfev_null=job["max_nfev_null"],
-                     n_boot=job["n_boot"], where=False)
+                     options=opts, workers=1)
         objs = d.pop("_objects")
         # leave-one-effect-out: the same fitted library without the true effect
         loeo = None
@@ -309,28 +338,7 @@ def run_folder(job: dict) -> dict[str, Any]:
             "seconds": {"total": time.perf_counter() - t0, "generate": t_gen,
                         "base_identification": t_base, "diagnosis": d["seconds"]},
         }
-        from pipeline.model.params import FishParams
-
-        truth_coefs = FishParams().hydro.values("identified")
-        if job["effect"]:
-            tr = by.get(job["effect"])
-            res["true_size"] = float(np.mean(true_sizes)) if true_sizes else job["size"]
-            if tr is not None:
-                res["gap_closed_true"] = tr["gap_closed"]
-                size = tr["params"].get("size")
-                res["fitted_size"] = size
-                if size is not None and res["true_size"] > 0:
-                    res["size_rel_error"] = abs(size - res["true_size"]) / res["true_size"]
-                coefs = tr["params"].get("coefficients") or d["null"]["coefficients"]
-            else:
-                coefs = d["null"]["coefficients"]
-        else:
-            coefs = d["null"]["coefficients"]
-        res["base_coef_rel_error"] = {k: abs(coefs[k] - truth_coefs[k]) / abs(truth_coefs[k])
-                                      for k in d["refit_coefficients"]}
-        res["published_coef_rel_error"] = {
-            k: abs(base.coefficients_[k] - truth_coefs[k]) / abs(truth_coefs[k])
-            for k in d["refit_coefficients"]}
+        _score_size_and_coefficients(res, job, d, by, true_sizes, base.coefficients_)
         return res
     finally:
         if not job.get("keep"):
@@ -465,6 +473,33 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _merge_video_route(path: str, out: dict[str, Any], results: list[dict],
+                       failures: list[dict], prov: dict, load_start) -> bool:
+    """Add a video-only run's section to the grid's file (True) if it has one.
+
+    The video route runs as its own invocation (so the grid and it each stay inside the
+    time budget): it adds its section to the grid's file rather than replace it.
+    """
+    merged = {}
+    if Path(path).is_file():
+        try:
+            merged = json.loads(Path(path).read_text())
+        except (OSError, json.JSONDecodeError):
+            merged = {}
+    if merged.get("folders"):
+        vr = dict(out["video_route"] or {})
+        vr.update(wall_time_s=out["wall_time_s"], load_average_start=load_start,
+                  load_average_end=out["load_average_end"], failures=failures,
+                  provenance=prov)
+        merged["video_route"] = vr
+        merged["video_route_folders"] = results
+        atomic_write_json(path, merged)
+        print(f"{path}: video route added to the grid's results; verdict agreement "
+              f"{vr.get('verdict_agreement')}")
+        return True
+    return False
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     t0 = time.perf_counter()
@@ -539,26 +574,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                            else None),
            "failures": failures, "folders": results,
            "provenance": prov}
-    if args.video_only:
-        # the video route runs as its own invocation (so the grid and it each stay inside
-        # the time budget): it adds its section to the grid's file rather than replace it
-        merged = {}
-        if Path(args.out).is_file():
-            try:
-                merged = json.loads(Path(args.out).read_text())
-            except (OSError, json.JSONDecodeError):
-                merged = {}
-        if merged.get("folders"):
-            vr = dict(out["video_route"] or {})
-            vr.update(wall_time_s=out["wall_time_s"], load_average_start=load_start,
-                      load_average_end=out["load_average_end"], failures=failures,
-                      provenance=prov)
-            merged["video_route"] = vr
-            merged["video_route_folders"] = results
-            atomic_write_json(args.out, merged)
-            print(f"{args.out}: video route added to the grid's results; verdict agreement "
-                  f"{vr.get('verdict_agreement')}")
-            return 0 if not failures else 1
+    if args.video_only and _merge_video_route(args.out, out, results, failures, prov,
+                                              load_start):
+        return 0 if not failures else 1
     atomic_write_json(args.out, out)
     print(f"{args.out}: first-rank {out['first_rank_accuracy_ge2x']:.2f}, top-2 "
           f"{out['top2_accuracy_ge2x']:.2f}, false detections {out['false_detections']['count']}"

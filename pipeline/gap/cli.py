@@ -16,11 +16,15 @@ from pipeline.cache import ResultCache, content_key, source_digest
 from pipeline.identification.experiment import load_experiments
 from pipeline.io import PipelineError, atomic_write_json, atomic_write_text, provenance, read_csv
 from pipeline.model.params import HYDRO_NAMES, FishParams
+from pipeline.options import add_options_arguments, options_from_args
 from pipeline.status import fitted_on_failed, left_out_line
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from pipeline.gap.diagnose import CONTRACT_EFFECTS, DEFAULT_MAX_TRIALS
+    from pipeline.gap.library import candidate_classes
+    from pipeline.gap.options import GapOptions
+
+    defaults = GapOptions()
 
     ap = argparse.ArgumentParser(
         prog="python -m pipeline.gap",
@@ -39,24 +43,52 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--scheduler", default=None,
                     help="Dask scheduler address, 'serial' or 'inprocess' (pipeline.parallel)")
     ap.add_argument("--exclude-effect", action="append", default=[], metavar="NAME",
-                    choices=[*CONTRACT_EFFECTS, "catch_all"],
-                    help="leave a candidate out of the library (repeatable)")
-    ap.add_argument("--max-nfev", type=int, default=5, help="iteration cap of each effect fit")
+                    choices=list(candidate_classes()),
+                    help="leave a candidate out of the library (repeatable; adds to the "
+                         "options' library.exclude)")
+    ap.add_argument("--max-nfev", type=int, default=None,
+                    help=f"iteration cap of each effect fit (fit.max_nfev, default "
+                         f"{defaults.fit.max_nfev})")
     ap.add_argument("--no-cache", action="store_true",
                     help="recompute even when the inputs' content is unchanged (the "
                          "diagnosis is cached under OUT/cache by the numbers it reads)")
-    ap.add_argument("--max-trials", type=int, default=DEFAULT_MAX_TRIALS, metavar="N",
+    ap.add_argument("--max-trials", type=int, default=None, metavar="N",
                     help=("fit the candidates on at most N trials, a deterministic subset "
                           "stratified over build x xi with omegas spread; every other trial "
-                          "is scored held out (default %(default)s: about 2 min on 2 cores "
-                          "for 48 trials; 0 = fit on all trials)"))
+                          f"is scored held out (trials.max_trials, default "
+                          f"{defaults.trials.max_trials}: about 2 min on 2 cores for 48 "
+                          "trials; 0 = fit on all trials)"))
     ap.add_argument("--no-figures", action="store_true", help="skip the figures")
     ap.add_argument("--bench", default=None, metavar="JSON",
                     help="blind-benchmark results summarised in the report section "
                          "(default: <out>/../bench/gap.json when it exists)")
     ap.add_argument("--model-params", default=None, help="model parameter file (JSON/YAML)")
     ap.add_argument("-v", "--verbose", action="store_true")
+    add_options_arguments(ap)
     return ap
+
+
+def _resolve_options(args: argparse.Namespace):
+    """The options file (or the defaults) with the explicit flags applied; None on
+    ``--print-options``."""
+    from pipeline.gap.library import candidate_classes
+    from pipeline.gap.options import GapOptions
+
+    opts = options_from_args(GapOptions, args)
+    if opts is None:
+        return None
+    unknown = sorted(set(opts.library.exclude) - set(candidate_classes()))
+    if unknown:
+        raise PipelineError(f"{args.options}: library.exclude names unknown candidate(s) "
+                            f"{unknown}; known: {sorted(candidate_classes())}")
+    d = opts.to_dict()
+    d["library"]["exclude"] = list(dict.fromkeys([*d["library"]["exclude"],
+                                                  *args.exclude_effect]))
+    if args.max_nfev is not None:
+        d["fit"]["max_nfev"] = args.max_nfev
+    if args.max_trials is not None:
+        d["trials"]["max_trials"] = args.max_trials
+    return GapOptions.from_dict(d, source="command line")
 
 
 def _load_params(path: Path) -> tuple[dict[str, float], list[str]]:
@@ -73,21 +105,18 @@ def _load_params(path: Path) -> tuple[dict[str, float], list[str]]:
     return coefs, [k for k in ident if k in HYDRO_NAMES]
 
 
-def _freq_prior(states_dir: Path, exps) -> list[float]:
+def _freq_prior(states_dir: Path, exps, nuisance) -> list[float]:
     # prior of the frequency correction: the estimation stage's f std when it reports
-    # one (relative), floored at 0.1 % (a Kalman std of a constant f shrinks with N and
-    # understates the model-relevant error), default 0.3 %
-    from pipeline.gap.core import DEFAULT_FREQ_REL_STD
-
+    # one (relative), floored at nuisance.freq_rel_std_min, else nuisance.freq_rel_std
     out = []
     for e in exps:
-        sd = DEFAULT_FREQ_REL_STD
+        sd = nuisance.freq_rel_std
         try:
             df = read_csv(states_dir / f"{e.trial_id}.csv")
             if "f_tail_std" in df:
                 v = float(np.nanmedian(df.f_tail_std)) / e.tail_beat_frequency
                 if np.isfinite(v) and v > 0:
-                    sd = max(v, 1e-3)
+                    sd = max(v, nuisance.freq_rel_std_min)
         except (OSError, ValueError):
             pass
         out.append(sd)
@@ -106,6 +135,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                         format="%(levelname)s: %(message)s")
     out = Path(args.out)
     try:
+        opts = _resolve_options(args)
+        if opts is None:  # --print-options
+            return 0
         coefs, ident = _load_params(Path(args.params))
         states = Path(args.states)
         if not states.is_dir() or not any(states.glob("*.csv")):
@@ -124,19 +156,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         params = FishParams.load(args.model_params) if args.model_params else FishParams()
         from pipeline.gap.diagnose import diagnose
 
-        freq_prior = _freq_prior(states, exps)
+        freq_prior = _freq_prior(states, exps, opts.nuisance)
         # the diagnosis is a pure function of the numbers below (workers and scheduler only
         # change where it runs): a rerun on unchanged content (a touched sidecar, states
         # rewritten with the same numbers) loads it instead of refitting every candidate
         cache = ResultCache(out / "cache", enabled=not args.no_cache)
         key = content_key(
-            [_experiment_content(e) for e in exps], coefs, ident, args.exclude_effect,
-            args.max_nfev, args.max_trials, freq_prior, params,
-            source_digest("pipeline.gap", "pipeline.model", "pipeline.identification"))
+            [_experiment_content(e) for e in exps], coefs, ident, opts.to_dict(), freq_prior,
+            params, source_digest("pipeline.gap", "pipeline.model", "pipeline.identification"))
         d = cache.get_or_compute(key, lambda: diagnose(
-            exps, coefs, base_identifiable=ident, exclude=args.exclude_effect,
-            workers=args.workers, scheduler=args.scheduler, max_nfev=args.max_nfev,
-            freq_rel_std=freq_prior, params=params, max_trials=args.max_trials))
+            exps, coefs, base_identifiable=ident, options=opts, freq_rel_std=freq_prior,
+            params=params, workers=args.workers, scheduler=args.scheduler))
         if cache.hits:
             print(f"{out / 'cache'}: inputs unchanged, diagnosis reused (--no-cache to redo)",
                   file=sys.stderr)
@@ -156,8 +186,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from pipeline.gap.report import report_section
 
     inputs = [Path(args.params)] + [states / f"{t}.csv" for t in d["trials"]]
-    d["provenance"] = provenance(inputs, exclude=args.exclude_effect, workers=args.workers,
-                                 max_nfev=args.max_nfev, max_trials=args.max_trials)
+    d["provenance"] = provenance(inputs, workers=args.workers, options=opts.to_dict())
     d["figures"] = [f"gap/figures/{f}" for f in figures]
     bench_path = Path(args.bench) if args.bench else out.parent / "bench" / "gap.json"
     bench = None

@@ -1,26 +1,20 @@
 """Numerical core of the gap diagnosis: candidate models simulated and fitted on trials.
 
-A *physics candidate* is the base model plus at most one contract effect.  Its free
-parameters are
+A *physics candidate* is the base model plus at most one effect.  Its free parameters are
 
 * global: the base coefficients to refit (those the base identification called
-  identifiable) and the effect's ``size`` (the synth extension's knob, 0 = base physics);
+  identifiable) and the effect's ``size`` (0 = base physics);
 * per trial: a relative correction ``delta_k`` of the measured tail-beat frequency,
-  ``f_k = f_meas,k (1 + delta_k)``, with a Gaussian prior of the estimation stage's
-  frequency uncertainty.
+  ``f_k = f_meas,k (1 + delta_k)``, and a start-heading correction, each with a Gaussian
+  prior of its measurement uncertainty (:class:`pipeline.gap.options.NuisanceOptions`).
 
-Why the frequency nuisance: the model is driven at the *measured* f.  An error of only
-0.005 Hz (a typical Kalman f error) drifts the simulated tail beat by 0.05 cycles over a
-10 s trial, which alone gives a Vy residual of ~0.01 m/s, three times the velocity noise
-floor -- larger than most effects the diagnosis looks for.  Every candidate, the null
-included, therefore refines f per trial; the prior keeps the correction within the
-measurement's uncertainty, and because the nuisance is refitted jointly with the effect a
-constant phase lag (servo lag) is not mistaken for a frequency error.
+Every candidate, the null included, refines f and the start heading per trial: the model
+is driven at the *measured* f, and a typical Kalman error of f alone drifts the simulated
+tail beat by more than most effects change it (docs/decisions/gap-frequency-nuisance.md).
 
-The Jacobian is block-sparse: a global parameter moves every trial, a trial's frequency
+The Jacobian is block-sparse: a global parameter moves every trial, a trial's nuisances
 only that trial.  :func:`fit_physics` exploits it (one batch of K simulations per global
-parameter and one batch for all K nuisances), so the nuisance costs as much as one more
-global parameter.
+parameter and one batch for all K frequency nuisances; the heading column is analytic).
 """
 
 from __future__ import annotations
@@ -35,9 +29,9 @@ from typing import Any
 import numpy as np
 from scipy.optimize import least_squares, lsq_linear
 
+from pipeline.gap.options import FitOptions, NuisanceOptions
 from pipeline.identification.experiment import Experiment
 from pipeline.identification.greybox import simulate_experiment
-from pipeline.model.effects import make_effect
 from pipeline.model.params import HYDRO_NAMES, FishParams
 
 #: signals the diagnosis fits and scores
@@ -47,90 +41,8 @@ SIGNALS = ("vx", "vy")
 DIFF_STEP = 1e-4
 #: residual standing in for a diverged simulation sample, in sigma units
 DIVERGED_RESIDUAL = 30.0
-#: fitted range of every effect's size (its reference value is size 1; the benchmark
-#: injects up to 16 when a noisy error model makes 4x the noise floor that large);
-#: camera distortion may have either sign (lens error of either sign)
-SIZE_BOUNDS = {"camera_distortion": (-24.0, 24.0)}
+#: fitted size range of the null's (absent) effect
 DEFAULT_SIZE_BOUNDS = (0.0, 24.0)
-#: servo-lag sizes below this (tau = 0.006 s, about the RK4 step) are interpolated
-SERVO_MIN_SIZE = 0.2
-#: Marquardt damping of the linearised leave-one-out step (relative to the curvature of
-#: the full data): directions only the held-out trial pinned do not run off
-LOO_DAMPING = 0.05
-#: prior std of the relative frequency correction when the states give none
-DEFAULT_FREQ_REL_STD = 0.003
-#: prior std of the start-heading correction (rad): the states' first heading is one
-#: noisy sample; 0.01 rad of heading error is a Vy offset of ~0.003 m/s, a noise floor
-HEADING_STD_RAD = 0.01
-#: the corrections are bounded at this many prior stds
-FREQ_BOUND_STDS = 5.0
-
-
-# ----------------------------------------------------------------------------- camera
-def _camera_models(calibration: dict, tank_size_m: Sequence[float], dist_shift: np.ndarray):
-    """(true, assumed) :class:`pipeline.camera.CameraModel` for a hypothesised lens error.
-
-    The sidecar gives the *assumed* lens (what the tracker undistorted with); the
-    hypothesis is that the true lens is ``sidecar dist - dist_shift``.  Built from the
-    tank corners when the sidecar has them (the homography then follows the lens),
-    else from the sidecar homography (defined on undistorted pixels).
-    """
-    from pipeline.camera import CameraModel
-
-    K = calibration.get("camera_matrix")
-    if K is None:
-        return None
-    K = np.asarray(K, float)
-    d = np.zeros(5)
-    if calibration.get("dist_coeffs") is not None:
-        dc = np.asarray(calibration["dist_coeffs"], float)
-        d = np.zeros(max(5, dc.size))
-        d[: dc.size] = dc
-    d_true = d.copy()
-    d_true[:2] -= dist_shift
-    kw = {"camera_matrix": K, "swim_depth_m": float(calibration.get("swim_depth_m") or 0.0),
-          "tank_size_m": tank_size_m}
-    if calibration.get("tank_corners_px") is not None:
-        c = np.asarray(calibration["tank_corners_px"], float)
-        return (CameraModel.from_corners(c, dist_coeffs=d_true, **kw),
-                CameraModel.from_corners(c, dist_coeffs=d, **kw))
-    H = np.asarray(calibration["homography"], float)
-    return CameraModel(H, dist_coeffs=d_true, **kw), CameraModel(H, dist_coeffs=d, **kw)
-
-
-def camera_applicable(exp: Experiment) -> bool:
-    """The camera candidate needs a lens model (camera matrix) in the sidecar."""
-    cal = exp.extra.get("calibration") or {}
-    return cal.get("camera_matrix") is not None
-
-
-def _observe_camera(exp: Experiment, out: dict[str, np.ndarray], size: float) -> None:
-    # The reference lens error of the virtual tank, scaled by size.  Positions go
-    # world -> raw pixels (true lens) -> world (assumed lens); the velocity gets only the
-    # *change* this makes (gradient of the position error), not a re-differentiated
-    # track: np.gradient of the track attenuates the tail-beat oscillation by ~3 % at
-    # 30 fps, which would make size -> 0 differ from the base model.
-    if size == 0.0:
-        return
-    from pipeline.model.effects import CameraDistortion
-
-    ref = CameraDistortion.reference
-    shift = size * np.array([ref["delta_k1"], ref["delta_k2"]])
-    cams = _camera_models(exp.extra["calibration"], exp.extra.get("tank_size_m", (5.0, 4.0)),
-                          shift)
-    if cams is None:
-        return
-    true_cam, assumed = cams
-    xy = np.c_[out["x0"], out["y0"]]
-    ok = np.all(np.isfinite(xy), axis=1)
-    obs = xy.copy()
-    if ok.any():
-        obs[ok] = assumed.pixel_to_world(true_cam.world_to_pixel(xy[ok]))
-    dx, dy = obs[:, 0] - xy[:, 0], obs[:, 1] - xy[:, 1]
-    out["x0"], out["y0"] = obs[:, 0], obs[:, 1]
-    out["vx"] = out["vx"] + np.gradient(dx, exp.t)
-    out["vy"] = out["vy"] + np.gradient(dy, exp.t)
-    out["v"] = np.hypot(out["vx"], out["vy"])
 
 
 # ----------------------------------------------------------------------------- model
@@ -144,12 +56,20 @@ class ModelSpec:
     refit : base coefficients refitted together with the effect
     fixed : the other coefficients (from the base identification)
     size_bounds : fitted range of the effect's size
+    hooks : how the effect enters a simulation: a class with the classmethods
+        ``interpolate_below(effect)``, ``extensions(exp, effect, size)`` and
+        ``observe(exp, out, effect, size)`` (a :class:`pipeline.gap.candidates.PhysicsCandidate`)
     """
 
     effect: str | None
     refit: tuple[str, ...]
     fixed: dict[str, float]
     size_bounds: tuple[float, float] = DEFAULT_SIZE_BOUNDS
+    hooks: Any = field(default=None, compare=False)
+
+    def __post_init__(self) -> None:
+        if self.effect is not None and self.hooks is None:
+            raise ValueError(f"ModelSpec({self.effect!r}): an effect needs its hooks")
 
     @property
     def global_names(self) -> list[str]:
@@ -200,28 +120,24 @@ def simulate_candidate(
     size = spec.size(theta)
     e = exp if delta == 0.0 else dataclasses.replace(
         exp, tail_beat_frequency=exp.tail_beat_frequency * (1.0 + delta))
-    if spec.effect == "servo_lag" and 0.0 < size < SERVO_MIN_SIZE:
-        # a lag far below the RK4 step is stiff (unstable for tau < h / 2.8): between
-        # size 0 (base physics, exact) and SERVO_MIN_SIZE the response is interpolated
-        # linearly -- continuous, exact at both ends, and a small lag's effect is linear
-        # in tau to first order
+    hooks = spec.hooks if spec.effect is not None else None
+    stiff = hooks.interpolate_below(spec.effect) if hooks is not None else 0.0
+    if 0.0 < size < stiff:
+        # an effect stiff at small sizes (a lag far below the RK4 step is unstable for
+        # tau < h / 2.8): between size 0 (base physics, exact) and ``stiff`` the response
+        # is interpolated linearly -- continuous, exact at both ends, and first-order right
         th0, th1 = theta.copy(), theta.copy()
         th0[len(spec.refit)] = 0.0
-        th1[len(spec.refit)] = SERVO_MIN_SIZE
+        th1[len(spec.refit)] = stiff
         a, d0 = simulate_candidate(exp, spec, th0, delta, params, heading)
         b, d1 = simulate_candidate(exp, spec, th1, delta, params, heading)
-        w = size / SERVO_MIN_SIZE
+        w = size / stiff
         return {k: (1 - w) * a[k] + w * b[k] for k in a}, d0 or d1
-    exts: list[Any] = []
-    if spec.effect is not None and spec.effect != "camera_distortion":
-        eff = make_effect(spec.effect, max(size, 0.0))
-        if hasattr(eff, "tank_size"):
-            eff.tank_size = tuple(exp.extra.get("tank_size_m", (5.0, 4.0)))
-        exts.append(eff)
+    exts = hooks.extensions(exp, spec.effect, size) if hooks is not None else []
     out, diverged = simulate_experiment(e, coefs, params=params, extensions=exts)
     rotate_outputs(exp, out, heading)
-    if spec.effect == "camera_distortion":
-        _observe_camera(exp, out, size)
+    if hooks is not None:
+        hooks.observe(exp, out, spec.effect, size)
     return out, diverged
 
 
@@ -230,6 +146,22 @@ def _sigma(exp: Experiment, name: str) -> np.ndarray:
     # a zero/NaN std would give infinite weight; floor at 10 % of the median
     med = float(np.nanmedian(s)) if np.isfinite(s).any() else 1e-3
     return np.where(np.isfinite(s) & (s > 0.1 * med), s, max(med, 1e-4))
+
+
+def residuals(exp: Experiment, sim: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """measured - simulated, per signal (NaN where the simulation diverged)."""
+    return {s: exp.outputs[s] - sim[s] for s in SIGNALS}
+
+
+def lag1(r: np.ndarray) -> float:
+    """Lag-1 autocorrelation of the finite samples, clipped to [0, 0.98]."""
+    r = r[np.isfinite(r)]
+    if r.size < 3:
+        return 0.0
+    r = r - r.mean()
+    den = float(r @ r)
+    rho = float(r[:-1] @ r[1:]) / den if den > 0 else 0.0
+    return min(max(rho, 0.0), 0.98)
 
 
 def weighted_residual(exp: Experiment, sim: dict[str, np.ndarray]) -> np.ndarray:
@@ -247,7 +179,7 @@ def _sim_task(args) -> np.ndarray:
     return weighted_residual(exp, sim), sim
 
 
-def _heading_column(exp: Experiment, sim: dict[str, np.ndarray]) -> np.ndarray:
+def heading_column(exp: Experiment, sim: dict[str, np.ndarray]) -> np.ndarray:
     # d(residual)/d(heading): the rotation's derivative, (-vy, vx) over the sigmas
     # (positions are not fitted); non-finite samples do not react
     col = np.concatenate([-sim["vy"] / _sigma(exp, "vx"), sim["vx"] / _sigma(exp, "vy")])
@@ -287,8 +219,23 @@ class PhysicsFit:
         return int(self.residual.size - 2 * self.delta.size)
 
 
-def _steps(x: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+def diff_steps(x: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     return DIFF_STEP * np.maximum(np.abs(x), 1e-2 * (hi - lo))
+
+
+def _start_and_bounds(K: int, theta0, lower, upper, delta0, heading0, freq_rel_std,
+                      nu: NuisanceOptions) -> tuple[np.ndarray, ...]:
+    """Start, bounds and prior stds of [globals, K frequency, K heading corrections]."""
+    sd = np.full(K, nu.freq_rel_std) if freq_rel_std is None else np.asarray(freq_rel_std)
+    sh = np.full(K, nu.heading_std_rad)
+    nb = nu.bound_stds
+    lo = np.concatenate([np.asarray(lower, float), -nb * sd, -nb * sh])
+    hi = np.concatenate([np.asarray(upper, float), nb * sd, nb * sh])
+    x0 = np.concatenate([np.asarray(theta0, float),
+                         np.zeros(K) if delta0 is None else np.asarray(delta0, float),
+                         np.zeros(K) if heading0 is None else np.asarray(heading0, float)])
+    margin = 1e-3 * (hi - lo)
+    return np.clip(x0, lo + margin, hi - margin), lo, hi, np.concatenate([sd, sh])
 
 
 def fit_physics(
@@ -301,7 +248,7 @@ def fit_physics(
     delta0: np.ndarray | None = None,
     heading0: np.ndarray | None = None,
     freq_rel_std: np.ndarray | None = None,
-    heading_std: float = HEADING_STD_RAD,
+    nuisance: NuisanceOptions | None = None,
     max_nfev: int = 8,
     params: FishParams | None = None,
 ) -> PhysicsFit:
@@ -314,8 +261,8 @@ def fit_physics(
     theta0, lower, upper : start and bounds of the global parameters (``spec.global_names``)
     delta0, heading0 : starts of the per-trial frequency and heading corrections
     freq_rel_std : prior std of each relative frequency correction
-        (default :data:`DEFAULT_FREQ_REL_STD`)
-    heading_std : prior std (rad) of the start-heading corrections
+        (default ``nuisance.freq_rel_std``)
+    nuisance : priors and bounds of the corrections (default :class:`NuisanceOptions`)
     max_nfev : cap on residual evaluations (trf iterations); candidates start from the
         null fit, so a few Gauss-Newton steps suffice for effects of a few noise floors
     params : the model's fixed physical parameters
@@ -327,18 +274,10 @@ def fit_physics(
     exps = list(experiments)
     K = len(exps)
     p = len(theta0)
-    sd = np.full(K, DEFAULT_FREQ_REL_STD) if freq_rel_std is None else np.asarray(freq_rel_std)
-    sh = np.full(K, heading_std)
-    lo = np.concatenate([np.asarray(lower, float), -FREQ_BOUND_STDS * sd, -FREQ_BOUND_STDS * sh])
-    hi = np.concatenate([np.asarray(upper, float), FREQ_BOUND_STDS * sd, FREQ_BOUND_STDS * sh])
-    x0 = np.concatenate([np.asarray(theta0, float),
-                         np.zeros(K) if delta0 is None else np.asarray(delta0, float),
-                         np.zeros(K) if heading0 is None else np.asarray(heading0, float)])
-    margin = 1e-3 * (hi - lo)
-    x0 = np.clip(x0, lo + margin, hi - margin)
+    x0, lo, hi, prior_sd = _start_and_bounds(K, theta0, lower, upper, delta0, heading0,
+                                             freq_rel_std, nuisance or NuisanceOptions())
     counter = {"sims": 0}
     cache: dict[tuple, list] = {}
-    prior_sd = np.concatenate([sd, sh])
 
     def task(x: np.ndarray, k: int, th: np.ndarray | None = None, df: float | None = None):
         return _sim_task((exps[k], spec, x[:p] if th is None else th,
@@ -362,7 +301,7 @@ def fit_physics(
         n = sum(sizes)
         offs = np.cumsum([0] + sizes)
         J = np.zeros((n + 2 * K, p + 2 * K))
-        steps = _steps(x, lo, hi)
+        steps = diff_steps(x, lo, hi)
         for j in range(p):
             xj = x.copy()
             sgn = 1.0 if x[j] + steps[j] <= hi[j] else -1.0
@@ -376,7 +315,7 @@ def fit_physics(
             sgn = 1.0 if x[jj] + steps[jj] <= hi[jj] else -1.0
             rk, _ = task(x, k, df=x[jj] + sgn * steps[jj])
             J[offs[k]:offs[k + 1], jj] = (rk - b0[k][0]) / (sgn * steps[jj])
-            J[offs[k]:offs[k + 1], p + K + k] = _heading_column(exps[k], b0[k][1])
+            J[offs[k]:offs[k + 1], p + K + k] = heading_column(exps[k], b0[k][1])
         counter["sims"] += K
         J[n + np.arange(2 * K), p + np.arange(2 * K)] = 1.0 / prior_sd
         return J
@@ -395,8 +334,8 @@ def fit_physics(
                       info={"status": int(sol.status), "message": str(sol.message)})
 
 
-def loo_parameters(fit: PhysicsFit, k: int, free: Sequence[int] | None = None
-                   ) -> tuple[np.ndarray, float, float]:
+def loo_parameters(fit: PhysicsFit, k: int, free: Sequence[int] | None = None, *,
+                   damping: float | None = None) -> tuple[np.ndarray, float, float]:
     """Global parameters refitted without trial ``k``, and trial k's own nuisances.
 
     One damped, bounded Gauss-Newton step from the pooled solution on the other trials'
@@ -406,6 +345,7 @@ def loo_parameters(fit: PhysicsFit, k: int, free: Sequence[int] | None = None
     hundred simulations.  The held-out trial's frequency and heading corrections are
     then fitted on its own data with the training parameters held fixed: they are
     measured *inputs* of the trial (like its start position), not model parameters.
+    ``damping``: the step's Marquardt damping (default :attr:`FitOptions.loo_damping`).
 
     Returns
     -------
@@ -425,7 +365,8 @@ def loo_parameters(fit: PhysicsFit, k: int, free: Sequence[int] | None = None
     # conditioned, and damp the step in that metric
     cn = np.linalg.norm(J[:, keep], axis=0)
     cn = np.where(cn > 0, cn, 1.0)
-    A = np.vstack([Jt / cn, math.sqrt(LOO_DAMPING) * np.eye(len(keep))])
+    lam = FitOptions().loo_damping if damping is None else damping
+    A = np.vstack([Jt / cn, math.sqrt(lam) * np.eye(len(keep))])
     b = np.concatenate([-r[train], np.zeros(len(keep))])
     lo_s, hi_s = lo * cn, hi * cn
     hi_s = np.maximum(hi_s, lo_s + 1e-15)

@@ -5,30 +5,30 @@
 1. the *published* model (params.json, f as measured) on every trial: the baseline of
    the contract and the residuals the WHERE analysis decomposes;
 2. the *null* candidate: base physics, all eight coefficients refitted on the pooled
-   trials with a per-trial frequency nuisance.  It is the baseline every effect must
-   beat: an effect that only looks better than the published single-trial fit because
-   it was fitted on more data is no effect.  Its identifiability (same criterion as the
-   identification stage) gives the coefficients refitted with each effect, together
-   with those the base identification called identifiable;
-3. the seven contract effects (all but ``wave_disturbance`` as physics candidates, in
-   parallel through :func:`pipeline.parallel.executor` -- the one ``map`` hook), the
-   wave disturbance model and the catch-all;
+   trials with per-trial frequency and heading nuisances.  It is the baseline every
+   effect must beat: an effect that only looks better than the published single-trial
+   fit because it was fitted on more data is no effect.  Its identifiability (same
+   criterion as the identification stage) gives the coefficients refitted with each
+   effect, together with those the base identification called identifiable;
+3. the library (:func:`pipeline.gap.library.library`): the effect candidates in parallel
+   through :func:`pipeline.parallel.executor` (the one ``map`` hook), then the residual
+   candidates (the wave's turn model, the catch-all) on the fitted null;
 4. per trial and candidate: held-out residuals (leave one trial = one regime out),
    in-sample residuals; pooled held-out RMSE, gap closed
    G = (RMSE_null - RMSE_cand) / (RMSE_null - noise floor), ΔBIC with the effective
    sample size of correlated residuals, and by resampling trials the probability of
    ranking first and the confidence of the verdict.
 
-Verdict rule (:func:`verdict_rule`): a candidate *beats the null beyond noise* when its
-held-out mean-square error is lower on the pooled trials by at least
-:data:`MIN_REL_IMPROVEMENT`, the per-trial improvements are consistent
-(t > :data:`T_CRIT` on the per-trial log MSE ratios, or ΔBIC < :data:`STRONG_BIC`),
-it closes at least :data:`MIN_GAP_CLOSED` of the gap, and (for a
-deterministic candidate) its ΔBIC is negative.  None beats it: "none".  The catch-all
-beats it and closes :data:`UNKNOWN_MARGIN` more of the gap than the best named effect
-(or no named effect beats it): "unknown" -- when its gain rests on the per-trial
-harmonics alone, only if it closes :data:`UNKNOWN_HARMONIC_ONLY_MIN_GAP`.  Otherwise
-the best named effect by held-out RMSE.
+Verdict rule (:func:`verdict_rule`, thresholds in :class:`pipeline.gap.options.VerdictOptions`):
+a candidate *beats the null beyond noise* when its held-out mean-square error is lower on
+the pooled trials by at least ``min_rel_improvement``, the per-trial improvements are
+consistent (t > ``t_crit`` on the per-trial log MSE ratios, or ΔBIC < ``strong_bic``), it
+closes at least ``min_gap_closed`` of the gap, and (for a deterministic candidate) its
+ΔBIC is negative.  None beats it: "none".  The flexible candidate (the catch-all) beats
+it and closes ``unknown_margin`` more of the gap than the best named candidate (or no
+named one beats it): "unknown" -- when its gain rests on the per-trial harmonics alone,
+only if it closes ``unknown_harmonic_only_min_gap``.  Otherwise the best named candidate
+by held-out RMSE.
 """
 
 from __future__ import annotations
@@ -37,18 +37,23 @@ import logging
 import math
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from pipeline.gap.candidates import (
-    CatchAllCandidate,
-    PhysicsCandidate,
-    WaveCandidate,
-    describe,
-    lag1,
+from pipeline.gap.candidates import PhysicsCandidate
+from pipeline.gap.core import SIGNALS, lag1
+from pipeline.gap.library import Candidate, candidate_names, library
+from pipeline.gap.metrics import (
+    combined,
+    gap_closed,
+    noise_floor,
+    rmse_dict,
+    trial_stats,
+    unreliable_trials,
 )
-from pipeline.gap.core import DEFAULT_FREQ_REL_STD, SIGNALS, camera_applicable
+from pipeline.gap.options import GapOptions, VerdictOptions
 from pipeline.identification.experiment import Experiment
 from pipeline.identification.greybox import simulate_experiment
 from pipeline.model.effects import EFFECTS
@@ -56,25 +61,26 @@ from pipeline.model.params import HYDRO_NAMES, FishParams
 
 log = logging.getLogger(__name__)
 
-CONTRACT_EFFECTS = tuple(EFFECTS)  # the 7 contract names
-PHYSICS_EFFECTS = tuple(e for e in CONTRACT_EFFECTS if e != "wave_disturbance")
+#: the contract's effect names (what the virtual tank injects)
+CONTRACT_EFFECTS = tuple(EFFECTS)
 
-MIN_REL_IMPROVEMENT = 0.05
-T_CRIT = 2.0
-MIN_GAP_CLOSED = 0.2
-UNKNOWN_MARGIN = 0.3
-#: gap the catch-all must close for "unknown" when its pooled regression chose no
-#: feature and its gain rests on the per-trial tail-beat harmonics alone: those cannot
-#: tell a model error at the harmonics from the tracker's phase-locked error, which
-#: the estimation's std under-reports (on the clean 48-trial default folder such a
-#: catch-all closed 0.39 of a "gap" whose null RMSE, 0.0034 m/s, equals the measured
-#: tracking error; the std-based floor said 0.0026)
-UNKNOWN_HARMONIC_ONLY_MIN_GAP = 0.5
-#: ΔBIC that counts as strong evidence on its own (Kass & Raftery: < -10 is very strong;
-#: -30 leaves room for the approximate N_eff)
-STRONG_BIC = -30.0
-#: a gap exists when the null's held-out MSE exceeds the noise floor's by this factor
-MIN_EXCESS = 1.05
+
+@dataclass
+class DiagnosisContext:
+    """What :func:`summarise` needs besides the fitted candidates (one diagnosis's state)."""
+
+    experiments: list[Experiment]
+    floor: dict[str, Any]
+    pub_stats: dict[str, np.ndarray]
+    pooled: PhysicsCandidate
+    refit: list[str]
+    base_identifiable: list[str]
+    ident_null: list[str]
+    null_std: dict[str, float | None]
+    skipped: dict[str, str]
+    fit_ids: list[str]
+    early_rejected: list[str] = field(default_factory=list)
+    options: GapOptions = field(default_factory=GapOptions)
 
 
 # ----------------------------------------------------------------------------- jobs
@@ -82,9 +88,9 @@ def _fit_job(args) -> PhysicsCandidate:
     # module-level: picklable for the process pool / Dask workers.  The held-out
     # evaluation of the trials outside the fitted subset runs in the same task (it
     # needs the fitted candidate, and it parallelises with the fits).
-    effect, exps, kw, others, others_sd, reject_cost = args
+    cls, effect, exps, kw, others, others_sd, reject_cost = args
     t0 = time.perf_counter()
-    cand = PhysicsCandidate(effect, **kw).fit(exps)
+    cand = cls(effect, **kw).fit(exps)
     # early rejection: an effect whose training fit is no better than the pooled null's
     # (the comparator continues from that fit, so it is at least as good) has
     # delta-BIC > 0 and cannot pass the verdict rule; its evaluation on the trials
@@ -97,36 +103,7 @@ def _fit_job(args) -> PhysicsCandidate:
     return cand
 
 
-#: a trial whose noise floor (RMS of its states' std) exceeds this multiple of the
-#: median trial's is left out of the diagnosis and listed under ``unreliable_trials``:
-#: its tracking failed over much of it.  One such trial of a rendered clean folder had
-#: a floor of 0.066 m/s against ~0.005 for the others and set the pooled floor and RMSEs.
-MAX_TRIAL_FLOOR_FACTOR = 3.0
-
-
-def unreliable_trials(experiments: Sequence[Experiment]) -> dict[str, str]:
-    """Trial id -> why, for trials whose noise floor is far above the others'."""
-    per = noise_floor(experiments)["per_trial"]
-    vals = np.array([per[e.trial_id]["combined"] for e in experiments])
-    if vals.size < 3:
-        return {}
-    med = float(np.median(vals))
-    return {e.trial_id: (f"noise floor {v:.3g} m/s is over {MAX_TRIAL_FLOOR_FACTOR:g}x the "
-                         f"median trial's {med:.3g}: its tracking failed over much of it "
-                         "(check its tracks)")
-            for e, v in zip(experiments, vals, strict=True)
-            if v > MAX_TRIAL_FLOOR_FACTOR * med}
-
-
-#: default number of trials the candidates are fitted on (``--max-trials``); the others
-#: are held-out trials only.  12 covers every build x phase lag of the default folder
-#: (4 x 2 strata, and 4 of them twice at different omega) and keeps the stage within
-#: ~2 minutes on 2 cores for the 48-trial default folder.
-DEFAULT_MAX_TRIALS = 12
-
-
-def select_trials(experiments: Sequence[Experiment], max_trials: int | None = DEFAULT_MAX_TRIALS
-                  ) -> list[int]:
+def select_trials(experiments: Sequence[Experiment], max_trials: int | None) -> list[int]:
     """Deterministic, stratified subset of the trials the candidates are fitted on.
 
     Strata are build x phase lag (joint, xi).  Rounds take one trial per stratum, in an
@@ -135,7 +112,8 @@ def select_trials(experiments: Sequence[Experiment], max_trials: int | None = DE
     stratum holds one, else the omega at a golden-ratio quantile that differs from
     stratum to stratum (so the subset spans the omega range), and later picks are the
     omega farthest from those already taken.  ``max_trials`` of None or <= 0, or >= the
-    number of trials: all trials.
+    number of trials: all trials (the default is :attr:`TrialOptions.max_trials`, see
+    docs/decisions/gap-max-trials.md).
 
     Returns
     -------
@@ -202,172 +180,87 @@ def _map(fn, items: list, *, workers: int, scheduler: str | None) -> list:
         return ex.map(fn, items)
 
 
-# ----------------------------------------------------------------------------- metrics
-#: a sample whose estimated std exceeds this multiple of its trial's median std is not
-#: scored: the tracker lost the fish there and the Kalman filter only predicted (its
-#: std grows to dm/s), so its residual measures the gap in the track, not in the model.
-#: The fits already give such samples ~no weight (1 / sigma); without the mask one lost
-#: stretch would dominate the RMSEs and the noise floor.  States with a constant std
-#: (the state-space route) are not affected.
-RELIABLE_STD_FACTOR = 4.0
-
-
-def reliable(exp: Experiment, name: str) -> np.ndarray:
-    """Boolean mask of the samples of signal ``name`` scored in the statistics."""
-    if name == "v":
-        return reliable(exp, "vx") & reliable(exp, "vy")
-    s = np.asarray(exp.stds[name], float)
-    ok = np.isfinite(s)
-    if not ok.any():
-        return np.ones(s.shape, bool)
-    return ok & (s <= RELIABLE_STD_FACTOR * float(np.median(s[ok])))
-
-
-def _trial_stats(exps: Sequence[Experiment], res: dict[str, dict[str, np.ndarray]]
-                 ) -> dict[str, np.ndarray]:
-    """Per trial: SSE and sample count of vx, vy and speed residuals (reliable samples)."""
-    out = {f"sse_{s}": [] for s in (*SIGNALS, "v")}
-    out.update({f"n_{s}": [] for s in (*SIGNALS, "v")})
-    for e in exps:
-        r = res[e.trial_id]
-        pvx = e.outputs["vx"] - r["vx"]
-        pvy = e.outputs["vy"] - r["vy"]
-        rv = e.outputs["v"] - np.hypot(pvx, pvy)
-        for s, x in (("vx", r["vx"]), ("vy", r["vy"]), ("v", rv)):
-            keep = reliable(e, s)
-            m = np.isfinite(x) & keep
-            diverged = int((~np.isfinite(x) & keep).sum())
-            out[f"sse_{s}"].append(float(x[m] @ x[m]) + 1.0 * diverged)  # diverged: 1 m/s
-            out[f"n_{s}"].append(int(keep.sum()))
-    return {k: np.asarray(v, float) for k, v in out.items()}
-
-
-def _combined(stats: dict[str, np.ndarray], idx: np.ndarray | None = None) -> float:
-    sl = slice(None) if idx is None else idx
-    sse = stats["sse_vx"][sl].sum() + stats["sse_vy"][sl].sum()
-    n = stats["n_vx"][sl].sum() + stats["n_vy"][sl].sum()
-    return math.sqrt(sse / max(n, 1))
-
-
-def _rmse_dict(stats: dict[str, np.ndarray], idx=None) -> dict[str, float]:
-    sl = slice(None) if idx is None else idx
-    out = {s: math.sqrt(stats[f"sse_{s}"][sl].sum() / max(stats[f"n_{s}"][sl].sum(), 1))
-           for s in (*SIGNALS, "v")}
-    out["combined"] = _combined(stats, idx)
-    return out
-
-
-def noise_floor(exps: Sequence[Experiment]) -> dict[str, Any]:
-    """RMS of the estimation stage's std per signal (reliable samples), pooled and per trial."""
-    per = {}
-    for e in exps:
-        d = {s: float(np.sqrt(np.nanmean(np.asarray(e.stds[s])[reliable(e, s)] ** 2)))
-             for s in (*SIGNALS, "v")}
-        d["combined"] = math.sqrt((d["vx"] ** 2 + d["vy"] ** 2) / 2)
-        d["unreliable_fraction"] = float(1.0 - reliable(e, "v").mean())
-        per[e.trial_id] = d
-    n = np.array([reliable(e, "v").sum() for e in exps], float)
-    pooled = {s: float(np.sqrt(np.sum(n * np.array([per[e.trial_id][s] ** 2 for e in exps]))
-                               / n.sum())) for s in (*SIGNALS, "v", "combined")}
-    return {"pooled": pooled, "per_trial": per}
-
-
-def gap_closed(rmse_null: float, rmse_cand: float, floor: float) -> float:
-    """G = (RMSE_null - RMSE_cand) / (RMSE_null - floor); NaN when there is no gap."""
-    den = rmse_null - floor
-    if not (math.isfinite(den) and den > 0.02 * floor):
-        return math.nan
-    return float((rmse_null - rmse_cand) / den)
-
 
 # ----------------------------------------------------------------------------- verdict
 def verdict_rule(
     names: list[str], ho: dict[str, dict[str, np.ndarray]], dbic: dict[str, float],
-    floor: float, idx: np.ndarray | None = None, *, named: Sequence[str] = CONTRACT_EFFECTS,
+    floor: float, idx: np.ndarray | None = None, *, named: Sequence[str] | None = None,
     rejected: Sequence[str] = (), catch_all_harmonic_only: bool = False,
+    deterministic: Sequence[str] | None = None, flexible: Sequence[str] | None = None,
+    options: VerdictOptions | None = None,
 ) -> tuple[str, dict[str, dict[str, Any]]]:
     """Verdict from per-trial held-out statistics (on the trial subset ``idx``).
 
     ``rejected``: candidates rejected on their training fit (they cannot pass).
-    ``catch_all_harmonic_only``: the catch-all's pooled part is empty (see
-    :data:`UNKNOWN_HARMONIC_ONLY_MIN_GAP`).
+    ``catch_all_harmonic_only``: the flexible candidate's pooled part is empty (see
+    :attr:`VerdictOptions.unknown_harmonic_only_min_gap`).  ``named``, ``deterministic``,
+    ``flexible``: which names the verdict may give, which must have ΔBIC < 0, which win
+    as "unknown" (default: as the library's classes say).
 
     Returns the verdict and, per candidate, whether it passed and its numbers.
     """
+    vo = options or VerdictOptions()
+    named = candidate_names(named=True) if named is None else named
+    deterministic = (candidate_names(deterministic=True) if deterministic is None
+                     else deterministic)
+    flexible = candidate_names(named=False) if flexible is None else flexible
     sl = slice(None) if idx is None else idx
 
     def mse_k(st):
         return (st["sse_vx"][sl] + st["sse_vy"][sl]) / (st["n_vx"][sl] + st["n_vy"][sl])
 
     null = ho["null"]
-    r_null = _combined(null, idx)
+    r_null = combined(null, idx)
     m_null = mse_k(null)
     info: dict[str, dict[str, Any]] = {}
-    gap_exists = r_null**2 > MIN_EXCESS * floor**2
+    gap_exists = r_null**2 > vo.min_excess * floor**2
     for c in names:
         if c == "null":
             continue
         # per-trial improvement as a log MSE ratio: scale-free, so one trial with a large
-        # gap (the passive joint's resonance near one omega) neither makes a candidate
-        # that helps on every trial look inconsistent nor carries one that helps only
-        # there (raw MSE differences made a catch-all that closed 80 % on each of 8
-        # trials fail at t = 1.45)
+        # gap neither makes a candidate that helps on every trial look inconsistent nor
+        # carries one that helps only there (docs/decisions/gap-verdict-rule.md)
         d = np.log(m_null) - np.log(np.maximum(mse_k(ho[c]), 1e-300))
         k = d.size
         tstat = (float(d.mean() / (d.std(ddof=1) / math.sqrt(k))) if k > 1 and d.std(ddof=1) > 0
                  else (math.inf if d.mean() > 0 else -math.inf))
-        r_c = _combined(ho[c], idx)
+        r_c = combined(ho[c], idx)
         rel = 1.0 - r_c**2 / r_null**2
         g = gap_closed(r_null, r_c, floor)
         # consistency over trials (t) -- or, for an effect that acts on some builds
         # only (a passive-joint effect does nothing on the rigid JN4), strong in-sample
         # evidence (ΔBIC with the correlated-noise N_eff)
-        consistent = tstat > T_CRIT or dbic.get(c, 0.0) < STRONG_BIC
-        ok = (gap_exists and rel >= MIN_REL_IMPROVEMENT and consistent
-              and math.isfinite(g) and g >= MIN_GAP_CLOSED)
-        if (c in PHYSICS_EFFECTS and not dbic.get(c, -1.0) < 0) or c in rejected:
+        consistent = tstat > vo.t_crit or dbic.get(c, 0.0) < vo.strong_bic
+        ok = (gap_exists and rel >= vo.min_rel_improvement and consistent
+              and math.isfinite(g) and g >= vo.min_gap_closed)
+        if (c in deterministic and not dbic.get(c, -1.0) < 0) or c in rejected:
             ok = False
-        if c == "catch_all" and catch_all_harmonic_only and not g >= UNKNOWN_HARMONIC_ONLY_MIN_GAP:
+        if (c in flexible and catch_all_harmonic_only
+                and not g >= vo.unknown_harmonic_only_min_gap):
             ok = False
         info[c] = {"passes": bool(ok), "t": tstat, "rel_mse_reduction": rel, "gap_closed": g,
                    "rmse": r_c}
     passing = [c for c in named if c in info and info[c]["passes"]]
     best = min(passing, key=lambda c: info[c]["rmse"]) if passing else None
-    ca = info.get("catch_all")
-    if ca and ca["passes"] and (best is None
-                                or ca["gap_closed"] - info[best]["gap_closed"] >= UNKNOWN_MARGIN):
-        return "unknown", info
+    for f in flexible:
+        ca = info.get(f)
+        if ca and ca["passes"] and (
+                best is None or ca["gap_closed"] - info[best]["gap_closed"] >= vo.unknown_margin):
+            return "unknown", info
     return (best or "none"), info
 
 
-# ----------------------------------------------------------------------------- main
-def summarise(cands: dict[str, Any], ctx: dict[str, Any], *, exclude: Sequence[str] = ()
-              ) -> dict[str, Any]:
-    """Statistics, ranking and verdict of fitted candidates (all but ``exclude``).
-
-    Separate from the fits so that a leave-one-effect-out verdict is the same library
-    minus one candidate, without refitting anything.
-    """
-    cands = {c: v for c, v in cands.items() if c not in exclude or c == "null"}
-    names = list(cands)
-    exps, floor, pub_stats = ctx["experiments"], ctx["floor"], ctx["pub_stats"]
-    ids = [e.trial_id for e in exps]
-    null, pooled = cands["null"], ctx["pooled"]
-    n_boot, seed = ctx["n_boot"], ctx["seed"]
-    refit, base_identifiable = ctx["refit"], ctx["base_identifiable"]
-    ident_null, null_std, skipped = ctx["ident_null"], ctx["null_std"], ctx["skipped"]
-    exclude = sorted(set(ctx.get("exclude", ())) | set(exclude))
-    # the trials the candidates were fitted on: in-sample statistics (BIC) are theirs;
-    # held-out statistics cover every trial (the others are purely held out)
-    fit_ids = set(ctx.get("fit_ids") or ids)
-    fit_idx = np.array([k for k, t in enumerate(ids) if t in fit_ids])
-    # 4. statistics
-    ho = {c: _trial_stats(exps, cands[c].heldout_residuals_) for c in names}
-    ins = {c: _trial_stats(exps, cands[c].insample_residuals_) for c in names}
+# ----------------------------------------------------------------------------- summary
+def _bic(cands: dict[str, Candidate], names: list[str], ins: dict[str, dict[str, np.ndarray]],
+         ids: list[str], fit_idx: np.ndarray
+         ) -> tuple[dict[str, float], dict[str, Any], np.ndarray]:
+    """ΔBIC of every candidate against the null, with the effective sample size."""
+    null = cands["null"]
     # noise correlation per trial: lag-1 autocorrelation of the catch-all's deterministic
     # residual (the flexible model's pooled regression, closest to the measurement noise;
     # before its per-trial harmonics, which would also take part of the noise)
-    reg_res = getattr(cands.get("catch_all"), "regression_residuals_", None)
+    reg_res = next((getattr(cands[c], "regression_residuals_", None) for c in names
+                    if not cands[c].named and c != "null"), None)
     ref_res = reg_res or null.insample_residuals_
     rho = np.array([np.mean([lag1(ref_res[t][s]) for s in SIGNALS]) for t in ids])
     # effective sample size of correlated residuals: N_eff = N (1 - rho) / (1 + rho)
@@ -377,79 +270,90 @@ def summarise(cands: dict[str, Any], ctx: dict[str, Any], *, exclude: Sequence[s
               for c in names}
     dbic = {}
     for c in names:
-        # a physics candidate is the full null (all coefficients) plus one size
-        dp = 1 if c in PHYSICS_EFFECTS else cands[c].n_params_ - null.n_params_
+        dp = cands[c].extra_params(null)
         dbic[c] = float(n_eff * math.log(sse_in[c] / sse_in["null"]) + dp * math.log(n_eff))
-    fl = floor["pooled"]["combined"]
-    rejected = list(ctx.get("early_rejected", ()))
-    ca_obj = cands.get("catch_all")
-    harmonic_only = bool(ca_obj is not None and hasattr(ca_obj, "features_")
-                         and not any(ca_obj.features_.values()))
-    verdict, vinfo = verdict_rule(names, ho, dbic, fl, rejected=rejected,
-                                  catch_all_harmonic_only=harmonic_only)
+    ess = {"n": float(n_k.sum()), "n_eff": n_eff,
+           "lag1_per_trial": dict(zip(ids, rho.tolist(), strict=True))}
+    return dbic, ess, rho
 
-    # bootstrap over trials: probability of ranking first, confidence of the verdict
-    rng = np.random.default_rng(seed)
-    K = len(exps)
+
+def _bootstrap(names: list[str], ho: dict[str, dict[str, np.ndarray]], verdict: str,
+               n_trials: int, rule: Any, options: VerdictOptions
+               ) -> tuple[dict[str, float], float, dict[str, float]]:
+    """Over resampled trials: P(ranking first), the verdict's confidence, all verdicts."""
+    rng = np.random.default_rng(options.seed)
+    n_boot = options.n_boot
     first = dict.fromkeys(names, 0)
     same = 0
     boot_verdicts: dict[str, int] = {}
     for _ in range(n_boot):
-        idx = rng.integers(0, K, K)
-        r = {c: _combined(ho[c], idx) for c in names}
+        idx = rng.integers(0, n_trials, n_trials)
+        r = {c: combined(ho[c], idx) for c in names}
         first[min(r, key=r.get)] += 1
-        v, _ = verdict_rule(names, ho, dbic, fl, idx, rejected=rejected,
-                            catch_all_harmonic_only=harmonic_only)
+        v, _ = rule(idx)
         boot_verdicts[v] = boot_verdicts.get(v, 0) + 1
         same += v == verdict
     p_first = {c: first[c] / max(n_boot, 1) for c in names}
+    return (p_first, same / max(n_boot, 1),
+            {k: v / max(n_boot, 1) for k, v in boot_verdicts.items()})
 
-    r_null = _combined(ho["null"])
+
+def _ranking(cands: dict[str, Candidate], names: list[str], ho: dict, ins: dict,
+             ctx: DiagnosisContext, dbic: dict[str, float], p_first: dict[str, float],
+             vinfo: dict[str, dict[str, Any]], rejected: list[str], fit_idx: np.ndarray
+             ) -> list[dict[str, Any]]:
+    """One entry per candidate, by pooled held-out RMSE."""
+    ids = [e.trial_id for e in ctx.experiments]
+    fl = ctx.floor["pooled"]["combined"]
+    r_null = combined(ho["null"])
     ranking = []
-    for c in sorted(names, key=lambda c: _combined(ho[c])):
-        rm = _rmse_dict(ho[c])
+    for c in sorted(names, key=lambda c: combined(ho[c])):
+        rm = rmse_dict(ho[c])
         per_trial = {}
         for k, t in enumerate(ids):
             idx = np.array([k])
-            fk = floor["per_trial"][t]["combined"]
-            per_trial[t] = {"heldout_rmse": _rmse_dict(ho[c], idx),
-                            "gap_closed": gap_closed(_combined(ho["null"], idx),
-                                                     _combined(ho[c], idx), fk)}
-        entry = {
+            fk = ctx.floor["per_trial"][t]["combined"]
+            per_trial[t] = {"heldout_rmse": rmse_dict(ho[c], idx),
+                            "gap_closed": gap_closed(combined(ho["null"], idx),
+                                                     combined(ho[c], idx), fk)}
+        ranking.append({
             "effect": c,
             "heldout_rmse": rm,
             "heldout_rmse_reduction": r_null - rm["combined"],
             "gap_closed": gap_closed(r_null, rm["combined"], fl),
-            "gap_closed_vs_published": gap_closed(_combined(pub_stats), rm["combined"], fl),
+            "gap_closed_vs_published": gap_closed(combined(ctx.pub_stats), rm["combined"], fl),
             "delta_bic": dbic[c],
             "p_first": p_first[c],
-            "params": describe(cands[c]),
-            "insample_rmse": _rmse_dict(ins[c], fit_idx),
+            "params": cands[c].describe(),
+            "insample_rmse": rmse_dict(ins[c], fit_idx),
             "n_params": cands[c].n_params_,
             "passes": vinfo.get(c, {}).get("passes", False),
             "early_rejected": c in rejected,
             "t_statistic": vinfo.get(c, {}).get("t"),
             "per_trial": per_trial,
             "seconds": getattr(cands[c], "seconds_", None),
-        }
-        ranking.append(entry)
-    by_name = {r["effect"]: r for r in ranking}
-    if verdict == "none":
-        g_v = 0.0
-    else:
-        g_v = by_name["catch_all" if verdict == "unknown" else verdict]["gap_closed"]
-    named_rank = [r["effect"] for r in ranking if r["effect"] in CONTRACT_EFFECTS]
-    out: dict[str, Any] = {
+        })
+    return ranking
+
+
+def _sections(cands: dict[str, Candidate], ctx: DiagnosisContext, ho: dict, ins: dict,
+              fit_idx: np.ndarray) -> dict[str, Any]:
+    """The baseline, candidate-trial and null sections of ``diagnosis.json``."""
+    exps, pub_stats, null, pooled = ctx.experiments, ctx.pub_stats, cands["null"], ctx.pooled
+    ids = [e.trial_id for e in exps]
+    fit_ids = set(ctx.fit_ids or ids)
+    fl = ctx.floor["pooled"]["combined"]
+    return {
         "baseline": {
             "model": "published coefficients (params.json), tail-beat frequency as measured",
-            "rmse": _rmse_dict(pub_stats),
-            "per_trial": {t: _rmse_dict(pub_stats, np.array([k])) for k, t in enumerate(ids)},
+            "rmse": rmse_dict(pub_stats),
+            "per_trial": {t: rmse_dict(pub_stats, np.array([k])) for k, t in enumerate(ids)},
         },
         "candidate_trials": {
             "fitted": [t for t in ids if t in fit_ids],
             "heldout_only": [t for t in ids if t not in fit_ids],
-            "max_trials": ctx.get("max_trials"),
-            "early_rejected": rejected,
+            "max_trials": ctx.options.trials.max_trials,
+            "early_rejected": list(ctx.early_rejected),
             "rule": ("candidates (null included) are fitted on a deterministic subset "
                      "stratified over build x phase lag with omegas spread "
                      "(pipeline.gap.diagnose.select_trials); held-out residuals: leave one "
@@ -459,38 +363,86 @@ def summarise(cands: dict[str, Any], ctx: dict[str, Any], *, exclude: Sequence[s
         "null": {
             "model": "base physics, all coefficients refitted on the pooled trials with a "
                      "per-trial tail-beat-frequency correction",
-            "heldout_rmse": _rmse_dict(ho["null"]),
-            "insample_rmse": _rmse_dict(ins["null"], fit_idx),
+            "heldout_rmse": rmse_dict(ho["null"]),
+            "insample_rmse": rmse_dict(ins["null"], fit_idx),
             "coefficients": null.coefficients_,
-            "pooled_fit": {"coefficients": pooled.coefficients_, "coefficient_std": null_std,
-                           "identifiable": ident_null, "n_simulations":
+            "pooled_fit": {"coefficients": pooled.coefficients_,
+                           "coefficient_std": ctx.null_std,
+                           "identifiable": ctx.ident_null, "n_simulations":
                            pooled.fit_.n_simulations, "seconds": pooled.seconds_},
             "frequency_correction": null.frequency_correction_,
             "heading_correction": null.heading_correction_,
-            "gap_closed_vs_published": gap_closed(_combined(pub_stats), r_null, fl),
+            "gap_closed_vs_published": gap_closed(combined(pub_stats), combined(ho["null"]), fl),
         },
-        "noise_floor": floor,
-        "effective_sample_size": {"n": float(n_k.sum()), "n_eff": n_eff,
-                                  "lag1_per_trial": dict(zip(ids, rho.tolist(), strict=True))},
-        "refit_coefficients": refit,
-        "base_identifiable": list(base_identifiable),
+    }
+
+
+def summarise(cands: dict[str, Any], ctx: DiagnosisContext, *, exclude: Sequence[str] = ()
+              ) -> dict[str, Any]:
+    """Statistics, ranking and verdict of fitted candidates (all but ``exclude``).
+
+    Separate from the fits so that a leave-one-effect-out verdict is the same library
+    minus one candidate, without refitting anything.
+    """
+    cands = {c: v for c, v in cands.items() if c not in exclude or c == "null"}
+    names = list(cands)
+    exps, opts = ctx.experiments, ctx.options
+    vo = opts.verdict
+    ids = [e.trial_id for e in exps]
+    exclude = sorted(set(opts.library.exclude) | set(exclude))
+    # the trials the candidates were fitted on: in-sample statistics (BIC) are theirs;
+    # held-out statistics cover every trial (the others are purely held out)
+    fit_ids = set(ctx.fit_ids or ids)
+    fit_idx = np.array([k for k, t in enumerate(ids) if t in fit_ids])
+    # 4. statistics
+    ho = {c: trial_stats(exps, cands[c].heldout_residuals_, opts.trials) for c in names}
+    ins = {c: trial_stats(exps, cands[c].insample_residuals_, opts.trials) for c in names}
+    dbic, ess, rho = _bic(cands, names, ins, ids, fit_idx)
+    fl = ctx.floor["pooled"]["combined"]
+    rejected = list(ctx.early_rejected)
+    order = {n: i for i, n in enumerate(candidate_names())}  # the library's order
+    others = sorted((c for c in names if c != "null"), key=lambda c: order.get(c, len(order)))
+    kinds = {"named": [c for c in others if cands[c].named],
+             "deterministic": [c for c in others if cands[c].deterministic],
+             "flexible": [c for c in others if not cands[c].named]}
+    harmonic_only = any(getattr(cands[c], "harmonic_only", False) for c in kinds["flexible"])
+
+    def rule(idx=None):
+        return verdict_rule(names, ho, dbic, fl, idx, rejected=rejected,
+                            catch_all_harmonic_only=harmonic_only, options=vo, **kinds)
+
+    verdict, vinfo = rule()
+    p_first, confidence, boot_verdicts = _bootstrap(names, ho, verdict, len(exps), rule, vo)
+    ranking = _ranking(cands, names, ho, ins, ctx, dbic, p_first, vinfo, rejected, fit_idx)
+    by_name = {r["effect"]: r for r in ranking}
+    if verdict == "none":
+        g_v = 0.0
+    else:
+        flex = kinds["flexible"][0] if kinds["flexible"] else None
+        g_v = by_name[flex if verdict == "unknown" else verdict]["gap_closed"]
+    out: dict[str, Any] = _sections(cands, ctx, ho, ins, fit_idx)
+    out.update({
+        "noise_floor": ctx.floor,
+        "effective_sample_size": ess,
+        "refit_coefficients": ctx.refit,
+        "base_identifiable": list(ctx.base_identifiable),
         "ranking": ranking,
-        "named_ranking": named_rank,
+        "named_ranking": [r["effect"] for r in ranking if r["effect"] in kinds["named"]],
         "verdict": {
             "effect": verdict,
             "gap_closed": g_v,
-            "confidence": same / max(n_boot, 1),
-            "bootstrap_verdicts": {k: v / max(n_boot, 1) for k, v in boot_verdicts.items()},
+            "confidence": confidence,
+            "bootstrap_verdicts": boot_verdicts,
             "params": by_name[verdict]["params"] if verdict in by_name else {},
             "candidate_checks": vinfo,
             "catch_all_harmonic_only": harmonic_only,
-            "rule": {"min_rel_mse_reduction": MIN_REL_IMPROVEMENT, "t_crit": T_CRIT,
-                     "min_gap_closed": MIN_GAP_CLOSED, "unknown_margin": UNKNOWN_MARGIN,
-                     "unknown_harmonic_only_min_gap": UNKNOWN_HARMONIC_ONLY_MIN_GAP,
-                     "gap_exists_mse_factor": MIN_EXCESS},
+            "rule": {"min_rel_mse_reduction": vo.min_rel_improvement, "t_crit": vo.t_crit,
+                     "min_gap_closed": vo.min_gap_closed, "unknown_margin": vo.unknown_margin,
+                     "unknown_harmonic_only_min_gap": vo.unknown_harmonic_only_min_gap,
+                     "gap_exists_mse_factor": vo.min_excess},
         },
         "excluded": exclude,
-        "skipped": skipped,
+        "skipped": ctx.skipped,
         "trials": {e.trial_id: {"joint": e.joint, "ks_gmm_per_deg": e.ks_gmm_per_deg,
                                 "fitted": e.trial_id in fit_ids,
                                 "xi_deg": e.xi_deg, "omega": e.omega, "role": e.role,
@@ -498,113 +450,43 @@ def summarise(cands: dict[str, Any], ctx: dict[str, Any], *, exclude: Sequence[s
                                 "duration_s": float(e.t[-1] - e.t[0])} for e in exps},
         "folds": ("leave one fitted trial (= one regime: build x xi x omega) out; trials "
                   "outside the fitted subset are held out entirely"),
-    }
+    })
     out["_rho"] = rho
     return out
 
 
-def diagnose(
-    experiments: Sequence[Experiment],
-    base_coefficients: dict[str, float],
-    *,
-    base_identifiable: Sequence[str] = (),
-    exclude: Sequence[str] = (),
-    workers: int = 1,
-    scheduler: str | None = None,
-    max_nfev_null: int = 10,
-    max_nfev: int = 5,
-    n_boot: int = 400,
-    seed: int = 0,
-    freq_rel_std: Sequence[float] | None = None,
-    where: bool = True,
-    per_trial_fits: bool = True,
-    params: FishParams | None = None,
-    max_trials: int | None = DEFAULT_MAX_TRIALS,
-) -> dict[str, Any]:
-    """Diagnose the sim-to-real gap of ``experiments`` against the base model.
-
-    Parameters
-    ----------
-    experiments : all trials with states (identification and validation)
-    base_coefficients : the eight identified coefficients (params.json)
-    base_identifiable : coefficients the base identification called identifiable
-    exclude : candidate names left out of the library (leave-one-effect-out)
-    workers, scheduler : parallel candidates (see :func:`pipeline.parallel.executor`)
-    max_nfev_null, max_nfev : iteration caps of the null and of the effect fits
-    n_boot : bootstrap resamples of trials
-    freq_rel_std : per-trial prior std of the relative frequency correction
-    where, per_trial_fits : run the WHERE analysis (and its per-trial coefficient fits,
-        on the fitted subset)
-    params : model parameters
-    max_trials : candidates are fitted on at most this many trials
-        (:func:`select_trials`; None or 0: all); every trial is scored held out
-
-    Returns
-    -------
-    dict
-        the ``diagnosis.json`` content (contract keys plus extras); non-JSON objects
-        (fitted candidates, per-trial series for the figures) under ``"_objects"``.
-    """
-    t_start = time.perf_counter()
-    exps = list(experiments)
-    dropped = unreliable_trials(exps)
-    for tid, why in dropped.items():
-        log.warning("gap: trial %s left out: %s", tid, why)
-    keep = [k for k, e in enumerate(exps) if e.trial_id not in dropped]
-    exps = [exps[k] for k in keep]
-    if freq_rel_std is not None:
-        freq_rel_std = [freq_rel_std[k] for k in keep]
-    if len(exps) < 2:
-        raise ValueError("the gap diagnosis needs at least 2 trials (held-out evaluation)")
-    params = params or FishParams()
-    base = {k: float(base_coefficients[k]) for k in HYDRO_NAMES}
-    sd = (np.full(len(exps), DEFAULT_FREQ_REL_STD) if freq_rel_std is None
-          else np.asarray(freq_rel_std, float))
-    ids = [e.trial_id for e in exps]
-    floor = noise_floor(exps)
-
-    # 1. the published model as validated
+# ----------------------------------------------------------------------------- main
+def _published(exps: list[Experiment], base: dict[str, float], params: FishParams,
+               options: GapOptions) -> tuple[dict, dict, dict[str, np.ndarray]]:
+    """The published model (f as measured) on every trial: residuals, outputs, statistics."""
     published_res, published_sim = {}, {}
     for e in exps:
         sim, _ = simulate_experiment(e, base, params=params)
         published_sim[e.trial_id] = sim
         published_res[e.trial_id] = {s: e.outputs[s] - sim[s] for s in SIGNALS}
-    pub_stats = _trial_stats(exps, published_res)
+    return published_res, published_sim, trial_stats(exps, published_res, options.trials)
 
-    # the fitted subset (all trials for a small folder) and the purely held-out rest
-    sel = select_trials(exps, max_trials)
-    fit_exps = [exps[i] for i in sel]
-    rest = [i for i in range(len(exps)) if i not in set(sel)]
-    others, others_sd = [exps[i] for i in rest], sd[rest]
-    sd_fit = sd[sel]
 
-    # 2. the null: base physics refitted on the subset (all coefficients, f nuisance)
-    t0 = time.perf_counter()
-    null = PhysicsCandidate(None, refit=HYDRO_NAMES, coefficients=base, freq_rel_std=sd_fit,
-                            max_nfev=max_nfev_null, params=params).fit(fit_exps)
-    null.seconds_ = time.perf_counter() - t0
-    ident_null, null_std = null.identifiable_()
-    refit = [k for k in HYDRO_NAMES if k in set(ident_null) | set(base_identifiable)]
-    # at least the coefficients an effect is most confounded with: drag and added mass
-    # set the mean speed and the tail-beat response every effect also moves
-    if not refit:
-        refit = ["cma", "cd0", "cd3"]
-    pooled = null
-
-    # 3. the library
-    kw = {"refit": refit, "coefficients": pooled.coefficients_, "freq_rel_std": sd_fit,
-          "delta_start": pooled.fit_.delta, "heading_start": pooled.fit_.heading,
-          "max_nfev": max_nfev, "params": params}
-    physics = [e for e in PHYSICS_EFFECTS if e not in exclude]
-    skipped = {}
-    if "camera_distortion" in physics and not all(camera_applicable(e) for e in exps):
-        physics.remove("camera_distortion")
-        skipped["camera_distortion"] = "no camera_matrix in the sidecars: lens error untestable"
+def _fit_library(fit_exps: list[Experiment], exps: list[Experiment], pooled: PhysicsCandidate,
+                 kw: dict[str, Any], others: list[Experiment], others_sd: np.ndarray,
+                 options: GapOptions, workers: int, scheduler: str | None
+                 ) -> tuple[dict[str, Any], dict[str, str], list[str]]:
+    """Fit the library: the candidates, the ones skipped (why), the ones rejected early."""
+    lib = library(options.library.exclude)
+    effects, skipped = [], {}
+    for name, cls in lib["effect"]:
+        why = cls.applicable(name, exps)
+        if why:
+            skipped[name] = why
+        else:
+            effects.append((name, cls))
     # the comparator of every effect is the same fit with the size held at 0: same
     # refitted coefficients, same start, same iteration budget -- so no effect wins by
     # merely continuing the pooled fit's iterations
-    fitted = _map(_fit_job, [(eff, fit_exps, kw, others, others_sd, pooled.fit_.cost)
-                             for eff in [None, *physics]], workers=workers, scheduler=scheduler)
+    jobs = [(PhysicsCandidate, None, fit_exps, kw, others, others_sd, pooled.fit_.cost)]
+    jobs += [(cls, name, fit_exps, kw, others, others_sd, pooled.fit_.cost)
+             for name, cls in effects]
+    fitted = _map(_fit_job, jobs, workers=workers, scheduler=scheduler)
     null = fitted[0]
     rejected = []
     for c in fitted[1:]:
@@ -616,28 +498,118 @@ def diagnose(
                              "frequency_correction_", "heading_correction_"):
                     getattr(c, attr)[tid] = getattr(null, attr)[tid]
     cands: dict[str, Any] = {"null": null}
-    cands.update({c.effect: c for c in fitted[1:]})
-    if "wave_disturbance" not in exclude:
-        cands["wave_disturbance"] = WaveCandidate(null).fit(exps)
-    if "catch_all" not in exclude:
-        cands["catch_all"] = CatchAllCandidate(null).fit(exps)
-    ctx = {"experiments": exps, "floor": floor, "pub_stats": pub_stats, "pooled": pooled,
-           "n_boot": n_boot, "seed": seed, "refit": refit,
-           "base_identifiable": list(base_identifiable), "ident_null": ident_null,
-           "null_std": null_std, "skipped": skipped, "exclude": list(exclude),
-           "fit_ids": [e.trial_id for e in fit_exps], "max_trials": max_trials,
-           "early_rejected": rejected}
+    cands.update({name: c for (name, _), c in zip(effects, fitted[1:], strict=True)})
+    for name, cls in lib["residual"]:
+        why = cls.applicable(name, exps)
+        if why:
+            skipped[name] = why
+        else:
+            cands[name] = cls(null, options=options).fit(exps)
+    return cands, skipped, rejected
+
+
+def _fit_null(fit_exps: list[Experiment], base: dict[str, float],
+              base_identifiable: Sequence[str], sd_fit: np.ndarray, params: FishParams,
+              opts: GapOptions) -> tuple[PhysicsCandidate, list[str], list[str], dict]:
+    """The pooled null (all coefficients refitted), the coefficients the effects refit,
+    and the null's identifiable coefficients and their stds."""
+    t0 = time.perf_counter()
+    null = PhysicsCandidate(None, refit=HYDRO_NAMES, coefficients=base, freq_rel_std=sd_fit,
+                            max_nfev=opts.fit.max_nfev_null, params=params,
+                            options=opts).fit(fit_exps)
+    null.seconds_ = time.perf_counter() - t0
+    ident_null, null_std = null.identifiable_()
+    refit = [k for k in HYDRO_NAMES if k in set(ident_null) | set(base_identifiable)]
+    # at least the coefficients an effect is most confounded with: drag and added mass
+    # set the mean speed and the tail-beat response every effect also moves
+    return null, refit or ["cma", "cd0", "cd3"], ident_null, null_std
+
+
+def diagnose(
+    experiments: Sequence[Experiment],
+    base_coefficients: dict[str, float],
+    *,
+    base_identifiable: Sequence[str] = (),
+    options: GapOptions | None = None,
+    freq_rel_std: Sequence[float] | None = None,
+    params: FishParams | None = None,
+    workers: int = 1,
+    scheduler: str | None = None,
+) -> dict[str, Any]:
+    """Diagnose the sim-to-real gap of ``experiments`` against the base model.
+
+    Parameters
+    ----------
+    experiments : all trials with states (identification and validation)
+    base_coefficients : the eight identified coefficients (params.json)
+    base_identifiable : coefficients the base identification called identifiable
+    options : the diagnosis's options (:class:`pipeline.gap.options.GapOptions`)
+    freq_rel_std : per-trial prior std of the relative frequency correction
+    params : model parameters
+    workers, scheduler : where the candidates are fitted (see
+        :func:`pipeline.parallel.executor`); they do not change the result
+
+    Returns
+    -------
+    dict
+        the ``diagnosis.json`` content (contract keys plus extras); non-JSON objects
+        (fitted candidates, per-trial series for the figures) under ``"_objects"``.
+    """
+    t_start = time.perf_counter()
+    opts = options or GapOptions()
+    exps = list(experiments)
+    dropped = unreliable_trials(exps, opts.trials)
+    for tid, why in dropped.items():
+        log.warning("gap: trial %s left out: %s", tid, why)
+    keep = [k for k, e in enumerate(exps) if e.trial_id not in dropped]
+    exps = [exps[k] for k in keep]
+    if freq_rel_std is not None:
+        freq_rel_std = [freq_rel_std[k] for k in keep]
+    if len(exps) < 2:
+        raise ValueError("the gap diagnosis needs at least 2 trials (held-out evaluation)")
+    params = params or FishParams()
+    base = {k: float(base_coefficients[k]) for k in HYDRO_NAMES}
+    sd = (np.full(len(exps), opts.nuisance.freq_rel_std) if freq_rel_std is None
+          else np.asarray(freq_rel_std, float))
+    ids = [e.trial_id for e in exps]
+    floor = noise_floor(exps, opts.trials)
+
+    # 1. the published model as validated
+    published_res, published_sim, pub_stats = _published(exps, base, params, opts)
+
+    # the fitted subset (all trials for a small folder) and the purely held-out rest
+    sel = select_trials(exps, opts.trials.max_trials)
+    fit_exps = [exps[i] for i in sel]
+    rest = [i for i in range(len(exps)) if i not in set(sel)]
+    others, others_sd = [exps[i] for i in rest], sd[rest]
+    sd_fit = sd[sel]
+
+    # 2. the null: base physics refitted on the subset (all coefficients, f nuisance)
+    pooled, refit, ident_null, null_std = _fit_null(fit_exps, base, base_identifiable, sd_fit,
+                                                    params, opts)
+
+    # 3. the library
+    kw = {"refit": refit, "coefficients": pooled.coefficients_, "freq_rel_std": sd_fit,
+          "delta_start": pooled.fit_.delta, "heading_start": pooled.fit_.heading,
+          "max_nfev": opts.fit.max_nfev, "params": params, "options": opts}
+    cands, skipped, rejected = _fit_library(fit_exps, exps, pooled, kw, others, others_sd,
+                                            opts, workers, scheduler)
+    null = cands["null"]
+    ctx = DiagnosisContext(
+        experiments=exps, floor=floor, pub_stats=pub_stats, pooled=pooled, refit=refit,
+        base_identifiable=list(base_identifiable), ident_null=ident_null, null_std=null_std,
+        skipped=skipped, fit_ids=[e.trial_id for e in fit_exps], early_rejected=rejected,
+        options=opts)
     out = summarise(cands, ctx)
     rho = out.pop("_rho")
     objects = {"candidates": cands, "published_residuals": published_res,
                "published_sim": published_sim, "experiments": exps, "context": ctx}
-    if where:
+    if opts.where.run:
         from pipeline.gap.where import analyse
 
         w = analyse(exps, published_res, published_sim, null, floor,
                     rho=dict(zip(ids, rho.tolist(), strict=True)), refit=refit,
-                    per_trial_fits=per_trial_fits, params=params,
-                    drift_trials=[e.trial_id for e in fit_exps])
+                    params=params, drift_trials=[e.trial_id for e in fit_exps], options=opts)
         out["where"] = w.pop("features")
         out["where_details"] = w.pop("summary")
         objects["where"] = w

@@ -13,8 +13,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from pipeline.gap.candidates import wall_distance  # noqa: E402
 from pipeline.gap.core import SIGNALS  # noqa: E402
+from pipeline.gap.where import wall_distance  # noqa: E402
 from pipeline.io import atomic_write_bytes  # noqa: E402
 
 LABEL = {"vx": "$V_x$", "vy": "$V_y$"}

@@ -80,6 +80,48 @@ def _unreliable_text(d: dict[str, Any]) -> list[str]:
             + "; ".join(f"{t}: {why}" for t, why in sorted(bad.items())) + ".", ""]
 
 
+def _where_lines(d: dict[str, Any]) -> list[str]:
+    """The WHERE table: significant residual features, strongest first."""
+    lines: list[str] = []
+    lines += ["", "### Where: significant residual features", ""]
+    feats = d.get("where") or []
+    if feats:
+        lines += ["| model | signal | feature | strength (z) | value | trials |",
+                  "|---|---|---|---|---|---|"]
+        for f in feats[:25]:
+            tr = f["trials"]
+            tr_s = ", ".join(tr[:4]) + (f" … ({len(tr)})" if len(tr) > 4 else "")
+            lines.append(f"| {f.get('model', '')} | {f['signal']} | {f['feature']} | "
+                         f"{_f(f['strength'], '.1f')} | {_f(f.get('value'), '.4g')} | {tr_s} |")
+        if len(feats) > 25:
+            lines.append(f"\n({len(feats) - 25} more in diagnosis.json)")
+    else:
+        lines.append("No feature exceeds the noise (z < 3 everywhere).")
+    return lines
+
+
+def _how_far_lines(d: dict[str, Any]) -> list[str]:
+    """The HOW FAR table: per-trial RMSE of the published, null and verdict's models."""
+    v = d["verdict"]
+    lines: list[str] = []
+    by = {r["effect"]: r for r in d["ranking"]}
+    lines += ["", "### How far: before / after (table 5 style, RMSE in m/s)", "",
+              "| trial | ΔVx published | ΔVy published | ΔVx null | ΔVy null | "
+              f"ΔVx +{v['effect']} | ΔVy +{v['effect']} | G (trial) |",
+              "|---|---|---|---|---|---|---|---|"]
+    for t in d["trials"]:
+        pub = d["baseline"]["per_trial"][t]
+        nl = by["null"]["per_trial"][t]["heldout_rmse"]
+        if v["effect"] in by and v["effect"] != "null":
+            c = by[v["effect"]]["per_trial"][t]
+            cv, g = c["heldout_rmse"], c["gap_closed"]
+        else:
+            cv, g = nl, None
+        lines.append(f"| {t} | {_f(pub['vx'])} | {_f(pub['vy'])} | {_f(nl['vx'])} | "
+                     f"{_f(nl['vy'])} | {_f(cv['vx'])} | {_f(cv['vy'])} | {_f(g, '.2f')} |")
+    return lines
+
+
 def report_section(d: dict[str, Any], figures: list[str], fig_prefix: str = "gap/figures",
                    bench: dict[str, Any] | None = None) -> str:
     """Markdown of a diagnosis; figures referenced relative to results/.
@@ -142,35 +184,8 @@ def report_section(d: dict[str, Any], figures: list[str], fig_prefix: str = "gap
             lines += ["Its gain rests on the per-trial tail-beat harmonics alone, which also "
                       "fit a tracker's phase-locked error: it would call the gap unknown only "
                       f"at G >= {rule['unknown_harmonic_only_min_gap']:g}."]
-    lines += ["", "### Where: significant residual features", ""]
-    feats = d.get("where") or []
-    if feats:
-        lines += ["| model | signal | feature | strength (z) | value | trials |",
-                  "|---|---|---|---|---|---|"]
-        for f in feats[:25]:
-            tr = f["trials"]
-            tr_s = ", ".join(tr[:4]) + (f" … ({len(tr)})" if len(tr) > 4 else "")
-            lines.append(f"| {f.get('model', '')} | {f['signal']} | {f['feature']} | "
-                         f"{_f(f['strength'], '.1f')} | {_f(f.get('value'), '.4g')} | {tr_s} |")
-        if len(feats) > 25:
-            lines.append(f"\n({len(feats) - 25} more in diagnosis.json)")
-    else:
-        lines.append("No feature exceeds the noise (z < 3 everywhere).")
-    by = {r["effect"]: r for r in d["ranking"]}
-    lines += ["", "### How far: before / after (table 5 style, RMSE in m/s)", "",
-              "| trial | ΔVx published | ΔVy published | ΔVx null | ΔVy null | "
-              f"ΔVx +{v['effect']} | ΔVy +{v['effect']} | G (trial) |",
-              "|---|---|---|---|---|---|---|---|"]
-    for t in d["trials"]:
-        pub = d["baseline"]["per_trial"][t]
-        nl = by["null"]["per_trial"][t]["heldout_rmse"]
-        if v["effect"] in by and v["effect"] != "null":
-            c = by[v["effect"]]["per_trial"][t]
-            cv, g = c["heldout_rmse"], c["gap_closed"]
-        else:
-            cv, g = nl, None
-        lines.append(f"| {t} | {_f(pub['vx'])} | {_f(pub['vy'])} | {_f(nl['vx'])} | "
-                     f"{_f(nl['vy'])} | {_f(cv['vx'])} | {_f(cv['vy'])} | {_f(g, '.2f')} |")
+    lines += _where_lines(d)
+    lines += _how_far_lines(d)
     lines += [""]
     captions = {
         "ranking.png": "Held-out RMSE and gap closed per candidate.",
