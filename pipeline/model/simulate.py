@@ -229,9 +229,11 @@ class SimulationResult:
 
 
 def _default_substeps(params: FishParams, stiffness: float | None, f: float, dt: float) -> int:
-    # RK4 step: <= 1/180 s, <= 1/80 tail-beat period, and resolving the passive
-    # joint's natural period (fin inertia about J3 against the springs) by 40 steps.
-    # At 30 fps this is 6 steps per frame: 1e-5 m/s from the rtol=1e-9 reference.
+    """RK4 steps per output sample of ``dt`` s (docs/decisions/model-rk4-step.md).
+
+    The step is at most 1/180 s and 1/80 of a tail-beat period, and resolves the passive
+    joint's natural period (fin inertia about J3 against the springs) by 40 steps.
+    """
     h = min(1.0 / 180.0, 0.0125 / f)
     if stiffness:
         link3 = params.body.links[3]
