@@ -449,16 +449,17 @@ def test_saturated_hotspot_hides_the_head_frames_flagged(tmp_path, clips):
 
 
 def test_recovery_is_lazy_on_a_clean_clip(folder):
-    """The head template is built and calibrated only when some frame needs a fit (it
-    cost 0.7 s per trial at 1280x1024 when it ran on every trial): with nothing flagged
-    and no ok frame to refine, nothing runs."""
+    """The head template is built and calibrated only when some frame needs a fit: with
+    nothing flagged and no ok frame to refine, nothing runs (no template, no calibration
+    fit, no candidate fit)."""
     res = track_video(folder / "dark.mp4", folder / "dark.json",
                       options=VisionOptions(recovery={"refine_ok": False}))  # fmt: skip
     rec = res.summary["glare_recovery"]
     assert res.summary["quality_counts"]["reflection"] == 0
     assert rec["candidates"] == 0
     assert rec["calibrated"] is False and rec["template_frames"] == 0
-    assert res.summary["timing"]["post_s"] < 0.1
+    assert "calibration_frames" not in rec and "fits_reused" not in rec
+    assert (res.tracks.pose_fit == 0).all() and res.tracks.fit_resid.isna().all()
     # by default the ok frames touched by glare are refined: calibrated for them only
     rec = track_video(folder / "dark.mp4", folder / "dark.json").summary["glare_recovery"]
     assert rec["calibrated"] is (rec["candidates"] > 0)

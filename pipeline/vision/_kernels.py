@@ -17,6 +17,7 @@ from numba import njit
 
 from pipeline.vision._kernels_pose import pose_core
 from pipeline.vision._kernels_stats import stack_stats
+from pipeline.vision.kernel_params import ForegroundParams, PoseGeometry, PoseResult, pack_prior
 
 __all__ = ["contrast_washed", "fit_pixel_maps", "foreground", "gather_near", "grow_tail",
            "pick_blob", "pose_core", "rings", "stack_stats", "warm_up"]
@@ -186,7 +187,7 @@ def foreground(
         zeros before the appearance is known.
     fish : (3,) float64
         learned fish colour (BGR), used for the alpha scale ``(fish - bg) . d``.
-    params : (11,) float64
+    params : (11,) float64 (packed by :class:`~pipeline.vision.kernel_params.ForegroundParams`)
         ``sig0`` noise floor per channel (DN), ``sig0d`` noise floor along d,
         ``t_any`` threshold of the any-channel score, ``t_d`` threshold along d,
         ``a_bin`` minimum alpha for the d test, ``shadow_min`` lowest brightness ratio a
@@ -613,7 +614,9 @@ def warm_up() -> None:
     n16 = np.zeros((8, 8), np.int16)
     stack_stats(np.zeros((3, 4, 4, 3), np.uint8), np.full((3, 4, 4), 2, np.uint8), d, 1,
                 big3f[:4, :4], big3f[:4, :4], big1f[:4, :4], n16[:4, :4])  # fmt: skip
-    params = np.array([2.0, 2.0, 5.0, 4.0, 0.5, 0.4, 0.04, 25.0, 1.0, 3.0, 0.0])
+    params = ForegroundParams(noise_floor=2.0, noise_floor_d=2.0, t_any=5.0, t_d=4.0,
+                              a_bin=0.5, shadow_min=0.4, shadow_spread=0.04, glare_tau=25.0,
+                              glare_on=True, den_min=3.0, veto_dark=False).pack()
     fish = np.zeros(3)
     # ROI call (slices of the frame, or a binned copy) and low-resolution call (strided
     # view, whole arrays)
@@ -628,8 +631,10 @@ def warm_up() -> None:
     rings(f1w, u1, u1, u1, u1, u1w, lev)
     try:  # the machine code is loaded at dispatch; the degenerate input may not run through
         pose_core(f1w + 1, ones, ones, ones, u1w, lev, u1w, big1f[:4, :4], big1f[:4, :4],
-                  big1f[:4, :4], np.zeros(6), np.array([0.01, 0.1, 0.35, 0.09, 0.11, 0.15, 0.0]),
-                  np.zeros((8, 3), np.float32), np.zeros(21))  # fmt: skip
+                  big1f[:4, :4], pack_prior(None, None),
+                  PoseGeometry(mpp=0.01, head_cut_m=0.1, head_length_m=0.35, mid_length_m=0.09,
+                               fin_length_m=0.11, nose_offset_m=0.15).pack(),
+                  np.zeros((8, 3), np.float32), PoseResult.buffer())  # fmt: skip
     except ZeroDivisionError:
         pass
     for crop in (img, img.copy()):  # a frame's crop (view) or the lead's C-contiguous crop

@@ -101,14 +101,14 @@ def pose_core(
         only, never for the head's soft mask.
     X, Y, area : (h, w) float32
         world coordinates and world area of each pixel.
-    prior : (6,) float64
+    prior : (6,) float64 (:func:`~pipeline.vision.kernel_params.pack_prior`)
         ``[use_u, ux, uy, use_c, cx, cy]``: previous head axis (sign and start of the
         iteration) and predicted window centroid (world m; start of the iteration).
-    geo : (7,) float64
+    geo : (7,) float64 (:class:`~pipeline.vision.kernel_params.PoseGeometry`)
         ``[mpp, head_cut, L0, L1 + L2, L3, nose_offset, 0]``.
     nose_buf : (cap, 3) float32 output
         soft-mask samples (s, t, alpha) around the nose, in the head frame.
-    res : (21,) float64 output
+    res : (21,) float64 output (:class:`~pipeline.vision.kernel_params.PoseResult`)
         cx, cy, ux, uy, tipx, tipy, skew, mass, n_band and n_band_glare (outline band
         pixels of the head window, and those under glare), iterations, n_nose, x_min,
         x_max, y_min, y_max (silhouette extent in world m), glare pixels at the fin, fin
