@@ -378,9 +378,20 @@ def test_cli_help_and_outputs(folder, tmp_path, capsys):
     text = capsys.readouterr().out
     assert "--videos" in text and "--out" in text and "Exit status" in text
     out = tmp_path / "tracks"
+    opts_file = tmp_path / "vision.yaml"
+    opts_file.write_text("background:\n  samples: 12\nrecovery:\n  motion:\n    along_mm: 1.5\n")
     code = vision_main(["--videos", str(folder), "--out", str(out), "blue",
-                        "--figures", str(tmp_path / "fig")])  # fmt: skip
+                        "--figures", str(tmp_path / "fig"), "--options", str(opts_file),
+                        "--samples", "14"])  # fmt: skip
     assert code == 0
+    # the resolved options (file, then the flags given) are the tracks' provenance
+    prov = {ln[2:].split(": ", 1)[0]: ln[2:].split(": ", 1)[1]
+            for ln in (out / "blue.csv").read_text().splitlines() if ln.startswith("# ")}
+    used = json.loads(prov["parameters"])["options"]
+    assert used["background"]["samples"] == 14
+    assert used["recovery"]["motion"]["along_mm"] == 1.5
+    assert VisionOptions.from_dict(used) == VisionOptions().with_changes(
+        background={"samples": 14}, recovery={"motion": {"along_mm": 1.5}})
     tracks = read_csv(out / "blue.csv")
     assert set(["t", "x0", "y0", "theta0", "xt", "yt", "quality"]) <= set(tracks.columns)
     assert set(tracks.quality) <= {"ok", "lost", "wall", "reflection"}
@@ -405,6 +416,23 @@ def test_result_api_plot_overlay_and_throughput(folder):
     m = measure_throughput(folder / "dark.mp4", folder / "dark.json")
     assert m["decode_fps"] > 0 and m["tracking_fps"] > 0
     assert m["ratio"] == pytest.approx(m["tracking_fps"] / m["decode_fps"])
+
+
+def test_cli_prints_and_checks_options(tmp_path, capsys):
+    """--print-options prints the defaults as YAML that loads back as the defaults; a
+    misspelt key in --options is one line naming the file and the key, exit 2."""
+    import yaml
+
+    assert vision_main(["--print-options"]) == 0
+    printed = yaml.safe_load(capsys.readouterr().out)
+    assert VisionOptions.from_dict(printed) == VisionOptions()
+    assert set(printed) >= {"background", "flags", "recovery", "trajectory", "decoder"}
+    assert set(printed["recovery"]) >= {"fit", "motion", "stretch", "relaxed"}
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("recovery:\n  motion:\n    alongmm: 1.0\n")
+    assert vision_main(["--options", str(bad), "--videos", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(bad) in err[0] and "recovery.motion.alongmm" in err[0]
 
 
 def _hotspot(frame: np.ndarray, centre_px: np.ndarray, r0: float, r1: float) -> np.ndarray:

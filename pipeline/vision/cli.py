@@ -202,9 +202,8 @@ def _return_freed_memory() -> None:
     """Hand the heap memory freed by a finished trial back to the system (glibc only).
 
     The decoded frames (2 MB each at 1280x1024, ~130 queued) are freed when a trial
-    ends, but glibc keeps that memory for reuse and fragments it: tracking the 48
-    default trials in one process rose to 1.1 GB, against 0.7 GB for one trial, and
-    stays at 0.73 GB with ``malloc_trim`` after each trial (measured).
+    ends, but glibc keeps that memory for reuse and fragments it, so a folder tracked in
+    one process would grow (docs/decisions/vision-malloc-trim.md).
     """
     import ctypes
     import gc
