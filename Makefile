@@ -13,6 +13,7 @@
 #                                            48 trials) in a new or empty folder
 #   make tracks | states | identify | validate | gap | report    one stage (and what it needs)
 #   VISION_ARGS="--allow-fps-mismatch ..."   extra options of the tracking stage
+#   ESTIMATION_ARGS="--options est.yaml"     extra options of the estimation stage
 #
 # Stages are files in, files out: touching one sidecar re-runs that trial's tracks and
 # states and the aggregate stages that read them, nothing else.  `make -j2` is safe.
@@ -51,6 +52,9 @@ OUT     ?= $(VIDEOS)
 # extra options of the tracking stage, e.g. VISION_ARGS=--allow-fps-mismatch (not a
 # prerequisite: changing them does not re-run tracks already made)
 VISION_ARGS ?=
+# extra options of the estimation stage, e.g. ESTIMATION_ARGS="--options est.yaml" (not a
+# prerequisite either)
+ESTIMATION_ARGS ?=
 export PYTHONDONTWRITEBYTECODE := 1
 export MPLBACKEND := Agg
 
@@ -129,7 +133,7 @@ $(RESULTS)/tracks/%.csv: $$(wildcard $(addprefix $(VIDEOS)/%.,$(VIDEO_EXTS))) \
 
 $(RESULTS)/states/%.csv: $(RESULTS)/tracks/%.csv $(VIDEOS)/%.json $(SRC_EST) | $(STAMP)
 	$(PY) -m pipeline.estimation --tracks $(RESULTS)/tracks --videos $(VIDEOS) \
-	  --out $(RESULTS)/states $*
+	  --out $(RESULTS)/states $(ESTIMATION_ARGS) $*
 
 tracks: $(TRACKS)
 states: $(STATES)
@@ -182,7 +186,8 @@ SUB_MAKE = $(MAKE) --no-print-directory $(JOBS_FLAG) PREFLIGHT_DONE=1
 DASK_SCHEDULER ?= $(DASK_SCHEDULER_ADDRESS)
 TRIAL_LAYER = $(if $(DASK_SCHEDULER),$(PY) -m pipeline.cluster --no-preflight \
   --scheduler '$(DASK_SCHEDULER)' --videos '$(VIDEOS)' --results '$(RESULTS)' --venv '$(VENV)' \
-  $(if $(VISION_ARGS),--make-var 'VISION_ARGS=$(VISION_ARGS)'),$(SUB_MAKE) -k trials)
+  $(if $(VISION_ARGS),--make-var 'VISION_ARGS=$(VISION_ARGS)') \
+  $(if $(ESTIMATION_ARGS),--make-var 'ESTIMATION_ARGS=$(ESTIMATION_ARGS)'),$(SUB_MAKE) -k trials)
 all: $(STAMP)
 	$(if $(DEFAULT_VIDEOS),$(PY) -m pipeline.synth --out $(VIDEOS) --if-empty --seed $(SEED) \
 	  --workers $(WORKERS))
