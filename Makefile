@@ -127,7 +127,9 @@ endif
 endif
 
 # ---------------------------------------------------------------- per-trial stages
-$(RESULTS)/tracks/%.csv: $$(wildcard $(addprefix $(VIDEOS)/%.,$(VIDEO_EXTS))) \
+# (the stem as $$*: Make puts it only for the first % of a prerequisite, and the whole
+# $$(wildcard ...) is one, so %.AVI alone would be looked for and a changed .mp4 missed)
+$(RESULTS)/tracks/%.csv: $$(wildcard $$(addprefix $(VIDEOS)/$$*.,$(VIDEO_EXTS))) \
                          $(VIDEOS)/%.json $(SRC_VISION) | $(STAMP)
 	$(PY) -m pipeline.vision --videos $(VIDEOS) --out $(RESULTS)/tracks $(VISION_ARGS) $*
 
