@@ -172,9 +172,11 @@ def trial_task(trial_id: str, videos: str, results: str, project: str, *,
                           f"workers must see the project, videos and results folders at the "
                           f"same paths as the client (a shared folder)\n"}  # fmt: skip
     target = f"{results}/states/{trial_id}.csv"
-    # PREFLIGHT_DONE: the folder's preflight runs once, on the client, not per trial
+    # PREFLIGHT_DONE: the folder's preflight runs once, on the client, not per trial;
+    # IDENT_IDS: only the aggregate rules read it, and it costs a Python start per parse
     base = [make, "--no-print-directory", "-C", project, "-o", f"{venv}/.installed",
-            f"VIDEOS={videos}", f"RESULTS={results}", "PREFLIGHT_DONE=1"]  # fmt: skip
+            f"VIDEOS={videos}", f"RESULTS={results}", "PREFLIGHT_DONE=1",
+            "IDENT_IDS="]  # fmt: skip
     if venv != DEFAULT_VENV:
         base.append(f"VENV={venv}")
     base.extend(make_vars)
