@@ -86,6 +86,16 @@ def test_registered_class_joins_the_library(registered):
     register_candidate(ScaleError)
 
 
+def test_measurement_side_effect_needs_its_own_candidate():
+    from pipeline.gap.camera import CameraCandidate
+
+    # the lens error is measurement-side: the generic effect candidate cannot simulate it,
+    # its registered class can (the sidecar then decides)
+    assert "measurement-side" in PhysicsCandidate.applicable("camera_distortion", [])
+    assert CameraCandidate.applicable("camera_distortion", []) is None
+    assert PhysicsCandidate.applicable("servo_lag", []) is None
+
+
 def test_unnamed_class_is_refused():
     class Nameless(PhysicsCandidate):
         pass

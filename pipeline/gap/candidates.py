@@ -134,8 +134,16 @@ class PhysicsCandidate(Candidate):
 
     @classmethod
     def applicable(cls, name: str, experiments: Sequence[Experiment]) -> str | None:
-        """The model effect's verdict on each trial's sidecar calibration."""
+        """The model effect's verdict on each trial's sidecar calibration.
+
+        A measurement-side effect is not simulated by the model's hooks: without a
+        candidate class of its own (one that overrides :meth:`observe`) it is untestable.
+        """
         eff = cls.effect_class(name)
+        if (eff is not None and eff.side == "measurement"
+                and cls.observe.__func__ is PhysicsCandidate.observe.__func__):
+            return (f"{name} is measurement-side: it needs a registered candidate with an "
+                    "observe hook (see pipeline.gap.camera)")
         for e in experiments if eff is not None else ():
             why = eff.applicable(e.extra.get("calibration") or {})
             if why:
