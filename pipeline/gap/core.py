@@ -19,7 +19,6 @@ parameter and one batch for all K frequency nuisances; the heading column is ana
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import math
 from collections.abc import Sequence
@@ -32,7 +31,7 @@ from scipy.optimize import least_squares, lsq_linear
 from pipeline.gap.options import FitOptions, NuisanceOptions
 from pipeline.identification.experiment import Experiment
 from pipeline.identification.greybox import simulate_experiment
-from pipeline.model.params import HYDRO_NAMES, FishParams
+from pipeline.model.params import FishParams
 
 #: signals the diagnosis fits and scores
 SIGNALS = ("vx", "vy")
@@ -383,20 +382,3 @@ def loo_parameters(fit: PhysicsFit, k: int, free: Sequence[int] | None = None, *
     hk = float(np.clip(fit.heading[k] + dn[1], fit.lower[p + K + k], fit.upper[p + K + k]))
     return theta, dk, hk
 
-
-def copy_spec(spec: ModelSpec, **changes: Any) -> ModelSpec:
-    return dataclasses.replace(copy.copy(spec), **changes)
-
-
-def default_bounds(name: str, params: FishParams | None = None) -> tuple[float, float]:
-    """Table-4 bounds of a base coefficient."""
-    table = (params or FishParams()).hydro.coefficients
-    if name not in HYDRO_NAMES:
-        raise ValueError(f"unknown coefficient {name!r}")
-    return float(table[name].lower), float(table[name].upper)
-
-
-def rmse_of(values: np.ndarray) -> float:
-    v = np.asarray(values, float)
-    v = v[np.isfinite(v)]
-    return float(math.sqrt(np.mean(v * v))) if v.size else math.nan
