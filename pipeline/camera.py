@@ -30,6 +30,7 @@ from typing import TYPE_CHECKING, Any
 import cv2
 import numpy as np
 
+from pipeline.contract import DEFAULT_TANK_SIZE_M
 from pipeline.io import PipelineError
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -206,7 +207,7 @@ class CameraModel:
         camera_matrix: np.ndarray | None = None,
         dist_coeffs: np.ndarray | None = None,
         swim_depth_m: float = 0.0,
-        tank_size_m: Sequence[float] = (5.0, 4.0),
+        tank_size_m: Sequence[float] = DEFAULT_TANK_SIZE_M,
         refractive_index: float = WATER_REFRACTIVE_INDEX,
     ) -> None:
         self.H = np.asarray(homography, dtype=np.float64)
@@ -234,7 +235,7 @@ class CameraModel:
         camera_matrix: np.ndarray | None = None,
         dist_coeffs: np.ndarray | None = None,
         swim_depth_m: float = 0.0,
-        tank_size_m: Sequence[float] = (5.0, 4.0),
+        tank_size_m: Sequence[float] = DEFAULT_TANK_SIZE_M,
         refractive_index: float = WATER_REFRACTIVE_INDEX,
     ) -> CameraModel:
         """From the 4 raw-pixel tank corners at world (0,0), (L,0), (L,W), (0,W)."""
@@ -260,7 +261,7 @@ class CameraModel:
         cls,
         calibration: Calibration,
         *,
-        tank_size_m: Sequence[float] = (5.0, 4.0),
+        tank_size_m: Sequence[float] = DEFAULT_TANK_SIZE_M,
         refractive_index: float = WATER_REFRACTIVE_INDEX,
     ) -> CameraModel:
         """From a validated :class:`pipeline.contract.Calibration` (corners win over H)."""
@@ -409,7 +410,7 @@ class PinholeCamera:
     dist: np.ndarray
     R: np.ndarray
     centre: np.ndarray
-    tank_size_m: tuple[float, float] = (5.0, 4.0)
+    tank_size_m: tuple[float, float] = DEFAULT_TANK_SIZE_M
     refractive_index: float = WATER_REFRACTIVE_INDEX
 
     # ---- construction -----------------------------------------------------------------
@@ -419,7 +420,7 @@ class PinholeCamera:
         width: int = REF_WIDTH,
         height: int = REF_HEIGHT,
         *,
-        tank_size_m: Sequence[float] = (5.0, 4.0),
+        tank_size_m: Sequence[float] = DEFAULT_TANK_SIZE_M,
         camera_height_m: float = 4.7,
         focal_px: float = 1045.0,
         principal_offset_px: tuple[float, float] = (6.0, -4.0),

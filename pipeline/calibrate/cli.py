@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 
 from pipeline.calibrate.detect import detect_corners, median_frame
-from pipeline.contract import Sidecar, save_sidecar
+from pipeline.contract import DEFAULT_TANK_SIZE_M, Sidecar, save_sidecar
 from pipeline.io import PipelineError, atomic_write_bytes
 
 
@@ -112,7 +112,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--xi", type=float, required=True, help="CPG phase lag, degrees")
     ap.add_argument("--ks", type=float, default=None,
                     help="one spring's Ks, g*mm/deg (omit for the rigid JN4)")
-    ap.add_argument("--tank", type=float, nargs=2, default=(5.0, 4.0), metavar=("L", "W"),
+    ap.add_argument("--tank", type=float, nargs=2, default=DEFAULT_TANK_SIZE_M, metavar=("L", "W"),
                     help="tank length and width, m (checks the corners' aspect ratio)")
     ap.add_argument("--camera", default=None,
                     help="JSON file with camera_matrix and dist_coeffs (OpenCV calibration, "

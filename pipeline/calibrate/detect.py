@@ -13,6 +13,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter1d, maximum_filter1d
 
 from pipeline.camera import distort_pixels, homography_4pt, undistort_pixels
+from pipeline.contract import DEFAULT_TANK_SIZE_M
 from pipeline.io import PipelineError
 
 
@@ -846,7 +847,7 @@ def propose_corners(
     *,
     camera_matrix: np.ndarray | None = None,
     dist_coeffs: np.ndarray | None = None,
-    tank_size_m: Sequence[float] = (5.0, 4.0),
+    tank_size_m: Sequence[float] = DEFAULT_TANK_SIZE_M,
     seed: int = 0,
 ) -> tuple[np.ndarray, float]:
     """Tank corners (4, 2) at the waterline in raw pixels, contract order, and the
@@ -891,7 +892,7 @@ def detect_corners(
     *,
     camera_matrix: np.ndarray | None = None,
     dist_coeffs: np.ndarray | None = None,
-    tank_size_m: Sequence[float] = (5.0, 4.0),
+    tank_size_m: Sequence[float] = DEFAULT_TANK_SIZE_M,
     seed: int = 0,
 ) -> tuple[np.ndarray, float, dict]:
     """:func:`propose_corners` without the ambiguity check, plus diagnostics.

@@ -13,6 +13,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from pipeline.contract import DEFAULT_TANK_SIZE_M
 from pipeline.gap.candidates import PhysicsCandidate
 from pipeline.gap.library import register_candidate
 from pipeline.identification.experiment import Experiment
@@ -73,7 +74,7 @@ class CameraCandidate(PhysicsCandidate):
         ref = CameraDistortion.reference
         shift = size * np.array([ref["delta_k1"], ref["delta_k2"]])
         cams = _camera_models(exp.extra["calibration"],
-                              exp.extra.get("tank_size_m", (5.0, 4.0)), shift)
+                              exp.extra.get("tank_size_m", DEFAULT_TANK_SIZE_M), shift)
         if cams is None:
             return
         true_cam, assumed = cams

@@ -23,6 +23,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from pipeline.contract import DEFAULT_TANK_SIZE_M
 from pipeline.gap.core import (
     DEFAULT_SIZE_BOUNDS,
     SIGNALS,
@@ -157,7 +158,7 @@ class PhysicsCandidate(Candidate):
             return []
         eff = make_effect(effect, max(size, 0.0))
         if hasattr(eff, "tank_size"):
-            eff.tank_size = tuple(exp.extra.get("tank_size_m", (5.0, 4.0)))
+            eff.tank_size = tuple(exp.extra.get("tank_size_m", DEFAULT_TANK_SIZE_M))
         return [eff]
 
     @classmethod

@@ -15,6 +15,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from pipeline.contract import DEFAULT_TANK_SIZE_M
 from pipeline.gap.core import SIGNALS
 from pipeline.gap.library import Candidate, register_candidate
 from pipeline.gap.options import CatchAllOptions, GapOptions
@@ -70,7 +71,7 @@ def catchall_features(exp: Experiment, sim: dict[str, np.ndarray]) -> np.ndarray
     u = np.convolve(np.nan_to_num(speed), np.ones(n) / n, mode="same")
     u_n = u / 0.3
     du = np.gradient(u, exp.t)
-    L, W = exp.extra.get("tank_size_m", (5.0, 4.0))
+    L, W = exp.extra.get("tank_size_m", DEFAULT_TANK_SIZE_M)
     xn = 2 * exp.outputs["x0"] / L - 1
     yn = 2 * exp.outputs["y0"] / W - 1
     f_n = (f - 1.8) / 0.4

@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.contract import DEFAULT_TANK_SIZE_M
 from pipeline.gap.candidates import PhysicsCandidate
 from pipeline.gap.core import SIGNALS
 from pipeline.gap.options import GapOptions, WhereOptions
@@ -44,7 +45,7 @@ HARMONICS = ("0", "f", "2f", "3f")
 
 def wall_distance(exp: Experiment) -> np.ndarray:
     """Distance (m) of the measured head position to the nearest tank wall."""
-    L, W = exp.extra.get("tank_size_m", (5.0, 4.0))
+    L, W = exp.extra.get("tank_size_m", DEFAULT_TANK_SIZE_M)
     x, y = exp.outputs["x0"], exp.outputs["y0"]
     return np.maximum(np.minimum.reduce([x, L - x, y, W - y]), 0.0)
 

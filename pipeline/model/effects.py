@@ -37,6 +37,7 @@ from typing import Any, ClassVar
 import numba as nb
 import numpy as np
 
+from pipeline.contract import DEFAULT_TANK_SIZE_M
 from pipeline.model.extensions import ModelExtension, SimulationContext
 
 # ------------------------------------------------------------------ kernels
@@ -304,7 +305,7 @@ class WaveDisturbance(Effect):
     description: ClassVar = ("wall-reflected waves: random-phase torques on J3 and the yaw, "
                               "stronger near walls")
     force_kernel = _wave_force
-    tank_size: tuple[float, float] = (5.0, 4.0)
+    tank_size: tuple[float, float] = DEFAULT_TANK_SIZE_M
 
     def pack(self, context):
         v = self.values
@@ -325,7 +326,7 @@ class CurrentDrift(Effect):
     description: ClassVar = ("slow gyre-plus-drift water current: drag acts on the velocity "
                               "relative to it")
     force_kernel = _current_force
-    tank_size: tuple[float, float] = (5.0, 4.0)
+    tank_size: tuple[float, float] = DEFAULT_TANK_SIZE_M
 
     def pack(self, context):
         v = self.values

@@ -24,12 +24,19 @@ from pipeline.model.sweep import steady_metrics
 
 OMEGAS = (18, 20, 22, 24, 26, 28)
 XIS = (10.0, 70.0)
+#: the paper's headline numbers (abstract and section 5) that the model is held against
 PAPER = {
     "max_speed_compliant": 0.544,
     "max_speed_rigid": 0.442,
     "speed_gain_bl_per_s": 0.19,
     "max_efficiency_gain_pct": 89.0,
 }
+#: the same speeds in body lengths per second, as the abstract gives them
+PAPER_BL_PER_S = {"max_speed_compliant": 0.99, "max_speed_rigid": 0.80}
+#: where the paper's largest efficiency gain lies (fig. 10)
+PAPER_MAX_EFFICIENCY_GAIN_AT = "JN1, ξ = 10°, largest f"
+#: range of the paper's table 5 (ΔVx, ΔVy over all trials), m/s
+PAPER_TABLE5_RANGE = (0.019, 0.074)
 VARIANTS = {
     "default": {},
     "ratio 0.081 (f = 2.27 Hz at omega = 28, as measured)": {"omega_to_frequency_ratio": 0.081},

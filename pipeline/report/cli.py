@@ -37,6 +37,12 @@ from pipeline.io import (
     provenance,
     read_csv,
 )
+from pipeline.model.paper import (
+    PAPER,
+    PAPER_BL_PER_S,
+    PAPER_MAX_EFFICIENCY_GAIN_AT,
+    PAPER_TABLE5_RANGE,
+)
 from pipeline.model.params import HYDRO_NAMES, FishParams
 from pipeline.model.sweep import steady_metrics
 from pipeline.report import figures
@@ -45,7 +51,6 @@ from pipeline.status import fitted_on_failed, left_out_line
 
 CURVE_FREQUENCIES = tuple(np.round(np.arange(1.2, 3.21, 0.2), 2))
 CURVE_XIS = (10.0, 40.0, 70.0)
-PAPER_TABLE5_RANGE = (0.019, 0.074)
 
 
 def _load_params_json(path: Path) -> dict:
@@ -326,14 +331,19 @@ def _headline_lines(heads: dict) -> list[str]:
     ms = heads.get("measured_max_speed")
     if ms:
         lines.append(f"- max steady speed, compliant (measured): {ms['m_per_s']:.3f} m/s = "
-                     f"{ms['bl_per_s']:.2f} BL/s ({ms['build']}); paper 0.544 m/s, 0.99 BL/s")
+                     f"{ms['bl_per_s']:.2f} BL/s ({ms['build']}); paper "
+                     f"{PAPER['max_speed_compliant']:g} m/s, "
+                     f"{PAPER_BL_PER_S['max_speed_compliant']:.2f} BL/s")
     mr = heads.get("measured_max_speed_rigid")
     if mr:
         lines.append(f"- max steady speed, rigid (measured): {mr['m_per_s']:.3f} m/s = "
-                     f"{mr['bl_per_s']:.2f} BL/s ({mr['build']}); paper 0.442 m/s, 0.80 BL/s")
+                     f"{mr['bl_per_s']:.2f} BL/s ({mr['build']}); paper "
+                     f"{PAPER['max_speed_rigid']:g} m/s, "
+                     f"{PAPER_BL_PER_S['max_speed_rigid']:.2f} BL/s")
     if "measured_speed_gain_bl_per_s" in heads:
         lines.append(f"- speed gain of compliance (measured): "
-                     f"{heads['measured_speed_gain_bl_per_s']:.2f} BL/s; paper 0.19 BL/s")
+                     f"{heads['measured_speed_gain_bl_per_s']:.2f} BL/s; "
+                     f"paper {PAPER['speed_gain_bl_per_s']:.2f} BL/s")
     mm = heads.get("model_max_speed_near_2_2hz")
     if mm:
         lines.append(f"- model at ≈2.2 Hz: compliant {mm['m_per_s']:.3f} m/s ({mm['build']}), "
@@ -342,7 +352,8 @@ def _headline_lines(heads: dict) -> list[str]:
     if ge:
         lines.append(f"- max efficiency improvement of compliance (model): "
                      f"{ge['percent']:.0f} % at {ge['joint']}, ξ = {ge['xi_deg']:g}°, "
-                     f"f = {ge['f_tail']:.1f} Hz; paper 89 % (JN1, ξ = 10°, largest f)")
+                     f"f = {ge['f_tail']:.1f} Hz; paper {PAPER['max_efficiency_gain_pct']:.0f} % "
+                     f"({PAPER_MAX_EFFICIENCY_GAIN_AT})")
     return lines
 
 

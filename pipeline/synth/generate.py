@@ -22,7 +22,7 @@ import pandas as pd
 from tqdm import tqdm
 
 from pipeline.camera import PinholeCamera
-from pipeline.contract import VIDEO_SUFFIXES
+from pipeline.contract import DEFAULT_TANK_SIZE_M, VIDEO_SUFFIXES
 from pipeline.io import PipelineError, atomic_write_csv, atomic_write_json, provenance
 from pipeline.model.params import FishParams
 from pipeline.synth.trials import TrialSpec, simulate_trial, truth_at_frames
@@ -72,7 +72,7 @@ def _sidecar(spec: TrialSpec, params: FishParams, settings: RenderSettings,
         "xi_deg": spec.xi_deg,
         "fps": settings.fps,
         "calibration": calibration,
-        "tank_size_m": [5.0, 4.0],
+        "tank_size_m": list(DEFAULT_TANK_SIZE_M),
     }
     if spec.role:
         side["role"] = spec.role

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
+from pipeline.contract import DEFAULT_TANK_SIZE_M
 from pipeline.model.effects import Effect, make_effect
 from pipeline.model.params import FishParams
 from pipeline.model.simulate import TrialSetting, simulate
@@ -141,7 +142,7 @@ def simulate_trial(
     spec: TrialSpec,
     params: FishParams | None = None,
     *,
-    tank_size_m: Sequence[float] = (5.0, 4.0),
+    tank_size_m: Sequence[float] = DEFAULT_TANK_SIZE_M,
     max_duration_s: float = 20.0,
     wall_margin_m: float = 0.3,
     dt: float = 1.0 / 240.0,

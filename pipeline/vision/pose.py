@@ -46,6 +46,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from pipeline.contract import DEFAULT_TANK_SIZE_M
 from pipeline.vision._kernels import (
     contrast_washed,
     fit_pixel_maps,
@@ -137,7 +138,7 @@ class Geometry:
 
     mpp: float  # metres per stored pixel (tank centre)
     head_cut_m: float = 0.14
-    tank_size_m: tuple[float, float] = (5.0, 4.0)
+    tank_size_m: tuple[float, float] = DEFAULT_TANK_SIZE_M
     min_area_px: float = 20.0
     head_length_m: float = 0.35  # L0: nose -> J1
     mid_length_m: float = 0.09  # L1 + L2: J1 -> J3

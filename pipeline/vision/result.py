@@ -10,6 +10,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline.contract import (
+    DEFAULT_TANK_SIZE_M,
     QUALITY_LOST,
     QUALITY_OK,
     QUALITY_REFLECTION,
@@ -68,7 +69,7 @@ class TrackResult:
             m = df.quality == q
             if m.any():
                 ax1.scatter(df.x0[m], df.y0[m], s=4, color=c, label=f"CM ({q})")
-        L, W = self.summary.get("tank_size_m", [5.0, 4.0])
+        L, W = self.summary.get("tank_size_m", list(DEFAULT_TANK_SIZE_M))
         ax1.add_patch(plt.Rectangle((0, 0), L, W, fill=False, color="k", lw=1))
         ax1.set_aspect("equal")
         ax1.set_xlabel("x (m)")
