@@ -66,13 +66,7 @@ def write_video(
     """
     path = Path(path)
     suffix = path.suffix.lower()
-    fourcc_name = codec or DEFAULT_CODECS.get(suffix)
-    if fourcc_name is None or len(fourcc_name) != 4:
-        raise PipelineError(
-            f"{path}: unsupported video suffix or codec {codec!r}; use .mp4 or .avi"
-        )
-    if not fps > 0:
-        raise PipelineError(f"{path}: fps must be positive, got {fps}")
+    fourcc_name = _fourcc(path, codec, fps)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{suffix}", dir=path.parent)
     os.close(fd)
@@ -82,30 +76,13 @@ def write_video(
     try:
         size: tuple[int, int] | None = None
         for frame in frames:
-            if frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[2] != 3:
-                raise PipelineError(
-                    f"{path}: frame {n} must be (H, W, 3) uint8, got {frame.dtype} {frame.shape}"
-                )
+            _check_frame(path, frame, n, size)
             if writer is None:
                 size = (frame.shape[1], frame.shape[0])
-                params = []
-                if bitrate is not None and fourcc_name.lower() == "mp4v":
-                    params = [cv2.VIDEOWRITER_PROP_BITRATE, int(round(bitrate))]
-                writer = cv2.VideoWriter(
-                    tmp, cv2.VideoWriter_fourcc(*fourcc_name), float(fps), size, params
-                )
-                if not writer.isOpened():
-                    raise PipelineError(
-                        f"{path}: cannot open a {fourcc_name} encoder; try codec='MJPG' with .avi"
-                    )
-                if quality is not None:
-                    writer.set(cv2.VIDEOWRITER_PROP_QUALITY, float(quality))
+                writer = _open_writer(path, tmp, fourcc_name, fps, size,
+                                      quality=quality, bitrate=bitrate)
                 if threaded:
                     encoder = _Encoder(writer)
-            elif (frame.shape[1], frame.shape[0]) != size:
-                raise PipelineError(
-                    f"{path}: frame {n} has size {frame.shape[1]}x{frame.shape[0]}, expected {size}"
-                )
             if encoder is not None:
                 encoder.put(np.ascontiguousarray(frame))
             else:
@@ -127,6 +104,61 @@ def write_video(
         if os.path.exists(tmp):
             os.unlink(tmp)
     return n
+
+
+def _fourcc(path: Path, codec: str | None, fps: float) -> str:
+    """The FourCC to encode ``path`` with (``codec`` or the suffix's default).
+
+    Raises
+    ------
+    PipelineError
+        for an unknown suffix, a codec name that is not 4 characters, or fps <= 0.
+    """
+    fourcc_name = codec or DEFAULT_CODECS.get(path.suffix.lower())
+    if fourcc_name is None or len(fourcc_name) != 4:
+        raise PipelineError(
+            f"{path}: unsupported video suffix or codec {codec!r}; use .mp4 or .avi"
+        )
+    if not fps > 0:
+        raise PipelineError(f"{path}: fps must be positive, got {fps}")
+    return fourcc_name
+
+
+def _check_frame(path: Path, frame: np.ndarray, n: int, size: tuple[int, int] | None) -> None:
+    """Refuse frame ``n`` unless it is (H, W, 3) uint8 of the first frame's ``size``.
+
+    ``size`` is None for the first frame (any size is accepted then).
+    """
+    if frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[2] != 3:
+        raise PipelineError(
+            f"{path}: frame {n} must be (H, W, 3) uint8, got {frame.dtype} {frame.shape}"
+        )
+    if size is not None and (frame.shape[1], frame.shape[0]) != size:
+        raise PipelineError(
+            f"{path}: frame {n} has size {frame.shape[1]}x{frame.shape[0]}, expected {size}"
+        )
+
+
+def _open_writer(path: Path, tmp: str, fourcc_name: str, fps: float, size: tuple[int, int], *,
+                 quality: float | None, bitrate: float | None) -> cv2.VideoWriter:
+    """An open ``cv2.VideoWriter`` on the temporary file ``tmp`` (errors name ``path``).
+
+    ``bitrate`` is passed to the mp4v encoder only; ``quality`` is set where given.
+    """
+    params = []
+    if bitrate is not None and fourcc_name.lower() == "mp4v":
+        params = [cv2.VIDEOWRITER_PROP_BITRATE, int(round(bitrate))]
+    writer = cv2.VideoWriter(
+        tmp, cv2.VideoWriter_fourcc(*fourcc_name), float(fps), size, params
+    )
+    if not writer.isOpened():
+        writer.release()
+        raise PipelineError(
+            f"{path}: cannot open a {fourcc_name} encoder; try codec='MJPG' with .avi"
+        )
+    if quality is not None:
+        writer.set(cv2.VIDEOWRITER_PROP_QUALITY, float(quality))
+    return writer
 
 
 class _Encoder:
