@@ -317,19 +317,52 @@ class Scene:
 
     # ---- shading -------------------------------------------------------------------
     def _shade(self) -> None:
-        """Procedural albedo x illumination of every surface, water colour, vignetting."""
+        """Procedural albedo x illumination of every surface, water colour, vignetting.
+
+        The steps draw from ``self.rng`` in a fixed order (textures, wet surfaces, their
+        markings, lights and water, dry surfaces, white balance): a seed gives one tank.
+        """
         rng = self.rng
-        k, hit, fp = self.kind, self.hit, self.footprint
-        X, Y, Z = hit[..., 0], hit[..., 1], hit[..., 2]
-        L, Wd = self.camera.tank_size_m
+        X, Y = self.hit[..., 0], self.hit[..., 1]
         blue = self.look == "colour_on_blue"
         img = np.zeros((self.H, self.W, 3), np.float32)
         mott = _value_noise(rng, X, Y, 0.35) * 0.6 + _value_noise(rng, X, Y, 0.08) * 0.4
         fine = _value_noise(rng, X, Y, 0.012)
-        wall_u = self.along
-        wall_v = np.where(k == FLOOR, Y, Z)
 
         # ---------------- floor and under-water walls
+        albedo, base = self._wet_albedo(mott, fine)
+        albedo = self._floor_marks(albedo)
+        under, wet = self._underwater(albedo)
+        img[wet] = under[wet]
+
+        # ---------------- dry wall above the waterline, rim, lab floor
+        self._dry_surfaces(img, base, mott, fine)
+
+        # sky / ceiling reflected by the water surface (Fresnel), then lens vignetting
+        ceiling = 190.0 if blue else 160.0
+        img += (self.fresnel * ceiling)[..., None]
+        vig = np.clip(self.cos_axis, 0.3, 1.0) ** 2.6
+        img *= vig[..., None]
+        # white balance of this camera
+        img *= np.array([rng.uniform(0.95, 1.05), 1.0, rng.uniform(0.95, 1.05)])
+        self.background_f = img
+        self.background = np.clip(img + 0.5, 0, 255).astype(np.uint8)
+        self.vignetting = vig.astype(np.float32)
+        self.water_mask = wet
+
+    def _wet_albedo(self, mott: np.ndarray, fine: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Albedo (BGR, frame-sized) of the floor and under-water walls, and the base colour.
+
+        Tiles with grout (or a plain painted liner) in the look's colours, mottled by
+        ``mott`` and ``fine``; floor: u = X, v = Y; walls: u = perimeter coordinate,
+        v = depth.
+        """
+        rng = self.rng
+        k, hit, fp = self.kind, self.hit, self.footprint
+        X, Y, Z = hit[..., 0], hit[..., 1], hit[..., 2]
+        blue = self.look == "colour_on_blue"
+        wall_u = self.along
+        wall_v = np.where(k == FLOOR, Y, Z)
         if blue:
             tile = rng.choice([0.10, 0.125, 0.15])
             grout_w = rng.uniform(0.004, 0.007)
@@ -346,7 +379,7 @@ class Scene:
         # floor: u = X, v = Y; walls: u = perimeter coordinate, v = depth
         U = np.where(k == FLOOR, X, wall_u)
         V = np.where(k == FLOOR, Y, wall_v)
-        albedo = np.empty_like(img)
+        albedo = np.empty((self.H, self.W, 3), np.float32)
         if tile > 0:
             ix, iy = np.floor(U / tile), np.floor(V / tile)
             jit = _hash01(ix, iy, 7) - 0.5
@@ -363,6 +396,16 @@ class Scene:
         else:
             albedo[:] = base
         albedo *= (1.0 + 0.05 * mott + 0.015 * fine)[..., None]
+        return albedo, base
+
+    def _floor_marks(self, albedo: np.ndarray) -> np.ndarray:
+        """``albedo`` with the floor's markings: a measuring grid and stains on a light
+        liner, sometimes dark pool lanes on blue tiles."""
+        rng = self.rng
+        k, hit, fp = self.kind, self.hit, self.footprint
+        X, Y = hit[..., 0], hit[..., 1]
+        L, Wd = self.camera.tank_size_m
+        blue = self.look == "colour_on_blue"
         if not blue:
             # painted / taped measuring grid, every 0.5 m (or 1 m), dark grey or blue
             period = rng.choice([0.5, 1.0])
@@ -389,7 +432,19 @@ class Scene:
                 lanes = lanes * (k == FLOOR)
                 lane_col = np.array([150, 80, 25])
                 albedo = albedo * (1 - lanes[..., None]) + lane_col * lanes[..., None]
+        return albedo
 
+    def _underwater(self, albedo: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Colour of the surfaces under water and their mask (floor and wet walls).
+
+        Ceiling lights as broad pools (walls get grazing light), then the water's
+        attenuation on the way down and up and its in-scattered colour.
+        """
+        rng = self.rng
+        k, hit = self.kind, self.hit
+        X, Y, Z = hit[..., 0], hit[..., 1], hit[..., 2]
+        L, Wd = self.camera.tank_size_m
+        blue = self.look == "colour_on_blue"
         # illumination: ceiling lights as broad pools, walls get grazing light
         n_l = rng.integers(2, 5)
         illum = np.full(X.shape, 0.55, np.float32)
@@ -414,9 +469,20 @@ class Scene:
         scat = 1.0 - np.exp(-0.25 * self.path)[..., None]
         under = albedo * illum[..., None] * T
         under = under * (1 - 0.5 * scat) + water_col * 0.5 * scat
-        img[wet] = under[wet]
+        return under, wet
 
-        # ---------------- dry wall above the waterline, rim, lab floor
+    def _dry_surfaces(self, img: np.ndarray, base: np.ndarray, mott: np.ndarray,
+                      fine: np.ndarray) -> None:
+        """Paint the dry wall above the waterline, the rim and the lab floor into ``img``.
+
+        The lab floor is concrete with a contact shadow next to the tank's outer wall and
+        yellow-black safety tape around the tank.
+        """
+        rng = self.rng
+        k, hit, fp = self.kind, self.hit, self.footprint
+        X, Y = hit[..., 0], hit[..., 1]
+        L, Wd = self.camera.tank_size_m
+        blue = self.look == "colour_on_blue"
         if blue:
             dry_col = base * 1.05
             rim_col = np.array([225, 225, 220]) * rng.uniform(0.85, 1.0)  # white coping
@@ -444,18 +510,6 @@ class Scene:
         )
         lab_img = lab_img * (1 - tape[..., None]) + tape_col * tape[..., None] * ao[..., None]
         img[m] = lab_img[m]
-
-        # sky / ceiling reflected by the water surface (Fresnel), then lens vignetting
-        ceiling = 190.0 if blue else 160.0
-        img += (self.fresnel * ceiling)[..., None]
-        vig = np.clip(self.cos_axis, 0.3, 1.0) ** 2.6
-        img *= vig[..., None]
-        # white balance of this camera
-        img *= np.array([rng.uniform(0.95, 1.05), 1.0, rng.uniform(0.95, 1.05)])
-        self.background_f = img
-        self.background = np.clip(img + 0.5, 0, 255).astype(np.uint8)
-        self.vignetting = vig.astype(np.float32)
-        self.water_mask = wet
 
     # ---- caustics ------------------------------------------------------------------
     def _caustic_setup(self, strength: float) -> None:
