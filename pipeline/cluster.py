@@ -290,9 +290,7 @@ def run_trials(trial_ids: Sequence[str], videos: str | os.PathLike,
                 res = _failure(tid, exc)
             seen = [*seen, res["worker"]]
             if res["status"] in ("failed", "cancelled") and attempt < options.retry.attempts:
-                lines = _stage_lines(res["stderr"])
-                why = next((ln for ln in lines if ln.startswith("error:")),
-                           lines[-1] if lines else f"exit {res['returncode']}")
+                why = _failure_reason(res)
                 emit(f"warning: {tid}: attempt {attempt} failed on {res['worker']} ({why}); "
                      f"trying again")  # fmt: skip
                 nxt = submit(tid, attempt + 1)
@@ -303,17 +301,7 @@ def run_trials(trial_ids: Sequence[str], videos: str | os.PathLike,
             out = TrialOutcome(tid, status, attempt, res["returncode"], res["stdout"],
                                res["stderr"], seen)  # fmt: skip
             done[tid] = out
-            for line in out.stdout.splitlines():
-                emit(line)
-            if out.failed:
-                lines = _stage_lines(out.stderr) or [
-                    f"error: {tid}: make exited {out.returncode} without a message; fix: "
-                    f"run `make {r}/states/{tid}.csv VIDEOS={v} RESULTS={r}` to see why"]
-                for line in lines:
-                    emit(line)
-            else:
-                for line in _stage_lines(out.stderr):
-                    emit(line)
+            _emit_outcome(out, emit, v, r)
             if progress is not None:
                 progress.update(1)
     except KeyboardInterrupt:
@@ -323,6 +311,32 @@ def run_trials(trial_ids: Sequence[str], videos: str | os.PathLike,
         client.cancel(list(meta))
         raise
     return [done[tid] for tid in trial_ids]
+
+
+def _failure_reason(res: dict) -> str:
+    """One line saying why a trial's attempt failed: its first ``error:`` line, else its
+    stage's last line, else the exit status."""
+    lines = _stage_lines(res["stderr"])
+    return next((ln for ln in lines if ln.startswith("error:")),
+                lines[-1] if lines else f"exit {res['returncode']}")
+
+
+def _emit_outcome(out: TrialOutcome, emit: Callable[[str], None], v: str, r: str) -> None:
+    """Pass a finished trial's output to ``emit``: its stdout lines, then its stage's
+    stderr lines (for a failure without any, one line saying how to see why; ``v``, ``r``
+    are the videos and results folders as given to ``make``)."""
+    tid = out.trial_id
+    for line in out.stdout.splitlines():
+        emit(line)
+    if out.failed:
+        lines = _stage_lines(out.stderr) or [
+            f"error: {tid}: make exited {out.returncode} without a message; fix: "
+            f"run `make {r}/states/{tid}.csv VIDEOS={v} RESULTS={r}` to see why"]
+        for line in lines:
+            emit(line)
+    else:
+        for line in _stage_lines(out.stderr):
+            emit(line)
 
 
 def build_parser() -> argparse.ArgumentParser:
