@@ -89,7 +89,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline.camera import CameraModel
-from pipeline.contract import QUALITY_LOST, QUALITY_OK, TRACK_COLUMNS, Sidecar, load_sidecar
+from pipeline.contract import QUALITY_OK, Sidecar, load_sidecar
 from pipeline.io import PipelineError, atomic_write_csv, provenance
 from pipeline.vision._import_files import (
     DLC_HEAD2,
@@ -102,6 +102,14 @@ from pipeline.vision._import_files import (
     read_idtracker,
     read_trex,
     trex_to_cm,
+)
+from pipeline.vision._import_tracks import (
+    _as_sidecar,
+    _assemble,
+    _fps_for,
+    _frames,
+    _heading,
+    _world,
 )
 
 __all__ = [
@@ -121,156 +129,10 @@ DEFAULT_P_CUTOFF = 0.6
 #: pixel step used to turn a TRex image angle into a second point, px.
 _ANGLE_STEP_PX = 5.0
 
-_OUT_COLUMNS = [*TRACK_COLUMNS, "frame"]
-
 
 # ======================================================================================
 # shared helpers
 # ======================================================================================
-
-
-def _as_sidecar(sidecar: Sidecar | str | os.PathLike) -> tuple[Sidecar, str]:
-    if isinstance(sidecar, Sidecar):
-        return sidecar, f"sidecar {sidecar.trial_id!r}"
-    return load_sidecar(sidecar, check_stem=False), str(sidecar)
-
-
-def _fps_for(
-    src: str, side: Sidecar, fps: float | None, source_fps: float | None,
-    source_time: np.ndarray | None,
-) -> tuple[float | None, np.ndarray | None]:  # fmt: skip
-    """(fps to use with frame numbers, or None) and (source time to use, or None)."""
-    if fps is not None and (not math.isfinite(fps) or fps <= 0):
-        raise PipelineError(f"{src}: fps {fps!r} is not a positive number; give e.g. --fps 30")
-    if side.fps is not None:
-        if fps is not None and not math.isclose(fps, side.fps, rel_tol=1e-9):
-            raise PipelineError(
-                f"{src}: --fps {fps:g} contradicts the sidecar's fps {side.fps:g}; drop --fps "
-                "or fix the sidecar"
-            )
-        return float(side.fps), None
-    if fps is not None:
-        return float(fps), None
-    if source_time is not None:
-        st = np.asarray(source_time, float)
-        if len(st) and np.isfinite(st).all() and (len(st) < 2 or (np.diff(st) > 0).all()):
-            return None, st
-    if source_fps is not None and math.isfinite(source_fps) and source_fps > 0:
-        return float(source_fps), None
-    raise PipelineError(
-        f"{src}: no time base (no usable timestamps or frame rate in the file, no 'fps' in "
-        "the sidecar); give --fps or add 'fps' to the sidecar"
-    )
-
-
-def _world(cam: CameraModel, uv: np.ndarray) -> np.ndarray:
-    """Raw pixels (n, 2) -> world metres (n, 2); NaN rows stay NaN."""
-    uv = np.asarray(uv, float)
-    out = np.full(uv.shape, np.nan)
-    ok = np.isfinite(uv).all(axis=1)
-    if ok.any():
-        out[ok] = cam.pixel_to_world(uv[ok])
-    return out
-
-
-def _heading(front: np.ndarray, back: np.ndarray) -> np.ndarray:
-    """World heading (rad) of the axis back -> front; NaN where either point is."""
-    d = front - back
-    th = np.arctan2(d[:, 1], d[:, 0])
-    th[~np.isfinite(d).all(axis=1) | (np.hypot(d[:, 0], d[:, 1]) == 0)] = np.nan
-    return th
-
-
-def _unwrap_runs(theta: np.ndarray, frame: np.ndarray) -> np.ndarray:
-    """Unwrap theta within runs of consecutive frames with a finite heading."""
-    out = theta.copy()
-    ok = np.isfinite(theta)
-    start = None
-    for i in range(len(theta) + 1):
-        inside = i < len(theta) and ok[i] and (start is None or frame[i] == frame[i - 1] + 1)
-        if start is not None and not inside:
-            out[start:i] = np.unwrap(theta[start:i])
-            start = None
-        if i < len(theta) and ok[i] and start is None:
-            start = i
-    return out
-
-
-def _frames(src: str, frame: np.ndarray | None, n: int) -> np.ndarray:
-    """Integer frame numbers; non-finite entries follow their predecessor (+1)."""
-    if frame is None:
-        return np.arange(n, dtype=np.int64)
-    f = np.asarray(frame, float).ravel()
-    if len(f) != n:
-        raise PipelineError(
-            f"{src}: 'frame' has {len(f)} values but the positions have {n}; export again"
-        )
-    bad = ~np.isfinite(f)
-    if bad.all():
-        return np.arange(n, dtype=np.int64)
-    if bad.any():
-        first = int(np.flatnonzero(~bad)[0])
-        for i in range(n):
-            if bad[i]:
-                f[i] = f[first] - (first - i) if i < first else f[i - 1] + 1
-    fi = np.round(f).astype(np.int64)
-    if n > 1 and not (np.diff(fi) > 0).all():
-        row = int(np.flatnonzero(np.diff(fi) <= 0)[0]) + 1
-        raise PipelineError(
-            f"{src}: frame numbers are not strictly increasing (row {row + 1}: "
-            f"{fi[row - 1]} -> {fi[row]}); give one individual's file, not a merged export"
-        )
-    return fi
-
-
-def _assemble(
-    src: str, cam: CameraModel, frame: np.ndarray, *, fps: float | None,
-    source_time: np.ndarray | None, point_px: np.ndarray, theta: np.ndarray | None,
-    offset_m: float = 0.0, tip_px: np.ndarray | None = None,
-    empty_fix: str = "check that the file holds the right individual and was exported after "
-    "tracking", notes: Notes = (),
-) -> pd.DataFrame:  # fmt: skip
-    """Tracks table from a reference point (px), a world heading and the fin tip (px).
-
-    ``x0 = world(point) + offset_m * (cos theta, sin theta)``; a nonzero offset needs the
-    heading, so frames without one are lost then.  Frame gaps become lost rows.  ``notes``
-    (the reader's, see :mod:`pipeline.vision._import_files`) go to ``df.attrs["notes"]``;
-    ``empty_fix`` is the fix the "no finite position" error names.
-    """
-    n = len(frame)
-    p = _world(cam, point_px)
-    th = np.full(n, np.nan) if theta is None else np.asarray(theta, float)
-    if offset_m != 0.0:
-        p = p + offset_m * np.c_[np.cos(th), np.sin(th)]
-    tip = _world(cam, tip_px) if tip_px is not None else np.full((n, 2), np.nan)
-    have = np.isfinite(p).all(axis=1)
-    if not have.any():
-        raise PipelineError(
-            f"{src}: no frame has a finite position (all missing, NaN or inf); {empty_fix}"
-        )
-    th = np.where(have, th, np.nan)
-    tip = np.where(have[:, None], tip, np.nan)
-    df = pd.DataFrame(
-        {
-            "frame": frame,
-            "x0": p[:, 0],
-            "y0": p[:, 1],
-            "theta0": th,
-            "xt": tip[:, 0],
-            "yt": tip[:, 1],
-            "t": (frame / fps) if fps is not None else np.asarray(source_time, float),
-        }
-    )
-    if fps is not None and n and (frame[-1] - frame[0] + 1) > n:
-        full = pd.DataFrame({"frame": np.arange(frame[0], frame[-1] + 1, dtype=np.int64)})
-        df = full.merge(df, on="frame", how="left")
-        df["t"] = df["frame"] / fps
-    df["theta0"] = _unwrap_runs(df["theta0"].to_numpy(float), df["frame"].to_numpy())
-    ok = np.isfinite(df["x0"]) & np.isfinite(df["y0"])
-    df["quality"] = np.where(ok, QUALITY_OK, QUALITY_LOST)
-    out = df[_OUT_COLUMNS].reset_index(drop=True)
-    out.attrs["notes"] = list(notes)
-    return out
 
 
 def outside_tank(df: pd.DataFrame, side: Sidecar, *, tol_m: float = 1e-6) -> tuple[int, int]:
@@ -608,52 +470,11 @@ def import_dlc(
     if not 0.0 <= p_cutoff <= 1.0:
         raise PipelineError(f"{src}: p_cutoff {p_cutoff!r} must lie in [0, 1]")
     df, notes = read_dlc(file)
-    inds = list(dict.fromkeys(df.columns.get_level_values(0)))
-    if isinstance(individual, str) and individual in inds:
-        ind = individual
-    else:
-        try:
-            ind = inds[int(individual)]
-        except (ValueError, IndexError):
-            raise PipelineError(
-                f"{src}: individual {individual!r} not in the file (has "
-                f"{', '.join(inds)}); fix --individual"
-            ) from None
-    sub = df[ind]
-    parts = list(dict.fromkeys(sub.columns.get_level_values(0)))
-    p_nose = pick_part(parts, nose, DLC_NOSE, "nose", src, required=True)
-    p_head = pick_part(parts, head, DLC_HEAD2, "head", src, required=True, exclude=[p_nose])
-    p_tail = pick_part(
-        parts, tail, DLC_TAIL, "tail", src, required=False, exclude=[p_nose, p_head]
-    )
-    if p_head == p_nose:
-        raise PipelineError(
-            f"{src}: --head must differ from --nose (both {p_nose!r}); name "
-            "a second head point behind the nose"
-        )
-    picked = [f"--{role} {part}" for role, part, given in
-              (("nose", p_nose, nose), ("head", p_head, head), ("tail", p_tail, tail))
-              if given is None and part is not None]  # fmt: skip
-    if picked:
-        notes = [*notes, ("note", f"{src}: body parts chosen by name: {', '.join(picked)}"
-                          f"{'' if p_tail else ' (no tail tip found)'} (the file has "
-                          f"{len(parts)}); name others with --nose/--head/--tail")]  # fmt: skip
-
-    def points(part: str) -> np.ndarray:
-        cols = sub[part]
-        if "x" not in cols or "y" not in cols:
-            raise PipelineError(f"{src}: body part {part!r} lacks x/y columns; export again")
-        xy = np.c_[
-            pd.to_numeric(cols["x"], errors="coerce"), pd.to_numeric(cols["y"], errors="coerce")
-        ].astype(float)
-        if "likelihood" in cols:
-            lk = pd.to_numeric(cols["likelihood"], errors="coerce").to_numpy(float)
-            xy[~(lk >= p_cutoff)] = np.nan
-        xy[~np.isfinite(xy).all(axis=1)] = np.nan
-        return xy
-
-    uv_nose, uv_head = points(p_nose), points(p_head)
-    uv_tail = points(p_tail) if p_tail is not None else None
+    sub = df[_dlc_individual(df, individual, src)]
+    p_nose, p_head, p_tail, notes = _dlc_parts(sub, nose, head, tail, src, notes)
+    uv_nose = _dlc_points(sub, p_nose, p_cutoff, src)
+    uv_head = _dlc_points(sub, p_head, p_cutoff, src)
+    uv_tail = _dlc_points(sub, p_tail, p_cutoff, src) if p_tail is not None else None
     try:
         idx = pd.to_numeric(pd.Series(df.index), errors="raise").to_numpy(float)
         frame_in: np.ndarray | None = idx
@@ -677,6 +498,62 @@ def import_dlc(
         empty_fix=f"{p_nose!r} and {p_head!r} are never both at likelihood >= --p-cutoff "
         f"{p_cutoff:g}; lower --p-cutoff or name other parts with --nose/--head",
     )
+
+
+def _dlc_individual(df: pd.DataFrame, individual: int | str, src: str) -> str:
+    """The column level-0 key of ``individual`` (a name in the file, or a 0-based index)."""
+    inds = list(dict.fromkeys(df.columns.get_level_values(0)))
+    if isinstance(individual, str) and individual in inds:
+        return individual
+    try:
+        return inds[int(individual)]
+    except (ValueError, IndexError):
+        raise PipelineError(
+            f"{src}: individual {individual!r} not in the file (has "
+            f"{', '.join(inds)}); fix --individual"
+        ) from None
+
+
+def _dlc_parts(sub: pd.DataFrame, nose: str | None, head: str | None, tail: str | None,
+               src: str, notes: Notes) -> tuple[str, str, str | None, Notes]:
+    """The nose, second head point and tail tip body parts of one individual's table
+    (given, or chosen by common names; no tail tip is allowed), and ``notes`` with one
+    note naming those chosen by name."""
+    parts = list(dict.fromkeys(sub.columns.get_level_values(0)))
+    p_nose = pick_part(parts, nose, DLC_NOSE, "nose", src, required=True)
+    p_head = pick_part(parts, head, DLC_HEAD2, "head", src, required=True, exclude=[p_nose])
+    p_tail = pick_part(
+        parts, tail, DLC_TAIL, "tail", src, required=False, exclude=[p_nose, p_head]
+    )
+    if p_head == p_nose:
+        raise PipelineError(
+            f"{src}: --head must differ from --nose (both {p_nose!r}); name "
+            "a second head point behind the nose"
+        )
+    picked = [f"--{role} {part}" for role, part, given in
+              (("nose", p_nose, nose), ("head", p_head, head), ("tail", p_tail, tail))
+              if given is None and part is not None]  # fmt: skip
+    if picked:
+        notes = [*notes, ("note", f"{src}: body parts chosen by name: {', '.join(picked)}"
+                          f"{'' if p_tail else ' (no tail tip found)'} (the file has "
+                          f"{len(parts)}); name others with --nose/--head/--tail")]  # fmt: skip
+    return p_nose, p_head, p_tail, notes
+
+
+def _dlc_points(sub: pd.DataFrame, part: str, p_cutoff: float, src: str) -> np.ndarray:
+    """Pixels (n, 2) of one body part; NaN rows where its likelihood is below ``p_cutoff``
+    or a coordinate is not finite."""
+    cols = sub[part]
+    if "x" not in cols or "y" not in cols:
+        raise PipelineError(f"{src}: body part {part!r} lacks x/y columns; export again")
+    xy = np.c_[
+        pd.to_numeric(cols["x"], errors="coerce"), pd.to_numeric(cols["y"], errors="coerce")
+    ].astype(float)
+    if "likelihood" in cols:
+        lk = pd.to_numeric(cols["likelihood"], errors="coerce").to_numpy(float)
+        xy[~(lk >= p_cutoff)] = np.nan
+    xy[~np.isfinite(xy).all(axis=1)] = np.nan
+    return xy
 
 
 # ======================================================================================
