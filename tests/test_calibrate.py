@@ -173,7 +173,7 @@ def test_cli_four_arenas_one_line_and_roi(tmp_path, capsys):
 def test_side_without_any_edge_is_a_refusal_not_a_numpy_error():
     # a band with no edge at all (a field, one arena's floor of several) once reached
     # np.max over an empty axis: "zero-size array to reduction operation maximum"
-    from pipeline.calibrate.detect import _Lens, _side
+    from pipeline.calibrate.edges import _Lens, _side
 
     img = np.full((512, 640, 3), 120.0, np.float32)
     img += np.random.default_rng(0).normal(0, 0.5, img.shape).astype(np.float32)
