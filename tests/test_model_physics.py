@@ -40,16 +40,16 @@ def test_fast_integrator_conserves_momentum_too():
     assert np.max(np.abs(ang - ang[0])) / scale <= 1e-6
 
 
+#: the fin released from 30 deg with the servos off: the two energy tests' trial
+PASSIVE_RELEASE = TrialSetting(
+    joint="JN1", tail_beat_frequency=2.0, xi_deg=40, duration=3.0, dt=0.005,
+    initial_phi3=math.radians(30),
+)
+
+
 def test_energy_conserved_passive_release():
     res = simulate(
-        TrialSetting(
-            joint="JN1",
-            tail_beat_frequency=2.0,
-            xi_deg=40,
-            duration=3.0,
-            dt=0.005,
-            initial_phi3=math.radians(30),
-        ),
+        PASSIVE_RELEASE,
         P,
         options=SimulationOptions(fluid=False, actuated=False, method="reference", rtol=1e-11),
     )
@@ -60,14 +60,7 @@ def test_energy_conserved_passive_release():
 
 def test_energy_decays_with_fluid_on():
     res = simulate(
-        TrialSetting(
-            joint="JN1",
-            tail_beat_frequency=2.0,
-            xi_deg=40,
-            duration=3.0,
-            dt=0.005,
-            initial_phi3=math.radians(30),
-        ),
+        PASSIVE_RELEASE,
         P,
         options=SimulationOptions(actuated=False),
     )
