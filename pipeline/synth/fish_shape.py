@@ -1,5 +1,9 @@
 """Top-view outline of the four-link robot fish, in world metres, from its link poses.
 
+The outline's numbers come from the robot's description (:mod:`pipeline.robot`, the
+``outline`` key; the shipped paper robot by default): :class:`FishShape` is its drawing
+form, and the defaults below are the paper robot's.
+
 The outline follows the kinematic chain of :mod:`pipeline.model.kinematics` exactly (the
 renderer's truth is the model's truth): the body centreline runs nose -> J1 along L0,
 J1 -> J2 along L1, J2 -> J3 along L2; the caudal fin is a rigid forked plate on L3.
@@ -30,11 +34,15 @@ import numpy as np
 
 from pipeline.model.kinematics import joint_positions
 from pipeline.model.params import BodyParams
+from pipeline.robot.description import RobotDescription, default_robot
 
 
 @dataclass(frozen=True)
 class FishShape:
-    """Width profile and fin geometry of the robot (all metres)."""
+    """Width profile and fin geometry of the robot (all metres).
+
+    :meth:`pipeline.robot.RobotDescription.fish_shape` builds it from a description.
+    """
 
     max_width: float = 0.10
     s_max_width: float = 0.12
@@ -146,9 +154,20 @@ def _template(shape: FishShape, body: BodyParams) -> dict[str, np.ndarray]:
     return out
 
 
+def robot_parts(robot: RobotDescription | None = None, shape: FishShape | None = None,
+                body: BodyParams | None = None) -> tuple[FishShape, BodyParams]:  # fmt: skip
+    """The outline and link geometry to draw: ``shape``/``body`` where given, else the
+    ``robot``'s (default: the shipped paper robot, :func:`pipeline.robot.default_robot`)."""
+    if shape is None or body is None:
+        robot = robot or default_robot()
+        shape = shape or robot.fish_shape()
+        body = body or robot.body_params()
+    return shape, body
+
+
 def fish_outline(
-    x0, y0, theta0, phi1, phi2, phi3, *, shape: FishShape | None = None,
-    body: BodyParams | None = None,
+    x0, y0, theta0, phi1, phi2, phi3, *, robot: RobotDescription | None = None,
+    shape: FishShape | None = None, body: BodyParams | None = None,
 ) -> dict[str, np.ndarray]:  # fmt: skip
     """World outlines of the robot for poses of any leading shape ``(...)``.
 
@@ -156,8 +175,10 @@ def fish_outline(
     ----------
     x0, y0, theta0, phi1, phi2, phi3 : array_like
         head-link CM (m), heading and joint angles (rad), broadcast together.
+    robot : keyword-only
+        the robot's description (default: the shipped paper robot).
     shape, body : keyword-only
-        outline geometry and link lengths (table 3 by default).
+        outline geometry and link lengths overriding the ``robot``'s.
 
     Returns
     -------
@@ -167,8 +188,7 @@ def fish_outline(
         top (its specular highlight); and ``"joints"`` (..., 3, 2), ``"tip"`` (..., 2),
         ``"cm0"`` (..., 2).
     """
-    shape = shape or FishShape()
-    body = body or BodyParams()
+    shape, body = robot_parts(robot, shape, body)
     kin = joint_positions(x0, y0, theta0, phi1, phi2, phi3, body=body)
     tpl = _template(shape, body)
     s, half, lengths = tpl["s"], tpl["half"], tpl["lengths"]

@@ -39,7 +39,8 @@ import pandas as pd
 
 from pipeline.camera import PinholeCamera, calibration_round_trip_error, depth_to_surface
 from pipeline.model.params import BodyParams
-from pipeline.synth.fish_shape import FishShape, fish_outline, polygon_centroid
+from pipeline.robot.description import RobotDescription
+from pipeline.synth.fish_shape import FishShape, fish_outline, polygon_centroid, robot_parts
 from pipeline.synth.scene import LOOKS, Scene, TankGeometry, camera_fingerprint
 
 POSE_COLUMNS: tuple[str, ...] = ("x0", "y0", "theta0", "phi1", "phi2", "phi3")
@@ -116,7 +117,9 @@ class Renderer:
     fish_caustic : keyword-only
         fraction of the floor's caustic modulation that also lights the fish's top.
     body, shape, tank : keyword-only
-        link geometry, outline geometry and tank build.
+        link geometry and outline geometry overriding the ``robot``'s, and tank build.
+    robot : keyword-only
+        the robot's description (default: the shipped paper robot).
     """
 
     def __init__(
@@ -138,6 +141,7 @@ class Renderer:
         body: BodyParams | None = None,
         shape: FishShape | None = None,
         tank: TankGeometry | None = None,
+        robot: RobotDescription | None = None,
     ) -> None:
         if look not in LOOKS:
             raise ValueError(f"look must be one of {LOOKS}, got {look!r}")
@@ -148,8 +152,7 @@ class Renderer:
         self.seed = int(seed)
         self.swim_depth_m = float(swim_depth_m)
         self.n_subframes = int(n_subframes)
-        self.body = body or BodyParams()
-        self.shape = shape or FishShape()
+        self.shape, self.body = robot_parts(robot, shape, body)
         self.scene_seed = self.seed if scene_seed is None else int(scene_seed)
         self.time_offset = float(time_offset)
         self.W, self.H = camera.width, camera.height
@@ -635,6 +638,7 @@ def reprojection_error_px(
     seed: int = 0,
     body: BodyParams | None = None,
     shape: FishShape | None = None,
+    robot: RobotDescription | None = None,
 ) -> dict[str, float]:
     """How exactly the renderer puts the fish where the camera (and the sidecar) say.
 
@@ -652,8 +656,7 @@ def reprojection_error_px(
         ``mask_max_px``, ``mask_rms_px``, ``calib_max_px``, ``calib_max_mm``.
     """
     rng = np.random.default_rng(seed)
-    body = body or BodyParams()
-    shape = shape or FishShape()
+    shape, body = robot_parts(robot, shape, body)
     L, Wd = camera.tank_size_m
     poses = np.c_[
         rng.uniform(0.5, L - 0.5, n_poses),
