@@ -24,7 +24,15 @@ from typing import Any, Literal, NamedTuple
 
 import numpy as np
 import pandas as pd
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 
 from pipeline.io import PipelineError, atomic_write_json
 
@@ -183,11 +191,40 @@ class Sidecar(_Closed):
                               description="overrides the container's frame rate")
     calibration: Calibration
     tank_size_m: list[float] = Field(default_factory=lambda: list(DEFAULT_TANK_SIZE_M))
+    # which body the video shows (docs/robot.md): a robot description file, or a
+    # generic body's size; neither: robot.yaml beside the videos, else the paper's robot
+    robot: str | None = Field(None, min_length=1,
+                              description="robot description YAML, relative to the sidecar")
+    body_length_m: float | None = Field(None, gt=0.0, le=MAX_TANK_SIDE_M,
+                                        description="generic body (not the robot), m")
+    body_width_m: float | None = Field(None, gt=0.0, le=MAX_TANK_SIDE_M,
+                                       description="generic body's width, m")
 
-    @field_validator("role", "fps", "tank_size_m", mode="before")
+    @field_validator("role", "fps", "tank_size_m", "robot", "body_length_m", "body_width_m",
+                     mode="before")  # fmt: skip
     @classmethod
     def _no_null(cls, v: Any) -> Any:
         return _reject_null(v)
+
+    @field_validator("body_length_m")
+    @classmethod
+    def _generic_or_robot(cls, v: float | None, info: ValidationInfo) -> float | None:
+        if v is not None and info.data.get("robot") is not None:
+            raise ValueError("give either 'robot' (a description file) or 'body_length_m' "
+                             "(a generic body), not both")
+        return v
+
+    @field_validator("body_width_m")
+    @classmethod
+    def _width_of_generic(cls, v: float | None, info: ValidationInfo) -> float | None:
+        if v is None:
+            return v
+        length = info.data.get("body_length_m")
+        if length is None:
+            raise ValueError("needs body_length_m too (a generic body's width)")
+        if v >= length:
+            raise ValueError(f"must be smaller than body_length_m={length:g}")
+        return v
 
     @field_validator("tank_size_m")
     @classmethod
@@ -246,6 +283,12 @@ _FIX: dict[str, str] = {
         f"give [length, width] of the tank floor in metres, each within (0, {MAX_TANK_SIDE_M:g}], "
         "e.g. [5.0, 4.0]"
     ),
+    "robot": "give the path of a robot description YAML relative to the sidecar "
+             "(docs/robot.md), or leave the key out for robot.yaml / the paper's robot",
+    "body_length_m": "give the length of the body in metres (a generic body, not the "
+                     "modelled robot), or leave the key out",
+    "body_width_m": "give the body's width in metres, smaller than body_length_m, or "
+                    "leave the key out",
 }
 
 _KEYS: set[str] = set(Sidecar.model_fields) | set(Calibration.model_fields)
@@ -366,7 +409,7 @@ def load_sidecar(path: str | os.PathLike, *, check_stem: bool = True) -> Sidecar
 def sidecar_to_dict(sidecar: Sidecar) -> dict[str, Any]:
     """JSON-ready dict; absent optional keys are left out (``ks_gmm_per_deg`` may be null)."""
     out = sidecar.model_dump(mode="json")
-    for key in ("role", "fps"):
+    for key in ("role", "fps", "robot", "body_length_m", "body_width_m"):
         if out.get(key) is None:
             out.pop(key, None)
     out["calibration"] = {k: v for k, v in out["calibration"].items() if v is not None}
