@@ -24,6 +24,10 @@ Coupling (``ModelConventions.cpg_coupling``):
   psi_1 sin xi) in its zeta equation.  Its phase-locked state lags about 6 deg less
   than xi and its amplitudes are ~10 % above c sqrt(A) (see tests/test_cpg.py).
 
+Start from rest (``ModelConventions.cpg_start``): ``"hopf"`` (default) grows the
+oscillators from a small seed; ``"ramp"`` starts them on their cycle and scales the joint
+commands by a smooth soft-start envelope (:func:`start_envelope`).
+
 The model's omega is 2 pi f with f the *measured* tail-beat frequency; the robot's
 CPG setting maps to f through ``ModelConventions.omega_to_frequency_ratio``.
 
@@ -48,7 +52,8 @@ def cpg_parameter_vector(
 ) -> np.ndarray:
     """Pack the CPG settings for the compiled kernels.
 
-    Layout: [A1, A2, h1, h2, c, b, omega_model (rad/s), xi (rad), coupling code].
+    Layout: [A1, A2, h1, h2, c, b, omega_model (rad/s), xi (rad), coupling code,
+    soft-start ramp length (s; 0 = the Hopf start, see ``ModelConventions.cpg_start``)].
     """
     if not (math.isfinite(tail_beat_frequency) and tail_beat_frequency > 0):
         raise ValueError(f"tail_beat_frequency={tail_beat_frequency} Hz must be > 0")
@@ -65,19 +70,50 @@ def cpg_parameter_vector(
             2.0 * math.pi * tail_beat_frequency,
             math.radians(xi_deg),
             COUPLING_CODES[conventions.cpg_coupling],
+            conventions.cpg_ramp_s if conventions.cpg_start == "ramp" else 0.0,
         ]
     )
 
 
-def cpg_initial_state(cpg: CPGParams, conventions: ModelConventions) -> np.ndarray:
-    """Seed near rest: radius ``cpg_start_fraction * sqrt(A_i)``, both at phase 0.
+def cpg_initial_state(cpg: CPGParams, conventions: ModelConventions,
+                      xi_deg: float = 0.0) -> np.ndarray:
+    """The CPG state at t = 0 for ``conventions.cpg_start``.
 
-    The Hopf growth from this seed is the smooth start from rest (joints start at
-    their bias with near-zero velocity and the amplitude grows over a few tenths
-    of a second, as the robot's CPG does after switch-on).
+    ``"hopf"``: a seed near rest, radius ``cpg_start_fraction * sqrt(A_i)``, both at
+    phase 0.  The Hopf growth from this seed is the smooth start from rest (joints start
+    at their bias with near-zero velocity and the amplitude grows over a few tenths of a
+    second, as the robot's CPG does after switch-on).
+
+    ``"ramp"``: both oscillators on the phase-locked cycle (x1 = (sqrt(A1), 0), x2 =
+    s R(-xi) x1, lag ``xi_deg``); the joints' start from rest is then the soft-start
+    envelope of :func:`start_envelope`.
     """
+    if conventions.cpg_start == "ramp":
+        xi = math.radians(xi_deg)
+        r2 = math.sqrt(cpg.A2)
+        return np.array([math.sqrt(cpg.A1), cpg.b, r2 * math.cos(xi),
+                         cpg.b - r2 * math.sin(xi)])
     f = conventions.cpg_start_fraction
     return np.array([f * math.sqrt(cpg.A1), cpg.b, f * math.sqrt(cpg.A2), cpg.b])
+
+
+@nb.njit(cache=True)
+def start_envelope(t, ramp_s, phi, dphi, ddphi):
+    """Scale joint commands by the soft-start envelope g(t) = 3s^2 - 2s^3, s = t/ramp_s.
+
+    In place, with the product rule: phi -> g phi, dphi -> g dphi + g' phi,
+    ddphi -> g ddphi + 2 g' dphi + g'' phi; g = 1 from ``ramp_s`` on.
+    """
+    if t >= ramp_s:
+        return
+    s = max(t, 0.0) / ramp_s
+    g = s * s * (3.0 - 2.0 * s)
+    g1 = 6.0 * s * (1.0 - s) / ramp_s
+    g2 = (6.0 - 12.0 * s) / (ramp_s * ramp_s)
+    for i in range(2):
+        ddphi[i] = g * ddphi[i] + 2.0 * g1 * dphi[i] + g2 * phi[i]
+        dphi[i] = g * dphi[i] + g1 * phi[i]
+        phi[i] = g * phi[i]
 
 
 @nb.njit(cache=True, fastmath=False)

@@ -31,7 +31,9 @@ with tau = [0, 0, 0, tau1, tau2, -K phi3].  Fluid forces (eqs. 13-17):
   m_i -> (1 + cma) m_i, I_i -> (1 + cIa) I_i.  This counts them once, as the Morison
   reaction (``ModelConventions.added_mass = "morison"``); ``"double"`` also keeps them
   in the kinetic energy as eq. (9) literally does (m_i -> (1 + 2 cma) m_i).
-* drag in each link's frame at its CM, eq. (14):
+* drag in each link's frame at its CM, eq. (14) (``ModelConventions.drag_point =
+  "midpoint"`` evaluates and applies it at the link's geometric centre instead, with
+  that point's velocity and Jacobian):
   F_x = -1/2 rho cf_i Sx_i |v_x| v_x,  F_y = -1/2 rho cd_i Sy_i |v_y| v_y,
   rotated to the world (eq. 15) and projected: Q += J_i^T F_i.
 
@@ -64,6 +66,7 @@ import numpy as np
 
 from pipeline.model.cpg import cpg_joint_command as from_cpg_cmd
 from pipeline.model.cpg import cpg_rhs as from_cpg_rhs
+from pipeline.model.cpg import start_envelope
 
 # state layout: [cpg(4) | x0 y0 theta0 phi3 | rates(4) | extension states]
 N_CPG = 4
@@ -74,10 +77,27 @@ N_BASE = 12
 
 # physical-parameter vector layout (see pack_physics)
 #   [0:4] effective mass, [4:8] effective inertia, [8:24] a (4x4 row-major),
-#   [24:28] 1/2 rho cf S_x, [28:32] 1/2 rho cd S_y, [32] K (N m/rad), [33] rigid flag
-N_PHYS = 34
+#   [24:28] 1/2 rho cf S_x, [28:32] 1/2 rho cd S_y, [32] K (N m/rad), [33] rigid flag,
+#   [34:50] drag-point offsets (4x4, as a), [50] 1 = drag at those points, 0 = at the CMs
+N_PHYS = 51
 # diagnostics per sample: tau1 tau2 P_act P_drag phi1..3 dphi1..3 ddphi1 ddphi2
 N_DIAG = 12
+
+
+def drag_point_offsets(body, where: str) -> np.ndarray:
+    """Offsets a[i, k] (as :func:`~pipeline.model.kinematics.cm_offsets`) of the points
+    the drag acts at: ``"midpoint"``, each link's geometric centre (L0: l_0/2 behind
+    the nose, i.e. lc_0 - l_0/2 ahead of C0; link i >= 1: l_i/2 behind J_i)."""
+    from pipeline.model.kinematics import cm_offsets
+
+    if where != "midpoint":
+        raise ValueError(f"drag_point={where!r}: use 'cm' or 'midpoint'")
+    geo = body.arrays()
+    a = cm_offsets(body)
+    a[0, 0] = geo["lc"][0] - 0.5 * geo["length"][0]
+    for i in range(1, 4):
+        a[i, i] = -0.5 * geo["length"][i]
+    return a
 
 
 @nb.njit(cache=True)
@@ -142,8 +162,12 @@ def link_state(p, pd, a, r, v, th, thd, J, bias):
 
 
 @nb.njit(cache=True)
-def mass_bias_drag(phys, r, v, th, J, bias, M, h, Q):
-    """Mass matrix M (6x6), bias h (6,) and drag generalized force Q (6,)."""
+def mass_bias_drag(phys, r, v, th, J, bias, M, h, Q, vd, Jd):
+    """Mass matrix M (6x6), bias h (6,) and drag generalized force Q (6,).
+
+    The drag uses the drag points' velocities ``vd`` and Jacobians ``Jd`` (the CMs'
+    ``v``, ``J`` unless ``ModelConventions.drag_point`` says otherwise).
+    """
     for c1 in range(6):
         h[c1] = 0.0
         Q[c1] = 0.0
@@ -167,14 +191,14 @@ def mass_bias_drag(phys, r, v, th, J, bias, M, h, Q):
         # drag in the link frame at the CM (eq. 14), rotated to the world (eq. 15)
         ct = math.cos(th[i])
         st = math.sin(th[i])
-        vxl = ct * v[i, 0] + st * v[i, 1]
-        vyl = -st * v[i, 0] + ct * v[i, 1]
+        vxl = ct * vd[i, 0] + st * vd[i, 1]
+        vyl = -st * vd[i, 0] + ct * vd[i, 1]
         fxl = -phys[24 + i] * abs(vxl) * vxl
         fyl = -phys[28 + i] * abs(vyl) * vyl
         fx = ct * fxl - st * fyl
         fy = st * fxl + ct * fyl
         for c in range(6):
-            Q[c] += J[i, 0, c] * fx + J[i, 1, c] * fy
+            Q[c] += Jd[i, 0, c] * fx + Jd[i, 1, c] * fy
     for c1 in range(6):
         for c2 in range(c1):
             M[c1, c2] = M[c2, c1]
@@ -224,6 +248,8 @@ def rhs_full(t, y, phys, cpg_prm, hp, drive_hook, force_hook, dy, diag):
     dphi_c = np.empty(2)
     ddphi_c = np.empty(2)
     from_cpg_cmd(cpg_s, cpg_prm, phi_c, dphi_c, ddphi_c)
+    if cpg_prm[9] > 0.0:  # soft start (ModelConventions.cpg_start = "ramp")
+        start_envelope(t, cpg_prm[9], phi_c, dphi_c, ddphi_c)
     phi = np.empty(2)
     dphi = np.empty(2)
     ddphi = np.empty(2)
@@ -254,7 +280,17 @@ def rhs_full(t, y, phys, cpg_prm, hp, drive_hook, force_hook, dy, diag):
     M = np.empty((6, 6))
     h = np.empty(6)
     Q = np.empty(6)
-    mass_bias_drag(phys, r, v, th, J, bias, M, h, Q)
+    if phys[50] != 0.0:  # drag at other points than the CMs
+        rd = np.empty((4, 2))
+        vd = np.empty((4, 2))
+        thdd = np.empty(4)
+        thd_d = np.empty(4)
+        Jd = np.empty((4, 2, 6))
+        bias_d = np.empty((4, 2))
+        link_state(p, pd, phys[34:50].reshape((4, 4)), rd, vd, thdd, thd_d, Jd, bias_d)
+        mass_bias_drag(phys, r, v, th, J, bias, M, h, Q, vd, Jd)
+    else:
+        mass_bias_drag(phys, r, v, th, J, bias, M, h, Q, v, J)
     # drag dissipation before hooks add their forces
     p_drag = 0.0
     for c in range(6):

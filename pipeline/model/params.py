@@ -268,6 +268,26 @@ class ModelConventions(_Strict):
         ``"joint"``: I_r is about the link's front joint J_i (nose for L0), the CM
         inertia then being I_r - m_i lc_i^2 (positive for all four links of table 3,
         so the table is consistent with either reading).
+    cpg_start
+        how the joints start from rest: ``"hopf"`` (default) -- the oscillators grow
+        from the small seed of ``cpg_start_fraction`` (their own Hopf transient, a few
+        tenths of a second); ``"ramp"`` -- the oscillators start on their target cycle
+        and the joint commands are scaled by a smooth envelope 3s^2 - 2s^3,
+        s = t / ``cpg_ramp_s`` (a servo controller's soft start: joints at rest with zero
+        velocity at t = 0, full amplitude after ``cpg_ramp_s``).
+    cpg_ramp_s
+        length of the ``"ramp"`` start, s (unused by ``"hopf"``).
+    drag_point
+        where along each link the drag of eq. (14) is evaluated and acts: ``"cm"``
+        (default, the link's centre of mass, as eq. 14 writes it) or ``"midpoint"``
+        (the link's geometric centre, l_i / 2 behind its front joint -- the centre of a
+        uniform strip; 2.5 cm further back than the CM on the fin L3).
+    added_mass_split
+        how the added mass is shared between links: ``"per_link"`` (default,
+        m_a,i = cma m_i, eq. 13) or ``"by_area"`` (the same total cma sum m_i, shared in
+        proportion to each link's lateral area S_y,i, as strip theory would: the fin
+        then carries about three times its ``per_link`` share).  Added inertia stays
+        cIa I_i in both.
     """
 
     omega_to_frequency_ratio: float = Field(1.0 / (4.0 * math.pi), gt=0)
@@ -278,6 +298,10 @@ class ModelConventions(_Strict):
     cpg_start_fraction: float = Field(0.02, gt=0, le=1)
     fluid_density: float = Field(1000.0, gt=0)
     inertia_about: Literal["cm", "joint"] = "cm"
+    cpg_start: Literal["hopf", "ramp"] = "hopf"
+    cpg_ramp_s: float = Field(1.0, gt=0)
+    drag_point: Literal["cm", "midpoint"] = "cm"
+    added_mass_split: Literal["per_link", "by_area"] = "per_link"
 
 
 class FishParams(_Strict):

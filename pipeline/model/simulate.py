@@ -27,6 +27,7 @@ from pipeline.model.dynamics import (
     N_BASE,
     N_DIAG,
     N_PHYS,
+    drag_point_offsets,
     integrate_rk4,
     rhs_full,
 )
@@ -56,7 +57,11 @@ def pack_physics(
     phys = np.zeros(N_PHYS)
     cma, cia = (coefficients["cma"], coefficients["cIa"]) if fluid else (0.0, 0.0)
     mult = 2.0 if conv.added_mass == "double" else 1.0
-    phys[0:4] = geo["mass"] * (1.0 + mult * cma)
+    if conv.added_mass_split == "by_area":  # the total cma sum m_i, shared by S_y,i
+        share = geo["mass"].sum() * geo["area_y"] / geo["area_y"].sum()
+        phys[0:4] = geo["mass"] + mult * cma * share
+    else:
+        phys[0:4] = geo["mass"] * (1.0 + mult * cma)
     phys[4:8] = params.body.cm_inertia(conv.inertia_about) * (1.0 + mult * cia)
     phys[8:24] = cm_offsets(params.body).ravel()
     if fluid:
@@ -67,6 +72,9 @@ def pack_physics(
         phys[28:32] = half_rho * cd * geo["area_y"]
     phys[32] = 0.0 if stiffness is None else stiffness
     phys[33] = 1.0 if stiffness is None else 0.0
+    if conv.drag_point != "cm":
+        phys[34:50] = drag_point_offsets(params.body, conv.drag_point).ravel()
+        phys[50] = 1.0
     return phys
 
 
@@ -357,7 +365,7 @@ def _initial_state(params: FishParams, setting: TrialSetting, options: Simulatio
     if setting.cpg_state0 is not None:
         y0[0:4] = setting.cpg_state0
     elif options.actuated:
-        y0[0:4] = cpg_initial_state(params.cpg, params.conventions)
+        y0[0:4] = cpg_initial_state(params.cpg, params.conventions, setting.xi_deg)
     else:
         y0[0:4] = [0.0, params.cpg.b, 0.0, params.cpg.b]
     y0[IDX_Q : IDX_Q + 3] = setting.initial_pose

@@ -8,8 +8,11 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+import yaml
+
 from pipeline.io import PipelineError
 from pipeline.model.effects import EFFECTS
+from pipeline.model.params import FishParams, ModelConventions
 from pipeline.synth.generate import (
     HARD,
     RenderSettings,
@@ -54,6 +57,12 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--workers", type=int, default=2, help="parallel processes")
     ap.add_argument("--no-render", action="store_true",
                     help="truth and sidecars only (no video)")
+    ap.add_argument("--convention", action="append", default=[], metavar="KEY=VALUE",
+                    help="simulate with another ModelConventions value (repeatable), e.g. "
+                         "--convention cpg_coupling=paper; the analysis keeps the defaults "
+                         "(a model-form mismatch folder); truth/folder.json records them")
+    ap.add_argument("--conventions", default=None, metavar="FILE",
+                    help="JSON/YAML mapping of ModelConventions values (--convention on top)")
     ap.add_argument("--if-empty", action="store_true",
                     help="do nothing when the folder already holds videos or sidecars "
                          "(it is checked by the preflight instead); an interrupted "
@@ -68,6 +77,41 @@ def _holds_trials(path: str) -> bool:
         f.suffix.lower() == ".json" and not f.name.startswith(".") for f in p.iterdir()))
 
 
+def simulation_params(path: str | None, items: Sequence[str]) -> FishParams:
+    """Parameters with the ``--conventions`` file's and ``--convention`` values applied.
+
+    Raises
+    ------
+    PipelineError
+        naming the item or file and the key that is unknown or invalid.
+    """
+    values: dict = {}
+    if path:
+        try:
+            text = Path(path).read_text()
+        except OSError as exc:
+            raise PipelineError(f"{path}: cannot read ({exc.strerror or exc}); give a "
+                                "JSON/YAML file of ModelConventions values") from None
+        data = yaml.safe_load(text)  # YAML reads JSON too
+        if not isinstance(data, dict):
+            raise PipelineError(f"{path}: must hold a mapping of ModelConventions values, "
+                                "e.g. {\"cpg_coupling\": \"paper\"}")
+        values.update(data)
+    for item in items:
+        if "=" not in item:
+            raise PipelineError(f"--convention {item!r}: write KEY=VALUE, e.g. "
+                                "--convention cpg_coupling=paper")
+        k, v = item.split("=", 1)
+        values[k.strip()] = yaml.safe_load(v)
+    try:
+        return FishParams(conventions=ModelConventions(**values))
+    except ValueError as exc:
+        known = ", ".join(ModelConventions.model_fields)
+        first = str(exc).splitlines()
+        raise PipelineError(f"{path or '--convention'}: invalid conventions "
+                            f"({' '.join(first[:3])}); known keys: {known}") from None
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.if_empty and not is_unfinished(args.out) and _holds_trials(args.out):
@@ -75,6 +119,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     effects = (EffectSpec(args.effect, args.size),) if args.effect else ()
     try:
+        params = simulation_params(args.conventions, args.convention)
         if args.quick:
             specs = quick_trials(seed=args.seed, effects=effects)
         else:
@@ -94,7 +139,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         duration = 3.0 if args.quick and args.duration is None else args.duration
         t0 = time.perf_counter()
         info = make_folder(specs, args.out, settings=settings, workers=args.workers,
-                           render=not args.no_render, max_duration_s=duration)
+                           render=not args.no_render, max_duration_s=duration, params=params)
     except PipelineError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -126,7 +126,8 @@ def make_trial(
         n = write_video(out / f"{spec.trial_id}{settings.container}", frames, settings.fps,
                         bitrate=settings.bitrate())
         truth = truth.iloc[:n]
-    prov = provenance(trial=spec.trial_id, seed=spec.seed, look=spec.look)
+    prov = provenance(trial=spec.trial_id, seed=spec.seed, look=spec.look,
+                      **_conventions_record(params))
     atomic_write_csv(out / "truth" / f"{spec.trial_id}.csv", truth, prov)
     atomic_write_json(out / f"{spec.trial_id}.json", side)
     return {
@@ -137,6 +138,16 @@ def make_trial(
         "frames": len(truth),
         "look": spec.look,
     }
+
+
+def _conventions_record(params: FishParams) -> dict[str, Any]:
+    """``{"conventions": {key: value}}`` of the non-default conventions, ``{}`` for none."""
+    from pipeline.model.params import ModelConventions
+
+    changed = params.conventions.model_dump(mode="json", exclude_defaults=True)
+    default = ModelConventions().model_dump(mode="json")
+    changed = {k: v for k, v in changed.items() if v != default[k]}
+    return {"conventions": changed} if changed else {}
 
 
 def _make_trial_job(args):
@@ -351,6 +362,10 @@ def make_folder(
         "settings": {k: getattr(settings, k) for k in settings.__dataclass_fields__},
         "trials": {tid: {k: r[k] for k in ("tail_beat_frequency", "end_reason", "frames", "look")}
                    for tid, r in sorted(results.items())},
+        # the model conventions the truth was simulated with (the analysis uses the
+        # defaults: any other value here makes a model-form mismatch folder)
+        "conventions": params.conventions.model_dump(mode="json"),
+        "conventions_changed": _conventions_record(params).get("conventions", {}),
         "provenance": provenance(),
     }
     atomic_write_json(out / "truth" / "folder.json", folder)
