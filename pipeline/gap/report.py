@@ -80,45 +80,278 @@ def _unreliable_text(d: dict[str, Any]) -> list[str]:
             + "; ".join(f"{t}: {why}" for t, why in sorted(bad.items())) + ".", ""]
 
 
-def _where_lines(d: dict[str, Any]) -> list[str]:
-    """The WHERE table: significant residual features, strongest first."""
-    lines: list[str] = []
-    lines += ["", "### Where: significant residual features", ""]
-    feats = d.get("where") or []
-    if feats:
-        lines += ["| model | signal | feature | strength (z) | value | trials |",
-                  "|---|---|---|---|---|---|"]
-        for f in feats[:25]:
-            tr = f["trials"]
-            tr_s = ", ".join(tr[:4]) + (f" … ({len(tr)})" if len(tr) > 4 else "")
-            lines.append(f"| {f.get('model', '')} | {f['signal']} | {f['feature']} | "
-                         f"{_f(f['strength'], '.1f')} | {_f(f.get('value'), '.4g')} | {tr_s} |")
-        if len(feats) > 25:
-            lines.append(f"\n({len(feats) - 25} more in diagnosis.json)")
+SIGNAL_NAME = {"vx": "Vx", "vy": "Vy", "v": "V"}
+
+
+def _mm(v: float | None, fmt: str = ".1f") -> str:
+    """m/s as mm/s (a typographic minus)."""
+    return _f(None if v is None else 1e3 * v, fmt).replace("-", "−")
+
+
+def _trials_note(lead: dict[str, Any], meta: dict[str, Any]) -> str:
+    """'in 2 of 3 trials (JN1_w18_xi10, JN2_w20_xi70)', or '(all JN1)' for a common build."""
+    tr, n = lead["trials"], lead["n_trials"]
+    text = f"in {len(tr)} of {n} trials" if len(tr) < n else f"in all {n} trials"
+    if len(tr) <= 3:
+        return f"{text} ({', '.join(tr)})"
+    for key, lab in (("joint", ""), ("xi_deg", "ξ ")):
+        vals = {(meta.get(t) or {}).get(key) for t in tr}
+        if len(vals) == 1 and None not in vals and len(tr) < n:
+            v = vals.pop()
+            return f"{text} (all {lab}{_f(v, 'g') if isinstance(v, float) else v})"
+    return text
+
+
+def _reading(lead: dict[str, Any]) -> str:
+    """A physical reading of a leading feature (what in the robot or the model it means)."""
+    s, kind, v = lead["signal"], lead["kind"], lead["value"]
+    if kind == "mean offset":
+        if s == "vx":
+            faster = (lead.get("model_mean") or 0.0) * v > 0
+            return ("the robot swims faster than the model (the model's thrust too low or "
+                    "its drag too high)" if faster else
+                    "the robot swims slower than the model (the model's thrust too high or "
+                    "its drag too low)")
+        return ("the robot's course is turned against the model's (one turns during the "
+                "start-up and the other does not, or a yaw bias)")
+    if kind == "start-up":
+        return "the model starts from rest unlike the robot (CPG start, added mass, heading)"
+    if kind == "harmonic amplitude":
+        what = "sways" if s == "vy" else "surges"
+        more = "more" if v > 0 else "less"
+        return (f"the robot {what} {more} within each beat than the model (fin and body "
+                "forces, or the tracker's gait-locked error)")
+    if kind == "harmonic phase":
+        return ("the timing within a beat differs (servo lag, a tail-beat frequency a little "
+                "off, or the tracker's gait-locked error)")
+    if kind == "wave band":
+        return "waves in the tank or a slow current, which the model has not"
+    return "a wall effect (waves, reflections) the model has not"
+
+
+def _feature_sentence(lead: dict[str, Any], meta: dict[str, Any]) -> str:
+    """One plain sentence: signal, feature, size, trials, share of the power, reading."""
+    S = SIGNAL_NAME.get(lead["signal"], lead["signal"])
+    kind, v = lead["kind"], lead["value"]
+    h = lead["feature"].removeprefix("harmonic_")
+    mixed = lead.get("sign_agreement", 1.0) < 0.75
+    if kind == "mean offset":
+        what = (f"{S} is offset by {'±' if mixed else ''}{_mm(abs(v) if mixed else v, '+.1f')}"
+                f" mm/s after the start-up (from {_f(lead['t_startup_s'], '.0f')} s on)")
+    elif kind == "start-up":
+        what = (f"{S} departs by {_mm(v, '+.1f')} mm/s from its steady offset during the "
+                f"start-up (the first {_f(lead['t_startup_s'], '.0f')} s)")
+    elif kind == "harmonic amplitude":
+        what = (f"{S}'s oscillation at {h} (tail-beat harmonic) is "
+                f"{_mm(abs(v))} mm/s {'larger' if v > 0 else 'smaller'} in amplitude than the "
+                "model's" if not mixed else
+                f"{S}'s oscillation at {h} differs in amplitude by ±{_mm(abs(v))} mm/s")
+    elif kind == "harmonic phase":
+        what = (f"{S}'s oscillation at {h} {'leads' if v > 0 else 'lags'} the model's by "
+                f"{_f(abs(v), '.1f')}°" if not mixed else
+                f"{S}'s oscillation at {h} is out of phase with the model's by "
+                f"±{_f(abs(v), '.1f')}°")
+    elif kind == "wave band":
+        what = f"{S} carries a slow oscillation (0.3–1.3 Hz, {_mm(v)} mm/s RMS) beyond the noise"
     else:
-        lines.append("No feature exceeds the noise (z < 3 everywhere).")
+        what = f"{S}'s residual is larger near a wall at equal time by {_mm(v)} mm/s RMS"
+    text = (f"{what} {_trials_note(lead, meta)} ({_f(100 * lead['share'], '.0f')} % of the "
+            f"{S} residual power): {_reading(lead)}")
+    rf = lead.get("refit")
+    if rf is not None:
+        text += ("; refitting the coefficients removes it" if not rf["n_trials"] else
+                 f"; refitting the coefficients leaves it in {rf['n_trials']} trials")
+    return text + "."
+
+
+def _verdict_sentence(d: dict[str, Any]) -> str:
+    v, fl = d["verdict"], d["noise_floor"]["pooled"]
+    pub, nl = d["baseline"]["rmse"], d["null"]["heldout_rmse"]
+    nums = (f"refit null Vx {_mm(nl['vx'])}, Vy {_mm(nl['vy'])} mm/s RMS against a noise "
+            f"floor of {_mm(fl['vx'])}, {_mm(fl['vy'])} mm/s; the published model "
+            f"{_mm(pub['vx'])}, {_mm(pub['vy'])}")
+    if v["effect"] == "none":
+        return ("**The model explains the measurements within the measurement's own error** "
+                f"({nums}): no candidate physics is needed.")
+    if v["effect"] == "unknown":
+        return ("**The model misses the measurements by more than their own error** "
+                f"({nums}), and no named physics closes the gap: only the catch-all does "
+                f"(G = {_f(v['gap_closed'], '.2f')}).")
+    return ("**The model misses the measurements by more than their own error** "
+            f"({nums}); adding **{v['effect']}** closes G = {_f(v['gap_closed'], '.2f')} of "
+            f"the rest (bootstrap confidence {_f(v['confidence'], '.2f')}).")
+
+
+def _wall_sentence(d: dict[str, Any]) -> str | None:
+    """How wall proximity was told apart from the time in the trial."""
+    wd = d.get("where_details") or {}
+    wc = (wd.get("wall_confound") or {}).get("published") or {}
+    if not wc:
+        return None
+    z_sig = wd.get("z_significant", 3.0)
+    dec = (wd.get("decomposition") or {}).get("published") or {}
+    per = {s: sum(1 for t in dec if (dec[t].get(s, {}).get("wall_proximity") or {})
+                  .get("z", 0.0) >= z_sig) for s in wc}
+    c = next(iter(wc.values()))
+    sig = " and ".join(SIGNAL_NAME[s] for s in wc)
+    raw = " and ".join(_f(wc[s]["z_uncontrolled"], ".0f") for s in wc)
+    eq = " and ".join(_f(wc[s]["z_equal_time"], ".1f") for s in wc)
+    within = " and ".join(str(per[s]) for s in wc)
+    return ("Wall proximity is compared at equal time in the trial (the residual power "
+            "regressed on time first), because the robots are near a wall mostly in the "
+            f"start-up ({_f(100 * c['near_fraction_startup'], '.0f')} % of its samples, "
+            f"{_f(100 * c['near_fraction'], '.0f')} % overall) and at the end: the raw "
+            f"near-vs-far contrast of {sig}, z {raw}, is z {eq} at equal time, and "
+            f"significant within {within} of {len(dec)} trials.")
+
+
+def where_sentences(d: dict[str, Any], max_features: int = 3) -> list[str]:
+    """The gap section's opening: at most five plain sentences.
+
+    The verdict in words first; then the leading features of the published model's
+    residual by their share of the residual power (signal, feature, size, trials, a
+    physical reading, what the refit leaves), or that nothing exceeds the floor; last,
+    how wall proximity was told apart from the time in the trial.
+    """
+    from pipeline.gap.where import leading_features
+
+    out = [_verdict_sentence(d)]
+    wd = d.get("where_details") or {}
+    leads = (wd.get("leading") or {}).get("published")
+    if leads is None and wd:
+        leads = leading_features(wd, "published", top=max_features)
+    leads = (leads or [])[:max_features]
+    meta = d.get("trials") or {}
+    if d["verdict"]["effect"] == "none":
+        if leads:
+            top = leads[0]
+            out.append("Nothing exceeds the floor as a whole; the largest residual feature, "
+                       f"{SIGNAL_NAME[top['signal']]} {top['kind']} "
+                       f"({_trials_note(top, meta)}), carries "
+                       f"{_f(100 * top['share'], '.0f')} % of the "
+                       f"{SIGNAL_NAME[top['signal']]} residual power.")
+        else:
+            out.append("Nothing exceeds the floor: no residual feature reaches z "
+                       f"{_f(wd.get('z_significant', 3.0), 'g')} in any trial.")
+    elif leads:
+        out += [_feature_sentence(lead, meta) for lead in leads]
+    else:
+        out.append("No single residual feature reaches z "
+                   f"{_f(wd.get('z_significant', 3.0), 'g')}: the gap is spread over "
+                   "the trials and the spectrum.")
+    ws = _wall_sentence(d)
+    if ws:
+        out.append(ws)
+    return out[:5]
+
+
+#: rows of the z-score table in the report (the rest stays in diagnosis.json)
+WHERE_ROWS = 12
+#: features that restate another one's power (harmonic 0 = the mean offset), not listed
+_RESTATED = ("harmonic_0",)
+
+
+def _size(f: dict[str, Any]) -> str:
+    """A feature's size with its unit: mm/s, RMS mm/s in the wave band, r of a trend."""
+    v = f.get("value")
+    if f["feature"].startswith(("trend_", "coefficient_drift_")):
+        return f"r {_f(v, '+.2f')}".replace("-", "−")
+    if f["feature"] == "band_power":
+        return f"{_mm(math.sqrt(v) if v is not None and v >= 0 else None)} mm/s RMS"
+    return f"{_mm(v, '.2f')} mm/s"
+
+
+def _where_lines(d: dict[str, Any]) -> list[str]:
+    """The WHERE table: significant residual features, strongest first, shortened."""
+    from pipeline.gap.where import leading_features
+
+    lines = ["", "### Where: residual features (z-scores)", ""]
+    feats = [f for f in d.get("where") or [] if f["feature"] not in _RESTATED]
+    wd = d.get("where_details") or {}
+    share = {(m, r["signal"], r["feature"]): r["share"] for m in ("published", "refit")
+             for r in (leading_features(wd, m, top=None) if wd else [])}
+    if not feats:
+        return lines + [f"No feature exceeds the noise (z < {_f(wd.get('z_significant', 3.0), 'g')}"
+                        " everywhere)."]
+    lines += ["Strongest by share of the residual power first. z: the feature's size over its "
+              "standard error from the noise floor, median over the trials where it reaches "
+              "the threshold; size: median over those trials; share: the feature's power "
+              "beyond the noise in those trials, of the signal's residual power over all "
+              "trials (– for features that restate others' power); wall proximity at equal "
+              "time in the trial.", "",
+              "| model | signal | feature | z | size | share of power | trials |",
+              "|---|---|---|---|---|---|---|"]
+    # the rows that matter first: by their share of the residual power, then by z
+    feats.sort(key=lambda f: (-share.get((f.get("model"), f["signal"], f["feature"]), 0.0),
+                              -f["strength"]))
+    for f in feats[:WHERE_ROWS]:
+        tr = f["trials"]
+        n = f.get("n_trials") or len(d.get("trials") or tr)
+        tr_s = ", ".join(tr) if len(tr) <= 2 else f"{len(tr)} of {n}"
+        sh = share.get((f.get("model"), f["signal"], f["feature"]))
+        lines.append(f"| {f.get('model', '')} | {f['signal']} | {f['feature']} | "
+                     f"{_f(f['strength'], '.1f')} | {_size(f)} | "
+                     f"{_f(None if sh is None else 100 * sh, '.0f')}{' %' if sh else ''} | "
+                     f"{tr_s} |")
+    if len(feats) > WHERE_ROWS:
+        lines += ["", f"({len(feats) - WHERE_ROWS} more in diagnosis.json, `where`; every "
+                  "trial's decomposition in `where_details`.)"]
     return lines
+
+
+def verdict_model(d: dict[str, Any]) -> str | None:
+    """The ranking entry that stands for the verdict: the named effect, the catch-all for
+    ``unknown``, None for ``none``."""
+    v = d["verdict"]["effect"]
+    names = [r["effect"] for r in d["ranking"]]
+    if v == "none":
+        return None
+    if v == "unknown":
+        return next((n for n in names if n == "catch_all"),
+                    next((n for n in names if n not in ("null",)), None))
+    return v if v in names else None
+
+
+def trial_gap_closed(null: float, cand: float, floor: float) -> float:
+    """Per-trial G = (null - candidate) / (null - floor) from the combined RMSEs."""
+    den = null - floor
+    return (null - cand) / den if den > 0 else math.nan
 
 
 def _how_far_lines(d: dict[str, Any]) -> list[str]:
     """The HOW FAR table: per-trial RMSE of the published, null and verdict's models."""
-    v = d["verdict"]
-    lines: list[str] = []
     by = {r["effect"]: r for r in d["ranking"]}
-    lines += ["", "### How far: before / after (table 5 style, RMSE in m/s)", "",
-              "| trial | ΔVx published | ΔVy published | ΔVx null | ΔVy null | "
-              f"ΔVx +{v['effect']} | ΔVy +{v['effect']} | G (trial) |",
-              "|---|---|---|---|---|---|---|---|"]
+    model = verdict_model(d)
+    fl = d["noise_floor"]["per_trial"]
+    lines = ["", "### How far: before / after (table 5 style, RMSE in m/s)", ""]
+    if model is None:
+        lines += ["Verdict `none`: no candidate is needed; the refit null against each "
+                  "trial's noise floor.", "",
+                  "| trial | ΔVx published | ΔVy published | ΔVx null | ΔVy null | "
+                  "floor Vx | floor Vy |", "|---|---|---|---|---|---|---|"]
+        for t in d["trials"]:
+            pub, nl = d["baseline"]["per_trial"][t], by["null"]["per_trial"][t]["heldout_rmse"]
+            lines.append(f"| {t} | {_f(pub['vx'])} | {_f(pub['vy'])} | {_f(nl['vx'])} | "
+                         f"{_f(nl['vy'])} | {_f(fl[t]['vx'])} | {_f(fl[t]['vy'])} |")
+        return lines
+    lab = model if model == d["verdict"]["effect"] else f"{model} ({d['verdict']['effect']})"
+    lines += [f"The verdict's model: **+{lab}**, held out. G (trial) = (null − model) / "
+              "(null − floor) from the trial's combined Vx, Vy RMSE; † the null is within "
+              "10 % of the trial's floor, so its G divides by a small number.", "",
+              f"| trial | ΔVx published | ΔVy published | ΔVx null | ΔVy null | ΔVx +{model} | "
+              f"ΔVy +{model} | floor Vx | floor Vy | G (trial) |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
     for t in d["trials"]:
         pub = d["baseline"]["per_trial"][t]
         nl = by["null"]["per_trial"][t]["heldout_rmse"]
-        if v["effect"] in by and v["effect"] != "null":
-            c = by[v["effect"]]["per_trial"][t]
-            cv, g = c["heldout_rmse"], c["gap_closed"]
-        else:
-            cv, g = nl, None
+        cv = by[model]["per_trial"][t]["heldout_rmse"]
+        g = by[model]["per_trial"][t].get("gap_closed")
+        if g is None:
+            g = trial_gap_closed(nl["combined"], cv["combined"], fl[t]["combined"])
+        small = nl["combined"] < 1.1 * fl[t]["combined"]
         lines.append(f"| {t} | {_f(pub['vx'])} | {_f(pub['vy'])} | {_f(nl['vx'])} | "
-                     f"{_f(nl['vy'])} | {_f(cv['vx'])} | {_f(cv['vy'])} | {_f(g, '.2f')} |")
+                     f"{_f(nl['vy'])} | {_f(cv['vx'])} | {_f(cv['vy'])} | {_f(fl[t]['vx'])} | "
+                     f"{_f(fl[t]['vy'])} | {_f(g, '.2f')}{' †' if small else ''} |")
     return lines
 
 
@@ -131,7 +364,9 @@ def report_section(d: dict[str, Any], figures: list[str], fig_prefix: str = "gap
     """
     v = d["verdict"]
     fl = d["noise_floor"]["pooled"]
-    lines = ["## Gap diagnosis", ""]
+    lines = ["## Gap diagnosis", "", " ".join(where_sentences(d)), ""]
+    lines += _where_lines(d)
+    lines += ["", "### Verdict", ""]
     verdict_text = {
         "none": "the base model explains the data to within the measurement noise",
         "unknown": "a real gap that no named candidate closes (the catch-all does)",
@@ -184,7 +419,6 @@ def report_section(d: dict[str, Any], figures: list[str], fig_prefix: str = "gap
             lines += ["Its gain rests on the per-trial tail-beat harmonics alone, which also "
                       "fit a tracker's phase-locked error: it would call the gap unknown only "
                       f"at G >= {rule['unknown_harmonic_only_min_gap']:g}."]
-    lines += _where_lines(d)
     lines += _how_far_lines(d)
     lines += [""]
     captions = {

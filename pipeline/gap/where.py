@@ -41,6 +41,9 @@ from pipeline.identification.experiment import Experiment
 from pipeline.model.params import FishParams
 
 HARMONICS = ("0", "f", "2f", "3f")
+#: width (s) of the time bins within which wall proximity is compared (equal time in the
+#: trial: the start-up and the end, where the robots meet the walls, are not the wall)
+WALL_TIME_BIN_S = 1.0
 
 
 def wall_distance(exp: Experiment) -> np.ndarray:
@@ -86,9 +89,127 @@ def _harmonic_fit(t: np.ndarray, y: np.ndarray, f: float) -> np.ndarray:
     return np.array([c[0] + 0j] + [c[1 + 2 * i] - 1j * c[2 + 2 * i] for i in range(3)])
 
 
+def _time_bins(t: np.ndarray, width: float) -> np.ndarray:
+    """Index of the time bin (``width`` s) of every sample."""
+    return np.floor(np.asarray(t, float) / width).astype(int)
+
+
+def _demean_by(y: np.ndarray, groups: np.ndarray) -> np.ndarray:
+    """``y`` minus its mean within each group (the projection off group dummies)."""
+    _, inv = np.unique(groups, return_inverse=True)
+    cnt = np.bincount(inv)
+    return y - (np.bincount(inv, weights=y) / cnt)[inv]
+
+
+def time_controlled_contrast(y: np.ndarray, near: np.ndarray, groups: np.ndarray,
+                             rho: float, min_var: float = 0.0) -> tuple[float, float]:
+    """Near-minus-far difference of ``y`` at equal time, and its standard error.
+
+    The regression ``y ~ group dummies + near`` (Frisch-Waugh: both sides projected off
+    the groups), with ``groups`` the time bins (per trial, or trial x time bin pooled):
+    only samples that share a time bin with samples on the other side of the wall
+    threshold inform the contrast.  The standard error is inflated for the series'
+    correlation (``(1 + rho) / (1 - rho)``) and uses at least ``min_var`` as the
+    residual variance.  (nan, inf) when near and far never share a bin.
+    """
+    x = _demean_by(near.astype(float), groups)
+    sxx = float(np.sum(x * x))
+    if sxx < 4.0:  # fewer than a few samples' worth of equal-time contrast
+        return math.nan, math.inf
+    yr = _demean_by(y, groups)
+    c = float(np.sum(x * yr) / sxx)
+    e = yr - c * x
+    dof = max(y.size - np.unique(groups).size - 1, 1)
+    s2 = max(float(np.sum(e * e)) / dof, min_var)
+    infl = (1 + rho) / max(1 - rho, 1e-3)
+    return c, math.sqrt(s2 * infl / sxx)
+
+
+def _wall_feature(exp: Experiment, r: np.ndarray, mo: float, sigma: float, rho: float,
+                  wo: WhereOptions) -> dict[str, Any] | None:
+    """Residual power near a wall against far from it, at equal time in the trial.
+
+    The robots start near a wall and end near one, where the start-up transient and the
+    model's accumulated drift also sit: a raw near-vs-far contrast measures the time in
+    the trial as much as the wall.  The contrast here is taken within time bins of
+    ``WALL_TIME_BIN_S`` (the squared residual regressed on time first); the raw one is
+    kept as ``z_uncontrolled``.
+    """
+    d = wall_distance(exp)
+    ok = np.isfinite(r)
+    near, far = ok & (d < wo.wall_near_m), ok & (d >= wo.wall_near_m)
+    if near.sum() <= 15 or far.sum() <= 15:
+        return None
+    t = exp.t - exp.t[0]
+    rn = float(np.sqrt(np.mean((r[near] - mo) ** 2)))
+    rf = float(np.sqrt(np.mean((r[far] - mo) ** 2)))
+    n_near, n_far = _neff(int(near.sum()), rho), _neff(int(far.sum()), rho)
+    z_raw = max(rn**2 - rf**2, 0.0) / (sigma**2 * math.sqrt(2 / n_near + 2 / n_far))
+    y = (r[ok] - mo) ** 2
+    c, se = time_controlled_contrast(y, near[ok], _time_bins(t[ok], WALL_TIME_BIN_S), rho,
+                                     min_var=2 * sigma**4)
+    sep = math.isfinite(c)
+    frac = float(near.sum() / ok.sum())
+    return {"value": (math.sqrt(max(rf**2 + c, 0.0)) - rf) if sep else 0.0,
+            "z": max(c, 0.0) / se if sep else 0.0, "z_uncontrolled": z_raw,
+            "rms_near": rn, "rms_far": rf, "excess_ms_equal_time": c if sep else None,
+            "separable": sep, "near_fraction": frac,
+            "power": max(c, 0.0) * frac if sep else 0.0}
+
+
+def _band_feature(exp: Experiment, r: np.ndarray, sigma: float, rho: float,
+                  wo: WhereOptions) -> dict[str, Any]:
+    """Residual power in the wall-wave band against the noise's expected share."""
+    ok = np.isfinite(r)
+    rr = np.where(ok, r - np.nanmean(r), 0.0)
+    spec = np.abs(np.fft.rfft(rr)) ** 2
+    fr = np.fft.rfftfreq(rr.size, exp.dt)
+    band = (fr >= wo.band_hz[0]) & (fr <= wo.band_hz[1])
+    p_band = float(spec[band].sum() / max(spec.sum(), 1e-300)) * float(np.mean(rr**2))
+    exp_band = sigma**2 * noise_band_fraction(rho, wo.band_hz, dt=exp.dt)
+    se_b = exp_band * math.sqrt(2.0 / max(2 * band.sum(), 1))
+    return {"value": p_band, "expected_noise": exp_band,
+            "z": max(p_band - exp_band, 0.0) / max(se_b, 1e-300),
+            "power": max(p_band - exp_band, 0.0)}
+
+
+def _harmonics(t: np.ndarray, r: np.ndarray, sim: np.ndarray, f: float, sigma: float,
+               n_ss: float, f_ss: float) -> dict[str, dict[str, Any]]:
+    """Residual, measured and simulated amplitude (and phase) at 0, f, 2f, 3f.
+
+    ``power`` is the residual's excess mean square at the harmonic over the trial (its
+    amplitude's noise bias removed), ``amplitude_share`` the part of it an amplitude
+    error alone explains (the rest is a phase error).
+    """
+    c_r = _harmonic_fit(t, r, f)
+    c_s = _harmonic_fit(t, sim, f)
+    c_m = c_r + c_s  # measured = simulated + residual
+    se_amp = sigma * math.sqrt(2.0 / n_ss)
+    out = {}
+    for k, h in enumerate(HARMONICS):
+        amp = float(abs(c_r[k]))
+        entry = {"value": amp, "z": amp / (se_amp if k else sigma / math.sqrt(n_ss)),
+                 "amplitude_measured": float(abs(c_m[k])),
+                 "amplitude_model": float(abs(c_s[k])), "power": 0.0}
+        if k:  # harmonic 0 is the mean offset's (its power counted there)
+            ae = float(abs(c_m[k]) - abs(c_s[k]))
+            entry["phase_error_deg"] = float(np.degrees(np.angle(c_m[k] / c_s[k])))
+            entry["amplitude_error"] = ae
+            entry["power"] = max(amp**2 - se_amp**2, 0.0) / 2 * f_ss if math.isfinite(amp) \
+                else 0.0
+            entry["amplitude_share"] = min(ae**2 / amp**2, 1.0) if amp > 0 else 0.0
+        out[f"harmonic_{h}"] = entry
+    return out
+
+
 def decompose(exp: Experiment, r: np.ndarray, sim: np.ndarray, sigma: float, rho: float,
               options: WhereOptions | None = None) -> dict[str, Any]:
-    """Features of one residual series ``r`` (signal ``sim`` simulated) with z-scores."""
+    """Features of one residual series ``r`` (signal ``sim`` simulated) with z-scores.
+
+    Every feature carries ``power``: its excess mean square over the whole trial (m²/s²,
+    noise bias removed), so that features compare by their share of the residual power
+    (:func:`residual_power` gives the total).
+    """
     wo = options or WhereOptions()
     n_bins = wo.phase_bins
     t = exp.t - exp.t[0]
@@ -97,27 +218,23 @@ def decompose(exp: Experiment, r: np.ndarray, sim: np.ndarray, sigma: float, rho
     t_ss = min(wo.t_startup_s, T / 3)
     ss, tr = t >= t_ss, t < t_ss
     ok = np.isfinite(r)
+    n_ok = max(int(ok.sum()), 1)
+    f_ss, f_tr = float((ss & ok).sum() / n_ok), float((tr & ok).sum() / n_ok)
     out: dict[str, Any] = {}
     n_ss = _neff(int((ss & ok).sum()), rho)
     n_tr = _neff(int((tr & ok).sum()), rho)
     mo = float(np.nanmean(r[ss]))
-    out["mean_offset"] = {"value": mo, "z": abs(mo) / (sigma / math.sqrt(n_ss))}
+    out["mean_offset"] = {"value": mo, "z": abs(mo) / (sigma / math.sqrt(n_ss)),
+                          "model_mean": float(np.nanmean(sim[ss])),
+                          "power": max(mo**2 - sigma**2 / n_ss, 0.0) * f_ss}
     tv = float(np.nanmean(r[tr])) - mo if (tr & ok).any() else math.nan
     se = sigma * math.sqrt(1 / n_tr + 1 / n_ss)
-    out["startup_transient"] = {"value": tv, "z": abs(tv) / se if math.isfinite(tv) else 0.0}
-    c_r = _harmonic_fit(t[ss], r[ss], f)
-    c_s = _harmonic_fit(t[ss], sim[ss], f)
-    c_m = c_r + c_s  # measured = simulated + residual
-    se_amp = sigma * math.sqrt(2.0 / n_ss)
-    for k, h in enumerate(HARMONICS):
-        amp = float(abs(c_r[k]))
-        entry = {"value": amp, "z": amp / (se_amp if k else sigma / math.sqrt(n_ss)),
-                 "amplitude_measured": float(abs(c_m[k])),
-                 "amplitude_model": float(abs(c_s[k]))}
-        if k:
-            entry["phase_error_deg"] = float(np.degrees(np.angle(c_m[k] / c_s[k])))
-            entry["amplitude_error"] = float(abs(c_m[k]) - abs(c_s[k]))
-        out[f"harmonic_{h}"] = entry
+    # start-up: the excess of its residual power over the steady part's
+    p_tr = (float(np.nanmean((r[tr & ok] - mo) ** 2) - np.nanmean((r[ss & ok] - mo) ** 2))
+            if (tr & ok).any() else 0.0)
+    out["startup_transient"] = {"value": tv, "z": abs(tv) / se if math.isfinite(tv) else 0.0,
+                                "t_startup_s": t_ss, "power": max(p_tr, 0.0) * f_tr}
+    out.update(_harmonics(t[ss], r[ss], sim[ss], f, sigma, n_ss, f_ss))
     # phase drift: residual at the dominant harmonic, second half vs first half
     half = t_ss + (T - t_ss) / 2
     h1, h2 = ss & (t < half), t >= half
@@ -126,8 +243,8 @@ def decompose(exp: Experiment, r: np.ndarray, sim: np.ndarray, sigma: float, rho
         a2 = np.abs(_harmonic_fit(t[h2], r[h2], f))[1:3]
         g = float(np.max(a2 - a1))
         se_g = sigma * math.sqrt(2.0 / _neff(int(h1.sum()), rho) + 2.0 / _neff(int(h2.sum()), rho))
-        out["phase_drift"] = {"value": g, "z": max(g, 0.0) / se_g}
-    # folded over the tail-beat cycle (steady part)
+        out["phase_drift"] = {"value": g, "z": max(g, 0.0) / se_g, "power": 0.0}
+    # folded over the tail-beat cycle (steady part; its power is the harmonics')
     ph = np.mod(2 * np.pi * f * t, 2 * np.pi)
     bins = np.minimum((ph / (2 * np.pi) * n_bins).astype(int), n_bins - 1)
     means = np.array([np.nanmean(r[ss & (bins == b)] - mo) if np.any(ss & (bins == b))
@@ -135,29 +252,180 @@ def decompose(exp: Experiment, r: np.ndarray, sim: np.ndarray, sigma: float, rho
     rms_f = float(np.sqrt(np.nanmean(means**2)))
     out["phase_folded"] = {"value": rms_f,
                            "z": rms_f / (sigma / math.sqrt(n_ss / n_bins)),
-                           "bins": means.tolist()}
-    # wall proximity: residual (about its mean) near vs far
-    d = wall_distance(exp)
-    near, far = ok & (d < wo.wall_near_m), ok & (d >= wo.wall_near_m)
-    if near.sum() > 15 and far.sum() > 15:
-        rn = float(np.sqrt(np.mean((r[near] - mo) ** 2)))
-        rf = float(np.sqrt(np.mean((r[far] - mo) ** 2)))
-        n_near, n_far = _neff(int(near.sum()), rho), _neff(int(far.sum()), rho)
-        se_w = sigma**2 * math.sqrt(2 / n_near + 2 / n_far)
-        out["wall_proximity"] = {"value": rn - rf, "rms_near": rn, "rms_far": rf,
-                                 "z": max(rn**2 - rf**2, 0.0) / se_w}
-    # wave band power against the noise's share
+                           "bins": means.tolist(), "power": 0.0}
+    wall = _wall_feature(exp, r, mo, sigma, rho, wo)
+    if wall is not None:
+        out["wall_proximity"] = wall
     if ok.sum() > 60:
-        rr = np.where(ok, r - np.nanmean(r), 0.0)
-        spec = np.abs(np.fft.rfft(rr)) ** 2
-        fr = np.fft.rfftfreq(rr.size, exp.dt)
-        band = (fr >= wo.band_hz[0]) & (fr <= wo.band_hz[1])
-        p_band = float(spec[band].sum() / max(spec.sum(), 1e-300)) * float(np.mean(rr**2))
-        exp_band = sigma**2 * noise_band_fraction(rho, wo.band_hz, dt=exp.dt)
-        se_b = exp_band * math.sqrt(2.0 / max(2 * band.sum(), 1))
-        out["band_power"] = {"value": p_band, "expected_noise": exp_band,
-                             "z": max(p_band - exp_band, 0.0) / max(se_b, 1e-300)}
+        out["band_power"] = _band_feature(exp, r, sigma, rho, wo)
     return out
+
+
+def residual_power(r: np.ndarray, sigma: float) -> dict[str, float]:
+    """Mean square of a residual series, the noise floor's share of it, its sample count."""
+    ok = np.isfinite(r)
+    return {"ms": float(np.mean(r[ok] ** 2)) if ok.any() else math.nan,
+            "noise_ms": float(sigma**2), "n": int(ok.sum())}
+
+
+def wall_confound(exps: Sequence[Experiment], residuals: dict[str, dict[str, np.ndarray]],
+                  floor: dict[str, Any], rho: dict[str, float],
+                  options: WhereOptions | None = None) -> dict[str, Any]:
+    """Wall proximity against time in the trial, pooled over the trials, per signal.
+
+    The squared residual (about each trial's steady offset, in units of the trial's
+    noise floor) is regressed on trial intercepts and ``near`` (uncontrolled), and on
+    trial intercepts, time-in-trial bins shared by all trials and ``near`` (controlled:
+    trials near a wall compared with trials far from one at the same time).  Returns
+    per signal the two excess powers (fractions of the floor), their z-scores, how
+    near-a-wall correlates with time, and where in the trial the robots are near one.
+    """
+    wo = options or WhereOptions()
+    out: dict[str, Any] = {}
+    for s in SIGNALS:
+        ys, nears, trial_idx, tbins, ts, rhos = [], [], [], [], [], []
+        for i, e in enumerate(exps):
+            r = np.asarray(residuals[e.trial_id][s], float)
+            t = e.t - e.t[0]
+            ok = np.isfinite(r)
+            if ok.sum() < 30:
+                continue
+            ss = t >= min(wo.t_startup_s, float(t[-1]) / 3)
+            mo = float(np.nanmean(r[ss]))
+            sig = floor["per_trial"][e.trial_id][s]
+            ys.append(((r[ok] - mo) / sig) ** 2)
+            nears.append(wall_distance(e)[ok] < wo.wall_near_m)
+            trial_idx.append(np.full(int(ok.sum()), i))
+            tbins.append(_time_bins(t[ok], WALL_TIME_BIN_S))
+            ts.append(t[ok])
+            rhos.append(rho.get(e.trial_id, 0.5))
+        if not ys:
+            continue
+        y, near = np.concatenate(ys), np.concatenate(nears)
+        ti, tb, tt = np.concatenate(trial_idx), np.concatenate(tbins), np.concatenate(ts)
+        r_med = float(np.median(rhos))
+        c0, se0 = time_controlled_contrast(y, near, ti, r_med, min_var=2.0)
+        c1, se1 = _two_way_contrast(y, near.astype(float), ti, tb, r_med)
+        corr = float(np.corrcoef(near, tt)[0, 1]) if 0 < near.mean() < 1 else math.nan
+        t_rel = np.concatenate([t / max(t[-1], 1e-9) for t in ts])
+        out[s] = {"excess_uncontrolled": c0, "z_uncontrolled": _z(c0, se0),
+                  "excess_equal_time": c1, "z_equal_time": _z(c1, se1),
+                  "corr_near_time": corr, "near_fraction": float(near.mean()),
+                  "near_fraction_startup": float(near[tt < wo.t_startup_s].mean())
+                  if np.any(tt < wo.t_startup_s) else math.nan,
+                  "near_fraction_last_quarter": float(near[t_rel >= 0.75].mean())
+                  if np.any(t_rel >= 0.75) else math.nan}
+    return out
+
+
+def _z(c: float, se: float) -> float:
+    return max(c, 0.0) / se if math.isfinite(c) and math.isfinite(se) and se > 0 else 0.0
+
+
+def _two_way_contrast(y: np.ndarray, x: np.ndarray, g1: np.ndarray, g2: np.ndarray,
+                      rho: float) -> tuple[float, float]:
+    """OLS coefficient of ``x`` in ``y ~ dummies(g1) + dummies(g2) + x`` and its std error."""
+    _, i1 = np.unique(g1, return_inverse=True)
+    _, i2 = np.unique(g2, return_inverse=True)
+    n1, n2 = i1.max() + 1, i2.max() + 1
+    A = np.zeros((y.size, n1 + n2))
+    A[np.arange(y.size), i1] = 1.0
+    A[np.arange(y.size), n1 + i2] = 1.0
+    A = A[:, :-1]  # one time bin is the reference (the trial intercepts carry the level)
+    Q, _ = np.linalg.qr(A)
+    xr = x - Q @ (Q.T @ x)
+    sxx = float(xr @ xr)
+    if sxx < 4.0:
+        return math.nan, math.inf
+    yr = y - Q @ (Q.T @ y)
+    c = float(xr @ yr / sxx)
+    e = yr - c * xr
+    s2 = max(float(e @ e) / max(y.size - A.shape[1] - 1, 1), 2.0)
+    return c, math.sqrt(s2 * (1 + rho) / max(1 - rho, 1e-3) / sxx)
+
+
+#: the features that partition the residual power (the others re-express it)
+POWER_FEATURES = ("mean_offset", "startup_transient", "harmonic_f", "harmonic_2f",
+                  "harmonic_3f", "band_power", "wall_proximity")
+
+
+def _kind(feat: str, amplitude_share: float) -> str:
+    if feat.startswith("harmonic_"):
+        return "harmonic amplitude" if amplitude_share >= 0.5 else "harmonic phase"
+    return {"mean_offset": "mean offset", "startup_transient": "start-up",
+            "band_power": "wave band", "wall_proximity": "wall proximity"}[feat]
+
+
+def _signed(feat: str, kind: str, e: dict[str, Any]) -> float:
+    """The feature's signed size: m/s (offsets, amplitudes), degrees (phase)."""
+    if kind == "harmonic phase":
+        return float(e.get("phase_error_deg", math.nan))
+    if kind == "harmonic amplitude":
+        return float(e.get("amplitude_error", math.nan))
+    if feat == "band_power":
+        return math.sqrt(max(e.get("power", 0.0), 0.0))
+    return float(e["value"])
+
+
+def leading_features(details: dict[str, Any], model: str = "published",
+                     z_sig: float | None = None, top: int | None = 3) -> list[dict[str, Any]]:
+    """The features carrying the most residual power beyond the noise, strongest first.
+
+    ``details``: the WHERE summary (``diagnosis.json``'s ``where_details``).  Per signal
+    and feature, the excess power (:func:`decompose`'s ``power``) is summed over the
+    trials where the feature is significant (z >= ``z_sig``) and expressed as a share of
+    that signal's residual power over all trials.  Each entry names the signal, the
+    feature, its kind (mean offset, start-up, harmonic amplitude or phase, wave band,
+    wall proximity), the significant trials, the median signed size over them, the
+    agreement of their signs, and what the refit null leaves of it (``refit``).
+    """
+    z_sig = details.get("z_significant", 3.0) if z_sig is None else z_sig
+    dec = (details.get("decomposition") or {}).get(model) or {}
+    pw = (details.get("power") or {}).get(model) or {}
+    out = []
+    for s in SIGNALS:
+        tot = sum(pw[t][s]["n"] * pw[t][s]["ms"] for t in pw if s in pw[t]) or math.nan
+        noise = sum(pw[t][s]["n"] * pw[t][s]["noise_ms"] for t in pw if s in pw[t])
+        for feat in POWER_FEATURES:
+            rows = [(t, dec[t][s][feat]) for t in dec if feat in dec[t].get(s, {})]
+            sig = [(t, e) for t, e in rows if e["z"] >= z_sig]
+            if not sig:
+                continue
+            n = {t: pw.get(t, {}).get(s, {}).get("n", 1) for t, _ in sig}
+            p = sum(n[t] * e.get("power", 0.0) for t, e in sig)
+            if p <= 0:
+                continue
+            ash = sum(n[t] * e.get("power", 0.0) * e.get("amplitude_share", 1.0)
+                      for t, e in sig) / p
+            kind = _kind(feat, ash)
+            vals = np.array([_signed(feat, kind, e) for _, e in sig])
+            med = float(np.nanmedian(vals))
+            agree = float(np.mean(np.sign(vals) == np.sign(med))) if med else 0.0
+            out.append({"model": model, "signal": s, "feature": feat, "kind": kind,
+                        "power": p, "share": p / tot, "noise_share": noise / tot,
+                        "trials": [t for t, _ in sig], "n_trials": len(rows),
+                        "value": med, "sign_agreement": agree,
+                        "strength": float(np.median([e["z"] for _, e in sig])),
+                        "t_startup_s": float(np.median([e.get("t_startup_s", 3.0)
+                                                        for _, e in sig])),
+                        "model_mean": float(np.nanmedian([e.get("model_mean", math.nan)
+                                                          for _, e in sig]))
+                        if feat == "mean_offset" else None,
+                        "refit": _refit_left(details, s, feat, kind, z_sig)
+                        if model != "refit" else None})
+    out.sort(key=lambda d: -d["power"])
+    return out if top is None else out[:top]
+
+
+def _refit_left(details: dict[str, Any], s: str, feat: str, kind: str,
+                z_sig: float) -> dict[str, Any]:
+    """The same feature in the refit null's residual: its significant trials and size."""
+    dec = (details.get("decomposition") or {}).get("refit") or {}
+    sig = [dec[t][s][feat] for t in dec if feat in dec[t].get(s, {})
+           and dec[t][s][feat]["z"] >= z_sig]
+    return {"n_trials": len(sig), "value": float(np.nanmedian([_signed(feat, kind, e)
+                                                             for e in sig]))
+            if sig else None}
 
 
 def _corr_t(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
@@ -237,14 +505,16 @@ def analyse(
     models = {"published": (published_res, published_sim),
               "refit": (null.insample_residuals_, null.predictions_)}
     decomp: dict[str, dict[str, dict[str, Any]]] = {m: {} for m in models}
+    power: dict[str, dict[str, dict[str, Any]]] = {m: {} for m in models}
     for m, (res, sims) in models.items():
         for e in exps:
             tid = e.trial_id
-            decomp[m][tid] = {}
+            decomp[m][tid], power[m][tid] = {}, {}
             for s in SIGNALS:
                 sig = floor["per_trial"][tid][s]
                 decomp[m][tid][s] = decompose(e, res[tid][s], sims[tid][s], sig,
                                               rho.get(tid, 0.5), wo)
+                power[m][tid][s] = residual_power(res[tid][s], sig)
     features = []
     for m in models:
         for s in SIGNALS:
@@ -286,8 +556,12 @@ def analyse(
         "decomposition": {m: {t: {s: {k: {kk: vv for kk, vv in v.items() if kk != "bins"}
                                       for k, v in decomp[m][t][s].items()}
                                   for s in SIGNALS} for t in decomp[m]} for m in decomp},
+        "power": power,
+        "wall_confound": {m: wall_confound(exps, models[m][0], floor, rho, wo)
+                          for m in models},
         "trends": trends,
         "coefficient_drift": drift,
     }
+    summary["leading"] = {m: leading_features(summary, m, z_sig, top=5) for m in models}
     return {"features": features, "summary": summary, "decomposition": decomp,
             "drift": drift, "trends": trends, "regime": reg}
