@@ -154,6 +154,14 @@ class RobotDescription(_Strict):
                              f"({self.links[0].length} m)")  # fmt: skip
         return self
 
+    def __eq__(self, other: object) -> bool:
+        """Same robot (the file it was read from does not count)."""
+        if not isinstance(other, RobotDescription):
+            return NotImplemented
+        return self.model_dump() == other.model_dump()
+
+    __hash__ = None  # type: ignore[assignment]  # holds a dict: not hashable
+
     # ---- what the stages read --------------------------------------------------------
     @property
     def file(self) -> str:

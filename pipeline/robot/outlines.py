@@ -18,8 +18,8 @@ import numpy as np
 
 from pipeline.robot.description import RobotDescription, default_robot
 
-#: spacing of the outline's samples along a link, m (the chords of the concave profile
-#: stay within 0.01 mm of it); the nose is sampled finer
+#: spacing of the outline's samples along a link, m (between the drawn outline's
+#: vertices the profile is straight; the rounded ends need the samples)
 _DS = 0.002
 #: points on each rounded end
 _N_CAP = 24
@@ -55,15 +55,18 @@ def link_outlines(description: RobotDescription | None = None) -> list[np.ndarra
         ``J - s (cos theta, sin theta) + t (-sin theta, cos theta)``.  L0..L2 carry the
         body (nose to J3), L3 the caudal fin.
     """
+    from pipeline.synth.fish_shape import width_samples
+
     desc = description or default_robot()
     shape = desc.fish_shape()
     lengths = np.array([li.length for li in desc.links], float)
-    s_end = float(lengths[:3].sum())
     bounds = np.r_[0.0, np.cumsum(lengths[:3])]  # nose, J1, J2, J3 along the arclength
     blend = float(shape.joint_blend)
 
-    def half(s: np.ndarray) -> np.ndarray:
-        return 0.5 * shape.width(s, s_end)
+    s_drawn, half_drawn = width_samples(desc)
+
+    def half(s: np.ndarray) -> np.ndarray:  # the drawn outline: straight between vertices
+        return np.interp(s, s_drawn, half_drawn)
 
     out = []
     for i in range(3):
@@ -79,9 +82,8 @@ def link_outlines(description: RobotDescription | None = None) -> list[np.ndarra
         caps = [hi - r[-1] * (1 - np.cos(np.linspace(0, 0.5 * np.pi, _N_CAP)))]
         if i > 0:
             caps.append(lo + r[0] * (1 - np.cos(np.linspace(0, 0.5 * np.pi, _N_CAP))))
-        if i == 0:
-            caps.append(0.04 * np.linspace(0.0, 1.0, 21) ** 2)  # the nose's steep ellipse
-        x = np.unique(np.concatenate([x, *caps, [lo, hi, a, b]]))
+        inner = s_drawn[(s_drawn > lo) & (s_drawn < hi)]  # the drawn vertices
+        x = np.unique(np.concatenate([x, inner, *caps, [lo, hi, a, b]]))
         x = x[(x >= lo) & (x <= hi)]
         t = _upper_profile(x, a, b, half, c, r)
         left = np.c_[x - a, t]

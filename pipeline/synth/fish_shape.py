@@ -165,6 +165,14 @@ def robot_parts(robot: RobotDescription | None = None, shape: FishShape | None =
     return shape, body
 
 
+def width_samples(robot: RobotDescription | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The arclengths from the nose (m) at which the body outline has its vertices, and
+    the half width there: between them the drawn outline is straight (read-only arrays)."""
+    shape, body = robot_parts(robot)
+    tpl = _template(shape, body)
+    return tpl["s"], tpl["half"]
+
+
 def fish_outline(
     x0, y0, theta0, phi1, phi2, phi3, *, robot: RobotDescription | None = None,
     shape: FishShape | None = None, body: BodyParams | None = None,

@@ -1,21 +1,26 @@
 """The video's fixed geometry: work resolution, world maps, robot size in pixels.
 
 :func:`make_scene` computes once per video what every later step looks up: the work
-resolution (full or 2x2-binned), each work pixel's world position and area, the robot's
-link lengths, and the search windows' sizes in pixels.
+resolution (full or 2x2-binned), each work pixel's world position and area, the body's
+link lengths, and the search windows' sizes in pixels.  The body is the trial's
+(:func:`pipeline.robot.robot_for_sidecar`): the robot description the sidecar names or
+finds beside the videos, the paper's robot by default, or a generic body of the
+sidecar's ``body_length_m`` (its "head" and tracked point at the paper robot's
+proportions, :class:`pipeline.robot.GenericBody`).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
 
 from pipeline.camera import CameraModel
 from pipeline.contract import Sidecar
-from pipeline.model.params import BodyParams
+from pipeline.robot import BodySize, body_size, robot_for_sidecar
 from pipeline.vision.options import VisionOptions
 from pipeline.vision.pose import Geometry
 from pipeline.vision.video import YuvFrame
@@ -39,9 +44,10 @@ class Scene:
     cam : calibrated camera model.
     bin : original pixels per work pixel (1 or 2); ``W``, ``H``: work image size.
     geo : pose constants (metres per work pixel, head cut, link lengths, tank size).
-    body_length, head_length, head_cm : the robot's length, head-link length and the
-        head link's centre of mass behind the nose, m.
+    body_length, head_length, head_cm : the body's length, head-link length and the
+        tracked point (the head link's centre of mass) behind the nose, m.
     nominal_px : expected silhouette area, work px (only sets search windows).
+    body : the body's size and the file that set it (:class:`pipeline.robot.BodySize`).
     step : low-resolution step of the global search and of the background learning.
     X, Y, area : world position (m) and world area (m^2) of every work pixel.
     """
@@ -61,6 +67,7 @@ class Scene:
     X: np.ndarray
     Y: np.ndarray
     area: np.ndarray
+    body: BodySize | None = None
 
     @property
     def scale(self) -> int:
@@ -74,31 +81,39 @@ class Scene:
 
 
 def make_scene(width: int, height: int, fps: float, sidecar: Sidecar,
-               opts: VisionOptions) -> Scene:  # fmt: skip
-    """The :class:`Scene` of a ``width`` x ``height`` video."""
+               opts: VisionOptions, sidecar_path: str | Path | None = None) -> Scene:  # fmt: skip
+    """The :class:`Scene` of a ``width`` x ``height`` video.
+
+    ``sidecar_path`` locates the sidecar's ``robot`` file and a ``robot.yaml`` beside
+    the videos (None: the sidecar's keys and the paper's robot only).
+    """
     cam = CameraModel.from_sidecar(sidecar)
     mpp_stored = cam.metres_per_pixel()
+    size = body_size(robot_for_sidecar(sidecar_path, sidecar))
+    # the paper robot's proportions (width 0.10 of 0.55 m) set the windows' shape; another
+    # aspect scales the areas (rounded: exactly 1 for any robot of these proportions)
+    aspect = round(size.width_m / size.length_m / (0.1 / 0.55), 6)
     if opts.work.bin_factor is None:
-        b = 2 if 0.1 / mpp_stored >= BIN_MIN_WIDTH_PX else 1
+        b = 2 if size.width_m / mpp_stored >= BIN_MIN_WIDTH_PX else 1
     else:
         b = max(1, int(opts.work.bin_factor))
     H, W = height // b, width // b
-    body = BodyParams()
-    geo_l = body.arrays()["length"]
-    body_length = float(body.body_length)
+    geo_l = np.asarray(size.link_lengths_m, float)
+    body_length = float(size.length_m)
     mpp = cam.metres_per_pixel() * b
     geo = Geometry(mpp=mpp, head_cut_m=opts.silhouette.head_cut_m,
                    tank_size_m=(sidecar.tank_length_m, sidecar.tank_width_m),
                    head_length_m=float(geo_l[0]), mid_length_m=float(geo_l[1] + geo_l[2]),
                    fin_length_m=float(geo_l[3]))  # fmt: skip
     # silhouette ~ body length x mean width 0.07 (+ fin): only sets search windows
-    nominal_px = 0.13 * body_length**2 / mpp**2
-    width_px = 0.1 * body_length / 0.55 / mpp
+    nominal_px = aspect * 0.13 * body_length**2 / mpp**2
+    width_px = aspect * 0.1 * body_length / 0.55 / mpp
     X, Y, area = world_maps(cam, W, H, b)
     return Scene(sidecar=sidecar, fps=fps, cam=cam, bin=b, W=W, H=H, geo=geo,
                  body_length=body_length, head_length=float(geo_l[0]),
-                 head_cm=float(body.arrays()["lc"][0]), nominal_px=nominal_px,
-                 step=max(1, int(width_px / 4.5)), X=X, Y=Y, area=area)  # fmt: skip
+                 head_cm=float(size.head_cm_m), nominal_px=nominal_px,
+                 step=max(1, int(width_px / 4.5)), X=X, Y=Y, area=area,
+                 body=size)  # fmt: skip
 
 
 class Binned:
@@ -179,3 +194,88 @@ def expand(bbox: tuple[int, int, int, int], margin: float, W: int, H: int,
         min(W, int(math.ceil(x1 + max(dx, 0))) + m),
         min(H, int(math.ceil(y1 + max(dy, 0))) + m),
     )
+
+
+# --------------------------------------------------------------------------------------
+# "fish never found": what size was looked for, and what was there
+# --------------------------------------------------------------------------------------
+
+
+def _sample_frames(path: str | Path, n_frames: int, k: int = 9) -> list[np.ndarray]:
+    """``k`` frames spread over the video's first ``n_frames`` (BGR, stored resolution)."""
+    cap = cv2.VideoCapture(str(path))
+    want = set(np.linspace(0, max(0, n_frames - 1), k).round().astype(int).tolist())
+    out: list[np.ndarray] = []
+    try:
+        for i in range(max(want) + 1 if want else 0):
+            if not cap.grab():
+                break
+            if i in want:
+                ok, f = cap.retrieve()
+                if ok:
+                    out.append(f)
+    finally:
+        cap.release()
+    return out
+
+
+def largest_candidate(scene: Scene, opts: VisionOptions,
+                      frames: list[np.ndarray]) -> tuple[float, float] | None:  # fmt: skip
+    """Area and length (work px) of the largest blob the coarse search sees, any size.
+
+    The search of the learning step (:func:`pipeline.vision.learn.coarse_candidates`,
+    against the frames' median) run with size windows that together span every size,
+    so that a body of another size than the one looked for is reported.  None: no
+    blob at all (or fewer than two frames).
+    """
+    from pipeline.vision.background import BackgroundModel
+    from pipeline.vision.learn import coarse_candidates, foreground_params
+    from pipeline.vision.pose import Appearance
+
+    if len(frames) < 2:
+        return None
+    samples = [full_image(work_view(f, scene.bin)) for f in frames]
+    step = min(scene.step, 2)  # fine enough for a body much smaller than looked for
+    bg = BackgroundModel(samples, tile=16)
+    lo = bg.lowres(step)
+    lo.compute_all()
+    generic = Appearance(d=np.zeros(3), fish=np.zeros(3), delta=np.zeros(3),
+                         params=foreground_params(opts), area_m2=float("nan"))  # fmt: skip
+    s2 = float(step**2)
+    best: tuple[float, float] | None = None
+    for smp in samples:
+        # each call keeps blobs of 0.25...4 x its nominal area: 16^k spans all sizes
+        for nominal in s2 * 4.0 * 16.0 ** np.arange(6):
+            for c in coarse_candidates(smp, lo, step, generic, float(nominal)):
+                if best is None or c.area_px > best[0]:
+                    m = cv2.moments(c.mask, binaryImage=True)
+                    l1 = 0.5 * (m["mu20"] + m["mu02"] + math.hypot(m["mu20"] - m["mu02"],
+                                                                   2 * m["mu11"]))
+                    length = 4.0 * math.sqrt(max(l1, 0.0) / max(m["m00"], 1.0)) * step
+                    best = (float(c.area_px), float(length))
+    return best
+
+
+def never_found_line(path: str | Path, scene: Scene, opts: VisionOptions, n_frames: int,
+                     what: str) -> str:  # fmt: skip
+    """The one-line "fish never found" error: the size looked for in pixels, the file
+    that set it, and the largest candidate the search saw in the first ``n_frames``."""
+    mpp = scene.cam.metres_per_pixel()  # stored pixels
+    b2 = scene.bin**2
+    source = scene.body.file if scene.body is not None else "default robot"
+    looked = (f"it looked for a body {scene.body_length:.3g} m = {scene.body_length / mpp:.0f} "
+              f"px long, ~{scene.nominal_px * b2:.0f} px in area (size set by {source}) at "
+              f"the sidecar's {1e3 * mpp:.2f} mm/px")  # fmt: skip
+    try:
+        big = largest_candidate(scene, opts, _sample_frames(path, n_frames))
+    except (cv2.error, ValueError, MemoryError):
+        big = None
+    if big is None:
+        seen = "no candidate blob at all in those frames"
+    else:
+        seen = (f"the largest candidate seen is {big[1] * scene.bin:.0f} px long "
+                f"({big[1] * scene.geo.mpp:.3g} m), {big[0] * b2:.0f} px in area")
+    return (f"{path}: fish never found ({what}); {looked}; {seen}; check that the sidecar's "
+            "tank corners and tank_size_m belong to this video and that the body's size is "
+            "right: name a robot description ('robot') or give 'body_length_m' in the "
+            "sidecar (docs/robot.md)")

@@ -37,7 +37,7 @@ from pipeline.vision.options import VisionOptions
 from pipeline.vision.pose import Measurement
 from pipeline.vision.recovery import censored_fit
 from pipeline.vision.sampler import WindowSampler
-from pipeline.vision.scene import Scene
+from pipeline.vision.scene import Scene, never_found_line
 from pipeline.vision.video import (
     AvFrameStream,
     FrameStream,
@@ -185,15 +185,10 @@ def learn_window(stream: Stream, scene: Scene, opts: VisionOptions) -> LearningW
                               step_n, limit))  # fmt: skip
             learned = learn(scene, opts, [f for _, f in buffer], warnings)
     if not learned.found:
-        n_win, mpp = max(len(buffer), sampled), scene.cam.metres_per_pixel()
-        raise PipelineError(
-            f"{stream.path}: fish never found (no elongated blob of the robot's size recurs "
-            f"in the {n_win} frames ({n_win / fps:.1f} s) learnt from; it looks for the "
-            f"paper's robot, {scene.body_length:.2f} m = {scene.body_length / mpp:.0f} px "
-            f"long at the sidecar's {1e3 * mpp:.2f} mm/px); check that the robot is in view "
-            "and moves and that the sidecar's tank corners and tank_size_m belong to this "
-            "video (a smaller animal or robot is not supported yet)"
-        )
+        n_win = max(len(buffer), sampled)
+        raise PipelineError(never_found_line(
+            stream.path, scene, opts, n_win, f"no elongated blob of the body's size recurs "
+            f"in the {n_win} frames ({n_win / fps:.1f} s) learnt from"))
     return LearningWindow(learned=learned, buffer=buffer, sampled_frames=sampled,
                           n_frames=len(buffer) if buffer else sampled, exhausted=exhausted,
                           frames=frames_iter, warnings=warnings)

@@ -49,7 +49,7 @@ from pipeline.vision.pose import Measurement
 from pipeline.vision.recovery import recover_glare
 from pipeline.vision.refind import refind_lost, track_back
 from pipeline.vision.result import EXTRA_COLUMNS, TrackResult, summary_line, tracked_columns
-from pipeline.vision.scene import make_scene
+from pipeline.vision.scene import make_scene, never_found_line
 from pipeline.vision.stream import (
     PhaseClock,
     Stream,
@@ -123,7 +123,7 @@ def _track_stream(stream: Stream, sidecar: Sidecar, sidecar_path: Path, opts: Vi
     fps = frame_rate(stream, sidecar, sidecar_path, warnings)
     if progress is not None and hasattr(progress, "total") and stream.header_frames:
         progress.total = stream.header_frames
-    scene = make_scene(stream.width, stream.height, fps, sidecar, opts)
+    scene = make_scene(stream.width, stream.height, fps, sidecar, opts, sidecar_path)
     clock.mark("learn")
     window = learn_window(stream, scene, opts)
     clock.mark("track")
@@ -164,14 +164,9 @@ def finish_trial(follower: Follower, stream: Stream, recs: dict[int, Measurement
     refound |= set(track_back(follower, stream.path, recs, fps))
     slots = np.array(sorted(i for i, r in recs.items() if r is not None), dtype=int)
     if slots.size == 0:
-        mpp = sc.cam.metres_per_pixel()
-        raise PipelineError(
-            f"{stream.path}: fish never found in any frame (learned contrast "
-            f"{follower.learned.app.snr:.1f} floor sigmas; it looks for the paper's robot, "
-            f"{sc.body_length:.2f} m = {sc.body_length / mpp:.0f} px long at the sidecar's "
-            f"{1e3 * mpp:.2f} mm/px); check the video and that the sidecar's tank corners and "
-            "tank_size_m belong to it (a smaller animal or robot is not supported yet)"
-        )
+        raise PipelineError(never_found_line(
+            stream.path, sc, opts, max(2, min(stream.n_decoded, round(20 * fps))),
+            f"in any frame; learned contrast {follower.learned.app.snr:.1f} floor sigmas"))
     max_gap = max_gap_frames(opts, fps)
     seg_info = segment_report(recs, slots, max_gap, events, warnings)
     refs = trial_references(recs, slots, refound, opts, sc.geo.mpp, sc.head_cm, warnings)
