@@ -63,6 +63,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="blind-benchmark results summarised in the report section "
                          "(default: <out>/../bench/gap.json when it exists)")
     ap.add_argument("--model-params", default=None, help="model parameter file (JSON/YAML)")
+    ap.add_argument("--measurement-floor", default=None, metavar="JSON",
+                    help="the measurement chain's own gait-locked lines (python -m "
+                         "pipeline.gap.measurement_floor; default: <out>/measurement_floor.json "
+                         "when it exists; 'none': the estimation std alone)")
     ap.add_argument("-v", "--verbose", action="store_true")
     add_options_arguments(ap)
     return ap
@@ -123,6 +127,29 @@ def _freq_prior(states_dir: Path, exps, nuisance) -> list[float]:
     return out
 
 
+def _measurement_lines(args: argparse.Namespace, out: Path, opts) -> dict | None:
+    """The measurement-floor record the diagnosis uses (None: the std alone)."""
+    if args.measurement_floor == "none" or not opts.measurement.use_lines:
+        return None
+    path = (Path(args.measurement_floor) if args.measurement_floor
+            else out / "measurement_floor.json")
+    if not path.is_file():
+        if args.measurement_floor:
+            raise PipelineError(f"{path}: measurement floor not found; make it with python -m "
+                                "pipeline.gap.measurement_floor --videos ... --out "
+                                f"{path} (or pass --measurement-floor none)")
+        return None
+    try:
+        rec = json.loads(path.read_text())
+        if not isinstance(rec.get("allowance"), dict):
+            raise ValueError("no 'allowance'")
+    except (OSError, json.JSONDecodeError, ValueError, AttributeError) as exc:
+        raise PipelineError(f"{path}: not a measurement floor ({exc}); rerun python -m "
+                            "pipeline.gap.measurement_floor") from None
+    return {"allowance": rec["allowance"], "allowance_rule": rec.get("allowance_rule"),
+            "source": str(path)}
+
+
 def _experiment_content(e) -> list:
     """What of an experiment the diagnosis reads (not its file times or headers)."""
     return [e.trial_id, e.joint, e.ks_gmm_per_deg, e.xi_deg, e.tail_beat_frequency,
@@ -157,16 +184,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         from pipeline.gap.diagnose import diagnose
 
         freq_prior = _freq_prior(states, exps, opts.nuisance)
+        lines = _measurement_lines(args, out, opts)
         # the diagnosis is a pure function of the numbers below (workers and scheduler only
         # change where it runs): a rerun on unchanged content (a touched sidecar, states
         # rewritten with the same numbers) loads it instead of refitting every candidate
         cache = ResultCache(out / "cache", enabled=not args.no_cache)
         key = content_key(
             [_experiment_content(e) for e in exps], coefs, ident, opts.to_dict(), freq_prior,
-            params, source_digest("pipeline.gap", "pipeline.model", "pipeline.identification"))
+            params, lines and lines["allowance"],
+            source_digest("pipeline.gap", "pipeline.model", "pipeline.identification"))
         d = cache.get_or_compute(key, lambda: diagnose(
             exps, coefs, base_identifiable=ident, options=opts, freq_rel_std=freq_prior,
-            params=params, workers=args.workers, scheduler=args.scheduler))
+            params=params, workers=args.workers, scheduler=args.scheduler,
+            measurement_lines=lines))
         if cache.hits:
             print(f"{out / 'cache'}: inputs unchanged, diagnosis reused (--no-cache to redo)",
                   file=sys.stderr)
@@ -186,6 +216,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     from pipeline.gap.report import report_section
 
     inputs = [Path(args.params)] + [states / f"{t}.csv" for t in d["trials"]]
+    if lines:
+        inputs.append(Path(lines["source"]))
     d["provenance"] = provenance(inputs, workers=args.workers, options=opts.to_dict())
     d["figures"] = [f"gap/figures/{f}" for f in figures]
     bench_path = Path(args.bench) if args.bench else out.parent / "bench" / "gap.json"

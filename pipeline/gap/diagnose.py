@@ -48,10 +48,12 @@ from pipeline.gap.library import Candidate, candidate_names, library
 from pipeline.gap.metrics import (
     combined,
     gap_closed,
+    measurement_lines_summary,
     noise_floor,
     rmse_dict,
     trial_stats,
     unreliable_trials,
+    without_measurement_lines,
 )
 from pipeline.gap.options import GapOptions, VerdictOptions
 from pipeline.identification.experiment import Experiment
@@ -81,6 +83,8 @@ class DiagnosisContext:
     fit_ids: list[str]
     early_rejected: list[str] = field(default_factory=list)
     options: GapOptions = field(default_factory=GapOptions)
+    #: the measurement chain's own lines (measurement_floor.json), None: not known
+    measurement_lines: dict[str, Any] | None = None
 
 
 # ----------------------------------------------------------------------------- jobs
@@ -394,9 +398,16 @@ def summarise(cands: dict[str, Any], ctx: DiagnosisContext, *, exclude: Sequence
     # held-out statistics cover every trial (the others are purely held out)
     fit_ids = set(ctx.fit_ids or ids)
     fit_idx = np.array([k for k, t in enumerate(ids) if t in fit_ids])
-    # 4. statistics
-    ho = {c: trial_stats(exps, cands[c].heldout_residuals_, opts.trials) for c in names}
-    ins = {c: trial_stats(exps, cands[c].insample_residuals_, opts.trials) for c in names}
+    # 4. statistics, on residuals without the measurement chain's own lines: what the
+    # measurement alone makes at the tail-beat harmonics is no candidate's to explain
+    lines = ctx.measurement_lines
+
+    def stats(c, attr):
+        return trial_stats(exps, without_measurement_lines(exps, getattr(cands[c], attr), lines),
+                           opts.trials)
+
+    ho = {c: stats(c, "heldout_residuals_") for c in names}
+    ins = {c: stats(c, "insample_residuals_") for c in names}
     dbic, ess, rho = _bic(cands, names, ins, ids, fit_idx)
     fl = ctx.floor["pooled"]["combined"]
     rejected = list(ctx.early_rejected)
@@ -535,6 +546,7 @@ def diagnose(
     params: FishParams | None = None,
     workers: int = 1,
     scheduler: str | None = None,
+    measurement_lines: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Diagnose the sim-to-real gap of ``experiments`` against the base model.
 
@@ -548,6 +560,10 @@ def diagnose(
     params : model parameters
     workers, scheduler : where the candidates are fitted (see
         :func:`pipeline.parallel.executor`); they do not change the result
+    measurement_lines : the measurement chain's own gait-locked lines
+        (``measurement_floor.json``, :mod:`pipeline.gap.measurement_floor`): every
+        candidate's residual lines are shrunk by its allowance before scoring.  None:
+        the floor is the estimation std alone (the diagnosis says so)
 
     Returns
     -------
@@ -573,6 +589,7 @@ def diagnose(
           else np.asarray(freq_rel_std, float))
     ids = [e.trial_id for e in exps]
     floor = noise_floor(exps, opts.trials)
+    floor["measurement_lines"] = measurement_lines_summary(measurement_lines)
 
     # 1. the published model as validated
     published_res, published_sim, pub_stats = _published(exps, base, params, opts)
@@ -599,7 +616,7 @@ def diagnose(
         experiments=exps, floor=floor, pub_stats=pub_stats, pooled=pooled, refit=refit,
         base_identifiable=list(base_identifiable), ident_null=ident_null, null_std=null_std,
         skipped=skipped, fit_ids=[e.trial_id for e in fit_exps], early_rejected=rejected,
-        options=opts)
+        options=opts, measurement_lines=measurement_lines)
     out = summarise(cands, ctx)
     rho = out.pop("_rho")
     objects = {"candidates": cands, "published_residuals": published_res,

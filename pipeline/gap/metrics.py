@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.gap.core import SIGNALS
+from pipeline.gap.measurement import allowance_from_floor, remove_measurement_lines
 from pipeline.gap.options import TrialOptions
 from pipeline.identification.experiment import Experiment
 
@@ -81,6 +82,46 @@ def noise_floor(exps: Sequence[Experiment], options: TrialOptions | None = None
     pooled = {s: float(np.sqrt(np.sum(n * np.array([per[e.trial_id][s] ** 2 for e in exps]))
                                / n.sum())) for s in (*SIGNALS, "v", "combined")}
     return {"pooled": pooled, "per_trial": per}
+
+
+def without_measurement_lines(exps: Sequence[Experiment],
+                              res: dict[str, dict[str, np.ndarray]],
+                              lines: dict[str, Any] | None) -> dict[str, dict[str, np.ndarray]]:
+    """Residuals with the measurement chain's own lines taken out (soft threshold).
+
+    ``lines``: a measurement-floor record (``measurement_floor.json``); each trial's
+    line at k f is shrunk by its ``allowance`` (:func:`remove_measurement_lines`), so a
+    line the measurement alone makes is no residual of any candidate.  None or an empty
+    allowance: ``res`` unchanged.
+    """
+    al = {s: allowance_from_floor(lines, s) for s in SIGNALS}
+    if not any(al.values()):
+        return res
+    out = {}
+    for e in exps:
+        r = res[e.trial_id]
+        out[e.trial_id] = dict(r)
+        for s in SIGNALS:
+            if al[s]:
+                out[e.trial_id][s] = remove_measurement_lines(e.t, e.tail_beat_frequency,
+                                                              r[s], al[s])
+    return out
+
+
+def measurement_lines_summary(lines: dict[str, Any] | None) -> dict[str, Any]:
+    """What the diagnosis records of the measurement floor it used."""
+    al = {s: allowance_from_floor(lines, s) for s in SIGNALS}
+    if not any(al.values()):
+        return {"used": False, "source": None,
+                "note": ("no measurement calibration (measurement_floor.json): the floor is "
+                         "the estimation std alone; gait-locked lines of the tracker count "
+                         "as residual (python -m pipeline.gap.measurement_floor makes one)")}
+    return {"used": True, "source": (lines or {}).get("source"),
+            "allowance": {s: {str(k): v for k, v in al[s].items()} for s in SIGNALS},
+            "rule": (lines or {}).get("allowance_rule"),
+            "note": ("every candidate's lines at k f (null included) are shrunk by the "
+                     "measurement chain's own amplitude before scoring (soft threshold): "
+                     "nothing within it is called a gap")}
 
 
 def gap_closed(rmse_null: float, rmse_cand: float, floor: float) -> float:

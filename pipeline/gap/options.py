@@ -136,6 +136,15 @@ class WhereOptions(OptionGroup):
         "wall-wave band (Hz): below every tail-beat frequency of the robot (1.4-2.2 Hz)"))
 
 
+class MeasurementOptions(OptionGroup):
+    """The measurement chain's own gait-locked lines (docs/decisions/gap-measurement-floor.md)."""
+
+    use_lines: bool = Field(True, description=(
+        "shrink every candidate's lines at k f by the measurement calibration's allowance "
+        "(measurement_floor.json) before scoring, when one is given: the tracker's own "
+        "lines are not a gap"))
+
+
 class LibraryOptions(OptionGroup):
     """Which candidates of the library (:mod:`pipeline.gap.library`) are fitted."""
 
@@ -154,3 +163,4 @@ class GapOptions(StageOptions):
     wave: WaveOptions = WaveOptions()
     catch_all: CatchAllOptions = CatchAllOptions()
     where: WhereOptions = WhereOptions()
+    measurement: MeasurementOptions = MeasurementOptions()
