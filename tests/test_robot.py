@@ -315,3 +315,43 @@ def test_never_found_in_an_empty_tank(tmp_path):
     line = str(exc.value)
     assert "fish never found" in line and "size set by default robot" in line
     assert "0.55 m =" in line and ("no candidate blob" in line or "largest candidate" in line)
+
+
+# --------------------------------------------------------------------------------------
+# the model stages need a robot
+# --------------------------------------------------------------------------------------
+
+
+def test_model_stages_refuse_generic_bodies(tmp_path, capsys):
+    """Identification, validation and gap exit with one line naming the sidecar when the
+    folder's bodies are generic (body_length_m)."""
+    from pipeline.gap.cli import main as gap_main
+    from pipeline.identification.cli import main as ident_main
+    from pipeline.report.cli import main as report_main
+
+    videos = tmp_path / "videos"
+    side = _write_sidecar(videos, "fish", body_length_m=0.1)
+    states = tmp_path / "results" / "states"
+    states.mkdir(parents=True)
+    (states / "fish.csv").write_text("t,x0\n0,0\n")
+    params = tmp_path / "params.json"
+    params.write_text("{}")
+    runs = {
+        "identification": lambda: ident_main(["--states", str(states), "--videos", str(videos),
+                                              "--out", str(tmp_path / "ident")]),
+        "validation": lambda: report_main(["validate", "--states", str(states), "--videos",
+                                           str(videos), "--params", str(params), "--out",
+                                           str(tmp_path / "val")]),
+        "gap": lambda: gap_main(["--states", str(states), "--videos", str(videos), "--params",
+                                 str(params), "--out", str(tmp_path / "gap")]),
+    }  # fmt: skip
+    for stage, run in runs.items():
+        code = run()
+        err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+        assert code != 0, stage
+        assert len(err) == 1 and err[0].startswith(f"error: {side}"), (stage, err)
+        assert "need a robot description" in err[0] and "body_length_m" in err[0]
+    # a robot folder passes the guard (and fails later for its own reasons)
+    _write_sidecar(videos, "fish")
+    ident_main(["--states", str(states), "--videos", str(videos), "--out", str(tmp_path / "i")])
+    assert "robot description" not in capsys.readouterr().err

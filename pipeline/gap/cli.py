@@ -17,6 +17,7 @@ from pipeline.identification.experiment import load_experiments
 from pipeline.io import PipelineError, atomic_write_json, atomic_write_text, provenance, read_csv
 from pipeline.model.params import HYDRO_NAMES, FishParams
 from pipeline.options import add_options_arguments, options_from_args
+from pipeline.robot import require_robot
 from pipeline.status import fitted_on_failed, left_out_line
 
 
@@ -165,6 +166,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         opts = _resolve_options(args)
         if opts is None:  # --print-options
             return 0
+        require_robot(args.videos)  # the model needs a robot description
         coefs, ident = _load_params(Path(args.params))
         states = Path(args.states)
         if not states.is_dir() or not any(states.glob("*.csv")):

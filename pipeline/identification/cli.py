@@ -15,6 +15,7 @@ from pipeline.identification.options import FitOptions, IdentificationOptions
 from pipeline.io import PipelineError, atomic_write_json, provenance
 from pipeline.model.params import FishParams
 from pipeline.options import add_options_arguments, options_from_args
+from pipeline.robot import require_robot
 from pipeline.status import left_out_line
 
 
@@ -121,6 +122,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s: %(message)s")
     try:
+        require_robot(args.videos)  # the model needs a robot description
         params = FishParams.load(args.params) if args.params else FishParams()
         exps, failures = load_experiments(args.states, args.videos)
         if failures:

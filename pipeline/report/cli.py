@@ -47,6 +47,7 @@ from pipeline.model.params import HYDRO_NAMES, FishParams
 from pipeline.model.sweep import steady_metrics
 from pipeline.report import figures
 from pipeline.report.validation import STATUS_OK, table5_markdown, validate
+from pipeline.robot import require_robot
 from pipeline.status import fitted_on_failed, left_out_line
 
 CURVE_FREQUENCIES = tuple(np.round(np.arange(1.2, 3.21, 0.2), 2))
@@ -94,6 +95,7 @@ def _remove_stale_series(folder: Path, keep: set[str]) -> None:
 def cmd_validate(args) -> int:
     out = Path(args.out)
     try:
+        require_robot(args.videos)  # the model needs a robot description
         params = FishParams.load(args.model_params) if args.model_params else FishParams()
         fit = _load_params_json(Path(args.params))
         coefs = params.hydro.check(fit["coefficients"])

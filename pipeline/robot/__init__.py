@@ -21,8 +21,8 @@ from pipeline.robot.description import (
     default_robot,
 )
 from pipeline.robot.outlines import link_outlines
-from pipeline.robot.resolve import BodySize, body_size, robot_for_sidecar
+from pipeline.robot.resolve import BodySize, body_size, require_robot, robot_for_sidecar
 
 __all__ = ["DEFAULT_ROBOT_FILE", "ROBOT_FILE_NAME", "BodySize", "GenericBody", "Outline",
            "RobotDescription", "TrackedPoint", "body_size", "default_robot", "link_outlines",
-           "robot_for_sidecar"]  # fmt: skip
+           "require_robot", "robot_for_sidecar"]  # fmt: skip

@@ -10,6 +10,7 @@ Resolution order (docs/robot.md):
 
 from __future__ import annotations
 
+import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -108,3 +109,33 @@ def body_size(body: RobotDescription | GenericBody) -> BodySize:
     return BodySize(length_m=float(geo.body_length), width_m=body.width_m,
                     link_lengths_m=tuple(float(li.length) for li in body.links),  # type: ignore[arg-type]
                     head_cm_m=body.tracked_behind_nose_m, file=body.file, generic=False)
+
+
+#: the stages that fit or run the robot's model
+MODEL_STAGES = "identification, validation and gap"
+
+
+def require_robot(videos_dir: str | os.PathLike) -> None:
+    """Refuse a folder of generic bodies: the model stages need a robot description.
+
+    Raises
+    ------
+    PipelineError
+        one line naming the first sidecar with ``body_length_m`` (and how many there are).
+    """
+    generic = []
+    for p in sorted(Path(videos_dir).glob("*.json")):
+        if p.name.startswith("."):
+            continue
+        try:
+            data = json.loads(p.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+            continue  # the trial's own loading reports it
+        if isinstance(data, dict) and data.get("body_length_m") is not None:
+            generic.append(p)
+    if generic:
+        more = f" (and {len(generic) - 1} more sidecar(s))" if len(generic) > 1 else ""
+        raise PipelineError(
+            f"{generic[0]}: a generic body (body_length_m){more}: the {MODEL_STAGES} stages "
+            "need a robot description; give the sidecar key 'robot' or a robot.yaml beside "
+            "the videos instead (docs/robot.md), or stop after tracking and estimation")
