@@ -81,6 +81,9 @@ def _unreliable_text(d: dict[str, Any]) -> list[str]:
 
 
 SIGNAL_NAME = {"vx": "Vx", "vy": "Vy", "v": "V"}
+#: a feature earns a sentence when it carries at least this share of its signal's
+#: residual power (smaller ones stay in the z-score table)
+LEAD_MIN_SHARE = 0.05
 
 
 def _mm(v: float | None, fmt: str = ".1f") -> str:
@@ -91,7 +94,9 @@ def _mm(v: float | None, fmt: str = ".1f") -> str:
 def _trials_note(lead: dict[str, Any], meta: dict[str, Any]) -> str:
     """'in 2 of 3 trials (JN1_w18_xi10, JN2_w20_xi70)', or '(all JN1)' for a common build."""
     tr, n = lead["trials"], lead["n_trials"]
-    text = f"in {len(tr)} of {n} trials" if len(tr) < n else f"in all {n} trials"
+    if len(tr) == n:
+        return f"in all {n} trials"
+    text = f"in {len(tr)} of {n} trials"
     if len(tr) <= 3:
         return f"{text} ({', '.join(tr)})"
     for key, lab in (("joint", ""), ("xi_deg", "ξ ")):
@@ -100,6 +105,10 @@ def _trials_note(lead: dict[str, Any], meta: dict[str, Any]) -> str:
             v = vals.pop()
             return f"{text} (all {lab}{_f(v, 'g') if isinstance(v, float) else v})"
     return text
+
+
+def _n_trials(k: int) -> str:
+    return f"{k} trial" if k == 1 else f"{k} trials"
 
 
 def _reading(lead: dict[str, Any]) -> str:
@@ -136,8 +145,14 @@ def _feature_sentence(lead: dict[str, Any], meta: dict[str, Any]) -> str:
     h = lead["feature"].removeprefix("harmonic_")
     mixed = lead.get("sign_agreement", 1.0) < 0.75
     if kind == "mean offset":
+        when = ("from the start on" if lead.get("from_start") else
+                f"after the start-up (from {_f(lead['t_startup_s'], '.0f')} s on)")
         what = (f"{S} is offset by {'±' if mixed else ''}{_mm(abs(v) if mixed else v, '+.1f')}"
-                f" mm/s after the start-up (from {_f(lead['t_startup_s'], '.0f')} s on)")
+                f" mm/s {when}")
+    elif kind == "start-up" and lead.get("mode") == "power":
+        what = (f"{S}'s residual is larger during the start-up (the first "
+                f"{_f(lead['t_startup_s'], '.0f')} s), by {_mm(v)} mm/s RMS beyond the "
+                "steady part's")
     elif kind == "start-up":
         what = (f"{S} departs by {_mm(v, '+.1f')} mm/s from its steady offset during the "
                 f"start-up (the first {_f(lead['t_startup_s'], '.0f')} s)")
@@ -160,7 +175,7 @@ def _feature_sentence(lead: dict[str, Any], meta: dict[str, Any]) -> str:
     rf = lead.get("refit")
     if rf is not None:
         text += ("; refitting the coefficients removes it" if not rf["n_trials"] else
-                 f"; refitting the coefficients leaves it in {rf['n_trials']} trials")
+                 f"; refitting the coefficients leaves it in {_n_trials(rf['n_trials'])}")
     return text + "."
 
 
@@ -193,14 +208,17 @@ def _wall_sentence(d: dict[str, Any]) -> str | None:
     per = {s: sum(1 for t in dec if (dec[t].get(s, {}).get("wall_proximity") or {})
                   .get("z", 0.0) >= z_sig) for s in wc}
     c = next(iter(wc.values()))
+    if not c.get("near_fraction"):
+        return None  # never near a wall: nothing to tell apart
     sig = " and ".join(SIGNAL_NAME[s] for s in wc)
     raw = " and ".join(_f(wc[s]["z_uncontrolled"], ".0f") for s in wc)
     eq = " and ".join(_f(wc[s]["z_equal_time"], ".1f") for s in wc)
     within = " and ".join(str(per[s]) for s in wc)
     return ("Wall proximity is compared at equal time in the trial (the residual power "
-            "regressed on time first), because the robots are near a wall mostly in the "
-            f"start-up ({_f(100 * c['near_fraction_startup'], '.0f')} % of its samples, "
-            f"{_f(100 * c['near_fraction'], '.0f')} % overall) and at the end: the raw "
+            "regressed on time first), because being near a wall goes with the time in the "
+            f"trial ({_f(100 * c['near_fraction_startup'], '.0f')} % of the start-up's "
+            f"samples, {_f(100 * c['near_fraction_last_quarter'], '.0f')} % of the last "
+            f"quarter's, {_f(100 * c['near_fraction'], '.0f')} % overall): the raw "
             f"near-vs-far contrast of {sig}, z {raw}, is z {eq} at equal time, and "
             f"significant within {within} of {len(dec)} trials.")
 
@@ -220,24 +238,31 @@ def where_sentences(d: dict[str, Any], max_features: int = 3) -> list[str]:
     leads = (wd.get("leading") or {}).get("published")
     if leads is None and wd:
         leads = leading_features(wd, "published", top=max_features)
-    leads = (leads or [])[:max_features]
+    every = leads or []
+    leads = [x for x in every if x["share"] >= LEAD_MIN_SHARE][:max_features]
     meta = d.get("trials") or {}
+    z_txt = _f(wd.get("z_significant", 3.0), "g")
     if d["verdict"]["effect"] == "none":
-        if leads:
-            top = leads[0]
+        if every:
+            top = every[0]
             out.append("Nothing exceeds the floor as a whole; the largest residual feature, "
                        f"{SIGNAL_NAME[top['signal']]} {top['kind']} "
                        f"({_trials_note(top, meta)}), carries "
                        f"{_f(100 * top['share'], '.0f')} % of the "
                        f"{SIGNAL_NAME[top['signal']]} residual power.")
         else:
-            out.append("Nothing exceeds the floor: no residual feature reaches z "
-                       f"{_f(wd.get('z_significant', 3.0), 'g')} in any trial.")
+            out.append(f"Nothing exceeds the floor: no residual feature reaches z {z_txt} "
+                       "in any trial.")
     elif leads:
         out += [_feature_sentence(lead, meta) for lead in leads]
+    elif every:
+        top = every[0]
+        out.append(f"No residual feature carries {_f(100 * LEAD_MIN_SHARE, '.0f')} % of a "
+                   "signal's residual power: the gap is spread over the trials and the "
+                   f"spectrum (the largest, {SIGNAL_NAME[top['signal']]} {top['kind']}, "
+                   f"{_f(100 * top['share'], '.0f')} %).")
     else:
-        out.append("No single residual feature reaches z "
-                   f"{_f(wd.get('z_significant', 3.0), 'g')}: the gap is spread over "
+        out.append(f"No single residual feature reaches z {z_txt}: the gap is spread over "
                    "the trials and the spectrum.")
     ws = _wall_sentence(d)
     if ws:

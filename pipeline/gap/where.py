@@ -13,11 +13,18 @@ listed.  Decomposed are
 * phase drift: the growth of the f / 2f residual from the first to the second half
   (a tail-beat-frequency mismatch grows linearly in time);
 * the residual folded over the tail-beat cycle;
-* the dependence on the distance to the nearest wall (near < ``wall_near_m``);
-* residual power in the wave band (0.3-1.3 Hz) against the noise's expected share;
+* the dependence on the distance to the nearest wall (near < ``wall_near_m``) at equal
+  time in the trial: the robots start and end near a wall, where the start-up and the
+  model's accumulated drift also sit, so the squared residual is regressed on time
+  first (per trial, and pooled over trials in ``wall_confound``);
+* residual power in the wave band (0.3-1.3 Hz, steady part) against the noise's share;
 * trends across the regime (tail-beat frequency, xi, Ks) of the steady offset and the
   harmonic errors, and the drift of the refitted coefficients when each trial is
   fitted alone.
+
+Every feature carries its excess power (noise bias removed), so that
+:func:`leading_features` ranks them by their share of the residual power -- the
+report's plain-language sentences.
 
 Both the *published* model (params.json as validated) and the *refit* null (pooled
 coefficients, frequency and heading nuisances) are decomposed: the first says where
@@ -158,8 +165,12 @@ def _wall_feature(exp: Experiment, r: np.ndarray, mo: float, sigma: float, rho: 
 
 
 def _band_feature(exp: Experiment, r: np.ndarray, sigma: float, rho: float,
-                  wo: WhereOptions) -> dict[str, Any]:
-    """Residual power in the wall-wave band against the noise's expected share."""
+                  wo: WhereOptions, f_ss: float) -> dict[str, Any]:
+    """Residual power in the wall-wave band against the noise's expected share.
+
+    ``r`` is the steady part (the start-up's power is the start-up feature's);
+    ``f_ss`` its fraction of the trial, which scales ``power`` to the whole trial.
+    """
     ok = np.isfinite(r)
     rr = np.where(ok, r - np.nanmean(r), 0.0)
     spec = np.abs(np.fft.rfft(rr)) ** 2
@@ -170,7 +181,7 @@ def _band_feature(exp: Experiment, r: np.ndarray, sigma: float, rho: float,
     se_b = exp_band * math.sqrt(2.0 / max(2 * band.sum(), 1))
     return {"value": p_band, "expected_noise": exp_band,
             "z": max(p_band - exp_band, 0.0) / max(se_b, 1e-300),
-            "power": max(p_band - exp_band, 0.0)}
+            "power": max(p_band - exp_band, 0.0) * f_ss}
 
 
 def _harmonics(t: np.ndarray, r: np.ndarray, sim: np.ndarray, f: float, sigma: float,
@@ -224,16 +235,27 @@ def decompose(exp: Experiment, r: np.ndarray, sim: np.ndarray, sigma: float, rho
     n_ss = _neff(int((ss & ok).sum()), rho)
     n_tr = _neff(int((tr & ok).sum()), rho)
     mo = float(np.nanmean(r[ss]))
+    m_tr = float(np.nanmean(r[tr & ok])) if (tr & ok).any() else math.nan
+    # the offset's power: over the steady part, and in the start-up as far as the start-up
+    # shares it (an offset from t = 0 on counts over the whole trial)
+    shared = min(abs(mo), abs(m_tr)) if math.isfinite(m_tr) and mo * m_tr > 0 else 0.0
     out["mean_offset"] = {"value": mo, "z": abs(mo) / (sigma / math.sqrt(n_ss)),
                           "model_mean": float(np.nanmean(sim[ss])),
-                          "power": max(mo**2 - sigma**2 / n_ss, 0.0) * f_ss}
-    tv = float(np.nanmean(r[tr])) - mo if (tr & ok).any() else math.nan
+                          "power": max(mo**2 * f_ss + shared**2 * f_tr - sigma**2 / n_ss, 0.0)}
+    tv = m_tr - mo
     se = sigma * math.sqrt(1 / n_tr + 1 / n_ss)
-    # start-up: the excess of its residual power over the steady part's
-    p_tr = (float(np.nanmean((r[tr & ok] - mo) ** 2) - np.nanmean((r[ss & ok] - mo) ** 2))
-            if (tr & ok).any() else 0.0)
-    out["startup_transient"] = {"value": tv, "z": abs(tv) / se if math.isfinite(tv) else 0.0,
-                                "t_startup_s": t_ss, "power": max(p_tr, 0.0) * f_tr}
+    # start-up: its mean's departure from the offset, and the excess of its variance over
+    # the steady part's (a transient that oscillates has no mean)
+    p_var = (float(np.nanvar(r[tr & ok]) - np.nanmean((r[ss & ok] - mo) ** 2))
+             if (tr & ok).sum() > 1 else 0.0)
+    z_mean = abs(tv) / se if math.isfinite(tv) else 0.0
+    z_pow = max(p_var, 0.0) / (sigma**2 * math.sqrt(2 / n_tr + 2 / n_ss))
+    p_mean = max(tv**2 - se**2, 0.0) if math.isfinite(tv) else 0.0
+    out["startup_transient"] = {"value": tv, "z": max(z_mean, z_pow), "z_mean": z_mean,
+                                "z_power": z_pow, "rms_excess": math.sqrt(max(p_var, 0.0)),
+                                "mode": "mean" if z_mean >= z_pow else "power",
+                                "t_startup_s": t_ss,
+                                "power": (p_mean + max(p_var, 0.0)) * f_tr}
     out.update(_harmonics(t[ss], r[ss], sim[ss], f, sigma, n_ss, f_ss))
     # phase drift: residual at the dominant harmonic, second half vs first half
     half = t_ss + (T - t_ss) / 2
@@ -256,8 +278,8 @@ def decompose(exp: Experiment, r: np.ndarray, sim: np.ndarray, sigma: float, rho
     wall = _wall_feature(exp, r, mo, sigma, rho, wo)
     if wall is not None:
         out["wall_proximity"] = wall
-    if ok.sum() > 60:
-        out["band_power"] = _band_feature(exp, r, sigma, rho, wo)
+    if (ss & ok).sum() > 60:
+        out["band_power"] = _band_feature(exp, r[ss], sigma, rho, wo, f_ss)
     return out
 
 
@@ -362,6 +384,8 @@ def _signed(feat: str, kind: str, e: dict[str, Any]) -> float:
         return float(e.get("phase_error_deg", math.nan))
     if kind == "harmonic amplitude":
         return float(e.get("amplitude_error", math.nan))
+    if feat == "startup_transient" and e.get("mode") == "power":
+        return float(e.get("rms_excess", math.nan))
     if feat == "band_power":
         return math.sqrt(max(e.get("power", 0.0), 0.0))
     return float(e["value"])
@@ -398,7 +422,10 @@ def leading_features(details: dict[str, Any], model: str = "published",
             ash = sum(n[t] * e.get("power", 0.0) * e.get("amplitude_share", 1.0)
                       for t, e in sig) / p
             kind = _kind(feat, ash)
-            vals = np.array([_signed(feat, kind, e) for _, e in sig])
+            mode = (_majority([e.get("mode", "mean") for _, e in sig])
+                    if feat == "startup_transient" else None)
+            vals = np.array([_signed(feat, kind, {**e, "mode": mode} if mode else e)
+                             for _, e in sig])
             med = float(np.nanmedian(vals))
             agree = float(np.mean(np.sign(vals) == np.sign(med))) if med else 0.0
             out.append({"model": model, "signal": s, "feature": feat, "kind": kind,
@@ -411,10 +438,24 @@ def leading_features(details: dict[str, Any], model: str = "published",
                         "model_mean": float(np.nanmedian([e.get("model_mean", math.nan)
                                                           for _, e in sig]))
                         if feat == "mean_offset" else None,
+                        "from_start": _from_start(dec, s, [t for t, _ in sig], z_sig)
+                        if feat == "mean_offset" else None,
+                        "mode": mode,
                         "refit": _refit_left(details, s, feat, kind, z_sig)
                         if model != "refit" else None})
     out.sort(key=lambda d: -d["power"])
     return out if top is None else out[:top]
+
+
+def _majority(xs: list[str]) -> str:
+    return max(set(xs), key=xs.count)
+
+
+def _from_start(dec: dict[str, Any], s: str, trials: list[str], z_sig: float) -> bool:
+    """Whether an offset runs through the start-up (no start-up departure from it) in
+    most of ``trials``."""
+    flat = [dec[t][s].get("startup_transient", {}).get("z", 0.0) < z_sig for t in trials]
+    return bool(flat) and sum(flat) >= len(flat) / 2
 
 
 def _refit_left(details: dict[str, Any], s: str, feat: str, kind: str,
