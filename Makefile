@@ -41,6 +41,9 @@ GAP_MAX_TRIALS ?= 12
 # 1.6,2.4" GAP_ARGS="--max-nfev 2" (a quick run: the end-to-end test uses them)
 VALIDATE_ARGS ?=
 GAP_ARGS ?=
+# options of the gap stage's measurement calibration, e.g. MEASUREMENT_FLOOR_ARGS="--options
+# mf.yaml" (python -m pipeline.gap.measurement_floor --print-options)
+MEASUREMENT_FLOOR_ARGS ?=
 # `make all` runs its trial layer on WORKERS jobs unless a -j was given on the command line
 JOBS_FLAG = $(if $(filter -j%,$(MAKEFLAGS)),,-j$(WORKERS))
 EFFECT  ?=
@@ -158,10 +161,20 @@ $(RESULTS)/validation/table5.csv: $(RESULTS)/identification/params.json $$(EXIST
 	$(PY) -m pipeline.report validate --states $(RESULTS)/states --videos $(VIDEOS) \
 	  --params $< --out $(RESULTS)/validation $(VALIDATE_ARGS)
 
+# the measurement chain's own gait-locked lines: virtual-tank copies of a few of the
+# folder's trials (its cameras, resolution, fps, settings) through tracking and estimation
+# (pipeline.gap.measurement_floor); reads the sidecars and the videos' size only
+MEASUREMENT_FLOOR := $(RESULTS)/gap/measurement_floor.json
+$(MEASUREMENT_FLOOR): $(SIDECARS) $(SRC_VISION) $(SRC_EST) $(wildcard pipeline/synth/*.py) \
+                      pipeline/gap/measurement.py pipeline/gap/measurement_floor.py | $(STAMP)
+	$(PY) -m pipeline.gap.measurement_floor --videos $(VIDEOS) --out $@ --workers $(WORKERS) \
+	  --vision-args '$(VISION_ARGS)' --estimation-args '$(ESTIMATION_ARGS)' $(MEASUREMENT_FLOOR_ARGS)
+
 $(RESULTS)/gap/diagnosis.json: $(RESULTS)/identification/params.json $$(EXISTING_STATES) \
-                               $$(FAILURE_RECORDS) $(SRC_GAP) | $(STAMP)
+                               $$(FAILURE_RECORDS) $(SRC_GAP) $(MEASUREMENT_FLOOR) | $(STAMP)
 	$(PY) -m pipeline.gap --states $(RESULTS)/states --videos $(VIDEOS) --params $< \
-	  --out $(RESULTS)/gap --workers $(WORKERS) --max-trials $(GAP_MAX_TRIALS) $(GAP_ARGS)
+	  --out $(RESULTS)/gap --workers $(WORKERS) --max-trials $(GAP_MAX_TRIALS) \
+	  --measurement-floor $(MEASUREMENT_FLOOR) $(GAP_ARGS)
 
 $(RESULTS)/report.md: $(RESULTS)/validation/table5.csv $(RESULTS)/gap/diagnosis.json \
                       $(SRC_REPORT) | $(STAMP)

@@ -28,6 +28,7 @@ the two routes' verdicts, gap closed and fitted sizes.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -56,6 +57,11 @@ SIZES = (1.0, 2.0, 4.0)
 #: grid's trials (docs/decisions/gap-bench-video-route.md)
 VIDEO_PICKS = QUICK_PICKS[:4]
 VIDEO_DURATION_S = 10.0
+#: clean folders through rendered video (false detections): seeds x looks, each folder's
+#: four trials in one look, plus the variants below at seed 0 in alternating looks
+CLEAN_VIDEO_SEEDS = 6
+CLEAN_VIDEO_LOOKS = ("dark_on_light", "colour_on_blue")
+CLEAN_VIDEO_VARIANTS = ("hard", "640x512")
 #: synth ``size`` values at which each effect's RMS velocity change is simulated; the
 #: size giving a wanted multiple of the noise floor is interpolated between them
 CALIBRATION_SIZES = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0)
@@ -261,27 +267,86 @@ def _score_size_and_coefficients(res: dict[str, Any], job: dict, d: dict[str, An
         for k in d["refit_coefficients"]}
 
 
+def variant_settings(variant: str | None):
+    """Render settings of a video folder: the default camera, the hard variant
+    (:data:`pipeline.synth.generate.HARD`: 640x512, 25 fps, noise, blur) or 640x512."""
+    from pipeline.synth.generate import HARD, RenderSettings
+
+    if variant in (None, "default"):
+        return RenderSettings()
+    if variant == "hard":
+        return HARD
+    if variant == "640x512":
+        return RenderSettings(width=640, height=512)
+    raise ValueError(f"unknown video variant {variant!r}; known: default, hard, 640x512")
+
+
+def measurement_floors(variants: Sequence[str], *, workers: int = 2,
+                       tmp: str | None = None) -> dict[str, dict[str, Any]]:
+    """The measurement calibration (:mod:`pipeline.gap.measurement_floor`) of each video
+    variant's folders.
+
+    The pass reads a folder's sidecars and frame size only, and every video folder of a
+    variant has the same ones (the same camera and :data:`VIDEO_PICKS`), so one pass per
+    variant is the pass each of its folders would run.  Made from sidecars alone
+    (``render=False``), before the folders.
+    """
+    from pipeline.gap.measurement_floor import measurement_floor
+    from pipeline.synth.generate import make_folder
+
+    out = {}
+    for v in variants:
+        settings = variant_settings(v)
+        work = Path(tempfile.mkdtemp(prefix="gapfloor_", dir=tmp))
+        try:
+            make_folder(make_specs(None, 0.0, 0, VIDEO_PICKS), work, settings=settings,
+                        workers=1, render=False, progress=False,
+                        max_duration_s=VIDEO_DURATION_S)
+            rec = measurement_floor(work, workers=workers,
+                                    frame_size=(settings.width, settings.height))
+        finally:
+            shutil.rmtree(work, ignore_errors=True)
+        out[v] = {"allowance": rec["allowance"], "allowance_rule": rec["allowance_rule"],
+                  "statistics": rec["statistics"], "seconds": rec["seconds"],
+                  "n_usable": rec["n_usable"], "source": f"bench calibration ({v})"}
+    return out
+
+
+def clean_video_jobs(seeds: int = CLEAN_VIDEO_SEEDS,
+                     variants: Sequence[str] = CLEAN_VIDEO_VARIANTS,
+                     looks: Sequence[str] = CLEAN_VIDEO_LOOKS) -> list[dict]:
+    """The clean video folders: seeds x looks (default camera), then each variant once."""
+    jobs = [{"effect": None, "size": 0.0, "seed": s, "route": "video", "clean_video": True,
+             "look": lk, "variant": "default"} for s in range(seeds) for lk in looks]
+    jobs += [{"effect": None, "size": 0.0, "seed": 0, "route": "video", "clean_video": True,
+              "look": None, "variant": v} for v in variants]
+    return jobs
+
+
 def run_folder(job: dict) -> dict[str, Any]:
     """Generate, identify, diagnose (blind), then score one folder."""
     from pipeline.gap.diagnose import summarise
     from pipeline.identification import GreyBoxIdentifier, load_experiments, select_identification
     from pipeline.identification.options import FitOptions
-    from pipeline.synth.generate import RenderSettings, make_folder
+    from pipeline.synth.generate import make_folder
     from pipeline.synth.measurement import MeasurementErrorModel
 
     t0 = time.perf_counter()
-    if job.get("pair"):  # a video-route folder or its state-space twin
+    if job.get("pair") or job.get("clean_video"):  # a video-route folder or its state-space twin
         picks, duration = VIDEO_PICKS, VIDEO_DURATION_S
     else:
         picks, duration = (QUICK_PICKS if job.get("quick") else FULL_PICKS), job["duration"]
     # job["size"] is the multiple of the noise floor, job["synth_size"] the synth knob
     specs = make_specs(job["effect"], job.get("synth_size", job["size"]), job["seed"], picks)
+    if job.get("look"):  # a clean video folder in one look
+        specs = [dataclasses.replace(s, look=job["look"]) for s in specs]
     work = Path(tempfile.mkdtemp(prefix="gapbench_", dir=job.get("tmp")))
     try:
         video = job.get("route") == "video"
         # the video route renders like the default set, whose vision benchmark gave the
-        # error model the state-space twins draw from (docs/decisions/gap-bench-video-route.md)
-        settings = RenderSettings()
+        # error model the state-space twins draw from (docs/decisions/gap-bench-video-route.md);
+        # a clean video folder may be a variant (hard, 640x512)
+        settings = variant_settings(job.get("variant"))
         make_folder(specs, work, settings=settings, workers=1, render=video, progress=False,
                     max_duration_s=duration)
         t_gen = time.perf_counter() - t0
@@ -304,11 +369,20 @@ def run_folder(job: dict) -> dict[str, Any]:
                                              "max_nfev_null": job["max_nfev_null"]},
                                      "verdict": {"n_boot": job["n_boot"]},
                                      "where": {"run": False}}, source="bench job")
+        # a video folder is diagnosed as the pipeline does: with its measurement floor
+        lines = (job.get("measurement_floors") or {}).get(job.get("variant") or "default")
         d = diagnose(exps, base.coefficients_, base_identifiable=base.report_["identifiable"],
-                     options=opts, workers=1)
+                     options=opts, workers=1, measurement_lines=lines if video else None)
         objs = d.pop("_objects")
         # leave-one-effect-out: the same fitted library without the true effect
         loeo = None
+        # the same fitted library scored without the measurement floor: what it changes
+        verdict_std_only = None
+        if lines is not None:
+            ctx0 = dataclasses.replace(objs["context"], measurement_lines=None)
+            d0 = summarise(objs["candidates"], ctx0)
+            d0.pop("_rho", None)
+            verdict_std_only = d0["verdict"]["effect"]
         if job["effect"]:
             dl = summarise(objs["candidates"], objs["context"], exclude=[job["effect"]])
             dl.pop("_rho", None)
@@ -324,6 +398,12 @@ def run_folder(job: dict) -> dict[str, Any]:
             "synth_size": job.get("synth_size", job["size"]),
             "route": job.get("route", "state_space"),
             "pair": bool(job.get("pair")),
+            "clean_video": bool(job.get("clean_video")),
+            "look": job.get("look"), "variant": job.get("variant"),
+            "measurement_floor_used": d["noise_floor"]["measurement_lines"]["used"],
+            "verdict_without_measurement_floor": verdict_std_only,
+            "catch_all_features": next((r["params"].get("features") for r in d["ranking"]
+                                        if r["effect"] == "catch_all"), None),
             "n_trials": len(exps),
             "verdict": d["verdict"]["effect"],
             "confidence": d["verdict"]["confidence"],
@@ -407,6 +487,22 @@ def score(results: list[dict]) -> dict[str, Any]:
     }
 
 
+def score_clean_video(results: list[dict]) -> dict[str, Any]:
+    """False detections on the clean video folders (any verdict but "none")."""
+    rows = [r for r in results if r.get("clean_video")]
+    fd = [r for r in rows if r["verdict"] != "none"]
+    fd0 = [r for r in rows if r.get("verdict_without_measurement_floor") not in (None, "none")]
+    return {"count": len(fd), "folders": len(rows),
+            "rate": len(fd) / len(rows) if rows else math.nan,
+            "count_without_measurement_floor": len(fd0),
+            "goal": "<= 1 of 12",
+            "per_folder": [{k: r.get(k) for k in (
+                "seed", "look", "variant", "verdict", "confidence",
+                "verdict_without_measurement_floor", "catch_all_features",
+                "null_heldout_rmse", "noise_floor", "n_trials", "errors")}
+                | {"seconds": r["seconds"]["total"]} for r in rows]}
+
+
 def _routes_agree(results: list[dict]) -> dict[str, Any]:
     vid = {(r["effect"], r["size"], r["seed"]): r for r in results if r["route"] == "video"}
     rows = []
@@ -469,6 +565,17 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--video-only", action="store_true",
                     help="with --video-route: only the video folders and their "
                          "state-space twins")
+    ap.add_argument("--clean-video", type=int, default=None, metavar="SEEDS",
+                    help=f"clean folders through rendered video: SEEDS seeds x both looks "
+                         f"plus the variants (default {CLEAN_VIDEO_SEEDS} with --video-route "
+                         "or --video-only, else 0) -> false_detections_video")
+    ap.add_argument("--clean-video-only", action="store_true",
+                    help="only the clean video folders (no effect folders)")
+    ap.add_argument("--clean-looks", nargs="*", default=list(CLEAN_VIDEO_LOOKS),
+                    choices=list(CLEAN_VIDEO_LOOKS), help="looks of the clean video folders")
+    ap.add_argument("--clean-variants", nargs="*", default=list(CLEAN_VIDEO_VARIANTS),
+                    choices=list(CLEAN_VIDEO_VARIANTS),
+                    help="variant clean video folders (seed 0, looks alternated)")
     ap.add_argument("--keep", action="store_true", help="keep the generated folders")
     return ap
 
@@ -491,8 +598,13 @@ def _merge_video_route(path: str, out: dict[str, Any], results: list[dict],
         vr.update(wall_time_s=out["wall_time_s"], load_average_start=load_start,
                   load_average_end=out["load_average_end"], failures=failures,
                   provenance=prov)
-        merged["video_route"] = vr
-        merged["video_route_folders"] = results
+        if out.get("video_route") is not None and out["video_route"].get("pairs"):
+            merged["video_route"] = vr
+            merged["video_route_folders"] = [r for r in results if not r.get("clean_video")]
+        if out.get("false_detections_video") is not None:
+            merged["false_detections_video"] = out["false_detections_video"]
+            merged["clean_video_folders"] = [r for r in results if r.get("clean_video")]
+        merged["measurement_floors"] = out["measurement_floors"]
         atomic_write_json(path, merged)
         print(f"{path}: video route added to the grid's results; verdict agreement "
               f"{vr.get('verdict_agreement')}")
@@ -516,9 +628,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     picks = QUICK_PICKS if args.quick else FULL_PICKS
     effects = list(args.effects or _effects())
     grid = folder_grid(args.quick, args.seeds, args.null_folders, effects)
-    if args.video_only:
+    if args.video_only or args.clean_video_only:
         grid = []
-    if args.video_route or args.video_only:
+    if (args.video_route or args.video_only) and not args.clean_video_only:
         # one seed per effect at 2x (and one clean folder) through rendered video, each
         # with a state-space twin of the same trials (VIDEO_PICKS, same seeds and synth
         # size): the pairs show whether the two routes agree; they are not scored with
@@ -527,6 +639,16 @@ def main(argv: Sequence[str] | None = None) -> int:
             z = 2.0 if e else 0.0
             grid += [{"effect": e, "size": z, "seed": 0, "route": "video", "pair": True},
                      {"effect": e, "size": z, "seed": 0, "pair": True}]
+    n_clean = (args.clean_video if args.clean_video is not None else
+               CLEAN_VIDEO_SEEDS if (args.video_route or args.video_only
+                                     or args.clean_video_only) else 0)
+    grid += clean_video_jobs(n_clean, args.clean_variants, args.clean_looks) if n_clean else []
+    # the video folders' measurement floors: one calibration pass per camera variant
+    t_floor = time.perf_counter()
+    variants = sorted({g.get("variant") or "default" for g in grid if g.get("route") == "video"})
+    floors = measurement_floors(variants, workers=args.workers)
+    t_floor = time.perf_counter() - t_floor
+    common["measurement_floors"] = floors
     # effect sizes are multiples of the noise floor: calibrated once per effect on the
     # grid's trials (noise-free truth, seconds)
     t_cal = time.perf_counter()
@@ -572,10 +694,12 @@ def main(argv: Sequence[str] | None = None) -> int:
            "workers": args.workers, "cpu_count": os.cpu_count(),
            "video_route": (_routes_agree(results) if args.video_route or args.video_only
                            else None),
+           "false_detections_video": score_clean_video(results) if n_clean else None,
+           "measurement_floors": floors, "measurement_floor_seconds": t_floor,
            "failures": failures, "folders": results,
            "provenance": prov}
-    if args.video_only and _merge_video_route(args.out, out, results, failures, prov,
-                                              load_start):
+    if ((args.video_only or args.clean_video_only)
+            and _merge_video_route(args.out, out, results, failures, prov, load_start)):
         return 0 if not failures else 1
     atomic_write_json(args.out, out)
     print(f"{args.out}: first-rank {out['first_rank_accuracy_ge2x']:.2f}, top-2 "

@@ -168,6 +168,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 0
         require_robot(args.videos)  # the model needs a robot description
         coefs, ident = _load_params(Path(args.params))
+        lines = _measurement_lines(args, out, opts)
         states = Path(args.states)
         if not states.is_dir() or not any(states.glob("*.csv")):
             raise PipelineError(f"{states}: no states (<trial_id>.csv); run the estimation "
@@ -186,7 +187,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         from pipeline.gap.diagnose import diagnose
 
         freq_prior = _freq_prior(states, exps, opts.nuisance)
-        lines = _measurement_lines(args, out, opts)
         # the diagnosis is a pure function of the numbers below (workers and scheduler only
         # change where it runs): a rerun on unchanged content (a touched sidecar, states
         # rewritten with the same numbers) loads it instead of refitting every candidate

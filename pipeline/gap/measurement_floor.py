@@ -50,8 +50,9 @@ class CalibrationOptions(OptionGroup):
     """How many virtual-tank trials, how long, and which statistic is the allowance."""
 
     n_trials: int = Field(8, ge=2, le=48, description=(
-        "trials rendered: a stratified subset of the folder's (build x xi, omegas "
-        "spread), looks alternated; 8 cover the four builds at both xi"))
+        "trials rendered: copies of a stratified subset of the folder's (build x xi, "
+        "omegas spread; a smaller folder's trials copied again), looks alternated; 8 "
+        "cover the four builds at both xi"))
     duration_s: float = Field(10.0, ge=5.0, le=60.0, description=(
         "length of each rendered trial, s: the lines are measured after the 3 s "
         "start-up; 7 s give 10-15 tail-beat cycles (at 6 s a half-second glare "
@@ -93,8 +94,12 @@ def _frame_size(video: Path | None) -> tuple[int, int] | None:
     return (w, h) if w > 0 and h > 0 else None
 
 
-def folder_trials(videos: Path) -> list[SimpleNamespace]:
-    """The folder's trials with a valid sidecar and a readable video size."""
+def folder_trials(videos: Path, frame_size: tuple[int, int] | None = None
+                  ) -> list[SimpleNamespace]:
+    """The folder's trials with a valid sidecar and a readable video size.
+
+    ``frame_size``: (width, height) of every video, for a folder of sidecars alone.
+    """
     from pipeline.contract import load_sidecar
 
     out = []
@@ -103,8 +108,7 @@ def folder_trials(videos: Path) -> list[SimpleNamespace]:
             side = load_sidecar(p)
         except PipelineError:
             continue  # the preflight reports it; the calibration uses the others
-        video = _video_of(videos, side.trial_id)
-        size = _frame_size(video)
+        size = frame_size or _frame_size(_video_of(videos, side.trial_id))
         if size is None:
             continue
         out.append(SimpleNamespace(trial_id=side.trial_id, joint=side.joint,
@@ -157,15 +161,26 @@ class SidecarRenderSettings(RenderSettings):
 
 def calibration_plan(trials: Sequence[SimpleNamespace], options: CalibrationOptions
                      ) -> list[tuple[Any, SimpleNamespace]]:
-    """(TrialSpec, folder trial) pairs of the virtual-tank copies to render."""
+    """(TrialSpec, folder trial) pairs of the virtual-tank copies to render.
+
+    A stratified subset of the folder's trials (:func:`pipeline.gap.diagnose.select_trials`:
+    build x xi, omegas spread); a folder with fewer trials than ``options.n_trials`` has
+    each copied again (another seed, the other look), so a small folder is calibrated
+    on as many trials as a large one.  Looks alternate over the copies.
+    """
     from pipeline.gap.diagnose import select_trials
     from pipeline.synth.trials import TrialSpec
 
     picks = [trials[i] for i in select_trials(trials, options.n_trials)]
-    return [(TrialSpec(trial_id=f"cal{k:02d}_{tr.trial_id}", joint=tr.joint, omega=tr.omega,
-                       xi_deg=tr.xi_deg, seed=7907 * (options.seed + 1) + 31 * k,
-                       look=CALIBRATION_LOOKS[k % len(CALIBRATION_LOOKS)]), tr)
-            for k, tr in enumerate(picks)]
+    plan = []
+    for k in range(options.n_trials):
+        i, rnd = k % len(picks), k // len(picks)
+        tr = picks[i]
+        plan.append((TrialSpec(trial_id=f"cal{k:02d}_{tr.trial_id}", joint=tr.joint,
+                               omega=tr.omega, xi_deg=tr.xi_deg,
+                               seed=7907 * (options.seed + 1) + 31 * k,
+                               look=CALIBRATION_LOOKS[(i + rnd) % len(CALIBRATION_LOOKS)]), tr))
+    return plan
 
 
 # ----------------------------------------------------------------------------- one trial
@@ -238,9 +253,11 @@ def _calibrate_job(args) -> dict[str, Any]:
 # ----------------------------------------------------------------------------- the pass
 def measurement_floor(videos: str | Path, *, options: MeasurementFloorOptions | None = None,
                       workers: int = 2, vision_args: Sequence[str] = (),
-                      estimation_args: Sequence[str] = (), keep: str | Path | None = None
-                      ) -> dict[str, Any]:
+                      estimation_args: Sequence[str] = (), keep: str | Path | None = None,
+                      frame_size: tuple[int, int] | None = None) -> dict[str, Any]:
     """The calibration pass on the folder ``videos``; returns the JSON's content.
+
+    ``frame_size``: the videos' (width, height) when the folder holds sidecars alone.
 
     Raises
     ------
@@ -253,7 +270,7 @@ def measurement_floor(videos: str | Path, *, options: MeasurementFloorOptions | 
     t0 = time.perf_counter()
     co = (options or MeasurementFloorOptions()).calibration
     videos = Path(videos)
-    trials = folder_trials(videos)
+    trials = folder_trials(videos, frame_size)
     if not trials:
         raise PipelineError(f"{videos}: no trial with a valid sidecar and a readable video; "
                             "run `make check` to see why")
