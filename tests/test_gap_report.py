@@ -52,24 +52,28 @@ def _trial(tid: str, rng: np.random.Generator, *, vy_offset: float = 0.0,
     return exp, sim, {s: meas[s] - sim[s] for s in sim}
 
 
-def _diagnosis(trials, verdict: str = "unknown", model_gain: float = 0.5) -> dict:
+def _diagnosis(trials, verdict: str = "unknown", model_gain: float = 0.5,
+               published_vx_offset: float = 0.0) -> dict:
     """A diagnosis dict of the schema report_section reads, its WHERE part computed.
 
-    The published model and the refit null share the residuals; the verdict's model
-    (``servo_lag`` for a named verdict, the catch-all for ``unknown``) removes
-    ``model_gain`` of each trial's excess over the floor.
+    The published model and the refit null share the residuals (the published one
+    shifted by ``published_vx_offset`` in Vx); the verdict's model (``servo_lag`` for a
+    named verdict, the catch-all for ``unknown``) removes ``model_gain`` of each trial's
+    excess over the floor.
     """
     exps = [e for e, _, _ in trials]
     res = {e.trial_id: r for e, _, r in trials}
+    pub = {t: {"vx": r["vx"] + published_vx_offset, "vy": r["vy"]} for t, r in res.items()}
     sims = {e.trial_id: s for e, s, _ in trials}
     rmse = {t: {s: float(np.sqrt(np.mean(r[s] ** 2))) for s in r} for t, r in res.items()}
+    rmse_pub = {t: {s: float(np.sqrt(np.mean(r[s] ** 2))) for s in r} for t, r in pub.items()}
     for r in rmse.values():
         r["combined"] = math.hypot(r["vx"], r["vy"]) / math.sqrt(2)
     fl = {"vx": SIGMA, "vy": SIGMA, "combined": SIGMA}
     floor = {"pooled": fl, "per_trial": {t: dict(fl) for t in res}}
     null = SimpleNamespace(insample_residuals_=res, predictions_=sims)
     opts = GapOptions.from_dict({"where": {"per_trial_fits": False}})
-    w = analyse(exps, res, sims, null, floor, rho={t: 0.0 for t in res}, options=opts)
+    w = analyse(exps, pub, sims, null, floor, rho={t: 0.0 for t in res}, options=opts)
 
     def scaled(g: float) -> dict:
         per = {t: {"heldout_rmse": {s: fl[s] + (1 - g) * (v - fl[s]) for s, v in r.items()}}
@@ -84,12 +88,12 @@ def _diagnosis(trials, verdict: str = "unknown", model_gain: float = 0.5) -> dic
     if model:
         ranking.insert(0, {"effect": model, **scaled(model_gain), "gap_closed": model_gain,
                            "delta_bic": -50.0, "p_first": 1.0, "params": {}, "passes": True})
-    pooled_pub = {s: float(np.mean([r[s] for r in rmse.values()])) for s in ("vx", "vy")}
+    pooled_pub = {s: float(np.mean([r[s] for r in rmse_pub.values()])) for s in ("vx", "vy")}
     return {
         "verdict": {"effect": verdict, "gap_closed": model_gain if model else 0.0,
                     "confidence": 1.0},
         "noise_floor": floor,
-        "baseline": {"rmse": pooled_pub, "per_trial": rmse},
+        "baseline": {"rmse": pooled_pub, "per_trial": rmse_pub},
         "null": {"heldout_rmse": ranking[-1]["heldout_rmse"]},
         "ranking": ranking,
         "trials": {e.trial_id: {"joint": e.joint, "xi_deg": e.xi_deg, "fitted": True}
@@ -190,3 +194,13 @@ def test_none_verdict_says_so_first_and_nothing_exceeds_the_floor():
     how = md[md.index("### How far"):]
     assert "no candidate is needed" in how and "floor Vx" in how and "+" not in how.split(
         "\n| trial")[1].splitlines()[0]
+
+
+def test_none_verdict_with_wrong_published_coefficients_says_the_refit_removes_it():
+    rng = np.random.default_rng(11)
+    d = _diagnosis([_trial(t, rng) for t in IDS], verdict="none", published_vx_offset=-0.02)
+    sentences = where_sentences(d)
+    assert sentences[0].startswith("**The model explains the measurements")
+    assert sentences[1].startswith("Nothing exceeds the floor")
+    assert sentences[2].startswith("With the published coefficients, Vx mean offset in all 3")
+    assert sentences[2].endswith("refitting the coefficients removes it.")

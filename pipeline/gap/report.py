@@ -223,6 +223,36 @@ def _wall_sentence(d: dict[str, Any]) -> str | None:
             f"significant within {within} of {len(dec)} trials.")
 
 
+def _none_sentences(wd: dict[str, Any], leads: list[dict[str, Any]], meta: dict[str, Any],
+                    z_txt: str) -> list[str]:
+    """Verdict `none`: nothing exceeds the floor once the coefficients are refitted (what
+    remains of the refit null's residual), and what the published coefficients alone miss."""
+    from pipeline.gap.where import leading_features
+
+    refit = (wd.get("leading") or {}).get("refit")
+    if refit is None and wd:
+        refit = leading_features(wd, "refit", top=1)
+    if refit:
+        top = refit[0]
+        S = SIGNAL_NAME[top["signal"]]
+        out = [f"Nothing exceeds the floor as a whole; the largest feature left after "
+               f"refitting the coefficients, {S} {top['kind']} {_trials_note(top, meta)}, "
+               f"carries {_f(100 * top['share'], '.0f')} % of the {S} residual power."]
+    else:
+        out = [f"Nothing exceeds the floor: no feature of the refit residual reaches z {z_txt} "
+               "in any trial."]
+    if leads:
+        top = leads[0]
+        S = SIGNAL_NAME[top["signal"]]
+        left = (top.get("refit") or {}).get("n_trials")
+        out.append(f"With the published coefficients, {S} {top['kind']} "
+                   f"{_trials_note(top, meta)} carries {_f(100 * top['share'], '.0f')} % of "
+                   f"the {S} residual power; refitting the coefficients "
+                   + ("removes it." if not left else
+                      f"leaves it in {_n_trials(left)}, within the floor."))
+    return out
+
+
 def where_sentences(d: dict[str, Any], max_features: int = 3) -> list[str]:
     """The gap section's opening: at most five plain sentences.
 
@@ -243,16 +273,7 @@ def where_sentences(d: dict[str, Any], max_features: int = 3) -> list[str]:
     meta = d.get("trials") or {}
     z_txt = _f(wd.get("z_significant", 3.0), "g")
     if d["verdict"]["effect"] == "none":
-        if every:
-            top = every[0]
-            out.append("Nothing exceeds the floor as a whole; the largest residual feature, "
-                       f"{SIGNAL_NAME[top['signal']]} {top['kind']} "
-                       f"({_trials_note(top, meta)}), carries "
-                       f"{_f(100 * top['share'], '.0f')} % of the "
-                       f"{SIGNAL_NAME[top['signal']]} residual power.")
-        else:
-            out.append(f"Nothing exceeds the floor: no residual feature reaches z {z_txt} "
-                       "in any trial.")
+        out += _none_sentences(wd, leads, meta, z_txt)
     elif leads:
         out += [_feature_sentence(lead, meta) for lead in leads]
     elif every:
