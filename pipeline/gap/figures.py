@@ -69,9 +69,9 @@ def fig_residuals(d: dict, out: Path) -> str:
 
 def _strip(ax, x0: float, vals: np.ndarray, colour: str, rng: np.random.Generator) -> None:
     """Per-trial values as jittered dots about ``x0`` and their median as a bar."""
-    ax.scatter(x0 + rng.uniform(-0.12, 0.12, vals.size), vals, s=12, color=colour,
-               alpha=0.6, lw=0)
-    ax.plot([x0 - 0.16, x0 + 0.16], [np.nanmedian(vals)] * 2, color="k", lw=2)
+    ax.plot([x0 - 0.16, x0 + 0.16], [np.nanmedian(vals)] * 2, color="k", lw=1.5, zorder=2)
+    ax.scatter(x0 + rng.uniform(-0.12, 0.12, vals.size), vals, s=16, color=colour,
+               alpha=0.7, lw=0, zorder=3)
 
 
 def fig_harmonics(d: dict, out: Path) -> str:
@@ -100,7 +100,7 @@ def fig_harmonics(d: dict, out: Path) -> str:
         ax.set_title(f"{LABEL[s]}: residual at the tail-beat harmonics, one dot per trial")
     handles = [plt.Line2D([], [], color=c, marker="o", ls="", label=f"{lab}, per trial")
                for _, lab, c in models]
-    handles += [plt.Line2D([], [], color="k", lw=2, label="median over the trials"),
+    handles += [plt.Line2D([], [], color="k", lw=1.5, label="median over the trials"),
                 plt.Line2D([], [], color="k", ls="--", lw=1, label="3 × noise std error")]
     fig.legend(handles=handles, loc="outside lower center", ncol=4, fontsize=9)
     return _save(fig, out / "harmonics.png")

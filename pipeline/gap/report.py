@@ -319,7 +319,9 @@ def _where_lines(d: dict[str, Any]) -> list[str]:
     if not feats:
         return lines + [f"No feature exceeds the noise (z < {_f(wd.get('z_significant', 3.0), 'g')}"
                         " everywhere)."]
-    lines += ["Strongest by share of the residual power first. z: the feature's size over its "
+    lines += ["Model: published = the coefficients of params.json as validated, refit = the "
+              "null (coefficients refitted on the pooled trials). "
+              "Strongest by share of the residual power first. z: the feature's size over its "
               "standard error from the noise floor, median over the trials where it reaches "
               "the threshold; size: median over those trials; share: the feature's power "
               "beyond the noise in those trials, of the signal's residual power over all "
