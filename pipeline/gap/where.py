@@ -402,6 +402,7 @@ def leading_features(details: dict[str, Any], model: str = "published",
     feature, its kind (mean offset, start-up, harmonic amplitude or phase, wave band,
     wall proximity), the significant trials, the median signed size over them, the
     agreement of their signs, and what the refit null leaves of it (``refit``).
+    ``top``: how many to return (None: all).
     """
     z_sig = details.get("z_significant", 3.0) if z_sig is None else z_sig
     dec = (details.get("decomposition") or {}).get(model) or {}
