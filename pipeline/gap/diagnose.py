@@ -14,7 +14,10 @@
    through :func:`pipeline.parallel.executor` (the one ``map`` hook), then the residual
    candidates (the wave's turn model, the catch-all) on the fitted null;
 4. per trial and candidate: held-out residuals (leave one trial = one regime out),
-   in-sample residuals; pooled held-out RMSE, gap closed
+   in-sample residuals, each with the measurement chain's own gait-locked lines shrunk
+   out (``measurement_lines``, :func:`pipeline.gap.metrics.without_measurement_lines`:
+   a line at k f no larger than the measurement calibration's is no one's to explain);
+   pooled held-out RMSE, gap closed
    G = (RMSE_null - RMSE_cand) / (RMSE_null - noise floor), ΔBIC with the effective
    sample size of correlated residuals, and by resampling trials the probability of
    ranking first and the confidence of the verdict.

@@ -62,6 +62,11 @@ class CalibrationOptions(OptionGroup):
         "harmonic (lines vary several-fold from trial to trial)"))
     margin: float = Field(1.0, ge=1.0, le=3.0, description=(
         "factor on the quantile (1 = the quantile itself)"))
+    max_error_factor: float = Field(3.0, gt=1.0, description=(
+        "a copy whose Vx or Vy error RMS exceeds this multiple of the median copy's lost "
+        "the robot (a flip, a long glare) and is left out of the statistics: a tracking "
+        "failure is no gait-locked line (the diagnosis leaves such trials out by their "
+        "std, pipeline.gap.metrics.unreliable_trials)"))
     seed: int = Field(0, ge=0, description="seed of the rendered trials")
 
 
@@ -244,6 +249,20 @@ def calibrate_trial(spec: Any, trial: SimpleNamespace, work: Path, *, duration_s
     return rec
 
 
+def _flag_failures(per: dict[str, dict[str, Any]], factor: float) -> None:
+    """Mark the copies whose error RMS is far above the median copy's (``left_out``)."""
+    ok = [r for r in per.values() if "error" not in r]
+    if len(ok) < 3:
+        return
+    for s in ("vx", "vy"):
+        med = float(np.median([r[f"{s}_rms"] for r in ok]))
+        for r in ok:
+            if r[f"{s}_rms"] > factor * med and "left_out" not in r:
+                r["left_out"] = (f"{s} error RMS {1e3 * r[f'{s}_rms']:.1f} mm/s is over "
+                                 f"{factor:g}x the median copy's {1e3 * med:.1f}: the tracker "
+                                 "lost the robot, no gait-locked line")
+
+
 def _calibrate_job(args) -> dict[str, Any]:
     spec, trial, work, duration_s, vision_args, estimation_args = args
     return calibrate_trial(spec, trial, work, duration_s=duration_s, vision_args=vision_args,
@@ -288,8 +307,9 @@ def measurement_floor(videos: str | Path, *, options: MeasurementFloorOptions | 
         if not keep:
             shutil.rmtree(work, ignore_errors=True)
     per = {spec.trial_id: r for (spec, _), r in zip(plan, recs, strict=True)}
+    _flag_failures(per, co.max_error_factor)
     good = {t: {s: {int(k): v for k, v in r[s].items()} for s in LINE_SIGNALS if s in r}
-            for t, r in per.items() if "error" not in r}
+            for t, r in per.items() if "error" not in r and "left_out" not in r}
     if not good:
         first = next(iter(per.values()), {}).get("error", "no trial")
         raise PipelineError(f"{videos}: the measurement calibration made no usable states "
@@ -354,8 +374,8 @@ def main(argv: Sequence[str] | None = None) -> int:
               f"{s} " + " ".join(f"{k}f {1e3 * v:.2f}" for k, v in al[s].items()
                                  if math.isfinite(v)) for s in al))
     for t, r in d["trials"].items():
-        if "error" in r:
-            print(f"warning: {t}: {r['error']}", file=sys.stderr)
+        if "error" in r or "left_out" in r:
+            print(f"warning: {t}: {r.get('error') or r['left_out']}", file=sys.stderr)
     return 0
 
 

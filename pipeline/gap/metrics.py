@@ -69,7 +69,12 @@ def rmse_dict(stats: dict[str, np.ndarray], idx=None) -> dict[str, float]:
 
 def noise_floor(exps: Sequence[Experiment], options: TrialOptions | None = None
                 ) -> dict[str, Any]:
-    """RMS of the estimation stage's std per signal (reliable samples), pooled and per trial."""
+    """RMS of the estimation stage's std per signal (reliable samples), pooled and per trial.
+
+    The std describes the broadband noise; the measurement's gait-locked lines, which it
+    does not describe, are the measurement calibration's (:func:`without_measurement_lines`;
+    :func:`pipeline.gap.diagnose.diagnose` adds the record under ``"measurement_lines"``).
+    """
     per = {}
     for e in exps:
         d = {s: float(np.sqrt(np.nanmean(np.asarray(e.stds[s])[reliable(e, s, options)]
