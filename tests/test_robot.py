@@ -355,3 +355,26 @@ def test_model_stages_refuse_generic_bodies(tmp_path, capsys):
     _write_sidecar(videos, "fish")
     ident_main(["--states", str(states), "--videos", str(videos), "--out", str(tmp_path / "i")])
     assert "robot description" not in capsys.readouterr().err
+
+
+def test_virtual_tank_draws_and_simulates_the_named_robot(tmp_path):
+    """synth --robot: the truth is the scaled robot's (its fin tip from its own links),
+    the sidecars carry its springs, and robot.yaml lies beside the videos."""
+    from pipeline.model.kinematics import joint_positions
+    from pipeline.synth.cli import main as synth_main
+
+    robot = default_robot().scaled(0.6, springs=True)
+    path = robot.save(tmp_path / "small.yaml")
+    out = tmp_path / "v"
+    assert synth_main(["--quick", "--no-render", "--duration", "0.5", "--workers", "1",
+                       "--robot", str(path), "--out", str(out)]) == 0
+    assert RobotDescription.load(out / "robot.yaml") == robot
+    side = json.loads((out / "JN1_w28_xi70.json").read_text())
+    assert side["ks_gmm_per_deg"] == pytest.approx(100.0 * 0.6**5)
+    from pipeline.io import read_csv
+
+    truth = read_csv(out / "truth" / "JN1_w28_xi70.csv")
+    tip = joint_positions(truth.x0, truth.y0, truth.theta0, truth.phi1, truth.phi2, truth.phi3,
+                          body=robot.body_params())["tip"]
+    np.testing.assert_allclose(np.c_[truth.xt, truth.yt], tip, atol=1e-9)
+    assert robot_for_sidecar(out / "JN1_w28_xi70.json", side) == robot

@@ -33,7 +33,7 @@ from pipeline.model.dynamics import (
 )
 from pipeline.model.extensions import ModelExtension, SimulationContext, compose_hooks
 from pipeline.model.kinematics import cm_offsets, joint_positions
-from pipeline.model.params import HYDRO_NAMES, FishParams
+from pipeline.model.params import HYDRO_NAMES, BodyParams, FishParams
 from pipeline.options import OptionGroup
 
 #: head speed (m/s) above which a simulation is declared diverged
@@ -120,6 +120,7 @@ class SimulationResult:
     stiffness: float | None
     diverged: bool = False
     settings: dict[str, Any] = field(default_factory=dict)
+    body: BodyParams | None = None  # the simulated links (None: table 3)
 
     @property
     def x0(self) -> np.ndarray:
@@ -205,7 +206,8 @@ class SimulationResult:
     def link_points(self) -> dict[str, np.ndarray]:
         """Nose, joints, CMs and fin tip over time (see :func:`joint_positions`)."""
         return joint_positions(
-            self.x0, self.y0, self.theta0, self.phi[:, 0], self.phi[:, 1], self.phi[:, 2]
+            self.x0, self.y0, self.theta0, self.phi[:, 0], self.phi[:, 1], self.phi[:, 2],
+            body=self.body,
         )
 
     def plot(self, *, ax=None, title: str | None = None):
@@ -462,6 +464,7 @@ def simulate(
         xi_deg=float(xi_deg),
         stiffness=stiffness,
         diverged=diverged,
+        body=params.body,
         settings={
             "joint": setting.joint,
             "ks_gmm_per_deg": ks_gmm_per_deg,

@@ -210,17 +210,25 @@ class RobotDescription(_Strict):
             known = sorted(self.joints)
             raise ValueError(f"unknown joint build {name!r}; known: {known}") from None
 
-    def scaled(self, factor: float) -> RobotDescription:
+    def scaled(self, factor: float, *, springs: bool = False) -> RobotDescription:
         """The robot geometrically scaled by ``factor``.
 
         Lengths (link lengths, CM positions, outline lengths, the tracked point) scale
         with ``factor``, areas with ``factor**2``, masses with ``factor**3`` (same
-        density) and inertias with ``factor**5``.  The springs and the CPG (angles)
-        are kept: a smaller robot with the same springs is stiffer for its size.
+        density) and inertias with ``factor**5``.  The CPG (angles) is kept, and so are
+        the springs unless ``springs``: then each build's Ks scales with ``factor**5``
+        too, as the inertial and fluid torques do at the same tail-beat frequency, so
+        the scaled robot moves like the original in body lengths (dynamic similarity;
+        with the springs kept, a larger robot's tail is too soft to push).
         """
         f = float(factor)
         if not math.isfinite(f) or f <= 0:
             raise ValueError(f"scale factor must be a positive number, got {factor}")
+        joints = self.joints
+        if springs:
+            joints = {k: j.model_copy(update={"ks_gmm_per_deg": None if j.rigid
+                                              else j.ks_gmm_per_deg * f**5})
+                      for k, j in self.joints.items()}  # fmt: skip
         links = tuple(
             LinkParams(mass=li.mass * f**3, length=li.length * f, lc=li.lc * f,
                        area_x=li.area_x * f**2, area_y=li.area_y * f**2,
@@ -235,7 +243,7 @@ class RobotDescription(_Strict):
             update={"behind_nose_m": None if tp is None else tp * f})
         return self.model_copy(update={
             "name": f"{self.name} x{f:g}", "links": links, "outline": Outline(**out),
-            "tracked_point": tracked})  # fmt: skip
+            "tracked_point": tracked, "joints": joints})  # fmt: skip
 
     # ---- I/O -------------------------------------------------------------------------
     def to_dict(self) -> dict:

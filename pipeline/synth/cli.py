@@ -13,6 +13,7 @@ import yaml
 from pipeline.io import PipelineError
 from pipeline.model.effects import EFFECTS
 from pipeline.model.params import FishParams, ModelConventions
+from pipeline.robot.description import RobotDescription
 from pipeline.synth.generate import (
     HARD,
     RenderSettings,
@@ -63,6 +64,10 @@ def build_parser() -> argparse.ArgumentParser:
                          "(a model-form mismatch folder); truth/folder.json records them")
     ap.add_argument("--conventions", default=None, metavar="FILE",
                     help="JSON/YAML mapping of ModelConventions values (--convention on top)")
+    ap.add_argument("--robot", default=None, metavar="FILE",
+                    help="robot description YAML/JSON to simulate and draw (default: the "
+                         "paper's robot, pipeline/robot/chen2021.yaml); saved as robot.yaml "
+                         "beside the videos, where the tracker finds it (docs/robot.md)")
     ap.add_argument("--if-empty", action="store_true",
                     help="do nothing when the folder already holds videos or sidecars "
                          "(it is checked by the preflight instead); an interrupted "
@@ -120,6 +125,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     effects = (EffectSpec(args.effect, args.size),) if args.effect else ()
     try:
         params = simulation_params(args.conventions, args.convention)
+        robot = RobotDescription.load(args.robot) if args.robot else None
         if args.quick:
             specs = quick_trials(seed=args.seed, effects=effects)
         else:
@@ -139,7 +145,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         duration = 3.0 if args.quick and args.duration is None else args.duration
         t0 = time.perf_counter()
         info = make_folder(specs, args.out, settings=settings, workers=args.workers,
-                           render=not args.no_render, max_duration_s=duration, params=params)
+                           render=not args.no_render, max_duration_s=duration, params=params,
+                           robot=robot)
     except PipelineError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

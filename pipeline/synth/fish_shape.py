@@ -154,10 +154,13 @@ def _template(shape: FishShape, body: BodyParams) -> dict[str, np.ndarray]:
     return out
 
 
-def robot_parts(robot: RobotDescription | None = None, shape: FishShape | None = None,
+def robot_parts(robot: RobotDescription | dict | None = None, shape: FishShape | None = None,
                 body: BodyParams | None = None) -> tuple[FishShape, BodyParams]:  # fmt: skip
     """The outline and link geometry to draw: ``shape``/``body`` where given, else the
-    ``robot``'s (default: the shipped paper robot, :func:`pipeline.robot.default_robot`)."""
+    ``robot``'s (default: the shipped paper robot, :func:`pipeline.robot.default_robot`;
+    a dict is a description as a folder's render settings record it)."""
+    if isinstance(robot, dict):
+        robot = RobotDescription.model_validate(robot)
     if shape is None or body is None:
         robot = robot or default_robot()
         shape = shape or robot.fish_shape()

@@ -13,7 +13,7 @@ import signal
 import sys
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +25,7 @@ from pipeline.camera import PinholeCamera
 from pipeline.contract import DEFAULT_TANK_SIZE_M, VIDEO_SUFFIXES
 from pipeline.io import PipelineError, atomic_write_csv, atomic_write_json, provenance
 from pipeline.model.params import FishParams
+from pipeline.robot.description import ROBOT_FILE_NAME, RobotDescription
 from pipeline.synth.trials import TrialSpec, simulate_trial, truth_at_frames
 
 
@@ -304,8 +305,13 @@ def make_folder(
     render: bool = True,
     progress: bool | None = None,
     max_duration_s: float | None = None,
+    robot: RobotDescription | None = None,
 ) -> dict[str, Any]:
     """Write every trial of ``specs`` into ``out_dir`` (in parallel processes).
+
+    ``robot`` (default: the shipped paper robot) is simulated (its links, springs and
+    CPG replace ``params``') and drawn, and saved as ``robot.yaml`` beside the videos,
+    where the tracker finds it.
 
     With ``workers > 1`` the calling process simulates the trials (the simulator compiles
     once) and ``workers`` processes render and encode them, in the order given; each
@@ -326,6 +332,10 @@ def make_folder(
         when ``out_dir`` holds files the virtual tank did not make.
     """
     params = params or FishParams()
+    if robot is not None:
+        params = params.model_copy(update={"body": robot.body_params(), "cpg": robot.cpg,
+                                           "joints": dict(robot.joints)})  # fmt: skip
+        settings = replace(settings, extra={**settings.extra, "robot": robot.to_dict()})
     out = Path(out_dir)
     recipe = _recipe(specs, settings, params, render, max_duration_s)
     results: dict[str, dict] = _prepare_target(out, recipe, specs, settings.container)
@@ -369,6 +379,8 @@ def make_folder(
         "provenance": provenance(),
     }
     atomic_write_json(out / "truth" / "folder.json", folder)
+    if robot is not None:
+        robot.save(out / ROBOT_FILE_NAME)
     marker.unlink()
     return folder
 

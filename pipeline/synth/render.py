@@ -119,7 +119,7 @@ class Renderer:
     body, shape, tank : keyword-only
         link geometry and outline geometry overriding the ``robot``'s, and tank build.
     robot : keyword-only
-        the robot's description (default: the shipped paper robot).
+        the robot's description (default: the shipped paper robot), or its dict.
     """
 
     def __init__(
@@ -141,7 +141,7 @@ class Renderer:
         body: BodyParams | None = None,
         shape: FishShape | None = None,
         tank: TankGeometry | None = None,
-        robot: RobotDescription | None = None,
+        robot: RobotDescription | dict | None = None,
     ) -> None:
         if look not in LOOKS:
             raise ValueError(f"look must be one of {LOOKS}, got {look!r}")

@@ -80,6 +80,31 @@ class Scene:
         return max(5.0, 0.04 / self.geo.mpp)
 
 
+#: the body length (m) the options' metre values were tuned for (the paper's robot)
+REFERENCE_BODY_LENGTH_M = 0.55
+#: options in metres that are the paper robot's geometry (the head window's cut, the
+#: nose's place on it, the joints' zones): scaled with the body's length while at their
+#: defaults; motion, wall and calibration tolerances are not
+BODY_SCALED_OPTIONS: tuple[tuple[str, str], ...] = (
+    ("silhouette", "head_cut_m"), ("body", "nose_offset_start_m"),
+    ("body", "nose_offset_fallback_m"), ("body_fit", "joint_zone_m"))
+
+
+def body_scaled_options(opts: VisionOptions, size: BodySize) -> VisionOptions:
+    """``opts`` with the :data:`BODY_SCALED_OPTIONS` still at their defaults scaled by
+    the body's length over 0.55 m (the same options for the paper robot's length)."""
+    k = round(size.length_m / REFERENCE_BODY_LENGTH_M, 6)
+    if k == 1.0:
+        return opts
+    changes: dict[str, dict[str, float]] = {}
+    for group_name, key in BODY_SCALED_OPTIONS:
+        group = getattr(opts, group_name, None)
+        field_info = None if group is None else type(group).model_fields.get(key)
+        if field_info is not None and getattr(group, key) == field_info.default:
+            changes.setdefault(group_name, {})[key] = k * float(getattr(group, key))
+    return opts.with_changes(**changes) if changes else opts
+
+
 def make_scene(width: int, height: int, fps: float, sidecar: Sidecar,
                opts: VisionOptions, sidecar_path: str | Path | None = None) -> Scene:  # fmt: skip
     """The :class:`Scene` of a ``width`` x ``height`` video.
@@ -101,7 +126,8 @@ def make_scene(width: int, height: int, fps: float, sidecar: Sidecar,
     geo_l = np.asarray(size.link_lengths_m, float)
     body_length = float(size.length_m)
     mpp = cam.metres_per_pixel() * b
-    geo = Geometry(mpp=mpp, head_cut_m=opts.silhouette.head_cut_m,
+    head_cut = body_scaled_options(opts, size).silhouette.head_cut_m
+    geo = Geometry(mpp=mpp, head_cut_m=head_cut,
                    tank_size_m=(sidecar.tank_length_m, sidecar.tank_width_m),
                    head_length_m=float(geo_l[0]), mid_length_m=float(geo_l[1] + geo_l[2]),
                    fin_length_m=float(geo_l[3]))  # fmt: skip

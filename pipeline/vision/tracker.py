@@ -49,7 +49,7 @@ from pipeline.vision.pose import Measurement
 from pipeline.vision.recovery import recover_glare
 from pipeline.vision.refind import refind_lost, track_back
 from pipeline.vision.result import EXTRA_COLUMNS, TrackResult, summary_line, tracked_columns
-from pipeline.vision.scene import make_scene, never_found_line
+from pipeline.vision.scene import body_scaled_options, make_scene, never_found_line
 from pipeline.vision.stream import (
     PhaseClock,
     Stream,
@@ -124,6 +124,7 @@ def _track_stream(stream: Stream, sidecar: Sidecar, sidecar_path: Path, opts: Vi
     if progress is not None and hasattr(progress, "total") and stream.header_frames:
         progress.total = stream.header_frames
     scene = make_scene(stream.width, stream.height, fps, sidecar, opts, sidecar_path)
+    opts = body_scaled_options(opts, scene.body)  # the robot's metre options, to its size
     clock.mark("learn")
     window = learn_window(stream, scene, opts)
     clock.mark("track")
