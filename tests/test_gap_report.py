@@ -23,19 +23,22 @@ IDS = ("JN1_w20_xi10", "JN2_w20_xi70", "JN3_w20_xi10")
 
 
 def _trial(tid: str, rng: np.random.Generator, *, vy_offset: float = 0.0,
-           startup_burst: float = 0.0, near_wall_start_end: bool = False):
+           startup_burst: float = 0.0, near_wall_start_end: bool = False,
+           vx_line_2f: float = 0.0):
     """One trial: an experiment, the model's signals and the measured ones.
 
     ``vy_offset``: a constant Vy offset from t = 0 on; ``startup_burst``: a decaying
     oscillation (amplitude, m/s) the model lacks in the first seconds;
     ``near_wall_start_end``: the robot starts 0.3 m from a wall, leaves it by t = 3.5 s
-    and meets one again from t = 12 s (otherwise it stays in the middle of the tank).
+    and meets one again from t = 12 s (otherwise it stays in the middle of the tank);
+    ``vx_line_2f``: a line at twice the tail-beat frequency (amplitude, m/s) in Vx.
     """
     t = np.arange(0.0, DURATION_S, 1 / FPS)
     w = 2 * np.pi * F_TAIL
     sim = {"vx": 0.2 + 0.01 * np.sin(2 * w * t), "vy": 0.02 * np.sin(w * t)}
     meas = {s: sim[s] + SIGMA * rng.standard_normal(t.size) for s in sim}
     meas["vy"] = meas["vy"] + vy_offset
+    meas["vx"] = meas["vx"] + vx_line_2f * np.sin(2 * w * t + 0.7)
     burst = startup_burst * np.exp(-t / 1.0) * np.sin(2 * np.pi * 3.1 * t)
     meas["vx"], meas["vy"] = meas["vx"] + burst, meas["vy"] + burst
     if near_wall_start_end:  # wall at x = 0 and x = 5 m: near = closer than 0.8 m
@@ -53,13 +56,14 @@ def _trial(tid: str, rng: np.random.Generator, *, vy_offset: float = 0.0,
 
 
 def _diagnosis(trials, verdict: str = "unknown", model_gain: float = 0.5,
-               published_vx_offset: float = 0.0) -> dict:
+               published_vx_offset: float = 0.0, allowance: dict | None = None) -> dict:
     """A diagnosis dict of the schema report_section reads, its WHERE part computed.
 
     The published model and the refit null share the residuals (the published one
     shifted by ``published_vx_offset`` in Vx); the verdict's model (``servo_lag`` for a
     named verdict, the catch-all for ``unknown``) removes ``model_gain`` of each trial's
-    excess over the floor.
+    excess over the floor.  ``allowance``: the measurement chain's own lines
+    (signal -> "k" -> RMS m/s), as the gap stage records them in the noise floor.
     """
     exps = [e for e, _, _ in trials]
     res = {e.trial_id: r for e, _, r in trials}
@@ -70,7 +74,8 @@ def _diagnosis(trials, verdict: str = "unknown", model_gain: float = 0.5,
     for r in rmse.values():
         r["combined"] = math.hypot(r["vx"], r["vy"]) / math.sqrt(2)
     fl = {"vx": SIGMA, "vy": SIGMA, "combined": SIGMA}
-    floor = {"pooled": fl, "per_trial": {t: dict(fl) for t in res}}
+    floor = {"pooled": fl, "per_trial": {t: dict(fl) for t in res},
+             "measurement_lines": {"used": bool(allowance), "allowance": allowance or {}}}
     null = SimpleNamespace(insample_residuals_=res, predictions_=sims)
     opts = GapOptions.from_dict({"where": {"per_trial_fits": False}})
     w = analyse(exps, pub, sims, null, floor, rho={t: 0.0 for t in res}, options=opts)
@@ -204,3 +209,20 @@ def test_none_verdict_with_wrong_published_coefficients_says_the_refit_removes_i
     assert sentences[1].startswith("Nothing exceeds the floor")
     assert sentences[2].startswith("With the published coefficients, Vx mean offset in all 3")
     assert sentences[2].endswith("refitting the coefficients removes it.")
+
+
+def test_a_line_within_the_measurements_own_lines_does_not_lead():
+    # every trial has a 6 mm/s line at 2f in Vx: a gap, unless the measurement chain
+    # itself makes such a line (its allowance, RMS = amplitude / sqrt 2, a bit above it)
+    rng = np.random.default_rng(13)
+    trials = [_trial(t, rng, vx_line_2f=0.006) for t in IDS]
+    lead = leading_features(_diagnosis(trials, "unknown")["where_details"], "refit")[0]
+    assert (lead["signal"], lead["feature"]) == ("vx", "harmonic_2f")
+    assert len(lead["trials"]) == 3
+    d = _diagnosis(trials, "none", allowance={"vx": {"2": 1.2 * 0.006 / math.sqrt(2)}})
+    assert not leading_features(d["where_details"], "refit", top=None)
+    assert not d["where"]  # neither the harmonic nor the folded cycle is left over
+    assert where_sentences(d)[1].startswith("Nothing exceeds the floor: no feature")
+    # the line's size is still on record
+    dec = d["where_details"]["decomposition"]["refit"][IDS[0]]["vx"]["harmonic_2f"]
+    assert abs(dec["value"] - 0.006) < 0.001 and dec["measurement_allowance"] > dec["value"]

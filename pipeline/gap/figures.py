@@ -91,9 +91,15 @@ def fig_harmonics(d: dict, out: Path) -> str:
                 _strip(ax, k + (i - 0.5 * (len(models) - 1)) * 0.38, vals, c, rng)
         dec = dec_all[models[-1][0]]
         # noise-level amplitude: the std error of a harmonic amplitude, times 3
-        se = [3 * dec[t][s]["harmonic_f"]["value"] / max(dec[t][s]["harmonic_f"]["z"], 1e-9)
-              for t in dec]
+        se = [3 * (dec[t][s]["harmonic_f"].get("se") or dec[t][s]["harmonic_f"]["value"]
+                   / max(dec[t][s]["harmonic_f"]["z"], 1e-9)) for t in dec]
         ax.axhline(np.median(se) * 1e3, color="k", ls="--", lw=1)
+        for k, h in enumerate(hs[1:], 1):  # the measurement chain's own lines, if known
+            al = [dec[t][s][f"harmonic_{h}"].get("measurement_allowance") for t in dec]
+            al = [a for a in al if a]
+            if al:
+                ax.plot([k - 0.4, k + 0.4], [np.median(al) * 1e3] * 2, color="tab:red",
+                        lw=1.5, ls="-.")
         ax.set_xticks(np.arange(4), ["mean (0)", "f", "2f", "3f"])
         ax.set_ylabel("residual amplitude (mm/s)")
         ax.set_xlabel("harmonic of the tail-beat frequency")
@@ -102,7 +108,12 @@ def fig_harmonics(d: dict, out: Path) -> str:
                for _, lab, c in models]
     handles += [plt.Line2D([], [], color="k", lw=1.5, label="median over the trials"),
                 plt.Line2D([], [], color="k", ls="--", lw=1, label="3 × noise std error")]
-    fig.legend(handles=handles, loc="outside lower center", ncol=4, fontsize=9)
+    if any(e.get("measurement_allowance") for tr in dec_all[models[-1][0]].values()
+           for sd in tr.values() for e in sd.values() if isinstance(e, dict)):
+        handles.append(plt.Line2D([], [], color="tab:red", ls="-.", lw=1.5,
+                                  label="the measurement's own line (allowance)"))
+    fig.legend(handles=handles, loc="outside lower center", ncol=min(len(handles), 5),
+               fontsize=9)
     return _save(fig, out / "harmonics.png")
 
 

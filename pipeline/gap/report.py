@@ -326,7 +326,9 @@ def _where_lines(d: dict[str, Any]) -> list[str]:
               "the threshold; size: median over those trials; share: the feature's power "
               "beyond the noise in those trials, of the signal's residual power over all "
               "trials (– for features that restate others' power); wall proximity at equal "
-              "time in the trial.", "",
+              "time in the trial"
+              + ("; harmonics beyond the measurement chain's own gait-locked lines."
+                 if (d["noise_floor"].get("measurement_lines") or {}).get("used") else "."), "",
               "| model | signal | feature | z | size | share of power | trials |",
               "|---|---|---|---|---|---|---|"]
     # the rows that matter first: by their share of the residual power, then by z

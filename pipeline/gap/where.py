@@ -185,13 +185,18 @@ def _band_feature(exp: Experiment, r: np.ndarray, sigma: float, rho: float,
 
 
 def _harmonics(t: np.ndarray, r: np.ndarray, sim: np.ndarray, f: float, sigma: float,
-               n_ss: float, f_ss: float) -> dict[str, dict[str, Any]]:
+               n_ss: float, f_ss: float, lines: dict[int, float] | None = None
+               ) -> dict[str, dict[str, Any]]:
     """Residual, measured and simulated amplitude (and phase) at 0, f, 2f, 3f.
 
     ``power`` is the residual's excess mean square at the harmonic over the trial (its
     amplitude's noise bias removed), ``amplitude_share`` the part of it an amplitude
-    error alone explains (the rest is a phase error).
+    error alone explains (the rest is a phase error).  ``lines``: k -> RMS amplitude
+    (m/s) the measurement chain alone makes at k f (``noise_floor.measurement_lines``);
+    the z-score and the power count only the amplitude beyond it (the soft threshold
+    the verdict applies), so that nothing within the measurement's own lines leads.
     """
+    lines = lines or {}
     c_r = _harmonic_fit(t, r, f)
     c_s = _harmonic_fit(t, sim, f)
     c_m = c_r + c_s  # measured = simulated + residual
@@ -206,20 +211,47 @@ def _harmonics(t: np.ndarray, r: np.ndarray, sim: np.ndarray, f: float, sigma: f
             ae = float(abs(c_m[k]) - abs(c_s[k]))
             entry["phase_error_deg"] = float(np.degrees(np.angle(c_m[k] / c_s[k])))
             entry["amplitude_error"] = ae
-            entry["power"] = max(amp**2 - se_amp**2, 0.0) / 2 * f_ss if math.isfinite(amp) \
-                else 0.0
+            allow = math.sqrt(2.0) * float(lines.get(k, 0.0))  # RMS -> amplitude
+            beyond = max(amp - allow, 0.0) if math.isfinite(amp) else 0.0
+            if allow > 0:
+                entry["measurement_allowance"] = allow
+                entry["z"] = beyond / se_amp
+            entry["power"] = max(beyond**2 - se_amp**2, 0.0) / 2 * f_ss
+            entry["se"] = se_amp
             entry["amplitude_share"] = min(ae**2 / amp**2, 1.0) if amp > 0 else 0.0
         out[f"harmonic_{h}"] = entry
     return out
 
 
+def _folded(r: np.ndarray, ss: np.ndarray, bins: np.ndarray, n_bins: int,
+            mo: float) -> np.ndarray:
+    """Mean residual (about ``mo``) per tail-beat phase bin over the steady part."""
+    return np.array([np.nanmean(r[ss & (bins == b)] - mo) if np.any(ss & (bins == b))
+                     else np.nan for b in range(n_bins)])
+
+
+def _without_lines(t: np.ndarray, r: np.ndarray, ss: np.ndarray, f: float,
+                   lines: dict[int, float]) -> np.ndarray:
+    """``r`` with its harmonic lines (steady part) shrunk by the measurement's own
+    amplitude ``lines`` (k -> RMS m/s; soft threshold)."""
+    c = _harmonic_fit(t[ss], r[ss], f)
+    out = np.array(r, float)
+    for k in (1, 2, 3):
+        amp, allow = abs(c[k]), math.sqrt(2.0) * float(lines.get(k, 0.0))
+        if amp > 0 and allow > 0 and math.isfinite(amp):
+            out = out - min(1.0, allow / amp) * np.real(c[k] * np.exp(2j * np.pi * k * f * t))
+    return out
+
+
 def decompose(exp: Experiment, r: np.ndarray, sim: np.ndarray, sigma: float, rho: float,
-              options: WhereOptions | None = None) -> dict[str, Any]:
+              options: WhereOptions | None = None, lines: dict[int, float] | None = None
+              ) -> dict[str, Any]:
     """Features of one residual series ``r`` (signal ``sim`` simulated) with z-scores.
 
     Every feature carries ``power``: its excess mean square over the whole trial (m²/s²,
     noise bias removed), so that features compare by their share of the residual power
-    (:func:`residual_power` gives the total).
+    (:func:`residual_power` gives the total).  ``lines``: the measurement chain's own
+    gait-locked lines (k -> RMS m/s), discounted from the harmonics (:func:`_harmonics`).
     """
     wo = options or WhereOptions()
     n_bins = wo.phase_bins
@@ -256,7 +288,7 @@ def decompose(exp: Experiment, r: np.ndarray, sim: np.ndarray, sigma: float, rho
                                 "mode": "mean" if z_mean >= z_pow else "power",
                                 "t_startup_s": t_ss,
                                 "power": (p_mean + max(p_var, 0.0)) * f_tr}
-    out.update(_harmonics(t[ss], r[ss], sim[ss], f, sigma, n_ss, f_ss))
+    out.update(_harmonics(t[ss], r[ss], sim[ss], f, sigma, n_ss, f_ss, lines))
     # phase drift: residual at the dominant harmonic, second half vs first half
     half = t_ss + (T - t_ss) / 2
     h1, h2 = ss & (t < half), t >= half
@@ -269,11 +301,14 @@ def decompose(exp: Experiment, r: np.ndarray, sim: np.ndarray, sigma: float, rho
     # folded over the tail-beat cycle (steady part; its power is the harmonics')
     ph = np.mod(2 * np.pi * f * t, 2 * np.pi)
     bins = np.minimum((ph / (2 * np.pi) * n_bins).astype(int), n_bins - 1)
-    means = np.array([np.nanmean(r[ss & (bins == b)] - mo) if np.any(ss & (bins == b))
-                      else np.nan for b in range(n_bins)])
+    means = _folded(r, ss, bins, n_bins, mo)
     rms_f = float(np.sqrt(np.nanmean(means**2)))
+    # its z: beyond the measurement's own lines (each shrunk by its allowance, as the
+    # harmonics' are); the bins show the residual as it is
+    rms_z = (float(np.sqrt(np.nanmean(_folded(_without_lines(t, r, ss, f, lines), ss, bins,
+                                                  n_bins, mo) ** 2))) if lines else rms_f)
     out["phase_folded"] = {"value": rms_f,
-                           "z": rms_f / (sigma / math.sqrt(n_ss / n_bins)),
+                           "z": rms_z / (sigma / math.sqrt(n_ss / n_bins)),
                            "bins": means.tolist(), "power": 0.0}
     wall = _wall_feature(exp, r, mo, sigma, rho, wo)
     if wall is not None:
@@ -548,6 +583,9 @@ def analyse(
               "refit": (null.insample_residuals_, null.predictions_)}
     decomp: dict[str, dict[str, dict[str, Any]]] = {m: {} for m in models}
     power: dict[str, dict[str, dict[str, Any]]] = {m: {} for m in models}
+    allowance = ((floor.get("measurement_lines") or {}).get("allowance") or {})
+    lines = {s: {int(k): float(v) for k, v in (allowance.get(s) or {}).items()
+                 if v is not None and math.isfinite(v)} for s in SIGNALS}
     for m, (res, sims) in models.items():
         for e in exps:
             tid = e.trial_id
@@ -555,7 +593,7 @@ def analyse(
             for s in SIGNALS:
                 sig = floor["per_trial"][tid][s]
                 decomp[m][tid][s] = decompose(e, res[tid][s], sims[tid][s], sig,
-                                              rho.get(tid, 0.5), wo)
+                                              rho.get(tid, 0.5), wo, lines[s])
                 power[m][tid][s] = residual_power(res[tid][s], sig)
     features = []
     for m in models:
