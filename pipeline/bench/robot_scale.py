@@ -52,8 +52,8 @@ def _trial_errors(tr: pd.DataFrame, truth: Path, body_length: float) -> dict[str
             "frames": int(n)}  # fmt: skip
 
 
-def measure_folder(length_m: float | None, root: Path, *, seed: int = 0,
-                   workers: int = 2) -> dict:  # fmt: skip
+def measure_folder(length_m: float | None, root: Path, *, seed: int = 0, workers: int = 2,
+                   size: tuple[int, int] = (640, 512)) -> dict:  # fmt: skip
     """Render, track and score one ``--quick`` folder of the robot scaled to ``length_m``
     (None: the default robot)."""
     from pipeline.vision import track_video
@@ -63,8 +63,9 @@ def measure_folder(length_m: float | None, root: Path, *, seed: int = 0,
              else base.scaled(length_m / base.body_length_m, springs=True))
     name = "default" if robot is None else f"L{length_m:g}"
     videos = root / name
-    make_folder(quick_trials(seed=seed), videos, settings=RenderSettings(width=640, height=512),
-                workers=workers, max_duration_s=3.0, progress=False, robot=robot)
+    make_folder(quick_trials(seed=seed), videos,
+                settings=RenderSettings(width=size[0], height=size[1]), workers=workers,
+                max_duration_s=3.0, progress=False, robot=robot)
     body_length = (robot or base).body_length_m
     trials = {}
     for video in sorted(videos.glob("*.mp4")):
@@ -82,13 +83,14 @@ def measure_folder(length_m: float | None, root: Path, *, seed: int = 0,
 
 
 def run(lengths: Sequence[float] = (0.3, 1.0), *, seed: int = 0, workers: int = 2,
-        keep: str | None = None) -> dict:  # fmt: skip
+        keep: str | None = None, size: tuple[int, int] = (640, 512)) -> dict:  # fmt: skip
     """Measure the default and every scaled folder (in ``keep``, else a temporary folder)."""
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(keep or tmp)
-        out = {"default": measure_folder(None, root, seed=seed, workers=workers)}
+        out = {"default": measure_folder(None, root, seed=seed, workers=workers, size=size)}
         for length in lengths:
-            out[f"L{length:g}"] = measure_folder(length, root, seed=seed, workers=workers)
+            out[f"L{length:g}"] = measure_folder(length, root, seed=seed, workers=workers,
+                                                 size=size)
     ref = out["default"]["position_error_bl"]["median"]
     ratios = {k: v["position_error_bl"]["median"] / ref for k, v in out.items() if k != "default"}
     return {"folders": out, "position_error_ratio": ratios,
@@ -96,7 +98,9 @@ def run(lengths: Sequence[float] = (0.3, 1.0), *, seed: int = 0, workers: int = 
             "pass": {k: bool(r <= GOAL_RATIO
                              and out[k]["ok_fraction_min"] >= GOAL_OK_FRACTION)
                      for k, r in ratios.items()},
-            "provenance": provenance(lengths=list(lengths), seed=seed)}  # fmt: skip
+            "frame_size": list(size),
+            "provenance": provenance(lengths=list(lengths), seed=seed,
+                                     frame_size=list(size))}  # fmt: skip
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -109,11 +113,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--lengths", default="0.3,1.0", help="body lengths, m (comma list)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--size", default="640x512",
+                    help="frame size WxH (default: the --quick folders' 640x512)")
     ap.add_argument("--keep", default=None,
                     help="keep the folders and tracks here (default: a temporary folder)")
     args = ap.parse_args(argv)
     res = run([float(v) for v in args.lengths.split(",")], seed=args.seed,
-              workers=args.workers, keep=args.keep)
+              workers=args.workers, keep=args.keep,
+              size=tuple(int(v) for v in args.size.lower().split("x")))
     atomic_write_json(args.out, res)
     for k, v in res["folders"].items():
         print(f"{k}: {v['body_length_m']:.3f} m, position {v['position_error_bl']['median']:.2e} "
