@@ -304,6 +304,8 @@ def _size(f: dict[str, Any]) -> str:
         return f"r {_f(v, '+.2f')}".replace("-", "−")
     if f["feature"] == "band_power":
         return f"{_mm(math.sqrt(v) if v is not None and v >= 0 else None)} mm/s RMS"
+    if f.get("mode") == "power":
+        return f"{_mm(v, '.2f')} mm/s RMS more"
     return f"{_mm(v, '.2f')} mm/s"
 
 

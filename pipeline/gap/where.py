@@ -604,11 +604,15 @@ def analyse(
                       if feat in decomp[m][tid][s]}
                 sig = [tid for tid, z in zs.items() if z >= z_sig]
                 if sig:
-                    vals = [decomp[m][tid][s][feat]["value"] for tid in sig]
+                    entries = [decomp[m][tid][s][feat] for tid in sig]
+                    mode = _majority([e.get("mode", "mean") for e in entries])
+                    # a start-up that differs in power, not in mean: its excess RMS
+                    key = "rms_excess" if mode == "power" else "value"
                     features.append({"signal": s, "feature": feat, "trials": sig,
                                      "strength": float(np.median([zs[t] for t in sig])),
-                                     "value": float(np.median(vals)), "model": m,
-                                     "n_trials": len(zs)})
+                                     "value": float(np.median([e[key] for e in entries])),
+                                     "model": m, "n_trials": len(zs),
+                                     **({"mode": mode} if "mode" in entries[0] else {})})
     # trends across the regime of the steady offset and the harmonic residuals
     reg = regime_variables(exps)
     trends = []
