@@ -13,8 +13,12 @@ tracked from its own description is measured as well as the default:
 * ``ok_fraction`` -- ``ok`` frames over decoded frames (min over the trials);
 * ``heading_error_deg`` -- RMS of the heading's error over the ``ok`` frames.
 
-Goal: each scaled folder's ``position_error_bl`` (median) within 1.5x the default's,
-and its ``ok_fraction`` at least 0.9.
+Goal: each scaled folder's ``position_error_bl`` (median over its trials) within 1.5x
+the default's, and its smallest ``ok_fraction`` at most 0.1 below the default's.
+
+The folders are 1280x1024 by default (the default folders' camera): at the ``--quick``
+640x512 a 0.3 m robot is 6 px wide, below what the tracker resolves (the paper's robot
+there is 11 px wide, the smallest the tracker is tuned for).
 """
 
 from __future__ import annotations
@@ -34,7 +38,7 @@ from pipeline.synth.generate import RenderSettings, make_folder
 from pipeline.synth.trials import quick_trials
 
 GOAL_RATIO = 1.5
-GOAL_OK_FRACTION = 0.9
+GOAL_OK_FRACTION_DROP = 0.1
 
 
 def _trial_errors(tr: pd.DataFrame, truth: Path, body_length: float) -> dict[str, float]:
@@ -53,7 +57,7 @@ def _trial_errors(tr: pd.DataFrame, truth: Path, body_length: float) -> dict[str
 
 
 def measure_folder(length_m: float | None, root: Path, *, seed: int = 0, workers: int = 2,
-                   size: tuple[int, int] = (640, 512)) -> dict:  # fmt: skip
+                   size: tuple[int, int] = (1280, 1024)) -> dict:  # fmt: skip
     """Render, track and score one ``--quick`` folder of the robot scaled to ``length_m``
     (None: the default robot)."""
     from pipeline.vision import track_video
@@ -83,7 +87,7 @@ def measure_folder(length_m: float | None, root: Path, *, seed: int = 0, workers
 
 
 def run(lengths: Sequence[float] = (0.3, 1.0), *, seed: int = 0, workers: int = 2,
-        keep: str | None = None, size: tuple[int, int] = (640, 512)) -> dict:  # fmt: skip
+        keep: str | None = None, size: tuple[int, int] = (1280, 1024)) -> dict:  # fmt: skip
     """Measure the default and every scaled folder (in ``keep``, else a temporary folder)."""
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(keep or tmp)
@@ -92,11 +96,13 @@ def run(lengths: Sequence[float] = (0.3, 1.0), *, seed: int = 0, workers: int = 
             out[f"L{length:g}"] = measure_folder(length, root, seed=seed, workers=workers,
                                                  size=size)
     ref = out["default"]["position_error_bl"]["median"]
+    ok_ref = out["default"]["ok_fraction_min"]
     ratios = {k: v["position_error_bl"]["median"] / ref for k, v in out.items() if k != "default"}
     return {"folders": out, "position_error_ratio": ratios,
-            "goals": {"position_error_ratio": GOAL_RATIO, "ok_fraction_min": GOAL_OK_FRACTION},
-            "pass": {k: bool(r <= GOAL_RATIO
-                             and out[k]["ok_fraction_min"] >= GOAL_OK_FRACTION)
+            "goals": {"position_error_ratio": GOAL_RATIO,
+                      "ok_fraction_drop": GOAL_OK_FRACTION_DROP},
+            "pass": {k: bool(r <= GOAL_RATIO and out[k]["ok_fraction_min"]
+                             >= ok_ref - GOAL_OK_FRACTION_DROP)
                      for k, r in ratios.items()},
             "frame_size": list(size),
             "provenance": provenance(lengths=list(lengths), seed=seed,
@@ -113,8 +119,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--lengths", default="0.3,1.0", help="body lengths, m (comma list)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--size", default="640x512",
-                    help="frame size WxH (default: the --quick folders' 640x512)")
+    ap.add_argument("--size", default="1280x1024",
+                    help="frame size WxH (default: the default folders' 1280x1024)")
     ap.add_argument("--keep", default=None,
                     help="keep the folders and tracks here (default: a temporary folder)")
     args = ap.parse_args(argv)

@@ -34,6 +34,7 @@ from pipeline.io import PipelineError
 from pipeline.model.params import (
     BodyParams,
     CPGParams,
+    FishParams,
     JointBuild,
     LinkParams,
     _table2,
@@ -193,6 +194,13 @@ class RobotDescription(_Strict):
         from pipeline.synth.fish_shape import FishShape
 
         return FishShape(**self.outline.model_dump())
+
+    def fish_params(self, base: FishParams | None = None) -> FishParams:
+        """The model's full parameter set: ``base``'s (default: the defaults) with this
+        robot's links, CPG and joint builds (hydrodynamics and conventions kept)."""
+        base = base or FishParams()
+        return base.model_copy(update={"body": self.body_params(), "cpg": self.cpg,
+                                       "joints": dict(self.joints)})  # fmt: skip
 
     def cpg_params(self) -> CPGParams:
         """The CPG's parameters (table 1)."""

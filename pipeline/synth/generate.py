@@ -333,8 +333,7 @@ def make_folder(
     """
     params = params or FishParams()
     if robot is not None:
-        params = params.model_copy(update={"body": robot.body_params(), "cpg": robot.cpg,
-                                           "joints": dict(robot.joints)})  # fmt: skip
+        params = robot.fish_params(params)
         settings = replace(settings, extra={**settings.extra, "robot": robot.to_dict()})
     out = Path(out_dir)
     recipe = _recipe(specs, settings, params, render, max_duration_s)
