@@ -28,9 +28,13 @@ from pipeline.vision.recovery import FittedPose
 from pipeline.vision.result import EXTRA_COLUMNS
 from pipeline.vision.scene import Scene
 
+#: the columns of the fitted chain (pipeline.vision.body_fit)
+CHAIN_COLUMNS = ("phi1", "phi2", "phi3", "phi1_std", "phi2_std", "phi3_std", "chain_x0",
+                 "chain_y0", "chain_theta0", "chain_resid")
 #: the columns copied from each frame's measurement (besides the pose)
 _MEASURED = ("x0", "y0", "theta0", "xt", "yt", "u0", "v0", "ut", "vt", "area_px", "contrast",
-             "score", "glare_frac", "front_m", "win_width_m", "win_area_m2", "washed_frac")
+             "score", "glare_frac", "front_m", "win_width_m", "win_area_m2", "washed_frac",
+             *CHAIN_COLUMNS)
 #: a heading change between consecutive frames above this (deg) is reported
 BIG_TURN_DEG = 60
 #: more lost decoded frames than this fraction is reported
@@ -58,8 +62,20 @@ def measured_columns(recs: dict[int, Measurement | None], slots: np.ndarray, n: 
         cols["win_width_m"][i] = r.win_width_m
         cols["win_area_m2"][i] = r.win_area_m2
         cols["washed_frac"][i] = r.washed_frac
+        if r.chain is not None:
+            _chain_columns(cols, i, r)
         n_blobs[i] = r.n_blobs
     return cols, n_blobs
+
+
+def _chain_columns(cols: dict[str, np.ndarray], i: int, r: Measurement) -> None:
+    """The fitted chain's joint angles and head pose (SI: rad, m) and its residual."""
+    ch = r.chain
+    for k in range(3):
+        cols[f"phi{k + 1}"][i] = ch.pose[3 + k]
+        cols[f"phi{k + 1}_std"][i] = ch.std[3 + k]
+    cols["chain_x0"][i], cols["chain_y0"][i], cols["chain_theta0"][i] = ch.pose[:3]
+    cols["chain_resid"][i] = ch.resid
 
 
 def apply_fitted(cols: dict[str, np.ndarray], fitted: dict[int, FittedPose], off: float) -> None:
@@ -113,6 +129,8 @@ def tracks_table(cols: dict[str, np.ndarray], n_blobs: np.ndarray, quality: np.n
         df[c] = cols[c]
     for c in ("pose_fit", "fit_x0", "fit_y0", "fit_resid", "fit_std_m", "fit_cover"):
         df[c] = fit_cols[c]
+    for c in CHAIN_COLUMNS:
+        df[c] = cols[c]
     return df[TRACK_COLUMNS + EXTRA_COLUMNS]
 
 

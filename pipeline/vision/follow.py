@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.vision._speculative import SpeculativeFits
+from pipeline.vision.body_fit import BodyFitter, BodyModel, link_outlines_of_shape
 from pipeline.vision.learn import Candidate, Learned, coarse_candidates, feature_distance
 from pipeline.vision.options import FlagOptions, VisionOptions
 from pipeline.vision.pose import Appearance, Measurement, measure_frame, nose_offset
@@ -116,6 +117,7 @@ class Follower:
         self.opts = opts
         self.spec = spec
         self.state = TargetState(nose_est=opts.body.nose_offset_start_m)
+        self.body = body_fitter(scene, opts)
 
     # ---- measuring one frame ----------------------------------------------------------
     def measure(self, frame: np.ndarray, roi: tuple[int, int, int, int],
@@ -154,6 +156,20 @@ class Follower:
             if m2 is not None and self.window_dev(m2) < self.window_dev(m):
                 m = m2
         return m
+
+    def fit_body(self, slot: int, m: Measurement) -> None:
+        """Fit the robot's chain to the frame of ``m`` (its pixels while the frame is in
+        memory); the result goes to ``m.chain``."""
+        if self.body is None or m.fit_src is None or m.touches_frame:
+            return
+        sc = self.scene
+        # the disk of pixels is centred on the body's middle, behind the head window
+        back = 0.5 * sc.body_length - self.state.nose_est
+        pad = int(math.ceil(0.25 * sc.body_length / sc.geo.mpp))
+        px = m.fit_src(1, radius_m=0.6 * sc.body_length, back_m=back, pad_px=pad)()
+        off = self.state.nose_est - sc.head_cm
+        head = (m.cx + off * m.ux, m.cy + off * m.uy, math.atan2(m.uy, m.ux))
+        m.chain = self.body.fit(px, slot, head, (m.tipx, m.tipy))
 
     def measure_strict(self, frame: np.ndarray, roi: tuple[int, int, int, int],
                        prior_px: tuple[float, float], prior_u: tuple[float, float],
@@ -235,6 +251,7 @@ class Follower:
             st.seg_start = int(slot)
         st.last, st.last_slot = meas, int(slot)
         self._update_references(meas)
+        self.fit_body(int(slot), meas)
         self._keep_fit_pixels(slot, meas)
         return meas
 
@@ -393,3 +410,19 @@ def decoded_slots(path: Path, slots: Collection[int],
                 break
     finally:
         stream.close()
+
+
+def body_fitter(scene: Scene, opts: VisionOptions) -> BodyFitter | None:
+    """The trial's chain fitter (None: the body fit is off)."""
+    o = opts.body_fit
+    if not o.enabled:
+        return None
+    from pipeline.model.params import BodyParams
+    from pipeline.synth.fish_shape import FishShape
+
+    lengths = BodyParams().arrays()["length"]
+    model = BodyModel.from_outlines(link_outlines_of_shape(FishShape(), lengths), lengths,
+                                    scene.head_cm, ramp_m=o.ramp_px * scene.geo.mpp,
+                                    rigid=scene.sidecar.ks_gmm_per_deg is None,
+                                    joint_zone_m=o.joint_zone_m)  # fmt: skip
+    return BodyFitter(model, max_iter=o.max_iter, fit_head=o.fit_head)

@@ -259,6 +259,29 @@ class BodyOptions(OptionGroup):
         "cannot calibrate it (a warning says so)"))
 
 
+class BodyFitOptions(OptionGroup):
+    """The whole-body pose fit: the robot's chain fitted to every tracked frame
+    (:mod:`pipeline.vision.body_fit`); it measures the joint angles."""
+
+    enabled: bool = Field(True, description=(
+        "fit the chain (head pose and phi1..phi3) to every tracked frame; the tracks "
+        "gain phi1..phi3 and their std"))
+    ramp_px: float = Field(1.3, gt=0.0, description=(
+        "work pixels over which a pixel's coverage rises from 0 to 1 at an edge (one "
+        "pixel widened by the optics' blur)"))
+    joint_zone_m: float = Field(0.01, ge=0.0, description=(
+        "pixels this close (along their link) to a joint are left out: a real outline "
+        "bends smoothly round a joint, which no rigid link describes "
+        "(docs/decisions/vision-body-fit.md)"))
+    max_iter: int = Field(8, ge=1, description="Levenberg-Marquardt iterations per start")
+    fit_head: bool = Field(True, description=(
+        "fit the head pose with the joints (whole chain); False: the head stays where "
+        "the head window puts it and the joints are fitted to the tail's pixels"))
+    cm_from_chain: bool = Field(False, description=(
+        "x0, y0, theta0 of ok frames from the fitted chain instead of the head window "
+        "(docs/decisions/vision-body-fit.md has the measured comparison)"))
+
+
 class DecoderOptions(OptionGroup):
     """How frames are decoded, and the work done while waiting for them (speed only:
     none of these changes the tracks)."""
@@ -308,6 +331,7 @@ class VisionOptions(StageOptions):
     recovery: RecoveryOptions = RecoveryOptions()
     trajectory: TrajectoryOptions = TrajectoryOptions()
     body: BodyOptions = BodyOptions()
+    body_fit: BodyFitOptions = BodyFitOptions()
     decoder: DecoderOptions = DecoderOptions()
     work: WorkOptions = WorkOptions()
 

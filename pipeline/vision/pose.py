@@ -42,6 +42,7 @@ import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -59,6 +60,9 @@ from pipeline.vision._kernels import (
 )
 from pipeline.vision.kernel_params import ForegroundParams, PoseGeometry, PoseResult, pack_prior
 from pipeline.vision.template import FitPixels
+
+if TYPE_CHECKING:
+    from pipeline.vision.body_fit import ChainFit
 
 _K3 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
 _K5 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
@@ -130,6 +134,9 @@ class Measurement:
     # unless it keeps the thunk in ``fit_px``
     fit_src: Callable[..., Callable[[], FitPixels]] | None = None
     fit_px: Callable[[], FitPixels] | None = None
+    # the whole body's chain fitted to the frame (pipeline.vision.body_fit; None: not
+    # fitted)
+    chain: ChainFit | None = None
 
 
 @dataclass
@@ -361,13 +368,19 @@ def _to_measurement(pr: PoseResult, nose_buf: np.ndarray, r: _RoiImages, win: _B
     Xr, Yr, Ar = X[y0:y1, x0:x1], Y[y0:y1, x0:x1], area[y0:y1, x0:x1]
     lev, in2, out2 = win.lev, win.in2, win.out2
 
-    def fit_src(rim_px: int = 1, zone_px: int = 0, relax_px: int = 0
+    def fit_src(rim_px: int = 1, zone_px: int = 0, relax_px: int = 0, *,
+                radius_m: float = 0.23, back_m: float = 0.0, pad_px: int = 0
                 ) -> Callable[[], FitPixels]:  # fmt: skip
         # Made now, while the frame is in memory (one numba pass): the compact pixels
-        # take a third of the memory of the crops they come from.
-        px = fit_pixels(img, alpha, lev, in2, out2, (wy0, wx0), glare, Xr, Yr, Ar, (cx, cy),
-                        sat_level, rim_px=rim_px, zone_px=zone_px,
+        # take a third of the memory of the crops they come from.  The disk is centred
+        # ``back_m`` behind the head window's centroid (the whole body: body_fit), and
+        # ``pad_px`` adds the floor around the ROI (see floor_ring).
+        centre = (cx - back_m * ux, cy - back_m * uy)
+        px = fit_pixels(img, alpha, lev, in2, out2, (wy0, wx0), glare, Xr, Yr, Ar, centre,
+                        sat_level, radius_m=radius_m, rim_px=rim_px, zone_px=zone_px,
                         bound_sign=glare_bound_sign(app.d), relax_px=relax_px)  # fmt: skip
+        if pad_px > 0:
+            px = floor_ring(px, X, Y, area, (x0, y0, x1, y1), pad_px, centre, radius_m)
         return lambda: px
 
     cont = None
@@ -735,3 +748,34 @@ def nose_offset(s: np.ndarray, t: np.ndarray, a: np.ndarray, mpp: float) -> floa
     if np.count_nonzero(on_axis) < 20:
         return float("nan")
     return _edge_crossing(s[on_axis], a[on_axis], mpp / 4.0)
+
+
+def floor_ring(px: FitPixels, X: np.ndarray, Y: np.ndarray, area: np.ndarray,
+               roi: tuple[int, int, int, int], pad_px: int, centre: tuple[float, float],
+               radius_m: float) -> FitPixels:  # fmt: skip
+    """``px`` with the pixels of a ring ``pad_px`` wide around the ROI added as floor
+    (coverage 0, measured), those inside the disk.
+
+    The fish's blob does not reach the ROI's edge (else the ROI is grown), so no fish
+    lies there; without them a whole-body fit could place a part of the body outside
+    the ROI, where no pixel contradicts it.  The ring has no ROI grid place (``rows``
+    and ``cols`` become None: no rim growth on it).
+    """
+    H, W = X.shape
+    x0, y0, x1, y1 = roi
+    a0, b0 = max(0, x0 - pad_px), max(0, y0 - pad_px)
+    a1, b1 = min(W, x1 + pad_px), min(H, y1 + pad_px)
+    Xs, Ys, As = X[b0:b1, a0:a1], Y[b0:b1, a0:a1], area[b0:b1, a0:a1]
+    ring = np.ones(Xs.shape, bool)
+    ring[y0 - b0 : y1 - b0, x0 - a0 : x1 - a0] = False
+    ring &= (Xs - centre[0]) ** 2 + (Ys - centre[1]) ** 2 < radius_m**2
+    if not ring.any():
+        return px
+    med = fast_median(As[ring])
+    n = int(ring.sum())
+    wt = (As[ring] / max(med, 1e-12)).astype(np.float32)
+    bound = None if px.bound is None else np.r_[px.bound, np.zeros(n, np.int8)]
+    return FitPixels(x=np.r_[px.x, Xs[ring].astype(np.float32)],
+                     y=np.r_[px.y, Ys[ring].astype(np.float32)], w=np.r_[px.w, wt],
+                     soft=np.r_[px.soft, np.zeros(n, np.float32)],
+                     valid=np.r_[px.valid, np.ones(n, bool)], bound=bound)  # fmt: skip

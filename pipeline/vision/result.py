@@ -25,7 +25,8 @@ if TYPE_CHECKING:  # pragma: no cover
 EXTRA_COLUMNS: list[str] = [
     "frame", "u0", "v0", "ut", "vt", "area_px", "n_blobs", "contrast", "score", "glare_frac",
     "front_m", "win_width_m", "win_area_m2", "washed_frac", "pose_fit", "fit_x0", "fit_y0",
-    "fit_resid", "fit_std_m", "fit_cover",
+    "fit_resid", "fit_std_m", "fit_cover", "phi1", "phi2", "phi3", "phi1_std", "phi2_std",
+    "phi3_std", "chain_x0", "chain_y0", "chain_theta0", "chain_resid",
 ]  # fmt: skip
 
 

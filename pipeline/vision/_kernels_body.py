@@ -1,0 +1,359 @@
+"""Numba kernel of the whole-body pose fit (:mod:`pipeline.vision.body_fit`).
+
+The model of one frame's fish coverage
+--------------------------------------
+The pose is ``p = (X, Y, theta0, phi1, phi2, phi3, kappa)``: the head-link CM, the
+heading, the three joint angles (``theta_i = theta0 + sum_{j<=i} phi_j``, the chain of
+:mod:`pipeline.model.kinematics`) and the fin's opacity ``kappa`` (a caudal fin is thinner
+and often lighter than the body, so its coverage saturates below 1).
+
+Link ``i`` has its frame at its front joint ``O_i`` (the nose for L0), ``u_i`` forward,
+``n_i`` to the left; a world point ``P`` lies at
+
+    s_i = (O_i - P) . u_i        (behind the joint)
+    t_i = (P - O_i) . n_i        (to the left)
+
+and the link's outline is a signed-distance grid ``D_i(s, t)`` (m, > 0 inside).  With
+``r(d) = clip(1/2 + d / w, 0, 1)`` the coverage of a pixel of width ``w`` by a straight
+edge at signed distance ``d``, the model coverage is
+
+    c(P) = max( r(D_0), r(D_1), r(D_2), kappa r(D_3) ).
+
+Origins: ``O_0 = C + lc0 u_0``, ``O_1 = C - (l0 - lc0) u_0``, ``O_{i+1} = O_i - l_i u_i``.
+
+The fit minimises ``sum_j w_j rho_j^2`` over the frame's usable pixels, with
+``rho_j = soft_j - c_j`` for a measured pixel and the one-sided (hinge) residual for a
+pixel whose coverage is only a bound (next to glare: ``bound = +1`` the true coverage is
+at least ``soft``, so only ``c < soft`` counts; ``-1`` the reverse).  The Jacobian is
+analytic: ``dc/dq = (1/w) (dD/ds ds/dq + dD/dt dt/dq)`` on the winning link inside its
+ramp, with
+
+    ds_i/dq = dO_i/dq . u_i + (O_i - P) . du_i/dq
+    dt_i/dq = -dO_i/dq . n_i + (P - O_i) . dn_i/dq
+
+``du_i/da_k = n_i``, ``dn_i/da_k = -u_i`` for every angle parameter ``a_k`` that turns
+link ``i`` (theta0 turns all; phi_k links k..3).  Levenberg-Marquardt on these normal
+equations converges in a few iterations from the previous frame's joint angles.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+#: parameters of the fit: X, Y, theta0, phi1, phi2, phi3, kappa (fin opacity)
+N_PARAMS = 7
+
+
+@njit(cache=True, nogil=True)
+def _frames(p: np.ndarray, lengths: np.ndarray, lc0: float
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """Link origins O (4, 2), forward units u (4, 2), and dO/dp (4, 2, 6)."""
+    org = np.zeros((4, 2))
+    u = np.zeros((4, 2))
+    dorg = np.zeros((4, 2, 6))
+    th = p[2]
+    for i in range(4):
+        if i > 0:
+            th += p[2 + i]
+        u[i, 0] = math.cos(th)
+        u[i, 1] = math.sin(th)
+    # nose and J1 from the head CM
+    org[0, 0] = p[0] + lc0 * u[0, 0]
+    org[0, 1] = p[1] + lc0 * u[0, 1]
+    back = lengths[0] - lc0
+    org[1, 0] = p[0] - back * u[0, 0]
+    org[1, 1] = p[1] - back * u[0, 1]
+    for i in range(2):
+        dorg[i, 0, 0] = 1.0
+        dorg[i, 1, 1] = 1.0
+    # d/dtheta0 of u_0 is n_0 = (-u_y, u_x)
+    dorg[0, 0, 2] = -lc0 * u[0, 1]
+    dorg[0, 1, 2] = lc0 * u[0, 0]
+    dorg[1, 0, 2] = back * u[0, 1]
+    dorg[1, 1, 2] = -back * u[0, 0]
+    for i in range(1, 3):
+        org[i + 1, 0] = org[i, 0] - lengths[i] * u[i, 0]
+        org[i + 1, 1] = org[i, 1] - lengths[i] * u[i, 1]
+        for q in range(6):
+            dorg[i + 1, 0, q] = dorg[i, 0, q]
+            dorg[i + 1, 1, q] = dorg[i, 1, q]
+        # -l_i du_i/da_k for the angles k <= i (theta0 is q=2, phi_k is q=2+k)
+        for k in range(i + 1):
+            dorg[i + 1, 0, 2 + k] += lengths[i] * u[i, 1]
+            dorg[i + 1, 1, 2 + k] -= lengths[i] * u[i, 0]
+    return org, u, dorg
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _lookup(grid: np.ndarray, i: int, s: float, t: float, s0: float, t0: float, h: float,
+            ns: int, nt: int, outside: float) -> tuple[float, float, float]:  # fmt: skip
+    """Bilinear signed distance of link ``i`` at (s, t) and its gradient (dD/ds, dD/dt)."""
+    fs = (s - s0) / h
+    ft = (t - t0) / h
+    if fs < 0.0 or ft < 0.0 or fs >= ns - 1 or ft >= nt - 1:
+        return outside, 0.0, 0.0
+    a = int(fs)
+    b = int(ft)
+    ds = fs - a
+    dt = ft - b
+    v00 = grid[i, a, b]
+    v01 = grid[i, a, b + 1]
+    v10 = grid[i, a + 1, b]
+    v11 = grid[i, a + 1, b + 1]
+    val = (v00 * (1 - ds) * (1 - dt) + v10 * ds * (1 - dt) + v01 * (1 - ds) * dt
+           + v11 * ds * dt)  # fmt: skip
+    gs = ((v10 - v00) * (1 - dt) + (v11 - v01) * dt) / h
+    gt = ((v01 - v00) * (1 - ds) + (v11 - v10) * ds) / h
+    return val, gs, gt
+
+
+@njit(cache=True, nogil=True)
+def normal_equations(p: np.ndarray, x: np.ndarray, y: np.ndarray, w: np.ndarray,
+                     soft: np.ndarray, kind: np.ndarray, grid: np.ndarray, gbox: np.ndarray,
+                     gsize: np.ndarray, h: float, lengths: np.ndarray, lc0: float,
+                     ramp: float, zone: float, JtJ: np.ndarray, Jtr: np.ndarray
+                     ) -> tuple[float, int]:  # fmt: skip
+    """Weighted normal equations of the coverage residual at ``p``; (SSE, pixels used).
+
+    ``kind`` per pixel: 0 not usable, 1 measured, 2 at least ``soft``, 3 at most
+    ``soft``.  ``gbox[i] = (s0, t0)`` and ``gsize[i] = (ns, nt)`` place link i's grid;
+    outside its grid a pixel is ``3 ramp`` outside the link.
+    """
+    org, u, dorg = _frames(p, lengths, lc0)
+    JtJ[:, :] = 0.0
+    Jtr[:] = 0.0
+    sse = 0.0
+    used = 0
+    jac = np.zeros(N_PARAMS)
+    outside = -1.0
+    kappa = p[6]
+    for j in range(x.size):
+        k = kind[j]
+        if k == 0:
+            continue
+        px = x[j]
+        py = y[j]
+        best = 0.0
+        bi = -1
+        bgs = 0.0
+        bgt = 0.0
+        bss = 0.0
+        for i in range(4):
+            ox = org[i, 0]
+            oy = org[i, 1]
+            ux = u[i, 0]
+            uy = u[i, 1]
+            s = (ox - px) * ux + (oy - py) * uy
+            t = -(px - ox) * uy + (py - oy) * ux
+            d, gs, gt = _lookup(grid, i, s, t, gbox[i, 0], gbox[i, 1], h, gsize[i, 0],
+                                gsize[i, 1], outside)  # fmt: skip
+            r = 0.5 + d / ramp
+            r = 0.0 if r < 0.0 else (1.0 if r > 1.0 else r)
+            c = kappa * r if i == 3 else r
+            if c > best or bi < 0:
+                best = c
+                bi = i
+                bgs = gs
+                bgt = gt
+                bss = s
+        c = best
+        if zone > 0.0 and ((bi > 0 and bss < zone) or (bi < 3 and bss > lengths[bi] - zone)):
+            continue
+        res = soft[j] - c
+        if (k == 2 and res <= 0.0) or (k == 3 and res >= 0.0):
+            continue  # a bound that the model satisfies
+        used += 1
+        wj = w[j]
+        sse += wj * res * res
+        for q in range(N_PARAMS):
+            jac[q] = 0.0
+        rr = c / kappa if bi == 3 and kappa > 0 else c
+        if 0.0 < rr < 1.0:
+            scale = (kappa if bi == 3 else 1.0) / ramp
+            ux = u[bi, 0]
+            uy = u[bi, 1]
+            dx = org[bi, 0] - px  # O - P
+            dy = org[bi, 1] - py
+            for q in range(6):
+                dox = dorg[bi, 0, q]
+                doy = dorg[bi, 1, q]
+                ds = dox * ux + doy * uy
+                dt = -(-dox * uy + doy * ux)
+                if q >= 2 and (q == 2 or q - 2 <= bi):
+                    # du = n = (-uy, ux); dn = -u
+                    ds += dx * (-uy) + dy * ux
+                    dt += -(dx * (-ux) + dy * (-uy))
+                jac[q] = scale * (bgs * ds + bgt * dt)
+        if bi == 3:
+            jac[6] = rr
+        # d rho / dp = -dc/dp
+        for a in range(N_PARAMS):
+            if jac[a] == 0.0:
+                continue
+            Jtr[a] += wj * jac[a] * res
+            for b in range(a, N_PARAMS):
+                JtJ[a, b] += wj * jac[a] * jac[b]
+    for a in range(N_PARAMS):
+        for b in range(a):
+            JtJ[a, b] = JtJ[b, a]
+    return sse, used
+
+
+@njit(cache=True, nogil=True)
+def fit_chain(p0: np.ndarray, x: np.ndarray, y: np.ndarray, w: np.ndarray, soft: np.ndarray,
+              kind: np.ndarray, grid: np.ndarray, gbox: np.ndarray, gsize: np.ndarray,
+              h: float, lengths: np.ndarray, lc0: float, ramp: float, zone: float,
+              max_iter: int, fixed: np.ndarray, prior_w: np.ndarray, lo: np.ndarray,
+              hi: np.ndarray, out_cov: np.ndarray,
+              ) -> tuple[np.ndarray, float, int, int]:  # fmt: skip
+    """Levenberg-Marquardt fit of the chain from ``p0``; (p, SSE, pixels, iterations).
+
+    ``fixed[q]`` holds parameter q at its start (phi3 of a rigid build); ``prior_w[q]``
+    adds ``prior_w[q] (p_q - p0_q)^2`` to the cost (a weak pull towards the start that
+    keeps an unseen joint where the motion puts it); every step is clipped to the box
+    ``lo <= p <= hi`` (a joint's mechanical range, the fin's opacity).  ``out_cov`` receives
+    ``(J^T W J)^-1`` of the free parameters at the solution (zeros for fixed ones).
+    """
+    n = N_PARAMS
+    p = p0.copy()
+    JtJ = np.zeros((n, n))
+    Jtr = np.zeros(n)
+    sse, used = normal_equations(p, x, y, w, soft, kind, grid, gbox, gsize, h, lengths, lc0,
+                                 ramp, zone, JtJ, Jtr)  # fmt: skip
+    cost = sse
+    for q in range(n):
+        cost += prior_w[q] * (p[q] - p0[q]) ** 2
+    lam = 1e-3
+    it = 0
+    A = np.zeros((n, n))
+    g = np.zeros(n)
+    JtJ2 = np.zeros((n, n))
+    Jtr2 = np.zeros(n)
+    while it < max_iter:
+        it += 1
+        for a in range(n):
+            g[a] = Jtr[a] - prior_w[a] * (p[a] - p0[a])
+            for b in range(n):
+                A[a, b] = JtJ[a, b]
+            A[a, a] += prior_w[a] + lam * (JtJ[a, a] + 1e-12)
+            if fixed[a]:
+                for b in range(n):
+                    A[a, b] = 0.0
+                    A[b, a] = 0.0
+                A[a, a] = 1.0
+                g[a] = 0.0
+        step = np.linalg.solve(A, g)
+        pn = p + step
+        for q in range(n):
+            if pn[q] < lo[q]:
+                pn[q] = lo[q]
+            elif pn[q] > hi[q]:
+                pn[q] = hi[q]
+        sse2, used2 = normal_equations(pn, x, y, w, soft, kind, grid, gbox, gsize, h, lengths,
+                                       lc0, ramp, zone, JtJ2, Jtr2)  # fmt: skip
+        cost2 = sse2
+        for q in range(n):
+            cost2 += prior_w[q] * (pn[q] - p0[q]) ** 2
+        if cost2 <= cost:
+            small = cost - cost2 <= 1e-6 * cost
+            if not small:
+                small = True
+                for q in range(6):
+                    lim = 2e-5 if q < 2 else 5e-4
+                    if abs(step[q]) > lim:
+                        small = False
+            p = pn
+            cost, sse, used = cost2, sse2, used2
+            JtJ[:, :] = JtJ2
+            Jtr[:] = Jtr2
+            lam = max(lam * 0.3, 1e-7)
+            if small:
+                break
+        else:
+            lam *= 10.0
+            if lam > 1e4:
+                break
+    for a in range(n):
+        for b in range(n):
+            A[a, b] = JtJ[a, b]
+        A[a, a] += prior_w[a] + 1e-12
+        if fixed[a]:
+            for b in range(n):
+                A[a, b] = 0.0
+                A[b, a] = 0.0
+            A[a, a] = 1.0
+    inv = np.linalg.inv(A)
+    for a in range(n):
+        for b in range(n):
+            out_cov[a, b] = 0.0 if (fixed[a] or fixed[b]) else inv[a, b]
+    return p, sse, used, it
+
+
+@njit(cache=True, nogil=True)
+def coverage_at(p: np.ndarray, x: np.ndarray, y: np.ndarray, grid: np.ndarray,
+                gbox: np.ndarray, gsize: np.ndarray, h: float, lengths: np.ndarray,
+                lc0: float, ramp: float) -> np.ndarray:  # fmt: skip
+    """The model coverage ``c`` of the points (x, y) at pose ``p``."""
+    org, u, _ = _frames(p, lengths, lc0)
+    out = np.zeros(x.size)
+    outside = -1.0
+    for j in range(x.size):
+        best = 0.0
+        for i in range(4):
+            s = (org[i, 0] - x[j]) * u[i, 0] + (org[i, 1] - y[j]) * u[i, 1]
+            t = -(x[j] - org[i, 0]) * u[i, 1] + (y[j] - org[i, 1]) * u[i, 0]
+            d, _, _ = _lookup(grid, i, s, t, gbox[i, 0], gbox[i, 1], h, gsize[i, 0],
+                              gsize[i, 1], outside)  # fmt: skip
+            r = 0.5 + d / ramp
+            r = 0.0 if r < 0.0 else (1.0 if r > 1.0 else r)
+            c = p[6] * r if i == 3 else r
+            if c > best:
+                best = c
+        out[j] = best
+    return out
+
+
+@njit(cache=True, nogil=True)
+def pixel_pass(p: np.ndarray, x: np.ndarray, y: np.ndarray, w: np.ndarray, soft: np.ndarray,
+               kind: np.ndarray, grid: np.ndarray, gbox: np.ndarray, gsize: np.ndarray,
+               h: float, lengths: np.ndarray, lc0: float, ramp: float, band: float,
+               keep: np.ndarray) -> float:  # fmt: skip
+    """One pass over a frame's pixels at pose ``p``: ``keep`` marks those that inform a
+    fit started there (in the observed outline band, within ``band`` of the model's
+    outline, or where observation and model disagree by more than a half); returns the
+    weighted RMS residual over all usable pixels (the fit's misfit, hinge for bounds).
+    """
+    org, u, _ = _frames(p, lengths, lc0)
+    outside = -1.0
+    sse = 0.0
+    wsum = 0.0
+    for j in range(x.size):
+        best = 0.0
+        dmax = outside
+        for i in range(4):
+            s = (org[i, 0] - x[j]) * u[i, 0] + (org[i, 1] - y[j]) * u[i, 1]
+            t = -(x[j] - org[i, 0]) * u[i, 1] + (y[j] - org[i, 1]) * u[i, 0]
+            d, _, _ = _lookup(grid, i, s, t, gbox[i, 0], gbox[i, 1], h, gsize[i, 0],
+                              gsize[i, 1], outside)  # fmt: skip
+            if d > dmax:
+                dmax = d
+            r = 0.5 + d / ramp
+            r = 0.0 if r < 0.0 else (1.0 if r > 1.0 else r)
+            c = p[6] * r if i == 3 else r
+            if c > best:
+                best = c
+        sj = soft[j]
+        res = sj - best
+        keep[j] = (0.01 < sj < 0.99) or abs(dmax) < band or abs(res) > 0.5
+        k = kind[j]
+        if k == 0:
+            keep[j] = False
+            continue
+        wsum += w[j]
+        if (k == 2 and res <= 0.0) or (k == 3 and res >= 0.0):
+            continue
+        sse += w[j] * res * res
+    return math.sqrt(sse / wsum) if wsum > 0.0 else math.inf

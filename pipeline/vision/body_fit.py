@@ -1,0 +1,408 @@
+"""Whole-body pose of one frame: the robot's kinematic chain fitted to its coverage.
+
+Why: the head window's centroid and a rigid head template place the head from the part
+of the outline in front of a cut, and a body that bends moves that part; the error is
+locked to the gait (lines at the tail-beat harmonics) and every later stage would read
+it as physics.  Fitting the whole chain -- head pose and joint angles, each link with
+its own outline from the robot's description -- puts the head-link CM where the
+description puts it, whatever the tail does, and measures the joint angles.
+
+The evidence is the frame's soft coverage with the censoring the head template uses
+(:class:`~pipeline.vision.template.FitPixels`: glare-like, washed-out and foreign pixels
+carry no information; next to glare the coverage is a bound).  The model and its
+Jacobian are in :mod:`pipeline.vision._kernels_body`; this module builds each link's
+signed-distance grid from its outline polygon, seeds the fit and packs the result.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from pipeline.vision._kernels_body import N_PARAMS, coverage_at, fit_chain, pixel_pass
+from pipeline.vision.template import FitPixels
+
+#: signed-distance grids are clipped at this many ramp widths outside/inside an edge
+#: (the coarse stage's ramp, COARSE_RAMP wide, must fit inside)
+_GRID_REACH = 8.0
+#: the coarse stage of a fit models the edges this many times wider: its capture range
+#: (where a misplaced link still feels its own pixels) grows with it
+COARSE_RAMP = 4.0
+#: pixels within this many ramp widths of a started outline enter its fit
+_BAND = 2.5
+
+
+@dataclass(frozen=True)
+class BodyModel:
+    """The chain the fit poses: link lengths, the head CM, each link's distance grid.
+
+    Build it with :meth:`from_outlines`.
+
+    Attributes
+    ----------
+    lengths : (4,) link lengths l0..l3, m.
+    head_cm : l_c,0, nose to the head-link CM, m.
+    grid : (4, ns, nt) signed distance (m, > 0 inside) of each link's outline on a
+        common (s, t) cell of ``cell`` m, padded with "outside".
+    box : (4, 2) (s, t) of each grid's first cell.
+    size : (4, 2) cells of each grid used.
+    cell : grid cell, m.
+    ramp : edge width of a pixel's coverage, m (the coverage goes from 0 to 1 over it).
+    rigid : the build has no passive joint (phi3 held at 0).
+    """
+
+    lengths: np.ndarray
+    head_cm: float
+    grid: np.ndarray
+    box: np.ndarray
+    size: np.ndarray
+    cell: float
+    ramp: float
+    rigid: bool = False
+    joint_zone: float = 0.0
+
+    @classmethod
+    def from_outlines(cls, outlines: Sequence[np.ndarray], lengths: Sequence[float],
+                      head_cm: float, *, ramp_m: float, rigid: bool = False,
+                      cell_m: float | None = None, joint_zone_m: float = 0.0
+                      ) -> BodyModel:  # fmt: skip
+        """The model of a robot whose link ``i`` has the outline ``outlines[i]``.
+
+        Parameters
+        ----------
+        outlines : four (k, 2) polygons in their link's frame: s behind the link's front
+            joint (the nose for L0), t to the left, m.
+        lengths, head_cm : link lengths and nose -> head-link CM, m.
+        ramp_m : keyword-only, width over which a pixel's coverage rises from 0 to 1 at
+            an edge (about one work pixel, widened by the optics' blur), m.
+        rigid : keyword-only, hold phi3 at 0.
+        cell_m : keyword-only, grid cell (default a fifth of the ramp, at most 1 mm).
+        joint_zone_m : keyword-only, pixels this close (along the link) to a joint are
+            left out of the fit (the outline bends round a joint smoothly; 0 = none).
+        """
+        if len(outlines) != 4:
+            raise ValueError(f"a chain of 4 links needs 4 outlines, got {len(outlines)}")
+        cell = float(cell_m or min(0.2 * ramp_m, 1e-3))
+        reach = _GRID_REACH * ramp_m
+        grids, boxes = [], []
+        for poly in outlines:
+            g, box = _distance_grid(np.asarray(poly, float), cell, reach)
+            grids.append(g)
+            boxes.append(box)
+        ns = max(g.shape[0] for g in grids)
+        nt = max(g.shape[1] for g in grids)
+        grid = np.full((4, ns, nt), -reach)
+        for i, g in enumerate(grids):
+            grid[i, : g.shape[0], : g.shape[1]] = g
+        return cls(lengths=np.asarray(lengths, float), head_cm=float(head_cm), grid=grid,
+                   box=np.asarray(boxes, float),
+                   size=np.array([g.shape for g in grids], np.int64), cell=cell,
+                   ramp=float(ramp_m), rigid=bool(rigid),
+                   joint_zone=float(joint_zone_m))  # fmt: skip
+
+    def coverage(self, pose: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Model coverage of the world points (x, y) at ``pose`` (7,)."""
+        return coverage_at(np.asarray(pose, float), np.asarray(x, float).ravel(),
+                           np.asarray(y, float).ravel(), self.grid, self.box, self.size,
+                           self.cell, self.lengths, self.head_cm, self.ramp
+                           ).reshape(np.shape(x))  # fmt: skip
+
+
+def _distance_grid(poly: np.ndarray, cell: float, reach: float
+                   ) -> tuple[np.ndarray, tuple[float, float]]:  # fmt: skip
+    """Signed distance (m, > 0 inside) of a polygon on a grid of ``cell``, clipped at
+    ``reach``; and the (s, t) of its first cell."""
+    s0 = float(poly[:, 0].min()) - reach - 2 * cell
+    t0 = float(poly[:, 1].min()) - reach - 2 * cell
+    ns = int(math.ceil((poly[:, 0].max() + reach + 2 * cell - s0) / cell)) + 1
+    nt = int(math.ceil((poly[:, 1].max() + reach + 2 * cell - t0) / cell)) + 1
+    # rasterise at 4x the cell with sub-pixel vertices, then distance both ways
+    up = 4
+    shift = 4
+    pts = np.round(((poly - [s0, t0]) / cell * up - 0.5) * (1 << shift)).astype(np.int32)
+    mask = np.zeros((ns * up, nt * up), np.uint8)
+    # rows = s, columns = t: OpenCV points are (x=column, y=row)
+    cv2.fillPoly(mask, [pts[:, ::-1].reshape(-1, 1, 2)], 1, lineType=cv2.LINE_8, shift=shift)
+    d_in = cv2.distanceTransform(mask, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    d_out = cv2.distanceTransform(1 - mask, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    sd = np.where(mask > 0, d_in - 0.5, -(d_out - 0.5)) * (cell / up)
+    sd = cv2.resize(sd, (nt, ns), interpolation=cv2.INTER_AREA)
+    return np.clip(sd, -reach, reach).astype(np.float64), (s0 + 0.5 * cell, t0 + 0.5 * cell)
+
+
+@dataclass
+class ChainFit:
+    """One frame's fitted chain.
+
+    Attributes
+    ----------
+    pose : (7,) X, Y (head-link CM, m), theta0, phi1, phi2, phi3 (rad), kappa (fin
+        opacity).
+    std : (7,) standard deviations from the Gauss-Newton covariance scaled by the
+        residual (pixels are correlated over the blur: a lower bound).
+    resid : weighted RMS coverage residual of the pixels used.
+    n_px : pixels used; iterations : LM iterations.
+    misfit : weighted RMS residual over all the frame's pixels (:func:`misfit`).
+    """
+
+    pose: np.ndarray
+    std: np.ndarray
+    resid: float
+    n_px: int
+    iterations: int
+    misfit: float = math.nan
+
+    @property
+    def phi(self) -> np.ndarray:
+        """Joint angles phi1..phi3, rad."""
+        return self.pose[3:6]
+
+
+def misfit(px: FitPixels, model: BodyModel, pose: np.ndarray) -> float:
+    """Weighted RMS coverage residual of ``pose`` over all of ``px``'s usable pixels
+    (hinge residual for bounds): the one measure that compares fits started apart, whose
+    own residuals are over the pixels near their own outline."""
+    return select_pixels(px, model, pose)[1]
+
+
+def pixel_kinds(px: FitPixels) -> np.ndarray:
+    """Per pixel: 0 unusable, 1 measured, 2 coverage at least ``soft``, 3 at most."""
+    kind = np.where(px.valid, 1, 0).astype(np.int8)
+    if px.bound is not None:
+        kind = np.where(~px.valid & (px.bound > 0), 2, kind)
+        kind = np.where(~px.valid & (px.bound < 0), 3, kind).astype(np.int8)
+    return kind
+
+
+def fit_body(px: FitPixels, model: BodyModel, start: np.ndarray, *, max_iter: int = 12,
+             prior_std: Sequence[float] | None = None, max_joint_rad: float = 1.0,
+             max_passive_rad: float = 1.6, fit_opacity: bool = False,
+             fit_head: bool = True, ramp_scale: float = 1.0) -> ChainFit:  # fmt: skip
+    """The chain fitted to a frame's pixels from ``start`` (7,).
+
+    Parameters
+    ----------
+    px : the frame's pixels (world coordinates, weights, coverage, visibility).
+    model : the robot's chain.
+    start : X, Y, theta0, phi1, phi2, phi3, kappa to start from.
+    max_iter : keyword-only, LM iterations at most.
+    prior_std : keyword-only, (7,) standard deviations of a Gaussian pull towards
+        ``start`` (``inf`` or None: none); it keeps a joint the pixels do not see (glare
+        over the tail) where the motion predicts it, and is reported in the std.
+    max_joint_rad, max_passive_rad : keyword-only, the servo joints' and the passive
+        joint's range (|phi| at most this): beyond it the fin would fold into the body,
+        where its pixels no longer pin it (a soft spring lets phi3 reach ~80 deg).
+    fit_opacity : keyword-only, fit the fin's opacity too (else it stays at ``start``'s):
+        free per frame, a fin placed wrong fades instead of moving, and the fit stalls.
+    fit_head : keyword-only, fit the head pose too (else it stays at ``start``'s and only
+        the joints are fitted).
+    ramp_scale : keyword-only, model the edges this many times wider than
+        ``model.ramp`` (a coarse stage: wider capture range, less precise).
+    """
+    start = np.asarray(start, float).copy()
+    fixed = np.zeros(N_PARAMS, np.bool_)
+    fixed[6] = not fit_opacity
+    fixed[:3] = not fit_head
+    if model.rigid:
+        fixed[5] = True
+        start[5] = 0.0
+    kind = pixel_kinds(px)
+    pw = np.zeros(N_PARAMS)
+    if prior_std is not None:
+        ps = np.asarray(prior_std, float)
+        pw = np.where(np.isfinite(ps) & (ps > 0), 1.0 / np.maximum(ps, 1e-300) ** 2, 0.0)
+    cov = np.zeros((N_PARAMS, N_PARAMS))
+    w = px.w.astype(np.float64)
+    j = float(max_joint_rad)
+    j3 = float(max_passive_rad)
+    lo = np.array([-np.inf, -np.inf, -np.inf, -j, -j, -j3, 0.05])
+    hi = np.array([np.inf, np.inf, np.inf, j, j, j3, 1.5])
+    start[3:6] = np.clip(start[3:6], lo[3:6], hi[3:6])
+    p, sse, used, it = fit_chain(start, px.x.astype(np.float64), px.y.astype(np.float64), w,
+                                 px.soft.astype(np.float64), kind, model.grid, model.box,
+                                 model.size, model.cell, model.lengths, model.head_cm,
+                                 model.ramp * float(ramp_scale), model.joint_zone,
+                                 int(max_iter), fixed, pw, lo, hi, cov)  # fmt: skip
+    dof = max(used - int((~fixed).sum()), 1)
+    s2 = sse / dof
+    std = np.sqrt(np.maximum(np.diag(cov), 0.0) * s2)
+    wsum = float(w[kind > 0].sum()) if used else 1.0
+    return ChainFit(pose=p, std=std, resid=math.sqrt(sse / max(wsum, 1e-12)), n_px=int(used),
+                    iterations=int(it))  # fmt: skip
+
+
+def select_pixels(px: FitPixels, model: BodyModel, start: np.ndarray, *,
+                  band_m: float | None = None) -> tuple[FitPixels, float]:  # fmt: skip
+    """The pixels that inform a fit from ``start`` -- the observed outline band
+    (coverage strictly between 0 and 1), the started chain's outline band widened to
+    reach where the fit may move it, and the pixels where the two disagree (elsewhere
+    the residual is zero with a zero gradient whatever the pose nearby) -- and the
+    misfit of ``start`` over all pixels (:func:`misfit`).  ``band_m``: the outline
+    band's half width (default 1.5 ramp widths)."""
+    kind = pixel_kinds(px)
+    band = _BAND * model.ramp if band_m is None else float(band_m)
+    keep = np.empty(px.x.size, np.bool_)
+    mis = pixel_pass(np.asarray(start, float), px.x, px.y, px.w, px.soft, kind, model.grid,
+                     model.box, model.size, model.cell, model.lengths, model.head_cm,
+                     model.ramp, band, keep)  # fmt: skip
+    sub = FitPixels(x=px.x[keep], y=px.y[keep], w=px.w[keep], soft=px.soft[keep],
+                    valid=px.valid[keep],
+                    bound=None if px.bound is None else px.bound[keep])  # fmt: skip
+    return sub, mis
+
+
+class BodyFitter:
+    """Fits the chain frame after frame, each fit warm-started from the frames before.
+
+    Parameters
+    ----------
+    model : the robot's chain.
+    max_iter : LM iterations per start.
+    seed_angles : joint-angle starts (rad, rows of phi1, phi2, phi3) tried when no
+        recent fit predicts the joints (the first frame of a segment); the best counts.
+    max_gap : frames across which the previous fits predict the joints.
+    reseed_factor : a predicted start whose fit leaves more than this times the recent
+        frames' median residual is tried again from every seed.
+    """
+
+    def __init__(self, model: BodyModel, *, max_iter: int = 12,
+                 seed_angles: np.ndarray | None = None, max_gap: int = 2,
+                 reseed_factor: float = 1.6, fit_head: bool = False) -> None:  # fmt: skip
+        self.model = model
+        self.max_iter = int(max_iter)
+        if seed_angles is None:
+            g = (-0.35, 0.0, 0.35)
+            seed_angles = np.array([(a, b, 0.0) for a in g for b in g])
+        self.seed_angles = np.asarray(seed_angles, float)
+        self.seed_passive = (-0.9, -0.45, 0.0, 0.45, 0.9)
+        self.max_gap = int(max_gap)
+        self._hist: list[tuple[int, np.ndarray]] = []
+        self._misfit: list[float] = []
+        self.opacity = 1.0
+        self.reseed_factor = float(reseed_factor)
+        self.fit_head = bool(fit_head)
+        # how far a fit's outline may lie from the predicted one (the fin's largest
+        # prediction error, a third of the tail's length)
+        lengths = model.lengths
+        self.reach_m = float(0.33 * (lengths[1] + lengths[2] + lengths[3]) + model.ramp)
+
+    def predicted_angles(self, slot: int) -> np.ndarray | None:
+        """Joint angles (and fin opacity) predicted for ``slot`` from the last two recent
+        fits (None: none recent).
+
+        The well-seen combinations -- phi1 (L1's direction) and phi2 + phi3 (the fin's
+        direction relative to L1) -- continue with most of their rate; their weakly seen
+        split phi2 - phi3 (L2 is short) is held, since extrapolating its frame-to-frame
+        wander would throw the start off.
+        """
+        h = [(s, p) for s, p in self._hist if 0 < slot - s <= self.max_gap + 1]
+        if not h:
+            return None
+        s1, p1 = h[-1]
+        a, b, c = p1[3], p1[4] + p1[5], p1[4] - p1[5]
+        if len(h) >= 2:
+            s0, p0 = h[-2]
+            dt = (slot - s1) / max(s1 - s0, 1)
+            a += 0.8 * dt * (p1[3] - p0[3])
+            b += 0.8 * dt * ((p1[4] + p1[5]) - (p0[4] + p0[5]))
+        return np.array([a, 0.5 * (b + c), 0.5 * (b - c), p1[6]])
+
+    def tip_seeds(self, head: tuple[float, float, float], tip: tuple[float, float]
+                  ) -> list[np.ndarray]:  # fmt: skip
+        """Joint-angle starts that put the fin tip near the measured ``tip``: the tail's
+        bend seen from J1 shared between the joints, for several passive-joint angles
+        (empty when the tip is unknown)."""
+        if not all(math.isfinite(v) for v in tip):
+            return []
+        L = self.model.lengths
+        x, y, th = head
+        j1 = np.array([x, y]) - (L[0] - self.model.head_cm) * np.array([math.cos(th),
+                                                                         math.sin(th)])
+        d = np.asarray(tip, float) - j1
+        # the tip's direction from J1, relative to straight back
+        alpha = math.atan2(-d[1], -d[0]) - th
+        alpha = math.atan2(math.sin(alpha), math.cos(alpha))
+        arm = np.array([L[1] + L[2] + L[3], L[2] + L[3], L[3]]) / (L[1] + L[2] + L[3])
+        out = []
+        for p3 in self.seed_passive:
+            # phi1 = phi2 = b: arm . (b, b, p3) = alpha
+            b = (alpha - arm[2] * p3) / (arm[0] + arm[1])
+            out.append(np.array([b, b, 0.0 if self.model.rigid else p3]))
+        return out
+
+    def fit(self, px: FitPixels, slot: int, head: tuple[float, float, float],
+            tip: tuple[float, float] = (math.nan, math.nan)) -> ChainFit:
+        """The chain of frame ``slot`` (frames in order), seeded with the head pose
+        ``head`` (X, Y of the head-link CM, theta0) from the frame's own measurement
+        and, when the motion does not predict the joints, with starts through its
+        measured fin tip ``tip``."""
+        pred = self.predicted_angles(slot)
+        # the pixels any start may use: near the observed or the predicted outline
+        near = np.r_[head, pred] if pred is not None else np.r_[head, 0.0, 0.0, 0.0, 1.0]
+        if not self.fit_head:
+            px = self._tail_pixels(px, head)
+        px, _ = select_pixels(px, self.model, near, band_m=self.reach_m)
+        best = None if pred is None else self._fit_from(px, np.r_[head, pred])
+        # the recent good fits' misfit (a low quantile: a run of bad fits must not raise
+        # the bar); until five fits exist, every seed is tried
+        typical = float(np.median(self._misfit)) if len(self._misfit) >= 5 else 0.0
+        if best is None or best.misfit > self.reseed_factor * typical:
+            # no prediction, too few frames to judge it, or it led somewhere the pixels
+            # do not fit: every seed too (one pass each), the best refined
+            seeds = self.tip_seeds(head, tip) or list(self.seed_angles)
+            tries = [self._fit_from(px, np.r_[head, a, self.opacity]) for a in seeds]
+            seeded = min(tries, key=lambda f: f.misfit)
+            seeded = self._fit_from(px, seeded.pose)
+            if best is None or seeded.misfit < best.misfit:
+                best = seeded
+        self._hist = [*self._hist[-2:], (int(slot), best.pose.copy())]
+        self._misfit = [*self._misfit[-50:], best.misfit]
+        return best
+
+    def _tail_pixels(self, px: FitPixels, head: tuple[float, float, float]) -> FitPixels:
+        """The pixels behind the head link's rear part (its last 4 cm on): the ones the
+        joints move."""
+        x, y, th = head
+        L0, lc0 = self.model.lengths[0], self.model.head_cm
+        behind = -((px.x - x) * math.cos(th) + (px.y - y) * math.sin(th))  # behind the CM
+        keep = behind > (L0 - lc0) - 0.04
+        return FitPixels(x=px.x[keep], y=px.y[keep], w=px.w[keep], soft=px.soft[keep],
+                         valid=px.valid[keep],
+                         bound=None if px.bound is None else px.bound[keep])  # fmt: skip
+
+    def _fit_from(self, px: FitPixels, start: np.ndarray, passes: int = 1) -> ChainFit:
+        """One start's fit on the pixels near its outline, ``passes`` times (each on
+        the pixels near the last fitted outline: it may have moved out of the first
+        band); with its misfit over all pixels."""
+        sub, _ = select_pixels(px, self.model, np.asarray(start, float),
+                               band_m=COARSE_RAMP * self.model.ramp)  # fmt: skip
+        f = fit_body(sub, self.model, np.asarray(start, float), max_iter=self.max_iter,
+                     fit_head=self.fit_head, ramp_scale=COARSE_RAMP)  # fmt: skip
+        sub, _ = select_pixels(px, self.model, f.pose)
+        f = fit_body(sub, self.model, f.pose, max_iter=self.max_iter, fit_head=self.fit_head)
+        f.misfit = misfit(px, self.model, f.pose)
+        return f
+
+
+def link_outlines_of_shape(shape, lengths: Sequence[float], n: int = 40) -> list[np.ndarray]:
+    """Each link's outline in its own frame from a width profile and fin (a
+    :class:`pipeline.synth.fish_shape.FishShape`): the body between the link's joints,
+    extended by the local half width past a rear joint so that the union of the links
+    covers the bent body, and the fin on L3."""
+    lengths = np.asarray(lengths, float)
+    s_end = float(lengths[:3].sum())
+    bounds = (0.0, lengths[0], lengths[0] + lengths[1], s_end)
+    polys = []
+    for i in range(3):
+        a, b = bounds[i], bounds[i + 1]
+        ext_a = 0.0 if i == 0 else 0.5 * float(shape.width(np.array([a]), s_end)[0])
+        ext_b = 0.5 * float(shape.width(np.array([b]), s_end)[0])
+        s = np.linspace(max(0.0, a - ext_a), min(s_end, b + ext_b), n)
+        half = 0.5 * shape.width(s, s_end)
+        polys.append(np.r_[np.c_[s - a, half], np.c_[s - a, -half][::-1]])
+    polys.append(np.asarray(shape.fin_local(), float))
+    return polys
