@@ -38,6 +38,7 @@ from pipeline.estimation.options import DEFAULTS, EstimationOptions
 from pipeline.estimation.position_filter import PositionEstimate, estimate_positions
 from pipeline.estimation.position_model import starts_at_rest
 from pipeline.estimation.tail_beat import TailBeatEstimate, estimate_tail_beat
+from pipeline.estimation.joints import joint_motion
 from pipeline.estimation.tail_signal import lateral_displacement
 from pipeline.io import PipelineError
 
@@ -49,6 +50,8 @@ EXTRA_COLUMNS = (
     "ax", "ay", "ax_std", "ay_std", "theta0", "quality", "lost", "rejected", "nis",
     "f_tail_flag",
 )
+#: measured joint angles passed through from the tracks when the tracker fitted them
+JOINT_COLUMNS = ("phi1", "phi2", "phi3")
 
 
 @dataclass
@@ -401,6 +404,19 @@ def _states_table(t: np.ndarray, df: pd.DataFrame, pos: PositionEstimate,
     )
 
 
+def _joint_angles(tracks: pd.DataFrame, good: np.ndarray) -> np.ndarray | None:
+    """(N, 3) measured phi1..phi3 of the good frames (NaN elsewhere), None when the
+    tracks have none (another tracker, or the body fit off)."""
+    if not all(c in tracks.columns for c in JOINT_COLUMNS):
+        return None
+    phi = tracks.loc[:, list(JOINT_COLUMNS)].apply(pd.to_numeric, errors="coerce")
+    phi = phi.to_numpy(float, copy=True)
+    if not np.isfinite(phi[good]).any():
+        return None
+    phi[~good] = np.nan
+    return phi
+
+
 def _position_summary(pos: PositionEstimate) -> dict[str, Any]:
     """The summary's ``position`` entry: model, noise, NIS and mean read-outs."""
     nis = pos.nis_stats
@@ -462,6 +478,13 @@ def _estimate_trial(
     )
     tol_hz = tb.tol_hz
     states = _states_table(t, df, pos, tail, ok_pos)
+    phi = _joint_angles(tracks, good)
+    joints = None
+    if phi is not None:
+        for k, c in enumerate(JOINT_COLUMNS):
+            states[c] = phi[:, k]
+        if tail.available:
+            joints = joint_motion(t, phi, good, tail.phase)
     lost = ~ok_pos | pos.rejected
     n_lost = int(lost.sum())
     gap_len, gap_start = _longest_run(lost)
@@ -491,6 +514,7 @@ def _estimate_trial(
         "f_tail_std": tail_summary.get("f_std_hz"),
         "welch_peak_hz": tail.welch.frequency,
         "commanded_frequency_hz": commanded_frequency,
+        "joints": joints,
         "flags": flags,
         "elapsed_s": time.perf_counter() - started,
     }

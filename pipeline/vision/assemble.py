@@ -78,6 +78,13 @@ def _chain_columns(cols: dict[str, np.ndarray], i: int, r: Measurement) -> None:
     cols["chain_resid"][i] = ch.resid
 
 
+def apply_chain(cols: dict[str, np.ndarray], quality: np.ndarray) -> None:
+    """The ok frames with a fitted chain take its head pose (``body_fit.cm_from_chain``)."""
+    use = (quality == QUALITY_OK) & np.isfinite(cols["chain_x0"])
+    for c in ("x0", "y0", "theta0"):
+        cols[c][use] = cols[f"chain_{c}"][use]
+
+
 def apply_fitted(cols: dict[str, np.ndarray], fitted: dict[int, FittedPose], off: float) -> None:
     """The recovered and refined frames take their fitted pose."""
     for i, p in fitted.items():

@@ -33,6 +33,7 @@ import numpy as np
 from pipeline.contract import Sidecar, check_frame_size, load_sidecar
 from pipeline.io import PipelineError
 from pipeline.vision.assemble import (
+    apply_chain,
     apply_fitted,
     finish_heading_and_pixels,
     measured_columns,
@@ -176,6 +177,8 @@ def finish_trial(follower: Follower, stream: Stream, recs: dict[int, Measurement
     rec = recover_glare(follower, recs, slots, quality, refs.off, max_gap, affected)
     follower.spec.clear()
     apply_fitted(cols, rec.fitted, refs.off)
+    if opts.body_fit.cm_from_chain:
+        apply_chain(cols, quality)
     outliers = trajectory_outliers(opts.trajectory, fps, quality, cols["x0"], cols["y0"],
                                    cols["theta0"])  # fmt: skip
     if outliers:
