@@ -34,11 +34,11 @@ import pandas as pd
 
 from pipeline.contract import QUALITY_FLAGS, TRACK_COLUMNS
 from pipeline.estimation._threads import limit_blas_threads
+from pipeline.estimation.joints import joint_motion
 from pipeline.estimation.options import DEFAULTS, EstimationOptions
 from pipeline.estimation.position_filter import PositionEstimate, estimate_positions
 from pipeline.estimation.position_model import starts_at_rest
 from pipeline.estimation.tail_beat import TailBeatEstimate, estimate_tail_beat
-from pipeline.estimation.joints import joint_motion
 from pipeline.estimation.tail_signal import lateral_displacement
 from pipeline.io import PipelineError
 
