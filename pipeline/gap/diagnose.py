@@ -88,6 +88,8 @@ class DiagnosisContext:
     options: GapOptions = field(default_factory=GapOptions)
     #: the measurement chain's own lines (measurement_floor.json), None: not known
     measurement_lines: dict[str, Any] | None = None
+    #: the published model's statistics with those lines shrunk out (None: as pub_stats)
+    pub_stats_lines: dict[str, np.ndarray] | None = None
 
 
 # ----------------------------------------------------------------------------- jobs
@@ -313,6 +315,7 @@ def _ranking(cands: dict[str, Candidate], names: list[str], ho: dict, ins: dict,
     ids = [e.trial_id for e in ctx.experiments]
     fl = ctx.floor["pooled"]["combined"]
     r_null = combined(ho["null"])
+    pub = ctx.pub_stats_lines if ctx.pub_stats_lines is not None else ctx.pub_stats
     ranking = []
     for c in sorted(names, key=lambda c: combined(ho[c])):
         rm = rmse_dict(ho[c])
@@ -328,7 +331,7 @@ def _ranking(cands: dict[str, Candidate], names: list[str], ho: dict, ins: dict,
             "heldout_rmse": rm,
             "heldout_rmse_reduction": r_null - rm["combined"],
             "gap_closed": gap_closed(r_null, rm["combined"], fl),
-            "gap_closed_vs_published": gap_closed(combined(ctx.pub_stats), rm["combined"], fl),
+            "gap_closed_vs_published": gap_closed(combined(pub), rm["combined"], fl),
             "delta_bic": dbic[c],
             "p_first": p_first[c],
             "params": cands[c].describe(),
@@ -350,10 +353,14 @@ def _sections(cands: dict[str, Candidate], ctx: DiagnosisContext, ho: dict, ins:
     ids = [e.trial_id for e in exps]
     fit_ids = set(ctx.fit_ids or ids)
     fl = ctx.floor["pooled"]["combined"]
+    # the candidates are scored without the measurement's lines: so is the published
+    # model when it is compared with them (its "rmse" stays table 5's)
+    pub_lines = ctx.pub_stats_lines if ctx.pub_stats_lines is not None else pub_stats
     return {
         "baseline": {
             "model": "published coefficients (params.json), tail-beat frequency as measured",
             "rmse": rmse_dict(pub_stats),
+            "rmse_without_measurement_lines": rmse_dict(pub_lines),
             "per_trial": {t: rmse_dict(pub_stats, np.array([k])) for k, t in enumerate(ids)},
         },
         "candidate_trials": {
@@ -379,7 +386,7 @@ def _sections(cands: dict[str, Candidate], ctx: DiagnosisContext, ho: dict, ins:
                            pooled.fit_.n_simulations, "seconds": pooled.seconds_},
             "frequency_correction": null.frequency_correction_,
             "heading_correction": null.heading_correction_,
-            "gap_closed_vs_published": gap_closed(combined(pub_stats), combined(ho["null"]), fl),
+            "gap_closed_vs_published": gap_closed(combined(pub_lines), combined(ho["null"]), fl),
         },
     }
 
@@ -619,7 +626,9 @@ def diagnose(
         experiments=exps, floor=floor, pub_stats=pub_stats, pooled=pooled, refit=refit,
         base_identifiable=list(base_identifiable), ident_null=ident_null, null_std=null_std,
         skipped=skipped, fit_ids=[e.trial_id for e in fit_exps], early_rejected=rejected,
-        options=opts, measurement_lines=measurement_lines)
+        options=opts, measurement_lines=measurement_lines,
+        pub_stats_lines=trial_stats(
+            exps, without_measurement_lines(exps, published_res, measurement_lines), opts.trials))
     out = summarise(cands, ctx)
     rho = out.pop("_rho")
     objects = {"candidates": cands, "published_residuals": published_res,
