@@ -374,18 +374,25 @@ class BodyFitter:
                          valid=px.valid[keep],
                          bound=None if px.bound is None else px.bound[keep])  # fmt: skip
 
-    def _fit_from(self, px: FitPixels, start: np.ndarray, passes: int = 1) -> ChainFit:
-        """One start's fit on the pixels near its outline, ``passes`` times (each on
-        the pixels near the last fitted outline: it may have moved out of the first
-        band); with its misfit over all pixels."""
-        sub, _ = select_pixels(px, self.model, np.asarray(start, float),
-                               band_m=COARSE_RAMP * self.model.ramp)  # fmt: skip
-        f = fit_body(sub, self.model, np.asarray(start, float), max_iter=self.max_iter,
-                     fit_head=self.fit_head, ramp_scale=COARSE_RAMP)  # fmt: skip
-        sub, _ = select_pixels(px, self.model, f.pose)
-        f = fit_body(sub, self.model, f.pose, max_iter=self.max_iter, fit_head=self.fit_head)
+    def _fit_from(self, px: FitPixels, start: np.ndarray) -> ChainFit:
+        """One start's coarse-to-fine fit, with its misfit over all pixels."""
+        f = fit_coarse_to_fine(px, self.model, start, max_iter=self.max_iter,
+                               fit_head=self.fit_head)  # fmt: skip
         f.misfit = misfit(px, self.model, f.pose)
         return f
+
+
+def fit_coarse_to_fine(px: FitPixels, model: BodyModel, start: np.ndarray, *,
+                       max_iter: int = 8, fit_head: bool = True) -> ChainFit:  # fmt: skip
+    """The chain fitted from ``start`` first with edges :data:`COARSE_RAMP` times wider
+    (a link a few pixels off still feels its own pixels), then with the model's edges,
+    each stage on the pixels near its starting outline (:func:`select_pixels`)."""
+    start = np.asarray(start, float)
+    sub, _ = select_pixels(px, model, start, band_m=COARSE_RAMP * model.ramp)
+    f = fit_body(sub, model, start, max_iter=max_iter, fit_head=fit_head,
+                 ramp_scale=COARSE_RAMP)  # fmt: skip
+    sub, _ = select_pixels(px, model, f.pose)
+    return fit_body(sub, model, f.pose, max_iter=max_iter, fit_head=fit_head)
 
 
 def link_outlines_of_shape(shape, lengths: Sequence[float], n: int = 40) -> list[np.ndarray]:
