@@ -46,7 +46,8 @@ from pipeline.model.paper import (
 from pipeline.model.params import HYDRO_NAMES, FishParams
 from pipeline.model.sweep import steady_metrics
 from pipeline.report import figures
-from pipeline.report.validation import STATUS_OK, table5_markdown, validate
+from pipeline.report.joints import joint_figure, joint_lines, joint_table
+from pipeline.report.validation import STATUS_OK, heldout_lines, table5_markdown, validate
 from pipeline.robot import require_robot
 from pipeline.status import fitted_on_failed, left_out_line
 
@@ -128,6 +129,8 @@ def cmd_validate(args) -> int:
     atomic_write_json(out / "summary.json", {
         "errors": [str(f) for f in failures], "n_trials": len(table),
         "n_failed": len(failures), "failed": [vars(f) for f in failures], "provenance": prov})
+    joints = joint_table(args.states, args.videos, [e.trial_id for e in exps], params)
+    atomic_write_csv(out / "joints.csv", joints, prov)
     atomic_write_csv(out / "table5.csv", table, prov)  # last: the Make target
     ok = table[table.status == STATUS_OK]
     failed = f", {len(failures)} failed (listed with their status)" if failures else ""
@@ -359,6 +362,16 @@ def _headline_lines(heads: dict) -> list[str]:
     return lines
 
 
+def _joint_section(vdir: Path, fdir: Path) -> list[str]:
+    """The measured joint motion's section and figure (from validation/joints.csv)."""
+    path = vdir / "joints.csv"
+    table = read_csv(path) if path.is_file() else pd.DataFrame()
+    name = None
+    if not table.empty:
+        name = figures.save(joint_figure(table), fdir / "joints.png").name
+    return joint_lines(table, name)
+
+
 def _report(args) -> int:
     params = FishParams.load(args.model_params) if args.model_params else FishParams()
     vdir, fdir = Path(args.validation), Path(args.figures)
@@ -379,7 +392,7 @@ def _report(args) -> int:
               f"- fit: {'converged' if fit.get('converged') else '**NOT converged**'} "
               f"({fit.get('message')}), cost {_fmt(fit.get('cost'))}, "
               f"{fit.get('n_samples')} samples, {fit.get('n_simulations')} simulations, "
-              f"{_fmt(fit.get('seconds'), 3)} s", ""]
+              f"{_fmt(fit.get('seconds'), 3)} s", *heldout_lines(fit), ""]
     lines += _coefficient_lines(fit, params)
     lines += ["## Table 5: model vs experiment (eq. 18)", "",
               f"Paper: ΔVx, ΔVy between {PAPER_TABLE5_RANGE[0]} and {PAPER_TABLE5_RANGE[1]} "
@@ -391,6 +404,7 @@ def _report(args) -> int:
         if key in figs:
             lines += [f"![{key}](figures/{figs[key].name})", ""]
     lines += _headline_lines(heads)
+    lines += _joint_section(vdir, fdir)
     lines += ["", "## Warnings", ""]
     lines += [f"- {w}" for w in _warnings(fit, table)] or ["- none"]
     gap = Path(args.gap_section) if args.gap_section else None
