@@ -15,7 +15,8 @@ import pytest
 from pipeline.camera import PinholeCamera
 from pipeline.estimation.joints import joint_motion
 from pipeline.model.params import BodyParams
-from pipeline.synth.fish_shape import FishShape, fish_outline
+from pipeline.robot import link_outlines
+from pipeline.synth.fish_shape import fish_outline
 from pipeline.synth.render import Renderer, frame_times, subframe_poses
 from pipeline.synth.video import write_video
 from pipeline.vision import track_video
@@ -23,7 +24,6 @@ from pipeline.vision.body_fit import (
     BodyModel,
     fit_body,
     fit_coarse_to_fine,
-    link_outlines_of_shape,
 )
 from pipeline.vision.template import FitPixels
 
@@ -32,7 +32,7 @@ GEO = BodyParams().arrays()
 
 
 def _model(*, rigid: bool = False) -> BodyModel:
-    return BodyModel.from_outlines(link_outlines_of_shape(FishShape(), GEO["length"]),
+    return BodyModel.from_outlines(link_outlines(),
                                    GEO["length"], GEO["lc"][0], ramp_m=1.3 * MPP,
                                    rigid=rigid, joint_zone_m=0.01)  # fmt: skip
 

@@ -393,23 +393,3 @@ def fit_coarse_to_fine(px: FitPixels, model: BodyModel, start: np.ndarray, *,
                  ramp_scale=COARSE_RAMP)  # fmt: skip
     sub, _ = select_pixels(px, model, f.pose)
     return fit_body(sub, model, f.pose, max_iter=max_iter, fit_head=fit_head)
-
-
-def link_outlines_of_shape(shape, lengths: Sequence[float], n: int = 40) -> list[np.ndarray]:
-    """Each link's outline in its own frame from a width profile and fin (a
-    :class:`pipeline.synth.fish_shape.FishShape`): the body between the link's joints,
-    extended by the local half width past a rear joint so that the union of the links
-    covers the bent body, and the fin on L3."""
-    lengths = np.asarray(lengths, float)
-    s_end = float(lengths[:3].sum())
-    bounds = (0.0, lengths[0], lengths[0] + lengths[1], s_end)
-    polys = []
-    for i in range(3):
-        a, b = bounds[i], bounds[i + 1]
-        ext_a = 0.0 if i == 0 else 0.5 * float(shape.width(np.array([a]), s_end)[0])
-        ext_b = 0.5 * float(shape.width(np.array([b]), s_end)[0])
-        s = np.linspace(max(0.0, a - ext_a), min(s_end, b + ext_b), n)
-        half = 0.5 * shape.width(s, s_end)
-        polys.append(np.r_[np.c_[s - a, half], np.c_[s - a, -half][::-1]])
-    polys.append(np.asarray(shape.fin_local(), float))
-    return polys

@@ -18,8 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.robot import RobotDescription, default_robot, link_outlines
 from pipeline.vision._speculative import SpeculativeFits
-from pipeline.vision.body_fit import BodyFitter, BodyModel, link_outlines_of_shape
+from pipeline.vision.body_fit import BodyFitter, BodyModel
 from pipeline.vision.learn import Candidate, Learned, coarse_candidates, feature_distance
 from pipeline.vision.options import FlagOptions, VisionOptions
 from pipeline.vision.pose import Appearance, Measurement, measure_frame, nose_offset
@@ -413,16 +414,15 @@ def decoded_slots(path: Path, slots: Collection[int],
 
 
 def body_fitter(scene: Scene, opts: VisionOptions) -> BodyFitter | None:
-    """The trial's chain fitter (None: the body fit is off)."""
+    """The trial's chain fitter from the scene's robot description (None: the body fit
+    is off, or the body is a generic one without links)."""
     o = opts.body_fit
-    if not o.enabled:
+    robot = scene.robot if scene.robot is not None else default_robot()
+    if not o.enabled or not isinstance(robot, RobotDescription):
         return None
-    from pipeline.model.params import BodyParams
-    from pipeline.synth.fish_shape import FishShape
-
-    lengths = BodyParams().arrays()["length"]
-    model = BodyModel.from_outlines(link_outlines_of_shape(FishShape(), lengths), lengths,
-                                    scene.head_cm, ramp_m=o.ramp_px * scene.geo.mpp,
+    lengths = [li.length for li in robot.links]
+    model = BodyModel.from_outlines(link_outlines(robot), lengths, scene.head_cm,
+                                    ramp_m=o.ramp_px * scene.geo.mpp,
                                     rigid=scene.sidecar.ks_gmm_per_deg is None,
                                     joint_zone_m=o.joint_zone_m)  # fmt: skip
     return BodyFitter(model, max_iter=o.max_iter, fit_head=o.fit_head)

@@ -20,7 +20,13 @@ import numpy as np
 
 from pipeline.camera import CameraModel
 from pipeline.contract import Sidecar
-from pipeline.robot import BodySize, body_size, robot_for_sidecar
+from pipeline.robot import (
+    BodySize,
+    GenericBody,
+    RobotDescription,
+    body_size,
+    robot_for_sidecar,
+)
 from pipeline.vision.options import VisionOptions
 from pipeline.vision.pose import Geometry
 from pipeline.vision.video import YuvFrame
@@ -68,6 +74,8 @@ class Scene:
     Y: np.ndarray
     area: np.ndarray
     body: BodySize | None = None
+    # the robot description (or generic body) itself: the whole-body fit's outlines
+    robot: RobotDescription | GenericBody | None = None
 
     @property
     def scale(self) -> int:
@@ -114,7 +122,8 @@ def make_scene(width: int, height: int, fps: float, sidecar: Sidecar,
     """
     cam = CameraModel.from_sidecar(sidecar)
     mpp_stored = cam.metres_per_pixel()
-    size = body_size(robot_for_sidecar(sidecar_path, sidecar))
+    robot = robot_for_sidecar(sidecar_path, sidecar)
+    size = body_size(robot)
     # the paper robot's proportions (width 0.10 of 0.55 m) set the windows' shape; another
     # aspect scales the areas (rounded: exactly 1 for any robot of these proportions)
     aspect = round(size.width_m / size.length_m / (0.1 / 0.55), 6)
@@ -139,7 +148,7 @@ def make_scene(width: int, height: int, fps: float, sidecar: Sidecar,
                  body_length=body_length, head_length=float(geo_l[0]),
                  head_cm=float(size.head_cm_m), nominal_px=nominal_px,
                  step=max(1, int(width_px / 4.5)), X=X, Y=Y, area=area,
-                 body=size)  # fmt: skip
+                 body=size, robot=robot)  # fmt: skip
 
 
 class Binned:
