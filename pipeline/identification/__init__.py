@@ -6,6 +6,7 @@ from pipeline.identification.experiment import (
     load_experiment,
     load_experiments,
     select_identification,
+    spanning_trials,
 )
 from pipeline.identification.greybox import (
     GreyBoxIdentifier,
@@ -13,11 +14,14 @@ from pipeline.identification.greybox import (
     rmse,
     simulate_experiment,
 )
+from pipeline.identification.heldout import heldout_check
 from pipeline.identification.options import (
     BootstrapOptions,
     FitOptions,
     IdentificationOptions,
     ParallelOptions,
+    StageFitOptions,
+    TrialOptions,
 )
 
 __all__ = [
@@ -26,12 +30,16 @@ __all__ = [
     "FitOptions",
     "IdentificationOptions",
     "ParallelOptions",
+    "StageFitOptions",
+    "TrialOptions",
     "GreyBoxIdentifier",
     "experiment_from_frames",
     "fit_percent",
+    "heldout_check",
     "load_experiment",
     "load_experiments",
     "rmse",
     "select_identification",
     "simulate_experiment",
+    "spanning_trials",
 ]

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from pipeline.identification.experiment import load_experiments, select_identification
 from pipeline.identification.greybox import GreyBoxIdentifier
-from pipeline.identification.options import FitOptions, IdentificationOptions
+from pipeline.identification.options import IdentificationOptions, StageFitOptions
 from pipeline.io import PipelineError, atomic_write_json, provenance
 from pipeline.model.params import FishParams
 from pipeline.options import add_options_arguments, options_from_args
@@ -44,15 +44,19 @@ def resolve_options(args: argparse.Namespace) -> IdentificationOptions | None:
         fit["fixed"] = {**opts.fit.fixed, **_parse_fix(args.fix)}
     if args.start is not None:
         fit["start"] = {**opts.fit.start, **_parse_fix(args.start)}
-    for key in ("outputs", "multi_start", "max_nfev", "initial_heading"):
+    for key in ("outputs", "multi_start", "max_nfev", "initial_heading", "startup",
+                "startup_cycles", "prior", "prior_width"):
         if getattr(args, key) is not None:
             fit[key] = getattr(args, key)
+    trials = {k: v for k, v in (("selection", args.selection), ("max_trials", args.max_trials))
+              if v is not None}
     boot = {k: v for k, v in (("replicates", args.bootstrap),
                               ("method", args.bootstrap_method)) if v is not None}
     par = {k: v for k, v in (("workers", args.workers), ("scheduler", args.scheduler))
            if v is not None}
     return IdentificationOptions.from_dict(
-        {"fit": {**opts.fit.model_dump(), **fit},
+        {"trials": {**opts.trials.model_dump(), **trials},
+         "fit": {**opts.fit.model_dump(), **fit},
          "bootstrap": {**opts.bootstrap.model_dump(), **boot},
          "parallel": {**opts.parallel.model_dump(), **par}},
         source="command line")
@@ -65,8 +69,10 @@ def build_parser() -> argparse.ArgumentParser:
             "Grey-box identification (as MATLAB nlgreyest) of the 8 table-4 hydrodynamic "
             "coefficients from Kalman states: output error on Vx, Vy, bounds and start "
             "values from table 4, several trials jointly, std devs and an identifiability "
-            "report. Default trial: the sidecar role 'identification', else JN1 omega=28 "
-            "xi=70."
+            "report. Default trials: the sidecars' explicit role 'identification', else "
+            "up to 6 trials spanning builds, phase lags and frequencies (--selection paper: "
+            "JN1 omega=28 xi=70 alone, as the paper). Every run checks the fit on the "
+            "trials it was not fitted on (params.json 'heldout')."
         ),
     )
     ap.add_argument("--states", default="results/states", help="folder of <trial_id>.csv states")
@@ -74,7 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--out", default="results/identification/params.json")
     ap.add_argument("--trials", nargs="*", default=None,
                     help="identification trial ids (default: by role)")
-    fit = FitOptions()
+    fit = StageFitOptions()
     ap.add_argument("--free", nargs="*", default=None,
                     help="coefficients to estimate (others fixed at their start values; "
                          "default: all eight)")
@@ -93,6 +99,23 @@ def build_parser() -> argparse.ArgumentParser:
                     help="start heading of each simulation: the trial's first measured "
                          "heading, or that plus a fitted per-trial offset (nuisance; "
                          f"default: {fit.initial_heading})")
+    ap.add_argument("--selection", default=None, choices=["span", "paper", "role"],
+                    help="identification trials without --trials: span (default: the "
+                         "sidecars' explicit roles, else a set spanning the regime), paper "
+                         "(role, else the paper's single trial JN1 w28 xi70)")
+    ap.add_argument("--max-trials", type=int, default=None,
+                    help="size of the spanning set (default: 6)")
+    ap.add_argument("--startup", default=None, choices=["auto", "skip", "none"],
+                    help="leave each trial's first --startup-cycles tail-beat cycles out of "
+                         "the residual (skip) or not (none); auto: skip on >= 3 trials; "
+                         f"default: {fit.startup}")
+    ap.add_argument("--startup-cycles", type=float, default=None,
+                    help=f"cycles left out by --startup skip (default: {fit.startup_cycles:g})")
+    ap.add_argument("--prior", default=None, choices=["none", "table4"],
+                    help="pull the free coefficients toward table 4 (Gaussian in log c of "
+                         f"std --prior-width); default: {fit.prior}")
+    ap.add_argument("--prior-width", type=float, default=None,
+                    help=f"std of the prior in log(coefficient) (default: {fit.prior_width:g})")
     ap.add_argument("--bootstrap", type=int, default=None, metavar="N",
                     help="bootstrap replicates for intervals (0 = off, the default; 50 is a "
                          "usual choice; each refit costs a few fits' worth of simulations)")
@@ -128,7 +151,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if failures:
             print(left_out_line("identification", failures, len(exps) + len(failures),
                                 args.videos, Path(args.states).parent), file=sys.stderr)
-        ident, _ = select_identification(exps, args.trials, failures)
+        ident, others = select_identification(exps, args.trials, failures,
+                                              selection=opts.trials.selection,
+                                              max_trials=opts.trials.max_trials)
         est = GreyBoxIdentifier(opts.fit, parallel=opts.parallel, params=params)
         est.fit(ident)
         boot = None
@@ -144,6 +169,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             Path(args.out).unlink(missing_ok=True)
         return 2
     out = est.to_dict()
+    from pipeline.identification.heldout import heldout_check
+
+    out["selection"] = {"trials": [e.trial_id for e in ident],
+                        "how": "--trials" if args.trials else opts.trials.selection}
+    out["heldout"] = heldout_check(ident, others, est.coefficients_, params=params,
+                                   free=est.free)
+    if out["heldout"]["warning"]:
+        out["identifiability"]["warnings"].append(out["heldout"]["warning"])
+        print(f"warning: {out['heldout']['warning']}", file=sys.stderr)
     if boot is not None:
         out["bootstrap"] = boot.to_dict()
     inputs = [Path(args.states) / f"{e.trial_id}.csv" for e in ident]

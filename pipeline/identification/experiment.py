@@ -212,7 +212,8 @@ def experiment_from_frames(
         role=default_role(sidecar),
         omega=float(sidecar.omega),
         extra={"calibration": sidecar.calibration.model_dump(),
-               "tank_size_m": list(sidecar.tank_size_m)},
+               "tank_size_m": list(sidecar.tank_size_m),
+               "role_given": sidecar.role is not None},
         measured=measured,
     )
 
@@ -305,14 +306,63 @@ def load_experiments(
     return exps, failures
 
 
+def _regime_features(experiments: Sequence[Experiment]) -> np.ndarray:
+    """Build (Ks rank), phase lag and frequency of each trial, each scaled to [0, 1]."""
+    ks = [math.inf if e.ks_gmm_per_deg is None else e.ks_gmm_per_deg for e in experiments]
+    levels = sorted(set(ks))
+    cols = [[levels.index(k) for k in ks], [e.xi_deg for e in experiments],
+            [e.tail_beat_frequency for e in experiments]]
+    out = []
+    for c in cols:
+        c = np.asarray(c, float)
+        span = c.max() - c.min()
+        out.append((c - c.min()) / span if span > 0 else np.zeros_like(c))
+    return np.stack(out, axis=1)
+
+
+def spanning_trials(experiments: Sequence[Experiment], max_trials: int) -> list[Experiment]:
+    """Up to ``max_trials`` trials that span the folder's regime, deterministically.
+
+    The paper's trial (JN1, omega = 28, xi = 70) first when present, else the first
+    trial; then, one at a time, the trial of a build not yet chosen, else of a (build,
+    xi) pair not yet chosen, else the farthest (build rank, xi, frequency, each scaled to
+    [0, 1]) from those chosen; ties go to the earlier trial id.  See
+    docs/decisions/identification-trials.md.
+    """
+    exps = sorted(experiments, key=lambda e: e.trial_id)
+    if len(exps) <= max_trials:
+        return exps
+    feats = _regime_features(exps)
+    paper = [i for i, e in enumerate(exps) if e.role == "identification"
+             and not e.extra.get("role_given")]
+    chosen = [paper[0] if paper else 0]
+    while len(chosen) < max_trials:
+        builds = {exps[i].joint for i in chosen}
+        regimes = {exps[i].regime() for i in chosen}
+        best, best_key = None, None
+        for i, e in enumerate(exps):
+            if i in chosen:
+                continue
+            dist = float(np.min(np.linalg.norm(feats[chosen] - feats[i], axis=1)))
+            key = (e.joint not in builds, e.regime() not in regimes, round(dist, 9))
+            if best_key is None or key > best_key:
+                best, best_key = i, key
+        chosen.append(best)
+    return [exps[i] for i in chosen]
+
+
 def select_identification(
     experiments: list[Experiment], names: list[str] | None = None,
-    failures: Sequence[TrialFailure] = (),
+    failures: Sequence[TrialFailure] = (), *, selection: str = "role", max_trials: int = 6,
 ) -> tuple[list[Experiment], list[Experiment]]:
-    """Split into (identification, validation) by ``names`` or by each trial's role.
+    """Split into (identification, validation) by ``names``, each trial's role, or a
+    spanning set.
 
-    An identification trial that failed upstream (``failures``, see
-    :func:`load_experiments`) is left out; the split fails only when none passes.
+    ``selection="role"`` (or ``"paper"``): the sidecar roles, by default the paper's
+    single trial; ``"span"``: the sidecars' explicit ``role: identification`` when any
+    trial has one, else :func:`spanning_trials` (``max_trials``).  An identification
+    trial that failed upstream (``failures``, see :func:`load_experiments`) is left out;
+    the split fails only when none passes.
 
     Raises
     ------
@@ -329,9 +379,17 @@ def select_identification(
             raise PipelineError(f"identification trial(s) {unknown} have no states; available: "
                                 f"{avail}")
         wanted = [failed[n] for n in names if n in failed]
-    else:
+    elif selection == "span" and not any(e.role == "identification" and e.extra.get("role_given")
+                                         for e in experiments):
+        pool = [e for e in experiments  # a sidecar's explicit "validation" is kept
+                if not (e.extra.get("role_given") and e.role == "validation")]
+        ident = spanning_trials(pool, max_trials) if pool else []
+        wanted = list(failures)
+    elif selection in ("span", "role", "paper"):
         ident = [e for e in experiments if e.role == "identification"]
         wanted = [f for f in failures if f.role in ("identification", None)]
+    else:
+        raise ValueError(f"selection={selection!r}: use 'span', 'paper' or 'role'")
     if not ident and wanted:
         why = "; ".join(f"{f.trial_id}{'' if f.role else ' (role unknown)'} failed at "
                         f"{f.stage}: {f.reason}" for f in wanted)

@@ -54,6 +54,9 @@ log = logging.getLogger(__name__)
 UNCHECKED = SimulationOptions(check_bounds=False)
 #: residual (in measured-sigma units, per sample) standing in for a diverged simulation
 DIVERGED_RESIDUAL_MPS = 1.0
+#: ``FitOptions.startup="auto"`` leaves the start-up out of fits on at least this many
+#: trials (docs/decisions/identification-trials.md)
+STARTUP_SKIP_MIN_TRIALS = 3
 
 
 # ----------------------------------------------------------------------------- simulation
@@ -111,9 +114,11 @@ def _turned(exp: Experiment, heading_offset: float) -> Experiment:
 
 
 def _residual_block(args) -> tuple[np.ndarray, bool]:
-    exp, coefs, outputs, sigma_floor, params, extensions, heading_offset = args
+    exp, coefs, outputs, sigma_floor, params, extensions, heading_offset, skip_s = args
     exp = _turned(exp, heading_offset)
     sim, diverged = simulate_experiment(exp, coefs, params=params, extensions=extensions)
+    # samples of the start-up left out (FitOptions.startup): zero rows keep the layout
+    used = exp.t >= exp.t[0] + skip_s
     blocks = []
     for name in outputs:
         meas = exp.outputs[name]
@@ -122,7 +127,7 @@ def _residual_block(args) -> tuple[np.ndarray, bool]:
         bad = ~np.isfinite(pred)
         if bad.any():
             pred = np.where(bad, meas + DIVERGED_RESIDUAL_MPS, pred)
-        blocks.append((pred - meas) / sigma)
+        blocks.append(np.where(used, (pred - meas) / sigma, 0.0))
     return np.concatenate(blocks), diverged
 
 
@@ -235,6 +240,73 @@ class GreyBoxIdentifier:
         self.start_ = np.asarray(x0, float)
         self.start_ = self._inside(self.start_, report=True)
         self.bounds_ = {n: (float(a), float(b)) for n, a, b in zip(names, lo, hi, strict=True)}
+        self._prior = self._prior_terms(params)
+        # "auto": the start-up is left out of a fit on several trials only (one trial
+        # needs its start from rest to pin the drag against the added mass)
+        n_trials = len({e.trial_id for e in experiments})
+        mode = self.options.startup
+        if mode == "auto":
+            mode = "skip" if n_trials >= STARTUP_SKIP_MIN_TRIALS else "none"
+        self.startup_mode_ = mode
+
+    def _prior_terms(self, params: FishParams) -> list[tuple[int, float, float]]:
+        """(column, centre, width) of each free coefficient with a prior (FitOptions.prior)."""
+        opts = self.options
+        if opts.prior == "none":
+            if opts.prior_values:
+                raise ValueError("prior_values given but prior='none'; set prior='table4'")
+            return []
+        centres = params.hydro.values("identified") | {k: float(v) for k, v in
+                                                        opts.prior_values.items()}
+        extra = set(centres) - set(HYDRO_NAMES)
+        if extra:
+            raise ValueError(f"unknown coefficient(s) in prior_values: {sorted(extra)}")
+        bad = [k for k, v in centres.items() if not (math.isfinite(v) and v > 0)]
+        if bad:
+            raise ValueError(f"prior centre(s) {bad} must be > 0 (the prior is in log c)")
+        return [(self.names_.index(n), centres[n], opts.prior_width)
+                for n in self.free if n in self.names_]
+
+    def _scale_prior(self, experiments: Sequence[Experiment]) -> None:
+        """Weigh the prior against what the data really hold (``prior_scale="data"``).
+
+        The data rows are in measurement-sigma units; under a model-form difference the
+        misfit is many sigmas and strongly correlated, and eight prior rows would then
+        weigh nothing against thousands of samples.  The prior rows are multiplied by
+        sqrt(s2 (1 + rho) / (1 - rho)): s2 the mean squared data residual and rho its
+        lag-1 autocorrelation at the prior centres -- the data's misfit variance and
+        effective sample size, so the prior counts as the stated width would against
+        data of that quality.
+        """
+        self.prior_scale_ = 1.0
+        if not self._prior or self.options.prior_scale == "none":
+            return
+        from pipeline.identification.identifiability import autocorrelation
+
+        x = self.start_.copy()
+        for j, c, _ in self._prior:
+            x[j] = c
+        x = self._inside(x)
+        r = np.concatenate([b for b, _ in self._map(self._tasks(x, experiments))])
+        r = r[r != 0.0]
+        if r.size < 3:
+            return
+        rho = min(max(float(autocorrelation(r, 1)[1]), 0.0), 0.999)
+        self.prior_scale_ = float(math.sqrt(max(np.mean(r**2), 1.0) * (1 + rho) / (1 - rho)))
+        self._prior = [(j, c, w / self.prior_scale_) for j, c, w in self._prior]
+        self._cache = None
+
+    def prior_summary(self) -> dict[str, Any] | None:
+        """What ``params.json`` records of the prior (None when none was used)."""
+        if not self._prior:
+            return None
+        return {"kind": self.options.prior, "width_log": self.options.prior_width,
+                "centres": {self.names_[j]: c for j, c, _ in self._prior},
+                "scale": self.options.prior_scale,
+                "data_weight_factor": self.prior_scale_,
+                "label": (f"Gaussian in log(coefficient), std {self.options.prior_width:g}, "
+                          "centred on table 4"
+                          + (" and the given values" if self.options.prior_values else ""))}
 
     def _inside(self, x: np.ndarray, *, report: bool = False) -> np.ndarray:
         # least_squares(trf) misbehaves with a start on a bound: move strictly inside
@@ -282,16 +354,28 @@ class GreyBoxIdentifier:
         i = self._heading_index.get(exp.trial_id)
         return 0.0 if i is None else float(x[i])
 
+    def skip_seconds(self, exp: Experiment) -> float:
+        """Length of ``exp``'s start-up left out of the residual (``FitOptions.startup``)."""
+        if self.startup_mode_ != "skip":
+            return 0.0
+        return self.options.startup_cycles / exp.tail_beat_frequency
+
     def _tasks(self, x: np.ndarray, experiments: Sequence[Experiment]) -> list:
         coefs, exts = self._coefficients(x)
         return [(e, coefs, self.outputs, self.options.sigma_floor, self._params, exts,
-                 self._heading_offset(x, e)) for e in experiments]
+                 self._heading_offset(x, e), self.skip_seconds(e)) for e in experiments]
+
+    def _prior_rows(self, x: np.ndarray) -> np.ndarray:
+        """(log c - log c_prior) / width of the coefficients with a prior."""
+        return np.array([(math.log(max(x[j], 1e-300)) - math.log(c)) / w
+                         for j, c, w in self._prior], float)
 
     def _residuals(self, x: np.ndarray, experiments: Sequence[Experiment]) -> np.ndarray:
         key = tuple(np.round(x, 15))
         if self._cache is not None and self._cache[0] == key:
             return self._cache[1]
-        r = np.concatenate([b for b, _ in self._map(self._tasks(x, experiments))])
+        r = np.concatenate([b for b, _ in self._map(self._tasks(x, experiments))]
+                           + [self._prior_rows(x)])
         self._cache = (key, r)
         return r
 
@@ -321,6 +405,8 @@ class GreyBoxIdentifier:
         for (j, k), (b, _) in zip(where, blocks, strict=True):
             a, c = offs[k], offs[k + 1]
             J[a:c, j] = (b - r0[a:c]) / signs[j]
+        for row, (j, _, w) in enumerate(self._prior):  # d/dc (log c) / w, exactly
+            J[offs[-1] + row, j] = 1.0 / (max(x[j], 1e-300) * w)
         return J
 
     def _solve(self, x0: np.ndarray, experiments: list[Experiment]) -> Any:
@@ -354,6 +440,7 @@ class GreyBoxIdentifier:
         for i, name in enumerate(self.names_):
             if x0 and name in x0:
                 start[i] = x0[name]
+        self._scale_prior(experiments)
         sol = self._solve(self._inside(start), experiments)
         ok = bool(sol.status > 0) and self.history_.n_diverged == 0
         return dict(zip(self.names_, map(float, sol.x), strict=True)), ok
@@ -369,6 +456,7 @@ class GreyBoxIdentifier:
         t0 = time.perf_counter()
         with executor(self.parallel.scheduler, workers=self.parallel.workers) as pool:
             self._pool = None if isinstance(pool, SerialExecutor) else pool
+            self._scale_prior(experiments)
             self._fit_all(experiments)
         self._pool = None
         return self._finish(experiments, t0)
@@ -406,8 +494,12 @@ class GreyBoxIdentifier:
         self.success_ = bool(best.success) and self.history_.n_diverged == 0
         self.status_ = int(best.status)
         self.message_ = str(best.message)
-        self.n_samples_ = int(self.residuals_.size)
+        self.n_samples_ = int(self.residuals_.size) - len(self._prior)
+        # the rows that count: start-up samples left out are exact zeros
+        n_skipped = sum(int(np.sum(e.t < e.t[0] + self.skip_seconds(e))) for e in experiments)
+        self.n_used_ = self.n_samples_ - n_skipped * len(self.outputs)
         self.experiments_ = [e.trial_id for e in experiments]
+        self._experiment_map = {e.trial_id: e for e in experiments}
         from pipeline.identification.identifiability import identifiability_report
 
         self.report_ = identifiability_report(self, experiments)
@@ -449,6 +541,16 @@ class GreyBoxIdentifier:
             "message": self.message_,
             "cost": self.cost_,
             "n_samples": self.n_samples_,
+            "n_samples_used": self.n_used_,
+            "startup": {"option": self.options.startup, "mode": self.startup_mode_,
+                        "cycles": self.options.startup_cycles
+                        if self.startup_mode_ == "skip" else 0.0,
+                        "seconds_left_out": {e: self.skip_seconds(x) for e, x in
+                                             self._experiment_map.items()}},
+            "initial_heading": self.options.initial_heading,
+            "heading_offsets_rad": {tid: float(self.x_[i])
+                                    for tid, i in self._heading_index.items()},
+            "prior": self.prior_summary(),
             "n_simulations": self.history_.n_simulations,
             "n_diverged": self.history_.n_diverged,
             "seconds": self.history_.seconds,

@@ -14,7 +14,9 @@ autocorrelation rho1 of the residuals.
 * "identifiable": interior, live coefficients whose corrected std is <= 5 % of the
   value, i.e. the data pin them to +-10 % at about 95 % confidence (two std devs) -- a
   correlated pair can still be pinned when the data are rich enough
-  (docs/decisions/identification-identifiable-threshold.md).
+  (docs/decisions/identification-identifiable-threshold.md), and, on three or more
+  trials, whose leave-one-trial-out std is <= 10 % of the value: the trials agree on it
+  (a model-form difference makes them disagree, docs/decisions/identification-jackknife.md).
 """
 
 from __future__ import annotations
@@ -35,6 +37,12 @@ CORR_LIMIT = 0.95
 #: at most this fraction of its value (and it is interior and live): two std devs
 #: within 10 %
 IDENTIFIABLE_REL_STD = 0.05
+#: ... and, fitted on at least :data:`JACKKNIFE_MIN_TRIALS` trials, when its
+#: leave-one-trial-out (jackknife) std is at most this fraction of its value: a
+#: coefficient the trials disagree on is not pinned by "the data" but by which trials
+#: were chosen (docs/decisions/identification-jackknife.md)
+JACKKNIFE_REL_STD = 0.10
+JACKKNIFE_MIN_TRIALS = 3
 
 
 def _combination(vec: np.ndarray, names: list[str]) -> str:
@@ -64,6 +72,29 @@ def autocorrelation(r: np.ndarray, max_lag: int) -> np.ndarray:
     return np.array([float(r[: r.size - k] @ r[k:]) / den for k in range(max_lag + 1)])
 
 
+def jackknife_std(J: np.ndarray, r: np.ndarray, sizes: list[int], columns: list[int]
+                  ) -> np.ndarray | None:
+    """Leave-one-trial-out std of the coefficients in ``columns``, linearised.
+
+    Leaving trial k out moves the solution by one Gauss-Newton step on the other trials'
+    rows, dx_k = -pinv(J_-k) r_-k (no new simulation); the jackknife std is
+    sqrt((K - 1)/K sum_k (dx_k - mean dx)^2).  Rows after the trials' blocks (a prior)
+    stay in every fit.  None with fewer than :data:`JACKKNIFE_MIN_TRIALS` trials.
+    """
+    if len(sizes) < JACKKNIFE_MIN_TRIALS or not columns:
+        return None
+    offs = np.concatenate([[0], np.cumsum(sizes)])
+    steps = []
+    for k in range(len(sizes)):
+        keep = np.ones(r.size, bool)
+        keep[offs[k]:offs[k + 1]] = False
+        dx, *_ = np.linalg.lstsq(J[keep][:, columns], -r[keep], rcond=1e-12)
+        steps.append(dx)
+    steps = np.array(steps)
+    K = len(sizes)
+    return np.sqrt((K - 1) / K * np.sum((steps - steps.mean(axis=0)) ** 2, axis=0))
+
+
 def identifiability_report(est, experiments) -> dict[str, Any]:
     """Build the report for a fitted :class:`GreyBoxIdentifier` ``est``."""
     names = list(est.names_)
@@ -71,6 +102,8 @@ def identifiability_report(est, experiments) -> dict[str, Any]:
     J = est.jacobian_
     r = est.residuals_
     n, p = J.shape
+    # start-up rows left out of the residual (exact zeros) are not data
+    n = min(n, getattr(est, "n_used_", n) + len(getattr(est, "_prior", ())))
     span = est._hi - est._lo
     at_lower = [names[i] for i in range(p) if x[i] - est._lo[i] <= AT_BOUND * span[i]]
     at_upper = [names[i] for i in range(p) if est._hi[i] - x[i] <= AT_BOUND * span[i]]
@@ -136,8 +169,16 @@ def identifiability_report(est, experiments) -> dict[str, Any]:
             }
             off += m
         per_exp[e.trial_id] = entry
+    sizes = [e.t.size * len(est.outputs) for e in experiments]
+    jk = jackknife_std(J, r, sizes, interior)
+    std_jk = {nm: None for nm in names}
+    if jk is not None:
+        for a, i in enumerate(interior):
+            std_jk[names[i]] = float(jk[a])
     identifiable = [nm for nm in names if std_c[nm] is not None
-                    and std_c[nm] <= IDENTIFIABLE_REL_STD * abs(x[names.index(nm)])]
+                    and std_c[nm] <= IDENTIFIABLE_REL_STD * abs(x[names.index(nm)])
+                    and (std_jk[nm] is None
+                         or std_jk[nm] <= JACKKNIFE_REL_STD * abs(x[names.index(nm)]))]
     warnings = []
     if s2 > 4.0:
         warnings.append(
@@ -156,6 +197,7 @@ def identifiability_report(est, experiments) -> dict[str, Any]:
         "pinned_directions": pinned,
         "high_correlation_pairs": pairs,
         "identifiable": identifiable,
+        "std_jackknife": std_jk,
         "residual_variance": s2,
         "residual_lag1_autocorrelation": float(rho),
         "effective_sample_fraction": float((1 - rho) / (1 + rho)),

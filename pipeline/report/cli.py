@@ -116,7 +116,8 @@ def cmd_validate(args) -> int:
             p.unlink(missing_ok=True)
         _remove_stale_series(out / "series", set())
         raise
-    table, series = validate(exps, coefs, params=params, failures=failures)
+    table, series = validate(exps, coefs, params=params, failures=failures,
+                             fitted=fit.get("experiments"))
     prov = provenance([args.params], coefficients=coefs)
     _remove_stale_series(out / "series", set(series))
     for tid, df in series.items():

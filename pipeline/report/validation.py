@@ -73,16 +73,23 @@ def validate(
     params: FishParams | None = None,
     extensions: Sequence = (),
     failures: Sequence[TrialFailure] = (),
+    fitted: Sequence[str] | None = None,
 ) -> tuple[pd.DataFrame, dict[str, pd.DataFrame]]:
     """Table 5 rows (the failed trials' too, without numbers) and each passing trial's
-    measured-vs-model time series."""
+    measured-vs-model time series.
+
+    ``fitted`` (``params.json``'s ``experiments``) names the trials the coefficients
+    were fitted on: their ``role`` is "identification", the others' "validation"
+    (default: each trial's sidecar role)."""
     rows, series = [], {}
     for e in experiments:
         sim, diverged = simulate_experiment(e, coefficients, params=params,
                                             extensions=extensions)
         row = {"trial_id": e.trial_id, "mode": paper_name(e.joint, e.omega, e.xi_deg),
                "joint": e.joint, "omega": e.omega, "xi_deg": e.xi_deg,
-               "f_tail": e.tail_beat_frequency, "role": e.role, "diverged": diverged}
+               "f_tail": e.tail_beat_frequency, "diverged": diverged,
+               "role": e.role if fitted is None else
+               ("identification" if e.trial_id in fitted else "validation")}
         # long stretches the filter only interpolated are not measurements
         use = np.ones(e.t.size, bool) if e.measured is None else e.measured
         for o, label in (("vx", "Vx"), ("vy", "Vy"), ("v", "V")):
@@ -136,3 +143,18 @@ def table5_markdown(table: pd.DataFrame) -> str:
             f"{r.dVx_norm:.3f} | {r.dVy_norm:.3f} | {r.dV_norm:.3f} |"
         )
     return "\n".join(lines) + "\n"
+
+
+def heldout_lines(fit: dict) -> list[str]:
+    """The report's statement of the identification's held-out check (``params.json``
+    key ``heldout``): held-out over in-sample ΔV and, above 2, what the warning names."""
+    from pipeline.identification.heldout import heldout_sentence
+
+    check = fit.get("heldout")
+    sentence = heldout_sentence(check)
+    if sentence is None:
+        return []
+    lines = [f"- {sentence}"]
+    if check.get("warning"):
+        lines.append(f"  **Warning:** {check['warning']}")
+    return lines
