@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.bench.measurement import measurement_figures
 from pipeline.identification.experiment import measured_end
 from pipeline.io import atomic_write_json, provenance, read_csv
 
@@ -189,6 +190,8 @@ def _track_and_score(v: Path, r: Path) -> dict:
     _run_stage(["-m", "pipeline.estimation", "--tracks", str(r / "tracks"), "--videos",
                 str(v), "--out", str(r / "states")])
     out = score(v, r)
+    out["measurement"] = {k: val for k, val in measurement_figures(v, r).items()
+                          if k != "per_trial"}  # fmt: skip
     out.update(memory(r))
     return out
 
@@ -291,6 +294,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = ap.parse_args(argv)
     videos, results = Path(args.videos), Path(args.results)
     out = score(videos, results)
+    # the whole-body measurement's figures (gait-locked lines, joint angles, calibration)
+    out["measurement"] = {k: v for k, v in measurement_figures(videos, results).items()
+                          if k != "per_trial"}  # fmt: skip
     out.update(memory(results))
     out.update(throughput(videos))
     out.update(estimation_speed(results))
