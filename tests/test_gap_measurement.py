@@ -59,8 +59,10 @@ def test_remove_lines_takes_out_a_line_within_the_allowance_and_keeps_the_excess
     assert a[3] == pytest.approx(3e-3, rel=0.1)  # 6 - 3 mm/s left, same phase
     steady = t >= 3.0
     assert np.corrcoef(out[steady], large[steady])[0, 1] > 0.95
-    # the start-up is left as it is, and no allowance changes nothing
-    assert np.array_equal(out[~steady], r[~steady])
+    # the start-up is a window of its own, shrunk the same way
+    start = line_amplitudes(t[~steady], F_TAIL, out[~steady], t_skip=0.0)
+    assert start[2] < 5e-4 and start[3] == pytest.approx(3e-3, rel=0.15)
+    # no allowance changes nothing
     assert np.array_equal(remove_measurement_lines(t, F_TAIL, r, {}), r)
 
 

@@ -308,7 +308,9 @@ def measurement_floors(variants: Sequence[str], *, workers: int = 2,
             shutil.rmtree(work, ignore_errors=True)
         out[v] = {"allowance": rec["allowance"], "allowance_rule": rec["allowance_rule"],
                   "statistics": rec["statistics"], "seconds": rec["seconds"],
-                  "n_usable": rec["n_usable"], "source": f"bench calibration ({v})"}
+                  "n_usable": rec["n_usable"], "source": f"bench calibration ({v})",
+                  "left_out": {t: r.get("error") or r["left_out"] for t, r in rec["trials"].items()
+                               if "error" in r or "left_out" in r}}
     return out
 
 

@@ -149,18 +149,26 @@ def remove_measurement_lines(t: np.ndarray, f: float, r: np.ndarray,
 
     ``allowance``: k -> RMS amplitude the measurement chain alone makes at k f (m/s).  A
     line of ``r`` whose amplitude a is at most the allowance is taken out whole, a larger
-    one is scaled to a - allowance (same phase and shape).  Samples before ``t_skip``
-    are left as they are (the lines are measured on the steady part).
+    one is scaled to a - allowance (same phase and shape).  The start-up (before
+    ``t_skip``, at most a third of the trial) and the steady part are two windows, each
+    with lines of its own: the tracker's lines are there from the first cycle, while the
+    CPG and the speed still change.
     """
     r = np.asarray(r, float)
     if not allowance:
         return r
-    fits = line_fit(t, f, r, harmonics=sorted(allowance), t_skip=t_skip)
+    t = np.asarray(t, float)
+    t0 = t - t[0]
+    skip = min(t_skip, float(t0[-1]) / 3.0) if t0.size else t_skip
     out = r.copy()
-    for k, (a, line) in fits.items():
-        w = float(allowance.get(k, 0.0))
-        if a > 0 and w > 0:
-            out = out - min(1.0, w / a) * line
+    for win in (t0 < skip, t0 >= skip):
+        if not win.any():
+            continue
+        fits = line_fit(t0[win], f, r[win], harmonics=sorted(allowance), t_skip=0.0)
+        for k, (a, line) in fits.items():
+            w = float(allowance.get(k, 0.0))
+            if a > 0 and w > 0:
+                out[win] -= min(1.0, w / a) * line
     return out
 
 
