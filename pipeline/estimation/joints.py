@@ -48,7 +48,9 @@ def _robust_harmonic(phi: np.ndarray, psi: np.ndarray, ok: np.ndarray
     inlier = np.abs(r) <= 3 * s
     # effective sample size from the lag-1 autocorrelation of the inlier residuals
     ri = r[inlier]
-    rho = float(np.corrcoef(ri[:-1], ri[1:])[0, 1]) if ri.size > 3 else 0.0
+    rho = 0.0
+    if ri.size > 3 and np.std(ri[:-1]) > 0 and np.std(ri[1:]) > 0:
+        rho = float(np.corrcoef(ri[:-1], ri[1:])[0, 1])
     rho = min(max(rho, 0.0), 0.95)
     inflate = math.sqrt((1 + rho) / (1 - rho))
     cov = np.linalg.pinv((A * w[:, None]).T @ A) * s**2
