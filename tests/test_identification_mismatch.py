@@ -93,9 +93,10 @@ def test_spanning_selection_covers_builds_and_phase_lags(mismatch_folder):
     assert chosen[0].trial_id == "JN1_w28_xi70"  # the paper's trial first
     assert {e.joint for e in chosen} == {"JN1", "JN2", "JN3", "JN4"}
     assert {e.xi_deg for e in chosen} == {10.0, 70.0}
+    # the stage fits at most half the folder: the rest is the held-out check's
     ident, rest = select_identification(exps, selection="span", max_trials=6)
-    assert [e.trial_id for e in ident] == [e.trial_id for e in chosen]
-    assert len(rest) == len(exps) - 6
+    assert [e.trial_id for e in ident] == [e.trial_id for e in chosen[:4]]
+    assert len(rest) == len(exps) - 4 == 4
     paper, _ = select_identification(exps, selection="paper")
     assert [e.trial_id for e in paper] == ["JN1_w28_xi70"]
 

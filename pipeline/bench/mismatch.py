@@ -22,8 +22,13 @@ stage computes it); a set's ΔV is the mean over its trials.  The held-out set i
 same for both fits: the folder's trials outside the default selection (which holds the
 paper's trial).
 
+``--video`` adds :func:`run_video`: one rendered folder (``other_implementation``, 6 trials
+of 8 s at 640x512, 3 fitted, 3 held out) through ``pipeline.vision`` and
+``pipeline.estimation``, and its state-space twin (the same trials' truth + drawn errors):
+key ``video_route``, to see where the measurement chain changes the picture.
+
 ``python -m pipeline.bench.mismatch --out DIR`` writes ``DIR/mismatch.json``; ``run()``
-returns the same dict for ``results/bench/gap.json``.
+returns the same dict (without the video route) for ``results/bench/gap.json``.
 """
 
 from __future__ import annotations
@@ -31,6 +36,8 @@ from __future__ import annotations
 import argparse
 import math
 import shutil
+import subprocess
+import sys
 import tempfile
 import time
 from collections.abc import Sequence
@@ -184,6 +191,60 @@ def run_case(job: dict[str, Any]) -> dict[str, Any]:
         shutil.rmtree(work, ignore_errors=True)
 
 
+#: the video route's folder: 6 trials of 8 s at 640x512, 3 fitted and 3 held out
+VIDEO_PICKS = QUICK_PICKS[:6]
+VIDEO_DURATION_S = 8.0
+VIDEO_MAX_TRIALS = 3
+
+
+def _video_states(folder: Path) -> Path:
+    """Rendered video -> tracks -> states with the pipeline's own stages (subprocesses)."""
+    py = sys.executable
+    tracks, states = folder / "tracks", folder / "states"
+    for cmd in ([py, "-m", "pipeline.vision", "--videos", str(folder), "--out", str(tracks)],
+                [py, "-m", "pipeline.estimation", "--tracks", str(tracks), "--videos",
+                 str(folder), "--out", str(states)]):
+        r = subprocess.run(cmd, capture_output=True, text=True)
+        if r.returncode not in (0, 1):
+            raise RuntimeError(f"{' '.join(cmd[1:3])} failed: {r.stderr.strip()[-300:]}")
+    return states
+
+
+def run_video(case: str = "other_implementation", *, tmp: str | None = None,
+              max_nfev: int = 40, workers: int = 2) -> dict[str, Any]:
+    """One rendered-video mismatch folder through vision + estimation, and its
+    state-space twin (the same trials, truth + drawn errors), both :func:`evaluate`-d."""
+    from pipeline.model.params import FishParams, ModelConventions
+    from pipeline.synth.generate import RenderSettings, make_folder
+    from pipeline.synth.trials import TrialSpec, session_seed, trial_id
+
+    t0 = time.perf_counter()
+    work = Path(tempfile.mkdtemp(prefix="mismatch_video_", dir=tmp))
+    try:
+        specs = [TrialSpec(trial_id=trial_id(j, w, x), joint=j, omega=float(w),
+                           xi_deg=float(x), seed=31 * k + 5,
+                           look="dark_on_light" if k % 2 == 0 else "colour_on_blue",
+                           scene_seed=session_seed(0, j))
+                 for k, (j, w, x) in enumerate(VIDEO_PICKS)]
+        params = FishParams(conventions=ModelConventions(**CASES[case]))
+        video = work / "video"
+        make_folder(specs, video, settings=RenderSettings(width=640, height=512),
+                    params=params, workers=workers, render=True, progress=False,
+                    max_duration_s=VIDEO_DURATION_S)
+        trials = {"max_trials": VIDEO_MAX_TRIALS}
+        out = {"case": case, "conventions": CASES[case],
+               "video": evaluate(_video_states(video), video, max_nfev=max_nfev,
+                                 trials=trials)}
+        # the same trials (same seeds: same frequency scatter and start) without video
+        twin = work / "twin"
+        states = make_states(twin, CASES[case], VIDEO_PICKS, duration=VIDEO_DURATION_S)
+        out["state_space_twin"] = evaluate(states, twin, max_nfev=max_nfev, trials=trials)
+        out["seconds"] = time.perf_counter() - t0
+        return out
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
 def score(cases: list[dict[str, Any]]) -> dict[str, Any]:
     """Figures over the cases: fraction meeting each goal, per fit."""
     out: dict[str, Any] = {}
@@ -236,9 +297,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--cases", nargs="*", default=None, choices=sorted(CASES))
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--max-nfev", type=int, default=40)
+    ap.add_argument("--video", action="store_true",
+                    help="also render one mismatch folder (other_implementation, 6 trials of "
+                         "8 s, 640x512) through vision + estimation, with its state-space twin")
     args = ap.parse_args(argv)
     res = run(quick=args.quick, cases=args.cases, workers=args.workers,
               max_nfev=args.max_nfev)
+    if args.video:
+        res["video_route"] = run_video(max_nfev=args.max_nfev, workers=args.workers)
     atomic_write_json(Path(args.out) / "mismatch.json", res)
     print({k: v for k, v in res["score"].items()})
     return 0

@@ -360,7 +360,8 @@ def select_identification(
 
     ``selection="role"`` (or ``"paper"``): the sidecar roles, by default the paper's
     single trial; ``"span"``: the sidecars' explicit ``role: identification`` when any
-    trial has one, else :func:`spanning_trials` (``max_trials``).  An identification
+    trial has one, else :func:`spanning_trials` (``max_trials``, and at most half the
+    trials, at least one: the others are the held-out check's).  An identification
     trial that failed upstream (``failures``, see :func:`load_experiments`) is left out;
     the split fails only when none passes.
 
@@ -383,7 +384,9 @@ def select_identification(
                                          for e in experiments):
         pool = [e for e in experiments  # a sidecar's explicit "validation" is kept
                 if not (e.extra.get("role_given") and e.role == "validation")]
-        ident = spanning_trials(pool, max_trials) if pool else []
+        # at least half the folder stays out, for the held-out check
+        n_fit = min(max_trials, max(1, len(pool) // 2))
+        ident = spanning_trials(pool, n_fit) if pool else []
         wanted = list(failures)
     elif selection in ("span", "role", "paper"):
         ident = [e for e in experiments if e.role == "identification"]

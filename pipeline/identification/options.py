@@ -176,7 +176,8 @@ class TrialOptions(OptionGroup):
     selection : "span", "paper" or "role"
         ``"span"`` (default): the sidecars' explicit ``role: identification`` when any
         trial has one, else up to ``max_trials`` trials spanning the folder's regime
-        (every build, both phase lags, the frequency range; the paper's trial first);
+        (every build, both phase lags, the frequency range; the paper's trial first),
+        at most half the folder's trials (the rest are the held-out check's);
         ``"paper"`` / ``"role"``: the sidecar role, else the paper's single trial v2,6
         (JN1, omega = 28, xi = 70).  ``--trials`` names them instead.
     max_trials : int
