@@ -11,6 +11,18 @@ with its own Ks, xi and measured tail-beat frequency:
 with sigma the estimation stage's standard deviations (so measurement uncertainty
 reaches the coefficients) and scipy's ``least_squares`` (method ``trf``).
 
+Nuisances, start-up and prior (``FitOptions``)
+----------------------------------------------
+* ``initial_heading="estimated"``: a per-trial start-heading offset is fitted with the
+  coefficients (``heading_offset[<id>]`` in ``coef_``, never in ``coefficients_``);
+* ``startup="skip"`` (``"auto"``: on >= 3 trials): the first ``startup_cycles`` cycles of
+  each trial count as zero rows (the simulation still starts from rest at t = 0);
+* ``prior="table4"``: one row per free coefficient, (log c - log c_prior) / width, the
+  width divided by the data's misfit scale (:meth:`GreyBoxIdentifier._scale_prior`).
+The identification stage turns the first two on
+(:class:`~pipeline.identification.options.StageFitOptions`); the estimator's
+defaults are the paper's fit.
+
 Numerics
 --------
 * The simulator integrates with fixed-step RK4, so the residual is a smooth,
