@@ -22,6 +22,7 @@ from pipeline.contract import list_trials, load_sidecar
 from pipeline.io import PipelineError, atomic_write_csv, atomic_write_json, provenance
 from pipeline.options import add_options_arguments, options_from_args
 from pipeline.status import clear_failure, record_failure
+from pipeline.vision.flags import most_flagged_line
 from pipeline.vision.options import VisionOptions
 from pipeline.vision.result import TrackResult, summary_line
 from pipeline.vision.tracker import track_video
@@ -185,19 +186,6 @@ def run_trial(video: Path, sidecar_path: Path, out: Path, options: VisionOptions
     return result
 
 
-def _most_flagged(counts: dict[str, int]) -> str:
-    """What to say when more than half the frames are not ``ok`` ("" otherwise): such a
-    track is often of something else than the robot the tracker expects."""
-    n = sum(counts.values())
-    bad = {k: v for k, v in counts.items() if k != "ok" and v}
-    if not n or sum(bad.values()) <= 0.5 * n:
-        return ""
-    what = ", ".join(f"{v} {k}" for k, v in bad.items())
-    return (f"{sum(bad.values())} of {n} frames flagged ({what}); the track may follow the "
-            "wrong target or an animal unlike the robot the tracker expects: check it by eye "
-            "(python -m pipeline.vision.overlay) and the sidecar's calibration")
-
-
 def _return_freed_memory() -> None:
     """Hand the heap memory freed by a finished trial back to the system (glibc only).
 
@@ -287,8 +275,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         if s["quality_counts"]["ok"] == 0:
             problems.append(f"{trial.video_path}: no frame with quality 'ok'; fix: check the "
                             "video and the sidecar's calibration")
-        elif _most_flagged(s["quality_counts"]):
-            print(f"warning: {trial.video_path}: {_most_flagged(s['quality_counts'])}", file=err)
+        elif most_flagged_line(s["quality_counts"], s.get("flag_reasons", {})):
+            # loud, not an error: the ok frames may be right (a real animal's fast turns)
+            line = most_flagged_line(s["quality_counts"], s.get("flag_reasons", {}))
+            print(f"warning: {trial.video_path}: {line}", file=err)
         for line in problems:
             print(f"error: {line}", file=err)
         if problems:

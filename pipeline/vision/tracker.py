@@ -42,7 +42,13 @@ from pipeline.vision.assemble import (
     tracks_table,
     trial_summary,
 )
-from pipeline.vision.flags import flag_frames, trial_references
+from pipeline.vision.flags import (
+    flag_frames,
+    flag_outside_tank,
+    most_flagged_line,
+    reason_counts,
+    trial_references,
+)
 from pipeline.vision.follow import Follower, max_gap_frames
 from pipeline.vision.head_tail import head_tail_runs, remeasure_slots, runs_of, segment_report
 from pipeline.vision.options import VisionOptions
@@ -173,7 +179,10 @@ def finish_trial(follower: Follower, stream: Stream, recs: dict[int, Measurement
     seg_info = segment_report(recs, slots, max_gap, events, warnings)
     refs = trial_references(recs, slots, refound, opts, sc.geo.mpp, sc.head_cm, warnings)
     cols, n_blobs = measured_columns(recs, slots, n, refs.off, sc.scale)
-    quality, affected = flag_frames(recs, slots, n, refs, refound, opts)
+    reasons = np.full(n, "", dtype=object)
+    quality, affected = flag_frames(recs, slots, n, refs, refound, opts,
+                                    rigid_head=not (sc.body and sc.body.generic),
+                                    reasons=reasons)  # fmt: skip
     rec = recover_glare(follower, recs, slots, quality, refs.off, max_gap, affected)
     follower.spec.clear()
     apply_fitted(cols, rec.fitted, refs.off)
@@ -181,6 +190,10 @@ def finish_trial(follower: Follower, stream: Stream, recs: dict[int, Measurement
         apply_chain(cols, quality)
     outliers = trajectory_outliers(opts.trajectory, fps, quality, cols["x0"], cols["y0"],
                                    cols["theta0"])  # fmt: skip
+    reasons[list(outliers)] = "trajectory"
+    n_out = flag_outside_tank(quality, cols["x0"], cols["y0"], sc.geo.tank_size_m, reasons)
+    if n_out:
+        warnings.append(f"{n_out} frame(s) tracked outside the tank corners: flagged wall")
     if outliers:
         warnings.append(
             f"frame(s) {', '.join(str(i) for i in list(outliers)[:5])}"
@@ -191,10 +204,14 @@ def finish_trial(follower: Follower, stream: Stream, recs: dict[int, Measurement
     finish_heading_and_pixels(cols, slots, n, sc, warnings)
     df = tracks_table(cols, n_blobs, quality, rec.columns, fps, n)
     counts, undecoded = quality_counts(df, n, stream.n_decoded, len(recs), warnings)
+    why = reason_counts(quality, reasons)
+    if most_flagged_line(counts, why):
+        warnings.append(most_flagged_line(counts, why))
     overlays = overlay_outlines(recs, slots, cols, quality, refs.nose_m, sc,
                                 opts.work.overlay_frames)  # fmt: skip
     summary = trial_summary(follower, stream, refs, counts, undecoded,
                             warnings + learn_warnings,
                             {"segments": seg_info, "corrected": events}, rec.summary,
                             refound, outliers)  # fmt: skip
+    summary["flag_reasons"] = why
     return TrackResult(tracks=df, summary=summary, overlays=overlays)
