@@ -36,6 +36,8 @@ sidecar wins, unless --allow-fps-mismatch); 2 usage error.  Every problem is one
 stderr naming the file and the fix.  Outputs of a trial that now fails are removed, so
 no stale tracks survive a changed input, and its line is kept in <out>/<trial_id>.error
 (removed when the trial tracks cleanly) for the aggregate stages to list the trial.
+A trial with more than half its frames flagged is tracked (exit 0) with one loud
+warning: the count, the counts per flag and per reason, and the likely cause.
 """
 
 
