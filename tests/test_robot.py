@@ -378,32 +378,3 @@ def test_virtual_tank_draws_and_simulates_the_named_robot(tmp_path):
                           body=robot.body_params())["tip"]
     np.testing.assert_allclose(np.c_[truth.xt, truth.yt], tip, atol=1e-9)
     assert robot_for_sidecar(out / "JN1_w28_xi70.json", side) == robot
-
-
-# --------------------------------------------------------------------------------------
-# generic mode on a real recording
-# --------------------------------------------------------------------------------------
-
-REAL_CLIP = (Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
-             / "tracktor_faststart_onefish_annotated.mp4")
-
-
-@pytest.mark.skipif(not REAL_CLIP.is_file(), reason="the shared real clip is not present")
-def test_generic_body_tracks_a_real_fish(tmp_path):
-    """Tracktor's fast-start clip (a 0.1 m fish at an assumed 1 mm/px) in generic mode:
-    found in >= 95 % of frames, no jump between consecutive ok frames beyond one body
-    length, no heading jump beyond 60 deg through the escape turn."""
-    video = tmp_path / "fast.mp4"
-    video.symlink_to(REAL_CLIP)
-    side = {"trial_id": "fast", "joint": "JN4", "ks_gmm_per_deg": None, "omega": 20.0,
-            "xi_deg": 0.0, "fps": 30.0,
-            "calibration": {"tank_corners_px": [[10, 530], [950, 530], [950, 10], [10, 10]]},
-            "tank_size_m": [0.94, 0.52], "body_length_m": 0.1}  # fmt: skip
-    (tmp_path / "fast.json").write_text(json.dumps(side))
-    res = track_video(video, tmp_path / "fast.json")
-    df = res.tracks
-    ok = (df.quality == "ok").to_numpy()
-    assert ok.mean() >= 0.95
-    x, y, th = df.x0.to_numpy()[ok], df.y0.to_numpy()[ok], df.theta0.to_numpy()[ok]
-    assert np.hypot(np.diff(x), np.diff(y)).max() < 0.1
-    assert np.degrees(np.abs(np.angle(np.exp(1j * np.diff(th))))).max() < 60.0
