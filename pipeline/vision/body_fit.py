@@ -271,7 +271,8 @@ class BodyFitter:
 
     def __init__(self, model: BodyModel, *, max_iter: int = 12,
                  seed_angles: np.ndarray | None = None, max_gap: int = 2,
-                 reseed_factor: float = 1.6, fit_head: bool = False) -> None:  # fmt: skip
+                 reseed_factor: float = 1.6, fit_head: bool = False,
+                 checkerboard_m: float | None = None) -> None:  # fmt: skip
         self.model = model
         self.max_iter = int(max_iter)
         if seed_angles is None:
@@ -285,6 +286,8 @@ class BodyFitter:
         self.opacity = 1.0
         self.reseed_factor = float(reseed_factor)
         self.fit_head = bool(fit_head)
+        self.checkerboard = checkerboard_m is not None
+        self.cell_m = float(checkerboard_m or 0.0)
         # how far a fit's outline may lie from the predicted one (the fin's largest
         # prediction error, a third of the tail's length)
         lengths = model.lengths
@@ -346,6 +349,8 @@ class BodyFitter:
         if not self.fit_head:
             px = self._tail_pixels(px, head)
         px, _ = select_pixels(px, self.model, near, band_m=self.reach_m)
+        if self.checkerboard:
+            px = checkerboard(px, self.cell_m)
         best = None if pred is None else self._fit_from(px, np.r_[head, pred])
         # the recent good fits' misfit (a low quantile: a run of bad fits must not raise
         # the bar); until five fits exist, every seed is tried
@@ -380,6 +385,14 @@ class BodyFitter:
                                fit_head=self.fit_head)  # fmt: skip
         f.misfit = misfit(px, self.model, f.pose)
         return f
+
+
+def checkerboard(px: FitPixels, cell_m: float) -> FitPixels:
+    """The pixels on the black squares of a checkerboard of ``cell_m`` in the world."""
+    keep = ((np.floor(px.x / cell_m) + np.floor(px.y / cell_m)) % 2) == 0
+    return FitPixels(x=px.x[keep], y=px.y[keep], w=px.w[keep], soft=px.soft[keep],
+                     valid=px.valid[keep],
+                     bound=None if px.bound is None else px.bound[keep])  # fmt: skip
 
 
 def fit_coarse_to_fine(px: FitPixels, model: BodyModel, start: np.ndarray, *,

@@ -425,4 +425,5 @@ def body_fitter(scene: Scene, opts: VisionOptions) -> BodyFitter | None:
                                     ramp_m=o.ramp_px * scene.geo.mpp,
                                     rigid=scene.sidecar.ks_gmm_per_deg is None,
                                     joint_zone_m=o.joint_zone_m)  # fmt: skip
-    return BodyFitter(model, max_iter=o.max_iter, fit_head=o.fit_head)
+    return BodyFitter(model, max_iter=o.max_iter, fit_head=o.fit_head,
+                      checkerboard_m=scene.geo.mpp if o.checkerboard else None)

@@ -274,6 +274,9 @@ class BodyFitOptions(OptionGroup):
         "bends smoothly round a joint, which no rigid link describes "
         "(docs/decisions/vision-body-fit.md)"))
     max_iter: int = Field(8, ge=1, description="Levenberg-Marquardt iterations per start")
+    checkerboard: bool = Field(True, description=(
+        "fit every other work pixel (a checkerboard): half the cost, neighbouring "
+        "pixels share the optics' blur"))
     fit_head: bool = Field(True, description=(
         "fit the head pose with the joints (whole chain); False: the head stays where "
         "the head window puts it and the joints are fitted to the tail's pixels"))
