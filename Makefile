@@ -168,7 +168,7 @@ MEASUREMENT_FLOOR := $(RESULTS)/gap/measurement_floor.json
 $(MEASUREMENT_FLOOR): $(SIDECARS) $(SRC_VISION) $(SRC_EST) $(wildcard pipeline/synth/*.py) \
                       pipeline/gap/measurement.py pipeline/gap/measurement_floor.py | $(STAMP)
 	$(PY) -m pipeline.gap.measurement_floor --videos $(VIDEOS) --out $@ --workers $(WORKERS) \
-	  --vision-args '$(VISION_ARGS)' --estimation-args '$(ESTIMATION_ARGS)' $(MEASUREMENT_FLOOR_ARGS)
+	  --vision-args='$(VISION_ARGS)' --estimation-args='$(ESTIMATION_ARGS)' $(MEASUREMENT_FLOOR_ARGS)
 
 $(RESULTS)/gap/diagnosis.json: $(RESULTS)/identification/params.json $$(EXISTING_STATES) \
                                $$(FAILURE_RECORDS) $(SRC_GAP) $(MEASUREMENT_FLOOR) | $(STAMP)
