@@ -361,7 +361,8 @@ def select_identification(
     ``selection="role"`` (or ``"paper"``): the sidecar roles, by default the paper's
     single trial; ``"span"``: the sidecars' explicit ``role: identification`` when any
     trial has one, else :func:`spanning_trials` (``max_trials``, and at most half the
-    trials, at least one: the others are the held-out check's).  An identification
+    trials, at least one: the others are the held-out check's) anchored on the paper's
+    trial, which must pass (as with ``"role"``).  An identification
     trial that failed upstream (``failures``, see :func:`load_experiments`) is left out;
     the split fails only when none passes.
 
@@ -384,10 +385,13 @@ def select_identification(
                                          for e in experiments):
         pool = [e for e in experiments  # a sidecar's explicit "validation" is kept
                 if not (e.extra.get("role_given") and e.role == "validation")]
+        # the paper's trial anchors the set: without it (failed upstream, or absent) the
+        # stage fails as with the single trial, naming the failures or the trials there are
+        wanted = [f for f in failures if f.role in ("identification", None)]
+        anchor = any(e.role == "identification" for e in experiments)
         # at least half the folder stays out, for the held-out check
         n_fit = min(max_trials, max(1, len(pool) // 2))
-        ident = spanning_trials(pool, n_fit) if pool else []
-        wanted = list(failures)
+        ident = spanning_trials(pool, n_fit) if anchor else []
     elif selection in ("span", "role", "paper"):
         ident = [e for e in experiments if e.role == "identification"]
         wanted = [f for f in failures if f.role in ("identification", None)]

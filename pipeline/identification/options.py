@@ -177,7 +177,8 @@ class TrialOptions(OptionGroup):
         ``"span"`` (default): the sidecars' explicit ``role: identification`` when any
         trial has one, else up to ``max_trials`` trials spanning the folder's regime
         (every build, both phase lags, the frequency range; the paper's trial first),
-        at most half the folder's trials (the rest are the held-out check's);
+        at most half the folder's trials (the rest are the held-out check's); the
+        paper's trial anchors the set and must pass, as with ``"paper"``;
         ``"paper"`` / ``"role"``: the sidecar role, else the paper's single trial v2,6
         (JN1, omega = 28, xi = 70).  ``--trials`` names them instead.
     max_trials : int
