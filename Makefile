@@ -152,7 +152,9 @@ EXISTING_STATES = $(wildcard $(RESULTS)/states/*.csv)
 # (identification too: a trial whose sidecar broke is no longer among IDENT_IDS)
 FAILURE_RECORDS = $(wildcard $(RESULTS)/tracks/*.error $(RESULTS)/states/*.error)
 
-$(RESULTS)/identification/params.json: $$(IDENT_STATES) $$(FAILURE_RECORDS) $(SRC_IDENT) | $(STAMP)
+# (the default fit spans the folder's trials and checks the rest held out: every state)
+$(RESULTS)/identification/params.json: $$(IDENT_STATES) $$(EXISTING_STATES) $$(FAILURE_RECORDS) \
+                                       $(SRC_IDENT) | $(STAMP)
 	$(PY) -m pipeline.identification --states $(RESULTS)/states --videos $(VIDEOS) \
 	  --out $@ --workers $(IDENT_WORKERS) $(IDENT_ARGS)
 
@@ -244,9 +246,11 @@ $(BENCH)/pipeline.json: pipeline/bench/pipeline.py Makefile | $(STAMP)
 # the blind grid (state-space route, noise from the vision bench's error model), then the
 # video route (each effect at 2x through rendered video) as a second run: together they
 # stay inside the 60-minute budget on 2 cores
-$(BENCH)/gap.json: $(SRC_GAP) $(wildcard $(BENCH)/vision.json) | $(STAMP)
+$(BENCH)/gap.json: $(SRC_GAP) pipeline/bench/mismatch.py $(wildcard $(BENCH)/vision.json) \
+                   | $(STAMP)
 	$(PY) -m pipeline.gap.bench --error-model $(BENCH)/vision.json --out $@
 	$(PY) -m pipeline.gap.bench --video-only --error-model $(BENCH)/vision.json --out $@
+	$(PY) -m pipeline.bench.mismatch --out $(BENCH) --video --into $@
 
 bench: $(BENCH)/simulator.json $(BENCH)/synth.json $(BENCH)/vision.json \
        $(BENCH)/identification.json $(BENCH)/pipeline.json

@@ -34,6 +34,7 @@ returns the same dict (without the video route) for ``results/bench/gap.json``.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import shutil
 import subprocess
@@ -297,6 +298,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--cases", nargs="*", default=None, choices=sorted(CASES))
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--max-nfev", type=int, default=40)
+    ap.add_argument("--into", default=None, metavar="GAP_JSON",
+                    help="also put the figures under key 'mismatch' of this JSON (the gap "
+                         "benchmark's results/bench/gap.json)")
     ap.add_argument("--video", action="store_true",
                     help="also render one mismatch folder (other_implementation, 6 trials of "
                          "8 s, 640x512) through vision + estimation, with its state-space twin")
@@ -306,6 +310,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.video:
         res["video_route"] = run_video(max_nfev=args.max_nfev, workers=args.workers)
     atomic_write_json(Path(args.out) / "mismatch.json", res)
+    if args.into:
+        into = Path(args.into)
+        doc = json.loads(into.read_text()) if into.is_file() else {}
+        doc["mismatch"] = res
+        atomic_write_json(into, doc)
     print({k: v for k, v in res["score"].items()})
     return 0
 
