@@ -82,6 +82,18 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
     return atomic_write_bytes(path, text.encode("utf-8"))
 
 
+def atomic_write_mapping(path: str | os.PathLike, data: dict) -> Path:
+    """Write a mapping as YAML (``.yaml``/``.yml``, keys in order) or JSON, atomically."""
+    import yaml
+
+    path = Path(path)
+    if path.suffix in (".yaml", ".yml"):
+        text = yaml.safe_dump(data, sort_keys=False)
+    else:
+        text = json.dumps(data, indent=2) + "\n"
+    return atomic_write_text(path, text)
+
+
 def atomic_write_json(path: str | os.PathLike, obj: Any) -> Path:
     """Write ``obj`` as indented JSON atomically (NaN written as ``null``)."""
     return atomic_write_text(path, json.dumps(_clean(obj), indent=2, allow_nan=False) + "\n")

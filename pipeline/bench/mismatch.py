@@ -37,8 +37,6 @@ import argparse
 import json
 import math
 import shutil
-import subprocess
-import sys
 import tempfile
 import time
 from collections.abc import Sequence
@@ -198,23 +196,11 @@ VIDEO_DURATION_S = 8.0
 VIDEO_MAX_TRIALS = 3
 
 
-def _video_states(folder: Path) -> Path:
-    """Rendered video -> tracks -> states with the pipeline's own stages (subprocesses)."""
-    py = sys.executable
-    tracks, states = folder / "tracks", folder / "states"
-    for cmd in ([py, "-m", "pipeline.vision", "--videos", str(folder), "--out", str(tracks)],
-                [py, "-m", "pipeline.estimation", "--tracks", str(tracks), "--videos",
-                 str(folder), "--out", str(states)]):
-        r = subprocess.run(cmd, capture_output=True, text=True)
-        if r.returncode not in (0, 1):
-            raise RuntimeError(f"{' '.join(cmd[1:3])} failed: {r.stderr.strip()[-300:]}")
-    return states
-
-
 def run_video(case: str = "other_implementation", *, tmp: str | None = None,
               max_nfev: int = 40, workers: int = 2) -> dict[str, Any]:
     """One rendered-video mismatch folder through vision + estimation, and its
     state-space twin (the same trials, truth + drawn errors), both :func:`evaluate`-d."""
+    from pipeline.gap.bench import video_states  # the gap bench's video route
     from pipeline.model.params import FishParams, ModelConventions
     from pipeline.synth.generate import RenderSettings, make_folder
     from pipeline.synth.trials import TrialSpec, session_seed, trial_id
@@ -234,7 +220,7 @@ def run_video(case: str = "other_implementation", *, tmp: str | None = None,
                     max_duration_s=VIDEO_DURATION_S)
         trials = {"max_trials": VIDEO_MAX_TRIALS}
         out = {"case": case, "conventions": CASES[case],
-               "video": evaluate(_video_states(video), video, max_nfev=max_nfev,
+               "video": evaluate(video_states(video), video, max_nfev=max_nfev,
                                  trials=trials)}
         # the same trials (same seeds: same frequency scatter and start) without video
         twin = work / "twin"

@@ -226,7 +226,7 @@ def _state_space_states(folder: Path, specs, error_model, settings=None) -> Path
     return states
 
 
-def _video_states(folder: Path) -> Path:
+def video_states(folder: Path) -> Path:
     """Rendered video -> tracks -> states with the pipeline's own stages (subprocesses)."""
     py = sys.executable
     tracks, states = folder / "tracks", folder / "states"
@@ -353,7 +353,7 @@ def run_folder(job: dict) -> dict[str, Any]:
                     max_duration_s=duration)
         t_gen = time.perf_counter() - t0
         if video:
-            states = _video_states(work)
+            states = video_states(work)
         else:
             em = dict(job["error_model"])  # read once by main: a rewrite mid-run is ignored
             em["velocity_bias"] = tuple(em["velocity_bias"])

@@ -260,14 +260,9 @@ class RobotDescription(_Strict):
 
     def save(self, path: str | Path) -> Path:
         """Save as YAML (``.yaml``/``.yml``) or JSON, atomically."""
-        from pipeline.io import atomic_write_text
+        from pipeline.io import atomic_write_mapping
 
-        path = Path(path)
-        if path.suffix in (".yaml", ".yml"):
-            text = yaml.safe_dump(self.to_dict(), sort_keys=False)
-        else:
-            text = json.dumps(self.to_dict(), indent=2) + "\n"
-        return atomic_write_text(path, text)
+        return atomic_write_mapping(path, self.to_dict())
 
     @classmethod
     def load(cls, path: str | Path) -> RobotDescription:
