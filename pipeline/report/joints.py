@@ -120,8 +120,12 @@ def joint_lines(table: pd.DataFrame, figure: str | None) -> list[str]:
         names = ", ".join(off.trial_id.head(6)) + (" …" if len(off) > 6 else "")
         lines.append(f"- **{len(off)} trials move differently from the command** "
                      f"(ξ beyond {XI_WARN_DEG:g}° + 2σ or an amplitude beyond "
-                     f"{100 * AMPLITUDE_WARN:.0f} %): {names} — servo lag, saturation or "
-                     "joint damping act there, or the fit is unsure (see their σ)")
+                     f"{100 * AMPLITUDE_WARN:.0f} %): {names}. Servo lag, saturation or "
+                     "joint damping would show this way, and so does a whole-body fit "
+                     "that settled in a wrong basin, which the σ does not cover (on the "
+                     "virtual tank, fast trials with a motion-blurred fin are off by up "
+                     "to tens of degrees: docs/decisions/vision-body-fit.md). Check "
+                     "their tracks' overlays before reading physics into them.")
     if figure:
         lines += ["", f"![joint motion](figures/{figure})"]
     return [*lines, ""]

@@ -286,6 +286,8 @@ class BodyFitter:
         self.opacity = 1.0
         self.reseed_factor = float(reseed_factor)
         self.fit_head = bool(fit_head)
+        # a chain whose tip misses the measured one by more than a third of the fin
+        self.tip_tol_m = float(0.33 * model.lengths[3])
         self.checkerboard = checkerboard_m is not None
         self.cell_m = float(checkerboard_m or 0.0)
         # how far a fit's outline may lie from the predicted one (the fin's largest
@@ -313,6 +315,17 @@ class BodyFitter:
             a += 0.8 * dt * (p1[3] - p0[3])
             b += 0.8 * dt * ((p1[4] + p1[5]) - (p0[4] + p0[5]))
         return np.array([a, 0.5 * (b + c), 0.5 * (b - c), p1[6]])
+
+    def _tip_off(self, f: ChainFit, tip: tuple[float, float]) -> bool:
+        """The fitted chain's fin tip lies farther than ``tip_tol_m`` from the measured
+        ``tip`` (False when the tip is unknown)."""
+        if not all(math.isfinite(v) for v in tip):
+            return False
+        p, L, lc0 = f.pose, self.model.lengths, self.model.head_cm
+        th = np.cumsum(np.r_[p[2], p[3:6]])
+        back = -(L[0] - lc0) * np.cos(th[0]) - np.sum(L[1:] * np.cos(th[1:]))
+        side = -(L[0] - lc0) * np.sin(th[0]) - np.sum(L[1:] * np.sin(th[1:]))
+        return math.hypot(p[0] + back - tip[0], p[1] + side - tip[1]) > self.tip_tol_m
 
     def tip_seeds(self, head: tuple[float, float, float], tip: tuple[float, float]
                   ) -> list[np.ndarray]:  # fmt: skip
@@ -355,15 +368,19 @@ class BodyFitter:
         # the recent good fits' misfit (a low quantile: a run of bad fits must not raise
         # the bar); until five fits exist, every seed is tried
         typical = float(np.median(self._misfit)) if len(self._misfit) >= 5 else 0.0
-        if best is None or best.misfit > self.reseed_factor * typical:
-            # no prediction, too few frames to judge it, or it led somewhere the pixels
-            # do not fit: every seed too (one pass each), the best refined
+        if (best is None or best.misfit > self.reseed_factor * typical
+                or self._tip_off(best, tip)):  # fmt: skip
+            # no prediction, too few frames to judge it, a fit the pixels do not bear
+            # out, or a chain whose fin tip misses the tip the frame's own pose measured
+            # (a fin swung to the wrong side fits the pixels nearly as well): every seed
+            # too, the best refined; chains through the measured tip are preferred
             seeds = self.tip_seeds(head, tip) or list(self.seed_angles)
             tries = [self._fit_from(px, np.r_[head, a, self.opacity]) for a in seeds]
-            seeded = min(tries, key=lambda f: f.misfit)
-            seeded = self._fit_from(px, seeded.pose)
-            if best is None or seeded.misfit < best.misfit:
-                best = seeded
+            if best is not None:
+                tries.append(best)
+            agree = [f for f in tries if not self._tip_off(f, tip)] or tries
+            seeded = min(agree, key=lambda f: f.misfit)
+            best = seeded if seeded is best else self._fit_from(px, seeded.pose)
         self._hist = [*self._hist[-2:], (int(slot), best.pose.copy())]
         self._misfit = [*self._misfit[-50:], best.misfit]
         return best
