@@ -378,3 +378,28 @@ def test_virtual_tank_draws_and_simulates_the_named_robot(tmp_path):
                           body=robot.body_params())["tip"]
     np.testing.assert_allclose(np.c_[truth.xt, truth.yt], tip, atol=1e-9)
     assert robot_for_sidecar(out / "JN1_w28_xi70.json", side) == robot
+
+
+def test_model_stages_use_the_folders_robot(tmp_path):
+    """folder_params: the paper's robot by default (parameters unchanged), a robot.yaml
+    beside the videos gives its links, CPG and builds; two robots in one folder are
+    refused in one line naming a sidecar."""
+    from pipeline.io import PipelineError
+    from pipeline.model.params import FishParams
+    from pipeline.robot import folder_params
+
+    side = {"trial_id": "a", "joint": "JN1", "ks_gmm_per_deg": 100.0, "omega": 20.0,
+            "xi_deg": 10.0, "fps": 30.0,
+            "calibration": {"tank_corners_px": [[10, 500], [630, 500], [630, 10], [10, 10]]},
+            "tank_size_m": [5.0, 4.0]}  # fmt: skip
+    (tmp_path / "a.json").write_text(json.dumps(side))
+    assert folder_params(tmp_path) == FishParams()
+    small = default_robot().scaled(0.5)
+    small.save(tmp_path / "robot.yaml")
+    p = folder_params(tmp_path)
+    assert p.body == small.body_params() and p.hydro == FishParams().hydro
+    other = tmp_path / "other.yaml"
+    default_robot().save(other)
+    (tmp_path / "b.json").write_text(json.dumps({**side, "trial_id": "b", "robot": "other.yaml"}))
+    with pytest.raises(PipelineError, match="b.json: names another robot"):
+        folder_params(tmp_path)

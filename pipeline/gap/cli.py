@@ -17,7 +17,7 @@ from pipeline.identification.experiment import load_experiments
 from pipeline.io import PipelineError, atomic_write_json, atomic_write_text, provenance, read_csv
 from pipeline.model.params import HYDRO_NAMES, FishParams
 from pipeline.options import add_options_arguments, options_from_args
-from pipeline.robot import require_robot
+from pipeline.robot import folder_params, require_robot
 from pipeline.status import fitted_on_failed, left_out_line
 
 
@@ -183,7 +183,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         fitted = json.loads(Path(args.params).read_text()).get("experiments", [])
         if stale := fitted_on_failed(fitted, failures):
             raise PipelineError(f"{args.params}: {stale}")
-        params = FishParams.load(args.model_params) if args.model_params else FishParams()
+        # the folder's robot's links, CPG and builds (require_robot above refused a
+        # generic body)
+        params = folder_params(args.videos, FishParams.load(args.model_params)
+                               if args.model_params else None)  # fmt: skip
         from pipeline.gap.diagnose import diagnose
 
         freq_prior = _freq_prior(states, exps, opts.nuisance)

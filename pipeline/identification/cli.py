@@ -15,7 +15,7 @@ from pipeline.identification.options import IdentificationOptions, StageFitOptio
 from pipeline.io import PipelineError, atomic_write_json, provenance
 from pipeline.model.params import FishParams
 from pipeline.options import add_options_arguments, options_from_args
-from pipeline.robot import require_robot
+from pipeline.robot import folder_params
 from pipeline.status import left_out_line
 
 
@@ -145,8 +145,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s: %(message)s")
     try:
-        require_robot(args.videos)  # the model needs a robot description
-        params = FishParams.load(args.params) if args.params else FishParams()
+        # the model needs a robot description: the folder's robot's links, CPG and builds
+        params = folder_params(args.videos,
+                               FishParams.load(args.params) if args.params else None)
         exps, failures = load_experiments(args.states, args.videos)
         if failures:
             print(left_out_line("identification", failures, len(exps) + len(failures),

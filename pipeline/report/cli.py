@@ -48,7 +48,7 @@ from pipeline.model.sweep import steady_metrics
 from pipeline.report import figures
 from pipeline.report.joints import joint_figure, joint_lines, joint_table
 from pipeline.report.validation import STATUS_OK, heldout_lines, table5_markdown, validate
-from pipeline.robot import require_robot
+from pipeline.robot import folder_params
 from pipeline.status import fitted_on_failed, left_out_line
 
 CURVE_FREQUENCIES = tuple(np.round(np.arange(1.2, 3.21, 0.2), 2))
@@ -96,8 +96,9 @@ def _remove_stale_series(folder: Path, keep: set[str]) -> None:
 def cmd_validate(args) -> int:
     out = Path(args.out)
     try:
-        require_robot(args.videos)  # the model needs a robot description
-        params = FishParams.load(args.model_params) if args.model_params else FishParams()
+        # the model needs a robot description: the folder's robot's links, CPG and builds
+        params = folder_params(args.videos, FishParams.load(args.model_params)
+                               if args.model_params else None)  # fmt: skip
         fit = _load_params_json(Path(args.params))
         coefs = params.hydro.check(fit["coefficients"])
         exps, failures = load_experiments(args.states, args.videos)
@@ -374,7 +375,8 @@ def _joint_section(vdir: Path, fdir: Path) -> list[str]:
 
 
 def _report(args) -> int:
-    params = FishParams.load(args.model_params) if args.model_params else FishParams()
+    params = folder_params(args.videos, FishParams.load(args.model_params)
+                           if args.model_params else None)  # fmt: skip
     vdir, fdir = Path(args.validation), Path(args.figures)
     fit = _load_params_json(Path(args.params))
     full = _load_table(vdir)

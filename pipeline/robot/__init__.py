@@ -21,8 +21,14 @@ from pipeline.robot.description import (
     default_robot,
 )
 from pipeline.robot.outlines import link_outlines
-from pipeline.robot.resolve import BodySize, body_size, require_robot, robot_for_sidecar
+from pipeline.robot.resolve import (
+    BodySize,
+    body_size,
+    folder_params,
+    require_robot,
+    robot_for_sidecar,
+)
 
 __all__ = ["DEFAULT_ROBOT_FILE", "ROBOT_FILE_NAME", "BodySize", "GenericBody", "Outline",
-           "RobotDescription", "TrackedPoint", "body_size", "default_robot", "link_outlines",
-           "require_robot", "robot_for_sidecar"]  # fmt: skip
+           "RobotDescription", "TrackedPoint", "body_size", "default_robot", "folder_params",
+           "link_outlines", "require_robot", "robot_for_sidecar"]  # fmt: skip

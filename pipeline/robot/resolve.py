@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.io import PipelineError
+from pipeline.model.params import FishParams
 from pipeline.robot.description import (
     GENERIC_CM_FRACTION,
     GENERIC_LINK_FRACTIONS,
@@ -139,3 +140,35 @@ def require_robot(videos_dir: str | os.PathLike) -> None:
             f"{generic[0]}: a generic body (body_length_m){more}: the {MODEL_STAGES} stages "
             "need a robot description; give the sidecar key 'robot' or a robot.yaml beside "
             "the videos instead (docs/robot.md), or stop after tracking and estimation")
+
+
+def folder_params(videos_dir: str | os.PathLike, base: FishParams | None = None) -> FishParams:
+    """The model parameters of a folder's robot: ``base`` (default: the defaults) with
+    the links, CPG and builds of the robot its sidecars name (:func:`robot_for_sidecar`).
+
+    Raises
+    ------
+    PipelineError
+        one line: a generic body (:func:`require_robot`), or sidecars naming different
+        robots (a folder is one robot: the model stages fit one parameter set).
+    """
+    require_robot(videos_dir)
+    robots: dict[str, tuple[Path, RobotDescription]] = {}
+    for p in sorted(Path(videos_dir).glob("*.json")):
+        if p.name.startswith("."):
+            continue
+        try:
+            data = json.loads(p.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+            continue  # the trial's own loading reports it
+        if not isinstance(data, dict) or "calibration" not in data:
+            continue  # not a sidecar (e.g. robot.json)
+        robot = robot_for_sidecar(p, data)
+        if isinstance(robot, RobotDescription):
+            robots.setdefault(robot.model_dump_json(), (p, robot))
+    if len(robots) > 1:
+        (p1, _), (p2, _) = list(robots.values())[:2]
+        raise PipelineError(f"{p2}: names another robot than {p1}; the model stages fit one "
+                            "robot per folder: split the folder by robot")
+    robot = next(iter(robots.values()))[1] if robots else default_robot()
+    return robot.fish_params(base)
