@@ -9,6 +9,7 @@
 #   make check [VIDEOS=dir] [RESULTS=dir]    the preflight alone: every problem, one line each
 #   make test                                the test suite
 #   make bench / bench-gap                   benchmarks -> $(RESULTS)/bench/*.json
+#   make overlays                            per trial a contact sheet + MP4 of the track
 #   make videos [OUT=dir EFFECT=name SIZE=s SEED=n]  a virtual-tank folder (default set,
 #                                            48 trials) in a new or empty folder
 #   make tracks | states | identify | validate | gap | report    one stage (and what it needs)
@@ -61,7 +62,7 @@ ESTIMATION_ARGS ?=
 export PYTHONDONTWRITEBYTECODE := 1
 export MPLBACKEND := Agg
 
-.PHONY: all check test bench bench-gap venv lint videos trials results tracks states identify \
+.PHONY: all check test bench bench-gap venv lint videos trials results tracks states identify overlays \
         validate gap report model-paper sweep clean-results
 
 # ---------------------------------------------------------------- environment
@@ -139,6 +140,16 @@ $(RESULTS)/tracks/%.csv: $$(wildcard $$(addprefix $(VIDEOS)/$$*.,$(VIDEO_EXTS)))
 $(RESULTS)/states/%.csv: $(RESULTS)/tracks/%.csv $(VIDEOS)/%.json $(SRC_EST) | $(STAMP)
 	$(PY) -m pipeline.estimation --tracks $(RESULTS)/tracks --videos $(VIDEOS) \
 	  --out $(RESULTS)/states $(ESTIMATION_ARGS) $*
+
+# checks by eye: per trial a contact sheet of 12 frames and the video with the track drawn
+# (joint chain, heading, CM, fin tip, quality flag)
+OVERLAYS := $(TRIALS:%=$(RESULTS)/overlays/%.png)
+$(RESULTS)/overlays/%.png: $(RESULTS)/tracks/%.csv $(VIDEOS)/%.json pipeline/vision/overlay.py \
+                           | $(STAMP)
+	@mkdir -p $(@D)
+	$(PY) -m pipeline.vision.overlay $(firstword $(wildcard $(addprefix $(VIDEOS)/$*.,$(VIDEO_EXTS)))) \
+	  $< --sidecar $(VIDEOS)/$*.json --out $@ --frames 12 --mp4 $(@D)/$*.mp4
+overlays: $(OVERLAYS)
 
 tracks: $(TRACKS)
 states: $(STATES)

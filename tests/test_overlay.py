@@ -78,3 +78,30 @@ def test_contact_sheet_grid():
     sheet = contact_sheet(tiles, cols=2, tile_width=100)
     assert sheet.shape == (3 * 50 + 2 * 4, 2 * 100 + 4, 3)
     assert sheet[60, 110, 0] == 3 * 40 and sheet[-1, -1, 0] == 40  # tile 3; empty slot
+
+
+def test_chain_pixels_follow_the_joint_angles():
+    """The overlay's joint chain: the fitted chain's nose..tip in pixels where a row has
+    phi1..phi3, NaN where it has none; a tracks table without joint angles draws none."""
+    import pandas as pd
+
+    from pipeline.camera import CameraModel, PinholeCamera
+    from pipeline.model.kinematics import joint_positions
+    from pipeline.vision.overlay import chain_pixels
+
+    pin = PinholeCamera.default(640, 512)
+    from pipeline.contract import Sidecar
+
+    side = Sidecar.model_validate({
+        "trial_id": "x", "joint": "JN1", "ks_gmm_per_deg": 100.0, "omega": 20.0,
+        "xi_deg": 10.0, "calibration": pin.to_sidecar_calibration(),
+        "tank_size_m": [5.0, 4.0]})  # fmt: skip
+    cam = CameraModel.from_sidecar(side)
+    tracks = pd.DataFrame({"x0": [2.0, 2.1], "y0": [2.0, 2.0], "theta0": [0.3, 0.3],
+                           "phi1": [0.2, np.nan], "phi2": [-0.1, 0.0], "phi3": [0.3, 0.0]})
+    px = chain_pixels(tracks, cam)
+    kin = joint_positions(2.0, 2.0, 0.3, 0.2, -0.1, 0.3)
+    want = cam.world_to_pixel(np.r_[kin["nose"][None], kin["joints"], kin["tip"][None]])
+    np.testing.assert_allclose(px[0], want, atol=1e-9)
+    assert np.isnan(px[1]).all()
+    assert np.isnan(chain_pixels(tracks.drop(columns=["phi1"]), cam)).all()

@@ -111,9 +111,12 @@ _COLOURS = {"ok": (60, 200, 60), "lost": (160, 160, 160)}  # BGR; other flags or
 _FLAGGED = (0, 150, 255)
 
 
-def track_pixels(tracks: pd.DataFrame, cam: Any, *, axis_m: float | None = None) -> dict:
+def track_pixels(tracks: pd.DataFrame, cam: Any, *, axis_m: float | None = None,
+                 body: Any = None) -> dict:
     """Pixel positions to draw, per row of a tracks table: ``cm``, ``ahead`` (a point on
-    the heading), ``tip`` (n, 2) raw pixels, NaN where unknown.
+    the heading), ``tip`` (n, 2) raw pixels, NaN where unknown, and ``chain`` (n, 5, 2)
+    the fitted joint chain (:func:`chain_pixels`; ``body``: the robot's
+    :class:`~pipeline.model.params.BodyParams`, default the paper's).
 
     ``axis_m`` is the heading line's length in the world; default half the median CM to
     fin-tip distance (the body's rear half), or 0.1 m without tips.
@@ -147,7 +150,28 @@ def track_pixels(tracks: pd.DataFrame, cam: Any, *, axis_m: float | None = None)
     cm = pixels("u0", "v0", "x0", "y0")
     if {"u0", "v0"} <= set(tracks):  # the heading line starts at the drawn CM
         ahead = ahead - world("x0", "y0") + cm
-    return {"cm": cm, "ahead": ahead, "tip": pixels("ut", "vt", "xt", "yt")}
+    return {"cm": cm, "ahead": ahead, "tip": pixels("ut", "vt", "xt", "yt"),
+            "chain": chain_pixels(tracks, cam, body)}
+
+
+def chain_pixels(tracks: pd.DataFrame, cam: Any, body: Any = None) -> np.ndarray:
+    """(n, 5, 2) pixels of the fitted joint chain per row -- nose, J1, J2, J3, fin tip --
+    from x0, y0, theta0 and the whole-body fit's phi1..phi3 (NaN where a row has none,
+    or the table has no joint angles: another tracker's file)."""
+    from pipeline.model.kinematics import joint_positions
+
+    out = np.full((len(tracks), 5, 2), np.nan)
+    cols = ["x0", "y0", "theta0", "phi1", "phi2", "phi3"]
+    if not set(cols) <= set(tracks):
+        return out
+    v = tracks[cols].to_numpy(float)
+    ok = np.isfinite(v).all(axis=1)
+    if not ok.any():
+        return out
+    kin = joint_positions(*v[ok].T, body=body)
+    pts = np.concatenate([kin["nose"][:, None], kin["joints"], kin["tip"][:, None]], axis=1)
+    out[ok] = cam.world_to_pixel(pts.reshape(-1, 2)).reshape(-1, 5, 2)
+    return out
 
 
 def draw_track(frame: np.ndarray, pts: dict, i: int, caption: str, quality: str) -> np.ndarray:
@@ -166,6 +190,13 @@ def draw_track(frame: np.ndarray, pts: dict, i: int, caption: str, quality: str)
                             _SHIFT, 0.25)  # fmt: skip
         cv2.circle(img, _pt(cm), (4 * lw) << _SHIFT, (0, 0, 255), lw, cv2.LINE_AA, _SHIFT)
         cv2.circle(img, _pt(cm), (9 * lw) << _SHIFT, colour, lw, cv2.LINE_AA, _SHIFT)
+    chain = pts.get("chain")
+    if chain is not None and np.isfinite(chain[i]).all():
+        # the whole-body fit's chain: nose - J1 - J2 - J3 - fin tip, joints as dots
+        poly = np.round(chain[i] * (1 << _SHIFT)).astype(np.int32).reshape(-1, 1, 2)
+        cv2.polylines(img, [poly], False, (255, 255, 0), lw, cv2.LINE_AA, _SHIFT)
+        for j in chain[i][1:4]:
+            cv2.circle(img, _pt(j), (2 * lw) << _SHIFT, (255, 255, 0), -1, cv2.LINE_AA, _SHIFT)
     bar = max(18, h // 22)
     if np.isfinite(cm).all():
         _inset(img, frame.shape, cm, tip, top=bar + 4, colour=colour)
@@ -259,6 +290,9 @@ def _write_mp4(video: Path, out: Path, tracks: pd.DataFrame, pts: dict) -> int:
     if n == 0:
         os.unlink(tmp)
         return 0
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 would hide the video from others
     os.replace(tmp, out)
     return n
 
@@ -288,6 +322,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from pipeline.camera import CameraModel
     from pipeline.contract import load_sidecar
     from pipeline.io import PipelineError, atomic_write_bytes, read_csv
+    from pipeline.robot import RobotDescription, robot_for_sidecar
 
     args = build_parser().parse_args(argv)
     video, tracks_path = Path(args.video), Path(args.tracks)
@@ -296,7 +331,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.frames < 1:
             raise PipelineError(f"--frames {args.frames}: give at least 1")
         side_path = Path(args.sidecar) if args.sidecar else video.with_suffix(".json")
-        cam = CameraModel.from_sidecar(load_sidecar(side_path, check_stem=False))
+        sidecar = load_sidecar(side_path, check_stem=False)
+        cam = CameraModel.from_sidecar(sidecar)
+        robot = robot_for_sidecar(side_path, sidecar)
+        body = robot.body_params() if isinstance(robot, RobotDescription) else None
         if not tracks_path.is_file():
             raise PipelineError(f"{tracks_path}: file not found; give the trial's tracks CSV")
         tracks = read_csv(tracks_path)
@@ -304,7 +342,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if missing or tracks.empty:
             raise PipelineError(f"{tracks_path}: not a tracks table (missing "
                                 f"{', '.join(missing) or 'rows'}); give a tracks CSV")
-        pts = track_pixels(tracks, cam, axis_m=args.axis)
+        pts = track_pixels(tracks, cam, axis_m=args.axis, body=body)
         frames = _frame_numbers(tracks)
         rows = np.unique(np.linspace(0, len(tracks) - 1, args.frames).round().astype(int))
         imgs = read_frames(video, [int(frames[r]) for r in rows])
