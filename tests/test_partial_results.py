@@ -346,10 +346,14 @@ def test_quick_folder_make_all_end_to_end(tmp_path):
     env = {**os.environ, "PYTHONDONTWRITEBYTECODE": "1", "MPLBACKEND": "Agg"}
     subprocess.run([sys.executable, "-m", "pipeline.synth", "--quick", "--out", str(videos)],
                    check=True, capture_output=True, cwd=REPO, env=env, timeout=600)
+    # a small measurement calibration (2 copies of 5 s): the route, not its precision
+    floor_opts = tmp_path / "floor.yaml"
+    floor_opts.write_text("calibration:\n  n_trials: 2\n  duration_s: 5.0\n")
     proc = subprocess.run(["make", "--no-print-directory", "all", f"VIDEOS={videos}",
                            f"RESULTS={res}", f"VENV={Path(sys.executable).parents[1]}",
-                           *QUICK_MAKE_ARGS], capture_output=True, text=True, cwd=REPO,
-                          env=env, timeout=1800)
+                           *QUICK_MAKE_ARGS, f"MEASUREMENT_FLOOR_ARGS=--options {floor_opts}"],
+                          capture_output=True, text=True, cwd=REPO, env=env,
+                          timeout=1800)  # fmt: skip
     status = subprocess.run([sys.executable, "-m", "pipeline", "status", "--videos",
                              str(videos), "--results", str(res)], capture_output=True,
                             text=True, cwd=REPO, env=env, timeout=300)
