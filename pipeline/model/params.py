@@ -226,6 +226,14 @@ class JointBuild(_Strict):
         return self.ks_gmm_per_deg is None
 
 
+def joint_build(joints: dict[str, JointBuild], name: str) -> JointBuild:
+    """The build ``name`` of ``joints``; ValueError naming the known ones."""
+    try:
+        return joints[name]
+    except KeyError:
+        raise ValueError(f"unknown joint build {name!r}; known: {sorted(joints)}") from None
+
+
 def _table2() -> dict[str, JointBuild]:
     return {
         "JN1": JointBuild(name="JN1", ks_gmm_per_deg=100.0),
@@ -329,11 +337,8 @@ class FishParams(_Strict):
         )
 
     def joint(self, name: str) -> JointBuild:
-        try:
-            return self.joints[name]
-        except KeyError:
-            known = sorted(self.joints)
-            raise ValueError(f"unknown joint build {name!r}; known: {known}") from None
+        """One build by name; ValueError naming the known ones."""
+        return joint_build(self.joints, name)
 
     # ---- I/O ---------------------------------------------------------------------
     def to_dict(self) -> dict:

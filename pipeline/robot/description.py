@@ -39,6 +39,7 @@ from pipeline.model.params import (
     LinkParams,
     _table2,
     _table3,
+    joint_build,
 )
 
 if TYPE_CHECKING:
@@ -212,11 +213,7 @@ class RobotDescription(_Strict):
 
     def joint(self, name: str) -> JointBuild:
         """One build by name; ValueError naming the known ones."""
-        try:
-            return self.joints[name]
-        except KeyError:
-            known = sorted(self.joints)
-            raise ValueError(f"unknown joint build {name!r}; known: {known}") from None
+        return joint_build(self.joints, name)
 
     def scaled(self, factor: float, *, springs: bool = False) -> RobotDescription:
         """The robot geometrically scaled by ``factor``.

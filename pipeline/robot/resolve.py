@@ -116,6 +116,22 @@ def body_size(body: RobotDescription | GenericBody) -> BodySize:
 MODEL_STAGES = "identification, validation and gap"
 
 
+def _sidecar_dicts(videos_dir: str | os.PathLike) -> list[tuple[Path, dict]]:
+    """(path, mapping) of the folder's readable JSON files (unreadable ones are the
+    trial's own loading's to report)."""
+    out = []
+    for p in sorted(Path(videos_dir).glob("*.json")):
+        if p.name.startswith("."):
+            continue
+        try:
+            data = json.loads(p.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+            continue
+        if isinstance(data, dict):
+            out.append((p, data))
+    return out
+
+
 def require_robot(videos_dir: str | os.PathLike) -> None:
     """Refuse a folder of generic bodies: the model stages need a robot description.
 
@@ -124,16 +140,8 @@ def require_robot(videos_dir: str | os.PathLike) -> None:
     PipelineError
         one line naming the first sidecar with ``body_length_m`` (and how many there are).
     """
-    generic = []
-    for p in sorted(Path(videos_dir).glob("*.json")):
-        if p.name.startswith("."):
-            continue
-        try:
-            data = json.loads(p.read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError):
-            continue  # the trial's own loading reports it
-        if isinstance(data, dict) and data.get("body_length_m") is not None:
-            generic.append(p)
+    generic = [p for p, data in _sidecar_dicts(videos_dir)
+               if data.get("body_length_m") is not None]
     if generic:
         more = f" (and {len(generic) - 1} more sidecar(s))" if len(generic) > 1 else ""
         raise PipelineError(
@@ -154,14 +162,8 @@ def folder_params(videos_dir: str | os.PathLike, base: FishParams | None = None)
     """
     require_robot(videos_dir)
     robots: dict[str, tuple[Path, RobotDescription]] = {}
-    for p in sorted(Path(videos_dir).glob("*.json")):
-        if p.name.startswith("."):
-            continue
-        try:
-            data = json.loads(p.read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError):
-            continue  # the trial's own loading reports it
-        if not isinstance(data, dict) or "calibration" not in data:
+    for p, data in _sidecar_dicts(videos_dir):
+        if "calibration" not in data:
             continue  # not a sidecar (e.g. robot.json)
         robot = robot_for_sidecar(p, data)
         if isinstance(robot, RobotDescription):

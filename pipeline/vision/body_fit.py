@@ -166,7 +166,7 @@ def misfit(px: FitPixels, model: BodyModel, pose: np.ndarray) -> float:
     """Weighted RMS coverage residual of ``pose`` over all of ``px``'s usable pixels
     (hinge residual for bounds): the one measure that compares fits started apart, whose
     own residuals are over the pixels near their own outline."""
-    return select_pixels(px, model, pose)[1]
+    return _pixel_pass(px, model, pose, _BAND * model.ramp)[1]
 
 
 def pixel_kinds(px: FitPixels) -> np.ndarray:
@@ -235,6 +235,17 @@ def fit_body(px: FitPixels, model: BodyModel, start: np.ndarray, *, max_iter: in
                     iterations=int(it))  # fmt: skip
 
 
+def _pixel_pass(px: FitPixels, model: BodyModel, pose: np.ndarray,
+                band: float) -> tuple[np.ndarray, float]:  # fmt: skip
+    """:func:`~pipeline.vision._kernels_body.pixel_pass` on ``px``: the pixels within
+    ``band`` of ``pose``'s outline (see :func:`select_pixels`) and ``pose``'s misfit."""
+    keep = np.empty(px.x.size, np.bool_)
+    mis = pixel_pass(np.asarray(pose, float), px.x, px.y, px.w, px.soft, pixel_kinds(px),
+                     model.grid, model.box, model.size, model.cell, model.lengths,
+                     model.head_cm, model.ramp, band, keep)  # fmt: skip
+    return keep, mis
+
+
 def select_pixels(px: FitPixels, model: BodyModel, start: np.ndarray, *,
                   band_m: float | None = None) -> tuple[FitPixels, float]:  # fmt: skip
     """The pixels that inform a fit from ``start`` -- the observed outline band
@@ -242,17 +253,10 @@ def select_pixels(px: FitPixels, model: BodyModel, start: np.ndarray, *,
     reach where the fit may move it, and the pixels where the two disagree (elsewhere
     the residual is zero with a zero gradient whatever the pose nearby) -- and the
     misfit of ``start`` over all pixels (:func:`misfit`).  ``band_m``: the outline
-    band's half width (default 1.5 ramp widths)."""
-    kind = pixel_kinds(px)
+    band's half width (default :data:`_BAND` ramp widths)."""
     band = _BAND * model.ramp if band_m is None else float(band_m)
-    keep = np.empty(px.x.size, np.bool_)
-    mis = pixel_pass(np.asarray(start, float), px.x, px.y, px.w, px.soft, kind, model.grid,
-                     model.box, model.size, model.cell, model.lengths, model.head_cm,
-                     model.ramp, band, keep)  # fmt: skip
-    sub = FitPixels(x=px.x[keep], y=px.y[keep], w=px.w[keep], soft=px.soft[keep],
-                    valid=px.valid[keep],
-                    bound=None if px.bound is None else px.bound[keep])  # fmt: skip
-    return sub, mis
+    keep, mis = _pixel_pass(px, model, start, band)
+    return px.take(keep), mis
 
 
 class BodyFitter:
@@ -271,7 +275,7 @@ class BodyFitter:
 
     def __init__(self, model: BodyModel, *, max_iter: int = 12,
                  seed_angles: np.ndarray | None = None, max_gap: int = 2,
-                 reseed_factor: float = 1.6, fit_head: bool = False,
+                 reseed_factor: float = 1.6, fit_head: bool = True,
                  checkerboard_m: float | None = None) -> None:  # fmt: skip
         self.model = model
         self.max_iter = int(max_iter)
@@ -391,10 +395,7 @@ class BodyFitter:
         x, y, th = head
         L0, lc0 = self.model.lengths[0], self.model.head_cm
         behind = -((px.x - x) * math.cos(th) + (px.y - y) * math.sin(th))  # behind the CM
-        keep = behind > (L0 - lc0) - 0.04
-        return FitPixels(x=px.x[keep], y=px.y[keep], w=px.w[keep], soft=px.soft[keep],
-                         valid=px.valid[keep],
-                         bound=None if px.bound is None else px.bound[keep])  # fmt: skip
+        return px.take(behind > (L0 - lc0) - 0.04)
 
     def _fit_from(self, px: FitPixels, start: np.ndarray) -> ChainFit:
         """One start's coarse-to-fine fit, with its misfit over all pixels."""
@@ -406,10 +407,7 @@ class BodyFitter:
 
 def checkerboard(px: FitPixels, cell_m: float) -> FitPixels:
     """The pixels on the black squares of a checkerboard of ``cell_m`` in the world."""
-    keep = ((np.floor(px.x / cell_m) + np.floor(px.y / cell_m)) % 2) == 0
-    return FitPixels(x=px.x[keep], y=px.y[keep], w=px.w[keep], soft=px.soft[keep],
-                     valid=px.valid[keep],
-                     bound=None if px.bound is None else px.bound[keep])  # fmt: skip
+    return px.take(((np.floor(px.x / cell_m) + np.floor(px.y / cell_m)) % 2) == 0)
 
 
 def fit_coarse_to_fine(px: FitPixels, model: BodyModel, start: np.ndarray, *,

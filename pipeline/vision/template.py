@@ -105,6 +105,13 @@ class FitPixels:
                          valid=self.valid & ~r, rows=self.rows, cols=self.cols,
                          shape=self.shape, bound=bound.astype(np.int8))  # fmt: skip
 
+    def take(self, keep: np.ndarray) -> FitPixels:
+        """The pixels where ``keep`` is true (their coverage, visibility and bounds); the
+        subset has no ROI grid place (``rows``, ``cols`` None) and no last-resort kinds."""
+        return FitPixels(x=self.x[keep], y=self.y[keep], w=self.w[keep],
+                         soft=self.soft[keep], valid=self.valid[keep],
+                         bound=None if self.bound is None else self.bound[keep])  # fmt: skip
+
     def with_valid(self, valid: np.ndarray, bound: np.ndarray | None = None) -> FitPixels:
         """The same pixels with another visibility mask (and bounds: default the same)."""
         return FitPixels(x=self.x, y=self.y, w=self.w, soft=self.soft, valid=valid,
