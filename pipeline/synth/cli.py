@@ -6,6 +6,7 @@ import argparse
 import sys
 import time
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 
 import yaml
@@ -21,6 +22,7 @@ from pipeline.synth.generate import (
     is_unfinished,
     make_folder,
 )
+from pipeline.synth.outline_variant import OUTLINE_NAMES
 from pipeline.synth.trials import DEFAULT_XIS, EffectSpec, default_trials, quick_trials
 
 
@@ -68,6 +70,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="robot description YAML/JSON to simulate and draw (default: the "
                          "paper's robot, pipeline/robot/chen2021.yaml); saved as robot.yaml "
                          "beside the videos, where the tracker finds it (docs/robot.md)")
+    ap.add_argument("--outline", default="nominal", choices=list(OUTLINE_NAMES),
+                    help="outline the robot is DRAWN with (render only: the truth and the "
+                         "sidecars keep the nominal robot): 'perturbed' widens the head "
+                         "15 %%, narrows the mid links 15 %%, sharpens the nose and draws "
+                         "another fin and colours (the outline-mismatch benchmark)")
     ap.add_argument("--if-empty", action="store_true",
                     help="do nothing when the folder already holds videos or sidecars "
                          "(it is checked by the preflight instead); an interrupted "
@@ -142,6 +149,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.quick:
             settings = RenderSettings(width=640, height=512, fps=settings.fps,
                                       container=args.container)
+        settings = replace(settings, outline=args.outline)
         duration = 3.0 if args.quick and args.duration is None else args.duration
         t0 = time.perf_counter()
         info = make_folder(specs, args.out, settings=settings, workers=args.workers,

@@ -46,6 +46,10 @@ class RenderSettings:
     #: 1280x1024 and 30 fps (None: OpenCV's near-lossless default, ~2x the bits and
     #: ~20 % slower to encode on the noisy blue look)
     bits_per_pixel: float | None = 0.25
+    #: the outline the robot is DRAWN with: "nominal" (its description's) or a variant of
+    #: :mod:`pipeline.synth.outline_variant` ("perturbed": other link widths, nose, fin
+    #: and colours over the same kinematics; the sidecars keep the nominal robot)
+    outline: str = "nominal"
     extra: dict[str, Any] = field(default_factory=dict)
 
     def camera(self) -> PinholeCamera:
@@ -122,7 +126,7 @@ def make_trial(
             seed=spec.seed, n_subframes=settings.n_subframes, noise=settings.noise,
             swim_depth_m=settings.swim_depth_m, scene_seed=spec.scene_seed,
             time_offset=spec.lab_clock_s() if spec.scene_seed is not None else 0.0,
-            **settings.extra,
+            outline=settings.outline, **settings.extra,
         )
         n = write_video(out / f"{spec.trial_id}{settings.container}", frames, settings.fps,
                         bitrate=settings.bitrate())

@@ -41,6 +41,7 @@ from pipeline.camera import PinholeCamera, calibration_round_trip_error, depth_t
 from pipeline.model.params import BodyParams
 from pipeline.robot.description import RobotDescription
 from pipeline.synth.fish_shape import FishShape, fish_outline, polygon_centroid, robot_parts
+from pipeline.synth.outline_variant import outline_variant
 from pipeline.synth.scene import LOOKS, Scene, TankGeometry, camera_fingerprint
 
 POSE_COLUMNS: tuple[str, ...] = ("x0", "y0", "theta0", "phi1", "phi2", "phi3")
@@ -120,6 +121,11 @@ class Renderer:
         link geometry and outline geometry overriding the ``robot``'s, and tank build.
     robot : keyword-only
         the robot's description (default: the shipped paper robot), or its dict.
+    outline : keyword-only
+        ``"nominal"`` draws the robot's outline; another name of
+        :data:`pipeline.synth.outline_variant.OUTLINE_VARIANTS` draws that variant of it
+        (other link widths, nose, fin and colours) over the same kinematics: what a
+        tracker given the nominal description meets on a real robot.
     """
 
     def __init__(
@@ -142,6 +148,7 @@ class Renderer:
         shape: FishShape | None = None,
         tank: TankGeometry | None = None,
         robot: RobotDescription | dict | None = None,
+        outline: str = "nominal",
     ) -> None:
         if look not in LOOKS:
             raise ValueError(f"look must be one of {LOOKS}, got {look!r}")
@@ -153,6 +160,10 @@ class Renderer:
         self.swim_depth_m = float(swim_depth_m)
         self.n_subframes = int(n_subframes)
         self.shape, self.body = robot_parts(robot, shape, body)
+        variant = outline_variant(outline)
+        self.outline = str(outline)
+        if variant is not None:
+            self.shape = variant.shape(self.shape, self.body)
         self.scene_seed = self.seed if scene_seed is None else int(scene_seed)
         self.time_offset = float(time_offset)
         self.W, self.H = camera.width, camera.height
@@ -181,6 +192,8 @@ class Renderer:
         self.scene, self._bank = cached
         rng = np.random.default_rng([self.seed, 0xF15])
         self.body_colour, self.fin_colour, self.colour_name = _fish_colours(look, rng)
+        if variant is not None:  # after the nominal draws: the rng's later draws are kept
+            self.body_colour, self.fin_colour, self.colour_name = variant.colours(look, seed)
         self.fin_alpha = rng.uniform(0.85, 0.97)
         self.fish_caustic = float(fish_caustic)
         # shadow: light from slightly off vertical; the shadow falls on the floor at depth D
