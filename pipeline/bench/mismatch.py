@@ -27,6 +27,13 @@ of 8 s at 640x512, 3 fitted, 3 held out) through ``pipeline.vision`` and
 ``pipeline.estimation``, and its state-space twin (the same trials' truth + drawn errors):
 key ``video_route``, to see where the measurement chain changes the picture.
 
+Each case's folder is also diagnosed blind by the gap stage with the default fit's
+coefficients (:mod:`pipeline.bench.mismatch_gap`): key ``gap`` per case and in the
+summary -- detected where the published model misses by more than twice the noise
+floor, and the report's leading "where" feature against the true model-form
+difference's.  The states carry the tracker's typical gait-locked lines
+(``--no-lines``: smooth noise alone).
+
 ``python -m pipeline.bench.mismatch --out DIR`` writes ``DIR/mismatch.json``; ``run()``
 returns the same dict (without the video route) for ``results/bench/gap.json``.
 """
@@ -46,6 +53,7 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.bench import mismatch_gap
 from pipeline.io import atomic_write_csv, atomic_write_json, provenance, read_csv
 
 #: the mismatch cases: name -> ModelConventions values the truth is simulated with
@@ -174,16 +182,31 @@ def evaluate(states: Path, videos: Path, *, max_nfev: int = 40,
     return out
 
 
+def _error_model(lines: bool):
+    """The state-space route's measurement errors: typical noise, with the tracker's
+    typical gait-locked lines unless ``lines`` is False."""
+    from pipeline.synth.measurement import TYPICAL_LINES_MM_S, MeasurementErrorModel
+
+    return MeasurementErrorModel(harmonic_lines_mm_s=TYPICAL_LINES_MM_S if lines else None)
+
+
 def run_case(job: dict[str, Any]) -> dict[str, Any]:
     """Build one case's state-space folder and :func:`evaluate` it."""
     t0 = time.perf_counter()
     work = Path(tempfile.mkdtemp(prefix="mismatch_", dir=job.get("tmp")))
     try:
+        model = _error_model(job.get("lines", True))
         states = make_states(work, job["conventions"], job["picks"], duration=job["duration"],
-                             seed=job.get("seed", 0))
+                             seed=job.get("seed", 0), error_model=model)
         out = {"case": job["name"], "conventions": job["conventions"],
                **evaluate(states, work, max_nfev=job["max_nfev"], trials=job.get("trials"),
                           fit=job.get("fit"), fits=job.get("fits", FITS))}
+        if job.get("gap") and "default" in out:
+            from pipeline.bench.mismatch_gap import diagnose_case
+
+            fit = out["default"]
+            out["gap"] = diagnose_case(states, work, fit["coefficients"],
+                                       fit["identifiable"], error_model=model)
         out["seconds"] = time.perf_counter() - t0
         return out
     finally:
@@ -253,7 +276,8 @@ def score(cases: list[dict[str, Any]]) -> dict[str, Any]:
 
 def run(*, quick: bool = False, cases: Sequence[str] | None = None, workers: int = 2,
         max_nfev: int = 40, tmp: str | None = None,
-        fits: Sequence[str] | None = None) -> dict[str, Any]:
+        fits: Sequence[str] | None = None, gap: bool = True,
+        lines: bool = True) -> dict[str, Any]:
     """All cases (state-space route); the dict for ``results/bench/gap.json['mismatch']``."""
     names = list(cases or CASES)
     unknown = sorted(set(names) - set(CASES))
@@ -261,7 +285,7 @@ def run(*, quick: bool = False, cases: Sequence[str] | None = None, workers: int
         raise ValueError(f"unknown case(s) {unknown}; known: {sorted(CASES)}")
     picks = QUICK_PICKS if quick else FULL_PICKS
     jobs = [{"name": n, "conventions": CASES[n], "picks": picks, "max_nfev": max_nfev,
-             "fits": fits or FITS,
+             "fits": fits or FITS, "gap": gap, "lines": lines,
              "duration": 6.0 if quick else DURATION_S, "tmp": tmp} for n in names]
     t0 = time.perf_counter()
     if workers > 1 and len(jobs) > 1:
@@ -272,6 +296,8 @@ def run(*, quick: bool = False, cases: Sequence[str] | None = None, workers: int
     return {"route": "state_space", "goals": GOALS, "n_trials_per_folder": len(picks),
             "duration_s": jobs[0]["duration"] if jobs else None,
             "cases": {r["case"]: r for r in results}, "score": score(results),
+            "gap": mismatch_gap.score(results) if gap else None,
+            "measurement_lines": lines,
             "seconds": time.perf_counter() - t0,
             "provenance": provenance(quick=quick, cases=names, max_nfev=max_nfev)}
 
@@ -287,12 +313,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--into", default=None, metavar="GAP_JSON",
                     help="also put the figures under key 'mismatch' of this JSON (the gap "
                          "benchmark's results/bench/gap.json)")
+    ap.add_argument("--no-gap", action="store_true",
+                    help="identification figures only (no gap diagnosis per case)")
+    ap.add_argument("--no-lines", action="store_true",
+                    help="states without the measurement's gait-locked lines")
     ap.add_argument("--video", action="store_true",
                     help="also render one mismatch folder (other_implementation, 6 trials of "
                          "8 s, 640x512) through vision + estimation, with its state-space twin")
     args = ap.parse_args(argv)
     res = run(quick=args.quick, cases=args.cases, workers=args.workers,
-              max_nfev=args.max_nfev)
+              max_nfev=args.max_nfev, gap=not args.no_gap, lines=not args.no_lines)
     if args.video:
         res["video_route"] = run_video(max_nfev=args.max_nfev, workers=args.workers)
     atomic_write_json(Path(args.out) / "mismatch.json", res)

@@ -19,10 +19,18 @@ measured.  The size is the *raw* change against the same coefficients; an effect
 a refit of the base coefficients can largely mimic (speed-dependent drag) leaves less
 than that for the diagnosis to see.
 
-``--video-route`` (or ``--video-only``) adds one folder per effect at 2x and a clean one
-through rendered video, each with a state-space twin of the same trials
-(:data:`VIDEO_PICKS`, :data:`VIDEO_DURATION_S`); ``video_route`` in the output compares
-the two routes' verdicts, gap closed and fitted sizes.
+The state-space states carry the measurement's own gait-locked lines
+(:class:`~pipeline.synth.measurement.MeasurementErrorModel`, the vision benchmark's or the
+default folder's typical ones; ``--no-lines`` for smooth noise alone), and each such
+folder is diagnosed with the allowance of those lines, as a video folder is with its
+calibration pass.
+
+``--video-route`` (or ``--video-only``) adds every effect at 2x and 4x on two seeds
+through rendered video (:data:`VIDEO_SEEDS`, :data:`VIDEO_SIZES`, :data:`VIDEO_PICKS`,
+:data:`VIDEO_DURATION_S`; ``video_effects``: first-rank accuracy, gap closed, injected
+size error), 14 clean video folders (``false_detections_video``), and a state-space twin
+of each effect's first folder (``video_route`` compares the two routes' verdicts, gap
+closed and fitted sizes).
 """
 
 from __future__ import annotations
@@ -57,6 +65,9 @@ SIZES = (1.0, 2.0, 4.0)
 #: grid's trials (docs/decisions/gap-bench-video-route.md)
 VIDEO_PICKS = QUICK_PICKS[:4]
 VIDEO_DURATION_S = 10.0
+#: the video route's effect folders: every effect at these sizes on these seeds
+VIDEO_SEEDS = (0, 1)
+VIDEO_SIZES = (2.0, 4.0)
 #: clean folders through rendered video (false detections): seeds x looks, each folder's
 #: four trials in one look, plus the variants below at seed 0 in alternating looks
 CLEAN_VIDEO_SEEDS = 6
@@ -325,6 +336,22 @@ def clean_video_jobs(seeds: int = CLEAN_VIDEO_SEEDS,
     return jobs
 
 
+def video_effect_jobs(effects: Sequence[str], *, seeds: Sequence[int] = VIDEO_SEEDS,
+                      sizes: Sequence[float] = VIDEO_SIZES) -> list[dict]:
+    """Every effect at every size and seed through rendered video (scored as the video
+    route's figures), and a state-space twin of the same trials for the first seed at
+    the first size, and of one clean folder (the routes' agreement)."""
+    jobs = [{"effect": e, "size": float(z), "seed": int(s), "route": "video",
+             "pair": (s == seeds[0] and z == sizes[0])}
+            for e in effects for s in seeds for z in sizes]
+    jobs += [{"effect": e, "size": float(sizes[0]), "seed": int(seeds[0]), "pair": True}
+             for e in effects]
+    jobs += [{"effect": None, "size": 0.0, "seed": int(seeds[0]), "route": "video",
+              "pair": True},
+             {"effect": None, "size": 0.0, "seed": int(seeds[0]), "pair": True}]
+    return jobs
+
+
 def run_folder(job: dict) -> dict[str, Any]:
     """Generate, identify, diagnose (blind), then score one folder."""
     from pipeline.gap.diagnose import summarise
@@ -354,10 +381,15 @@ def run_folder(job: dict) -> dict[str, Any]:
         t_gen = time.perf_counter() - t0
         if video:
             states = video_states(work)
+            # a video folder is diagnosed as the pipeline does: with its measurement floor
+            lines = (job.get("measurement_floors") or {}).get(job.get("variant") or "default")
         else:
             em = dict(job["error_model"])  # read once by main: a rewrite mid-run is ignored
             em["velocity_bias"] = tuple(em["velocity_bias"])
-            states = _state_space_states(work, specs, MeasurementErrorModel(**em), settings)
+            model = MeasurementErrorModel(**em)
+            states = _state_space_states(work, specs, model, settings)
+            # the drawn lines' own allowance: what a calibration of this measurement finds
+            lines = model.line_allowance()
         # ---- blind part: only sidecars and states from here to the scoring
         exps, errors = load_experiments(states, work)
         ident, _ = select_identification(exps)
@@ -371,10 +403,8 @@ def run_folder(job: dict) -> dict[str, Any]:
                                              "max_nfev_null": job["max_nfev_null"]},
                                      "verdict": {"n_boot": job["n_boot"]},
                                      "where": {"run": False}}, source="bench job")
-        # a video folder is diagnosed as the pipeline does: with its measurement floor
-        lines = (job.get("measurement_floors") or {}).get(job.get("variant") or "default")
         d = diagnose(exps, base.coefficients_, base_identifiable=base.report_["identifiable"],
-                     options=opts, workers=1, measurement_lines=lines if video else None)
+                     options=opts, workers=1, measurement_lines=lines)
         objs = d.pop("_objects")
         # leave-one-effect-out: the same fitted library without the true effect
         loeo = None
@@ -505,8 +535,45 @@ def score_clean_video(results: list[dict]) -> dict[str, Any]:
                 | {"seconds": r["seconds"]["total"]} for r in rows]}
 
 
+def score_video_effects(results: list[dict]) -> dict[str, Any]:
+    """The video route's figures: every effect folder rendered, tracked and diagnosed."""
+    rows = [r for r in results if r["route"] == "video" and r["effect"]
+            and not r.get("clean_video")]
+    ge2 = [r for r in rows if r["size"] >= 2]
+
+    def frac(xs):
+        return float(np.mean(xs)) if xs else None
+
+    def med(xs):
+        xs = [x for x in xs if x is not None and math.isfinite(x)]
+        return float(np.median(xs)) if xs else None
+
+    size_err = [r.get("size_rel_error") for r in ge2]
+    per_effect = {e: {"verdicts": {f"x{r['size']:g} seed {r['seed']}": r["verdict"]
+                                   for r in ge2 if r["effect"] == e},
+                      "gap_closed": [r.get("gap_closed_true") for r in ge2 if r["effect"] == e],
+                      "size_rel_error": [r.get("size_rel_error") for r in ge2
+                                         if r["effect"] == e]}
+                  for e in sorted({r["effect"] for r in ge2})}
+    return {"first_rank_accuracy_video_ge2x": frac([r["verdict"] == r["effect"] for r in ge2]),
+            "top2_accuracy_video_ge2x": frac([r["effect"] in r["named_ranking"][:2]
+                                              for r in ge2]),
+            "gap_closed_median_video": med([r.get("gap_closed_true") for r in ge2]),
+            "injected_size_rel_error_median_video": med(size_err),
+            "injected_size_within_25pct_video": frac([e is not None and e <= 0.25
+                                                      for e in size_err]),
+            "per_size": {f"{z:g}": frac([r["verdict"] == r["effect"] for r in ge2
+                                         if r["size"] == z])
+                         for z in sorted({r["size"] for r in ge2})},
+            "per_effect": per_effect, "n_folders": len(ge2),
+            "goals": {"first_rank_accuracy_video_ge2x": ">= 0.85",
+                      "gap_closed_median_video": ">= 0.5",
+                      "injected_size_rel_error_median_video": "<= 0.25"}}
+
+
 def _routes_agree(results: list[dict]) -> dict[str, Any]:
-    vid = {(r["effect"], r["size"], r["seed"]): r for r in results if r["route"] == "video"}
+    vid = {(r["effect"], r["size"], r["seed"]): r for r in results
+           if r["route"] == "video" and r.get("pair")}
     rows = []
     for key, v in vid.items():
         s = next((r for r in results if r["route"] == "state_space" and r.get("pair")
@@ -564,6 +631,13 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--video-route", action="store_true",
                     help="also run one seed per effect at 2x through rendered video, "
                          "pipeline.vision and pipeline.estimation")
+    ap.add_argument("--video-seeds", type=int, nargs="+", default=list(VIDEO_SEEDS),
+                    help="seeds of the video route's effect folders")
+    ap.add_argument("--video-sizes", type=float, nargs="+", default=list(VIDEO_SIZES),
+                    help="effect sizes (multiples of the noise floor) of the video route")
+    ap.add_argument("--no-lines", action="store_true",
+                    help="state-space states without the measurement's gait-locked lines "
+                         "(smooth noise only, as before issue 22)")
     ap.add_argument("--video-only", action="store_true",
                     help="with --video-route: only the video folders and their "
                          "state-space twins")
@@ -603,6 +677,8 @@ def _merge_video_route(path: str, out: dict[str, Any], results: list[dict],
         if out.get("video_route") is not None and out["video_route"].get("pairs"):
             merged["video_route"] = vr
             merged["video_route_folders"] = [r for r in results if not r.get("clean_video")]
+        if out.get("video_effects") is not None:
+            merged["video_effects"] = out["video_effects"]
         if out.get("false_detections_video") is not None:
             merged["false_detections_video"] = out["false_detections_video"]
             merged["clean_video_folders"] = [r for r in results if r.get("clean_video")]
@@ -619,9 +695,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     t0 = time.perf_counter()
     load_start = _loadavg()
     duration = args.duration or (6.0 if args.quick else 10.0)
-    from pipeline.synth.measurement import MeasurementErrorModel
+    from pipeline.synth.measurement import TYPICAL_LINES_MM_S, MeasurementErrorModel
 
-    model = MeasurementErrorModel.from_bench(args.error_model)
+    # the state-space states carry the measurement's gait-locked lines: the vision
+    # benchmark's, or the default folder's typical ones
+    model = MeasurementErrorModel.from_bench(
+        args.error_model, default_lines=None if args.no_lines else TYPICAL_LINES_MM_S)
+    if args.no_lines:
+        model = dataclasses.replace(model, harmonic_lines_mm_s=None)
     # hashed now: the error model file may be rewritten while the grid runs
     prov = provenance([args.error_model], error_model=args.error_model)
     common = {"duration": duration, "error_model": model.to_dict(), "quick": args.quick,
@@ -637,10 +718,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         # with a state-space twin of the same trials (VIDEO_PICKS, same seeds and synth
         # size): the pairs show whether the two routes agree; they are not scored with
         # the grid
-        for e in [*effects, None]:
-            z = 2.0 if e else 0.0
-            grid += [{"effect": e, "size": z, "seed": 0, "route": "video", "pair": True},
-                     {"effect": e, "size": z, "seed": 0, "pair": True}]
+        grid += video_effect_jobs(effects, seeds=args.video_seeds, sizes=args.video_sizes)
     n_clean = (args.clean_video if args.clean_video is not None else
                CLEAN_VIDEO_SEEDS if (args.video_route or args.video_only
                                      or args.clean_video_only) else 0)
@@ -697,6 +775,9 @@ def main(argv: Sequence[str] | None = None) -> int:
            "video_route": (_routes_agree(results) if args.video_route or args.video_only
                            else None),
            "false_detections_video": score_clean_video(results) if n_clean else None,
+           "video_effects": (score_video_effects(results)
+                             if any(r["route"] == "video" and r["effect"] for r in results)
+                             else None),
            "measurement_floors": floors, "measurement_floor_seconds": t_floor,
            "failures": failures, "folders": results,
            "provenance": prov}
