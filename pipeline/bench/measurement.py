@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Collection
 from pathlib import Path
 
 import numpy as np
@@ -85,13 +86,24 @@ def _trial(truth_path: Path, results: Path) -> dict | None:
     return out
 
 
-def measurement_figures(videos: Path, results: Path) -> dict:
-    """The module's figures over every trial of ``videos/truth`` with results."""
+def measurement_figures(videos: Path, results: Path,
+                        trials: Collection[str] | None = None) -> dict:  # fmt: skip
+    """The module's figures over every trial of ``videos/truth`` with results (only
+    those named in ``trials`` when given)."""
     per = {}
     for truth_path in sorted((Path(videos) / "truth").glob("*.csv")):
+        if trials is not None and truth_path.stem not in trials:
+            continue
         r = _trial(truth_path, Path(results))
         if r is not None:
             per[truth_path.stem] = r
+    return summarise(per)
+
+
+def summarise(per: dict[str, dict]) -> dict:
+    """The figures over trials from their per-trial records (``per_trial`` of
+    :func:`measurement_figures`; records of several folders pool by merging, with
+    distinct keys)."""
     if not per:
         return {"n_trials": 0}
 
