@@ -107,6 +107,11 @@ def test_nominal_option_is_the_drawing_without_it_and_variant_is_deterministic(c
     f_pert = pert.render(0.5, pose, frame_index=3)
     np.testing.assert_array_equal(again.render(0.5, pose, frame_index=3), f_pert)
     assert np.abs(f_pert.astype(int) - f_plain).max() > 60  # another robot is drawn
+    # the two halves of the perturbation alone: outline with nominal colours, and back
+    shape_only = Renderer(cam, look="colour_on_blue", seed=5, outline="perturbed-shape")
+    colours_only = Renderer(cam, look="colour_on_blue", seed=5, outline="perturbed-colours")
+    assert shape_only.shape == pert.shape and shape_only.colour_name == plain.colour_name
+    assert colours_only.shape == plain.shape and colours_only.colour_name == pert.colour_name
 
 
 def _dense_truth() -> tuple[pd.DataFrame, dict]:

@@ -16,7 +16,10 @@ Variants (:data:`OUTLINE_VARIANTS`):
   L1, L2 (and the peduncle) 15 % narrower, the width scale blended over +-20 mm around
   J1; a pointier nose (the head's ellipse raised to the power 0.8 instead of 0.5); a
   shorter, narrower, shallow-forked caudal fin; other body and fin colours (green, white
-  or magenta on the blue floor, dark blue-brown on the light floor).
+  or magenta on the blue floor, dark blue-brown on the light floor);
+* ``"perturbed-shape"`` and ``"perturbed-colours"`` -- its outline alone (nominal
+  colours) and its colours alone (nominal outline): which of the two a tracker's error
+  on ``"perturbed"`` comes from.
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ from pipeline.model.params import BodyParams
 from pipeline.synth.fish_shape import FishShape
 
 #: the names a folder's render settings may give (``RenderSettings.outline``)
-OUTLINE_NAMES = ("nominal", "perturbed")
+OUTLINE_NAMES = ("nominal", "perturbed", "perturbed-shape", "perturbed-colours")
 
 #: fish colours (BGR) of the perturbed outline on the blue floor (the nominal robot is
 #: red, orange or yellow there)
@@ -87,9 +90,12 @@ class OutlineVariant:
 
     ``shape_overrides`` replace fields of the nominal :class:`FishShape` (lengths in
     metres, not scaled with the robot: the variant is for the paper robot's size).
+    ``draw_shape`` / ``draw_colours`` False keep the nominal outline / colours.
     """
 
     name: str
+    draw_shape: bool = True
+    draw_colours: bool = True
     head_width_scale: float = 1.15
     mid_width_scale: float = 0.85
     scale_blend: float = 0.02
@@ -104,8 +110,10 @@ class OutlineVariant:
         ("n_side", 48),  # the J1 blend of the width scale needs the vertices
     )
 
-    def shape(self, nominal: FishShape, body: BodyParams) -> VariantShape:
+    def shape(self, nominal: FishShape, body: BodyParams) -> FishShape:
         """The drawing form of the variant of ``nominal`` on the links ``body``."""
+        if not self.draw_shape:
+            return nominal
         base = {f.name: getattr(nominal, f.name) for f in fields(FishShape)}
         base.update(dict(self.shape_overrides))
         s_j1 = float(body.arrays()["length"][0])
@@ -114,12 +122,15 @@ class OutlineVariant:
                             scale_blend=self.scale_blend,
                             nose_power=self.nose_power)  # fmt: skip
 
-    def colours(self, look: str, seed: int) -> tuple[np.ndarray, np.ndarray, str]:
-        """Body colour, fin colour (BGR float) and a name, varied per seed.
+    def colours(self, look: str, seed: int) -> tuple[np.ndarray, np.ndarray, str] | None:
+        """Body colour, fin colour (BGR float) and a name, varied per seed (None: the
+        nominal colours).
 
         Drawn from a stream of their own, so the renderer's other draws (fin opacity,
         shadow direction) stay those of the nominal drawing.
         """
+        if not self.draw_colours:
+            return None
         rng = np.random.default_rng([int(seed), 0x0C1])
         if look == "dark_on_light":
             body = np.array([70.0, 48.0, 30.0]) * rng.uniform(0.85, 1.1)
@@ -133,7 +144,12 @@ class OutlineVariant:
 PERTURBED = OutlineVariant(name="perturbed")
 
 #: variants by name (None: the nominal drawing)
-OUTLINE_VARIANTS: dict[str, OutlineVariant | None] = {"nominal": None, "perturbed": PERTURBED}
+OUTLINE_VARIANTS: dict[str, OutlineVariant | None] = {
+    "nominal": None,
+    "perturbed": PERTURBED,
+    "perturbed-shape": OutlineVariant(name="perturbed-shape", draw_colours=False),
+    "perturbed-colours": OutlineVariant(name="perturbed-colours", draw_shape=False),
+}
 
 
 def outline_variant(name: str) -> OutlineVariant | None:

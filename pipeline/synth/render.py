@@ -192,8 +192,9 @@ class Renderer:
         self.scene, self._bank = cached
         rng = np.random.default_rng([self.seed, 0xF15])
         self.body_colour, self.fin_colour, self.colour_name = _fish_colours(look, rng)
-        if variant is not None:  # after the nominal draws: the rng's later draws are kept
-            self.body_colour, self.fin_colour, self.colour_name = variant.colours(look, seed)
+        colours = None if variant is None else variant.colours(look, seed)
+        if colours is not None:  # after the nominal draws: the rng's later draws are kept
+            self.body_colour, self.fin_colour, self.colour_name = colours
         self.fin_alpha = rng.uniform(0.85, 0.97)
         self.fish_caustic = float(fish_caustic)
         # shadow: light from slightly off vertical; the shadow falls on the floor at depth D
