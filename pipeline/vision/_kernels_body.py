@@ -357,3 +357,110 @@ def pixel_pass(p: np.ndarray, x: np.ndarray, y: np.ndarray, w: np.ndarray, soft:
             continue
         sse += w[j] * res * res
     return math.sqrt(sse / wsum) if wsum > 0.0 else math.inf
+
+
+@njit(cache=True, nogil=True)
+def pixel_kinds_of(valid: np.ndarray, bound: np.ndarray) -> np.ndarray:
+    """Per pixel: 0 unusable, 1 measured, 2 coverage at least ``soft``, 3 at most
+    (``bound`` of length 0: no bounds)."""
+    kind = np.zeros(valid.size, np.int8)
+    has_bound = bound.size == valid.size
+    for j in range(valid.size):
+        if valid[j]:
+            kind[j] = 1
+        elif has_bound:
+            if bound[j] > 0:
+                kind[j] = 2
+            elif bound[j] < 0:
+                kind[j] = 3
+    return kind
+
+
+@njit(cache=True, nogil=True)
+def compact(keep: np.ndarray, x: np.ndarray, y: np.ndarray, w: np.ndarray, soft: np.ndarray,
+            kind: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                       np.ndarray]:  # fmt: skip
+    """The pixels where ``keep`` is true, as float64 (x, y, w, soft) and int8 kind."""
+    n = 0
+    for j in range(keep.size):
+        if keep[j]:
+            n += 1
+    xs = np.empty(n)
+    ys = np.empty(n)
+    ws = np.empty(n)
+    ss = np.empty(n)
+    ks = np.empty(n, np.int8)
+    m = 0
+    for j in range(keep.size):
+        if keep[j]:
+            xs[m] = x[j]
+            ys[m] = y[j]
+            ws[m] = w[j]
+            ss[m] = soft[j]
+            ks[m] = kind[j]
+            m += 1
+    return xs, ys, ws, ss, ks
+
+
+@njit(cache=True, nogil=True)
+def checker_mask(x: np.ndarray, y: np.ndarray, cell: float) -> np.ndarray:
+    """The pixels on the black squares of a checkerboard of ``cell`` (float32
+    arithmetic, as numpy does it on the float32 pixel coordinates)."""
+    keep = np.empty(x.size, np.bool_)
+    c = np.float32(cell)
+    for j in range(x.size):
+        a = np.floor(np.float32(x[j]) / c) + np.floor(np.float32(y[j]) / c)
+        keep[j] = (a % 2) == 0
+    return keep
+
+
+@njit(cache=True, nogil=True)
+def fit_from(start: np.ndarray, x: np.ndarray, y: np.ndarray, w: np.ndarray,
+             soft: np.ndarray, kind: np.ndarray, grid: np.ndarray, gbox: np.ndarray,
+             gsize: np.ndarray, h: float, lengths: np.ndarray, lc0: float, ramp: float,
+             zone: float, coarse: float, band: float, coarse_iter: int, fine_iter: int,
+             fixed: np.ndarray, lo: np.ndarray, hi: np.ndarray, out_cov: np.ndarray,
+             ) -> tuple[np.ndarray, float, int, int, float, float, int]:  # fmt: skip
+    """One start's coarse-to-fine fit (``body_fit.fit_coarse_to_fine``) in one call.
+
+    The coarse stage (edges ``coarse`` times wider, ``coarse_iter`` iterations at most)
+    fits the pixels within ``coarse`` ramp widths of the start's outline; the fine stage
+    (``fine_iter``; 0: none) those within ``band`` ramp widths of the coarse result's.
+    ``fixed[5]`` (a rigid build) also sets phi3 to 0; the start's joints are clipped to
+    ``lo``, ``hi``.  Returns (p, SSE, pixels used and iterations of the fine stage, its
+    pixel weight, the misfit of p over all the pixels given, and the work done: model
+    evaluations at a pixel, a load-free measure of the cost); ``out_cov`` as
+    :func:`fit_chain`'s, of the last stage.
+    """
+    n = N_PARAMS
+    keep = np.empty(x.size, np.bool_)
+    pw = np.zeros(n)
+    p = start.copy()
+    if fixed[5]:
+        p[5] = 0.0
+    for q in range(3, 6):
+        p[q] = min(max(p[q], lo[q]), hi[q])
+    # the coarse stage's pixels are selected at the start as given
+    pixel_pass(start, x, y, w, soft, kind, grid, gbox, gsize, h, lengths, lc0, ramp,
+               coarse * ramp, keep)  # fmt: skip
+    xs, ys, ws, ss, ks = compact(keep, x, y, w, soft, kind)
+    p, sse, used, it = fit_chain(p, xs, ys, ws, ss, ks, grid, gbox, gsize, h, lengths, lc0,
+                                 ramp * coarse, zone, coarse_iter, fixed, pw, lo, hi,
+                                 out_cov)  # fmt: skip
+    work = 2 * x.size + (it + 1) * xs.size
+    wsum = 1.0
+    if fine_iter > 0:
+        pixel_pass(p, x, y, w, soft, kind, grid, gbox, gsize, h, lengths, lc0, ramp,
+                   band * ramp, keep)  # fmt: skip
+        xs, ys, ws, ss, ks = compact(keep, x, y, w, soft, kind)
+        p, sse, used, it = fit_chain(p, xs, ys, ws, ss, ks, grid, gbox, gsize, h, lengths,
+                                     lc0, ramp, zone, fine_iter, fixed, pw, lo, hi,
+                                     out_cov)  # fmt: skip
+        work += x.size + (it + 1) * xs.size
+        wsum = 0.0
+        for j in range(ws.size):
+            if ks[j] > 0:
+                wsum += ws[j]
+    mis = pixel_pass(p, x, y, w, soft, kind, grid, gbox, gsize, h, lengths, lc0, ramp,
+                     band * ramp, keep)  # fmt: skip
+    return p, sse, used, it, wsum, mis, work

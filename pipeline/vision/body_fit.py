@@ -23,7 +23,16 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from pipeline.vision._kernels_body import N_PARAMS, coverage_at, fit_chain, pixel_pass
+from pipeline.vision._kernels_body import (
+    N_PARAMS,
+    checker_mask,
+    compact,
+    coverage_at,
+    fit_chain,
+    fit_from,
+    pixel_kinds_of,
+    pixel_pass,
+)
 from pipeline.vision.template import FitPixels
 
 #: signed-distance grids are clipped at this many ramp widths outside/inside an edge
@@ -147,6 +156,7 @@ class ChainFit:
     resid : weighted RMS coverage residual of the pixels used.
     n_px : pixels used; iterations : LM iterations.
     misfit : weighted RMS residual over all the frame's pixels (:func:`misfit`).
+    work : model evaluations at a pixel the fit took (a load-free measure of its cost).
     """
 
     pose: np.ndarray
@@ -155,6 +165,7 @@ class ChainFit:
     n_px: int
     iterations: int
     misfit: float = math.nan
+    work: int = 0
 
     @property
     def phi(self) -> np.ndarray:
@@ -217,10 +228,7 @@ def fit_body(px: FitPixels, model: BodyModel, start: np.ndarray, *, max_iter: in
         pw = np.where(np.isfinite(ps) & (ps > 0), 1.0 / np.maximum(ps, 1e-300) ** 2, 0.0)
     cov = np.zeros((N_PARAMS, N_PARAMS))
     w = px.w.astype(np.float64)
-    j = float(max_joint_rad)
-    j3 = float(max_passive_rad)
-    lo = np.array([-np.inf, -np.inf, -np.inf, -j, -j, -j3, 0.05])
-    hi = np.array([np.inf, np.inf, np.inf, j, j, j3, 1.5])
+    lo, hi = _bounds(max_joint_rad, max_passive_rad)
     start[3:6] = np.clip(start[3:6], lo[3:6], hi[3:6])
     p, sse, used, it = fit_chain(start, px.x.astype(np.float64), px.y.astype(np.float64), w,
                                  px.soft.astype(np.float64), kind, model.grid, model.box,
@@ -233,6 +241,13 @@ def fit_body(px: FitPixels, model: BodyModel, start: np.ndarray, *, max_iter: in
     wsum = float(w[kind > 0].sum()) if used else 1.0
     return ChainFit(pose=p, std=std, resid=math.sqrt(sse / max(wsum, 1e-12)), n_px=int(used),
                     iterations=int(it))  # fmt: skip
+
+
+def _bounds(max_joint_rad: float, max_passive_rad: float) -> tuple[np.ndarray, np.ndarray]:
+    """The fit's box (lo, hi): the joints' ranges and the fin's opacity."""
+    j, j3 = float(max_joint_rad), float(max_passive_rad)
+    return (np.array([-np.inf, -np.inf, -np.inf, -j, -j, -j3, 0.05]),
+            np.array([np.inf, np.inf, np.inf, j, j, j3, 1.5]))  # fmt: skip
 
 
 def _pixel_pass(px: FitPixels, model: BodyModel, pose: np.ndarray,
@@ -365,26 +380,27 @@ class BodyFitter:
         near = np.r_[head, pred] if pred is not None else np.r_[head, 0.0, 0.0, 0.0, 1.0]
         if not self.fit_head:
             px = self._tail_pixels(px, head)
-        px, _ = select_pixels(px, self.model, near, band_m=self.reach_m)
-        if self.checkerboard:
-            px = checkerboard(px, self.cell_m)
-        best = None if pred is None else self._fit_from(px, np.r_[head, pred])
+        arr = frame_arrays(px, self.model, near, self.reach_m,
+                           self.cell_m if self.checkerboard else 0.0)  # fmt: skip
         # the recent good fits' misfit (a low quantile: a run of bad fits must not raise
         # the bar); until five fits exist, every seed is tried
         typical = float(np.median(self._misfit)) if len(self._misfit) >= 5 else 0.0
+        best = None if pred is None else self._fit_from(arr, np.r_[head, pred])
         if (best is None or best.misfit > self.reseed_factor * typical
                 or self._tip_off(best, tip)):  # fmt: skip
             # no prediction, too few frames to judge it, a fit the pixels do not bear
             # out, or a chain whose fin tip misses the tip the frame's own pose measured
-            # (a fin swung to the wrong side fits the pixels nearly as well): every seed
-            # too, the best refined; chains through the measured tip are preferred
+            # (a fin swung to the wrong side fits the pixels nearly as well): every
+            # seed's coarse stage, the best of them refined, then the better of it and
+            # the predicted start's fit; chains through the measured tip are preferred
             seeds = self.tip_seeds(head, tip) or list(self.seed_angles)
-            tries = [self._fit_from(px, np.r_[head, a, self.opacity]) for a in seeds]
-            if best is not None:
-                tries.append(best)
+            tries = [self._fit_from(arr, np.r_[head, a, self.opacity], fine=False)
+                     for a in seeds]  # fmt: skip
             agree = [f for f in tries if not self._tip_off(f, tip)] or tries
-            seeded = min(agree, key=lambda f: f.misfit)
-            best = seeded if seeded is best else self._fit_from(px, seeded.pose)
+            seeded = self._fit_from(arr, min(agree, key=lambda f: f.misfit).pose)
+            tries = [seeded] if best is None else [seeded, best]
+            agree = [f for f in tries if not self._tip_off(f, tip)] or tries
+            best = min(agree, key=lambda f: f.misfit)
         self._hist = [*self._hist[-2:], (int(slot), best.pose.copy())]
         self._misfit = [*self._misfit[-50:], best.misfit]
         return best
@@ -397,27 +413,67 @@ class BodyFitter:
         behind = -((px.x - x) * math.cos(th) + (px.y - y) * math.sin(th))  # behind the CM
         return px.take(behind > (L0 - lc0) - 0.04)
 
-    def _fit_from(self, px: FitPixels, start: np.ndarray) -> ChainFit:
-        """One start's coarse-to-fine fit, with its misfit over all pixels."""
-        f = fit_coarse_to_fine(px, self.model, start, max_iter=self.max_iter,
-                               fit_head=self.fit_head)  # fmt: skip
-        f.misfit = misfit(px, self.model, f.pose)
-        return f
+    def _fit_from(self, arr: PixelArrays, start: np.ndarray, fine: bool = True) -> ChainFit:
+        """One start's coarse-to-fine fit (``fine`` False: its coarse stage only), with
+        its misfit over all of ``arr``."""
+        return _coarse_to_fine(arr, self.model, start, max_iter=self.max_iter,
+                               fit_head=self.fit_head, fine=fine)  # fmt: skip
 
 
-def checkerboard(px: FitPixels, cell_m: float) -> FitPixels:
-    """The pixels on the black squares of a checkerboard of ``cell_m`` in the world."""
-    return px.take(((np.floor(px.x / cell_m) + np.floor(px.y / cell_m)) % 2) == 0)
+#: a frame's pixels as the kernels take them: x, y, w, soft (float64), kind (int8)
+PixelArrays = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
+def pixel_arrays(px: FitPixels) -> PixelArrays:
+    """``px`` as the kernels take it (kinds of :func:`pixel_kinds`)."""
+    bound = np.zeros(0, np.int8) if px.bound is None else px.bound
+    kind = pixel_kinds_of(px.valid, bound)
+    return compact(np.ones(px.x.size, np.bool_), px.x, px.y, px.w, px.soft, kind)
+
+
+def frame_arrays(px: FitPixels, model: BodyModel, near: np.ndarray, reach_m: float,
+                 cell_m: float = 0.0) -> PixelArrays:  # fmt: skip
+    """The frame's pixels any start may use: those within ``reach_m`` of the outline at
+    ``near`` (:func:`select_pixels`), on the black squares of a checkerboard of
+    ``cell_m`` (0: all)."""
+    x, y, w, soft, kind = pixel_arrays(px) if cell_m <= 0 else compact(
+        checker_mask(px.x, px.y, float(cell_m)), px.x, px.y, px.w, px.soft,
+        pixel_kinds_of(px.valid, np.zeros(0, np.int8) if px.bound is None else px.bound))
+    keep = np.empty(x.size, np.bool_)
+    pixel_pass(np.asarray(near, float), x, y, w, soft, kind, model.grid, model.box,
+               model.size, model.cell, model.lengths, model.head_cm, model.ramp,
+               float(reach_m), keep)  # fmt: skip
+    return compact(keep, x, y, w, soft, kind)
+
+
+def _coarse_to_fine(arr: PixelArrays, model: BodyModel, start: np.ndarray, *,
+                    max_iter: int, fit_head: bool, fine: bool = True) -> ChainFit:  # fmt: skip
+    """:func:`fit_coarse_to_fine` on the kernels' arrays (one kernel call; ``fine``
+    False: the coarse stage only)."""
+    fixed = np.zeros(N_PARAMS, np.bool_)
+    fixed[6] = True
+    fixed[:3] = not fit_head
+    fixed[5] = model.rigid
+    lo, hi = _bounds(1.0, 1.6)
+    cov = np.zeros((N_PARAMS, N_PARAMS))
+    x, y, w, soft, kind = arr
+    p, sse, used, it, wsum, mis, work = fit_from(
+        np.asarray(start, float), x, y, w, soft, kind, model.grid, model.box, model.size,
+        model.cell, model.lengths, model.head_cm, model.ramp, model.joint_zone,
+        COARSE_RAMP, _BAND, int(max_iter), int(max_iter) if fine else 0, fixed, lo, hi,
+        cov)  # fmt: skip
+    dof = max(used - int((~fixed).sum()), 1)
+    std = np.sqrt(np.maximum(np.diag(cov), 0.0) * (sse / dof))
+    wsum = wsum if used else 1.0
+    return ChainFit(pose=p, std=std, resid=math.sqrt(sse / max(wsum, 1e-12)), n_px=int(used),
+                    iterations=int(it), misfit=float(mis), work=int(work))  # fmt: skip
 
 
 def fit_coarse_to_fine(px: FitPixels, model: BodyModel, start: np.ndarray, *,
                        max_iter: int = 8, fit_head: bool = True) -> ChainFit:  # fmt: skip
     """The chain fitted from ``start`` first with edges :data:`COARSE_RAMP` times wider
     (a link a few pixels off still feels its own pixels), then with the model's edges,
-    each stage on the pixels near its starting outline (:func:`select_pixels`)."""
-    start = np.asarray(start, float)
-    sub, _ = select_pixels(px, model, start, band_m=COARSE_RAMP * model.ramp)
-    f = fit_body(sub, model, start, max_iter=max_iter, fit_head=fit_head,
-                 ramp_scale=COARSE_RAMP)  # fmt: skip
-    sub, _ = select_pixels(px, model, f.pose)
-    return fit_body(sub, model, f.pose, max_iter=max_iter, fit_head=fit_head)
+    each stage on the pixels near its starting outline (:func:`select_pixels`); with its
+    misfit over all of ``px`` (:func:`misfit`)."""
+    return _coarse_to_fine(pixel_arrays(px), model, start, max_iter=max_iter,
+                           fit_head=fit_head)  # fmt: skip
