@@ -325,6 +325,21 @@ def measurement_floors(variants: Sequence[str], *, workers: int = 2,
     return out
 
 
+def _cached_floors(cache: str | None, variants: Sequence[str], workers: int
+                   ) -> dict[str, dict[str, Any]]:
+    """:func:`measurement_floors` of ``variants``, read from / added to ``cache`` (a JSON
+    file; None: no cache).  The pass depends only on the variant's camera and
+    :data:`VIDEO_PICKS`, so a rerun of the bench at the same code may reuse it."""
+    path = Path(cache) if cache else None
+    have = json.loads(path.read_text()) if path and path.is_file() else {}
+    missing = [v for v in variants if v not in have]
+    if missing:
+        have.update(measurement_floors(missing, workers=workers))
+        if path:
+            atomic_write_json(path, have)
+    return {v: have[v] for v in variants}
+
+
 def clean_video_jobs(seeds: int = CLEAN_VIDEO_SEEDS,
                      variants: Sequence[str] = CLEAN_VIDEO_VARIANTS,
                      looks: Sequence[str] = CLEAN_VIDEO_LOOKS) -> list[dict]:
@@ -361,7 +376,7 @@ def run_folder(job: dict) -> dict[str, Any]:
     from pipeline.synth.measurement import MeasurementErrorModel
 
     t0 = time.perf_counter()
-    if job.get("pair") or job.get("clean_video"):  # a video-route folder or its state-space twin
+    if job.get("route") == "video" or job.get("pair"):  # a video folder or its state-space twin
         picks, duration = VIDEO_PICKS, VIDEO_DURATION_S
     else:
         picks, duration = (QUICK_PICKS if job.get("quick") else FULL_PICKS), job["duration"]
@@ -652,6 +667,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--clean-variants", nargs="*", default=list(CLEAN_VIDEO_VARIANTS),
                     choices=list(CLEAN_VIDEO_VARIANTS),
                     help="variant clean video folders (seed 0, looks alternated)")
+    ap.add_argument("--floors-cache", default=None, metavar="JSON",
+                    help="read the video variants' measurement floors from this file, and "
+                         "write the ones it lacks into it (reruns at the same code)")
     ap.add_argument("--keep", action="store_true", help="keep the generated folders")
     return ap
 
@@ -726,7 +744,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     # the video folders' measurement floors: one calibration pass per camera variant
     t_floor = time.perf_counter()
     variants = sorted({g.get("variant") or "default" for g in grid if g.get("route") == "video"})
-    floors = measurement_floors(variants, workers=args.workers)
+    floors = _cached_floors(args.floors_cache, variants, args.workers)
     t_floor = time.perf_counter() - t_floor
     common["measurement_floors"] = floors
     # effect sizes are multiples of the noise floor: calibrated once per effect on the
