@@ -21,6 +21,7 @@ from pipeline.synth.render import Renderer, frame_times, subframe_poses
 from pipeline.synth.video import write_video
 from pipeline.vision import track_video
 from pipeline.vision.body_fit import (
+    BodyFitter,
     BodyModel,
     fit_body,
     fit_coarse_to_fine,
@@ -109,6 +110,25 @@ def test_rigid_build_keeps_phi3_zero():
     f = fit_body(_coverage(truth), model, truth + np.r_[0, 0, 0, 0.05, 0.05, 0.3, 0])
     assert f.pose[5] == 0.0
     assert abs(math.degrees(f.pose[3] - truth[3])) < 1.5
+
+
+def test_prediction_continues_the_seen_combinations():
+    """The warm start continues phi1 and phi2 + phi3 and holds phi2 - phi3; a rigid
+    build has no split to hold (its phi2 continues, phi3 stays 0)."""
+    for rigid in (False, True):
+        prev = np.array([1.0, 1.0, 0.0, 0.10, 0.20, 0.00, 1.0])
+        last = np.array([1.0, 1.0, 0.0, 0.14, 0.26, 0.0 if rigid else 0.04, 1.0])
+        fitter = BodyFitter(_model(rigid=rigid))
+        fitter._hist = [(10, prev.copy()), (11, last.copy())]
+        a = fitter.predicted_angles(12)
+        assert fitter.predicted_angles(20) is None  # too far from the last fit
+        assert a[0] == pytest.approx(0.14 + 0.8 * 0.04)
+        rate = (last[4] + last[5]) - (prev[4] + prev[5])
+        assert a[1] + a[2] == pytest.approx(last[4] + last[5] + 0.8 * rate)
+        if rigid:
+            assert a[2] == 0.0
+        else:
+            assert a[1] - a[2] == pytest.approx(last[4] - last[5])
 
 
 # ------------------------------------------------------------------ through rendered video

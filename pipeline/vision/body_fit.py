@@ -321,7 +321,8 @@ class BodyFitter:
         The well-seen combinations -- phi1 (L1's direction) and phi2 + phi3 (the fin's
         direction relative to L1) -- continue with most of their rate; their weakly seen
         split phi2 - phi3 (L2 is short) is held, since extrapolating its frame-to-frame
-        wander would throw the start off.
+        wander would throw the start off.  A rigid build has no split: its phi2 (= phi2
+        + phi3) continues like phi1.
         """
         h = [(s, p) for s, p in self._hist if 0 < slot - s <= self.max_gap + 1]
         if not h:
@@ -333,6 +334,9 @@ class BodyFitter:
             dt = (slot - s1) / max(s1 - s0, 1)
             a += 0.8 * dt * (p1[3] - p0[3])
             b += 0.8 * dt * ((p1[4] + p1[5]) - (p0[4] + p0[5]))
+        if self.model.rigid:
+            # no split to hold: phi2 is the fin's direction relative to L1
+            return np.array([a, b, 0.0, p1[6]])
         return np.array([a, 0.5 * (b + c), 0.5 * (b - c), p1[6]])
 
     def _tip_off(self, f: ChainFit, tip: tuple[float, float]) -> bool:
