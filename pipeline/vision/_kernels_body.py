@@ -207,7 +207,7 @@ def fit_chain(p0: np.ndarray, x: np.ndarray, y: np.ndarray, w: np.ndarray, soft:
               kind: np.ndarray, grid: np.ndarray, gbox: np.ndarray, gsize: np.ndarray,
               h: float, lengths: np.ndarray, lc0: float, ramp: float, zone: float,
               max_iter: int, fixed: np.ndarray, prior_w: np.ndarray, lo: np.ndarray,
-              hi: np.ndarray, out_cov: np.ndarray,
+              hi: np.ndarray, out_cov: np.ndarray, tie: bool = False,
               ) -> tuple[np.ndarray, float, int, int]:  # fmt: skip
     """Levenberg-Marquardt fit of the chain from ``p0``; (p, SSE, pixels, iterations).
 
@@ -216,6 +216,7 @@ def fit_chain(p0: np.ndarray, x: np.ndarray, y: np.ndarray, w: np.ndarray, soft:
     keeps an unseen joint where the motion puts it); every step is clipped to the box
     ``lo <= p <= hi`` (a joint's mechanical range, the fin's opacity).  ``out_cov`` receives
     ``(J^T W J)^-1`` of the free parameters at the solution (zeros for fixed ones).
+    ``tie``: phi2 and phi3 take the same steps (their difference stays at the start's).
     """
     n = N_PARAMS
     p = p0.copy()
@@ -245,7 +246,21 @@ def fit_chain(p0: np.ndarray, x: np.ndarray, y: np.ndarray, w: np.ndarray, soft:
                     A[b, a] = 0.0
                 A[a, a] = 1.0
                 g[a] = 0.0
+        if tie and not fixed[5]:
+            # phi2 and phi3 take one step: their difference is held
+            for b in range(n):
+                A[4, b] += A[5, b]
+            for b in range(n):
+                A[b, 4] += A[b, 5]
+            g[4] += g[5]
+            for b in range(n):
+                A[5, b] = 0.0
+                A[b, 5] = 0.0
+            A[5, 5] = 1.0
+            g[5] = 0.0
         step = np.linalg.solve(A, g)
+        if tie and not fixed[5]:
+            step[5] = step[4]
         pn = p + step
         for q in range(n):
             if pn[q] < lo[q]:
@@ -420,11 +435,13 @@ def fit_from(start: np.ndarray, x: np.ndarray, y: np.ndarray, w: np.ndarray,
              gsize: np.ndarray, h: float, lengths: np.ndarray, lc0: float, ramp: float,
              zone: float, coarse: float, band: float, coarse_iter: int, fine_iter: int,
              fixed: np.ndarray, lo: np.ndarray, hi: np.ndarray, out_cov: np.ndarray,
+             coarse_tie: bool = False,
              ) -> tuple[np.ndarray, float, int, int, float, float, int]:  # fmt: skip
     """One start's coarse-to-fine fit (``body_fit.fit_coarse_to_fine``) in one call.
 
-    The coarse stage (edges ``coarse`` times wider, ``coarse_iter`` iterations at most)
-    fits the pixels within ``coarse`` ramp widths of the start's outline; the fine stage
+    The coarse stage (edges ``coarse`` times wider, ``coarse_iter`` iterations at most,
+    phi2 - phi3 held when ``coarse_tie``) fits the pixels within ``coarse`` ramp widths
+    of the start's outline; the fine stage
     (``fine_iter``; 0: none) those within ``band`` ramp widths of the coarse result's.
     ``fixed[5]`` (a rigid build) also sets phi3 to 0; the start's joints are clipped to
     ``lo``, ``hi``.  Returns (p, SSE, pixels used and iterations of the fine stage, its
@@ -446,7 +463,7 @@ def fit_from(start: np.ndarray, x: np.ndarray, y: np.ndarray, w: np.ndarray,
     xs, ys, ws, ss, ks = compact(keep, x, y, w, soft, kind)
     p, sse, used, it = fit_chain(p, xs, ys, ws, ss, ks, grid, gbox, gsize, h, lengths, lc0,
                                  ramp * coarse, zone, coarse_iter, fixed, pw, lo, hi,
-                                 out_cov)  # fmt: skip
+                                 out_cov, coarse_tie)  # fmt: skip
     work = 2 * x.size + (it + 1) * xs.size
     wsum = 1.0
     if fine_iter > 0:

@@ -465,7 +465,7 @@ def _coarse_to_fine(arr: PixelArrays, model: BodyModel, start: np.ndarray, *,
         np.asarray(start, float), x, y, w, soft, kind, model.grid, model.box, model.size,
         model.cell, model.lengths, model.head_cm, model.ramp, model.joint_zone,
         COARSE_RAMP, _BAND, int(max_iter), int(max_iter) if fine else 0, fixed, lo, hi,
-        cov)  # fmt: skip
+        cov, True)  # fmt: skip
     dof = max(used - int((~fixed).sum()), 1)
     std = np.sqrt(np.maximum(np.diag(cov), 0.0) * (sse / dof))
     wsum = wsum if used else 1.0
@@ -478,6 +478,10 @@ def fit_coarse_to_fine(px: FitPixels, model: BodyModel, start: np.ndarray, *,
     """The chain fitted from ``start`` first with edges :data:`COARSE_RAMP` times wider
     (a link a few pixels off still feels its own pixels), then with the model's edges,
     each stage on the pixels near its starting outline (:func:`select_pixels`); with its
-    misfit over all of ``px`` (:func:`misfit`)."""
+    misfit over all of ``px`` (:func:`misfit`).
+
+    The coarse stage holds the start's phi2 - phi3: wide edges do not see the short
+    L2's bend, and left free the split wandered along its valley until the iterations
+    ran out (docs/decisions/vision-body-fit.md); the fine stage fits it."""
     return _coarse_to_fine(pixel_arrays(px), model, start, max_iter=max_iter,
                            fit_head=fit_head)  # fmt: skip
