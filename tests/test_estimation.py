@@ -243,6 +243,34 @@ def test_harmonic_selection_reports_tests(result):
     assert result.summary["position"]["model"].startswith("ca+harmonic(f,2f")
 
 
+def test_surge_overtone_needs_its_own_phasor():
+    """A head surge at 4f is a line of the states' error unless the model has a 4f phasor.
+
+    The virtual tank's head surges at 4f too (0.6-3.6 mm/s of Vx): the default model
+    (phasors up to 3f) reads none of it out, so its velocity error carries the whole
+    overtone; with ``n_harm=4`` the symmetric read-out carries it along the body and
+    keeps the lateral 4f phasor out (docs/decisions/estimation-4f-surge.md).
+    """
+    from pipeline.bench.measurement import harmonic_amplitudes
+
+    ripple4, h = 0.004, 0.3
+    syn = synthetic_trial(seed=4, duration=12.0, heading=h, noise_m=1e-4,
+                          vx_ripple4=ripple4, n_lost=0, gap=None)  # fmt: skip
+    t = syn.truth["t"].to_numpy()
+    steady = t >= 3.0
+    lines = {}
+    for n in (3, 4):
+        opts = EstimationOptions.from_dict({"harmonics": {"n_harm": n, "compare_ca": False}})
+        states = estimate_trial(syn.tracks, trial_id="surge4", options=opts).states
+        e = states[["vx", "vy"]].to_numpy() - syn.truth[["vx", "vy"]].to_numpy()
+        along = e[:, 0] * np.cos(h) + e[:, 1] * np.sin(h)
+        lateral = -e[:, 0] * np.sin(h) + e[:, 1] * np.cos(h)
+        lines[n] = [harmonic_amplitudes(t[steady], x[steady], 2.0)[4] for x in (along, lateral)]
+    assert lines[3][0] > 0.9 * ripple4  # the overtone is missing from the states
+    assert lines[4][0] < 0.4 * ripple4  # ... and read out with its phasor
+    assert max(lines[3][1], lines[4][1]) < 0.05 * ripple4  # nothing across the body
+
+
 def test_cost_invariants(trial, monkeypatch):
     """What the run time rests on, without timing it (speed lives in the benchmark).
 

@@ -9,12 +9,14 @@ lost, exactly as a tracker would report them (contract: ``results/tracks/<trial>
 
 Truth (head centre of mass, tail phase ``psi(t) = 2 pi int f dt``)::
 
-    p(t) = p0 + (U t + a_s sin(2 psi + d_s)) e_par + a_n sin(psi) e_perp
-    v(t) = (U + 2 a_s psi' cos(2 psi + d_s)) e_par + a_n psi' cos(psi) e_perp
+    p(t) = p0 + (U t + a_s sin(2 psi + d_s) + a_4 sin(4 psi + d_4)) e_par + a_n sin(psi) e_perp
+    v(t) = (U + 2 a_s psi' cos(2 psi + d_s) + 4 a_4 psi' cos(4 psi + d_4)) e_par
+           + a_n psi' cos(psi) e_perp
 
 with ``e_par = (cos h, sin h)``, ``e_perp = (-sin h, cos h)``, ``h`` the mean heading and
 ``psi' = 2 pi f(t)``.  The lateral sway amplitude ``a_n`` is set from the requested
-peak lateral speed ``vy_amp`` at the initial frequency.
+peak lateral speed ``vy_amp`` at the initial frequency, the surge ripple's ``a_s`` and
+its overtone's ``a_4`` likewise from ``vx_ripple`` and ``vx_ripple4``.
 """
 
 from __future__ import annotations
@@ -53,6 +55,7 @@ def synthetic_trial(
     f_step: tuple[float, float] | None = None,
     vy_amp: float = 0.08,
     vx_ripple: float = 0.015,
+    vx_ripple4: float = 0.0,
     speed_wobble: float = 0.0,
     yaw_amp_deg: float = 4.0,
     joint_amp_deg: tuple[float, float, float] = (26.0, 30.0, 20.0),
@@ -83,6 +86,10 @@ def synthetic_trial(
         peak lateral (sway) speed of the head at the initial frequency, m/s.
     vx_ripple : float
         peak surge-speed ripple at twice the tail-beat frequency, m/s.
+    vx_ripple4 : float
+        peak surge-speed overtone at four times the tail-beat frequency, m/s (the
+        virtual tank's head carries 0.6-3.6 mm/s there:
+        docs/decisions/estimation-4f-surge.md).
     speed_wobble : float
         slow variation of the mean speed, m/s: four sinusoids at 0.1-0.6 Hz with
         random phases, amplitudes summing to this (exact derivatives, so the truth
@@ -122,11 +129,13 @@ def synthetic_trial(
     a_n = vy_amp / (2 * np.pi * f_tail)
     a_s = vx_ripple / (4 * np.pi * f_tail)
     d_s = 0.7
+    a_4, d_4 = vx_ripple4 / (8 * np.pi * f_tail), -0.4
     e_par = np.array([np.cos(heading), np.sin(heading)])
     e_perp = np.array([-np.sin(heading), np.cos(heading)])
-    s_par = speed * t + a_s * np.sin(2 * psi + d_s)
+    s_par = speed * t + a_s * np.sin(2 * psi + d_s) + a_4 * np.sin(4 * psi + d_4)
     s_perp = a_n * np.sin(psi)
-    v_par = speed + 2 * a_s * dpsi * np.cos(2 * psi + d_s)
+    v_par = (speed + 2 * a_s * dpsi * np.cos(2 * psi + d_s)
+             + 4 * a_4 * dpsi * np.cos(4 * psi + d_4))
     if speed_wobble:
         v_par, s_par = _wobble(t, v_par, s_par, speed_wobble, rng)
     v_perp = a_n * dpsi * np.cos(psi)
