@@ -325,6 +325,26 @@ def measurement_floors(variants: Sequence[str], *, workers: int = 2,
     return out
 
 
+def _ordered(jobs: list[dict]) -> list[dict]:
+    """Video folders first, in rounds that each hold every effect at one seed and size
+    and a share of the clean folders, so that the figures of a run cut short (the
+    ``.partial.json`` file) are balanced; then the state-space folders, large effects
+    first (a better packing on 2 workers)."""
+    video = [j for j in jobs if j.get("route") == "video"]
+    rounds = sorted({(j["seed"], j["size"]) for j in video if j["effect"]})
+    clean = [j for j in video if not j["effect"]]
+    n = max(len(rounds), 1)
+
+    def key(j: dict) -> tuple:
+        if j.get("route") != "video":
+            return (1, -j["size"], 0)
+        if j["effect"]:
+            return (0, rounds.index((j["seed"], j["size"])), 1)
+        return (0, clean.index(j) * n // max(len(clean), 1), 0)
+
+    return sorted(jobs, key=key)
+
+
 def _cached_floors(cache: str | None, variants: Sequence[str], workers: int
                    ) -> dict[str, dict[str, Any]]:
     """:func:`measurement_floors` of ``variants``, read from / added to ``cache`` (a JSON
@@ -760,8 +780,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     for g in grid:
         z = calibration[g["effect"]]["synth_size"][f"{g['size']:g}"] if g["effect"] else 0.0
         jobs.append({**g, **common, "synth_size": z})
-    # longest first: video folders, then large effects (a better packing on 2 workers)
-    jobs.sort(key=lambda j: (j.get("route") != "video", -j["size"]))
+    jobs = _ordered(jobs)
+    partial = Path(f"{args.out}.partial.json")
     results, failures = [], []
     with ProcessPoolExecutor(max_workers=max(1, args.workers)) as pool:
         futs = {pool.submit(run_folder, j): j for j in jobs}
@@ -772,6 +792,13 @@ def main(argv: Sequence[str] | None = None) -> int:
                 results.append(r)
                 print(f"{r['route']:11s} {str(r['effect']):18s} x{r['size']:g} seed {r['seed']}: "
                       f"verdict {r['verdict']:18s} ({r['seconds']['total']:.0f} s)", flush=True)
+                # the figures so far, for a long run read before its end
+                atomic_write_json(partial, {
+                    "complete": False, "n_done": len(results), "n_jobs": len(jobs),
+                    "wall_time_s": time.perf_counter() - t0,
+                    "video_effects": score_video_effects(results),
+                    "false_detections_video": score_clean_video(results),
+                    "folders": results})
             except Exception as exc:  # a failed folder is reported, not fatal
                 failures.append({"job": {k: j[k] for k in ("effect", "size", "synth_size",
                                                            "seed")},
