@@ -5,9 +5,13 @@ folder (``make all``) against ``truth/`` (only benchmarks read truth):
 ``position_rmse_m`` (head-link CM; goal <= 0.002), ``heading_rmse_deg`` (<= 1.0),
 ``vx_rmse``/``vy_rmse`` (smoothed states; <= 0.005 m/s), ``f_tail_abs_error_hz``
 (<= 0.01), ``lost_frames_fraction`` (clean videos: 0).  The same metrics for a harder
-variant (more noise and blur, 640x512, 25 fps) under ``hard``, and for the same 48 trials
-in another virtual tank (``unseen_tank``: folder seed 1, other scenes, lights and
-glare than the default set the tracker was developed on), without goals.
+variant (more noise and blur, 640x512, 25 fps) under ``hard``; for default trials in
+other virtual tanks (folder seeds 1-5, other scenes, lights and glare than the default
+set the tracker was developed on; 8 trials each by default): ``unseen_tank`` (the first
+seed), ``unseen_tanks`` and ``unseen_tanks_summary`` (per seed and pooled); and for 12
+default trials drawn with another outline of the robot and tracked with the nominal
+description (``outline_mismatch``, beside the default's figures of the same trials and
+their ratios, goal <= 1.5: docs/decisions/vision-outline-mismatch.md).
 Throughput: ``tracking_fps_over_decode_fps`` (>= 0.8) and
 ``estimation_seconds_per_trial`` (<= 0.2, wall clock; ``estimation_cpu_seconds_per_trial``
 is this process's CPU time for the same calls, and ``load_average_1min`` the machine's
