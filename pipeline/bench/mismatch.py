@@ -277,7 +277,7 @@ def score(cases: list[dict[str, Any]]) -> dict[str, Any]:
 def run(*, quick: bool = False, cases: Sequence[str] | None = None, workers: int = 2,
         max_nfev: int = 40, tmp: str | None = None,
         fits: Sequence[str] | None = None, gap: bool = True,
-        lines: bool = True) -> dict[str, Any]:
+        lines: bool = True, partial: Path | None = None) -> dict[str, Any]:
     """All cases (state-space route); the dict for ``results/bench/gap.json['mismatch']``."""
     names = list(cases or CASES)
     unknown = sorted(set(names) - set(CASES))
@@ -292,7 +292,13 @@ def run(*, quick: bool = False, cases: Sequence[str] | None = None, workers: int
         with ProcessPoolExecutor(max_workers=workers) as pool:
             results = list(pool.map(run_case, jobs))
     else:
-        results = [run_case(j) for j in jobs]
+        results = []
+        for j in jobs:
+            results.append(run_case(j))
+            if partial is not None:  # the cases so far, for a long run read before its end
+                atomic_write_json(partial, {"complete": False, "score": score(results),
+                                            "gap": mismatch_gap.score(results) if gap else None,
+                                            "cases": {r["case"]: r for r in results}})
     return {"route": "state_space", "goals": GOALS, "n_trials_per_folder": len(picks),
             "duration_s": jobs[0]["duration"] if jobs else None,
             "cases": {r["case"]: r for r in results}, "score": score(results),
@@ -313,6 +319,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--into", default=None, metavar="GAP_JSON",
                     help="also put the figures under key 'mismatch' of this JSON (the gap "
                          "benchmark's results/bench/gap.json)")
+    ap.add_argument("--fits", nargs="+", default=list(FITS), choices=list(FITS),
+                    help="the identifications compared (default: all)")
     ap.add_argument("--no-gap", action="store_true",
                     help="identification figures only (no gap diagnosis per case)")
     ap.add_argument("--no-lines", action="store_true",
@@ -322,7 +330,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                          "8 s, 640x512) through vision + estimation, with its state-space twin")
     args = ap.parse_args(argv)
     res = run(quick=args.quick, cases=args.cases, workers=args.workers,
-              max_nfev=args.max_nfev, gap=not args.no_gap, lines=not args.no_lines)
+              max_nfev=args.max_nfev, gap=not args.no_gap, lines=not args.no_lines,
+              fits=args.fits, partial=Path(args.out) / "mismatch.partial.json")
     if args.video:
         res["video_route"] = run_video(max_nfev=args.max_nfev, workers=args.workers)
     atomic_write_json(Path(args.out) / "mismatch.json", res)
