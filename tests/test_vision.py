@@ -481,15 +481,18 @@ def test_recovery_is_lazy_on_a_clean_clip(folder):
     nothing flagged and no ok frame to refine, nothing runs (no template, no calibration
     fit, no candidate fit)."""
     res = track_video(folder / "dark.mp4", folder / "dark.json",
-                      options=VisionOptions(recovery={"refine_ok": False}))  # fmt: skip
+                      options=VisionOptions(recovery={"refine_ok": False,
+                                                      "refine_every_ok": False}))  # fmt: skip
     rec = res.summary["glare_recovery"]
     assert res.summary["quality_counts"]["reflection"] == 0
     assert rec["candidates"] == 0
     assert rec["calibrated"] is False and rec["template_frames"] == 0
     assert "calibration_frames" not in rec and "fits_reused" not in rec
     assert (res.tracks.pose_fit == 0).all() and res.tracks.fit_resid.isna().all()
-    # by default the ok frames touched by glare are refined: calibrated for them only
-    rec = track_video(folder / "dark.mp4", folder / "dark.json").summary["glare_recovery"]
+    # with refine_ok the ok frames touched by glare are refined: calibrated for them only
+    rec = track_video(folder / "dark.mp4", folder / "dark.json",
+                      options=VisionOptions(recovery={"refine_every_ok": False})
+                      ).summary["glare_recovery"]  # fmt: skip
     assert rec["calibrated"] is (rec["candidates"] > 0)
 
 

@@ -5,8 +5,10 @@ resolution when there is no prediction), soft mask and pose
 (:func:`pipeline.vision.pose.measure_frame`); the heading's sign is carried by continuity
 (checked by :mod:`.head_tail`).  Running references (blob area, the head window's shape,
 the nose offset) are updated from the frames measured so far, and the frames whose head
-may be compromised keep their fit pixels for the recovery (:mod:`.recovery`).  All that
-changes from frame to frame is in :class:`TargetState`.
+may be compromised keep their fit pixels for the recovery (:mod:`.recovery`); with
+``recovery.refine_every_ok`` the frames in clear view are fitted with the head template as
+they arrive (:mod:`._ok_fits`).  All that changes from frame to frame is in
+:class:`TargetState`.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.robot import RobotDescription, default_robot, link_outlines
+from pipeline.vision._ok_fits import OkFits, censored_fit
 from pipeline.vision._speculative import SpeculativeFits
 from pipeline.vision.body_fit import BodyFitter, BodyModel
 from pipeline.vision.learn import Candidate, Learned, coarse_candidates, feature_distance
@@ -119,6 +122,8 @@ class Follower:
         self.spec = spec
         self.state = TargetState(nose_est=opts.body.nose_offset_start_m)
         self.body = body_fitter(scene, opts)
+        self.ok_fits = OkFits(scene.geo.mpp, censored_fit(opts.recovery),
+                              enabled=opts.recovery.refine_every_ok)  # fmt: skip
 
     # ---- measuring one frame ----------------------------------------------------------
     def measure(self, frame: np.ndarray, roi: tuple[int, int, int, int],
@@ -306,9 +311,10 @@ class Follower:
         return src(*self._fit_rims(), self.opts.recovery.relaxed.px)
 
     def _keep_fit_pixels(self, slot: int, meas: Measurement) -> None:
-        """Template learning and calibration from clear frames; the pixels of frames
-        whose pose may be compromised (glare, a misshapen head window) are kept for a
-        template fit at the end."""
+        """Template learning and calibration from clear frames, whose template fits are
+        made as they arrive with ``recovery.refine_every_ok`` (:mod:`._ok_fits`); the
+        pixels of frames whose pose may be compromised (glare, a misshapen head window)
+        are kept for a template fit at the end."""
         fl, rec, st = self.opts.flags, self.opts.recovery, self.state
         src, meas.fit_src = meas.fit_src, None  # the frame's buffer is recycled later
         if src is None or meas.touches_frame:
@@ -331,12 +337,19 @@ class Follower:
         self.spec.trusted(slot, meas)
         # clear view (a little glare is masked out of the pixels): every other such
         # frame teaches the template, every other one is kept to measure how well the
-        # fit does on clean frames
+        # fit does on clean frames; with refine_every_ok each is fitted as it arrives
+        px = None
         if slot % 2 == 0 and len(st.template_frames) < rec.template_frames:
-            st.template_frames.append((slot, meas, src(*rims)))
+            px = src(*rims)
+            st.template_frames.append((slot, meas, px))
+            if len(st.template_frames) == rec.template_frames:
+                self.ok_fits.set_template(st.template_frames)
         elif slot % 2 == 1 and len(st.calib) < rec.calib_frames:
-            st.calib.append((slot, meas, src(*rims)))
-        else:
+            px = src(*rims)
+            st.calib.append((slot, meas, px))
+        if self.ok_fits.enabled:
+            self.ok_fits.add(slot, meas, px if px is not None else src(*rims))
+        if px is None:
             return
         if (not self.spec.started and len(st.template_frames) == rec.template_frames
                 and len(st.calib) == rec.calib_frames):  # fmt: skip

@@ -208,6 +208,15 @@ class RecoveryOptions(OptionGroup):
     refine_ok: bool = Field(True, description=(
         "ok frames touched by glare or a misshapen window take the well-determined "
         "fitted pose too (pose_fit = 2; docs/decisions/vision-fit-refine-ok.md)"))
+    refine_every_ok: bool = Field(True, description=(
+        "every other ok frame (clear view) takes its well-determined template fit too, "
+        "made as the frame arrives (pose_fit = 2): the head window's self-placed cut "
+        "doubles the codec's gait-locked edge shifts, the rigid fit does not "
+        "(states' Vx 2f line, median of 9 trials 2.76 -> 1.53 mm/s; "
+        "docs/decisions/vision-gait-locked-source.md)"))
+    refine_every_ok_mm: float = Field(2.0, ge=0.0, description=(
+        "... only when the fit lands within this (mm) of the head window's pose; "
+        "further, the frame keeps the window's pose (clean frames: ~0.5 mm apart)"))
     agree_mm: float = Field(2.0, ge=0.0, description=(
         "the recovery is off for a trial whose clean frames, fitted the same way, land "
         "further than this (median, mm) from their measured poses"))

@@ -15,9 +15,15 @@ frames' measurements and, after each pass over the candidates, the well-determin
 A well-determined fit of a ``reflection`` frame makes it ``ok`` (``pose_fit`` 1), of an
 ``ok`` frame replaces its pose (``pose_fit`` 2); an ``ok`` frame whose fit is not
 well-determined but lands more than ``recovery.disagree_mm`` from its measurement is
-flagged ``reflection``.  Last, a ``reflection`` frame whose clean fit agrees with the
-motion of trusted frames on both sides (:func:`~.gates.motion_gate`) or, further from
-them, along its axis (:func:`~.gates.stretch_gate`) is recovered too, first from its own
+flagged ``reflection``.  With ``recovery.refine_every_ok`` every other ``ok`` frame (in
+clear view) takes its fit too, made while tracking (:mod:`._ok_fits`) from its own
+measured pose, when it is well-determined and lands within
+``recovery.refine_every_ok_mm`` of the head window's pose (``pose_fit`` 2, counted in
+``refined_every_ok``); otherwise it keeps the window's pose, and it is never flagged for
+it.  Those fits are then the trusted poses of their frames.  Last, a ``reflection``
+frame whose clean fit agrees with the motion of trusted frames on both sides
+(:func:`~.gates.motion_gate`) or, further from them, along its axis
+(:func:`~.gates.stretch_gate`) is recovered too, first from its own
 pixels and then, as a last resort, with more of them taken as bounds
 (:meth:`~pipeline.vision.template.FitPixels.relax`).
 
@@ -39,7 +45,13 @@ from typing import Any
 import numpy as np
 
 from pipeline.contract import QUALITY_OK, QUALITY_REFLECTION
-from pipeline.vision._speculative import SpeculativeFits, calibration_start, candidate_start
+from pipeline.vision._ok_fits import OkFits, censored_fit
+from pipeline.vision._speculative import (
+    SpeculativeFits,
+    calibration_start,
+    candidate_start,
+    own_start,
+)
 from pipeline.vision.follow import Follower
 from pipeline.vision.gates import Pose, Trusted, motion_gate, predict, same_pose, stretch_gate
 from pipeline.vision.options import RecoveryOptions, VisionOptions
@@ -107,6 +119,8 @@ class _Fitter:
     recs: dict[int, Measurement | None]
     mpp: float
     pmap: Callable = field(default=map)
+    #: the template is the one the ok frames were fitted with while tracking
+    ok_template: bool = False
 
     def fit(self, px: FitPixels, start: tuple[float, float, float, float]) -> HeadFit:
         f = self.spec.get(px, start) if self.reuse else None
@@ -137,16 +151,6 @@ class _Fitter:
 
     def run(self, jobs: list[_Job]) -> list[tuple[HeadFit, tuple[float, float, float]] | None]:
         return self.pmap(self.fit_candidate, jobs)
-
-
-def censored_fit(rec: RecoveryOptions) -> Callable[[HeadTemplate, FitPixels, tuple], HeadFit]:
-    """The recovery's template fit with the options' censoring."""
-
-    def fit(template: HeadTemplate, px: FitPixels, start: tuple) -> HeadFit:
-        return template.fit_censored(px, start, outlier=rec.fit.censor_outlier,
-                                     rim_px=rec.fit.censor_rim_px)  # fmt: skip
-
-    return fit
 
 
 def parallel_map(n_jobs: int) -> Callable:
@@ -189,8 +193,9 @@ def recover_glare(follower: Follower, recs: dict[int, Measurement | None], slots
     st = follower.state
     template_frames, calib_frames = st.template_frames, st.calib
     st.template_frames, st.calib = [], []
-    if not cand:
-        # a clean trial pays nothing for the recovery
+    every = follower.ok_fits if opts.recovery.refine_every_ok else None
+    if not cand and (every is None or not (every.fits or every.waiting())):
+        # a clean trial pays nothing for the recovery (unless its ok frames are refined)
         return result
     fitter, calib = _fitter(follower, recs, quality, template_frames, calib_frames)
     summ.update(template_frames=fitter.template.n_frames, calibrated=True)
@@ -207,6 +212,9 @@ def recover_glare(follower: Follower, recs: dict[int, Measurement | None], slots
     pixels = {i: pending[i]() for i in cand}
     trusted: Trusted = {int(i): Pose.of(recs[i]) for i in slots
                         if quality[i] == QUALITY_OK and not affected[i]}
+    if every is not None:
+        _refine_every_ok(fitter, every, pending, set(cand), slots, quality, affected,
+                         limits, opts.recovery, off, trusted, result)  # fmt: skip
     done, last = _fit_passes(fitter, cand, pixels, trusted, limits, opts, max_gap, off, cols)
     summ["contradicted"] = _contradicted(recs, quality, done, last, opts.recovery)
     span = max(2, int(round(opts.recovery.motion.span_s * follower.scene.fps)))
@@ -253,9 +261,13 @@ def _fitter(follower: Follower, recs: dict[int, Measurement | None], quality: np
     spec = follower.spec
     # the fits made while tracking count when the template is the one built here: from
     # exactly these frames (the trial's flags may have dropped one)
-    reuse = spec.matches([(slot, m) for slot, m, _ in use])
+    frames = [(slot, m) for slot, m, _ in use]
+    reuse = spec.matches(frames)
+    ok_template = follower.ok_fits.matches(frames)
     if reuse:
         template = spec.template
+    elif ok_template:
+        template = follower.ok_fits.template  # the same build from the same frames
     else:
         template = HeadTemplate(follower.scene.geo.mpp)
         for _slot, m, px in use:
@@ -264,7 +276,7 @@ def _fitter(follower: Follower, recs: dict[int, Measurement | None], quality: np
              if recs.get(slot) is m and quality[slot] == QUALITY_OK]
     fitter = _Fitter(template=template, spec=spec, reuse=reuse,
                      censored=censored_fit(follower.opts.recovery), recs=recs,
-                     mpp=follower.scene.geo.mpp)  # fmt: skip
+                     mpp=follower.scene.geo.mpp, ok_template=ok_template)  # fmt: skip
     return fitter, calib
 
 
@@ -310,6 +322,56 @@ def _well_determined(f: HeadFit, st: tuple[float, float, float], lim: _Limits,
                 and f.resid <= k * q90[0] and f.std_m <= ks * q90[1]
                 and f.std_rad <= ks * q90[2])  # fmt: skip
     return well
+
+
+def _refine_every_ok(fitter: _Fitter, every: OkFits, pending: dict[int, Callable[[], FitPixels]],
+                     cand: set[int], slots: np.ndarray, quality: np.ndarray,
+                     affected: np.ndarray, lim: _Limits, rec: RecoveryOptions, off: float,
+                     trusted: Trusted, result: RecoveryResult) -> None:  # fmt: skip
+    """``recovery.refine_every_ok``: the ok frames in clear view (not candidates) take
+    their template fit -- made while tracking, or now from their kept pixels -- when it
+    is well-determined from their own pose and lands within ``refine_every_ok_mm`` of it;
+    the accepted fits become their trusted poses.  None when the template the fits were
+    made with is not the trial's (its flags dropped one of the template's frames)."""
+    summ, cols, recs = result.summary, result.columns, fitter.recs
+    summ.update(refined_every_ok=0, every_ok_fitted=0, every_ok_dropped=every.dropped)
+    if every.template is not None and not fitter.ok_template:
+        summ["every_ok_skipped"] = "the trial's flags dropped a frame of the template"
+        return
+    fits: dict[int, HeadFit] = {}
+    todo: list[tuple[int, Callable[[], FitPixels]]] = []
+    waiting = every.waiting()  # (a template was never built while tracking)
+    for i in (int(k) for k in slots):
+        r = recs[i]
+        if quality[i] != QUALITY_OK or affected[i] or i in cand:
+            continue
+        early = every.fits.get(i)
+        if early is not None:
+            if early[0] is r:  # (not when the frame was measured again since)
+                fits[i] = early[1]
+            continue
+        w = waiting.get(i)
+        px = w[1] if w is not None and w[0] is r else pending.get(i)
+        if px is not None:
+            todo.append((i, px))
+    done = fitter.pmap(lambda job: fitter.fit(job[1](), own_start(recs[job[0]])), todo)
+    fits.update({i: f for (i, _), f in zip(todo, done, strict=True)})
+    summ["every_ok_fitted"] = len(fits)
+    tol = rec.refine_every_ok_mm * 1e-3
+    for i in sorted(fits):
+        f, r = fits[i], recs[i]
+        if not f.success:
+            continue
+        cols["fit_x0"][i] = f.cx + off * f.ux
+        cols["fit_y0"][i] = f.cy + off * f.uy
+        cols["fit_resid"][i], cols["fit_std_m"][i], cols["fit_cover"][i] = (
+            f.resid, f.std_m, f.cover)
+        own = (r.cx, r.cy, math.atan2(r.uy, r.ux))
+        if _well_determined(f, own, lim, rec) and math.hypot(f.cx - r.cx, f.cy - r.cy) <= tol:
+            cols["pose_fit"][i] = 2
+            result.fitted[i] = FittedPose(f.cx, f.cy, f.ux, f.uy, 2)
+            trusted[i] = Pose.of(f)
+            summ["refined_every_ok"] += 1
 
 
 def _fit_passes(fitter: _Fitter, cand: list[int], pixels: dict[int, FitPixels],

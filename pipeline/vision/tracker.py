@@ -15,7 +15,8 @@ one module per step:
 4. :mod:`.refind` -- lost frames searched again; :mod:`.flags` -- the trial's references
    (area, head-window shape, nose offset) and every frame's quality flag;
 5. :mod:`.recovery` -- the trial's rigid head template fitted to compromised frames,
-   accepted when well-determined or when its :mod:`.gates` agree with the motion;
+   accepted when well-determined or when its :mod:`.gates` agree with the motion, and
+   (``recovery.refine_every_ok``) to every ok frame as it arrives (:mod:`._ok_fits`);
 6. :mod:`.trajectory` -- last, every ``ok`` frame against the fish's own motion;
    :mod:`.assemble` -- the tracks table, overlays and summary (:class:`TrackResult`).
 
@@ -51,6 +52,7 @@ from pipeline.vision.flags import (
 )
 from pipeline.vision.follow import Follower, max_gap_frames
 from pipeline.vision.head_tail import head_tail_runs, remeasure_slots, runs_of, segment_report
+from pipeline.vision.nose_tip import tip_profile
 from pipeline.vision.options import VisionOptions
 from pipeline.vision.pose import Measurement
 from pipeline.vision.recovery import recover_glare
@@ -177,7 +179,8 @@ def finish_trial(follower: Follower, stream: Stream, recs: dict[int, Measurement
             f"in any frame; learned contrast {follower.learned.app.snr:.1f} floor sigmas"))
     max_gap = max_gap_frames(opts, fps)
     seg_info = segment_report(recs, slots, max_gap, events, warnings)
-    refs = trial_references(recs, slots, refound, opts, sc.geo.mpp, sc.head_cm, warnings)
+    refs = trial_references(recs, slots, refound, opts, sc.geo.mpp, sc.head_cm, warnings,
+                            nose_profile=tip_profile(sc.robot))
     cols, n_blobs = measured_columns(recs, slots, n, refs.off, sc.scale)
     reasons = np.full(n, "", dtype=object)
     quality, affected = flag_frames(recs, slots, n, refs, refound, opts,
@@ -185,6 +188,7 @@ def finish_trial(follower: Follower, stream: Stream, recs: dict[int, Measurement
                                     reasons=reasons)  # fmt: skip
     rec = recover_glare(follower, recs, slots, quality, refs.off, max_gap, affected)
     follower.spec.clear()
+    follower.ok_fits.clear()
     apply_fitted(cols, rec.fitted, refs.off)
     if opts.body_fit.cm_from_chain:
         apply_chain(cols, quality)
