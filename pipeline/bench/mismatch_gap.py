@@ -125,9 +125,9 @@ def diagnose_case(states: Path, videos: Path, coefficients: dict[str, float],
 
 def score(cases: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """Detection and "where" figures over the cases' ``gap`` records."""
-    rows = [c["gap"] for c in cases if c.get("gap")]
-    elig = [r for r in rows if r["eligible"]]
+    # the control (the analysis' own conventions) is a false-alarm check, not a mismatch
     mism = [c["gap"] for c in cases if c.get("gap") and c.get("case") != "none"]
+    elig = [r for r in mism if r["eligible"]]
 
     def frac(xs):
         return float(np.mean(xs)) if xs else None
