@@ -45,7 +45,7 @@ import numpy as np
 from pipeline.contract import QUALITY_LOST, QUALITY_OK, QUALITY_REFLECTION, QUALITY_WALL
 from pipeline.vision.follow import window_reference
 from pipeline.vision.options import VisionOptions
-from pipeline.vision.pose import Measurement, nose_offset
+from pipeline.vision.pose import Measurement, nose_tip
 
 
 @dataclass(frozen=True)
@@ -74,9 +74,13 @@ class TrialReferences:
 
 def trial_references(recs: dict[int, Measurement | None], slots: np.ndarray,
                      refound: Collection[int], opts: VisionOptions, mpp: float,
-                     head_cm: float, warnings: list[str]) -> TrialReferences:  # fmt: skip
+                     head_cm: float, warnings: list[str],
+                     nose_profile: tuple[np.ndarray, np.ndarray] | None = None
+                     ) -> TrialReferences:  # fmt: skip
     """The trial's references from the frames it measured itself; ``warnings`` gets a
-    line when the nose offset cannot be calibrated (the nominal one is used)."""
+    line when the nose offset cannot be calibrated (the nominal one is used).
+    ``nose_profile`` is the described nose (:func:`pipeline.vision.nose_tip.tip_profile`)
+    the nose's tip is fitted with (None: a free tip)."""
     fl = opts.flags
     own = [i for i in slots if i not in refound]
     areas = np.array([recs[i].area_px for i in own])
@@ -88,7 +92,7 @@ def trial_references(recs: dict[int, Measurement | None], slots: np.ndarray,
     ns = np.concatenate([recs[i].nose_s for i in pool])
     nt = np.concatenate([recs[i].nose_t for i in pool])
     na = np.concatenate([recs[i].nose_a for i in pool])
-    d_nose = nose_offset(ns, nt, na, mpp)
+    d_nose = nose_tip(ns, nt, na, mpp, nose_profile)
     if not math.isfinite(d_nose):
         d_nose = opts.body.nose_offset_fallback_m
         warnings.append(f"nose offset could not be calibrated; a nominal "

@@ -23,8 +23,9 @@ position.  In it:
    * heading = principal axis of the head window (second moments of the soft mask);
    * the window centroid is a point fixed on the head; the head-link CM lies
      ``nose_offset - 0.19 m`` ahead of it, where the nose offset (window centroid ->
-     nose) is calibrated per trial from the soft-mask profile along the axis collected
-     over all frames (:func:`nose_offset`), not from truth;
+     nose) is calibrated per trial from the soft-mask samples around the nose collected
+     over all frames: the tip of a blurred outline fitted to them
+     (:func:`pipeline.vision.nose_tip.nose_tip`), not from truth;
    * moments are world-area moments: each pixel is weighted by its area in the tank
      plane (lens distortion and perspective make pixels unequal by several per cent);
    * fin tip: J1 from the head pose, J3 on the circle of radius L1 + L2 around it (the
@@ -59,6 +60,7 @@ from pipeline.vision._kernels import (
     rings,
 )
 from pipeline.vision.kernel_params import ForegroundParams, PoseGeometry, PoseResult, pack_prior
+from pipeline.vision.nose_tip import nose_offset, nose_tip, tip_profile  # noqa: F401 (re-exported)
 from pipeline.vision.template import FitPixels
 
 if TYPE_CHECKING:
@@ -672,82 +674,6 @@ def _relax_kinds(foreign: np.ndarray, glare: np.ndarray, washed: np.ndarray, bad
         relax_soft_map = soft_map.copy()
         relax_soft_map[lone] = np.clip(alpha[lone], 0.0, 1.0)
     return relax_map, relax_soft_map
-
-
-def _edge_crossing(s: np.ndarray, a: np.ndarray, bw: float) -> float:
-    """First 0.5 crossing, going forward from inside, of the binned alpha profile along s.
-
-    The per-bin median (not mean) keeps a few frames with something in front of the
-    nose (glare, a distractor) from moving the pooled edge.
-    """
-    if s.size < 8:
-        return float("nan")
-    order = np.argsort(s)
-    s, a = s[order], a[order]
-    lo = float(s[0])
-    k = ((s - lo) / bw).astype(int)
-    starts = np.flatnonzero(np.r_[True, np.diff(k) > 0])
-    if starts.size < 4:
-        return float("nan")
-    segs = np.split(a, starts[1:])
-    counts = np.array([seg.size for seg in segs])
-    prof = np.array([np.median(seg) for seg in segs])
-    c = lo + (k[starts] + 0.5) * bw
-    # sparse bins (the few samples far behind the nose's usual place: frames with a
-    # short window, the fin in view) are noise: a lone low-alpha sample there would
-    # be taken for the edge; keep the well-sampled part of the profile only
-    dense = counts >= max(2, 0.1 * counts.max())
-    prof, c = prof[dense], c[dense]
-    if prof.size < 4:
-        return float("nan")
-    if prof.size >= 3:
-        prof = np.convolve(np.r_[prof[0], prof, prof[-1]], np.ones(3) / 3, mode="valid")
-    inside = np.flatnonzero(prof >= 0.5)
-    if inside.size == 0:
-        return float("nan")
-    first = int(inside[0])
-    out = np.flatnonzero(prof[first:] < 0.5)
-    if out.size == 0:
-        return float("nan")
-    j = first + int(out[0]) - 1
-    f = (prof[j] - 0.5) / max(prof[j] - prof[j + 1], 1e-9)
-    return float(c[j] + f * (c[j + 1] - c[j]))
-
-
-def nose_offset(s: np.ndarray, t: np.ndarray, a: np.ndarray, mpp: float) -> float:
-    """Distance from the head-window centroid to the nose tip, from pooled samples.
-
-    Parameters
-    ----------
-    s, t, a
-        soft-mask samples around the nose pooled over many frames, in each frame's head
-        frame (origin at the window centroid, s forward along the axis, t across), and
-        their alpha.
-    mpp
-        metres per pixel.
-
-    Returns
-    -------
-    float
-        the nose position s (m): the 0.5 crossing of the pooled alpha profile on the
-        axis (``|t| < 0.5 px``), binned at 1/4 px; NaN with too few samples.
-
-    Notes
-    -----
-    Pooling frames with random sub-pixel positions samples the blurred outline densely,
-    so the per-trial estimate is far more precise than a pixel.  Blur (optics, pixel,
-    motion) moves the 0.5 level of a pointed tip slightly inwards: on the virtual tank's
-    robot this costs ~0.3-0.9 mm (measured at 1280x1024 and 640x512).  Extrapolating
-    the nose's flanks to the axis removes that at high resolution but fails at coarse
-    resolution (the flanks are then only a pixel or two long), so it is not used.
-    """
-    s = np.asarray(s, float)
-    t = np.asarray(t, float)
-    a = np.asarray(a, float)
-    on_axis = np.abs(t) < 0.5 * mpp
-    if np.count_nonzero(on_axis) < 20:
-        return float("nan")
-    return _edge_crossing(s[on_axis], a[on_axis], mpp / 4.0)
 
 
 def floor_ring(px: FitPixels, X: np.ndarray, Y: np.ndarray, area: np.ndarray,
