@@ -260,8 +260,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     bar = tqdm(ids, desc="estimation", unit="trial", file=err, disable=not err.isatty())
     for tid in bar:
         try:
-            process_trial(tid, args.tracks, args.videos, args.out, options=options,
-                          figures_dir=args.figures)
+            summary = process_trial(tid, args.tracks, args.videos, args.out,
+                                    options=options, figures_dir=args.figures)
+            warning = (summary.get("tail_beat") or {}).get("warning")
+            if warning:
+                tqdm.write(f"warning: {args.tracks / (tid + '.csv')}: {warning}; fix: check "
+                           "the fin tips (xt, yt) in the tracks, e.g. on the tracker's "
+                           "overlays", file=err)  # fmt: skip
             clear_failure(args.out, tid)
             continue
         except PipelineError as exc:

@@ -362,6 +362,8 @@ def _flags(pos: PositionEstimate, tail: TailBeatEstimate, tail_summary: dict[str
     if not tail.available:
         flags.append("tail_beat_unavailable")
     else:
+        if tail_summary.get("warning"):
+            flags.append("few_fin_tips")
         if not tail_summary["agrees_with_welch"]:
             flags.append("f_tail_vs_welch")
         if tail_summary["agrees_with_commanded"] is False:

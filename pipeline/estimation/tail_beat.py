@@ -86,6 +86,9 @@ INIT_WINDOW_S = 4.0
 
 #: Minimum Welch peak-to-median power ratio for a usable tail beat.
 MIN_PEAK_SNR = 20.0
+#: with fin tips in fewer than this fraction of the frames, the tail beat is checked
+#: against the commanded frequency (refused when off it) and carries a warning
+MIN_TIP_FRACTION = 0.5
 
 
 @dataclass(frozen=True)
@@ -191,6 +194,8 @@ class TailBeatEstimate:
             "commanded_hz": self.commanded,
             "tolerance_hz": tol_hz,
         }
+        if "warning" in self.extra:  # one line for the stage's stderr
+            out["warning"] = self.extra["warning"]
         if not self.available:
             return out
         mean = float(np.mean(self.f))
@@ -504,6 +509,31 @@ def _start_frequency(t: np.ndarray, y: np.ndarray, ok: np.ndarray, welch: WelchP
     return f0
 
 
+def _unusable(f: np.ndarray, n_ok: int, n: int, welch_hz: float, commanded: float | None,
+              tol_hz: float) -> str:
+    """Why the filtered tail-beat frequency is not to be used ('' when it is usable).
+
+    A frequency that is not positive has no meaning.  With most fin tips missing
+    (fewer than :data:`MIN_TIP_FRACTION` of the frames) the filter may follow the gaps'
+    pattern rather than the tip's phase; its estimate is then refused when it leaves
+    the commanded frequency (or, without one, the tip's own spectral peak) by more than
+    ``tol_hz``.  A frequency that disagrees while the tips are there is kept and flagged
+    (a real change of frequency, or a wrong command).
+    """
+    mean = float(np.mean(f))
+    tips = f"{n_ok} of {n} frames have a fin tip"
+    if not mean > 0:
+        return f"the filter's mean tail-beat frequency {mean:.2f} Hz is not positive ({tips})"
+    if n_ok >= MIN_TIP_FRACTION * n:
+        return ""
+    ref, name = ((commanded, "commanded") if commanded is not None and np.isfinite(commanded)
+                 else (welch_hz, "spectral-peak"))  # fmt: skip
+    if np.isfinite(ref) and abs(mean - ref) > tol_hz:
+        return (f"only {tips} and the filter's mean frequency {mean:.2f} Hz is off the "
+                f"{name} {ref:.2f} Hz")
+    return ""
+
+
 def _disagree(f: np.ndarray, f_std: np.ndarray, ref: float | None, tol_hz: float) -> np.ndarray:
     """Frames where ``f`` differs from ``ref`` materially (> ``tol_hz``) and
     significantly (> 3 sigma); none without a reference."""
@@ -588,6 +618,12 @@ def estimate_tail_beat(
     )
     f = xs[:, 1].copy()
     f_std = np.sqrt(np.maximum(ps[:, 1, 1], 0.0))
+    why = _unusable(f, int(ok.sum()), n, welch.frequency, commanded_frequency, tol_hz)
+    if why:
+        out = _unavailable(n, ok, welch, commanded_frequency, why)
+        out.extra["warning"] = (f"tail beat not used: {why}; the positions are estimated "
+                                "without tail-beat harmonics")  # fmt: skip
+        return out
     flag_welch = _disagree(f, f_std, welch.frequency, tol_hz)
     flag_cmd = _disagree(f, f_std, commanded_frequency, tol_hz)
     est = TailBeatEstimate(
@@ -596,6 +632,10 @@ def estimate_tail_beat(
         offset=xs[:, 3].copy(), flag=flag_welch | flag_cmd, ok=ok, welch=welch, noise=fitted,
         commanded=commanded_frequency, nis_stats=nis_consistency(nis, 1),
     )
+    if ok.sum() < MIN_TIP_FRACTION * n:
+        est.extra["warning"] = (f"only {int(ok.sum())} of {n} frames have a fin tip: the "
+                                f"tail-beat frequency ({float(np.mean(f)):.2f} Hz) rests on "
+                                "the few that do")  # fmt: skip
     est.extra.update(
         {
             "method": method,
