@@ -132,7 +132,17 @@ def score(cases: Sequence[dict[str, Any]]) -> dict[str, Any]:
     def frac(xs):
         return float(np.mean(xs)) if xs else None
 
+    # the literal rule's floor is the estimation std; the control's own published RMSE
+    # (the same measurement, no mismatch: the start-up, f drift and lines the std leaves
+    # out) is the floor a mismatch has to clear by 2x to be plainly there
+    control = next((c["gap"]["published_rmse"] for c in cases
+                    if c.get("case") == "none" and c.get("gap")), None)
+    elig_c = [r for r in mism if control is not None and r["published_rmse"] > 2 * control]
     return {"detected": frac([r["detected"] for r in elig]), "n_eligible": len(elig),
+            "detected_vs_control": frac([r["detected"] for r in elig_c]),
+            "n_eligible_vs_control": len(elig_c),
+            "where_right_vs_control": frac([r["where_right"] for r in elig_c]),
+            "control_published_rmse": control,
             "where_right": frac([r["where_right"] for r in mism if r["eligible"]]),
             "where_right_fitted": frac([r["where_right_fitted"] for r in mism
                                         if r["eligible"]]),
