@@ -135,19 +135,16 @@ def score(cases: Sequence[dict[str, Any]]) -> dict[str, Any]:
     # the literal rule's floor is the estimation std; the control's own published RMSE
     # (the same measurement, no mismatch: the start-up, f drift and lines the std leaves
     # out) is the floor a mismatch has to clear by 2x to be plainly there
-    control = next((c["gap"]["published_rmse"] for c in cases
-                    if c.get("case") == "none" and c.get("gap")), None)
+    ctrl = next((c["gap"] for c in cases if c.get("case") == "none" and c.get("gap")), None)
+    control = ctrl["published_rmse"] if ctrl else None
     elig_c = [r for r in mism if control is not None and r["published_rmse"] > 2 * control]
     return {"detected": frac([r["detected"] for r in elig]), "n_eligible": len(elig),
             "detected_vs_control": frac([r["detected"] for r in elig_c]),
             "n_eligible_vs_control": len(elig_c),
             "where_right_vs_control": frac([r["where_right"] for r in elig_c]),
             "control_published_rmse": control,
-            "where_right": frac([r["where_right"] for r in mism if r["eligible"]]),
-            "where_right_fitted": frac([r["where_right_fitted"] for r in mism
-                                        if r["eligible"]]),
-            "where_in_true_top3": frac([r["where_in_true_top3"] for r in mism
-                                        if r["eligible"]]),
-            "control_verdict": next((c["gap"]["verdict"] for c in cases
-                                     if c.get("case") == "none" and c.get("gap")), None),
+            "where_right": frac([r["where_right"] for r in elig]),
+            "where_right_fitted": frac([r["where_right_fitted"] for r in elig]),
+            "where_in_true_top3": frac([r["where_in_true_top3"] for r in elig]),
+            "control_verdict": ctrl["verdict"] if ctrl else None,
             "goals": {"detected": ">= 0.9", "where_right": ">= 0.8"}}

@@ -23,6 +23,7 @@ import math
 import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from statistics import NormalDist
 from typing import Any
 
 import numpy as np
@@ -79,7 +80,7 @@ class MeasurementErrorModel:
         would find, for the gap diagnosis of states drawn from this model."""
         if not self.harmonic_lines_mm_s:
             return None
-        z = _normal_quantile(quantile)
+        z = NormalDist().inv_cdf(quantile)
         al = {s: {k[:-1]: 1e-3 * m * math.exp(z * sd) for k, (m, sd) in h.items()}
               for s, h in _line_laws(self.harmonic_lines_mm_s).items()}
         return {"allowance": al, "source": "measurement-error model (state-space route)",
@@ -107,12 +108,6 @@ def _line_laws(lines: dict[str, dict[str, dict[str, float]]]
             sd = math.log(top / med) / _MAX_OVER_MEDIAN_SIGMAS if top > med else 0.0
             out[s][k] = (med, sd)
     return out
-
-
-def _normal_quantile(q: float) -> float:
-    from scipy.stats import norm
-
-    return float(norm.ppf(q))
 
 
 def gait_locked_lines(truth: pd.DataFrame, lines: dict[str, dict[str, dict[str, float]]],
