@@ -44,14 +44,20 @@ _MAX_OVER_MEDIAN_SIGMAS = 2.2
 
 @dataclass(frozen=True)
 class MeasurementErrorModel:
-    """Errors of the estimated states: std (m/s, m, Hz), correlation time (s), bias."""
+    """Errors of the estimated states: std (m/s, m, Hz), correlation time (s), bias.
+
+    The defaults are the vision benchmark's measured errors on the default folder
+    (``vision.json`` ``error_model``); ``frequency_std`` is the spread over trials of the
+    measured mean tail-beat frequency, drawn once per trial
+    (docs/decisions/measurement-error-defaults.md).
+    """
 
     velocity_std: float = 0.003
     velocity_tau_s: float = 0.08
     velocity_bias: tuple[float, float] = (0.0, 0.0)
     position_std: float = 0.0015
     position_tau_s: float = 0.3
-    frequency_std: float = 0.004
+    frequency_std: float = 0.001
     #: gait-locked lines, signal -> "kf" -> {"median", "max"} (mm/s); None: no lines
     harmonic_lines_mm_s: dict[str, dict[str, dict[str, float]]] | None = field(
         default=None, hash=False, compare=False)
