@@ -220,10 +220,17 @@ VIDEO_MAX_TRIALS = 3
 
 
 def run_video(case: str = "other_implementation", *, tmp: str | None = None,
-              max_nfev: int = 40, workers: int = 2) -> dict[str, Any]:
+              max_nfev: int = 40, workers: int = 2, gap: bool = True) -> dict[str, Any]:
     """One rendered-video mismatch folder through vision + estimation, and its
-    state-space twin (the same trials, truth + drawn errors), both :func:`evaluate`-d."""
+    state-space twin (the same trials, truth + drawn errors), both :func:`evaluate`-d.
+
+    With ``gap`` each is also diagnosed blind (:func:`mismatch_gap.diagnose_case`): the
+    video folder with the measurement floor of its own calibration pass, as ``make gap``
+    runs it; the twin with its drawn lines' allowance.
+    """
+    from pipeline.bench.mismatch_gap import diagnose_case
     from pipeline.gap.bench import video_states  # the gap bench's video route
+    from pipeline.gap.measurement_floor import measurement_floor
     from pipeline.model.params import FishParams, ModelConventions
     from pipeline.synth.generate import RenderSettings, make_folder
     from pipeline.synth.trials import TrialSpec, session_seed, trial_id
@@ -242,13 +249,23 @@ def run_video(case: str = "other_implementation", *, tmp: str | None = None,
                     params=params, workers=workers, render=True, progress=False,
                     max_duration_s=VIDEO_DURATION_S)
         trials = {"max_trials": VIDEO_MAX_TRIALS}
+        video_st = video_states(video)
         out = {"case": case, "conventions": CASES[case],
-               "video": evaluate(video_states(video), video, max_nfev=max_nfev,
-                                 trials=trials)}
+               "video": evaluate(video_st, video, max_nfev=max_nfev, trials=trials)}
         # the same trials (same seeds: same frequency scatter and start) without video
         twin = work / "twin"
-        states = make_states(twin, CASES[case], VIDEO_PICKS, duration=VIDEO_DURATION_S)
+        model = _error_model(True)
+        states = make_states(twin, CASES[case], VIDEO_PICKS, duration=VIDEO_DURATION_S,
+                             error_model=model)
         out["state_space_twin"] = evaluate(states, twin, max_nfev=max_nfev, trials=trials)
+        if gap:
+            floor = measurement_floor(video, workers=workers, frame_size=(640, 512))
+            for key, st, folder, kw in (("video", video_st, video, {"measurement_lines": floor}),
+                                        ("state_space_twin", states, twin,
+                                         {"error_model": model})):
+                fit = out[key]["default"]
+                out[key]["gap"] = diagnose_case(st, folder, fit["coefficients"],
+                                                fit["identifiable"], **kw)
         out["seconds"] = time.perf_counter() - t0
         return out
     finally:
@@ -333,7 +350,8 @@ def main(argv: Sequence[str] | None = None) -> int:
               max_nfev=args.max_nfev, gap=not args.no_gap, lines=not args.no_lines,
               fits=args.fits, partial=Path(args.out) / "mismatch.partial.json")
     if args.video:
-        res["video_route"] = run_video(max_nfev=args.max_nfev, workers=args.workers)
+        res["video_route"] = run_video(max_nfev=args.max_nfev, workers=args.workers,
+                                       gap=not args.no_gap)
     atomic_write_json(Path(args.out) / "mismatch.json", res)
     if args.into:
         into = Path(args.into)

@@ -82,8 +82,14 @@ def _label(feature: dict[str, Any] | None) -> tuple[str, str] | None:
 
 
 def diagnose_case(states: Path, videos: Path, coefficients: dict[str, float],
-                  identifiable: Sequence[str], *, error_model=None) -> dict[str, Any]:
-    """Diagnose one mismatch folder blind, then score detection and "where"."""
+                  identifiable: Sequence[str], *, error_model=None,
+                  measurement_lines: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Diagnose one mismatch folder blind, then score detection and "where".
+
+    The measurement floor's lines are ``measurement_lines`` (a video folder's own
+    calibration pass, ``measurement_floor.json``'s record) when given, else the drawn
+    lines' allowance of ``error_model`` (a state-space folder), else none.
+    """
     from pipeline.gap.diagnose import diagnose
     from pipeline.gap.metrics import noise_floor
     from pipeline.gap.options import GapOptions
@@ -95,7 +101,9 @@ def diagnose_case(states: Path, videos: Path, coefficients: dict[str, float],
     opts = GapOptions.from_dict({"fit": GAP_FIT, "verdict": {"n_boot": N_BOOT},
                                  "trials": {"max_trials": GAP_TRIALS},
                                  "where": {"per_trial_fits": False}}, source="mismatch bench")
-    lines = error_model.line_allowance() if error_model is not None else None
+    lines = measurement_lines
+    if lines is None and error_model is not None:
+        lines = error_model.line_allowance()
     d = diagnose(exps, coefficients, base_identifiable=list(identifiable), options=opts,
                  workers=1, measurement_lines=lines)
     d.pop("_objects", None)
