@@ -314,6 +314,13 @@ class BodyFitter:
         lengths = model.lengths
         self.reach_m = float(0.33 * (lengths[1] + lengths[2] + lengths[3]) + model.ramp)
 
+    def reset(self) -> None:
+        """Forget the recent fits: the next frame is seeded afresh (after the evidence
+        changed, e.g. :mod:`pipeline.vision.body_evidence` learned the fin's colour: the
+        old fits' misfits are not comparable, and their basin may be wrong)."""
+        self._hist = []
+        self._misfit = []
+
     def predicted_angles(self, slot: int) -> np.ndarray | None:
         """Joint angles (and fin opacity) predicted for ``slot`` from the last two recent
         fits (None: none recent).

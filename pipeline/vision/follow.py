@@ -23,6 +23,7 @@ import numpy as np
 from pipeline.robot import RobotDescription, default_robot, link_outlines
 from pipeline.vision._ok_fits import OkFits, censored_fit
 from pipeline.vision._speculative import SpeculativeFits
+from pipeline.vision.body_evidence import FinColour, body_pixels, fin_evidence
 from pipeline.vision.body_fit import BodyFitter, BodyModel
 from pipeline.vision.learn import Candidate, Learned, coarse_candidates, feature_distance
 from pipeline.vision.options import FlagOptions, VisionOptions
@@ -122,6 +123,7 @@ class Follower:
         self.spec = spec
         self.state = TargetState(nose_est=opts.body.nose_offset_start_m)
         self.body = body_fitter(scene, opts)
+        self.fin = fin_colour(self.body, scene, learned, opts)
         self.ok_fits = OkFits(scene.geo.mpp, censored_fit(opts.recovery),
                               enabled=opts.recovery.refine_every_ok)  # fmt: skip
 
@@ -163,18 +165,26 @@ class Follower:
                 m = m2
         return m
 
-    def fit_body(self, slot: int, m: Measurement) -> None:
+    def fit_body(self, slot: int, m: Measurement, frame: np.ndarray | None = None) -> None:
         """Fit the robot's chain to the frame of ``m`` (its pixels while the frame is in
-        memory); the result goes to ``m.chain``."""
+        memory; with the work ``frame``, a fin of its own colour is seen too); the result
+        goes to ``m.chain``."""
         if self.body is None or m.fit_src is None or m.touches_frame:
             return
         sc = self.scene
         # the disk of pixels is centred on the body's middle, behind the head window
         back = 0.5 * sc.body_length - self.state.nose_est
         pad = int(math.ceil(0.25 * sc.body_length / sc.geo.mpp))
-        px = m.fit_src(1, radius_m=0.6 * sc.body_length, back_m=back, pad_px=pad)()
+        bp = None
+        if self.fin is not None and self.fin.active and frame is not None:
+            bp = body_pixels(m, frame, self.learned.bg, sc.X, sc.Y, sc.area,
+                             radius_m=0.6 * sc.body_length, back_m=back, pad_px=pad)
         off = self.state.nose_est - sc.head_cm
         head = (m.cx + off * m.ux, m.cy + off * m.uy, math.atan2(m.uy, m.ux))
+        if bp is not None:
+            m.chain = self.fin.fit(self.body, bp, slot, head, (m.tipx, m.tipy))
+            return
+        px = m.fit_src(1, radius_m=0.6 * sc.body_length, back_m=back, pad_px=pad)()
         m.chain = self.body.fit(px, slot, head, (m.tipx, m.tipy))
 
     def measure_strict(self, frame: np.ndarray, roi: tuple[int, int, int, int],
@@ -257,7 +267,7 @@ class Follower:
             st.seg_start = int(slot)
         st.last, st.last_slot = meas, int(slot)
         self._update_references(meas)
-        self.fit_body(int(slot), meas)
+        self.fit_body(int(slot), meas, frame)
         self._keep_fit_pixels(slot, meas)
         return meas
 
@@ -440,3 +450,12 @@ def body_fitter(scene: Scene, opts: VisionOptions) -> BodyFitter | None:
                                     joint_zone_m=o.joint_zone_m)  # fmt: skip
     return BodyFitter(model, max_iter=o.max_iter, fit_head=o.fit_head,
                       checkerboard_m=scene.geo.mpp if o.checkerboard else None)
+
+
+def fin_colour(body: BodyFitter | None, scene: Scene, learned: Learned,
+               opts: VisionOptions) -> FinColour | None:  # fmt: skip
+    """The trial's fin-colour evidence for the body fit (None: off, or no body fit)."""
+    if body is None or not opts.body_fit.fin_colour or learned.app is None:
+        return None
+    return fin_evidence(body.model, scene.geo.mpp, learned.app.settings.shadow_min,
+                        opts.body_fit.fin_learn_frames)  # fmt: skip

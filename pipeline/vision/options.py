@@ -292,6 +292,13 @@ class BodyFitOptions(OptionGroup):
     cm_from_chain: bool = Field(False, description=(
         "x0, y0, theta0 of ok frames from the fitted chain instead of the head window "
         "(docs/decisions/vision-body-fit.md has the measured comparison)"))
+    fin_colour: bool = Field(True, description=(
+        "learn the fin's own colour when it differs from the body's (a black fin on an "
+        "orange robot) and add its coverage to the fit's pixels, the floor ring's too "
+        "(pipeline.vision.body_evidence; docs/decisions/vision-body-fit-fin-colour.md)"))
+    fin_learn_frames: int = Field(30, ge=1, description=(
+        "the first fitted frames, from which the fin colour is learned (they are fitted "
+        "again once it is known)"))
 
 
 class DecoderOptions(OptionGroup):

@@ -139,6 +139,9 @@ class Measurement:
     # the whole body's chain fitted to the frame (pipeline.vision.body_fit; None: not
     # fitted)
     chain: ChainFit | None = None
+    # the region of interest the frame was measured in, frame px (x0, y0, x1, y1): where
+    # ``fit_src``'s pixels lie (pipeline.vision.body_evidence reads their colours)
+    roi: tuple[int, int, int, int] | None = None
 
 
 @dataclass
@@ -398,7 +401,7 @@ def _to_measurement(pr: PoseResult, nose_buf: np.ndarray, r: _RoiImages, win: _B
         nose_s=nose[:, 0].copy(), nose_t=nose[:, 1].copy(), nose_a=nose[:, 2].copy(),
         contour=cont, iterations=pr.iterations, front_m=pr.front_m,
         win_area_m2=pr.win_area_m2, win_width_m=pr.win_width_m, washed_frac=washed,
-        fit_src=fit_src,
+        fit_src=fit_src, roi=(x0, y0, x1, y1),
     )  # fmt: skip
 
 

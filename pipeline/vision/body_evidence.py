@@ -1,0 +1,256 @@
+"""The whole-body fit's evidence of a fin whose colour is not the body's.
+
+Why: the soft coverage every fit reads is the fraction of a pixel covered by the fish
+along the *body's* learned contrast direction (:mod:`pipeline.vision.pose`).  A robot
+whose fin is another colour than its body -- a black plate on an orange robot over blue
+tiles -- has a fin of coverage ~0 there: the fin's pixels read as floor, the fin is not
+part of the blob, so the region of interest cuts it and the floor ring added round the
+ROI says "floor" where it is.  The chain fit then puts the fin where nothing
+contradicts it (into glare-like pixels, folded back), and the joint angles of those
+trials were off by 10-30 deg RMS (docs/decisions/vision-body-fit-fin-colour.md).
+
+This module learns the trial's fin colour from the first fitted frames -- the pixels
+that are not body, are valid, and are darker than any shadow (brightness ratio to the
+floor below the foreground's ``shadow_min``) -- and, when such a colour exists and is not
+one a shadow makes (a floor darkened by one common factor), adds its coverage to the
+body fit's pixels: the projection of (pixel - floor) on (fin - floor), 0..1.  Pixels that
+a shadow could have made as well (darkened within the shadows' range, slightly fin-like,
+not body) carry no information.  The ROI's pixels and the floor ring both get the fin's
+coverage, so a fin outside the ROI is seen.  A trial whose fin has the body's colour
+(or is darker along the body's direction, as on a light floor) finds no such pixels and
+keeps the body coverage alone.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from pipeline.vision.body_fit import BodyFitter, BodyModel, ChainFit
+from pipeline.vision.pose import Measurement, floor_ring
+from pipeline.vision.template import FitPixels
+
+#: pixels with less body coverage than this may be fin (or floor)
+_NOT_BODY = 0.2
+#: a pixel darkened to at least this share of its floor is floor-like (caustics,
+#: shadows); below it, and above ``shadow_min``, a shadow and a fin look alike
+_FLOOR_LIKE = 0.9
+#: fin coverage below this in an ambiguous pixel is floor noise, not a possible fin
+_AMBIGUOUS_MIN = 0.1
+
+
+@dataclass
+class BodyPixels:
+    """The body fit's pixels of one frame with their colours.
+
+    Attributes
+    ----------
+    px : the pixels (the ROI's first, then the floor ring round the ROI).
+    n_roi : how many of them are the ROI's (the rest: the floor ring, body coverage 0).
+    colour : (n, 3) float32 BGR of each pixel in the frame.
+    floor : (n, 3) float32 BGR of the background model there.
+    """
+
+    px: FitPixels
+    n_roi: int
+    colour: np.ndarray
+    floor: np.ndarray
+
+
+def body_pixels(m: Measurement, frame: np.ndarray, bg, X: np.ndarray, Y: np.ndarray,
+                area: np.ndarray, *, radius_m: float, back_m: float,
+                pad_px: int) -> BodyPixels | None:  # fmt: skip
+    """The body fit's pixels of the frame of ``m`` (the disk of ``radius_m`` centred
+    ``back_m`` behind the head window's centroid, with the floor ring ``pad_px`` wide
+    round the ROI: :func:`pipeline.vision.pose.floor_ring`) and their colours in
+    ``frame`` (work resolution) and in the background model ``bg``.  None when the
+    measurement does not say where its ROI lies."""
+    if m.fit_src is None or m.roi is None:
+        return None
+    px0 = m.fit_src(1, radius_m=radius_m, back_m=back_m, pad_px=0)()
+    if px0.rows is None or px0.cols is None:
+        return None
+    x0, y0, x1, y1 = m.roi
+    centre = (m.cx - back_m * m.ux, m.cy - back_m * m.uy)
+    px = floor_ring(px0, X, Y, area, m.roi, pad_px, centre, radius_m)
+    H, W = X.shape
+    a0, b0 = max(0, x0 - pad_px), max(0, y0 - pad_px)
+    a1, b1 = min(W, x1 + pad_px), min(H, y1 + pad_px)
+    rr, cc = y0 + px0.rows.astype(np.int64), x0 + px0.cols.astype(np.int64)
+    if px.x.size > px0.x.size:  # the ring's pixels, in floor_ring's (row-major) order
+        ring = np.ones((b1 - b0, a1 - a0), bool)
+        ring[y0 - b0 : y1 - b0, x0 - a0 : x1 - a0] = False
+        Xs, Ys = X[b0:b1, a0:a1], Y[b0:b1, a0:a1]
+        ring &= (Xs - centre[0]) ** 2 + (Ys - centre[1]) ** 2 < radius_m**2
+        ri, ci = np.nonzero(ring)
+        rr, cc = np.r_[rr, b0 + ri], np.r_[cc, a0 + ci]
+    crop = np.asarray(frame[b0:b1, a0:a1])
+    colour = crop[rr - b0, cc - a0].astype(np.float32)
+    floor = np.asarray(bg.med)[rr, cc].astype(np.float32)
+    # only the background tiles already computed: computing one now would change the
+    # tracking (a tile's statistics depend on the sample bank at the time it is made);
+    # a pixel without one keeps the floor ring's reading (its colour is its floor's)
+    done = getattr(bg, "_done", None)
+    if done is not None:
+        t = int(bg.tile)
+        known = done[np.minimum(rr // t, done.shape[0] - 1), np.minimum(cc // t, done.shape[1] - 1)]
+        colour[~known] = floor[~known] = 1.0
+    return BodyPixels(px=px, n_roi=int(px0.x.size), colour=colour, floor=floor)
+
+
+def darkness(colour: np.ndarray, floor: np.ndarray) -> np.ndarray:
+    """Per pixel, the factor ``k`` that best makes ``colour`` of ``k floor`` (least
+    squares): a shadow darkens a floor by one common factor."""
+    c, f = np.asarray(colour, float), np.asarray(floor, float)
+    return np.sum(c * f, axis=1) / np.maximum(np.sum(f * f, axis=1), 1e-6)
+
+
+def fin_coverage(colour: np.ndarray, floor: np.ndarray, fin: np.ndarray) -> np.ndarray:
+    """Per pixel, the fraction covered by a fin of colour ``fin`` (BGR) over ``floor``:
+    the projection of (colour - floor) on (fin - floor), clipped to 0..1."""
+    d = np.asarray(fin, float)[None, :] - np.asarray(floor, float)
+    a = np.sum((np.asarray(colour, float) - floor) * d, axis=1)
+    return np.clip(a / np.maximum(np.sum(d * d, axis=1), 1e-6), 0.0, 1.0)
+
+
+@dataclass
+class _Pending:
+    """A learning frame's fit, made before the fin's colour was known."""
+
+    bp: BodyPixels
+    slot: int
+    head: tuple[float, float, float]
+    tip: tuple[float, float]
+    fit: ChainFit
+
+
+@dataclass
+class FinColour:
+    """Learns a trial's fin colour from its first frames, then adds the fin's coverage.
+
+    Parameters
+    ----------
+    fin_area_px : the fin's area in work pixels (from the robot's description).
+    shadow_min : the foreground's lowest brightness ratio a shadow reaches.
+    learn_frames : frames the colour is learned from.  They are fitted on the body
+        coverage first, and fitted again once a fin colour is found (the warm start
+        would otherwise carry their basin on for many frames).
+    min_share : the fin colour counts when its pixels cover at least this share of the
+        fin's area in half the learning frames.
+    min_spread : a colour whose ratios to the floor's channels differ by less than this
+        factor is a darkened floor (shadow, caustics), unless it is darker than half
+        ``shadow_min``.
+    """
+
+    fin_area_px: float
+    shadow_min: float = 0.4
+    learn_frames: int = 30
+    min_share: float = 0.08
+    min_spread: float = 1.5
+    colour: np.ndarray | None = None
+    decided: bool = False
+    _counts: list[int] = field(default_factory=list)
+    _samples: list[np.ndarray] = field(default_factory=list)
+    _floors: list[np.ndarray] = field(default_factory=list)
+    _pending: list[_Pending] = field(default_factory=list)
+
+    @property
+    def active(self) -> bool:
+        """Still learning, or a fin colour was found (else the pixels are the body's)."""
+        return not self.decided or self.colour is not None
+
+    def pixels(self, bp: BodyPixels) -> FitPixels:
+        """The frame's pixels with the fin's coverage (unchanged until the colour is
+        known, and for a trial whose fin has no colour of its own)."""
+        if self.colour is None:
+            return bp.px
+        return with_fin(bp, self.colour, self.shadow_min)
+
+    def fit(self, fitter: BodyFitter, bp: BodyPixels, slot: int,
+            head: tuple[float, float, float], tip: tuple[float, float]) -> ChainFit:  # fmt: skip
+        """``fitter``'s chain of the frame ``bp`` (:meth:`BodyFitter.fit`).  When the
+        learning frames reveal a fin colour, the fitter is reset and those frames are
+        fitted again in order; their :class:`ChainFit` objects are updated in place."""
+        if self.decided:
+            return fitter.fit(self.pixels(bp), slot, head, tip)
+        self.learn(bp)
+        f = fitter.fit(bp.px, slot, head, tip)
+        self._pending.append(_Pending(bp, int(slot), head, tip, f))
+        if self.decided:
+            if self.colour is not None:
+                fitter.reset()
+                for p in self._pending:
+                    again = fitter.fit(self.pixels(p.bp), p.slot, p.head, p.tip)
+                    vars(p.fit).update(vars(again))
+            self._pending = []
+        return f
+
+    def learn(self, bp: BodyPixels) -> None:
+        """Collect the frame's candidate fin pixels (valid, not body, darker than any
+        shadow); decide after ``learn_frames`` frames."""
+        if self.decided:
+            return
+        px, n = bp.px, bp.n_roi
+        body = np.zeros(px.x.size, np.float32)
+        body[:n] = px.soft[:n]
+        k = darkness(bp.colour, bp.floor)
+        cand = px.valid & (body < _NOT_BODY) & (k < self.shadow_min)
+        self._counts.append(int(cand.sum()))
+        if cand.any():
+            kc = k[cand]
+            core = kc <= np.median(kc)  # the darker half: the fin's fully covered pixels
+            self._samples.append(bp.colour[cand][core])
+            self._floors.append(bp.floor[cand][core])
+        if len(self._counts) >= self.learn_frames:
+            self.colour = self._decide()
+            self.decided = True
+            self._samples, self._floors = [], []
+
+    def _decide(self) -> np.ndarray | None:
+        """The learned fin colour, or None (too few candidates, or a darkened floor)."""
+        if not self._samples or np.median(self._counts) < self.min_share * self.fin_area_px:
+            return None
+        c = np.median(np.vstack(self._samples), axis=0).astype(float)
+        f = np.median(np.vstack(self._floors), axis=0).astype(float)
+        ratio = c / np.maximum(f, 1.0)
+        spread = float(ratio.max() / max(ratio.min(), 1e-6))
+        k = float(c @ f / max(f @ f, 1e-6))
+        if spread < self.min_spread and k >= 0.5 * self.shadow_min:
+            return None
+        return c
+
+
+def with_fin(bp: BodyPixels, fin: np.ndarray, shadow_min: float) -> FitPixels:
+    """``bp``'s pixels whose coverage is at least the fin's (:func:`fin_coverage`), and
+    where a shadow could have made the pixel as well (not body, darkened within the
+    shadows' range, a little fin-like) not usable."""
+    px, n = bp.px, bp.n_roi
+    a = fin_coverage(bp.colour, bp.floor, fin).astype(np.float32)
+    body = np.zeros(px.x.size, np.float32)
+    body[:n] = px.soft[:n]
+    soft = np.where(px.valid, np.maximum(body, a), px.soft).astype(np.float32)
+    k = darkness(bp.colour, bp.floor)
+    ambiguous = ((k >= shadow_min) & (k < _FLOOR_LIKE) & (a > _AMBIGUOUS_MIN)
+                 & (body < _NOT_BODY))  # fmt: skip
+    bound = px.bound
+    if bound is not None:
+        bound = np.where(ambiguous, 0, bound).astype(np.int8)
+    return replace(px, soft=soft, valid=px.valid & ~ambiguous, bound=bound)
+
+
+def fin_area_px(grid: np.ndarray, cell_m: float, mpp: float) -> float:
+    """The fin's area in work pixels from its link's signed-distance grid (> 0 inside)
+    of ``cell_m`` cells, at ``mpp`` metres per work pixel."""
+    return float(np.count_nonzero(np.asarray(grid) > 0)) * cell_m**2 / max(mpp, 1e-12) ** 2
+
+
+def fin_evidence(model: BodyModel, mpp: float, shadow_min: float, learn_frames: int
+                 ) -> FinColour:  # fmt: skip
+    """A :class:`FinColour` for the chain ``model`` (its last link is the fin)."""
+    area = fin_area_px(model.grid[3], model.cell, mpp)
+    if not math.isfinite(area) or area <= 0:
+        area = 1.0
+    return FinColour(fin_area_px=area, shadow_min=float(shadow_min),
+                     learn_frames=int(learn_frames))  # fmt: skip
