@@ -481,3 +481,96 @@ def fit_from(start: np.ndarray, x: np.ndarray, y: np.ndarray, w: np.ndarray,
     mis = pixel_pass(p, x, y, w, soft, kind, grid, gbox, gsize, h, lengths, lc0, ramp,
                      band * ramp, keep)  # fmt: skip
     return p, sse, used, it, wsum, mis, work
+
+
+@njit(cache=True, nogil=True)
+def _solve_small(M: np.ndarray, b: np.ndarray, x: np.ndarray) -> None:
+    """``x = M^-1 b`` for a small symmetric positive (semi-)definite ``M`` (Gaussian
+    elimination with partial pivoting on copies; a vanishing pivot gives 0 there)."""
+    p = b.size
+    A = M.copy()
+    r = b.copy()
+    for k in range(p):
+        piv = k
+        for i in range(k + 1, p):
+            if abs(A[i, k]) > abs(A[piv, k]):
+                piv = i
+        if piv != k:
+            for j in range(p):
+                A[k, j], A[piv, j] = A[piv, j], A[k, j]
+            r[k], r[piv] = r[piv], r[k]
+        if abs(A[k, k]) < 1e-12:
+            continue
+        for i in range(k + 1, p):
+            g = A[i, k] / A[k, k]
+            for j in range(k, p):
+                A[i, j] -= g * A[k, j]
+            r[i] -= g * r[k]
+    for k in range(p - 1, -1, -1):
+        s = r[k]
+        for j in range(k + 1, p):
+            s -= A[k, j] * x[j]
+        x[k] = s / A[k, k] if abs(A[k, k]) >= 1e-12 else 0.0
+
+
+@njit(cache=True, nogil=True)
+def huber_harmonic_fit(A: np.ndarray, y: np.ndarray, iterations: int, huber: float,
+                       coef: np.ndarray) -> None:  # fmt: skip
+    """Robust least squares of each column of ``y`` (n, m) on the design ``A`` (n, p):
+    iteratively reweighted with Huber weights on the residuals scaled by 1.4826 MAD;
+    the coefficients into ``coef`` (p, m)."""
+    n, p = A.shape
+    m = y.shape[1]
+    w = np.ones(n)
+    M = np.empty((p, p))
+    b = np.empty(p)
+    x = np.zeros(p)
+    r = np.empty(n)
+    for j in range(m):
+        for i in range(n):
+            w[i] = 1.0
+        for _ in range(iterations):
+            for a in range(p):
+                b[a] = 0.0
+                for c in range(p):
+                    M[a, c] = 1e-9 if a == c else 0.0
+            for i in range(n):
+                for a in range(p):
+                    wa = w[i] * A[i, a]
+                    b[a] += wa * y[i, j]
+                    for c in range(p):
+                        M[a, c] += wa * A[i, c]
+            _solve_small(M, b, x)
+            for i in range(n):
+                s = y[i, j]
+                for a in range(p):
+                    s -= A[i, a] * x[a]
+                r[i] = abs(s)
+            scale = 1.4826 * np.median(r) + 1e-6
+            for i in range(n):
+                u = r[i] / (huber * scale)
+                w[i] = 1.0 if u <= 1.0 else 1.0 / u
+        for a in range(p):
+            coef[a, j] = x[a]
+
+
+@njit(cache=True, nogil=True)
+def periodogram_peak(t: np.ndarray, y: np.ndarray, fs: np.ndarray) -> float:
+    """The frequency of ``fs`` with the largest periodogram of ``y(t)`` (mean removed)."""
+    n = t.size
+    mean = 0.0
+    for i in range(n):
+        mean += y[i]
+    mean /= max(n, 1)
+    best, f_best = -1.0, fs[0]
+    for k in range(fs.size):
+        w = 2.0 * np.pi * fs[k]
+        re = 0.0
+        im = 0.0
+        for i in range(n):
+            re += (y[i] - mean) * np.cos(w * t[i])
+            im += (y[i] - mean) * np.sin(w * t[i])
+        pw = re * re + im * im
+        if pw > best:
+            best, f_best = pw, fs[k]
+    return f_best

@@ -33,6 +33,7 @@ from pipeline.vision._kernels_body import (
     pixel_kinds_of,
     pixel_pass,
 )
+from pipeline.vision.body_harmonic import HarmonicStart
 from pipeline.vision.template import FitPixels
 
 #: signed-distance grids are clipped at this many ramp widths outside/inside an edge
@@ -286,13 +287,21 @@ class BodyFitter:
     max_gap : frames across which the previous fits predict the joints.
     reseed_factor : a predicted start whose fit leaves more than this times the recent
         frames' median residual is tried again from every seed.
+    harmonic : the joints' periodic motion over the last cycles
+        (:class:`~pipeline.vision.body_harmonic.HarmonicStart`; None: not used).  It
+        starts the split phi2 - phi3, and a fit whose phi1 or fin direction is more
+        than ``harmonic_tol_rad`` off its prediction is tried again from it (the better
+        fit of the pixels is kept).
     """
 
     def __init__(self, model: BodyModel, *, max_iter: int = 12,
                  seed_angles: np.ndarray | None = None, max_gap: int = 2,
                  reseed_factor: float = 1.6, fit_head: bool = True,
-                 checkerboard_m: float | None = None) -> None:  # fmt: skip
+                 checkerboard_m: float | None = None, harmonic: HarmonicStart | None = None,
+                 harmonic_tol_rad: float = math.radians(8.0)) -> None:  # fmt: skip
         self.model = model
+        self.harmonic = harmonic
+        self.harmonic_tol = float(harmonic_tol_rad)
         self.max_iter = int(max_iter)
         if seed_angles is None:
             g = (-0.35, 0.0, 0.35)
@@ -320,6 +329,8 @@ class BodyFitter:
         old fits' misfits are not comparable, and their basin may be wrong)."""
         self._hist = []
         self._misfit = []
+        if self.harmonic is not None:
+            self.harmonic.reset()
 
     def predicted_angles(self, slot: int) -> np.ndarray | None:
         """Joint angles (and fin opacity) predicted for ``slot`` from the last two recent
@@ -344,6 +355,9 @@ class BodyFitter:
         if self.model.rigid:
             # no split to hold: phi2 is the fin's direction relative to L1
             return np.array([a, b, 0.0, p1[6]])
+        h = None if self.harmonic is None else self.harmonic.predict(slot)
+        if h is not None:
+            c = float(h[2])  # the split of the last cycles' periodic motion
         return np.array([a, 0.5 * (b + c), 0.5 * (b - c), p1[6]])
 
     def _tip_off(self, f: ChainFit, tip: tuple[float, float]) -> bool:
@@ -412,9 +426,38 @@ class BodyFitter:
             tries = [seeded] if best is None else [seeded, best]
             agree = [f for f in tries if not self._tip_off(f, tip)] or tries
             best = min(agree, key=lambda f: f.misfit)
+        if self.harmonic is not None:
+            best = self._harmonic_try(px, slot, head, best)
+            self.harmonic.add(slot, best.pose)
         self._hist = [*self._hist[-2:], (int(slot), best.pose.copy())]
         self._misfit = [*self._misfit[-50:], best.misfit]
         return best
+
+    def _harmonic_try(self, px: FitPixels, slot: int, head: tuple[float, float, float],
+                      best: ChainFit) -> ChainFit:  # fmt: skip
+        """``best``, or the fit started from the harmonic prediction when ``best``'s
+        phi1 or fin direction is more than ``harmonic_tol`` off it and the prediction's
+        fit leaves the smaller misfit (both over the pixels near the predicted chain)."""
+        h = self.harmonic.predict(slot)
+        if h is None:
+            return best
+        p = best.pose
+        if max(abs(p[3] - h[0]), abs(p[4] + p[5] - h[1])) <= self.harmonic_tol:
+            return best
+        ang = (np.array([h[0], h[1], 0.0]) if self.model.rigid
+               else np.array([h[0], 0.5 * (h[1] + h[2]), 0.5 * (h[1] - h[2])]))  # fmt: skip
+        if not self.fit_head:
+            px = self._tail_pixels(px, head)
+        arr = frame_arrays(px, self.model, np.r_[head, ang, p[6]], self.reach_m,
+                           self.cell_m if self.checkerboard else 0.0)  # fmt: skip
+        alt = self._fit_from(arr, np.r_[p[:3], ang, p[6]])
+        here = _coarse_to_fine(arr, self.model, p, max_iter=0, fit_head=self.fit_head,
+                               fine=False)  # fmt: skip
+        if not alt.misfit < here.misfit:
+            best.work += alt.work + here.work
+            return best
+        alt.work += best.work + here.work
+        return alt
 
     def _tail_pixels(self, px: FitPixels, head: tuple[float, float, float]) -> FitPixels:
         """The pixels behind the head link's rear part (its last 4 cm on): the ones the

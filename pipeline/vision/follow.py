@@ -25,6 +25,7 @@ from pipeline.vision._ok_fits import OkFits, censored_fit
 from pipeline.vision._speculative import SpeculativeFits
 from pipeline.vision.body_evidence import FinColour, body_pixels, fin_evidence
 from pipeline.vision.body_fit import BodyFitter, BodyModel
+from pipeline.vision.body_harmonic import HarmonicStart
 from pipeline.vision.learn import Candidate, Learned, coarse_candidates, feature_distance
 from pipeline.vision.options import FlagOptions, VisionOptions
 from pipeline.vision.pose import Appearance, Measurement, measure_frame, nose_offset
@@ -448,8 +449,11 @@ def body_fitter(scene: Scene, opts: VisionOptions) -> BodyFitter | None:
                                     ramp_m=o.ramp_px * scene.geo.mpp,
                                     rigid=scene.sidecar.ks_gmm_per_deg is None,
                                     joint_zone_m=o.joint_zone_m)  # fmt: skip
+    harmonic = (HarmonicStart(scene.fps, cycles=o.harmonic_cycles)
+                if o.harmonic_start else None)  # fmt: skip
     return BodyFitter(model, max_iter=o.max_iter, fit_head=o.fit_head,
-                      checkerboard_m=scene.geo.mpp if o.checkerboard else None)
+                      checkerboard_m=scene.geo.mpp if o.checkerboard else None,
+                      harmonic=harmonic, harmonic_tol_rad=math.radians(o.harmonic_tol_deg))
 
 
 def fin_colour(body: BodyFitter | None, scene: Scene, learned: Learned,

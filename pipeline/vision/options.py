@@ -299,6 +299,16 @@ class BodyFitOptions(OptionGroup):
     fin_learn_frames: int = Field(30, ge=1, description=(
         "the first fitted frames, from which the fin colour is learned (they are fitted "
         "again once it is known)"))
+    harmonic_start: bool = Field(True, description=(
+        "start each fit's split phi2 - phi3 from the joints' periodic motion over the "
+        "last cycles, and try a fit whose phi1 or fin direction is off that prediction "
+        "again from it, keeping the better fit of the pixels (a start only: "
+        "pipeline.vision.body_harmonic)"))
+    harmonic_cycles: float = Field(2.0, gt=0.0, description=(
+        "tail-beat cycles of past fits the periodic prediction is fitted to"))
+    harmonic_tol_deg: float = Field(8.0, gt=0.0, description=(
+        "a fit whose phi1 or fin direction (phi2 + phi3) is further than this (deg) from "
+        "the periodic prediction is tried again from it"))
 
 
 class DecoderOptions(OptionGroup):
