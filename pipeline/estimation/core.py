@@ -38,7 +38,7 @@ from pipeline.estimation.joints import joint_motion
 from pipeline.estimation.options import DEFAULTS, EstimationOptions
 from pipeline.estimation.position_filter import PositionEstimate, estimate_positions
 from pipeline.estimation.position_model import starts_at_rest
-from pipeline.estimation.tail_beat import TailBeatEstimate, estimate_tail_beat
+from pipeline.estimation.tail_beat import TailBeatEstimate, drive_frequency, estimate_tail_beat
 from pipeline.estimation.tail_signal import lateral_displacement
 from pipeline.io import PipelineError
 
@@ -493,6 +493,9 @@ def _estimate_trial(
     dt_med = float(np.median(np.diff(t))) if n > 1 else float("nan")
     nan_in_ok = int((good & ~np.isfinite(z).all(axis=1)).sum())
     tail_summary = tail.summary(tol_hz)
+    drive = drive_frequency(t, tail.phase, tail.ok) if tail.available else None
+    if drive is not None:
+        tail_summary["f_drive_hz"], tail_summary["f_drive_se_hz"] = drive
     flags = _flags(pos, tail, tail_summary, n_lost / n, nan_in_ok)
 
     summary: dict[str, Any] = {
@@ -513,6 +516,8 @@ def _estimate_trial(
         "position": _position_summary(pos),
         "tail_beat": tail_summary,
         "f_tail_mean": tail_summary.get("f_mean_hz"),
+        # the frequency the model is driven at (identification, validation, gap)
+        "f_tail_drive": tail_summary.get("f_drive_hz"),
         "f_tail_std": tail_summary.get("f_std_hz"),
         "welch_peak_hz": tail.welch.frequency,
         "commanded_frequency_hz": commanded_frequency,

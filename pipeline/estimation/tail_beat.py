@@ -52,6 +52,7 @@ the trial where the mean frequency differs by more than ``tol_hz``.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal, NamedTuple
@@ -219,6 +220,43 @@ class TailBeatEstimate:
         )
         out.update(self.extra)
         return out
+
+
+def drive_frequency(t: np.ndarray, phase: np.ndarray, ok: np.ndarray
+                    ) -> tuple[float, float] | None:
+    """The constant frequency whose phase follows the measured tail beat best, Hz.
+
+    The model is driven at one constant f from t = 0, so what it needs is the f whose
+    phase ``2 pi f t + c`` stays closest to the tail's over the trial: the least-squares
+    slope of the smoothed, unwrapped phase against time over the frames with a lateral
+    measurement,
+
+        f = sum (t_i - t_bar)(phase_i - phase_bar) / (2 pi sum (t_i - t_bar)^2).
+
+    The mean of the filtered f weights every frame alike, also the first beats, where
+    the filter's f is still converging while its phase follows the data: on the default
+    folder that bias reached 3-5 mHz in 3 of 48 trials, a phase drift of 0.4-0.6 rad
+    over 20 s (docs/decisions/estimation-drive-frequency.md).
+
+    Returns
+    -------
+    (f, se) or None
+        the slope and its standard error from the fit's residuals (white-residual
+        formula: a lower bound, the residuals are correlated); None with fewer than
+        3 usable frames.
+    """
+    use = np.asarray(ok, bool) & np.isfinite(phase) & np.isfinite(t)
+    if use.sum() < 3:
+        return None
+    tt, ph = np.asarray(t, float)[use], np.asarray(phase, float)[use]
+    dt = tt - tt.mean()
+    sxx = float(dt @ dt)
+    if sxx <= 0:
+        return None
+    slope = float(dt @ (ph - ph.mean())) / sxx
+    resid = ph - ph.mean() - slope * dt
+    se = math.sqrt(float(resid @ resid) / max(use.sum() - 2, 1) / sxx)
+    return slope / (2 * math.pi), se / (2 * math.pi)
 
 
 def _initial_state(

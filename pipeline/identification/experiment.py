@@ -130,6 +130,7 @@ def _long_unmeasured(lost: np.ndarray, t: np.ndarray, max_s: float) -> np.ndarra
 def experiment_from_frames(
     states: pd.DataFrame, sidecar: Sidecar, *, summary: dict | None = None, source: str = "",
     max_unmeasured_s: float = MAX_UNMEASURED_S,
+    drive_frequency: Literal["phase_slope", "mean"] = "phase_slope",
 ) -> Experiment:
     """Build an experiment from a states table and its sidecar.
 
@@ -137,6 +138,12 @@ def experiment_from_frames(
     than ``max_unmeasured_s`` the experiment's ``measured`` mask is False (see
     :data:`MAX_UNMEASURED_S`).  Both need the estimation stage's ``lost`` column; a
     states table without one counts every row as measured.
+
+    The model is driven at the summary's ``f_tail_drive`` (``drive_frequency=
+    "phase_slope"``: the constant f whose phase follows the measured tail beat best,
+    :func:`pipeline.estimation.tail_beat.drive_frequency`), or its ``f_tail_mean``
+    (``"mean"``, or states made before the drive frequency existed); without a summary,
+    the median of the ``f_tail`` column.
     """
     need = ["t", "x0", "y0", "vx", "vy", "x0_std", "y0_std", "vx_std", "vy_std"]
     missing = [c for c in need if c not in states]
@@ -166,7 +173,9 @@ def experiment_from_frames(
                             "the video's timestamps or the tool that made the file")
     f = None
     if summary:
-        f = summary.get("f_tail_mean") or summary.get("tail_beat_frequency")
+        keys = ("f_tail_drive",) if drive_frequency == "phase_slope" else ()
+        f = next((summary[k] for k in (*keys, "f_tail_mean", "tail_beat_frequency")
+                  if summary.get(k)), None)
     if f is None and "f_tail" in df and np.isfinite(df.f_tail.to_numpy(float)).any():
         f = float(np.nanmedian(df.f_tail))
     if f is None or not math.isfinite(f) or f <= 0:
