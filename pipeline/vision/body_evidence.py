@@ -51,22 +51,44 @@ class BodyPixels:
     n_roi : how many of them are the ROI's (the rest: the floor ring, body coverage 0).
     colour : (n, 3) float32 BGR of each pixel in the frame.
     floor : (n, 3) float32 BGR of the background model there.
+    known : (n,) bool, None: all; where the floor is known (the background tile was
+        computed; elsewhere the pixel keeps its body coverage).
+    rows, cols : (n,) the pixels' places in the frame (None: unknown).
     """
 
     px: FitPixels
     n_roi: int
     colour: np.ndarray
     floor: np.ndarray
+    known: np.ndarray | None = None
+    rows: np.ndarray | None = None
+    cols: np.ndarray | None = None
+
+    def fill_floor(self, bg) -> None:
+        """Read the floor of the pixels not known yet from ``bg`` (computing its tiles)."""
+        if self.known is None or self.known.all() or self.rows is None:
+            return
+        unk = ~self.known
+        r, c = self.rows[unk], self.cols[unk]
+        bg.ensure(int(c.min()), int(r.min()), int(c.max()) + 1, int(r.max()) + 1)
+        self.floor[unk] = np.asarray(bg.med)[r, c]
+        self.known = None
 
 
 def body_pixels(m: Measurement, frame: np.ndarray, bg, X: np.ndarray, Y: np.ndarray,
-                area: np.ndarray, *, radius_m: float, back_m: float,
-                pad_px: int) -> BodyPixels | None:  # fmt: skip
+                area: np.ndarray, *, radius_m: float, back_m: float, pad_px: int,
+                compute_floor: bool = False) -> BodyPixels | None:  # fmt: skip
     """The body fit's pixels of the frame of ``m`` (the disk of ``radius_m`` centred
     ``back_m`` behind the head window's centroid, with the floor ring ``pad_px`` wide
     round the ROI: :func:`pipeline.vision.pose.floor_ring`) and their colours in
     ``frame`` (work resolution) and in the background model ``bg``.  None when the
-    measurement does not say where its ROI lies."""
+    measurement does not say where its ROI lies.
+
+    ``compute_floor`` False: only the background tiles already computed are read, since
+    computing one now changes the tracking (a tile's statistics depend on the sample
+    bank at the time it is made); a pixel without one keeps the floor ring's reading
+    (its colour is its floor's).  True (a trial whose fin colour is known): the missing
+    tiles are computed."""
     if m.fit_src is None or m.roi is None:
         return None
     px0 = m.fit_src(1, radius_m=radius_m, back_m=back_m, pad_px=0)()
@@ -88,16 +110,17 @@ def body_pixels(m: Measurement, frame: np.ndarray, bg, X: np.ndarray, Y: np.ndar
         rr, cc = np.r_[rr, b0 + ri], np.r_[cc, a0 + ci]
     crop = np.asarray(frame[b0:b1, a0:a1])
     colour = crop[rr - b0, cc - a0].astype(np.float32)
+    if compute_floor:
+        bg.ensure(a0, b0, a1, b1)
     floor = np.asarray(bg.med)[rr, cc].astype(np.float32)
-    # only the background tiles already computed: computing one now would change the
-    # tracking (a tile's statistics depend on the sample bank at the time it is made);
-    # a pixel without one keeps the floor ring's reading (its colour is its floor's)
-    done = getattr(bg, "_done", None)
+    done = None if compute_floor else getattr(bg, "_done", None)
+    known = None
     if done is not None:
         t = int(bg.tile)
         known = done[np.minimum(rr // t, done.shape[0] - 1), np.minimum(cc // t, done.shape[1] - 1)]
-        colour[~known] = floor[~known] = 1.0
-    return BodyPixels(px=px, n_roi=int(px0.x.size), colour=colour, floor=floor)
+        floor[~known] = colour[~known]
+    return BodyPixels(px=px, n_roi=int(px0.x.size), colour=colour, floor=floor, known=known,
+                      rows=rr.astype(np.int32), cols=cc.astype(np.int32))  # fmt: skip
 
 
 def darkness(colour: np.ndarray, floor: np.ndarray) -> np.ndarray:
@@ -169,10 +192,12 @@ class FinColour:
         return with_fin(bp, self.colour, self.shadow_min)
 
     def fit(self, fitter: BodyFitter, bp: BodyPixels, slot: int,
-            head: tuple[float, float, float], tip: tuple[float, float]) -> ChainFit:  # fmt: skip
+            head: tuple[float, float, float], tip: tuple[float, float],
+            bg=None) -> ChainFit:  # fmt: skip
         """``fitter``'s chain of the frame ``bp`` (:meth:`BodyFitter.fit`).  When the
         learning frames reveal a fin colour, the fitter is reset and those frames are
-        fitted again in order; their :class:`ChainFit` objects are updated in place."""
+        fitted again in order, their floor completed from the background model ``bg``
+        (when given); their :class:`ChainFit` objects are updated in place."""
         if self.decided:
             return fitter.fit(self.pixels(bp), slot, head, tip)
         self.learn(bp)
@@ -182,6 +207,8 @@ class FinColour:
             if self.colour is not None:
                 fitter.reset()
                 for p in self._pending:
+                    if bg is not None:
+                        p.bp.fill_floor(bg)
                     again = fitter.fit(self.pixels(p.bp), p.slot, p.head, p.tip)
                     vars(p.fit).update(vars(again))
             self._pending = []
@@ -197,6 +224,8 @@ class FinColour:
         body[:n] = px.soft[:n]
         k = darkness(bp.colour, bp.floor)
         cand = px.valid & (body < _NOT_BODY) & (k < self.shadow_min)
+        if bp.known is not None:
+            cand &= bp.known
         self._counts.append(int(cand.sum()))
         if cand.any():
             kc = k[cand]
@@ -230,8 +259,11 @@ def with_fin(bp: BodyPixels, fin: np.ndarray, shadow_min: float) -> FitPixels:
     a = fin_coverage(bp.colour, bp.floor, fin).astype(np.float32)
     body = np.zeros(px.x.size, np.float32)
     body[:n] = px.soft[:n]
-    soft = np.where(px.valid, np.maximum(body, a), px.soft).astype(np.float32)
     k = darkness(bp.colour, bp.floor)
+    if bp.known is not None:  # no floor known: the pixel keeps its body coverage
+        a[~bp.known] = 0.0
+        k[~bp.known] = 1.0
+    soft = np.where(px.valid, np.maximum(body, a), px.soft).astype(np.float32)
     ambiguous = ((k >= shadow_min) & (k < _FLOOR_LIKE) & (a > _AMBIGUOUS_MIN)
                  & (body < _NOT_BODY))  # fmt: skip
     bound = px.bound

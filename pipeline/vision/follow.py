@@ -179,11 +179,13 @@ class Follower:
         bp = None
         if self.fin is not None and self.fin.active and frame is not None:
             bp = body_pixels(m, frame, self.learned.bg, sc.X, sc.Y, sc.area,
-                             radius_m=0.6 * sc.body_length, back_m=back, pad_px=pad)
+                             radius_m=0.6 * sc.body_length, back_m=back, pad_px=pad,
+                             compute_floor=self.fin.colour is not None)  # fmt: skip
         off = self.state.nose_est - sc.head_cm
         head = (m.cx + off * m.ux, m.cy + off * m.uy, math.atan2(m.uy, m.ux))
         if bp is not None:
-            m.chain = self.fin.fit(self.body, bp, slot, head, (m.tipx, m.tipy))
+            m.chain = self.fin.fit(self.body, bp, slot, head, (m.tipx, m.tipy),
+                                   self.learned.bg)  # fmt: skip
             return
         px = m.fit_src(1, radius_m=0.6 * sc.body_length, back_m=back, pad_px=pad)()
         m.chain = self.body.fit(px, slot, head, (m.tipx, m.tipy))
