@@ -311,6 +311,19 @@ class Follower:
         if src is not None and not m.touches_frame:
             m.fit_px = self.candidate_pixels(src)
 
+    def maybe_affected(self, meas: Measurement) -> bool:
+        """Whether the trial's flags may call the frame's head compromised (glare, a
+        washed-out ring, a head window off the rigid head's shape, an odd blob area): a
+        superset of them by the running references (the trial's are known at the end);
+        before the running window reference exists every frame may be (its shape cannot
+        be judged yet)."""
+        fl, st = self.opts.flags, self.state
+        ratio = meas.area_px / st.ref_area if st.ref_area else 1.0
+        return (st.win_ref is None
+                or meas.glare_frac > 0.5 * fl.reflection_glare_frac
+                or meas.washed_frac > 0.5 * fl.washed_frac or self.window_dev(meas) > 0.3
+                or not fl.area_tolerance[0] <= ratio <= fl.area_tolerance[1])  # fmt: skip
+
     def _fit_rims(self) -> tuple[int, int]:
         """A frame's fit pixels: glare rim and glare zone (work pixels)."""
         f = self.opts.recovery.fit
@@ -328,21 +341,12 @@ class Follower:
         made as they arrive with ``recovery.refine_every_ok`` (:mod:`._ok_fits`); the
         pixels of frames whose pose may be compromised (glare, a misshapen head window)
         are kept for a template fit at the end."""
-        fl, rec, st = self.opts.flags, self.opts.recovery, self.state
+        rec, st = self.opts.recovery, self.state
         src, meas.fit_src = meas.fit_src, None  # the frame's buffer is recycled later
         if src is None or meas.touches_frame:
             return
-        dev = self.window_dev(meas)
-        ratio = meas.area_px / st.ref_area if st.ref_area else 1.0
         rims = self._fit_rims()
-        # a superset of the frames the trial's flags may flag (its references are the
-        # trial's); before the running window reference exists every frame may be (its
-        # shape cannot be judged yet)
-        affected = (st.win_ref is None
-                    or meas.glare_frac > 0.5 * fl.reflection_glare_frac
-                    or meas.washed_frac > 0.5 * fl.washed_frac or dev > 0.3
-                    or not fl.area_tolerance[0] <= ratio <= fl.area_tolerance[1])
-        if affected:
+        if self.maybe_affected(meas):
             if max(meas.glare_frac, meas.washed_frac) <= rec.max_glare:
                 meas.fit_px = self.candidate_pixels(src)
                 self.spec.candidate(slot, meas)
@@ -384,7 +388,7 @@ class Follower:
             roi = expand(r.bbox, max(6.0, 0.05 / sc.geo.mpp), sc.W, sc.H)
             m = self.measure(work_view(raw, sc.bin), roi, r.centroid_px, pu, True)
             if m is not None:
-                m.fit_src = None  # (not kept: a flipped frame is no template candidate)
+                self._keep_flipped_pixels(m)
                 recs[slot] = m
                 prev_u = (m.ux, m.uy)
                 done.append(slot)
@@ -399,9 +403,18 @@ class Follower:
         roi = expand(r.bbox, max(6.0, 0.05 / sc.geo.mpp), sc.W, sc.H)
         m = self.measure(work_view(raw, sc.bin), roi, r.centroid_px, (-r.ux, -r.uy), True)
         if m is not None and m.ux * r.ux + m.uy * r.uy < 0.0:
-            m.fit_src = None
+            self._keep_flipped_pixels(m)
             return m
         return None
+
+    def _keep_flipped_pixels(self, m: Measurement) -> None:
+        """A frame measured again with the head at the other end teaches no template,
+        but when its head may be compromised it keeps its pixels for the recovery's fit,
+        as while tracking (without them a flagged frame can never be recovered)."""
+        src, m.fit_src = m.fit_src, None
+        if (src is not None and not m.touches_frame and self.maybe_affected(m)
+                and max(m.glare_frac, m.washed_frac) <= self.opts.recovery.max_glare):  # fmt: skip
+            m.fit_px = self.candidate_pixels(src)
 
     def bank(self, raw: np.ndarray, meas: Measurement) -> None:
         """Replace the oldest background sample by this frame, the fish's box masked out."""

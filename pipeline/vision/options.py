@@ -200,6 +200,15 @@ class RefindOptions(OptionGroup):
     backtrack_max_s: float = Field(1.5, ge=0.0, description=(
         "a run of lost frames up to this long (s) that ends at a tracked frame is "
         "tracked again backwards from it; 0 = off (docs/decisions/vision-track-back.md)"))
+    relook_max_s: float = Field(5.0, ge=0.0, description=(
+        "a run of flagged frames up to this long (s) that ends at an ok frame is measured "
+        "again backwards from it, the blob nearest the head taken: a hotspot that cut "
+        "the robot in two left the tracker on the rear piece; 0 = off "
+        "(docs/decisions/vision-relook-flagged.md)"))
+    relook_speed_m_s: float = Field(1.5, gt=0.0, description=(
+        "... the walk stops where the head window moves faster than this (m/s: faster "
+        "than the robot swims, so another piece of it), and a frame takes the new "
+        "measurement only when it lies further than that from its own"))
 
 
 class RecoveryOptions(OptionGroup):

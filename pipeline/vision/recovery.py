@@ -374,14 +374,44 @@ def _refine_every_ok(fitter: _Fitter, every: OkFits, pending: dict[int, Callable
             summ["refined_every_ok"] += 1
 
 
+def front_reference(recs: dict[int, Measurement | None], trusted: Trusted) -> float:
+    """The trusted frames' median ``front_m`` (head-window centroid -> front of the soft
+    mask, m); NaN without any."""
+    v = [recs[i].front_m for i in trusted if recs.get(i) is not None]  # type: ignore[union-attr]
+    v = [x for x in v if math.isfinite(x)]
+    return float(np.median(v)) if v else float("nan")
+
+
+def fit_starts(r: Measurement, pred: Pose | None, front_ref: float) -> list[Pose]:
+    """A candidate's fit starts: the motion prediction (when there is one), its own
+    measured pose and, when the blob's front lies further than a fit may slide
+    (``MAX_SLIDE_M``) from where the trial's head puts it (``front_ref``), that pose
+    moved along its axis until its front is there.
+
+    Why the last: a hotspot that cuts the robot in two leaves the head as a short piece,
+    and the head window, placed from the piece's own centroid, lies centimetres ahead of
+    the head (``refind.relook_flagged``); the piece's front, the nose in plain view, is
+    where it is.  From its own pose a well-determined fit could not be accepted (it would
+    slide too far).
+    """
+    own = Pose.of(r)
+    starts = [own] if pred is None else [pred, own]
+    shift = r.front_m - front_ref
+    if math.isfinite(shift) and abs(shift) > MAX_SLIDE_M:
+        starts.append(Pose(own.cx + shift * r.ux, own.cy + shift * r.uy, own.theta))
+    return starts
+
+
 def _fit_passes(fitter: _Fitter, cand: list[int], pixels: dict[int, FitPixels],
                 trusted: Trusted, lim: _Limits, opts: VisionOptions, max_gap: int,
                 off: float, cols: dict[str, np.ndarray]
                 ) -> tuple[dict[int, HeadFit], dict[int, HeadFit]]:  # fmt: skip
     """Passes over the candidates: the well-determined fits (added to ``trusted`` after
     each pass) and every candidate's last fit; a candidate is refitted only when new
-    trusted neighbours moved its prediction."""
+    trusted neighbours moved its prediction.  The first fit of each starts from
+    :func:`fit_starts`."""
     recs, mpp = fitter.recs, fitter.mpp
+    front_ref = front_reference(recs, trusted)
     done: dict[int, HeadFit] = {}
     last: dict[int, HeadFit] = {}
     tried: dict[int, Pose | None] = {}
@@ -399,8 +429,7 @@ def _fit_passes(fitter: _Fitter, cand: list[int], pixels: dict[int, FitPixels],
                     continue
                 starts = [pred]
             else:
-                own = Pose.of(recs[i])
-                starts = [own] if pred is None else [pred, own]
+                starts = fit_starts(recs[i], pred, front_ref)
             tried[i] = pred
             jobs.append((i, starts, pixels[i]))
         for (i, _, _), best in zip(jobs, fitter.run(jobs), strict=True):

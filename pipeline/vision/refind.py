@@ -9,10 +9,12 @@ pixels and is flagged ``reflection`` by the caller: only its own head-template f
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
 
+from pipeline.contract import QUALITY_OK
 from pipeline.vision.follow import Follower, decoded_slots
 from pipeline.vision.head_tail import runs_of
 from pipeline.vision.pose import Measurement
@@ -116,3 +118,105 @@ def track_back(follower: Follower, path: Path, recs: dict[int, Measurement | Non
         for i in range(a, b):
             frames.pop(i, None)
     return done
+
+
+def relook_flagged(follower: Follower, path: Path, recs: dict[int, Measurement | None],
+                   quality: np.ndarray, fps: float) -> list[int]:  # fmt: skip
+    """Measure runs of flagged frames again backwards from the ``ok`` frame after them,
+    taking the blob nearest the head; the slots whose measurement changed.
+
+    Why: a saturated hotspot the robot swims through cuts its silhouette in two once
+    the head has come out on the far side.  Going forwards the tracker keeps the piece
+    it followed in, the rear one, whose front it takes for the head, so the frames are
+    flagged although the head is in plain view.  Each run of measured frames not ``ok`` (at most
+    ``recovery.refind.relook_max_s``) that ends at an ``ok`` frame is decoded again and
+    measured from its end backwards, each frame in the previous one's box grown as
+    while tracking, choosing the blob nearest to the previous frame's nose, seeded by its
+    heading.  The walk stops at the first frame that gives nothing, whose head window
+    moved further than the robot swims in a frame (``relook_speed_m_s``) or turned by
+    more than 30 deg (the head went under the hotspot: the rear piece is nearest).  A
+    frame keeps its own measurement unless the new one lies further than that from it
+    (another piece of the robot); a changed frame keeps its fit pixels, stays flagged
+    until its head-template fit recovers it (:mod:`.recovery`), and has no fin tip when
+    its blob is too small to hold the fin (``flags.area_tolerance``).
+    """
+    ro = follower.opts.recovery.refind
+    max_run = int(round(ro.relook_max_s * fps))
+    if max_run < 1:
+        return []
+    n = len(quality)
+    # measured frames only: a lost run is track_back's (a lost frame ends a run)
+    bad = [i for i in range(n) if quality[i] != QUALITY_OK and recs.get(i) is not None]
+    runs = [(a, last + 1) for a, last in runs_of(bad)
+            if last + 1 - a <= max_run and last + 1 < n and quality[last + 1] == QUALITY_OK
+            and recs.get(last + 1) is not None]  # fmt: skip
+    if not runs:
+        return []
+    step = max(ro.relook_speed_m_s / fps, 2.0 * follower.scene.geo.mpp)
+    boxes = {b: _run_box(follower, recs, a, b) for a, b in runs}
+    want = {i: b for a, b in runs for i in range(a, b)}
+    crops: dict[int, tuple[np.ndarray, tuple[int, int, int, int]]] = {}
+    for slot, raw in decoded_slots(path, want, follower.opts):
+        x0, y0, x1, y1 = box = boxes[want[slot]]
+        crops[slot] = (np.ascontiguousarray(work_view(raw, follower.scene.bin)[y0:y1, x0:x1]),
+                       box)  # fmt: skip
+    done: list[int] = []
+    for a, b in runs:
+        done += _walk_back(follower, recs, crops, a, b, step)
+    return done
+
+
+def _run_box(follower: Follower, recs: dict[int, Measurement | None], a: int, b: int
+             ) -> tuple[int, int, int, int]:  # fmt: skip
+    """The work-pixel box the frames ``a..b`` are looked at in: their blobs' boxes grown
+    by the ROI margin and by the larger ROI a blob on the ROI's edge is retried in."""
+    sc = follower.scene
+    bbs = [recs[i].bbox for i in range(a, b + 1) if recs.get(i) is not None]  # type: ignore[union-attr]
+    box = (min(x[0] for x in bbs), min(x[1] for x in bbs), max(x[2] for x in bbs),
+           max(x[3] for x in bbs))  # fmt: skip
+    return expand(box, 2 * sc.roi_margin + 0.3 * sc.body_length / sc.geo.mpp, sc.W, sc.H)
+
+
+def _walk_back(follower: Follower, recs: dict[int, Measurement | None],
+               crops: dict[int, tuple[np.ndarray, tuple[int, int, int, int]]], a: int, b: int,
+               step: float) -> list[int]:  # fmt: skip
+    """:func:`relook_flagged` on one run ``[a, b)`` (``b`` ok): the frames changed."""
+    sc, fl = follower.scene, follower.opts.flags
+    prev = recs[b]
+    assert prev is not None
+    work = np.zeros((sc.H, sc.W, 3), np.uint8)
+    done: list[int] = []
+    for i in range(b - 1, a - 1, -1):
+        if i not in crops:
+            break
+        crop, (x0, y0, x1, y1) = crops.pop(i)
+        work[y0:y1, x0:x1] = crop
+        rx0, ry0, rx1, ry1 = expand(prev.bbox, sc.roi_margin, sc.W, sc.H)
+        roi = (max(rx0, x0), max(ry0, y0), min(rx1, x1), min(ry1, y1))
+        m = follower.measure(work, roi, _nose_px(follower, prev), (prev.ux, prev.uy), True,
+                             (prev.cx, prev.cy))  # fmt: skip
+        if (m is None or math.hypot(m.cx - prev.cx, m.cy - prev.cy) > step
+                or m.ux * prev.ux + m.uy * prev.uy < math.cos(math.radians(30.0))):  # fmt: skip
+            break
+        old = recs.get(i)
+        if old is None or math.hypot(m.cx - old.cx, m.cy - old.cy) > step:
+            follower.keep_refound(m)  # (its pixels, while the frame is in the buffer)
+            ref = follower.state.ref_area
+            if ref and m.area_px < fl.area_tolerance[0] * ref:
+                m.tipx = m.tipy = float("nan")  # a piece of the robot: the fin is elsewhere
+            recs[i] = m
+            done.append(i)
+        m.fit_src = None
+        work[y0:y1, x0:x1] = 0
+        prev = m
+    for i in range(a, b):
+        crops.pop(i, None)
+    return done
+
+
+def _nose_px(follower: Follower, m: Measurement) -> tuple[float, float]:
+    """The nose of measurement ``m`` in work pixels (the blob the walk looks for holds it)."""
+    sc = follower.scene
+    d = follower.state.nose_est
+    raw = sc.cam.world_to_pixel(np.array([m.cx + d * m.ux, m.cy + d * m.uy]))
+    return ((float(raw[0]) + 0.5) / sc.bin - 0.5, (float(raw[1]) + 0.5) / sc.bin - 0.5)

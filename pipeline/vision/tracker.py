@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.contract import Sidecar, check_frame_size, load_sidecar
+from pipeline.contract import QUALITY_REFLECTION, Sidecar, check_frame_size, load_sidecar
 from pipeline.io import PipelineError
 from pipeline.vision.assemble import (
     apply_chain,
@@ -56,7 +56,7 @@ from pipeline.vision.nose_tip import tip_profile
 from pipeline.vision.options import VisionOptions
 from pipeline.vision.pose import Measurement
 from pipeline.vision.recovery import recover_glare
-from pipeline.vision.refind import refind_lost, track_back
+from pipeline.vision.refind import refind_lost, relook_flagged, track_back
 from pipeline.vision.result import EXTRA_COLUMNS, TrackResult, summary_line, tracked_columns
 from pipeline.vision.scene import body_scaled_options, make_scene, never_found_line
 from pipeline.vision.stream import (
@@ -186,6 +186,13 @@ def finish_trial(follower: Follower, stream: Stream, recs: dict[int, Measurement
     quality, affected = flag_frames(recs, slots, n, refs, refound, opts,
                                     rigid_head=not (sc.body and sc.body.generic),
                                     reasons=reasons)  # fmt: skip
+    relooked = relook_flagged(follower, stream.path, recs, quality, fps)
+    if relooked:
+        # measured again (another piece of the robot): flagged until their fits recover them
+        quality[relooked], affected[relooked] = QUALITY_REFLECTION, True
+        reasons[[i for i in relooked if not reasons[i]]] = "refound"
+        slots = np.array(sorted(i for i, r in recs.items() if r is not None), dtype=int)
+        cols, n_blobs = measured_columns(recs, slots, n, refs.off, sc.scale)
     rec = recover_glare(follower, recs, slots, quality, refs.off, max_gap, affected)
     follower.spec.clear()
     follower.ok_fits.clear()
@@ -218,4 +225,5 @@ def finish_trial(follower: Follower, stream: Stream, recs: dict[int, Measurement
                             {"segments": seg_info, "corrected": events}, rec.summary,
                             refound, outliers)  # fmt: skip
     summary["flag_reasons"] = why
+    summary["relooked"] = len(relooked)
     return TrackResult(tracks=df, summary=summary, overlays=overlays)
