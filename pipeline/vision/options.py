@@ -229,9 +229,11 @@ class RecoveryOptions(OptionGroup):
     agree_mm: float = Field(2.0, ge=0.0, description=(
         "the recovery is off for a trial whose clean frames, fitted the same way, land "
         "further than this (median, mm) from their measured poses"))
-    max_glare: float = Field(0.5, ge=0.0, le=1.0, description=(
+    max_glare: float = Field(1.0, ge=0.0, le=1.0, description=(
         "frames whose head ring is more than this fraction (0-1) glare or washed out "
-        "are not fitted (half the head gone; docs/decisions/vision-fit-max-glare.md)"))
+        "are not fitted; 1 = every affected frame is, its fit's own tests decide (a "
+        "bright floor washes out more than half the ring of a dark head in plain view: "
+        "docs/decisions/vision-relook-flagged.md, vision-fit-max-glare.md)"))
     disagree_mm: float = Field(3.0, ge=0.0, description=(
         "an ok frame touched by glare whose fit is not well-determined but lands "
         "further than this (mm) from its measurement is flagged reflection "
