@@ -76,7 +76,8 @@ class HarmonicStart:
     fps : frames per second (a frame's slot / fps is its time).
     cycles : tail-beat cycles of past fits the prediction is fitted to.
     n_harmonics : harmonics of the tail-beat frequency in the fit.
-    min_frames : fits needed (over at least 1.5 cycles) before anything is predicted.
+    min_frames : fits needed (over at least 1.5 cycles of the window, and 3 cycles of
+        history for the frequency) before anything is predicted.
     history : fits kept (they also give the tail-beat frequency, from phi1's periodogram).
     """
 
@@ -133,6 +134,8 @@ class HarmonicStart:
             self.frequency = dominant_frequency(t, a[:, 0], f_min, f_max)
             self._f_at = len(self._slots)
         f = self.frequency
+        if f * (t[-1] - t[0]) < 3.0:  # a periodogram over < 3 cycles: too coarse
+            return None
         t_now = slot / self.fps
         keep = t >= t_now - self.cycles / f
         if keep.sum() < self.min_frames or t_now - t[keep][0] < 1.5 / f:
