@@ -70,3 +70,28 @@ def test_without_the_relook_those_frames_stay_flagged(crossing):
     q = res.tracks.quality.to_numpy()[: len(cut)]
     assert res.summary["relooked"] == 0
     assert (q[cut] == "ok").mean() < 0.5
+
+
+def test_fit_starts_place_a_short_piece_by_its_front():
+    """A candidate whose blob front lies further than a fit may slide from where the
+    trial's head puts it also starts where its front puts the head (moved along its own
+    axis by the difference); one within that reach starts from its own pose only."""
+    from types import SimpleNamespace
+
+    from pipeline.vision.gates import Pose
+    from pipeline.vision.recovery import MAX_SLIDE_M, fit_starts
+
+    u = np.array([np.cos(0.4), np.sin(0.4)])
+    piece = SimpleNamespace(cx=1.0, cy=2.0, ux=u[0], uy=u[1], front_m=0.06)
+    pred = Pose(0.99, 1.99, 0.41)
+    starts = fit_starts(piece, pred, front_ref=0.15)
+    assert starts[0] == pred and starts[1] == Pose(1.0, 2.0, 0.4)
+    assert len(starts) == 3
+    moved = np.array(starts[2][:2]) - np.array([1.0, 2.0])
+    np.testing.assert_allclose(moved, -0.09 * u, atol=1e-12)  # back by 9 cm, along u
+    assert starts[2][2] == 0.4
+    near = SimpleNamespace(cx=1.0, cy=2.0, ux=u[0], uy=u[1],
+                           front_m=0.15 - 0.5 * MAX_SLIDE_M)  # fmt: skip
+    assert fit_starts(near, None, front_ref=0.15) == [Pose(1.0, 2.0, 0.4)]
+    nan_front = SimpleNamespace(cx=1.0, cy=2.0, ux=u[0], uy=u[1], front_m=float("nan"))
+    assert len(fit_starts(nan_front, None, front_ref=0.15)) == 1
