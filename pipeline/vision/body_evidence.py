@@ -263,6 +263,9 @@ def with_fin(bp: BodyPixels, fin: np.ndarray, shadow_min: float) -> FitPixels:
     if bp.known is not None:  # no floor known: the pixel keeps its body coverage
         a[~bp.known] = 0.0
         k[~bp.known] = 1.0
+    # the floor's noise (caustics) is no partial fin: a pixel strictly between 0 and 1
+    # enters every fit's pixels (select_pixels), which cost work and no information
+    a = np.where(a < _AMBIGUOUS_MIN, 0.0, np.where(a > 1.0 - _AMBIGUOUS_MIN, 1.0, a))
     soft = np.where(px.valid, np.maximum(body, a), px.soft).astype(np.float32)
     ambiguous = ((k >= shadow_min) & (k < _FLOOR_LIKE) & (a > _AMBIGUOUS_MIN)
                  & (body < _NOT_BODY))  # fmt: skip
