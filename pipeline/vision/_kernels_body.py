@@ -574,3 +574,94 @@ def periodogram_peak(t: np.ndarray, y: np.ndarray, fs: np.ndarray) -> float:
         if pw > best:
             best, f_best = pw, fs[k]
     return f_best
+
+
+@njit(cache=True, nogil=True)
+def fin_pixels(colour: np.ndarray, floor: np.ndarray, fin: np.ndarray, soft: np.ndarray,
+               valid: np.ndarray, n_roi: int, known: np.ndarray, shadow_min: float,
+               floor_like: float, small: float, not_body: float, out_soft: np.ndarray,
+               out_valid: np.ndarray, bound: np.ndarray) -> None:  # fmt: skip
+    """One pass of :func:`pipeline.vision.body_evidence.with_fin`: per pixel the fin's
+    coverage (projection of colour - floor on fin - floor, 0..1, snapped to 0 / 1
+    within ``small`` of them), the coverage the larger of it and the body's (the ROI's
+    first ``n_roi`` pixels; the ring's is 0), and the pixels a shadow could have made
+    as well (brightness ratio to the floor in [shadow_min, floor_like), fin coverage
+    above ``small``, body coverage below ``not_body``) not valid.  ``known`` (empty: all)
+    marks the pixels whose floor is known; the others keep their body coverage.  The
+    shadow-ambiguous pixels' ``bound`` (empty: none) is set to 0 (unusable)."""
+    n = soft.size
+    has_bound = bound.size == n
+    all_known = known.size == 0
+    for i in range(n):
+        body = soft[i] if i < n_roi else 0.0
+        out_soft[i] = soft[i]
+        out_valid[i] = valid[i]
+        if not all_known and not known[i]:
+            continue
+        dd = 0.0
+        num = 0.0
+        cf = 0.0
+        ff = 0.0
+        for c in range(3):
+            d = fin[c] - floor[i, c]
+            e = colour[i, c] - floor[i, c]
+            dd += d * d
+            num += e * d
+            cf += colour[i, c] * floor[i, c]
+            ff += floor[i, c] * floor[i, c]
+        a = num / max(dd, 1e-6)
+        a = min(max(a, 0.0), 1.0)
+        if a < small:
+            a = 0.0
+        elif a > 1.0 - small:
+            a = 1.0
+        k = cf / max(ff, 1e-6)
+        if valid[i]:
+            out_soft[i] = max(body, a)
+        if k >= shadow_min and k < floor_like and a > small and body < not_body:
+            out_valid[i] = False
+            if has_bound:
+                bound[i] = 0
+
+
+@njit(cache=True, nogil=True)
+def ring_places(X: np.ndarray, Y: np.ndarray, a0: int, b0: int, a1: int, b1: int,
+                x0: int, y0: int, x1: int, y1: int, cx: float, cy: float, r2: float,
+                rows: np.ndarray, cols: np.ndarray) -> int:  # fmt: skip
+    """The frame places (row-major, as :func:`pipeline.vision.pose.floor_ring` takes
+    them) of the pixels of the box [a0, a1) x [b0, b1) outside the ROI [x0, x1) x
+    [y0, y1) whose world point lies within sqrt(r2) of (cx, cy), into ``rows``,
+    ``cols``; their number."""
+    n = 0
+    for r in range(b0, b1):
+        for c in range(a0, a1):
+            if y0 <= r < y1 and x0 <= c < x1:
+                continue
+            dx = X[r, c] - cx  # float32 throughout, as floor_ring computes it
+            dy = Y[r, c] - cy
+            if dx * dx + dy * dy < r2:
+                rows[n] = r
+                cols[n] = c
+                n += 1
+    return n
+
+
+@njit(cache=True, nogil=True)
+def gather_colours(crop: np.ndarray, a0: int, b0: int, med: np.ndarray, done: np.ndarray,
+                   tile: int, rows: np.ndarray, cols: np.ndarray, colour: np.ndarray,
+                   floor: np.ndarray, known: np.ndarray) -> None:  # fmt: skip
+    """Per place (``rows``, ``cols``: frame pixels): its colour in ``crop`` (the frame's
+    box from column ``a0``, row ``b0``), its background ``med`` and whether the
+    background tile is computed (``done``, tiles of ``tile`` pixels; empty: all are);
+    where it is not, the floor is the pixel's own colour."""
+    check = done.size > 0
+    for i in range(rows.size):
+        r, c = rows[i], cols[i]
+        ok = True
+        if check:
+            ok = done[min(r // tile, done.shape[0] - 1), min(c // tile, done.shape[1] - 1)]
+        known[i] = ok
+        for k in range(3):
+            v = np.float32(crop[r - b0, c - a0, k])
+            colour[i, k] = v
+            floor[i, k] = med[r, c, k] if ok else v

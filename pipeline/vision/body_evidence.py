@@ -28,6 +28,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from pipeline.vision._kernels_body import fin_pixels, gather_colours, ring_places
 from pipeline.vision.body_fit import BodyFitter, BodyModel, ChainFit
 from pipeline.vision.pose import Measurement, floor_ring
 from pipeline.vision.template import FitPixels
@@ -100,27 +101,29 @@ def body_pixels(m: Measurement, frame: np.ndarray, bg, X: np.ndarray, Y: np.ndar
     H, W = X.shape
     a0, b0 = max(0, x0 - pad_px), max(0, y0 - pad_px)
     a1, b1 = min(W, x1 + pad_px), min(H, y1 + pad_px)
-    rr, cc = y0 + px0.rows.astype(np.int64), x0 + px0.cols.astype(np.int64)
-    if px.x.size > px0.x.size:  # the ring's pixels, in floor_ring's (row-major) order
-        ring = np.ones((b1 - b0, a1 - a0), bool)
-        ring[y0 - b0 : y1 - b0, x0 - a0 : x1 - a0] = False
-        Xs, Ys = X[b0:b1, a0:a1], Y[b0:b1, a0:a1]
-        ring &= (Xs - centre[0]) ** 2 + (Ys - centre[1]) ** 2 < radius_m**2
-        ri, ci = np.nonzero(ring)
-        rr, cc = np.r_[rr, b0 + ri], np.r_[cc, a0 + ci]
-    crop = np.asarray(frame[b0:b1, a0:a1])
-    colour = crop[rr - b0, cc - a0].astype(np.float32)
+    n = px.x.size
+    rr = np.empty(n, np.int32)
+    cc = np.empty(n, np.int32)
+    n0 = px0.x.size
+    rr[:n0] = y0 + px0.rows
+    cc[:n0] = x0 + px0.cols
+    if n > n0:  # the ring's pixels, in floor_ring's (row-major) order
+        f32 = np.float32
+        k = ring_places(X, Y, a0, b0, a1, b1, x0, y0, x1, y1, f32(centre[0]), f32(centre[1]),
+                        f32(radius_m**2), rr[n0:], cc[n0:])  # fmt: skip
+        if k != n - n0:
+            return None
     if compute_floor:
         bg.ensure(a0, b0, a1, b1)
-    floor = np.asarray(bg.med)[rr, cc].astype(np.float32)
-    done = None if compute_floor else getattr(bg, "_done", None)
-    known = None
-    if done is not None:
-        t = int(bg.tile)
-        known = done[np.minimum(rr // t, done.shape[0] - 1), np.minimum(cc // t, done.shape[1] - 1)]
-        floor[~known] = colour[~known]
-    return BodyPixels(px=px, n_roi=int(px0.x.size), colour=colour, floor=floor, known=known,
-                      rows=rr.astype(np.int32), cols=cc.astype(np.int32))  # fmt: skip
+    done = getattr(bg, "_done", None)
+    done = np.zeros((0, 0), np.bool_) if compute_floor or done is None else done
+    colour = np.empty((n, 3), np.float32)
+    floor = np.empty((n, 3), np.float32)
+    known = np.empty(n, np.bool_)
+    gather_colours(np.ascontiguousarray(frame[b0:b1, a0:a1]), a0, b0, bg.med, done,
+                   int(bg.tile), rr, cc, colour, floor, known)  # fmt: skip
+    return BodyPixels(px=px, n_roi=int(n0), colour=colour, floor=floor,
+                      known=None if done.size == 0 else known, rows=rr, cols=cc)
 
 
 def darkness(colour: np.ndarray, floor: np.ndarray) -> np.ndarray:
@@ -252,27 +255,20 @@ class FinColour:
 
 
 def with_fin(bp: BodyPixels, fin: np.ndarray, shadow_min: float) -> FitPixels:
-    """``bp``'s pixels whose coverage is at least the fin's (:func:`fin_coverage`), and
-    where a shadow could have made the pixel as well (not body, darkened within the
-    shadows' range, a little fin-like) not usable."""
-    px, n = bp.px, bp.n_roi
-    a = fin_coverage(bp.colour, bp.floor, fin).astype(np.float32)
-    body = np.zeros(px.x.size, np.float32)
-    body[:n] = px.soft[:n]
-    k = darkness(bp.colour, bp.floor)
-    if bp.known is not None:  # no floor known: the pixel keeps its body coverage
-        a[~bp.known] = 0.0
-        k[~bp.known] = 1.0
-    # the floor's noise (caustics) is no partial fin: a pixel strictly between 0 and 1
-    # enters every fit's pixels (select_pixels), which cost work and no information
-    a = np.where(a < _AMBIGUOUS_MIN, 0.0, np.where(a > 1.0 - _AMBIGUOUS_MIN, 1.0, a))
-    soft = np.where(px.valid, np.maximum(body, a), px.soft).astype(np.float32)
-    ambiguous = ((k >= shadow_min) & (k < _FLOOR_LIKE) & (a > _AMBIGUOUS_MIN)
-                 & (body < _NOT_BODY))  # fmt: skip
-    bound = px.bound
-    if bound is not None:
-        bound = np.where(ambiguous, 0, bound).astype(np.int8)
-    return replace(px, soft=soft, valid=px.valid & ~ambiguous, bound=bound)
+    """``bp``'s pixels whose coverage is at least the fin's (:func:`fin_coverage`, snapped
+    to 0 / 1 within 0.1 of them: the floor's caustic noise is no partial fin, and a pixel
+    strictly between 0 and 1 enters every fit's pixels), and where a shadow could have
+    made the pixel as well (not body, darkened within the shadows' range, a little
+    fin-like) not usable; a pixel whose floor is not known keeps its body coverage."""
+    px = bp.px
+    soft = np.empty(px.x.size, np.float32)
+    valid = np.empty(px.x.size, np.bool_)
+    known = np.zeros(0, np.bool_) if bp.known is None else bp.known
+    bound = np.zeros(0, np.int8) if px.bound is None else px.bound.copy()
+    fin_pixels(bp.colour, bp.floor, np.asarray(fin, np.float32), px.soft, px.valid,
+               int(bp.n_roi), known, float(shadow_min), _FLOOR_LIKE, _AMBIGUOUS_MIN,
+               _NOT_BODY, soft, valid, bound)  # fmt: skip
+    return replace(px, soft=soft, valid=valid, bound=None if px.bound is None else bound)
 
 
 def fin_area_px(grid: np.ndarray, cell_m: float, mpp: float) -> float:
