@@ -31,7 +31,7 @@ def _models(rigid: bool = False) -> tuple[BodyModel, BodyModel]:
     """The chain, and the same chain without its fin (a speck far behind)."""
     outlines = link_outlines()
     speck = np.array([[5.0, 0.0], [5.001, 0.0], [5.001, 0.001]])
-    kw = dict(ramp_m=1.3 * MPP, rigid=rigid, joint_zone_m=0.01)
+    kw = dict(ramp_m=1.3 * MPP, rigid=rigid, joint_zone_m=0.0)
     full = BodyModel.from_outlines(outlines, GEO["length"], GEO["lc"][0], **kw)
     body = BodyModel.from_outlines([*outlines[:3], speck], GEO["length"], GEO["lc"][0], **kw)
     return full, body

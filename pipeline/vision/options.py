@@ -289,10 +289,11 @@ class BodyFitOptions(OptionGroup):
     ramp_px: float = Field(1.3, gt=0.0, description=(
         "work pixels over which a pixel's coverage rises from 0 to 1 at an edge (one "
         "pixel widened by the optics' blur)"))
-    joint_zone_m: float = Field(0.01, ge=0.0, description=(
-        "pixels this close (along their link) to a joint are left out: a real outline "
-        "bends smoothly round a joint, which no rigid link describes "
-        "(docs/decisions/vision-body-fit.md)"))
+    joint_zone_m: float = Field(0.0, ge=0.0, description=(
+        "pixels this close (along their link) to a joint are left out (a real outline "
+        "bends smoothly round a joint, which no rigid link describes); 0: none, which "
+        "fits the tracked videos' joint angles better than 10 mm "
+        "(docs/decisions/vision-body-fit-fin-colour.md)"))
     max_iter: int = Field(8, ge=1, description="Levenberg-Marquardt iterations per start")
     checkerboard: bool = Field(True, description=(
         "fit every other work pixel (a checkerboard): half the cost, neighbouring "
