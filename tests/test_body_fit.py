@@ -180,3 +180,26 @@ def test_tracks_joint_angles_follow_the_rendered_gait(swim_clip):
     assert abs(motion["phi1_amplitude_deg"] - 26.0) < 1.5
     assert abs(motion["phi2_amplitude_deg"] - 30.0) < 3.0
     assert abs(motion["xi_deg"] - 40.0) < 4.0
+
+
+def test_report_counts_the_trials_off_the_command_in_words():
+    import pandas as pd
+
+    from pipeline.report.joints import joint_lines
+
+    def table(xi_off):
+        n = len(xi_off)
+        return pd.DataFrame({
+            "trial_id": [f"T{k}" for k in range(n)], "xi_deg": 10.0 + np.asarray(xi_off),
+            "xi_commanded_deg": 10.0, "xi_std_deg": 0.3,
+            "phi1_amplitude_deg": 26.0, "phi1_commanded_deg": 26.0,
+            "phi2_amplitude_deg": 30.0, "phi2_commanded_deg": 30.0,
+            "phi3_amplitude_deg": 20.0, "passive_lag_deg": 50.0})
+
+    one = "\n".join(joint_lines(table([0.0, 8.0, 0.2]), None))
+    assert "1 trial beyond ±5°" in one and "**1 trial moves differently" in one
+    two = "\n".join(joint_lines(table([0.0, 8.0, -9.0]), None))
+    assert "2 trials beyond ±5°" in two and "**2 trials move differently" in two
+    assert "T1, T2" in two
+    none = "\n".join(joint_lines(table([0.0, 1.0, -1.0]), None))
+    assert "0 trials beyond" in none and "differently" not in none

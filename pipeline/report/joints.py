@@ -99,12 +99,13 @@ def joint_lines(table: pd.DataFrame, figure: str | None) -> list[str]:
     r1 = table.phi1_amplitude_deg / table.phi1_commanded_deg - 1
     r2 = table.phi2_amplitude_deg / table.phi2_commanded_deg - 1
     med = lambda s: float(np.nanmedian(s))  # noqa: E731
+    n_off = int((d_xi.abs() > XI_WARN_DEG).sum())
     lines += [
         f"Measured by the whole-body fit in {len(table)} trials (after the first "
         "3 s). The paper never measured these.",
         "",
         f"- ξ measured − commanded: median {med(d_xi):+.1f}°, "
-        f"{int((d_xi.abs() > XI_WARN_DEG).sum())} trials beyond ±{XI_WARN_DEG:g}° "
+        f"{n_off} trial{'' if n_off == 1 else 's'} beyond ±{XI_WARN_DEG:g}° "
         f"(median ±1σ {med(table.xi_std_deg):.1f}°)",
         f"- φ1 amplitude {med(table.phi1_amplitude_deg):.1f}° (commanded "
         f"{float(table.phi1_commanded_deg.iloc[0]):.1f}°, median {100 * med(r1):+.1f} %); "
@@ -118,14 +119,16 @@ def joint_lines(table: pd.DataFrame, figure: str | None) -> list[str]:
                 | (r1.abs() > AMPLITUDE_WARN) | (r2.abs() > AMPLITUDE_WARN)]  # fmt: skip
     if len(off):
         names = ", ".join(off.trial_id.head(6)) + (" …" if len(off) > 6 else "")
-        lines.append(f"- **{len(off)} trials move differently from the command** "
+        moves = "trial moves" if len(off) == 1 else "trials move"
+        lines.append(f"- **{len(off)} {moves} differently from the command** "
                      f"(ξ beyond {XI_WARN_DEG:g}° + 2σ or an amplitude beyond "
                      f"{100 * AMPLITUDE_WARN:.0f} %): {names}. Servo lag, saturation or "
                      "joint damping would show this way, and so does a whole-body fit "
                      "that settled in a wrong basin, which the σ does not cover (on the "
-                     "virtual tank, fast trials with a motion-blurred fin are off by up "
-                     "to tens of degrees: docs/decisions/vision-body-fit.md). Check "
-                     "their tracks' overlays before reading physics into them.")
+                     "virtual tank's 48 default trials ξ is off by up to 5°, φ2 by up to "
+                     "7° RMS, worst on a black fin over blue tiles: "
+                     "docs/decisions/vision-body-fit-fin-colour.md). Check their tracks' "
+                     "overlays before reading physics into them.")
     if figure:
         lines += ["", f"![joint motion](figures/{figure})"]
     return [*lines, ""]
