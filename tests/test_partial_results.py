@@ -132,7 +132,8 @@ def _no_tail_beat(videos: Path, res: Path, capsys) -> None:
     states["f_tail"] = np.nan
     atomic_write_csv(res / "states" / f"{BAD}.csv", states)
     summary = json.loads((res / "states" / f"{BAD}.json").read_text())
-    summary["f_tail_mean"] = None
+    # what the estimation writes when the tail beat is unavailable: no frequency at all
+    summary["f_tail_mean"] = summary["f_tail_drive"] = None
     summary["tail_beat"] = {"available": False,
                             "reason": "only 9 of 91 frames have a fin-tip lateral position"}
     atomic_write_json(res / "states" / f"{BAD}.json", summary)
