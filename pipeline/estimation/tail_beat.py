@@ -249,14 +249,10 @@ def drive_frequency(t: np.ndarray, phase: np.ndarray, ok: np.ndarray
     if use.sum() < 3:
         return None
     tt, ph = np.asarray(t, float)[use], np.asarray(phase, float)[use]
-    dt = tt - tt.mean()
-    sxx = float(dt @ dt)
-    if sxx <= 0:
+    if np.ptp(tt) <= 0:
         return None
-    slope = float(dt @ (ph - ph.mean())) / sxx
-    resid = ph - ph.mean() - slope * dt
-    se = math.sqrt(float(resid @ resid) / max(use.sum() - 2, 1) / sxx)
-    return slope / (2 * math.pi), se / (2 * math.pi)
+    fit = stats.linregress(tt, ph)
+    return float(fit.slope) / (2 * math.pi), float(fit.stderr) / (2 * math.pi)
 
 
 def _initial_state(
