@@ -259,7 +259,7 @@ def run_video(case: str = "other_implementation", *, tmp: str | None = None,
                              error_model=model)
         out["state_space_twin"] = evaluate(states, twin, max_nfev=max_nfev, trials=trials)
         if gap:
-            floor = measurement_floor(video, workers=workers, frame_size=(640, 512))
+            floor = measurement_floor(video, workers=workers)
             for key, st, folder, kw in (("video", video_st, video, {"measurement_lines": floor}),
                                         ("state_space_twin", states, twin,
                                          {"error_model": model})):
