@@ -241,6 +241,12 @@ class BackgroundModel:
         return lo
 
     @property
+    def computed_tiles(self) -> np.ndarray:
+        """Which tiles' statistics are computed, (tiles down, tiles across) bool (a view:
+        read it, do not write it)."""
+        return self._done
+
+    @property
     def computed_fraction(self) -> float:
         """Fraction of the frame whose statistics were computed."""
         return float(self._done.mean())

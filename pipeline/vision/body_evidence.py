@@ -115,8 +115,7 @@ def body_pixels(m: Measurement, frame: np.ndarray, bg, X: np.ndarray, Y: np.ndar
             return None
     if compute_floor:
         bg.ensure(a0, b0, a1, b1)
-    done = getattr(bg, "_done", None)
-    done = np.zeros((0, 0), np.bool_) if compute_floor or done is None else done
+    done = np.zeros((0, 0), np.bool_) if compute_floor else bg.computed_tiles
     colour = np.empty((n, 3), np.float32)
     floor = np.empty((n, 3), np.float32)
     known = np.empty(n, np.bool_)
