@@ -347,7 +347,7 @@ class Follower:
             return
         rims = self._fit_rims()
         if self.maybe_affected(meas):
-            if max(meas.glare_frac, meas.washed_frac) <= rec.max_glare:
+            if self._fit_allowed(meas):
                 meas.fit_px = self.candidate_pixels(src)
                 self.spec.candidate(slot, meas)
             return
@@ -413,8 +413,13 @@ class Follower:
         as while tracking (without them a flagged frame can never be recovered)."""
         src, m.fit_src = m.fit_src, None
         if (src is not None and not m.touches_frame and self.maybe_affected(m)
-                and max(m.glare_frac, m.washed_frac) <= self.opts.recovery.max_glare):  # fmt: skip
+                and self._fit_allowed(m)):  # fmt: skip
             m.fit_px = self.candidate_pixels(src)
+
+    def _fit_allowed(self, m: Measurement) -> bool:
+        """Whether a frame whose head may be compromised is fitted at the end: its head
+        ring at most ``recovery.max_glare`` glare or washed out."""
+        return max(m.glare_frac, m.washed_frac) <= self.opts.recovery.max_glare
 
     def bank(self, raw: np.ndarray, meas: Measurement) -> None:
         """Replace the oldest background sample by this frame, the fish's box masked out."""
