@@ -476,7 +476,7 @@ def _estimate_trial(
         phase=tail.phase if tail.available else None,
         gain=tail.gain if tail.available else None, n_harm=harm.n_harm, n_max=harm.auto_max,
         compare_ca=harm.compare_ca, heading=df["theta0"].to_numpy(),
-        noise=options.noise.position, prior=options.priors,
+        noise=options.noise.position, prior=options.priors, std=options.std,
     )
     tol_hz = tb.tol_hz
     states = _states_table(t, df, pos, tail, ok_pos)

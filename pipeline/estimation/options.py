@@ -200,6 +200,25 @@ class MeasurementOptions(OptionGroup):
     min_ok_fraction: float = 0.2
 
 
+class StdOptions(OptionGroup):
+    """What the states' stds allow for beyond the white-noise model
+    (:mod:`pipeline.estimation.std_calibration`).
+
+    Attributes
+    ----------
+    missing_motion : bool
+        add the head's motion at the on-axis harmonics above the model's phasors
+        (along the body 4f, across it 5f), measured phase-locked in the read-out
+        residual less its side bands and the tracker's error next door
+        (:func:`~pipeline.estimation.std_calibration.missing_motion_variance`);
+        False: only a Welch band excess above the threshold of
+        :func:`~pipeline.estimation.std_calibration.line_powers` counts there, as
+        before (docs/decisions/estimation-std-coverage.md).
+    """
+
+    missing_motion: bool = True
+
+
 class EstimationOptions(StageOptions):
     """All options of ``python -m pipeline.estimation``."""
 
@@ -208,6 +227,7 @@ class EstimationOptions(StageOptions):
     harmonics: HarmonicOptions = HarmonicOptions()
     tail_beat: TailBeatOptions = TailBeatOptions()
     measurements: MeasurementOptions = MeasurementOptions()
+    std: StdOptions = StdOptions()
 
 
 #: The stage's defaults: the default arguments of its functions come from here.

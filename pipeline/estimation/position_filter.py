@@ -19,7 +19,7 @@ import numpy as np
 from filterpy.kalman import KalmanFilter
 
 from pipeline.estimation.consistency import nis_consistency, whiteness
-from pipeline.estimation.options import DEFAULTS, PositionNoiseSpec, PriorOptions
+from pipeline.estimation.options import DEFAULTS, PositionNoiseSpec, PriorOptions, StdOptions
 from pipeline.estimation.position_model import (
     N_BURN,
     Drive,
@@ -42,6 +42,8 @@ from pipeline.estimation.std_calibration import (
     calibrated_covariance,
     line_powers,
     line_readout_variance,
+    locked_line_excess,
+    missing_motion_variance,
     offaxis_error_spectrum,
 )
 
@@ -180,11 +182,12 @@ def _readout_matrices(drive: Drive, n_harm: int, symmetric: bool
 def _readout_moments(z: np.ndarray, use: np.ndarray, dt: np.ndarray, nu_norm: np.ndarray,
                      xs: np.ndarray, ps: np.ndarray, Js: list[np.ndarray],
                      motion: np.ndarray, periodic: np.ndarray, drive: Drive,
-                     noise: PositionNoise) -> tuple:  # fmt: skip
+                     noise: PositionNoise, std: StdOptions = DEFAULTS.std) -> tuple:  # fmt: skip
     """Mean (N, 3, 2) and covariance (N, 3, 2, 2) of the position, velocity and
     acceleration read-outs in the filter frame, the covariance calibrated for the
-    tracker's coloured error (:mod:`~pipeline.estimation.std_calibration`), and the
-    calibration's diagnostics."""
+    tracker's coloured error and the motion the read-out misses
+    (:mod:`~pipeline.estimation.std_calibration`, ``std``), and the calibration's
+    diagnostics."""
     n = len(z)
     n_harm = noise.n_harm
     d = axis_dim(n_harm)
@@ -207,9 +210,18 @@ def _readout_moments(z: np.ndarray, use: np.ndarray, dt: np.ndarray, nu_norm: np
     resid = np.where(use[:, None], z - mean[:, 0, :], np.nan)
     locked = (line_powers(resid, use, t_rel, f_ref) if n_harm
               else np.zeros((2, LOCKED_MAX_HARMONIC)))
+    # the head's motion at the on-axis harmonics above the model's, which the read-out
+    # cannot carry (with the symmetric read-out only: it tells motion from error)
+    measure_missing = std.missing_motion and bool(n_harm) and not motion.all()
+    excess = (locked_line_excess(resid, use & periodic, drive.phase, t_rel, f_ref)
+              if measure_missing else np.zeros((2, LOCKED_MAX_HARMONIC)))
+    gait = gait_axes(LOCKED_MAX_HARMONIC, True)
     for a in range(2):
         cov[:, :, a, a] += line_readout_variance(locked[a], n_harm, motion[a], drive.omega,
-                                                 periodic)
+                                                 periodic, missing=not measure_missing)
+        if measure_missing:
+            cov[:, :, a, a] += missing_motion_variance(excess[a], n_harm, gait[a],
+                                                       drive.omega, periodic)
     # the tracker's error that the on-axis phasors absorb as motion, measured off axis
     off_level, off_power = offaxis_error_spectrum(resid, use, t_rel, f_ref, noise.r)
     if not motion.all():
@@ -220,7 +232,8 @@ def _readout_moments(z: np.ndarray, use: np.ndarray, dt: np.ndarray, nu_norm: np
                 drive.omega, periodic)
     calibration = {"band_noise_levels": levels.tolist(),
                    "offaxis_level": np.nan_to_num(off_level, nan=-1).tolist(),
-                   "line_power_m2": locked.tolist()}
+                   "line_power_m2": locked.tolist(),
+                   "locked_excess_m2": excess.tolist()}
     return mean, cov, calibration
 
 
@@ -233,6 +246,7 @@ def run_position_filter(
     *,
     symmetric: bool = False,
     prior: PriorOptions = DEFAULTS.priors,
+    std: StdOptions = DEFAULTS.std,
 ) -> PositionEstimate:
     """Run filterpy's KalmanFilter forward and its RTS smoother backward.
 
@@ -254,6 +268,8 @@ def run_position_filter(
         error, locked to the tail phase.
     prior : PriorOptions
         the filter's prior (:func:`~pipeline.estimation.position_model.initial_state`).
+    std : StdOptions
+        what the read-outs' stds allow for (:func:`_readout_moments`).
 
     Returns
     -------
@@ -288,7 +304,7 @@ def run_position_filter(
 
     Js, motion, periodic = _readout_matrices(drive, n_harm, symmetric)
     mean, cov, calibration = _readout_moments(z, use, dt, nu_norm, xs, ps, Js, motion,
-                                              periodic, drive, noise)
+                                              periodic, drive, noise, std)
     # back to world axes: mean Rot m, covariance Rot C Rot^T
     c, s = np.cos(angle), np.sin(angle)
     rot = np.array([[c, -s], [s, c]])
@@ -335,6 +351,7 @@ def estimate_positions(
     heading: np.ndarray | None = None,
     noise: PositionNoiseSpec = DEFAULTS.noise.position,
     prior: PriorOptions = DEFAULTS.priors,
+    std: StdOptions = DEFAULTS.std,
 ) -> PositionEstimate:
     """Fit the noise by maximum likelihood, then filter and smooth.
 
@@ -366,6 +383,8 @@ def estimate_positions(
         bounds or fixed value of each noise parameter.
     prior : PriorOptions
         the filter's prior.
+    std : StdOptions
+        what the read-outs' stds allow for.
 
     Returns
     -------
@@ -392,7 +411,8 @@ def estimate_positions(
     if drive is not None:
         path_dev = slow_path_deviation(heading, ok, t, float(np.median(f_tail)), angle)
     symmetric = bool(path_dev <= np.deg2rad(SYMMETRY_MAX_PATH_DEG))
-    est = run_position_filter(z, ok, dt, fitted, drive, symmetric=symmetric, prior=prior)
+    est = run_position_filter(z, ok, dt, fitted, drive, symmetric=symmetric, prior=prior,
+                              std=std)
     est.extra["harmonic_tests"] = tests
     est.extra["slow_path_deviation_deg"] = (float(np.degrees(path_dev))
                                             if np.isfinite(path_dev) else None)

@@ -7,10 +7,13 @@ harmonic bands the read-outs pass (:func:`band_noise_levels`,
 symmetric-gait read-out, the read-outs add the tracker's phase-locked error in the
 phasors read out as motion and the on-axis lines the model has no phasor for, both
 measured as significant lines of the read-out residual (:func:`line_powers`,
-:func:`line_readout_variance`), and the tracker's error that those phasors absorb as
+:func:`line_readout_variance`), the tracker's error that those phasors absorb as
 motion, measured where the gait has none (:func:`offaxis_error_spectrum`,
-:func:`absorbed_error_variance`).  The filter, its innovations and the NIS are
-unchanged.  Evidence: docs/decisions/estimation-std-calibration.md.
+:func:`absorbed_error_variance`), and the head's motion at the on-axis harmonics above
+the model's, which the read-out cannot carry, measured phase-locked in the read-out
+residual (:func:`locked_line_excess`, :func:`missing_motion_variance`).  The filter,
+its innovations and the NIS are unchanged.  Evidence:
+docs/decisions/estimation-std-calibration.md, docs/decisions/estimation-std-coverage.md.
 """
 
 from __future__ import annotations
@@ -20,6 +23,19 @@ from scipy import stats
 
 from pipeline.estimation.position_model import axis_dim, gait_axes
 from pipeline.estimation.position_noise import HARMONIC_SIDEBANDS, wald_line_statistic
+
+#: Frames a phase-locked line measure needs (:func:`locked_line_excess`): two seconds
+#: at 30 fps, several beats of the 1.3-2.5 Hz robot.
+LOCKED_MIN_FRAMES = 60
+
+#: Significance level per line of the phase-locked measure (:func:`locked_line_excess`):
+#: a line's excess counts in proportion to how far its ratio to the side bands clears
+#: the F(2, 4 K) quantile (K side bands), as in :func:`line_powers`.  Per line, not over
+#: all lines of a trial: the measure estimates a variance, it does not detect, and the
+#: head's 4f surge sits at 2.3 times its side bands in the median default trial
+#: (Bonferroni's 7.5 would drop most of it); without a level a chance excess of white
+#: noise doubled a synthetic trial's vy std (docs/decisions/estimation-std-coverage.md).
+MISSING_ALPHA = 0.05
 
 #: Innovations needed to measure their level per band (:func:`band_noise_levels`).
 CALIBRATION_MIN_INNOVATIONS = 100
@@ -344,7 +360,8 @@ def line_powers(resid: np.ndarray, ok: np.ndarray, t: np.ndarray, f_ref: float,
 
 
 def line_readout_variance(powers: np.ndarray, n_harm: int, motion: np.ndarray,
-                          omega: np.ndarray, periodic: np.ndarray) -> np.ndarray:  # fmt: skip
+                          omega: np.ndarray, periodic: np.ndarray, *,
+                          missing: bool = True) -> np.ndarray:  # fmt: skip
     """Variance (N, 3) that the lines of one filter axis add to its position,
     velocity and acceleration read-outs, with the symmetric-gait read-out.
 
@@ -372,6 +389,9 @@ def line_readout_variance(powers: np.ndarray, n_harm: int, motion: np.ndarray,
         angular tail-beat frequency, rad/s.
     periodic : ndarray of bool, shape (N,)
         frames of the symmetric read-out.
+    missing : bool
+        also the on-axis lines above ``n_harm`` (False when
+        :func:`missing_motion_variance` measures them).
 
     Returns
     -------
@@ -386,7 +406,127 @@ def line_readout_variance(powers: np.ndarray, n_harm: int, motion: np.ndarray,
     on_axis = (np.arange(1, n_lines + 1) % 2 == 0) == even_axis
     level = float(np.mean(powers[~on_axis])) if (~on_axis).any() else 0.0
     for j in np.flatnonzero(on_axis):
+        if j >= n_harm and not missing:
+            continue
         p = level if j < n_harm else max(float(powers[j]) - level, 0.0)
+        if p <= 0:
+            continue
+        w2 = ((j + 1) * np.asarray(omega, dtype=float)) ** 2
+        out[:, 0] += p
+        out[:, 1] += w2 * p
+        out[:, 2] += w2 * w2 * p
+    out[~periodic] = 0.0
+    return out
+
+
+def _locked_power(t: np.ndarray, e: np.ndarray, ang: np.ndarray) -> float:
+    """Mean square (``(a^2 + b^2) / 2``) of the least-squares line ``a cos ang + b sin
+    ang`` in ``e``, fitted with a mean and a trend."""
+    X = np.column_stack([np.ones_like(t), t - t.mean(), np.cos(ang), np.sin(ang)])
+    c = np.linalg.lstsq(X, e, rcond=None)[0]
+    return float(c[2] ** 2 + c[3] ** 2) / 2.0
+
+
+def locked_line_excess(resid: np.ndarray, use: np.ndarray, phase: np.ndarray,
+                       t: np.ndarray, f_ref: float,
+                       n_lines: int = LOCKED_MAX_HARMONIC) -> np.ndarray:  # fmt: skip
+    """Power (m^2, mean square) of the lines locked to the tail phase in the read-out
+    residual, above the residual's own level next to them.
+
+    Per filter axis and harmonic ``j f``: the least-squares line at ``j phase`` over the
+    used frames (with a mean and a trend), less the mean of the same measure at the
+    side bands ``j phase +- 2 pi delta f_ref t`` (:data:`HARMONIC_SIDEBANDS`): the
+    broadband error leaks into a least-squares line by about its spectrum there, so the
+    difference measures the line's power without that bias.  It counts in proportion
+    to how far the line's ratio to the side bands clears the F quantile of
+    :data:`MISSING_ALPHA`, fully once by the quantile's own margin over 1 (a chance
+    excess of noise would otherwise read as a line).  Phase-locked
+    over the whole trial, the measure keeps a line that drifts less than the tail
+    phase does; the Welch band excess of :func:`line_powers` (2-3 segments of
+    :data:`LOCKED_SEGMENT_S` in a 16-s trial) finds the head's 4f surge on none of six
+    tracked trials (docs/decisions/estimation-4f-surge.md).
+
+    Parameters
+    ----------
+    resid : ndarray, shape (N, 2)
+        measurement less position read-out, per filter axis, m.
+    use : ndarray of bool, shape (N,)
+        frames measured (and periodic: the start-up's lines grow).
+    phase : ndarray, shape (N,)
+        tail-beat phase, rad.
+    t : ndarray, shape (N,)
+        frame times, s.
+    f_ref : float
+        median tail-beat frequency, Hz.
+    n_lines : int
+        harmonics measured.
+
+    Returns
+    -------
+    ndarray, shape (2, n_lines)
+        0 where the harmonic's side bands do not fit below the Nyquist frequency, and
+        everywhere with fewer than :data:`LOCKED_MIN_FRAMES` frames or no frequency.
+    """
+    out = np.zeros((2, n_lines))
+    use = np.asarray(use, bool) & np.isfinite(resid).all(axis=1)
+    if use.sum() < LOCKED_MIN_FRAMES or not np.isfinite(f_ref) or f_ref <= 0:
+        return out
+    tt, ph, e = t[use], phase[use], resid[use]
+    nyquist = 0.5 / float(np.median(np.diff(t)))
+    crit = float(stats.f.isf(MISSING_ALPHA, 2, 4 * len(HARMONIC_SIDEBANDS)))
+    for j in range(1, n_lines + 1):
+        if (j + max(HARMONIC_SIDEBANDS)) * f_ref >= nyquist:
+            continue
+        sides = [j * ph + sign * 2 * np.pi * frac * f_ref * tt
+                 for frac in HARMONIC_SIDEBANDS for sign in (-1.0, 1.0)]
+        for a in range(2):
+            line = _locked_power(tt, e[:, a], j * ph)
+            floor = float(np.mean([_locked_power(tt, e[:, a], s) for s in sides]))
+            ratio = line / max(floor, 1e-300)
+            weight = min(1.0, max(ratio - crit, 0.0) / (crit - 1.0))
+            out[a, j - 1] = weight * max(line - floor, 0.0)
+    return out
+
+
+def missing_motion_variance(excess: np.ndarray, n_harm: int, gait: np.ndarray,
+                            omega: np.ndarray, periodic: np.ndarray) -> np.ndarray:
+    """Variance (N, 3) of the head's motion that one filter axis' read-out misses: its
+    lines at the on-axis harmonics above the model's phasors.
+
+    With the symmetric-gait read-out the on-axis lines of the residual above ``n_harm``
+    (along the body 4f, across it 5f with three phasors) are the head's motion, which
+    the states do not hold (the 4f surge of 0.6-3.6 mm/s,
+    docs/decisions/estimation-4f-surge.md), plus the tracker's error there; that error
+    is taken as the geometric mean of the off-axis neighbours' lines
+    (:func:`neighbour_mean`, as in :func:`absorbed_error_variance`).  A line of mean
+    square ``P`` at ``j omega`` has ``P``, ``(j omega)^2 P`` and ``(j omega)^4 P`` in
+    position, velocity and acceleration.  At the periodic frames only.
+
+    Parameters
+    ----------
+    excess : ndarray, shape (n_lines,)
+        the axis' row of :func:`locked_line_excess`.
+    n_harm : int
+        phasors in the model.
+    gait : ndarray of bool, shape (n_lines,)
+        the axis' row of ``gait_axes(n_lines, True)``: the harmonics the gait moves the
+        head with on this axis.
+    omega : ndarray, shape (N,)
+        angular tail-beat frequency, rad/s.
+    periodic : ndarray of bool, shape (N,)
+        frames of the symmetric read-out.
+
+    Returns
+    -------
+    ndarray, shape (N, 3)
+    """
+    out = np.zeros((len(omega), 3))
+    off = np.where(gait, np.nan, excess)
+    for j in range(n_harm, len(excess)):
+        if not gait[j]:
+            continue
+        tracker = neighbour_mean(off, j)
+        p = float(excess[j]) - (tracker if np.isfinite(tracker) else 0.0)
         if p <= 0:
             continue
         w2 = ((j + 1) * np.asarray(omega, dtype=float)) ** 2
