@@ -21,9 +21,10 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.robot import RobotDescription, default_robot, link_outlines
+from pipeline.vision._fit_worker import FitWorker
 from pipeline.vision._ok_fits import OkFits, censored_fit
 from pipeline.vision._speculative import SpeculativeFits
-from pipeline.vision.body_evidence import FinColour, body_pixels, fin_evidence
+from pipeline.vision.body_evidence import BodyPixels, FinColour, body_pixels, fin_evidence
 from pipeline.vision.body_fit import BodyFitter, BodyModel
 from pipeline.vision.body_harmonic import HarmonicStart
 from pipeline.vision.learn import Candidate, Learned, coarse_candidates, feature_distance
@@ -127,6 +128,8 @@ class Follower:
         self.fin = fin_colour(self.body, scene, learned, opts)
         self.ok_fits = OkFits(scene.geo.mpp, censored_fit(opts.recovery),
                               enabled=opts.recovery.refine_every_ok)  # fmt: skip
+        # the chain and template fits, in order, beside the tracking (results read after it)
+        self.fits = FitWorker(enabled=opts.decoder.fit_thread)
 
     # ---- measuring one frame ----------------------------------------------------------
     def measure(self, frame: np.ndarray, roi: tuple[int, int, int, int],
@@ -184,10 +187,23 @@ class Follower:
         off = self.state.nose_est - sc.head_cm
         head = (m.cx + off * m.ux, m.cy + off * m.uy, math.atan2(m.uy, m.ux))
         if bp is not None:
-            m.chain = self.fin.fit(self.body, bp, slot, head, (m.tipx, m.tipy),
-                                   self.learned.bg)  # fmt: skip
+            if self.fin.decided:
+                self.fits.submit(self._fit_fin, m, bp, slot, head)
+                return
+            # the colour's learning frames complete background tiles once it is found:
+            # in order with the tracking, whose measurements read the same tiles
+            self.fits.drain()
+            self._fit_fin(m, bp, slot, head)
             return
         px = m.fit_src(1, radius_m=0.6 * sc.body_length, back_m=back, pad_px=pad)()
+        self.fits.submit(self._fit_chain, m, px, slot, head)
+
+    def _fit_fin(self, m: Measurement, bp: BodyPixels, slot: int,
+                 head: tuple[float, float, float]) -> None:  # fmt: skip
+        m.chain = self.fin.fit(self.body, bp, slot, head, (m.tipx, m.tipy), self.learned.bg)
+
+    def _fit_chain(self, m: Measurement, px: FitPixels, slot: int,
+                   head: tuple[float, float, float]) -> None:  # fmt: skip
         m.chain = self.body.fit(px, slot, head, (m.tipx, m.tipy))
 
     def measure_strict(self, frame: np.ndarray, roi: tuple[int, int, int, int],
@@ -360,12 +376,12 @@ class Follower:
             px = src(*rims)
             st.template_frames.append((slot, meas, px))
             if len(st.template_frames) == rec.template_frames:
-                self.ok_fits.set_template(st.template_frames)
+                self.fits.submit(self.ok_fits.set_template, list(st.template_frames))
         elif slot % 2 == 1 and len(st.calib) < rec.calib_frames:
             px = src(*rims)
             st.calib.append((slot, meas, px))
         if self.ok_fits.enabled:
-            self.ok_fits.add(slot, meas, px if px is not None else src(*rims))
+            self.fits.submit(self.ok_fits.add, slot, meas, px if px is not None else src(*rims))
         if px is None:
             return
         if (not self.spec.started and len(st.template_frames) == rec.template_frames

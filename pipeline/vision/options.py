@@ -348,6 +348,10 @@ class DecoderOptions(OptionGroup):
     fits_while_tracking: bool = Field(True, description=(
         "run the recovery's early-known template fits while the tracker waits for the "
         "decoder (same tracks, sooner; docs/decisions/vision-fits-while-tracking.md)"))
+    fit_thread: bool = Field(True, description=(
+        "run the frames' chain and template fits on a thread of their own, in order, "
+        "beside the tracking (same tracks, sooner on two cores; "
+        "docs/decisions/vision-throughput.md)"))
 
 
 class WorkOptions(OptionGroup):

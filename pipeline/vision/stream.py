@@ -264,17 +264,21 @@ def follow_all(stream: Stream, follower: Follower, window: LearningWindow,
             if 0.7 <= meas.area_px / ref_area <= 1.4:
                 follower.bank(frame, meas)
 
-    for slot, frame in window.buffer:
-        handle(int(slot), frame, True)
-    window.buffer.clear()  # the ring and the samples still hold what they need
-    if not window.exhausted:
-        spec = follower.spec
-        for slot, frame in window.frames:
-            handle(int(slot), frame, int(slot) < window.sampled_frames)
-            # the decoder is behind: a template fit the recovery will want meanwhile
-            while spec.pending and not stream.ready():
-                spec.run_one()
-    check.flush()
+    try:
+        for slot, frame in window.buffer:
+            handle(int(slot), frame, True)
+        window.buffer.clear()  # the ring and the samples still hold what they need
+        if not window.exhausted:
+            spec = follower.spec
+            for slot, frame in window.frames:
+                handle(int(slot), frame, int(slot) < window.sampled_frames)
+                # the decoder is behind: a template fit the recovery will want meanwhile
+                while spec.pending and not stream.ready():
+                    spec.run_one()
+        check.flush()
+        follower.fits.drain()  # every frame's chain and template fit is in
+    finally:
+        follower.fits.close()
     return recs, check.events
 
 
