@@ -99,10 +99,11 @@ def _lookup(grid: np.ndarray, i: int, s: float, t: float, s0: float, t0: float, 
     b = int(ft)
     ds = fs - a
     dt = ft - b
-    v00 = grid[i, a, b]
-    v01 = grid[i, a, b + 1]
-    v10 = grid[i, a + 1, b]
-    v11 = grid[i, a + 1, b + 1]
+    # float32 storage (half the memory: the lookups are cache-bound), float64 arithmetic
+    v00 = np.float64(grid[i, a, b])
+    v01 = np.float64(grid[i, a, b + 1])
+    v10 = np.float64(grid[i, a + 1, b])
+    v11 = np.float64(grid[i, a + 1, b + 1])
     val = (v00 * (1 - ds) * (1 - dt) + v10 * ds * (1 - dt) + v01 * (1 - ds) * dt
            + v11 * ds * dt)  # fmt: skip
     gs = ((v10 - v00) * (1 - dt) + (v11 - v01) * dt) / h

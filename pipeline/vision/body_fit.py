@@ -56,8 +56,8 @@ class BodyModel:
     ----------
     lengths : (4,) link lengths l0..l3, m.
     head_cm : l_c,0, nose to the head-link CM, m.
-    grid : (4, ns, nt) signed distance (m, > 0 inside) of each link's outline on a
-        common (s, t) cell of ``cell`` m, padded with "outside".
+    grid : (4, ns, nt) float32 signed distance (m, > 0 inside) of each link's outline
+        on a common (s, t) cell of ``cell`` m, padded with "outside".
     box : (4, 2) (s, t) of each grid's first cell.
     size : (4, 2) cells of each grid used.
     cell : grid cell, m.
@@ -105,7 +105,9 @@ class BodyModel:
             boxes.append(box)
         ns = max(g.shape[0] for g in grids)
         nt = max(g.shape[1] for g in grids)
-        grid = np.full((4, ns, nt), -reach)
+        # float32: the distances are float32 values (OpenCV's), so the kernels read
+        # the same numbers from half the memory (their lookups are cache-bound)
+        grid = np.full((4, ns, nt), -reach, np.float32)
         for i, g in enumerate(grids):
             grid[i, : g.shape[0], : g.shape[1]] = g
         return cls(lengths=np.asarray(lengths, float), head_cm=float(head_cm), grid=grid,
@@ -141,7 +143,8 @@ def _distance_grid(poly: np.ndarray, cell: float, reach: float
     d_out = cv2.distanceTransform(1 - mask, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
     sd = np.where(mask > 0, d_in - 0.5, -(d_out - 0.5)) * (cell / up)
     sd = cv2.resize(sd, (nt, ns), interpolation=cv2.INTER_AREA)
-    return np.clip(sd, -reach, reach).astype(np.float64), (s0 + 0.5 * cell, t0 + 0.5 * cell)
+    return (np.clip(sd, -reach, reach).astype(np.float32),
+            (s0 + 0.5 * cell, t0 + 0.5 * cell))  # fmt: skip
 
 
 @dataclass
