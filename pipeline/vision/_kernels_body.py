@@ -376,6 +376,38 @@ def pixel_pass(p: np.ndarray, x: np.ndarray, y: np.ndarray, w: np.ndarray, soft:
 
 
 @njit(cache=True, nogil=True)
+def pixel_pass_two(p: np.ndarray, x: np.ndarray, y: np.ndarray, soft: np.ndarray,
+                   kind: np.ndarray, grid: np.ndarray, gbox: np.ndarray, gsize: np.ndarray,
+                   h: float, lengths: np.ndarray, lc0: float, ramp: float, band: float,
+                   band2: float, keep: np.ndarray, keep2: np.ndarray) -> None:  # fmt: skip
+    """:func:`pixel_pass`'s selection at two bands in one pass: ``keep`` within ``band``,
+    ``keep2`` within ``band2`` (the same test, the same numbers; no misfit)."""
+    org, u, _ = _frames(p, lengths, lc0)
+    outside = -1.0
+    for j in range(x.size):
+        best = 0.0
+        dmax = outside
+        for i in range(4):
+            s = (org[i, 0] - x[j]) * u[i, 0] + (org[i, 1] - y[j]) * u[i, 1]
+            t = -(x[j] - org[i, 0]) * u[i, 1] + (y[j] - org[i, 1]) * u[i, 0]
+            d, _, _ = _lookup(grid, i, s, t, gbox[i, 0], gbox[i, 1], h, gsize[i, 0],
+                              gsize[i, 1], outside)  # fmt: skip
+            if d > dmax:
+                dmax = d
+            r = 0.5 + d / ramp
+            r = 0.0 if r < 0.0 else (1.0 if r > 1.0 else r)
+            c = p[6] * r if i == 3 else r
+            if c > best:
+                best = c
+        sj = soft[j]
+        res = sj - best
+        edge = (0.01 < sj < 0.99) or abs(res) > 0.5
+        usable = kind[j] != 0
+        keep[j] = usable and (edge or abs(dmax) < band)
+        keep2[j] = usable and (edge or abs(dmax) < band2)
+
+
+@njit(cache=True, nogil=True)
 def pixel_kinds_of(valid: np.ndarray, bound: np.ndarray) -> np.ndarray:
     """Per pixel: 0 unusable, 1 measured, 2 coverage at least ``soft``, 3 at most
     (``bound`` of length 0: no bounds)."""
@@ -436,7 +468,7 @@ def fit_from(start: np.ndarray, x: np.ndarray, y: np.ndarray, w: np.ndarray,
              gsize: np.ndarray, h: float, lengths: np.ndarray, lc0: float, ramp: float,
              zone: float, coarse: float, band: float, coarse_iter: int, fine_iter: int,
              fixed: np.ndarray, lo: np.ndarray, hi: np.ndarray, out_cov: np.ndarray,
-             coarse_tie: bool = False,
+             coarse_tie: bool, start_keep: np.ndarray,
              ) -> tuple[np.ndarray, float, int, int, float, float, int]:  # fmt: skip
     """One start's coarse-to-fine fit (``body_fit.fit_coarse_to_fine``) in one call.
 
@@ -448,7 +480,8 @@ def fit_from(start: np.ndarray, x: np.ndarray, y: np.ndarray, w: np.ndarray,
     ``lo``, ``hi``.  Returns (p, SSE, pixels used and iterations of the fine stage, its
     pixel weight, the misfit of p over all the pixels given, and the work done: model
     evaluations at a pixel, a load-free measure of the cost); ``out_cov`` as
-    :func:`fit_chain`'s, of the last stage.
+    :func:`fit_chain`'s, of the last stage.  ``start_keep`` (empty: none) is the coarse
+    stage's selection at ``start`` when the caller has it (:func:`pixel_pass_two`).
     """
     n = N_PARAMS
     keep = np.empty(x.size, np.bool_)
@@ -459,13 +492,18 @@ def fit_from(start: np.ndarray, x: np.ndarray, y: np.ndarray, w: np.ndarray,
     for q in range(3, 6):
         p[q] = min(max(p[q], lo[q]), hi[q])
     # the coarse stage's pixels are selected at the start as given
-    pixel_pass(start, x, y, w, soft, kind, grid, gbox, gsize, h, lengths, lc0, ramp,
-               coarse * ramp, keep)  # fmt: skip
+    work = x.size
+    if start_keep.size == x.size:
+        keep[:] = start_keep
+    else:
+        pixel_pass(start, x, y, w, soft, kind, grid, gbox, gsize, h, lengths, lc0, ramp,
+                   coarse * ramp, keep)  # fmt: skip
+        work += x.size
     xs, ys, ws, ss, ks = compact(keep, x, y, w, soft, kind)
     p, sse, used, it = fit_chain(p, xs, ys, ws, ss, ks, grid, gbox, gsize, h, lengths, lc0,
                                  ramp * coarse, zone, coarse_iter, fixed, pw, lo, hi,
                                  out_cov, coarse_tie)  # fmt: skip
-    work = 2 * x.size + (it + 1) * xs.size
+    work += (it + 1) * xs.size
     wsum = 1.0
     if fine_iter > 0:
         pixel_pass(p, x, y, w, soft, kind, grid, gbox, gsize, h, lengths, lc0, ramp,

@@ -32,6 +32,7 @@ from pipeline.vision._kernels_body import (
     fit_from,
     pixel_kinds_of,
     pixel_pass,
+    pixel_pass_two,
 )
 from pipeline.vision.body_harmonic import HarmonicStart
 from pipeline.vision.template import FitPixels
@@ -408,12 +409,14 @@ class BodyFitter:
         near = np.r_[head, pred] if pred is not None else np.r_[head, 0.0, 0.0, 0.0, 1.0]
         if not self.fit_head:
             px = self._tail_pixels(px, head)
-        arr = frame_arrays(px, self.model, near, self.reach_m,
-                           self.cell_m if self.checkerboard else 0.0)  # fmt: skip
+        # (with the predicted start's coarse selection, made in the same pass)
+        arr, keep0 = frame_arrays(px, self.model, near, self.reach_m,
+                                  self.cell_m if self.checkerboard else 0.0,
+                                  COARSE_RAMP * self.model.ramp if pred is not None else 0.0)
         # the recent good fits' misfit (a low quantile: a run of bad fits must not raise
         # the bar); until five fits exist, every seed is tried
         typical = float(np.median(self._misfit)) if len(self._misfit) >= 5 else 0.0
-        best = None if pred is None else self._fit_from(arr, np.r_[head, pred])
+        best = None if pred is None else self._fit_from(arr, near, start_keep=keep0)
         if (best is None or best.misfit > self.reseed_factor * typical
                 or self._tip_off(best, tip)):  # fmt: skip
             # no prediction, too few frames to judge it, a fit the pixels do not bear
@@ -451,8 +454,8 @@ class BodyFitter:
                else np.array([h[0], 0.5 * (h[1] + h[2]), 0.5 * (h[1] - h[2])]))  # fmt: skip
         if not self.fit_head:
             px = self._tail_pixels(px, head)
-        arr = frame_arrays(px, self.model, np.r_[head, ang, p[6]], self.reach_m,
-                           self.cell_m if self.checkerboard else 0.0)  # fmt: skip
+        arr, _ = frame_arrays(px, self.model, np.r_[head, ang, p[6]], self.reach_m,
+                              self.cell_m if self.checkerboard else 0.0)  # fmt: skip
         alt = self._fit_from(arr, np.r_[p[:3], ang, p[6]])
         here = _coarse_to_fine(arr, self.model, p, max_iter=0, fit_head=self.fit_head,
                                fine=False)  # fmt: skip
@@ -470,11 +473,13 @@ class BodyFitter:
         behind = -((px.x - x) * math.cos(th) + (px.y - y) * math.sin(th))  # behind the CM
         return px.take(behind > (L0 - lc0) - 0.04)
 
-    def _fit_from(self, arr: PixelArrays, start: np.ndarray, fine: bool = True) -> ChainFit:
+    def _fit_from(self, arr: PixelArrays, start: np.ndarray, fine: bool = True,
+                  start_keep: np.ndarray | None = None) -> ChainFit:  # fmt: skip
         """One start's coarse-to-fine fit (``fine`` False: its coarse stage only), with
         its misfit over all of ``arr``."""
         return _coarse_to_fine(arr, self.model, start, max_iter=self.max_iter,
-                               fit_head=self.fit_head, fine=fine)  # fmt: skip
+                               fit_head=self.fit_head, fine=fine,
+                               start_keep=start_keep)  # fmt: skip
 
 
 #: a frame's pixels as the kernels take them: x, y, w, soft (float64), kind (int8)
@@ -489,24 +494,39 @@ def pixel_arrays(px: FitPixels) -> PixelArrays:
 
 
 def frame_arrays(px: FitPixels, model: BodyModel, near: np.ndarray, reach_m: float,
-                 cell_m: float = 0.0) -> PixelArrays:  # fmt: skip
+                 cell_m: float = 0.0, start_band_m: float = 0.0
+                 ) -> tuple[PixelArrays, np.ndarray]:  # fmt: skip
     """The frame's pixels any start may use: those within ``reach_m`` of the outline at
     ``near`` (:func:`select_pixels`), on the black squares of a checkerboard of
-    ``cell_m`` (0: all)."""
+    ``cell_m`` (0: all); and, of those, the ones within ``start_band_m`` of it (the
+    coarse stage's selection of a fit started at ``near``, the same test made in the same
+    pass; empty when 0)."""
     x, y, w, soft, kind = pixel_arrays(px) if cell_m <= 0 else compact(
         checker_mask(px.x, px.y, float(cell_m)), px.x, px.y, px.w, px.soft,
         pixel_kinds_of(px.valid, np.zeros(0, np.int8) if px.bound is None else px.bound))
     keep = np.empty(x.size, np.bool_)
-    pixel_pass(np.asarray(near, float), x, y, w, soft, kind, model.grid, model.box,
-               model.size, model.cell, model.lengths, model.head_cm, model.ramp,
-               float(reach_m), keep)  # fmt: skip
-    return compact(keep, x, y, w, soft, kind)
+    near = np.asarray(near, float)
+    if start_band_m <= 0:
+        pixel_pass(near, x, y, w, soft, kind, model.grid, model.box, model.size, model.cell,
+                   model.lengths, model.head_cm, model.ramp, float(reach_m), keep)  # fmt: skip
+        return compact(keep, x, y, w, soft, kind), _NONE
+    keep2 = np.empty(x.size, np.bool_)
+    pixel_pass_two(near, x, y, soft, kind, model.grid, model.box, model.size, model.cell,
+                   model.lengths, model.head_cm, model.ramp, float(reach_m),
+                   float(start_band_m), keep, keep2)  # fmt: skip
+    return compact(keep, x, y, w, soft, kind), keep2[keep]
+
+
+#: no selection given (:func:`fit_from`'s ``start_keep``)
+_NONE = np.zeros(0, np.bool_)
 
 
 def _coarse_to_fine(arr: PixelArrays, model: BodyModel, start: np.ndarray, *,
-                    max_iter: int, fit_head: bool, fine: bool = True) -> ChainFit:  # fmt: skip
+                    max_iter: int, fit_head: bool, fine: bool = True,
+                    start_keep: np.ndarray | None = None) -> ChainFit:  # fmt: skip
     """:func:`fit_coarse_to_fine` on the kernels' arrays (one kernel call; ``fine``
-    False: the coarse stage only)."""
+    False: the coarse stage only; ``start_keep``: the coarse stage's selection at
+    ``start``, when known)."""
     fixed = np.zeros(N_PARAMS, np.bool_)
     fixed[6] = True
     fixed[:3] = not fit_head
@@ -518,7 +538,7 @@ def _coarse_to_fine(arr: PixelArrays, model: BodyModel, start: np.ndarray, *,
         np.asarray(start, float), x, y, w, soft, kind, model.grid, model.box, model.size,
         model.cell, model.lengths, model.head_cm, model.ramp, model.joint_zone,
         COARSE_RAMP, _BAND, int(max_iter), int(max_iter) if fine else 0, fixed, lo, hi,
-        cov, True)  # fmt: skip
+        cov, True, _NONE if start_keep is None else start_keep)  # fmt: skip
     dof = max(used - int((~fixed).sum()), 1)
     std = np.sqrt(np.maximum(np.diag(cov), 0.0) * (sse / dof))
     wsum = wsum if used else 1.0
