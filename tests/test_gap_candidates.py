@@ -176,7 +176,8 @@ def test_consistency_is_scale_free_over_trials():
     m_bad = m_null * np.r_[0.05, np.full(7, 1.1)]
     st["servo_lag"] = {"sse_vx": m_bad * n, "sse_vy": m_bad * n, "n_vx": n, "n_vy": n}
     v, info = verdict_rule(["null", "servo_lag"], st, {"servo_lag": -5.0}, 0.006)
-    assert info["servo_lag"]["t"] < 2 and v == "none"
+    # not named; the null, 3.7 floors off, is a gap nothing closes: unknown
+    assert info["servo_lag"]["t"] < 2 and not info["servo_lag"]["passes"] and v == "unknown"
 
 
 def test_measured_heading_from_states_is_unwrapped_and_gap_filled():
@@ -235,4 +236,35 @@ def test_unknown_from_per_trial_harmonics_alone_needs_half_the_gap():
     v, info = verdict_rule(["null", "catch_all"], st, {}, floor)
     assert v == "unknown" and info["catch_all"]["gap_closed"] < min_gap
     v, _ = verdict_rule(["null", "catch_all"], st, {}, floor, catch_all_harmonic_only=True)
+    assert v == "none"
+
+
+def test_a_gap_no_candidate_closes_is_unknown_not_none():
+    """A refit null that misses by twice the floor is a gap even when no candidate helps
+    (a model-form difference none of them describes); below that factor it stays none."""
+    from pipeline.gap.diagnose import verdict_rule
+    from pipeline.gap.options import VerdictOptions
+
+    factor = VerdictOptions().unexplained_gap_factor
+    n = np.full(8, 300.0)
+    floor = 3.0e-3
+    rng = np.random.default_rng(2)
+
+    def folder(r_null):
+        m_null = np.full(8, r_null**2)
+        # the candidate changes nothing beyond noise
+        m_c = m_null * np.exp(rng.normal(0, 0.01, 8))
+        return {"null": {"sse_vx": m_null * n, "sse_vy": m_null * n, "n_vx": n, "n_vy": n},
+                "servo_lag": {"sse_vx": m_c * n, "sse_vy": m_c * n, "n_vx": n, "n_vy": n},
+                "catch_all": {"sse_vx": m_c * n, "sse_vy": m_c * n, "n_vx": n, "n_vy": n}}
+
+    v, info = verdict_rule(["null", "servo_lag", "catch_all"], folder(1.1 * factor * floor),
+                           {"servo_lag": 1.0}, floor)
+    assert v == "unknown" and not any(c["passes"] for c in info.values())
+    v, _ = verdict_rule(["null", "servo_lag", "catch_all"], folder(0.8 * factor * floor),
+                        {"servo_lag": 1.0}, floor)
+    assert v == "none"
+    off = VerdictOptions(unexplained_gap_factor=100.0)
+    v, _ = verdict_rule(["null", "servo_lag", "catch_all"], folder(1.1 * factor * floor),
+                        {"servo_lag": 1.0}, floor, options=off)
     assert v == "none"

@@ -226,3 +226,33 @@ def test_a_line_within_the_measurements_own_lines_does_not_lead():
     # the line's size is still on record
     dec = d["where_details"]["decomposition"]["refit"][IDS[0]]["vx"]["harmonic_2f"]
     assert abs(dec["value"] - 0.006) < 0.001 and dec["measurement_allowance"] > dec["value"]
+
+
+def test_unexplained_gap_says_no_candidate_closes_it_and_shows_no_model(vy_offset_diagnosis):
+    d = vy_offset_diagnosis
+    excess = d["null"]["heldout_rmse"]["combined"] / d["noise_floor"]["pooled"]["combined"]
+    assert excess > 2.0  # the fixture's null misses by more than twice the floor
+    d = {**d, "verdict": {"effect": "unknown", "unknown_reason": "unexplained_gap",
+                          "gap_closed": 0.0, "confidence": 0.9},
+         "ranking": [r for r in d["ranking"] if r["effect"] == "null"]}
+    first = where_sentences(d)[0]
+    assert first.startswith(f"**The model misses the measurements by {excess:.1f}× their own")
+    assert "no candidate closes the gap, the catch-all included" in first
+    md = report_section(d, [])
+    how = md[md.index("### How far"):]
+    assert "Verdict `unknown`: no candidate closes the gap" in how
+    assert "ΔVx +" not in how  # no verdict model to show
+    assert "no candidate closes, the catch-all included" in md[md.index("### Verdict"):]
+
+
+def test_none_verdict_above_the_floor_does_not_claim_the_model_explains(vy_offset_diagnosis):
+    # a null a little above the floor (between the gap-exists and the unexplained-gap
+    # factors) with no candidate passing: "none", but not "explains within the error"
+    d = vy_offset_diagnosis
+    fl = d["noise_floor"]["pooled"]["combined"]
+    d = {**d, "verdict": {"effect": "none", "gap_closed": 0.0, "confidence": 0.9},
+         "null": {"heldout_rmse": {"vx": 1.5 * fl, "vy": 1.5 * fl, "combined": 1.5 * fl}},
+         "ranking": [r for r in d["ranking"] if r["effect"] == "null"]}
+    first = where_sentences(d)[0]
+    assert first.startswith("**The refit model misses the measurements by 1.5× their own")
+    assert "explains" not in first

@@ -27,11 +27,12 @@ a candidate *beats the null beyond noise* when its held-out mean-square error is
 the pooled trials by at least ``min_rel_improvement``, the per-trial improvements are
 consistent (t > ``t_crit`` on the per-trial log MSE ratios, or ΔBIC < ``strong_bic``), it
 closes at least ``min_gap_closed`` of the gap, and (for a deterministic candidate) its
-ΔBIC is negative.  None beats it: "none".  The flexible candidate (the catch-all) beats
-it and closes ``unknown_margin`` more of the gap than the best named candidate (or no
-named one beats it): "unknown" -- when its gain rests on the per-trial harmonics alone,
-only if it closes ``unknown_harmonic_only_min_gap``.  Otherwise the best named candidate
-by held-out RMSE.
+ΔBIC is negative.  None beats it: "none" -- unless the null's held-out RMSE is
+``unexplained_gap_factor`` times the noise floor or more, a gap no candidate closes:
+"unknown".  The flexible candidate (the catch-all) beats it and closes
+``unknown_margin`` more of the gap than the best named candidate (or no named one beats
+it): "unknown" -- when its gain rests on the per-trial harmonics alone, only if it closes
+``unknown_harmonic_only_min_gap``.  Otherwise the best named candidate by held-out RMSE.
 """
 
 from __future__ import annotations
@@ -256,6 +257,10 @@ def verdict_rule(
         if ca and ca["passes"] and (
                 best is None or ca["gap_closed"] - info[best]["gap_closed"] >= vo.unknown_margin):
             return "unknown", info
+    if best is None and r_null >= vo.unexplained_gap_factor * floor:
+        # every coefficient refitted, the model still misses by a multiple of the noise:
+        # a gap, though no candidate (the catch-all included) closes enough of it
+        return "unknown", info
     return (best or "none"), info
 
 
@@ -436,10 +441,17 @@ def summarise(cands: dict[str, Any], ctx: DiagnosisContext, *, exclude: Sequence
     p_first, confidence, boot_verdicts = _bootstrap(names, ho, verdict, len(exps), rule, vo)
     ranking = _ranking(cands, names, ho, ins, ctx, dbic, p_first, vinfo, rejected, fit_idx)
     by_name = {r["effect"]: r for r in ranking}
-    if verdict == "none":
+    flex = kinds["flexible"][0] if kinds["flexible"] else None
+    # "unknown" because the catch-all closes the gap, or because nothing does and the
+    # null still misses by ``unexplained_gap_factor`` floors (then no model closes any)
+    unknown_reason = None
+    if verdict == "unknown":
+        unknown_reason = ("catch_all" if any(vinfo.get(c, {}).get("passes")
+                                             for c in kinds["flexible"])
+                          else "unexplained_gap")
+    if verdict == "none" or unknown_reason == "unexplained_gap":
         g_v = 0.0
     else:
-        flex = kinds["flexible"][0] if kinds["flexible"] else None
         g_v = by_name[flex if verdict == "unknown" else verdict]["gap_closed"]
     out: dict[str, Any] = _sections(cands, ctx, ho, ins, fit_idx)
     out.update({
@@ -454,13 +466,15 @@ def summarise(cands: dict[str, Any], ctx: DiagnosisContext, *, exclude: Sequence
             "gap_closed": g_v,
             "confidence": confidence,
             "bootstrap_verdicts": boot_verdicts,
+            "unknown_reason": unknown_reason,
             "params": by_name[verdict]["params"] if verdict in by_name else {},
             "candidate_checks": vinfo,
             "catch_all_harmonic_only": harmonic_only,
             "rule": {"min_rel_mse_reduction": vo.min_rel_improvement, "t_crit": vo.t_crit,
                      "min_gap_closed": vo.min_gap_closed, "unknown_margin": vo.unknown_margin,
                      "unknown_harmonic_only_min_gap": vo.unknown_harmonic_only_min_gap,
-                     "gap_exists_mse_factor": vo.min_excess},
+                     "gap_exists_mse_factor": vo.min_excess,
+                     "unexplained_gap_factor": vo.unexplained_gap_factor},
         },
         "excluded": exclude,
         "skipped": ctx.skipped,

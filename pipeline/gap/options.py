@@ -85,6 +85,10 @@ class VerdictOptions(OptionGroup):
     min_excess: float = Field(1.05, ge=1.0, description=(
         "a gap exists when the null's held-out MSE exceeds the noise floor's by this "
         "factor"))
+    unexplained_gap_factor: float = Field(2.0, ge=1.0, description=(
+        "a null whose held-out RMSE is at least this multiple of the noise floor is a "
+        "gap even when no candidate closes it: 'unknown', not 'none' "
+        "(docs/decisions/gap-unexplained-gap.md)"))
     n_boot: int = Field(400, ge=0, description=(
         "bootstrap resamples of trials (probability of ranking first, confidence)"))
     seed: int = Field(0, ge=0, description="seed of the bootstrap")

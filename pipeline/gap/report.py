@@ -179,15 +179,32 @@ def _feature_sentence(lead: dict[str, Any], meta: dict[str, Any]) -> str:
     return text + "."
 
 
+def _null_excess(d: dict[str, Any]) -> float:
+    """The refit null's held-out RMSE over the pooled noise floor (combined signals)."""
+    fl = d["noise_floor"]["pooled"]["combined"]
+    return d["null"]["heldout_rmse"]["combined"] / fl if fl > 0 else math.nan
+
+
 def _verdict_sentence(d: dict[str, Any]) -> str:
     v, fl = d["verdict"], d["noise_floor"]["pooled"]
     pub, nl = d["baseline"]["rmse"], d["null"]["heldout_rmse"]
     nums = (f"refit null Vx {_mm(nl['vx'])}, Vy {_mm(nl['vy'])} mm/s RMS against a noise "
             f"floor of {_mm(fl['vx'])}, {_mm(fl['vy'])} mm/s; the published model "
             f"{_mm(pub['vx'])}, {_mm(pub['vy'])}")
-    if v["effect"] == "none":
+    excess = _null_excess(d)
+    if v["effect"] == "none" and not excess > v.get("rule", {}).get("gap_exists_mse_factor",
+                                                                     1.05) ** 0.5:
         return ("**The model explains the measurements within the measurement's own error** "
                 f"({nums}): no candidate physics is needed.")
+    if v["effect"] == "none":
+        return (f"**The refit model misses the measurements by {excess:.1f}× their own "
+                f"error** ({nums}), but no candidate closes enough of that to be named: "
+                "no candidate physics is called for at this size.")
+    if v.get("unknown_reason") == "unexplained_gap":
+        return (f"**The model misses the measurements by {excess:.1f}× their own error** "
+                f"({nums}) even with every coefficient refitted, and no candidate closes "
+                "the gap, the catch-all included: physics the model lacks that none of the "
+                "candidates describes (see *where* for the signal and feature).")
     if v["effect"] == "unknown":
         return ("**The model misses the measurements by more than their own error** "
                 f"({nums}), and no named physics closes the gap: only the catch-all does "
@@ -356,7 +373,7 @@ def verdict_model(d: dict[str, Any]) -> str | None:
     ``unknown``, None for ``none``."""
     v = d["verdict"]["effect"]
     names = [r["effect"] for r in d["ranking"]]
-    if v == "none":
+    if v == "none" or d["verdict"].get("unknown_reason") == "unexplained_gap":
         return None
     if v == "unknown":
         return next((n for n in names if n == "catch_all"),
@@ -377,8 +394,9 @@ def _how_far_lines(d: dict[str, Any]) -> list[str]:
     fl = d["noise_floor"]["per_trial"]
     lines = ["", "### How far: before / after (table 5 style, RMSE in m/s)", ""]
     if model is None:
-        lines += ["Verdict `none`: no candidate is needed; the refit null against each "
-                  "trial's noise floor.", "",
+        lead = ("Verdict `none`: no candidate is needed" if d["verdict"]["effect"] == "none"
+                else "Verdict `unknown`: no candidate closes the gap")
+        lines += [f"{lead}; the refit null against each trial's noise floor.", "",
                   "| trial | ΔVx published | ΔVy published | ΔVx null | ΔVy null | "
                   "floor Vx | floor Vy |", "|---|---|---|---|---|---|---|"]
         for t in d["trials"]:
@@ -420,8 +438,14 @@ def report_section(d: dict[str, Any], figures: list[str], fig_prefix: str = "gap
     lines += _where_lines(d)
     lines += ["", "### Verdict", ""]
     verdict_text = {
-        "none": "the base model explains the data to within the measurement noise",
-        "unknown": "a real gap that no named candidate closes (the catch-all does)",
+        "none": ("the base model explains the data to within the measurement noise"
+                 if not _null_excess(d) > v.get("rule", {}).get("gap_exists_mse_factor",
+                                                                 1.05) ** 0.5
+                 else "the refit base model misses by a little more than the noise, and no "
+                      "candidate closes enough of it to be named"),
+        "unknown": ("a real gap that no candidate closes, the catch-all included"
+                    if v.get("unknown_reason") == "unexplained_gap"
+                    else "a real gap that no named candidate closes (the catch-all does)"),
     }.get(v["effect"], f"the gap is attributed to **{v['effect']}**")
     lines += [
         f"**Verdict: {v['effect']}** — {verdict_text}; "
