@@ -255,8 +255,9 @@ $(BENCH)/pipeline.json: pipeline/bench/pipeline.py Makefile | $(STAMP)
 	$(PY) -m pipeline.bench.pipeline --out $@
 
 # the blind grid (state-space route, noise from the vision bench's error model), then the
-# video route (each effect at 2x through rendered video) as a second run: together they
-# stay inside the 60-minute budget on 2 cores
+# video route (each effect at 2x and 4x and the clean folders, through rendered video),
+# then the model-form mismatch folders; each part records its wall time in gap.json
+# (the budget is 60 minutes for all three on 2 cores)
 $(BENCH)/gap.json: $(SRC_GAP) pipeline/bench/mismatch.py $(wildcard $(BENCH)/vision.json) \
                    | $(STAMP)
 	$(PY) -m pipeline.gap.bench --error-model $(BENCH)/vision.json --out $@
