@@ -91,8 +91,10 @@ def _frames(p: np.ndarray, lengths: np.ndarray, lc0: float
 def _lookup(grid: np.ndarray, i: int, s: float, t: float, s0: float, t0: float, h: float,
             ns: int, nt: int, outside: float) -> tuple[float, float, float]:  # fmt: skip
     """Bilinear signed distance of link ``i`` at (s, t) and its gradient (dD/ds, dD/dt)."""
-    fs = (s - s0) / h
-    ft = (t - t0) / h
+    # products with reciprocals, not divisions (a few times faster; the same numbers to
+    # ~1e-16 relative)
+    fs = (s - s0) * (1.0 / h)
+    ft = (t - t0) * (1.0 / h)
     if fs < 0.0 or ft < 0.0 or fs >= ns - 1 or ft >= nt - 1:
         return outside, 0.0, 0.0
     a = int(fs)
@@ -130,6 +132,7 @@ def normal_equations(p: np.ndarray, x: np.ndarray, y: np.ndarray, w: np.ndarray,
     used = 0
     jac = np.zeros(N_PARAMS)
     outside = -1.0
+    inv_ramp = 1.0 / ramp
     kappa = p[6]
     for j in range(x.size):
         k = kind[j]
@@ -151,7 +154,7 @@ def normal_equations(p: np.ndarray, x: np.ndarray, y: np.ndarray, w: np.ndarray,
             t = -(px - ox) * uy + (py - oy) * ux
             d, gs, gt = _lookup(grid, i, s, t, gbox[i, 0], gbox[i, 1], h, gsize[i, 0],
                                 gsize[i, 1], outside)  # fmt: skip
-            r = 0.5 + d / ramp
+            r = 0.5 + d * inv_ramp
             r = 0.0 if r < 0.0 else (1.0 if r > 1.0 else r)
             c = kappa * r if i == 3 else r
             if c > best or bi < 0:
@@ -316,6 +319,7 @@ def coverage_at(p: np.ndarray, x: np.ndarray, y: np.ndarray, grid: np.ndarray,
     org, u, _ = _frames(p, lengths, lc0)
     out = np.zeros(x.size)
     outside = -1.0
+    inv_ramp = 1.0 / ramp
     for j in range(x.size):
         best = 0.0
         for i in range(4):
@@ -323,7 +327,7 @@ def coverage_at(p: np.ndarray, x: np.ndarray, y: np.ndarray, grid: np.ndarray,
             t = -(x[j] - org[i, 0]) * u[i, 1] + (y[j] - org[i, 1]) * u[i, 0]
             d, _, _ = _lookup(grid, i, s, t, gbox[i, 0], gbox[i, 1], h, gsize[i, 0],
                               gsize[i, 1], outside)  # fmt: skip
-            r = 0.5 + d / ramp
+            r = 0.5 + d * inv_ramp
             r = 0.0 if r < 0.0 else (1.0 if r > 1.0 else r)
             c = p[6] * r if i == 3 else r
             if c > best:
@@ -344,6 +348,7 @@ def pixel_pass(p: np.ndarray, x: np.ndarray, y: np.ndarray, w: np.ndarray, soft:
     """
     org, u, _ = _frames(p, lengths, lc0)
     outside = -1.0
+    inv_ramp = 1.0 / ramp
     sse = 0.0
     wsum = 0.0
     for j in range(x.size):
@@ -356,7 +361,7 @@ def pixel_pass(p: np.ndarray, x: np.ndarray, y: np.ndarray, w: np.ndarray, soft:
                               gsize[i, 1], outside)  # fmt: skip
             if d > dmax:
                 dmax = d
-            r = 0.5 + d / ramp
+            r = 0.5 + d * inv_ramp
             r = 0.0 if r < 0.0 else (1.0 if r > 1.0 else r)
             c = p[6] * r if i == 3 else r
             if c > best:
@@ -384,6 +389,7 @@ def pixel_pass_two(p: np.ndarray, x: np.ndarray, y: np.ndarray, soft: np.ndarray
     ``keep2`` within ``band2`` (the same test, the same numbers; no misfit)."""
     org, u, _ = _frames(p, lengths, lc0)
     outside = -1.0
+    inv_ramp = 1.0 / ramp
     for j in range(x.size):
         best = 0.0
         dmax = outside
@@ -394,7 +400,7 @@ def pixel_pass_two(p: np.ndarray, x: np.ndarray, y: np.ndarray, soft: np.ndarray
                               gsize[i, 1], outside)  # fmt: skip
             if d > dmax:
                 dmax = d
-            r = 0.5 + d / ramp
+            r = 0.5 + d * inv_ramp
             r = 0.0 if r < 0.0 else (1.0 if r > 1.0 else r)
             c = p[6] * r if i == 3 else r
             if c > best:
