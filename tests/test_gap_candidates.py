@@ -268,3 +268,36 @@ def test_a_gap_no_candidate_closes_is_unknown_not_none():
     v, _ = verdict_rule(["null", "servo_lag", "catch_all"], folder(1.1 * factor * floor),
                         {"servo_lag": 1.0}, floor, options=off)
     assert v == "none"
+
+
+def test_catch_all_per_trial_trend_option_decides_whether_per_trial_offsets_are_free():
+    """With ``catch_all.per_trial_trend`` off, the per-trial terms are the tail-beat
+    harmonics alone: a per-trial constant offset (different in every trial) is no longer
+    fitted trial by trial, so its held-out residual stays; harmonics are fitted either way."""
+    from pipeline.gap.catchall import CatchAllCandidate, harmonic_basis
+    from pipeline.gap.options import GapOptions
+
+    rng = np.random.default_rng(4)
+    exps, sims = [], {}
+    for j in range(6):
+        e = _experiment(f"JN{1 + j % 3}_w{20 + 2 * j}_xi40")
+        t = e.t
+        ph = 2 * np.pi * F_TAIL * t
+        sims[e.trial_id] = {s: np.zeros_like(t) for s in ("vx", "vy", "v")}
+        # a random per-trial offset in Vx, a gait-locked line in Vy, white noise
+        e.outputs["vx"] = rng.normal(0, 0.01) + rng.normal(0, 0.002, t.size)
+        e.outputs["vy"] = 0.01 * np.cos(2 * ph) + rng.normal(0, 0.002, t.size)
+        exps.append(e)
+    assert harmonic_basis(exps[0], sims[exps[0].trial_id]).shape[1] == 15
+    assert harmonic_basis(exps[0], sims[exps[0].trial_id], trend=False).shape[1] == 12
+    null = _Null(exps, sims, [e.trial_id for e in exps])
+
+    def heldout_rms(trend, s):
+        opts = GapOptions.from_dict({"catch_all": {"per_trial_trend": trend}})
+        ca = CatchAllCandidate(null, options=opts).fit(exps)
+        return float(np.sqrt(np.mean(np.concatenate(
+            [ca.heldout_residuals_[e.trial_id][s] for e in exps]) ** 2)))
+
+    assert heldout_rms(True, "vx") < 0.004  # offsets fitted per trial: noise is left
+    assert heldout_rms(False, "vx") > 0.006  # offsets differ by trial: no term takes them
+    assert heldout_rms(False, "vy") < 0.004  # the per-trial harmonics still fit the line

@@ -154,14 +154,15 @@ def forward_select(Xs: list[np.ndarray], ys: list[np.ndarray], yh: list[np.ndarr
     return chosen
 
 
-def harmonic_basis(exp: Experiment, sim: dict[str, np.ndarray]) -> np.ndarray:
-    """Per-trial flexible terms: tail-beat harmonics 1..3 x (1, speed) and a quadratic
-    trend in time (start-up and slow drifts)."""
+def harmonic_basis(exp: Experiment, sim: dict[str, np.ndarray], *,
+                   trend: bool = True) -> np.ndarray:
+    """Per-trial flexible terms: tail-beat harmonics 1..3 x (1, speed), and with
+    ``trend`` a constant and a quadratic trend in time (start-up and slow drifts)."""
     t = exp.t - exp.t[0]
     T = max(float(t[-1]), 1.0)
     ph = 2 * np.pi * exp.tail_beat_frequency * t
     u = np.hypot(np.nan_to_num(sim["vx"]), np.nan_to_num(sim["vy"])) / 0.3
-    cols = [np.ones_like(t), t / T, (t / T) ** 2]
+    cols = [np.ones_like(t), t / T, (t / T) ** 2] if trend else []
     for k in (1, 2, 3):
         for m in (1.0, u):
             cols += [np.cos(k * ph) * m, np.sin(k * ph) * m]
@@ -169,14 +170,15 @@ def harmonic_basis(exp: Experiment, sim: dict[str, np.ndarray]) -> np.ndarray:
 
 
 def harmonic_fit(exp: Experiment, r: np.ndarray, sim: dict[str, np.ndarray], *,
-                 penalty: float = BAND_RIDGE) -> tuple[np.ndarray, np.ndarray, int]:
+                 penalty: float = BAND_RIDGE, trend: bool = True
+                 ) -> tuple[np.ndarray, np.ndarray, int]:
     """In-sample fit, in-trial CV prediction and parameter count of the harmonic terms.
 
     CV folds alternate whole tail-beat cycles: the fold pattern's period (two cycles,
     f/2) is not in the harmonic basis, so it cannot alias into it.  ``penalty`` is the
     ridge penalty relative to the mean eigenvalue of the normal matrix.
     """
-    X = harmonic_basis(exp, sim)
+    X = harmonic_basis(exp, sim, trend=trend)
     ok = np.isfinite(r)
     fit_in = np.zeros_like(r)
     cv = np.zeros_like(r)
@@ -276,7 +278,8 @@ class CatchAllCandidate(Candidate):
             sse = 0.0
             for e in train:
                 r = r_reg[e.trial_id]
-                _, cv, _ = harmonic_fit(e, r, base.predictions_[e.trial_id], penalty=pen)
+                _, cv, _ = harmonic_fit(e, r, base.predictions_[e.trial_id], penalty=pen,
+                                        trend=co.per_trial_trend)
                 d = (r - cv)[np.isfinite(r)]
                 sse += float(d @ d)
             return sse
@@ -288,7 +291,7 @@ class CatchAllCandidate(Candidate):
             sim = base.predictions_[tid]
             r_in = r_reg[tid]
             self.regression_residuals_.setdefault(tid, {})[s] = r_in
-            h_in, _, nh = harmonic_fit(e, r_in, sim, penalty=pen_h)
+            h_in, _, nh = harmonic_fit(e, r_in, sim, penalty=pen_h, trend=co.per_trial_trend)
             self.insample_residuals_[tid][s] = r_in - h_in
             b_o = beta
             if tid in fitted:
@@ -298,7 +301,7 @@ class CatchAllCandidate(Candidate):
                     b_o = np.zeros_like(beta)
                     b_o[S] = _solve_subset(A - a_k.T @ a_k, bb - a_k.T @ y_k, S)
             r_ho = base.heldout_residuals_[tid][s] - feats[tid] @ b_o
-            _, cv_h, _ = harmonic_fit(e, r_ho, sim, penalty=pen_h)
+            _, cv_h, _ = harmonic_fit(e, r_ho, sim, penalty=pen_h, trend=co.per_trial_trend)
             self.heldout_residuals_[tid][s] = r_ho - cv_h
         return n_par
 

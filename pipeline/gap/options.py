@@ -122,6 +122,9 @@ class CatchAllOptions(OptionGroup):
                                                   min_length=1, description=(
         "relative ridge penalties tried for the per-trial harmonic terms, chosen by "
         "in-trial cross-validation"))
+    per_trial_trend: bool = Field(True, description=(
+        "the per-trial terms include a constant and a quadratic trend in time besides the "
+        "tail-beat harmonics (docs/decisions/gap-catch-all-trend.md)"))
 
 
 class WhereOptions(OptionGroup):
