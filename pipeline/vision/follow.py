@@ -23,6 +23,7 @@ import numpy as np
 from pipeline.robot import RobotDescription, default_robot, link_outlines
 from pipeline.vision._fit_worker import FitWorker
 from pipeline.vision._ok_fits import OkFits, censored_fit
+from pipeline.vision._seek_slots import seeking_slots
 from pipeline.vision._speculative import SpeculativeFits
 from pipeline.vision.body_evidence import BodyPixels, FinColour, body_pixels, fin_evidence
 from pipeline.vision.body_fit import BodyFitter, BodyModel
@@ -32,7 +33,7 @@ from pipeline.vision.options import FlagOptions, VisionOptions
 from pipeline.vision.pose import Appearance, Measurement, measure_frame, nose_offset
 from pipeline.vision.scene import Scene, expand, full_image, work_view
 from pipeline.vision.template import FitPixels
-from pipeline.vision.video import open_stream
+from pipeline.vision.video import open_stream, pyav_available
 
 #: ``(slot, measurement, pixels thunk)`` of a clear frame kept for the head template
 KeptFrame = tuple[int, Measurement, Callable[[], FitPixels]]
@@ -457,14 +458,23 @@ def decoded_slots(path: Path, slots: Collection[int],
                   opts: VisionOptions) -> Iterator[tuple[int, np.ndarray]]:  # fmt: skip
     """Decode the video again with the trial's reader; yield ``(slot, frame)`` for the
     wanted slots in order (each frame is valid until the next step) and stop after the
-    last of them."""
+    last of them.  With PyAV each is decoded from the keyframe before it when that
+    saves frames (:mod:`._seek_slots`); the rest, from the start in sequence."""
     last = max(slots)
+    done = -1
+    if opts.decoder.decoder != "opencv" and pyav_available():
+        seeking = seeking_slots(path, sorted(int(s) for s in slots))
+        for slot, raw in seeking or ():
+            done = slot
+            yield slot, raw
+    if done >= last:
+        return
     stream = open_stream(path, decoder=opts.decoder.decoder, max_frames=last + 1,
                          queue_size=16, decoder_threads=opts.decoder.threads)  # fmt: skip
     try:
         for slot, raw in stream:
             slot = int(slot)
-            if slot in slots:
+            if slot > done and slot in slots:
                 yield slot, raw
             stream.release(raw)
             if slot >= last:
