@@ -441,6 +441,12 @@ def run_folder(job: dict) -> dict[str, Any]:
         d = diagnose(exps, base.coefficients_, base_identifiable=base.report_["identifiable"],
                      options=opts, workers=1, measurement_lines=lines)
         objs = d.pop("_objects")
+        if job.get("keep"):
+            # a kept folder keeps its fitted library too: a changed verdict rule can then
+            # be re-scored on it (pipeline.gap.diagnose.summarise) without refitting
+            import pickle
+
+            (work / "diagnosis_objects.pkl").write_bytes(pickle.dumps(objs))
         # leave-one-effect-out: the same fitted library without the true effect
         loeo = None
         # the same fitted library scored without the measurement floor: what it changes
@@ -690,7 +696,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--floors-cache", default=None, metavar="JSON",
                     help="read the video variants' measurement floors from this file, and "
                          "write the ones it lacks into it (reruns at the same code)")
-    ap.add_argument("--keep", action="store_true", help="keep the generated folders")
+    ap.add_argument("--keep", action="store_true", help=(
+        "keep the generated folders (with diagnosis_objects.pkl, the fitted library)"))
     return ap
 
 
