@@ -270,10 +270,10 @@ def test_a_gap_no_candidate_closes_is_unknown_not_none():
     assert v == "none"
 
 
-def test_catch_all_per_trial_trend_option_decides_whether_per_trial_offsets_are_free():
-    """With ``catch_all.per_trial_trend`` off, the per-trial terms are the tail-beat
-    harmonics alone: a per-trial constant offset (different in every trial) is no longer
-    fitted trial by trial, so its held-out residual stays; harmonics are fitted either way."""
+def test_catch_all_per_trial_slow_terms_decide_what_is_fitted_trial_by_trial():
+    """``catch_all.per_trial_slow``: "quadratic" fits each trial's offset and trend,
+    "constant" its offset only, "none" neither; the per-trial harmonics are fitted in
+    every case."""
     from pipeline.gap.catchall import CatchAllCandidate, harmonic_basis
     from pipeline.gap.options import GapOptions
 
@@ -284,20 +284,25 @@ def test_catch_all_per_trial_trend_option_decides_whether_per_trial_offsets_are_
         t = e.t
         ph = 2 * np.pi * F_TAIL * t
         sims[e.trial_id] = {s: np.zeros_like(t) for s in ("vx", "vy", "v")}
-        # a random per-trial offset in Vx, a gait-locked line in Vy, white noise
+        # Vx: a random per-trial offset; Vy: a random per-trial trend and a gait-locked line
         e.outputs["vx"] = rng.normal(0, 0.01) + rng.normal(0, 0.002, t.size)
-        e.outputs["vy"] = 0.01 * np.cos(2 * ph) + rng.normal(0, 0.002, t.size)
+        e.outputs["vy"] = (rng.normal(0, 0.02) * (t / t[-1] - 0.5) + 0.01 * np.cos(2 * ph)
+                           + rng.normal(0, 0.002, t.size))
         exps.append(e)
-    assert harmonic_basis(exps[0], sims[exps[0].trial_id]).shape[1] == 15
-    assert harmonic_basis(exps[0], sims[exps[0].trial_id], trend=False).shape[1] == 12
+    sim0 = sims[exps[0].trial_id]
+    assert [harmonic_basis(exps[0], sim0, slow=k).shape[1]
+            for k in ("quadratic", "constant", "none")] == [15, 13, 12]
     null = _Null(exps, sims, [e.trial_id for e in exps])
 
-    def heldout_rms(trend, s):
-        opts = GapOptions.from_dict({"catch_all": {"per_trial_trend": trend}})
+    def heldout_rms(slow, s):
+        opts = GapOptions.from_dict({"catch_all": {"per_trial_slow": slow}})
         ca = CatchAllCandidate(null, options=opts).fit(exps)
         return float(np.sqrt(np.mean(np.concatenate(
             [ca.heldout_residuals_[e.trial_id][s] for e in exps]) ** 2)))
 
-    assert heldout_rms(True, "vx") < 0.004  # offsets fitted per trial: noise is left
-    assert heldout_rms(False, "vx") > 0.006  # offsets differ by trial: no term takes them
-    assert heldout_rms(False, "vy") < 0.004  # the per-trial harmonics still fit the line
+    assert heldout_rms("quadratic", "vx") < 0.004  # offsets fitted per trial: noise is left
+    assert heldout_rms("constant", "vx") < 0.004
+    assert heldout_rms("none", "vx") > 0.006  # offsets differ by trial: no term takes them
+    assert heldout_rms("quadratic", "vy") < 0.004  # trend and line fitted
+    assert heldout_rms("constant", "vy") > heldout_rms("quadratic", "vy") + 0.001
+    assert heldout_rms("none", "vy") < heldout_rms("none", "vx")  # the line is still fitted

@@ -155,14 +155,20 @@ def forward_select(Xs: list[np.ndarray], ys: list[np.ndarray], yh: list[np.ndarr
 
 
 def harmonic_basis(exp: Experiment, sim: dict[str, np.ndarray], *,
-                   trend: bool = True) -> np.ndarray:
-    """Per-trial flexible terms: tail-beat harmonics 1..3 x (1, speed), and with
-    ``trend`` a constant and a quadratic trend in time (start-up and slow drifts)."""
+                   slow: str = "constant") -> np.ndarray:
+    """Per-trial flexible terms: tail-beat harmonics 1..3 x (1, speed), and the slow
+    terms ``slow``: "quadratic" (a constant, t/T, (t/T)^2), "constant" or "none".
+
+    Cross-validation over alternating cycles cannot hold out a slow term (both folds
+    share it), so a per-trial trend is fitted nearly in sample; a per-trial constant
+    takes only a trial's offset (docs/decisions/gap-catch-all-trend.md).
+    """
     t = exp.t - exp.t[0]
     T = max(float(t[-1]), 1.0)
     ph = 2 * np.pi * exp.tail_beat_frequency * t
     u = np.hypot(np.nan_to_num(sim["vx"]), np.nan_to_num(sim["vy"])) / 0.3
-    cols = [np.ones_like(t), t / T, (t / T) ** 2] if trend else []
+    cols = {"quadratic": [np.ones_like(t), t / T, (t / T) ** 2],
+            "constant": [np.ones_like(t)], "none": []}[slow]
     for k in (1, 2, 3):
         for m in (1.0, u):
             cols += [np.cos(k * ph) * m, np.sin(k * ph) * m]
@@ -170,7 +176,7 @@ def harmonic_basis(exp: Experiment, sim: dict[str, np.ndarray], *,
 
 
 def harmonic_fit(exp: Experiment, r: np.ndarray, sim: dict[str, np.ndarray], *,
-                 penalty: float = BAND_RIDGE, trend: bool = True
+                 penalty: float = BAND_RIDGE, slow: str = "constant"
                  ) -> tuple[np.ndarray, np.ndarray, int]:
     """In-sample fit, in-trial CV prediction and parameter count of the harmonic terms.
 
@@ -178,7 +184,7 @@ def harmonic_fit(exp: Experiment, r: np.ndarray, sim: dict[str, np.ndarray], *,
     f/2) is not in the harmonic basis, so it cannot alias into it.  ``penalty`` is the
     ridge penalty relative to the mean eigenvalue of the normal matrix.
     """
-    X = harmonic_basis(exp, sim, trend=trend)
+    X = harmonic_basis(exp, sim, slow=slow)
     ok = np.isfinite(r)
     fit_in = np.zeros_like(r)
     cv = np.zeros_like(r)
@@ -279,7 +285,7 @@ class CatchAllCandidate(Candidate):
             for e in train:
                 r = r_reg[e.trial_id]
                 _, cv, _ = harmonic_fit(e, r, base.predictions_[e.trial_id], penalty=pen,
-                                        trend=co.per_trial_trend)
+                                        slow=co.per_trial_slow)
                 d = (r - cv)[np.isfinite(r)]
                 sse += float(d @ d)
             return sse
@@ -291,7 +297,7 @@ class CatchAllCandidate(Candidate):
             sim = base.predictions_[tid]
             r_in = r_reg[tid]
             self.regression_residuals_.setdefault(tid, {})[s] = r_in
-            h_in, _, nh = harmonic_fit(e, r_in, sim, penalty=pen_h, trend=co.per_trial_trend)
+            h_in, _, nh = harmonic_fit(e, r_in, sim, penalty=pen_h, slow=co.per_trial_slow)
             self.insample_residuals_[tid][s] = r_in - h_in
             b_o = beta
             if tid in fitted:
@@ -301,7 +307,7 @@ class CatchAllCandidate(Candidate):
                     b_o = np.zeros_like(beta)
                     b_o[S] = _solve_subset(A - a_k.T @ a_k, bb - a_k.T @ y_k, S)
             r_ho = base.heldout_residuals_[tid][s] - feats[tid] @ b_o
-            _, cv_h, _ = harmonic_fit(e, r_ho, sim, penalty=pen_h, trend=co.per_trial_trend)
+            _, cv_h, _ = harmonic_fit(e, r_ho, sim, penalty=pen_h, slow=co.per_trial_slow)
             self.heldout_residuals_[tid][s] = r_ho - cv_h
         return n_par
 

@@ -11,6 +11,8 @@ change the result.
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import Field
 
 from pipeline.options import OptionGroup, StageOptions
@@ -122,9 +124,9 @@ class CatchAllOptions(OptionGroup):
                                                   min_length=1, description=(
         "relative ridge penalties tried for the per-trial harmonic terms, chosen by "
         "in-trial cross-validation"))
-    per_trial_trend: bool = Field(True, description=(
-        "the per-trial terms include a constant and a quadratic trend in time besides the "
-        "tail-beat harmonics (docs/decisions/gap-catch-all-trend.md)"))
+    per_trial_slow: Literal["quadratic", "constant", "none"] = Field("constant", description=(
+        "slow per-trial terms beside the tail-beat harmonics: a constant and a quadratic "
+        "trend in time, a constant only, or none (docs/decisions/gap-catch-all-trend.md)"))
 
 
 class WhereOptions(OptionGroup):
