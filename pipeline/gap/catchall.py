@@ -155,7 +155,7 @@ def forward_select(Xs: list[np.ndarray], ys: list[np.ndarray], yh: list[np.ndarr
 
 
 def harmonic_basis(exp: Experiment, sim: dict[str, np.ndarray], *,
-                   slow: str = "constant") -> np.ndarray:
+                   slow: str = "quadratic") -> np.ndarray:
     """Per-trial flexible terms: tail-beat harmonics 1..3 x (1, speed), and the slow
     terms ``slow``: "quadratic" (a constant, t/T, (t/T)^2), "constant" or "none".
 
@@ -176,7 +176,7 @@ def harmonic_basis(exp: Experiment, sim: dict[str, np.ndarray], *,
 
 
 def harmonic_fit(exp: Experiment, r: np.ndarray, sim: dict[str, np.ndarray], *,
-                 penalty: float = BAND_RIDGE, slow: str = "constant"
+                 penalty: float = BAND_RIDGE, slow: str = "quadratic"
                  ) -> tuple[np.ndarray, np.ndarray, int]:
     """In-sample fit, in-trial CV prediction and parameter count of the harmonic terms.
 

@@ -124,7 +124,7 @@ class CatchAllOptions(OptionGroup):
                                                   min_length=1, description=(
         "relative ridge penalties tried for the per-trial harmonic terms, chosen by "
         "in-trial cross-validation"))
-    per_trial_slow: Literal["quadratic", "constant", "none"] = Field("constant", description=(
+    per_trial_slow: Literal["quadratic", "constant", "none"] = Field("quadratic", description=(
         "slow per-trial terms beside the tail-beat harmonics: a constant and a quadratic "
         "trend in time, a constant only, or none (docs/decisions/gap-catch-all-trend.md)"))
 
