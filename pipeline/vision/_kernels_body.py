@@ -337,6 +337,29 @@ def coverage_at(p: np.ndarray, x: np.ndarray, y: np.ndarray, grid: np.ndarray,
 
 
 @njit(cache=True, nogil=True)
+def _cover_and_depth(p: np.ndarray, xj: float, yj: float, org: np.ndarray, u: np.ndarray,
+                     grid: np.ndarray, gbox: np.ndarray, gsize: np.ndarray, h: float,
+                     inv_ramp: float, outside: float) -> tuple[float, float]:  # fmt: skip
+    """The chain's coverage of one pixel (the largest link's ramp, the fin's scaled by
+    ``p[6]``) and its largest signed distance inside a link (m)."""
+    best = 0.0
+    dmax = outside
+    for i in range(4):
+        s = (org[i, 0] - xj) * u[i, 0] + (org[i, 1] - yj) * u[i, 1]
+        t = -(xj - org[i, 0]) * u[i, 1] + (yj - org[i, 1]) * u[i, 0]
+        d, _, _ = _lookup(grid, i, s, t, gbox[i, 0], gbox[i, 1], h, gsize[i, 0],
+                          gsize[i, 1], outside)  # fmt: skip
+        if d > dmax:
+            dmax = d
+        r = 0.5 + d * inv_ramp
+        r = 0.0 if r < 0.0 else (1.0 if r > 1.0 else r)
+        c = p[6] * r if i == 3 else r
+        if c > best:
+            best = c
+    return best, dmax
+
+
+@njit(cache=True, nogil=True)
 def pixel_pass(p: np.ndarray, x: np.ndarray, y: np.ndarray, w: np.ndarray, soft: np.ndarray,
                kind: np.ndarray, grid: np.ndarray, gbox: np.ndarray, gsize: np.ndarray,
                h: float, lengths: np.ndarray, lc0: float, ramp: float, band: float,
@@ -352,20 +375,8 @@ def pixel_pass(p: np.ndarray, x: np.ndarray, y: np.ndarray, w: np.ndarray, soft:
     sse = 0.0
     wsum = 0.0
     for j in range(x.size):
-        best = 0.0
-        dmax = outside
-        for i in range(4):
-            s = (org[i, 0] - x[j]) * u[i, 0] + (org[i, 1] - y[j]) * u[i, 1]
-            t = -(x[j] - org[i, 0]) * u[i, 1] + (y[j] - org[i, 1]) * u[i, 0]
-            d, _, _ = _lookup(grid, i, s, t, gbox[i, 0], gbox[i, 1], h, gsize[i, 0],
-                              gsize[i, 1], outside)  # fmt: skip
-            if d > dmax:
-                dmax = d
-            r = 0.5 + d * inv_ramp
-            r = 0.0 if r < 0.0 else (1.0 if r > 1.0 else r)
-            c = p[6] * r if i == 3 else r
-            if c > best:
-                best = c
+        best, dmax = _cover_and_depth(p, x[j], y[j], org, u, grid, gbox, gsize, h, inv_ramp,
+                                      outside)  # fmt: skip
         sj = soft[j]
         res = sj - best
         keep[j] = (0.01 < sj < 0.99) or abs(dmax) < band or abs(res) > 0.5
@@ -391,20 +402,8 @@ def pixel_pass_two(p: np.ndarray, x: np.ndarray, y: np.ndarray, soft: np.ndarray
     outside = -1.0
     inv_ramp = 1.0 / ramp
     for j in range(x.size):
-        best = 0.0
-        dmax = outside
-        for i in range(4):
-            s = (org[i, 0] - x[j]) * u[i, 0] + (org[i, 1] - y[j]) * u[i, 1]
-            t = -(x[j] - org[i, 0]) * u[i, 1] + (y[j] - org[i, 1]) * u[i, 0]
-            d, _, _ = _lookup(grid, i, s, t, gbox[i, 0], gbox[i, 1], h, gsize[i, 0],
-                              gsize[i, 1], outside)  # fmt: skip
-            if d > dmax:
-                dmax = d
-            r = 0.5 + d * inv_ramp
-            r = 0.0 if r < 0.0 else (1.0 if r > 1.0 else r)
-            c = p[6] * r if i == 3 else r
-            if c > best:
-                best = c
+        best, dmax = _cover_and_depth(p, x[j], y[j], org, u, grid, gbox, gsize, h, inv_ramp,
+                                      outside)  # fmt: skip
         sj = soft[j]
         res = sj - best
         edge = (0.01 < sj < 0.99) or abs(res) > 0.5
