@@ -14,12 +14,8 @@ from __future__ import annotations
 import os
 from collections.abc import Iterator
 
-from pipeline.vision.sampler import WindowSampler
-from pipeline.vision.video import YuvFrame, as_frame, open_av
-
-
-class _Missing(Exception):
-    """A wanted frame is not where the timestamps put it."""
+from pipeline.vision.sampler import WindowSampler, decode_planned
+from pipeline.vision.video import YuvFrame, open_av
 
 
 def seeking_slots(path: str | os.PathLike, slots: list[int]
@@ -48,24 +44,7 @@ def seeking_slots(path: str | os.PathLike, slots: list[int]
 def _frames(container, st, plan, pts0: float, ticks: float,
             size: tuple[int, int] | None) -> Iterator[tuple[int, YuvFrame]]:  # fmt: skip
     try:
-        frames = None
-        for n, (t, k, seek) in enumerate(plan):
-            if seek or n == 0:
-                container.seek(int(round(pts0 + k * ticks)), stream=st, backward=True,
-                               any_frame=False)  # fmt: skip
-                frames = container.decode(st)
-            for fr in frames:
-                if fr.pts is None:
-                    raise _Missing
-                slot = int(round((fr.pts - pts0) / ticks))
-                if slot < t:
-                    continue
-                if slot > t:
-                    raise _Missing
-                yield t, as_frame(fr, size)
-                break
-            else:
-                raise _Missing
+        yield from decode_planned(container, st, plan, pts0, ticks, size)
     except Exception:  # noqa: BLE001 - a missing frame or a decoding error: stop here
         return
     finally:

@@ -8,6 +8,7 @@ frames tracked (docs/decisions/vision-sample-decoder.md).
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -107,26 +108,9 @@ class WindowSampler:
 
     def _decode_seeking(self, container, st, plan, pts0: float, ticks: float
                         ) -> list[tuple[int, np.ndarray]] | None:  # fmt: skip
-        kept: list[tuple[int, YuvFrame | np.ndarray]] = []
-        frames = None
-        for n, (t, k, seek) in enumerate(plan):
-            if seek or n == 0:
-                container.seek(int(round(pts0 + k * ticks)), stream=st, backward=True,
-                               any_frame=False)  # fmt: skip
-                frames = container.decode(st)
-            for fr in frames:
-                if fr.pts is None:
-                    return None
-                slot = int(round((fr.pts - pts0) / ticks))
-                if slot < t:
-                    continue
-                if slot > t:
-                    return None  # the sample's frame is missing: decode in sequence
-                kept.append((t, as_frame(fr)))
-                break
-            else:
-                return None
-        return kept
+        kept = list(decode_planned(container, st, plan, pts0, ticks))
+        # a sample's frame missing: None, and the caller decodes in sequence
+        return kept if len(kept) == len(plan) else None
 
     def _seek_parts(self, container, st, plan, pts0: float, ticks: float
                     ) -> list[tuple[int, np.ndarray]] | None:  # fmt: skip
@@ -211,3 +195,30 @@ class WindowSampler:
             slots = set(np.unique(np.linspace(0, last, n).round().astype(int)).tolist())
             kept, _ = self._decode(slots, last)
         return kept, ended
+
+
+def decode_planned(container, st, plan, pts0: float, ticks: float,
+                   size: tuple[int, int] | None = None
+                   ) -> Iterator[tuple[int, YuvFrame | np.ndarray]]:  # fmt: skip
+    """The frames of a seek plan (:meth:`WindowSampler._seek_plan`: slot, keyframe slot,
+    whether to seek), each decoded onward from where the plan seeks; stops at the first
+    frame the timestamps do not place where the plan expects it (the caller compares
+    what it got with the plan)."""
+    frames = None
+    for n, (t, k, seek) in enumerate(plan):
+        if seek or n == 0:
+            container.seek(int(round(pts0 + k * ticks)), stream=st, backward=True,
+                           any_frame=False)  # fmt: skip
+            frames = container.decode(st)
+        for fr in frames:
+            if fr.pts is None:
+                return
+            slot = int(round((fr.pts - pts0) / ticks))
+            if slot < t:
+                continue
+            if slot > t:
+                return
+            yield t, as_frame(fr, size)
+            break
+        else:
+            return
