@@ -218,6 +218,13 @@ def neighbour_mean(values: np.ndarray, j: int) -> float:
     return float(np.exp(np.mean(np.log(near)))) if near else float("nan")
 
 
+def line_moments(power: float, k: int, omega: np.ndarray) -> np.ndarray:
+    """Variance (N, 3) a line of mean square ``power`` at ``k omega`` has in position,
+    velocity and acceleration: ``P``, ``(k omega)^2 P``, ``(k omega)^4 P``."""
+    w2 = (k * np.asarray(omega, dtype=float)) ** 2
+    return power * np.stack([np.ones_like(w2), w2, w2 * w2], axis=1)
+
+
 def absorbed_error_variance(J: np.ndarray, P: np.ndarray, levels: np.ndarray,
                             off_level: np.ndarray, off_power: np.ndarray,
                             motion: np.ndarray, omega: np.ndarray,
@@ -269,9 +276,7 @@ def absorbed_error_variance(J: np.ndarray, P: np.ndarray, levels: np.ndarray,
         blk = slice(3 + 2 * j, 5 + 2 * j)
         part = np.einsum("nij,njk,nik->ni", J[:, :, blk], P[:, blk, blk], J[:, :, blk])
         grow = max(lev - max(float(levels[j + 1]), CALIBRATION_MIN_LEVEL), 0.0)
-        w2 = ((j + 1) * np.asarray(omega, dtype=float)) ** 2
-        cap = pw * np.stack([np.ones(n), w2, w2 * w2], axis=1)
-        out += np.minimum(grow * part, cap)
+        out += np.minimum(grow * part, line_moments(pw, j + 1, omega))
     out[~periodic] = 0.0
     return out
 
@@ -411,10 +416,7 @@ def line_readout_variance(powers: np.ndarray, n_harm: int, motion: np.ndarray,
         p = level if j < n_harm else max(float(powers[j]) - level, 0.0)
         if p <= 0:
             continue
-        w2 = ((j + 1) * np.asarray(omega, dtype=float)) ** 2
-        out[:, 0] += p
-        out[:, 1] += w2 * p
-        out[:, 2] += w2 * w2 * p
+        out += line_moments(p, j + 1, omega)
     out[~periodic] = 0.0
     return out
 
@@ -529,9 +531,6 @@ def missing_motion_variance(excess: np.ndarray, n_harm: int, gait: np.ndarray,
         p = float(excess[j]) - (tracker if np.isfinite(tracker) else 0.0)
         if p <= 0:
             continue
-        w2 = ((j + 1) * np.asarray(omega, dtype=float)) ** 2
-        out[:, 0] += p
-        out[:, 1] += w2 * p
-        out[:, 2] += w2 * w2 * p
+        out += line_moments(p, j + 1, omega)
     out[~periodic] = 0.0
     return out
