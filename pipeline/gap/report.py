@@ -185,6 +185,13 @@ def _null_excess(d: dict[str, Any]) -> float:
     return d["null"]["heldout_rmse"]["combined"] / fl if fl > 0 else math.nan
 
 
+def _null_within_floor(d: dict[str, Any]) -> bool:
+    """Whether the refit null is within the verdict rule's gap-exists factor of the floor
+    (the rule compares mean squares, hence the square root)."""
+    factor = d["verdict"].get("rule", {}).get("gap_exists_mse_factor", 1.05)
+    return not _null_excess(d) > factor**0.5
+
+
 def _verdict_sentence(d: dict[str, Any]) -> str:
     v, fl = d["verdict"], d["noise_floor"]["pooled"]
     pub, nl = d["baseline"]["rmse"], d["null"]["heldout_rmse"]
@@ -192,8 +199,7 @@ def _verdict_sentence(d: dict[str, Any]) -> str:
             f"floor of {_mm(fl['vx'])}, {_mm(fl['vy'])} mm/s; the published model "
             f"{_mm(pub['vx'])}, {_mm(pub['vy'])}")
     excess = _null_excess(d)
-    if v["effect"] == "none" and not excess > v.get("rule", {}).get("gap_exists_mse_factor",
-                                                                     1.05) ** 0.5:
+    if v["effect"] == "none" and _null_within_floor(d):
         return ("**The model explains the measurements within the measurement's own error** "
                 f"({nums}): no candidate physics is needed.")
     if v["effect"] == "none":
@@ -439,8 +445,7 @@ def report_section(d: dict[str, Any], figures: list[str], fig_prefix: str = "gap
     lines += ["", "### Verdict", ""]
     verdict_text = {
         "none": ("the base model explains the data to within the measurement noise"
-                 if not _null_excess(d) > v.get("rule", {}).get("gap_exists_mse_factor",
-                                                                 1.05) ** 0.5
+                 if _null_within_floor(d)
                  else "the refit base model misses by a little more than the noise, and no "
                       "candidate closes enough of it to be named"),
         "unknown": ("a real gap that no candidate closes, the catch-all included"
