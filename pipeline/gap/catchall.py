@@ -167,8 +167,11 @@ def harmonic_basis(exp: Experiment, sim: dict[str, np.ndarray], *,
     T = max(float(t[-1]), 1.0)
     ph = 2 * np.pi * exp.tail_beat_frequency * t
     u = np.hypot(np.nan_to_num(sim["vx"]), np.nan_to_num(sim["vy"])) / 0.3
-    cols = {"quadratic": [np.ones_like(t), t / T, (t / T) ** 2],
-            "constant": [np.ones_like(t)], "none": []}[slow]
+    if slow not in ("quadratic", "constant", "none"):
+        raise ValueError(f"per-trial slow terms {slow!r}: quadratic, constant or none")
+    cols = [] if slow == "none" else [np.ones_like(t)]
+    if slow == "quadratic":
+        cols += [t / T, (t / T) ** 2]
     for k in (1, 2, 3):
         for m in (1.0, u):
             cols += [np.cos(k * ph) * m, np.sin(k * ph) * m]
