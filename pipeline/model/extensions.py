@@ -15,7 +15,9 @@ A :class:`ModelExtension` contributes any of
 
 Each kernel sees only its own slice of the packed parameter and state vectors; the
 kernels of several extensions are chained by :func:`compose_hooks`, which caches the
-compiled chain by the extensions' kernel identities.
+compiled chain by the extensions' kernel identities for the process.  The built-in
+effects' kernels (:mod:`pipeline.model.effects`) take a disk-cached integrator instead
+(:mod:`pipeline.model.hook_cache`); any other kernel takes the chain.
 """
 
 from __future__ import annotations
@@ -113,28 +115,62 @@ def _offset_drive(f, hp0, hp1, es0, es1):
     return drive
 
 
-def compose_hooks(
-    extensions: Sequence[ModelExtension], context: SimulationContext
-) -> tuple[Any, Any, np.ndarray, np.ndarray]:
-    """Chain the extensions' kernels.
+@dataclass
+class PackedExtensions:
+    """The extensions' kernels, packed parameters and states, with each one's slices.
 
-    Returns
-    -------
-    drive_hook, force_hook, hook_params, extension_initial_state
+    ``hp_offsets[i]:hp_offsets[i + 1]`` is extension i's slice of ``hook_params``,
+    ``es_offsets[i]:es_offsets[i + 1]`` its slice of the extension states.
     """
+
+    drive_kernels: list[Any]
+    force_kernels: list[Any]
+    hook_params: np.ndarray
+    initial_state: np.ndarray
+    hp_offsets: np.ndarray
+    es_offsets: np.ndarray
+
+
+def pack_extensions(
+    extensions: Sequence[ModelExtension], context: SimulationContext
+) -> PackedExtensions:
+    """Pack the extensions' parameters and states and check that they fit together."""
     packs = [np.asarray(e.pack(context), dtype=float).ravel() for e in extensions]
     states = [np.asarray(e.initial_state(context), dtype=float).ravel() for e in extensions]
     for e, s in zip(extensions, states, strict=True):
         if s.size != e.n_states:
             raise ValueError(f"extension {e.name}: initial_state has {s.size} != n_states")
-    hp_off = np.cumsum([0] + [p.size for p in packs])
-    es_off = np.cumsum([0] + [s.size for s in states])
     drive_kernels = [_kernel(e, "drive_kernel") for e in extensions]
-    force_kernels = [_kernel(e, "force_kernel") for e in extensions]
     drives = [i for i, k in enumerate(drive_kernels) if k is not None]
     if len(drives) > 1:
         names = [extensions[i].name for i in drives]
         raise ValueError(f"at most one drive extension at a time, got {names}")
+    return PackedExtensions(
+        drive_kernels=drive_kernels,
+        force_kernels=[_kernel(e, "force_kernel") for e in extensions],
+        hook_params=np.concatenate(packs) if packs else np.zeros(0),
+        initial_state=np.concatenate(states) if states else np.zeros(0),
+        hp_offsets=np.cumsum([0] + [p.size for p in packs]),
+        es_offsets=np.cumsum([0] + [s.size for s in states]),
+    )
+
+
+def compose_hooks(
+    extensions: Sequence[ModelExtension], context: SimulationContext
+) -> tuple[Any, Any, np.ndarray, np.ndarray]:
+    """Chain the extensions' kernels into one drive and one force hook (any kernels).
+
+    This is the generic path: the chain is a closure numba compiles once per process
+    and kernel combination.  :mod:`pipeline.model.hook_cache` runs the built-in
+    effects' kernels through a disk-cached integrator instead.
+
+    Returns
+    -------
+    drive_hook, force_hook, hook_params, extension_initial_state
+    """
+    packed = pack_extensions(extensions, context)
+    hp_off, es_off = packed.hp_offsets, packed.es_offsets
+    drive_kernels, force_kernels = packed.drive_kernels, packed.force_kernels
     key = tuple(
         (drive_kernels[i], force_kernels[i], int(hp_off[i]), int(hp_off[i + 1]),
          int(es_off[i]), int(es_off[i + 1]))
@@ -147,6 +183,7 @@ def compose_hooks(
             if k is not None:
                 force = _chain_force(k, hp_off[i], hp_off[i + 1], es_off[i], es_off[i + 1], force)
         drive = noop_drive_hook
+        drives = [i for i, k in enumerate(drive_kernels) if k is not None]
         if drives:
             i = drives[0]
             drive = _offset_drive(
@@ -154,6 +191,5 @@ def compose_hooks(
             )
         _CACHE[key] = (drive, force)
     drive, force = _CACHE[key]
-    hp = np.concatenate(packs) if packs else np.zeros(0)
-    es = np.concatenate(states) if states else np.zeros(0)
-    return drive, force, (hp if hp.size else np.zeros(1)), es
+    hp = packed.hook_params
+    return drive, force, (hp if hp.size else np.zeros(1)), packed.initial_state

@@ -20,6 +20,7 @@ import numba as nb
 import numpy as np
 import pandas as pd
 
+from pipeline.model.builtin_hooks import builtin_hook_params
 from pipeline.model.cpg import cpg_initial_state, cpg_parameter_vector
 from pipeline.model.dynamics import (
     IDX_Q,
@@ -31,7 +32,13 @@ from pipeline.model.dynamics import (
     integrate_rk4,
     rhs_full,
 )
-from pipeline.model.extensions import ModelExtension, SimulationContext, compose_hooks
+from pipeline.model.extensions import (
+    ModelExtension,
+    SimulationContext,
+    compose_hooks,
+    pack_extensions,
+)
+from pipeline.model.hook_cache import integrate_builtin
 from pipeline.model.kinematics import cm_offsets, joint_positions
 from pipeline.model.params import HYDRO_NAMES, BodyParams, FishParams
 from pipeline.options import OptionGroup
@@ -315,6 +322,11 @@ class SimulationOptions(OptionGroup):
         False: vacuum (no added mass, no drag), for the conservation tests.
     actuated : bool
         False: joints frozen at the CPG bias (no motion from the CPG).
+    hooks : "auto" or "generic"
+        ``"auto"``: the base model and the built-in effects run through the
+        disk-cached integrator (:mod:`pipeline.model.hook_cache`), other kernels
+        through the composed hooks; ``"generic"``: always the composed hooks (compiled
+        in every process; the same numbers).
     """
 
     method: Literal["fast", "reference"] = "fast"
@@ -323,6 +335,7 @@ class SimulationOptions(OptionGroup):
     check_bounds: bool = True
     fluid: bool = True
     actuated: bool = True
+    hooks: Literal["auto", "generic"] = "auto"
 
 
 #: The default integration (fast RK4, bounds checked, fluid on, actuated).
@@ -424,22 +437,29 @@ def simulate(
     cpg_prm = cpg_parameter_vector(params.cpg, params.conventions, f, xi_deg)
     if not options.actuated:
         cpg_prm[[0, 1, 6]] = 1e-12, 1e-12, 0.0  # oscillators collapse: phi = bias, no motion
-    drive, force, hp, es0 = compose_hooks(extensions, context)
-    y0 = _initial_state(params, setting, options, stiffness, es0)
+    packed = pack_extensions(extensions, context)
+    y0 = _initial_state(params, setting, options, stiffness, packed.initial_state)
     n_out = int(math.floor(duration / dt + 1e-9)) + 1
     t = np.arange(n_out) * dt
     diverged = False
     method = options.method
+    builtin_hp = builtin_hook_params(packed) if options.hooks == "auto" else None
     if method == "fast":
         sub = options.substeps or _default_substeps(params, stiffness, f, dt)
-        Y, D, n_done = integrate_rk4(y0, 0.0, dt, n_out, sub, phys, cpg_prm, hp, drive, force,
-                                     DIVERGENCE_SPEED)
+        if builtin_hp is not None:
+            Y, D, n_done = integrate_builtin(y0, 0.0, dt, n_out, sub, phys, cpg_prm,
+                                             builtin_hp, DIVERGENCE_SPEED)
+        else:
+            drive, force, hp, _ = compose_hooks(extensions, context)
+            Y, D, n_done = integrate_rk4(y0, 0.0, dt, n_out, sub, phys, cpg_prm, hp, drive,
+                                         force, DIVERGENCE_SPEED)
         if n_done < n_out:
             diverged = True
             Y, D, t = Y[:n_done], D[:n_done], t[:n_done]
     elif method == "reference":
         from pipeline.model.reference import integrate_reference
 
+        drive, force, hp, _ = compose_hooks(extensions, context)
         Y = integrate_reference(y0, t, phys, cpg_prm, hp, drive, force, rtol=options.rtol)
         D = _diagnostics(t, Y, phys, cpg_prm, hp, drive, force)
         sub = None

@@ -1,0 +1,104 @@
+"""A disk-cached integrator for the base model and the built-in effects.
+
+:func:`pipeline.model.dynamics.integrate_rk4` takes its effect hooks as numba
+dispatchers, so numba compiles it anew in every process for every hook combination
+(~10 s each) and cannot cache it on disk.  The base model and the effects registered in
+:mod:`pipeline.model.effects` instead run through :data:`integrate_builtin`: one
+``cache=True`` function that calls the same ``integrate_rk4`` with the two fixed hooks
+of :mod:`pipeline.model.builtin_hooks`.  A process that finds the cache compiles
+nothing for them; any other kernel (a user's
+:class:`~pipeline.model.extensions.ModelExtension`) takes the generic path,
+:func:`~pipeline.model.extensions.compose_hooks`.
+
+The hooks are named as attributes of their module (``builtin_hooks.drive_hook``): a
+dispatcher named as a plain global is passed to ``integrate_rk4`` as the address of a
+Python object, which numba refuses to cache ("uses dynamic globals").
+
+Stale code: numba checks a cached function against its own source file only, not
+against the files of the functions compiled into it.  The cached integrator is
+therefore a closure over :data:`SOURCE_TOKEN`, a hash of every source file whose numba
+functions it reaches (:data:`DEPENDENCIES`, found by walking the dispatchers' globals);
+numba keys its cache on the closure variables' values, so an edit to ``effects.py``,
+``builtin_hooks.py``, ``dynamics.py`` or ``cpg.py`` selects a fresh compile.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import inspect
+import types
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import numba as nb
+from numba.core.dispatcher import Dispatcher
+
+from pipeline.model import builtin_hooks
+from pipeline.model.dynamics import integrate_rk4
+
+
+def _referenced(func: Any) -> Iterable[Any]:
+    """Objects a Python function's code names through its globals and closure."""
+    codes = [func.__code__]
+    names: set[str] = set()
+    while codes:
+        code = codes.pop()
+        names.update(code.co_names)
+        codes.extend(c for c in code.co_consts if isinstance(c, types.CodeType))
+    for name in names:
+        obj = func.__globals__.get(name)
+        if isinstance(obj, types.ModuleType):  # module.attribute access
+            yield from (getattr(obj, n) for n in names if hasattr(obj, n))
+        elif obj is not None:
+            yield obj
+    for cell in func.__closure__ or ():
+        yield cell.cell_contents
+
+
+def dependency_files(roots: Iterable[Any]) -> list[Path]:
+    """Source files of every numba function the ``roots`` dispatchers reach."""
+    files: set[Path] = set()
+    seen: set[int] = set()
+    stack = list(roots)
+    while stack:
+        disp = stack.pop()
+        if id(disp) in seen:
+            continue
+        seen.add(id(disp))
+        files.add(Path(inspect.getsourcefile(disp.py_func)).resolve())
+        stack.extend(o for o in _referenced(disp.py_func) if isinstance(o, Dispatcher))
+    return sorted(files)
+
+
+def source_token(files: Iterable[Path]) -> int:
+    """A 60-bit hash of the files' names and contents."""
+    h = hashlib.sha256()
+    for f in files:
+        h.update(Path(f).name.encode())
+        h.update(Path(f).read_bytes())
+    return int(h.hexdigest()[:15], 16)
+
+
+#: source files compiled into :func:`integrate_builtin` (its cache depends on them)
+DEPENDENCIES = dependency_files([integrate_rk4, builtin_hooks.drive_hook,
+                                 builtin_hooks.force_hook])
+#: hash of :data:`DEPENDENCIES`: part of the cached integrator's cache key
+SOURCE_TOKEN = source_token(DEPENDENCIES + [Path(__file__).resolve()])
+
+
+def _cached_integrator(token: int):
+    """``integrate_rk4`` on the built-in hooks, disk-cached under ``token``."""
+
+    @nb.njit(cache=True)
+    def integrate_builtin(y0, t0, dt_out, n_out, substeps, phys, cpg_prm, hp, v_limit):
+        _ = token  # a closure variable: numba's cache key includes its value
+        return integrate_rk4(y0, t0, dt_out, n_out, substeps, phys, cpg_prm, hp,
+                             builtin_hooks.drive_hook, builtin_hooks.force_hook, v_limit)
+
+    return integrate_builtin
+
+
+#: ``integrate_rk4(y0, t0, dt_out, n_out, substeps, phys, cpg_prm, hp, v_limit)`` with the
+#: built-in hooks; ``hp`` from :func:`.builtin_hooks.builtin_hook_params`
+integrate_builtin = _cached_integrator(SOURCE_TOKEN)
