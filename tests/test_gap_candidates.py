@@ -270,6 +270,34 @@ def test_a_gap_no_candidate_closes_is_unknown_not_none():
     assert v == "none"
 
 
+def test_going_below_the_noise_floor_is_no_evidence_for_the_catch_all():
+    """The camera-distortion case of the video route: the named effect closes 0.76 of the
+    gap, the catch-all 1.06 (here 1.1) -- the part above 1 below the noise floor, the
+    measurement's own error.  The rule counts G at most ``gap_closed_cap`` (1), so the
+    margin is 0.24 and the named effect is the verdict; uncapped it is 'unknown'."""
+    from pipeline.gap.diagnose import verdict_rule
+    from pipeline.gap.options import VerdictOptions
+
+    n = np.full(8, 300.0)
+    floor, r_null = 2.48e-3, 3.77e-3
+    rng = np.random.default_rng(3)
+
+    def cand(g):
+        r = r_null - g * (r_null - floor)
+        m = np.full(8, r**2) * np.exp(rng.normal(0, 0.002, 8))
+        return {"sse_vx": m * n, "sse_vy": m * n, "n_vx": n, "n_vy": n}
+
+    st = {"null": cand(0.0), "camera_distortion": cand(0.76), "catch_all": cand(1.1)}
+    names = ["null", "camera_distortion", "catch_all"]
+    v, info = verdict_rule(names, st, {"camera_distortion": -50.0}, floor)
+    assert v == "camera_distortion"
+    assert info["catch_all"]["gap_closed"] == VerdictOptions().gap_closed_cap
+    assert info["catch_all"]["gap_closed_uncapped"] > 1.0
+    v, _ = verdict_rule(names, st, {"camera_distortion": -50.0}, floor,
+                        options=VerdictOptions(gap_closed_cap=10.0))
+    assert v == "unknown"
+
+
 def test_catch_all_per_trial_slow_terms_decide_what_is_fitted_trial_by_trial():
     """``catch_all.per_trial_slow``: "quadratic" fits each trial's offset and trend,
     "constant" its offset only, "none" neither; the per-trial harmonics are fitted in

@@ -236,7 +236,9 @@ def verdict_rule(
                  else (math.inf if d.mean() > 0 else -math.inf))
         r_c = combined(ho[c], idx)
         rel = 1.0 - r_c**2 / r_null**2
-        g = gap_closed(r_null, r_c, floor)
+        g_raw = gap_closed(r_null, r_c, floor)
+        # what goes below the noise floor is the measurement's own error: no evidence
+        g = min(g_raw, vo.gap_closed_cap) if math.isfinite(g_raw) else g_raw
         # consistency over trials (t) -- or, for an effect that acts on some builds
         # only (a passive-joint effect does nothing on the rigid JN4), strong in-sample
         # evidence (ΔBIC with the correlated-noise N_eff)
@@ -249,7 +251,7 @@ def verdict_rule(
                 and not g >= vo.unknown_harmonic_only_min_gap):
             ok = False
         info[c] = {"passes": bool(ok), "t": tstat, "rel_mse_reduction": rel, "gap_closed": g,
-                   "rmse": r_c}
+                   "gap_closed_uncapped": g_raw, "rmse": r_c}
     passing = [c for c in named if c in info and info[c]["passes"]]
     best = min(passing, key=lambda c: info[c]["rmse"]) if passing else None
     for f in flexible:
@@ -473,6 +475,7 @@ def summarise(cands: dict[str, Any], ctx: DiagnosisContext, *, exclude: Sequence
             "rule": {"min_rel_mse_reduction": vo.min_rel_improvement, "t_crit": vo.t_crit,
                      "min_gap_closed": vo.min_gap_closed, "unknown_margin": vo.unknown_margin,
                      "unknown_harmonic_only_min_gap": vo.unknown_harmonic_only_min_gap,
+                     "gap_closed_cap": vo.gap_closed_cap,
                      "gap_exists_mse_factor": vo.min_excess,
                      "unexplained_gap_factor": vo.unexplained_gap_factor},
         },

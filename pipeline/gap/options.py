@@ -81,6 +81,10 @@ class VerdictOptions(OptionGroup):
     unknown_margin: float = Field(0.3, ge=0.0, le=1.0, description=(
         "the catch-all wins ('unknown') when it closes this much more of the gap than "
         "the best named effect"))
+    gap_closed_cap: float = Field(1.0, ge=1.0, description=(
+        "the rule counts a candidate's gap closed G at most this: below the noise floor "
+        "a candidate fits the measurement's own error, which is no evidence for it "
+        "(docs/decisions/gap-closed-cap.md); the ranking reports G uncapped"))
     unknown_harmonic_only_min_gap: float = Field(0.5, ge=0.0, le=1.0, description=(
         "gap the catch-all must close for 'unknown' when only its per-trial harmonics "
         "help (docs/decisions/gap-unknown-harmonic-only.md)"))
