@@ -224,8 +224,10 @@ class RecoveryOptions(OptionGroup):
         "(states' Vx 2f line, median of 9 trials 2.76 -> 1.53 mm/s; "
         "docs/decisions/vision-gait-locked-source.md)"))
     refine_every_ok_mm: float = Field(2.0, ge=0.0, description=(
-        "... only when the fit lands within this (mm) of the head window's pose; "
-        "further, the frame keeps the window's pose (clean frames: ~0.5 mm apart)"))
+        "... without asking the frame's whole-body chain when the fit lands within this "
+        "(mm) of the head window's pose (clean frames: ~0.5 mm apart); further, it takes "
+        "the fit unless the chain sides with the window "
+        "(docs/decisions/vision-fit-beyond-tol.md)"))
     agree_mm: float = Field(2.0, ge=0.0, description=(
         "the recovery is off for a trial whose clean frames, fitted the same way, land "
         "further than this (median, mm) from their measured poses"))

@@ -19,8 +19,9 @@ flagged ``reflection``.  With ``recovery.refine_every_ok`` every other ``ok`` fr
 clear view) takes its fit too, made while tracking (:mod:`._ok_fits`) from its own
 measured pose, when it is well-determined and lands within
 ``recovery.refine_every_ok_mm`` of the head window's pose (``pose_fit`` 2, counted in
-``refined_every_ok``); otherwise it keeps the window's pose, and it is never flagged for
-it.  Those fits are then the trusted poses of their frames.  Last, a ``reflection``
+``refined_every_ok``), and further too (``refined_beyond_tol``) unless the frame's
+whole-body chain sides with the window (``kept_by_chain``: the window's pose stays).
+The accepted fits are then the trusted poses of their frames.  Last, a ``reflection``
 frame whose clean fit agrees with the motion of trusted frames on both sides
 (:func:`~.gates.motion_gate`) or, further from them, along its axis
 (:func:`~.gates.stretch_gate`) is recovered too, first from its own
@@ -330,11 +331,14 @@ def _refine_every_ok(fitter: _Fitter, every: OkFits, pending: dict[int, Callable
                      trusted: Trusted, result: RecoveryResult) -> None:  # fmt: skip
     """``recovery.refine_every_ok``: the ok frames in clear view (not candidates) take
     their template fit -- made while tracking, or now from their kept pixels -- when it
-    is well-determined from their own pose and lands within ``refine_every_ok_mm`` of it;
-    the accepted fits become their trusted poses.  None when the template the fits were
-    made with is not the trial's (its flags dropped one of the template's frames)."""
+    is well-determined from their own pose and, when it lands further than
+    ``refine_every_ok_mm`` from it, the frame's fitted chain does not side with the
+    window (:func:`chain_referee`); the accepted fits become their trusted poses.
+    Nothing when the template the fits were made with is not the trial's (its flags
+    dropped one of its frames)."""
     summ, cols, recs = result.summary, result.columns, fitter.recs
-    summ.update(refined_every_ok=0, every_ok_fitted=0, every_ok_dropped=every.dropped)
+    summ.update(refined_every_ok=0, every_ok_fitted=0, every_ok_dropped=every.dropped,
+                refined_beyond_tol=0, kept_by_chain=0)
     if every.template is not None and not fitter.ok_template:
         summ["every_ok_skipped"] = "the trial's flags dropped a frame of the template"
         return
@@ -367,11 +371,41 @@ def _refine_every_ok(fitter: _Fitter, every: OkFits, pending: dict[int, Callable
         cols["fit_resid"][i], cols["fit_std_m"][i], cols["fit_cover"][i] = (
             f.resid, f.std_m, f.cover)
         own = (r.cx, r.cy, math.atan2(r.uy, r.ux))
-        if _well_determined(f, own, lim, rec) and math.hypot(f.cx - r.cx, f.cy - r.cy) <= tol:
-            cols["pose_fit"][i] = 2
-            result.fitted[i] = FittedPose(f.cx, f.cy, f.ux, f.uy, 2)
-            trusted[i] = Pose.of(f)
-            summ["refined_every_ok"] += 1
+        if not _well_determined(f, own, lim, rec):
+            continue
+        if math.hypot(f.cx - r.cx, f.cy - r.cy) > tol:
+            if chain_referee(f, r, off, tol) == "window":
+                summ["kept_by_chain"] += 1
+                continue
+            summ["refined_beyond_tol"] += 1
+        cols["pose_fit"][i] = 2
+        result.fitted[i] = FittedPose(f.cx, f.cy, f.ux, f.uy, 2)
+        trusted[i] = Pose.of(f)
+        summ["refined_every_ok"] += 1
+
+
+def chain_referee(f: HeadFit, r: Measurement, off: float, tol: float) -> str:
+    """Which of a frame's two head poses that disagree its fitted chain confirms:
+    ``"fit"`` (the template fit ``f``), ``"window"`` (the head window's ``r``) or ``""``
+    (no chain, or it lies within ``tol`` (m) of neither, or is no nearer one).
+
+    Why: the head window is placed by the outline's own pixels, and a dark floor line
+    along the flank or just ahead of the nose moves it by 3-5 mm on a dark robot; the
+    rigid template's censored fit moves less, and the whole-body chain, pinned by the
+    rest of the body, least (``docs/decisions/vision-fit-beyond-tol.md``).  A fit that
+    slid off while passing its own tests is what the chain is asked about.  The
+    head-link CMs are compared (``off``: window centroid -> CM, m, along the axis).
+    """
+    ch = r.chain
+    if ch is None or not (math.isfinite(ch.pose[0]) and math.isfinite(ch.pose[1])):
+        return ""
+    to_fit = math.hypot(ch.pose[0] - (f.cx + off * f.ux), ch.pose[1] - (f.cy + off * f.uy))
+    to_win = math.hypot(ch.pose[0] - (r.cx + off * r.ux), ch.pose[1] - (r.cy + off * r.uy))
+    if to_fit <= tol and to_fit < to_win:
+        return "fit"
+    if to_win <= tol and to_win < to_fit:
+        return "window"
+    return ""
 
 
 def front_reference(recs: dict[int, Measurement | None], trusted: Trusted) -> float:

@@ -1,0 +1,105 @@
+"""Tanks the tracker was not tuned on: a dark floor line beside a dark robot's head.
+
+In one clean folder of the gap bench's video route (a tank of its own, the dark robot on
+a light floor with a blue tile grid), the head window -- placed by the outline's own
+pixels -- ran 3-5 mm ahead of the head where a grid line lay along the flank or just
+ahead of the nose, every such frame ``ok``: the head template's fit, well-determined and
+near the truth, landed over ``recovery.refine_every_ok_mm`` from the window and was
+dropped, so the wrong window pose stayed (the trial's Vx error 6.8 mm/s RMS, against 2-3
+for its neighbours).  Such a fit is now taken unless the frame's whole-body chain sides
+with the window (:func:`pipeline.vision.recovery.chain_referee`).
+"""
+
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from pipeline.io import read_csv
+from pipeline.synth.generate import RenderSettings, make_folder
+from pipeline.synth.trials import TrialSpec
+from pipeline.vision import track_video
+from pipeline.vision.body_fit import ChainFit
+from pipeline.vision.recovery import chain_referee
+from pipeline.vision.template import HeadFit
+
+#: window centroid -> head-link CM along the axis (m): the trials' typical value
+OFF = -0.036
+TOL = 2e-3
+
+
+def _fit(cx: float, cy: float, theta: float = 0.3) -> HeadFit:
+    return HeadFit(cx=cx, cy=cy, ux=math.cos(theta), uy=math.sin(theta), resid=0.05,
+                   std_m=1e-4, std_rad=1e-3, cover=0.95, n_px=400, success=True)
+
+
+def _frame(cx: float, cy: float, chain_cm: tuple[float, float] | None, theta: float = 0.3):
+    """A measured frame (the head window's pose) with its fitted chain's head-link CM."""
+    chain = None
+    if chain_cm is not None:
+        pose = np.array([chain_cm[0], chain_cm[1], theta, 0.0, 0.0, 0.0, 1.0])
+        chain = ChainFit(pose=pose, std=np.zeros(7), resid=0.05, n_px=900, iterations=4)
+    return SimpleNamespace(cx=cx, cy=cy, ux=math.cos(theta), uy=math.sin(theta), chain=chain)
+
+
+def _cm(cx: float, cy: float, theta: float = 0.3) -> tuple[float, float]:
+    return cx + OFF * math.cos(theta), cy + OFF * math.sin(theta)
+
+
+def test_the_chain_confirms_the_fit_against_a_window_run_ahead():
+    th = 0.3
+    fit = _fit(2.0, 1.5, th)
+    # the window 4 mm ahead along the axis; the chain 0.5 mm from the fit
+    win = (2.0 + 0.004 * math.cos(th), 1.5 + 0.004 * math.sin(th))
+    chain = _cm(2.0 - 0.0005 * math.cos(th), 1.5 - 0.0005 * math.sin(th), th)
+    assert chain_referee(fit, _frame(*win, chain, th), OFF, TOL) == "fit"
+    # the same chain beside the window instead: the window stands
+    chain_w = _cm(win[0] + 0.0003, win[1], th)
+    assert chain_referee(fit, _frame(*win, chain_w, th), OFF, TOL) == "window"
+
+
+def test_no_verdict_without_a_chain_near_either():
+    th = 0.3
+    fit = _fit(2.0, 1.5, th)
+    win = (2.0 + 0.004 * math.cos(th), 1.5 + 0.004 * math.sin(th))
+    far = _cm(2.0 - 0.008 * math.cos(th), 1.5 - 0.008 * math.sin(th), th)
+    assert chain_referee(fit, _frame(*win, far, th), OFF, TOL) == ""
+    assert chain_referee(fit, _frame(*win, None, th), OFF, TOL) == ""
+    assert chain_referee(fit, _frame(*win, (math.nan, math.nan), th), OFF, TOL) == ""
+    # beside the middle of the two, 2.5 mm from each: no verdict
+    mid = _cm(2.0 + 0.002 * math.cos(th) - 0.0015 * math.sin(th),
+              1.5 + 0.002 * math.sin(th) + 0.0015 * math.cos(th), th)
+    assert chain_referee(fit, _frame(*win, mid, th), OFF, TOL) == ""
+
+
+@pytest.fixture(scope="module")
+def grid_line_trial(tmp_path_factory):
+    """The gap bench's clean trial JN4_w26_xi10 (trial seed 67392, a tank of its own),
+    its first 6 s: a grid line lies just ahead of the nose at 2.3-2.4 s and along the
+    flank at 5.4-6 s."""
+    spec = TrialSpec(trial_id="JN4_w26_xi10", joint="JN4", omega=26.0, xi_deg=10.0,
+                     seed=67392, look="dark_on_light")
+    folder = tmp_path_factory.mktemp("grid_line")
+    make_folder([spec], folder, settings=RenderSettings(), workers=1, progress=False,
+                max_duration_s=6.0)  # fmt: skip
+    video = folder / "JN4_w26_xi10.mp4"
+    res = track_video(video, video.with_suffix(".json"))
+    truth = read_csv(folder / "truth" / "JN4_w26_xi10.csv")
+    return res, truth
+
+
+def test_grid_line_frames_are_measured_right_or_flagged(grid_line_trial):
+    res, truth = grid_line_trial
+    tk = res.tracks
+    n = min(len(tk), len(truth))
+    tk, tr = tk.iloc[:n], truth.iloc[:n]
+    ok = (tk.quality == "ok").to_numpy()
+    err = np.hypot(tk.x0 - tr.x0, tk.y0 - tr.y0).to_numpy()
+    assert ok.mean() > 0.97
+    # no ok frame is left 3 mm off (15 were, up to 17 mm, before the chain refereed)
+    assert np.nanmax(err[ok]) < 3e-3, np.nanmax(err[ok])
+    rec = res.summary["glare_recovery"]
+    assert rec["refined_beyond_tol"] > 0
