@@ -63,6 +63,18 @@ def test_injected_effect_ranked_first_and_gap_closed(effect_folder):
     top = next(r for r in d["ranking"] if r["effect"] == "servo_lag")
     assert top["gap_closed"] > 0.5
     assert abs(top["params"]["size"] - 3.0) / 3.0 < 0.5
+    # every candidate refits the coefficients every effect is confounded with
+    from pipeline.gap.options import GapOptions
+
+    assert set(GapOptions().fit.always_refit) <= set(d["refit_coefficients"])
+
+
+def test_always_refit_names_known_coefficients():
+    from pipeline.gap.options import GapOptions
+
+    assert GapOptions.from_dict({"fit": {"always_refit": []}}).fit.always_refit == ()
+    with pytest.raises(Exception, match="unknown coefficients"):
+        GapOptions.from_dict({"fit": {"always_refit": ["cd9"]}})
 
 
 def test_clean_folder_verdict_none_and_schema(clean_folder):

@@ -557,9 +557,10 @@ def _fit_null(fit_exps: list[Experiment], base: dict[str, float],
                             options=opts).fit(fit_exps)
     null.seconds_ = time.perf_counter() - t0
     ident_null, null_std = null.identifiable_()
-    refit = [k for k in HYDRO_NAMES if k in set(ident_null) | set(base_identifiable)]
-    # at least the coefficients an effect is most confounded with: drag and added mass
-    # set the mean speed and the tail-beat response every effect also moves
+    # the identifiable ones and those every effect is confounded with: drag and added
+    # mass set the mean speed and the tail-beat response every effect also moves
+    wanted = set(ident_null) | set(base_identifiable) | set(opts.fit.always_refit)
+    refit = [k for k in HYDRO_NAMES if k in wanted]
     return null, refit or ["cma", "cd0", "cd3"], ident_null, null_std
 
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from pipeline.options import OptionGroup, StageOptions
 
@@ -26,6 +26,12 @@ class FitOptions(OptionGroup):
         "few Gauss-Newton steps reach effects of a few noise floors"))
     max_nfev_null: int = Field(10, ge=1, le=200, description=(
         "iteration cap of the pooled null fit (all eight coefficients)"))
+    always_refit: tuple[str, ...] = Field(("cma", "cd0", "cd3"), description=(
+        "coefficients every candidate refits besides the pooled null's identifiable ones: "
+        "added mass and drag set the mean speed and the tail-beat response that every "
+        "effect also moves, so the pooled null absorbs an effect into them and an effect "
+        "that cannot move them back closes little of its own gap "
+        "(docs/decisions/gap-always-refit.md)"))
     loo_damping: float = Field(0.05, ge=0.0, le=10.0, description=(
         "Marquardt damping of the linearised leave-one-trial-out step, relative to the "
         "full data's curvature: directions only the held-out trial pinned do not run off"))
@@ -34,6 +40,16 @@ class FitOptions(OptionGroup):
         "at most this fraction of its value (the identification stage's criterion)"))
     drift_max_nfev: int = Field(6, ge=1, le=200, description=(
         "iteration cap of the WHERE analysis's per-trial coefficient fits"))
+
+    @field_validator("always_refit")
+    @classmethod
+    def _known_coefficients(cls, v: tuple[str, ...]) -> tuple[str, ...]:
+        from pipeline.model.params import HYDRO_NAMES
+
+        unknown = sorted(set(v) - set(HYDRO_NAMES))
+        if unknown:
+            raise ValueError(f"unknown coefficients {unknown}; choose from {list(HYDRO_NAMES)}")
+        return tuple(v)
 
 
 class NuisanceOptions(OptionGroup):
