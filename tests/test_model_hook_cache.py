@@ -1,7 +1,8 @@
 """The disk-cached integrator of the built-in hooks gives the composed hooks' numbers.
 
-The base model and every registered effect run through
-:data:`pipeline.model.hook_cache.integrate_builtin`; the generic path
+The base model runs through :data:`pipeline.model.hook_cache.integrate_base`, every
+registered effect through :data:`~pipeline.model.hook_cache.integrate_builtin`; the
+generic path
 (``SimulationOptions(hooks="generic")``, the kernels chained by ``compose_hooks``) is
 the reference it must match bit for bit.  A user's extension with kernels of its own
 takes the generic path and still works.
@@ -143,14 +144,14 @@ def test_source_token_follows_file_contents(tmp_path):
     assert hook_cache.source_token([f]) != first
     f.write_text("a = 1\n")
     assert hook_cache.source_token([f]) == first
-    assert hook_cache.integrate_builtin.py_func.__closure__[0].cell_contents == (
-        hook_cache.SOURCE_TOKEN)
+    for f in (hook_cache.integrate_base, hook_cache.integrate_builtin):
+        assert f.py_func.__closure__[0].cell_contents == hook_cache.SOURCE_TOKEN
 
 
 def test_fresh_process_loads_the_integrator_from_disk():
     """After this process compiled (or loaded) it, a new process compiles nothing."""
-    for name in MODEL_EFFECTS[:1]:
-        simulate(SETTING, extensions=[make_effect(name, 1.0)])
+    simulate(SETTING)
+    simulate(SETTING, extensions=[make_effect(MODEL_EFFECTS[0], 1.0)])
     code = (
         "from pipeline.model import dynamics, hook_cache\n"
         "from pipeline.model.effects import EFFECTS, make_effect\n"
@@ -160,11 +161,11 @@ def test_fresh_process_loads_the_integrator_from_disk():
         "for n, c in EFFECTS.items():\n"
         "    if c.side == 'model':\n"
         "        simulate(s, extensions=[make_effect(n, 1.0)])\n"
-        "st = hook_cache.integrate_builtin.stats\n"
-        "print(sum(st.cache_hits.values()), sum(st.cache_misses.values()),"
-        " len(dynamics.integrate_rk4.overloads))\n"
+        "for f in (hook_cache.integrate_base, hook_cache.integrate_builtin):\n"
+        "    print(sum(f.stats.cache_hits.values()), sum(f.stats.cache_misses.values()))\n"
+        "print(len(dynamics.integrate_rk4.overloads))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True).stdout.split()
-    hits, misses, rk4_compiled = map(int, out)
-    assert (hits, misses, rk4_compiled) == (1, 0, 0)
+    base_hits, base_misses, hits, misses, rk4_compiled = map(int, out)
+    assert (base_hits, base_misses, hits, misses, rk4_compiled) == (1, 0, 1, 0, 0)

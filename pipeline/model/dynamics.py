@@ -55,6 +55,11 @@ be added without touching this file (see :mod:`pipeline.model.extensions`):
 * ``force_hook(t, p, pd, r, v, th, thd, J, hp, es, Q, esd)`` adds generalized forces
   into ``Q`` (6,) from the link CM positions ``r`` (4,2), velocities ``v`` (4,2),
   angles ``th``, rates ``thd`` and Jacobians ``J`` (4,2,6).
+
+A function taking dispatchers cannot be cached on disk as such, so ``rhs_full`` and
+``integrate_rk4`` are compiled per process and hook pair; the base model and the
+built-in effects reach them through one cached caller with fixed hooks
+(:mod:`pipeline.model.hook_cache`).
 """
 
 from __future__ import annotations

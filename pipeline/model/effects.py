@@ -12,7 +12,9 @@ Each class carries its metadata: ``side`` (``"model"``: it changes the dynamics;
 (the range a fit may give the size and the coarse start scan), ``min_simulated_size``
 (below it a fit interpolates towards size 0), :meth:`Effect.applicable` (when a trial
 can test it) and ``description``.  A new effect is one class here, decorated with
-:func:`register_effect`.
+:func:`register_effect`, and its kernel's entry in :mod:`pipeline.model.builtin_hooks`
+(one tuple entry, one branch), which runs it through the disk-cached integrator; a
+kernel without one runs through the composed hooks, compiled anew in every process.
 
 =====================  ==========================================================
 name                   physics

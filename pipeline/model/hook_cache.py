@@ -5,7 +5,8 @@ dispatchers, so numba compiles it anew in every process for every hook combinati
 (~10 s each) and cannot cache it on disk.  The base model and the effects registered in
 :mod:`pipeline.model.effects` instead run through :data:`integrate_builtin`: one
 ``cache=True`` function that calls the same ``integrate_rk4`` with the two fixed hooks
-of :mod:`pipeline.model.builtin_hooks`.  A process that finds the cache compiles
+of :mod:`pipeline.model.builtin_hooks` (and the base model through
+:data:`integrate_base`, the same with the noop hooks).  A process that finds the cache compiles
 nothing for them; any other kernel (a user's
 :class:`~pipeline.model.extensions.ModelExtension`) takes the generic path,
 :func:`~pipeline.model.extensions.compose_hooks`.
@@ -25,7 +26,6 @@ numba keys its cache on the closure variables' values, so an edit to ``effects.p
 from __future__ import annotations
 
 import hashlib
-import inspect
 import types
 from collections.abc import Iterable
 from pathlib import Path
@@ -34,7 +34,7 @@ from typing import Any
 import numba as nb
 from numba.core.dispatcher import Dispatcher
 
-from pipeline.model import builtin_hooks
+from pipeline.model import builtin_hooks, dynamics
 from pipeline.model.dynamics import integrate_rk4
 
 
@@ -66,17 +66,18 @@ def dependency_files(roots: Iterable[Any]) -> list[Path]:
         if id(disp) in seen:
             continue
         seen.add(id(disp))
-        files.add(Path(inspect.getsourcefile(disp.py_func)).resolve())
+        files.add(Path(disp.py_func.__code__.co_filename).resolve())
         stack.extend(o for o in _referenced(disp.py_func) if isinstance(o, Dispatcher))
     return sorted(files)
 
 
 def source_token(files: Iterable[Path]) -> int:
-    """A 60-bit hash of the files' names and contents."""
+    """A 60-bit hash of the files' names and contents (a missing file: its name)."""
     h = hashlib.sha256()
-    for f in files:
-        h.update(Path(f).name.encode())
-        h.update(Path(f).read_bytes())
+    for f in map(Path, files):
+        h.update(f.name.encode())
+        if f.is_file():
+            h.update(f.read_bytes())
     return int(h.hexdigest()[:15], 16)
 
 
@@ -87,8 +88,8 @@ DEPENDENCIES = dependency_files([integrate_rk4, builtin_hooks.drive_hook,
 SOURCE_TOKEN = source_token(DEPENDENCIES + [Path(__file__).resolve()])
 
 
-def _cached_integrator(token: int):
-    """``integrate_rk4`` on the built-in hooks, disk-cached under ``token``."""
+def _cached_integrators(token: int):
+    """``integrate_rk4`` on the built-in hooks and on the noop hooks, cached under ``token``."""
 
     @nb.njit(cache=True)
     def integrate_builtin(y0, t0, dt_out, n_out, substeps, phys, cpg_prm, hp, v_limit):
@@ -96,9 +97,17 @@ def _cached_integrator(token: int):
         return integrate_rk4(y0, t0, dt_out, n_out, substeps, phys, cpg_prm, hp,
                              builtin_hooks.drive_hook, builtin_hooks.force_hook, v_limit)
 
-    return integrate_builtin
+    @nb.njit(cache=True)
+    def integrate_base(y0, t0, dt_out, n_out, substeps, phys, cpg_prm, hp, v_limit):
+        _ = token
+        return integrate_rk4(y0, t0, dt_out, n_out, substeps, phys, cpg_prm, hp,
+                             dynamics.noop_drive_hook, dynamics.noop_force_hook, v_limit)
+
+    return integrate_builtin, integrate_base
 
 
 #: ``integrate_rk4(y0, t0, dt_out, n_out, substeps, phys, cpg_prm, hp, v_limit)`` with the
-#: built-in hooks; ``hp`` from :func:`.builtin_hooks.builtin_hook_params`
-integrate_builtin = _cached_integrator(SOURCE_TOKEN)
+#: built-in hooks (``hp`` from :func:`.builtin_hooks.builtin_hook_params`), and the same
+#: with the noop hooks: the base model, whose trivial hooks numba then inlines (through
+#: the built-in hooks it runs ~10 % slower)
+integrate_builtin, integrate_base = _cached_integrators(SOURCE_TOKEN)

@@ -38,7 +38,7 @@ from pipeline.model.extensions import (
     compose_hooks,
     pack_extensions,
 )
-from pipeline.model.hook_cache import integrate_builtin
+from pipeline.model.hook_cache import integrate_base, integrate_builtin
 from pipeline.model.kinematics import cm_offsets, joint_positions
 from pipeline.model.params import HYDRO_NAMES, BodyParams, FishParams
 from pipeline.options import OptionGroup
@@ -446,7 +446,12 @@ def simulate(
     builtin_hp = builtin_hook_params(packed) if options.hooks == "auto" else None
     if method == "fast":
         sub = options.substeps or _default_substeps(params, stiffness, f, dt)
-        if builtin_hp is not None:
+        kernels = packed.drive_kernels + packed.force_kernels
+        if builtin_hp is not None and all(k is None for k in kernels):
+            hp = packed.hook_params if packed.hook_params.size else np.zeros(1)
+            Y, D, n_done = integrate_base(y0, 0.0, dt, n_out, sub, phys, cpg_prm, hp,
+                                          DIVERGENCE_SPEED)
+        elif builtin_hp is not None:
             Y, D, n_done = integrate_builtin(y0, 0.0, dt, n_out, sub, phys, cpg_prm,
                                              builtin_hp, DIVERGENCE_SPEED)
         else:
