@@ -34,6 +34,7 @@ from pipeline.model.dynamics import (
 )
 from pipeline.model.extensions import (
     ModelExtension,
+    PackedExtensions,
     SimulationContext,
     compose_hooks,
     pack_extensions,
@@ -390,6 +391,24 @@ def _initial_state(params: FishParams, setting: TrialSetting, options: Simulatio
     return y0
 
 
+def _fast_integrator(extensions: Sequence[ModelExtension], context: SimulationContext,
+                     packed: PackedExtensions, options: SimulationOptions) -> tuple[Any, tuple]:
+    """The RK4 integrator for these extensions and the arguments it takes for the hooks.
+
+    The base model and the built-in effects take the disk-cached integrators of
+    :mod:`pipeline.model.hook_cache` (hook arguments: the parameters), other kernels (or
+    ``options.hooks == "generic"``) ``integrate_rk4`` on the hooks :func:`compose_hooks`
+    chains, compiled in this process (parameters, drive hook, force hook).
+    """
+    builtin_hp = builtin_hook_params(packed) if options.hooks == "auto" else None
+    if builtin_hp is None:
+        drive, force, hp, _ = compose_hooks(extensions, context)
+        return integrate_rk4, (hp, drive, force)
+    if all(k is None for k in packed.drive_kernels + packed.force_kernels):
+        return integrate_base, (packed.hook_params if packed.hook_params.size else np.zeros(1),)
+    return integrate_builtin, (builtin_hp,)
+
+
 def simulate(
     setting: TrialSetting,
     params: FishParams | None = None,
@@ -443,21 +462,11 @@ def simulate(
     t = np.arange(n_out) * dt
     diverged = False
     method = options.method
-    builtin_hp = builtin_hook_params(packed) if options.hooks == "auto" else None
     if method == "fast":
         sub = options.substeps or _default_substeps(params, stiffness, f, dt)
-        kernels = packed.drive_kernels + packed.force_kernels
-        if builtin_hp is not None and all(k is None for k in kernels):
-            hp = packed.hook_params if packed.hook_params.size else np.zeros(1)
-            Y, D, n_done = integrate_base(y0, 0.0, dt, n_out, sub, phys, cpg_prm, hp,
-                                          DIVERGENCE_SPEED)
-        elif builtin_hp is not None:
-            Y, D, n_done = integrate_builtin(y0, 0.0, dt, n_out, sub, phys, cpg_prm,
-                                             builtin_hp, DIVERGENCE_SPEED)
-        else:
-            drive, force, hp, _ = compose_hooks(extensions, context)
-            Y, D, n_done = integrate_rk4(y0, 0.0, dt, n_out, sub, phys, cpg_prm, hp, drive,
-                                         force, DIVERGENCE_SPEED)
+        integrate, hooks = _fast_integrator(extensions, context, packed, options)
+        Y, D, n_done = integrate(y0, 0.0, dt, n_out, sub, phys, cpg_prm, *hooks,
+                                 DIVERGENCE_SPEED)
         if n_done < n_out:
             diverged = True
             Y, D, t = Y[:n_done], D[:n_done], t[:n_done]
