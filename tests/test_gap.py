@@ -63,10 +63,16 @@ def test_injected_effect_ranked_first_and_gap_closed(effect_folder):
     top = next(r for r in d["ranking"] if r["effect"] == "servo_lag")
     assert top["gap_closed"] > 0.5
     assert abs(top["params"]["size"] - 3.0) / 3.0 < 0.5
-    # every candidate refits the coefficients every effect is confounded with
+    # an effect on the dynamics refits the coefficients every effect is confounded with,
+    # besides the comparator's; its delta-BIC counts them
     from pipeline.gap.options import GapOptions
 
-    assert set(GapOptions().fit.always_refit) <= set(d["refit_coefficients"])
+    always = set(GapOptions().fit.always_refit)
+    assert always | set(d["refit_coefficients"]) == set(top["params"]["refit"])
+    null = next(r for r in d["ranking"] if r["effect"] == "null")
+    assert set(null["params"]["refit"]) == set(d["refit_coefficients"])
+    cam = next(r for r in d["ranking"] if r["effect"] == "camera_distortion")
+    assert set(cam["params"]["refit"]) == set(d["refit_coefficients"])  # measurement side
 
 
 def test_always_refit_names_known_coefficients():

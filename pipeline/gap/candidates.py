@@ -362,8 +362,11 @@ class PhysicsCandidate(Candidate):
 
     # ------------------------------------------------------------------ reporting
     def extra_params(self, null: Candidate) -> int:
-        """The full null plus one size (the null itself: none)."""
-        return 0 if self.effect is None else 1
+        """One size, plus the coefficients it refits that the comparator does not
+        (``fit.always_refit``); the null itself: none."""
+        if self.effect is None:
+            return 0
+        return 1 + len(set(self.refit) - set(getattr(null, "refit", self.refit)))
 
     def describe(self) -> dict[str, Any]:
         out: dict[str, Any] = {"size": self.size_, "coefficients": self.coefficients_,

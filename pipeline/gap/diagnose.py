@@ -522,7 +522,8 @@ def _fit_library(fit_exps: list[Experiment], exps: list[Experiment], pooled: Phy
     # refitted coefficients, same start, same iteration budget -- so no effect wins by
     # merely continuing the pooled fit's iterations
     jobs = [(PhysicsCandidate, None, fit_exps, kw, others, others_sd, pooled.fit_.cost)]
-    jobs += [(cls, name, fit_exps, kw, others, others_sd, pooled.fit_.cost)
+    jobs += [(cls, name, fit_exps, {**kw, "refit": _effect_refit(cls, name, kw["refit"], options)},
+              others, others_sd, pooled.fit_.cost)
              for name, cls in effects]
     fitted = _map(_fit_job, jobs, workers=workers, scheduler=scheduler)
     null = fitted[0]
@@ -557,11 +558,27 @@ def _fit_null(fit_exps: list[Experiment], base: dict[str, float],
                             options=opts).fit(fit_exps)
     null.seconds_ = time.perf_counter() - t0
     ident_null, null_std = null.identifiable_()
-    # the identifiable ones and those every effect is confounded with: drag and added
-    # mass set the mean speed and the tail-beat response every effect also moves
-    wanted = set(ident_null) | set(base_identifiable) | set(opts.fit.always_refit)
-    refit = [k for k in HYDRO_NAMES if k in wanted]
+    refit = [k for k in HYDRO_NAMES if k in set(ident_null) | set(base_identifiable)]
+    # at least the coefficients an effect is most confounded with: drag and added mass
+    # set the mean speed and the tail-beat response every effect also moves
     return null, refit or ["cma", "cd0", "cd3"], ident_null, null_std
+
+
+def _effect_refit(cls: type, name: str, refit: Sequence[str], options: GapOptions) -> list[str]:
+    """The coefficients effect ``name`` refits: the comparator's ``refit``, and for an
+    effect on the dynamics also ``fit.always_refit``.
+
+    The pooled null absorbs what it can of an effect into drag and added mass; an effect
+    on the dynamics gets them back to move (docs/decisions/gap-always-refit.md).  The
+    size-0 comparator keeps the identifiable set: a free coefficient the effect does not
+    need costs held-out variance, so the extra freedom helps only where the effect moved
+    them.  A measurement-side effect (an ``observe`` hook) does not change the dynamics.
+    """
+    eff = cls.effect_class(name) if hasattr(cls, "effect_class") else None
+    on_dynamics = (eff is not None and getattr(eff, "side", "model") == "model"
+                   and cls.observe.__func__ is PhysicsCandidate.observe.__func__)
+    wanted = set(refit) | (set(options.fit.always_refit) if on_dynamics else set())
+    return [k for k in HYDRO_NAMES if k in wanted]
 
 
 def diagnose(

@@ -27,11 +27,12 @@ class FitOptions(OptionGroup):
     max_nfev_null: int = Field(10, ge=1, le=200, description=(
         "iteration cap of the pooled null fit (all eight coefficients)"))
     always_refit: tuple[str, ...] = Field(("cma", "cd0", "cd3"), description=(
-        "coefficients every candidate refits besides the pooled null's identifiable ones: "
-        "added mass and drag set the mean speed and the tail-beat response that every "
-        "effect also moves, so the pooled null absorbs an effect into them and an effect "
-        "that cannot move them back closes little of its own gap "
-        "(docs/decisions/gap-always-refit.md)"))
+        "coefficients an effect on the dynamics refits besides the comparator's "
+        "identifiable ones: added mass and drag set the mean speed and the tail-beat "
+        "response that every effect also moves, so the pooled null absorbs an effect "
+        "into them and an effect that cannot move them back closes little of its own "
+        "gap; the size-0 comparator and measurement-side effects keep the identifiable "
+        "set (docs/decisions/gap-always-refit.md)"))
     loo_damping: float = Field(0.05, ge=0.0, le=10.0, description=(
         "Marquardt damping of the linearised leave-one-trial-out step, relative to the "
         "full data's curvature: directions only the held-out trial pinned do not run off"))
