@@ -5,8 +5,9 @@
 kernels of :mod:`pipeline.model.effects` to run, and each one's slices of the parameter
 and state vectors, from a header in front of the hook parameters
 (:func:`builtin_hook_params`), and call the kernels by an if/elif on their id.  So one
-compiled integrator serves the base model, every built-in effect and any combination of
-them (:mod:`pipeline.model.hook_cache` caches it on disk).
+compiled integrator serves every built-in effect and any combination of them
+(:mod:`pipeline.model.hook_cache` caches it on disk; the base model has its own there,
+on the noop hooks, which numba inlines).
 
 Header of the hook parameters (floats holding small integers; offsets into the whole
 vector)::

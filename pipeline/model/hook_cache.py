@@ -1,13 +1,13 @@
-"""A disk-cached integrator for the base model and the built-in effects.
+"""Disk-cached integrators for the base model and the built-in effects.
 
 :func:`pipeline.model.dynamics.integrate_rk4` takes its effect hooks as numba
 dispatchers, so numba compiles it anew in every process for every hook combination
-(~10 s each) and cannot cache it on disk.  The base model and the effects registered in
-:mod:`pipeline.model.effects` instead run through :data:`integrate_builtin`: one
-``cache=True`` function that calls the same ``integrate_rk4`` with the two fixed hooks
-of :mod:`pipeline.model.builtin_hooks` (and the base model through
-:data:`integrate_base`, the same with the noop hooks).  A process that finds the cache compiles
-nothing for them; any other kernel (a user's
+(~10 s each) and cannot cache it on disk.  Two ``cache=True`` functions call the same
+``integrate_rk4`` with fixed hooks instead: :data:`integrate_base` with the noop hooks
+(the base model) and :data:`integrate_builtin` with the two hooks of
+:mod:`pipeline.model.builtin_hooks` (the effects registered in
+:mod:`pipeline.model.effects`, alone or combined).  A process that finds the cache
+compiles nothing for them; any other kernel (a user's
 :class:`~pipeline.model.extensions.ModelExtension`) takes the generic path,
 :func:`~pipeline.model.extensions.compose_hooks`.
 
@@ -16,7 +16,7 @@ dispatcher named as a plain global is passed to ``integrate_rk4`` as the address
 Python object, which numba refuses to cache ("uses dynamic globals").
 
 Stale code: numba checks a cached function against its own source file only, not
-against the files of the functions compiled into it.  The cached integrator is
+against the files of the functions compiled into it.  Each cached integrator is
 therefore a closure over :data:`SOURCE_TOKEN`, a hash of every source file whose numba
 functions it reaches (:data:`DEPENDENCIES`, found by walking the dispatchers' globals);
 numba keys its cache on the closure variables' values, so an edit to ``effects.py``,
