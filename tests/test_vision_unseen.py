@@ -49,30 +49,39 @@ def _cm(cx: float, cy: float, theta: float = 0.3) -> tuple[float, float]:
     return cx + OFF * math.cos(theta), cy + OFF * math.sin(theta)
 
 
+def _along(d: float, th: float, x: float = 2.0, y: float = 1.5) -> tuple[float, float]:
+    """The point ``d`` metres along the body axis from (x, y)."""
+    return x + d * math.cos(th), y + d * math.sin(th)
+
+
+def _verdict(fit, win, chain, th: float) -> str:
+    return chain_referee(fit, _frame(*win, chain, th), OFF, TOL)
+
+
 def test_the_chain_confirms_the_fit_against_a_window_run_ahead():
     th = 0.3
     fit = _fit(2.0, 1.5, th)
     # the window 4 mm ahead along the axis; the chain 0.5 mm from the fit
-    win = (2.0 + 0.004 * math.cos(th), 1.5 + 0.004 * math.sin(th))
-    chain = _cm(2.0 - 0.0005 * math.cos(th), 1.5 - 0.0005 * math.sin(th), th)
-    assert chain_referee(fit, _frame(*win, chain, th), OFF, TOL) == "fit"
+    win = _along(0.004, th)
+    chain = _cm(*_along(-0.0005, th), th)
+    assert _verdict(fit, win, chain, th) == "fit"
     # the same chain beside the window instead: the window stands
     chain_w = _cm(win[0] + 0.0003, win[1], th)
-    assert chain_referee(fit, _frame(*win, chain_w, th), OFF, TOL) == "window"
+    assert _verdict(fit, win, chain_w, th) == "window"
 
 
 def test_no_verdict_without_a_chain_near_either():
     th = 0.3
     fit = _fit(2.0, 1.5, th)
-    win = (2.0 + 0.004 * math.cos(th), 1.5 + 0.004 * math.sin(th))
-    far = _cm(2.0 - 0.008 * math.cos(th), 1.5 - 0.008 * math.sin(th), th)
-    assert chain_referee(fit, _frame(*win, far, th), OFF, TOL) == ""
-    assert chain_referee(fit, _frame(*win, None, th), OFF, TOL) == ""
-    assert chain_referee(fit, _frame(*win, (math.nan, math.nan), th), OFF, TOL) == ""
+    win = _along(0.004, th)
+    far = _cm(*_along(-0.008, th), th)
+    assert _verdict(fit, win, far, th) == ""
+    assert _verdict(fit, win, None, th) == ""
+    assert _verdict(fit, win, (math.nan, math.nan), th) == ""
     # beside the middle of the two, 2.5 mm from each: no verdict
     mid = _cm(2.0 + 0.002 * math.cos(th) - 0.0015 * math.sin(th),
               1.5 + 0.002 * math.sin(th) + 0.0015 * math.cos(th), th)
-    assert chain_referee(fit, _frame(*win, mid, th), OFF, TOL) == ""
+    assert _verdict(fit, win, mid, th) == ""
 
 
 @pytest.fixture(scope="module")
