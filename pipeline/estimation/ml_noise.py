@@ -7,7 +7,9 @@ negative log-likelihood of a compiled replica of the filter
 (:mod:`pipeline.estimation._kernels`).  Outliers are found with the likelihood's dynamic
 gate at the start value, removed, and the smooth (gate-free) likelihood is maximised; when
 the optimum gates a different set the fit is repeated from it (twice at most): a gate
-inside the optimisation would make the likelihood jump whenever a frame crosses it.
+inside the optimisation would make the likelihood jump whenever a frame crosses it.  A
+search that stops on a stalled iteration with its gradient far from zero is restarted
+from where it stopped (:data:`RESTART_GTOL`).
 """
 
 from __future__ import annotations
@@ -41,6 +43,21 @@ NOISE_BOUNDS = {
 #: Refits when the optimum gates a different set of outliers than its start.
 MAX_OUTLIER_REFITS = 2
 
+#: Largest projected gradient (objective: NLL per frame, log parameters) at which a
+#: search counts as converged.  L-BFGS-B also stops when one iteration lowers the
+#: objective by less than ``ftol`` relative, which a stalled line search does with a
+#: gradient still far from zero; such a stop is restarted from where it stopped (a
+#: fresh Hessian approximation).  The position fits of the 48 default trials stop at
+#: 8e-4 (median) to 5e-3 and gain < 1e-5 per frame from a restart; the two stalled
+#: ones seen (a default trial, an unseen-tank trial) stopped at 0.08 and 0.29 and
+#: gained 0.34 and 0.16 per frame (docs/decisions/estimation-ml-restart.md).
+RESTART_GTOL = 1e-2
+
+#: Restarts of one search at most (:data:`RESTART_GTOL`); they stop once a restart
+#: lowers the objective by less than :data:`RESTART_MIN_GAIN` (per frame).
+MAX_RESTARTS = 3
+RESTART_MIN_GAIN = 1e-7
+
 
 def log_bounds(bounds: list[tuple[float, float]]) -> list[tuple[float, float]]:
     """Natural-unit ``(lo, hi)`` bounds -> the log-space bounds the fits search in."""
@@ -67,6 +84,22 @@ class MLFit:
     converged: bool
     rejected: np.ndarray
     n_evals: int
+
+
+def projected_gradient(res: optimize.OptimizeResult,
+                       bounds: list[tuple[float, float]]) -> float:  # fmt: skip
+    """Largest component of an L-BFGS-B result's gradient that points into the
+    feasible box (components pushing against an active bound do not count); 0 when the
+    result carries no gradient."""
+    g = getattr(res, "jac", None)
+    if g is None:
+        return 0.0
+    g = np.array(g, dtype=float)
+    lo, hi = np.array(bounds, dtype=float).T
+    x = np.asarray(res.x, dtype=float)
+    g[(x <= lo + 1e-9) & (g > 0)] = 0.0
+    g[(x >= hi - 1e-9) & (g < 0)] = 0.0
+    return float(np.max(np.abs(g))) if g.size else 0.0
 
 
 def maximise_likelihood(
@@ -110,6 +143,8 @@ def maximise_likelihood(
         theta[free] = theta_free
         return theta
 
+    bounds = [b for b, f in zip(lbounds, free, strict=True) if f]
+
     def minimise(theta_start: np.ndarray, use: np.ndarray) -> optimize.OptimizeResult:
         fun = objective(use)
 
@@ -118,9 +153,17 @@ def maximise_likelihood(
             n_evals += 1
             return fun(full(theta))
 
-        return optimize.minimize(counted, theta_start, method="L-BFGS-B",
-                                 bounds=[b for b, f in zip(lbounds, free, strict=True) if f],
-                                 options=dict(ML_OPTIONS))
+        res = optimize.minimize(counted, theta_start, method="L-BFGS-B", bounds=bounds,
+                                options=dict(ML_OPTIONS))
+        for _ in range(MAX_RESTARTS):
+            if projected_gradient(res, bounds) <= RESTART_GTOL:
+                break
+            again = optimize.minimize(counted, res.x, method="L-BFGS-B", bounds=bounds,
+                                      options=dict(ML_OPTIONS))
+            if not again.fun < res.fun - RESTART_MIN_GAIN:
+                break
+            res = again
+        return res
 
     theta = np.asarray(theta0, dtype=float)
     rejected = outliers(theta)
