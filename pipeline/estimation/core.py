@@ -11,8 +11,9 @@ the smoothed states (contract: ``results/states/<trial_id>.csv``) and a summary:
    against the Welch peak and the commanded frequency;
 3. head CM (:mod:`pipeline.estimation.position_filter`): maximum-likelihood noise,
    filterpy Kalman filter + RTS smoother with a constant-acceleration model plus
-   phasors locked to the tail phase at ``f_tail``, ``2 f_tail`` (and ``3f``
-   when the data call for it), noise per body axis, the phasors a symmetric gait does
+   phasors turning at ``f_tail``, ``2 f_tail`` (and ``3f`` when the data call for
+   it; a tail phase the fin tips do not pin has its frequency fitted to the head's
+   sway, flag ``tail_phase_not_locked``), noise per body axis, the phasors a symmetric gait does
    not move the head with read out as tracking error; a still head at the start marks
    a start from rest (tail-envelope ramp, rest prior); ``vx, vy`` with std; NIS
    consistency.
@@ -471,13 +472,21 @@ def _estimate_trial(
         tol_hz=tb.tol_hz, use_envelope=tb.use_envelope, from_rest=at_rest,
         noise=options.noise.tail, rest_min_gap=options.priors.rest_min_gap,
     )
+    # the phasors turn with the tail's smoothed frequency (its phase increments with
+    # lock_to_tail_phase); a phase the fin tips do not pin has its frequency checked
+    # against the head's own sway
+    diffusion = tail.phase_diffusion_per_beat
+    unlocked = bool(diffusion > harm.unlocked_phase_rad)
     pos = estimate_positions(
         t, z, ok_pos, tail.f if tail.available else None,
-        phase=tail.phase if tail.available else None,
+        phase=tail.phase if tail.available and harm.lock_to_tail_phase else None,
         gain=tail.gain if tail.available else None, n_harm=harm.n_harm, n_max=harm.auto_max,
         compare_ca=harm.compare_ca, heading=df["theta0"].to_numpy(),
         noise=options.noise.position, prior=options.priors, std=options.std,
+        fit_frequency_hz=tb.tol_hz if unlocked else 0.0,
     )
+    pos.extra["tail_phase_diffusion_rad_per_beat"] = (diffusion if np.isfinite(diffusion)
+                                                      else None)
     tol_hz = tb.tol_hz
     states = _states_table(t, df, pos, tail, ok_pos)
     phi = _joint_angles(tracks, good)
@@ -497,6 +506,8 @@ def _estimate_trial(
     if drive is not None:
         tail_summary["f_drive_hz"], tail_summary["f_drive_se_hz"] = drive
     flags = _flags(pos, tail, tail_summary, n_lost / n, nan_in_ok)
+    if unlocked:
+        flags.append("tail_phase_not_locked")
 
     summary: dict[str, Any] = {
         "trial_id": trial_id,

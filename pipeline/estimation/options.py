@@ -155,11 +155,21 @@ class HarmonicOptions(OptionGroup):
         the most phasors the automatic choice starts from.
     compare_ca : bool
         also fit the plain constant-acceleration model and report the AIC difference.
+    lock_to_tail_phase : bool
+        rotate the phasors by the tail-beat filter's phase increments; False: at its
+        smoothed frequency (integrated), the phase left to the head's own sway
+        (docs/decisions/estimation-tail-phase.md).
+    unlocked_phase_rad : float
+        tail-beat phase diffusion over one beat (rad) above which the fin tips do not
+        pin the tail's phase: the phasors' frequency is then fitted to the head's sway
+        within ``tail_beat.tol_hz`` of the tail's.
     """
 
     n_harm: int | None = None
     auto_max: int = 3
     compare_ca: bool = True
+    lock_to_tail_phase: bool = False
+    unlocked_phase_rad: float = 0.5
 
 
 class TailBeatOptions(OptionGroup):

@@ -1,7 +1,7 @@
 """Kalman filter and RTS smoother for the head-link centre of mass (x0, y0).
 
 The model (:mod:`~pipeline.estimation.position_model`): constant acceleration plus
-phasors locked to the tail-beat phase at ``f, 2f, ..``, per axis of a frame turned to
+phasors at the tail-beat frequency ``f, 2f, ..``, per axis of a frame turned to
 the trial's mean body axis.  :func:`estimate_positions` fits its noise by maximum
 likelihood and picks its harmonics (:mod:`~pipeline.estimation.position_noise`), then
 :func:`run_position_filter` runs filterpy's filter and smoother, reads out position,
@@ -34,7 +34,11 @@ from pipeline.estimation.position_model import (
     slow_path_deviation,
     to_frame,
 )
-from pipeline.estimation.position_noise import fit_position_noise, select_harmonics
+from pipeline.estimation.position_noise import (
+    fit_position_noise,
+    position_nll,
+    select_harmonics,
+)
 from pipeline.estimation.std_calibration import (
     LOCKED_MAX_HARMONIC,
     absorbed_error_variance,
@@ -52,6 +56,11 @@ from pipeline.estimation.std_calibration import (
 #: then leaks at most sin(3 deg) = 5 % of itself into the along axis
 #: (docs/decisions/estimation-symmetric-gait.md).
 SYMMETRY_MAX_PATH_DEG = 3.0
+
+#: Step (Hz) of the scan that fits the phasors' frequency to the head's own sway
+#: (:func:`sway_frequency_scale`): a tenth of the likelihood peak's width over a 20-s
+#: trial (docs/decisions/estimation-tail-phase.md).
+SWAY_SCAN_STEP_HZ = 0.0025
 
 
 @dataclass
@@ -337,6 +346,46 @@ def run_position_filter(
     )
 
 
+def sway_frequency_scale(t: np.ndarray, z: np.ndarray, ok: np.ndarray, dt: np.ndarray,
+                         f_tail: np.ndarray, gain: np.ndarray | None, noise: PositionNoise,
+                         tol_hz: float,
+                         prior: PriorOptions = DEFAULTS.priors) -> float:  # fmt: skip
+    """Factor on ``f_tail`` that best explains the head's own sway.
+
+    The position likelihood at ``noise`` (innovations of the used frames, no gate) is
+    scanned over phasor frequencies ``k f_tail(t)`` whose median lies within ``tol_hz``
+    of the tail's (steps of :data:`SWAY_SCAN_STEP_HZ`), the best step refined by a
+    parabola through it and its neighbours.  The head sways at the tail-beat frequency
+    and its harmonics, so the likelihood peaks sharply at the true frequency (width
+    ~0.02 Hz over 20 s) even where the fin tips do not pin the tail's phase.
+    """
+    f_med = float(np.median(f_tail))
+    if not (np.isfinite(f_med) and f_med > 0 and tol_hz > 0):
+        return 1.0
+    n_step = int(np.ceil(tol_hz / SWAY_SCAN_STEP_HZ))
+    ks = 1.0 + np.arange(-n_step, n_step + 1) * SWAY_SCAN_STEP_HZ / f_med
+    ks = ks[ks > 0]
+    zf = to_frame(z, noise.frame_angle)
+    use = np.asarray(ok, bool) if noise.rejected is None else ok & ~noise.rejected
+
+    def nll(k: float) -> float:
+        drive = Drive.from_tail(t, f_tail * k, None, gain)
+        val, _, _ = position_nll(zf, use, dt, drive, noise.r, noise.q_jerk,
+                                 noise.q_harmonic, gate=np.inf, prior=prior)
+        return val
+
+    vals = np.array([nll(k) for k in ks])
+    i = int(np.argmin(vals))
+    if 0 < i < len(ks) - 1:
+        a, b, c = vals[i - 1 : i + 2]
+        den = a - 2 * b + c
+        if den > 0:
+            k_ref = ks[i] + 0.5 * (a - c) / den * (ks[1] - ks[0])
+            if nll(k_ref) < vals[i]:
+                return float(k_ref)
+    return float(ks[i])
+
+
 def estimate_positions(
     t: np.ndarray,
     z: np.ndarray,
@@ -352,6 +401,7 @@ def estimate_positions(
     noise: PositionNoiseSpec = DEFAULTS.noise.position,
     prior: PriorOptions = DEFAULTS.priors,
     std: StdOptions = DEFAULTS.std,
+    fit_frequency_hz: float = 0.0,
 ) -> PositionEstimate:
     """Fit the noise by maximum likelihood, then filter and smooth.
 
@@ -385,6 +435,10 @@ def estimate_positions(
         the filter's prior.
     std : StdOptions
         what the read-outs' stds allow for.
+    fit_frequency_hz : float
+        > 0: the phasors' frequency is fitted to the head's sway within this many Hz
+        of ``f_tail`` (:func:`sway_frequency_scale`), for a tail beat whose phase the
+        fin tips do not pin; 0: ``f_tail`` as it is.
 
     Returns
     -------
@@ -396,15 +450,26 @@ def estimate_positions(
     drive = None
     if f_tail is not None and np.isfinite(f_tail).all() and n_harm != 0:
         drive = Drive.from_tail(t, f_tail, phase, gain)
-    tests: list[dict[str, Any]] = []
     spec = {"noise": noise, "prior": prior}
-    if drive is None:
-        fitted = fit_position_noise(z, ok, dt, None, frame_angle=angle, **spec)
-    elif n_harm is None:
-        fitted, tests = select_harmonics(z, ok, dt, drive, n_min=min(2, n_max), n_max=n_max,
-                                         frame_angle=angle, t=t, spec=noise, prior=prior)
-    else:
-        fitted = fit_position_noise(z, ok, dt, drive, n_harm=n_harm, frame_angle=angle, **spec)
+
+    def fit(drive: Drive | None, start: PositionNoise | None = None
+            ) -> tuple[PositionNoise, list[dict[str, Any]]]:  # fmt: skip
+        if drive is None:
+            return fit_position_noise(z, ok, dt, None, frame_angle=angle, **spec), []
+        if n_harm is None:
+            return select_harmonics(z, ok, dt, drive, n_min=min(2, n_max), n_max=n_max,
+                                    frame_angle=angle, t=t, spec=noise, prior=prior)
+        return fit_position_noise(z, ok, dt, drive, n_harm=n_harm, frame_angle=angle,
+                                  start=start, **spec), []
+
+    fitted, tests = fit(drive)
+    scale = 1.0
+    if drive is not None and fit_frequency_hz > 0:
+        scale = sway_frequency_scale(t, z, ok, dt, f_tail, gain, fitted, fit_frequency_hz,
+                                     prior)
+        f_tail = np.asarray(f_tail, dtype=float) * scale
+        drive = Drive.from_tail(t, f_tail, None, gain)
+        fitted, tests = fit(drive, fitted)
     # the symmetric-gait read-out needs the filter frame on the body axis and a path
     # that keeps to it
     path_dev = float("inf")
@@ -414,6 +479,7 @@ def estimate_positions(
     est = run_position_filter(z, ok, dt, fitted, drive, symmetric=symmetric, prior=prior,
                               std=std)
     est.extra["harmonic_tests"] = tests
+    est.extra["sway_frequency_scale"] = scale
     est.extra["slow_path_deviation_deg"] = (float(np.degrees(path_dev))
                                             if np.isfinite(path_dev) else None)
     if compare_ca and fitted.n_harm:

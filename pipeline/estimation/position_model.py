@@ -11,11 +11,11 @@ filterpy :class:`~filterpy.kalman.KalmanFilter`, ordered ``[x-block, y-block]``)
   head's lateral sway, ``j = 2`` the surge ripple (thrust peaks twice per beat),
   ``j = 3, 4`` their overtones.  Each phasor's components receive white noise of
   density ``q_harmonic[j-1]`` (m^2/s): the sway's amplitude and phase drift as a random
-  walk (a turn rotates the sway between the world axes).  The phasors turn by the tail
-  phase increments of :mod:`pipeline.estimation.tail_beat` (:class:`Drive`): the head
-  motion is phase-locked to the tail, whose phase is known far better (fin amplitude
-  ~0.1 m against ~6 mm of head sway), and grow with the tail-beat envelope while the
-  CPG starts from rest.
+  walk (a turn rotates the sway between the world axes).  The phasors turn at the
+  tail-beat frequency of :mod:`pipeline.estimation.tail_beat` (:class:`Drive`; by its
+  phase increments on request), and grow with the tail-beat envelope while the CPG
+  starts from rest.  Their own phase comes from the head's sway: the tail's phase is
+  only as good as the fin tips that pin it (docs/decisions/estimation-tail-phase.md).
 
 Measurement ``z = p + sum_j cj + noise`` per axis.  The axes are those of the *filter
 frame*, turned to the trial's mean body axis (:func:`heading_axis`): the tracker's
@@ -159,10 +159,9 @@ class Drive:
         angular tail-beat frequency ``2 pi f_tail``, rad/s (velocity read-out).
     omega_step : ndarray, shape (N,)
         phasor rotation rate of the step k-1 -> k, rad/s: the tail-phase increment
-        ``(phase_k - phase_{k-1}) / dt_k`` when the phase is known (the sway is
-        phase-locked to the tail, so an error of the frequency estimate cannot make the
-        phasors, above all the 3f one, drift against the data over a trial), else the
-        mean of the two frames' ``omega``.
+        ``(phase_k - phase_{k-1}) / dt_k`` when a phase is given (the estimation
+        stage gives one with ``harmonics.lock_to_tail_phase`` only), else the mean of
+        the two frames' ``omega``.
     scale : ndarray, shape (N,)
         phasor growth of the step k-1 -> k, ``g_k / g_{k-1}`` with ``g`` the tail-beat
         envelope (:func:`pipeline.estimation.tail_signal.envelope_gain`): the sway grows

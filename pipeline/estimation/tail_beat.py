@@ -185,6 +185,18 @@ class TailBeatEstimate:
     reason: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
 
+    @property
+    def phase_diffusion_per_beat(self) -> float:
+        """Std (rad) by which the filter's phase diffuses over one beat,
+        ``sqrt(q_phi / f)``: how loosely the fin tips pin the phase (NaN when
+        unavailable).  A robot's CPG is a stable oscillator; the default folder's
+        trials stay below 0.19 rad, wrong or missing tips reach 1.7
+        (docs/decisions/estimation-tail-phase.md)."""
+        if not self.available or self.noise is None:
+            return float("nan")
+        f = float(np.mean(self.f))
+        return float(np.sqrt(self.noise.q_phi / f)) if f > 0 else float("nan")
+
     def summary(self, tol_hz: float = DEFAULTS.tail_beat.tol_hz) -> dict[str, Any]:
         """Per-trial summary: mean/std of f, Welch peak, commanded, agreement."""
         out: dict[str, Any] = {
