@@ -60,6 +60,7 @@ def test_a_phase_the_tips_do_not_pin_is_flagged_and_refitted_from_the_head(bad_t
     res, _ = bad_tips
     assert res.tail.phase_diffusion_per_beat > 0.5
     assert "tail_phase_not_locked" in res.summary["flags"]
+    assert "do not pin the tail-beat phase" in res.summary["tail_beat"]["warning"]
     f_tail = float(np.median(res.tail.f))
     f_head = f_tail * res.position.extra["sway_frequency_scale"]
     assert abs(f_tail - F_TRUE) > 0.02  # the tips' frequency is off ...
@@ -71,13 +72,15 @@ def test_states_after_a_flagged_stretch_are_right_within_their_std(bad_tips):
     after = _after(res, truth)
     for s in ("vx", "vy"):
         rmse, z_rms, cover = after[s]
-        assert rmse < 0.006, (s, rmse)
+        assert rmse < 0.003, (s, rmse)
         assert z_rms < 1.3, (s, z_rms)
         assert cover > 0.9, (s, cover)
-    # inside the stretch the states are predictions with a std to match
-    gap = res.states.iloc[45:90]
+    # inside the stretch the states are predictions, marked lost, with a std to match
+    gap = res.states.iloc[39:95]
     assert gap["lost"].all()
-    assert (gap["vx_std"] > 3 * res.states["vx_std"].iloc[200:].median()).all()
+    for s in ("vx", "vy"):
+        z = ((gap[s] - truth[s].iloc[39:95]) / gap[f"{s}_std"]).to_numpy()
+        assert np.sqrt(np.mean(z**2)) < 1.5, s
 
 
 def test_good_tips_keep_the_tail_frequency():
@@ -85,9 +88,29 @@ def test_good_tips_keep_the_tail_frequency():
     res = estimate_trial(tk, commanded_frequency=F_TRUE)
     assert res.tail.phase_diffusion_per_beat < 0.5
     assert "tail_phase_not_locked" not in res.summary["flags"]
+    assert "do not pin" not in res.summary["tail_beat"].get("warning", "")
     assert res.position.extra["sway_frequency_scale"] == 1.0
     for s in ("vx", "vy"):
         assert _after(res, truth)[s][0] < 0.004
+
+
+def test_an_unlocked_tail_leaves_its_envelope_out(bad_tips, monkeypatch):
+    import pipeline.estimation.core as core
+
+    res, _ = bad_tips
+    seen = {}
+    real = core.estimate_positions
+
+    def spy(*args, **kwargs):
+        seen.update(kwargs)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(core, "estimate_positions", spy)
+    tk, _ = _trial(0.15)
+    estimate_trial(tk, commanded_frequency=F_TRUE)
+    assert seen["gain"] is None and seen["phase"] is None
+    assert seen["fit_frequency_hz"] > 0
+    assert res.tail.gain is not None  # the tail filter itself still uses it
 
 
 def test_locking_to_the_tail_phase_is_an_option(bad_tips):

@@ -474,13 +474,14 @@ def _estimate_trial(
     )
     # the phasors turn with the tail's smoothed frequency (its phase increments with
     # lock_to_tail_phase); a phase the fin tips do not pin has its frequency checked
-    # against the head's own sway
+    # against the head's own sway, and the tips' envelope is not used either
     diffusion = tail.phase_diffusion_per_beat
     unlocked = bool(diffusion > harm.unlocked_phase_rad)
     pos = estimate_positions(
         t, z, ok_pos, tail.f if tail.available else None,
         phase=tail.phase if tail.available and harm.lock_to_tail_phase else None,
-        gain=tail.gain if tail.available else None, n_harm=harm.n_harm, n_max=harm.auto_max,
+        gain=tail.gain if tail.available and not unlocked else None, n_harm=harm.n_harm,
+        n_max=harm.auto_max,
         compare_ca=harm.compare_ca, heading=df["theta0"].to_numpy(),
         noise=options.noise.position, prior=options.priors, std=options.std,
         fit_frequency_hz=tb.tol_hz if unlocked else 0.0,
@@ -508,6 +509,13 @@ def _estimate_trial(
     flags = _flags(pos, tail, tail_summary, n_lost / n, nan_in_ok)
     if unlocked:
         flags.append("tail_phase_not_locked")
+        f_tips = float(np.median(tail.f))
+        note = (f"the fin tips do not pin the tail-beat phase ({diffusion:.2f} rad per "
+                f"beat): the head's phasors take their frequency from the head's sway "
+                f"({f_tips * pos.extra['sway_frequency_scale']:.3f} Hz, the tips "
+                f"{f_tips:.3f} Hz) and leave the tips' envelope out")
+        prior_note = tail_summary.get("warning")
+        tail_summary["warning"] = f"{prior_note}; {note}" if prior_note else note
 
     summary: dict[str, Any] = {
         "trial_id": trial_id,

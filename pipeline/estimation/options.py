@@ -162,7 +162,8 @@ class HarmonicOptions(OptionGroup):
     unlocked_phase_rad : float
         tail-beat phase diffusion over one beat (rad) above which the fin tips do not
         pin the tail's phase: the phasors' frequency is then fitted to the head's sway
-        within ``tail_beat.tol_hz`` of the tail's.
+        within ``tail_beat.tol_hz`` of the tail's, and the phasors do not follow the
+        tips' envelope (their start-up ramp included).
     """
 
     n_harm: int | None = None
