@@ -44,7 +44,13 @@ def test_ok_frames_take_the_accepted_template_pose(runs):
     assert off.fit_x0[every].isna().all()
     assert g_off.get("refined_every_ok", 0) == 0
     assert (off.pose_fit == 2).sum() == g_off.get("refined", 0)
-    # accepted only near the window's pose (refine_every_ok_mm on the window centroid,
-    # plus the head-link CM's lever arm on the headings' difference)
+    # most fits lie within refine_every_ok_mm of the window's pose; one beyond it is taken
+    # too (refined_beyond_tol) unless the whole-body chain sides with the window -- the
+    # chain fit is off here, so none is kept by it
     d = np.hypot(on.x0 - off.x0, on.y0 - off.y0).to_numpy()[every]
-    assert 0.0 < np.median(d) and d.max() < VisionOptions().recovery.refine_every_ok_mm * 1.5e-3
+    tol = VisionOptions().recovery.refine_every_ok_mm * 1e-3
+    assert 0.0 < np.median(d) < tol
+    assert g_on["kept_by_chain"] == 0
+    # a CM more than 1.5 tol off (the window centroid's tol plus the head-link CM's lever
+    # arm on the headings' difference) is a fit beyond the tolerance, and counted as one
+    assert 0 < (d > 1.5 * tol).sum() <= g_on["refined_beyond_tol"], g_on
