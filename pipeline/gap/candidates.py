@@ -134,6 +134,20 @@ class PhysicsCandidate(Candidate):
         return float(cls.metadata(effect, "min_simulated_size", 0.0))
 
     @classmethod
+    def has_observe(cls) -> bool:
+        """Whether the class has a measurement-side hook of its own (overrides
+        :meth:`observe`)."""
+        return cls.observe.__func__ is not PhysicsCandidate.observe.__func__
+
+    @classmethod
+    def acts_on_dynamics(cls, effect: str) -> bool:
+        """Whether ``effect`` changes the dynamics: a registered model-side effect,
+        simulated through the model's hooks (this class has no :meth:`observe` of its
+        own)."""
+        eff = cls.effect_class(effect)
+        return eff is not None and eff.side == "model" and not cls.has_observe()
+
+    @classmethod
     def applicable(cls, name: str, experiments: Sequence[Experiment]) -> str | None:
         """The model effect's verdict on each trial's sidecar calibration.
 
@@ -141,8 +155,7 @@ class PhysicsCandidate(Candidate):
         candidate class of its own (one that overrides :meth:`observe`) it is untestable.
         """
         eff = cls.effect_class(name)
-        if (eff is not None and eff.side == "measurement"
-                and cls.observe.__func__ is PhysicsCandidate.observe.__func__):
+        if eff is not None and eff.side == "measurement" and not cls.has_observe():
             return (f"{name} is measurement-side: it needs a registered candidate with an "
                     "observe hook (see pipeline.gap.camera)")
         for e in experiments if eff is not None else ():

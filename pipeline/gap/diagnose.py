@@ -574,9 +574,7 @@ def _effect_refit(cls: type, name: str, refit: Sequence[str], options: GapOption
     need costs held-out variance, so the extra freedom helps only where the effect moved
     them.  A measurement-side effect (an ``observe`` hook) does not change the dynamics.
     """
-    eff = cls.effect_class(name) if hasattr(cls, "effect_class") else None
-    on_dynamics = (eff is not None and getattr(eff, "side", "model") == "model"
-                   and cls.observe.__func__ is PhysicsCandidate.observe.__func__)
+    on_dynamics = issubclass(cls, PhysicsCandidate) and cls.acts_on_dynamics(name)
     wanted = set(refit) | (set(options.fit.always_refit) if on_dynamics else set())
     return [k for k in HYDRO_NAMES if k in wanted]
 
