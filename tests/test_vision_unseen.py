@@ -54,34 +54,32 @@ def _along(d: float, th: float, x: float = 2.0, y: float = 1.5) -> tuple[float, 
     return x + d * math.cos(th), y + d * math.sin(th)
 
 
-def _verdict(fit, win, chain, th: float) -> str:
-    return chain_referee(fit, _frame(*win, chain, th), OFF, TOL)
+#: the scene of the referee tests: heading TH, the template fit at (2, 1.5), the head
+#: window 4 mm ahead of it along the axis (where a floor line drags it)
+TH = 0.3
+WIN = _along(0.004, TH)
+
+
+def _verdict(chain) -> str:
+    """The referee's verdict on that fit against that window, given the chain's CM."""
+    return chain_referee(_fit(2.0, 1.5, TH), _frame(*WIN, chain, TH), OFF, TOL)
 
 
 def test_the_chain_confirms_the_fit_against_a_window_run_ahead():
-    th = 0.3
-    fit = _fit(2.0, 1.5, th)
-    # the window 4 mm ahead along the axis; the chain 0.5 mm from the fit
-    win = _along(0.004, th)
-    chain = _cm(*_along(-0.0005, th), th)
-    assert _verdict(fit, win, chain, th) == "fit"
+    # the chain 0.5 mm from the fit
+    assert _verdict(_cm(*_along(-0.0005, TH), TH)) == "fit"
     # the same chain beside the window instead: the window stands
-    chain_w = _cm(win[0] + 0.0003, win[1], th)
-    assert _verdict(fit, win, chain_w, th) == "window"
+    assert _verdict(_cm(WIN[0] + 0.0003, WIN[1], TH)) == "window"
 
 
 def test_no_verdict_without_a_chain_near_either():
-    th = 0.3
-    fit = _fit(2.0, 1.5, th)
-    win = _along(0.004, th)
-    far = _cm(*_along(-0.008, th), th)
-    assert _verdict(fit, win, far, th) == ""
-    assert _verdict(fit, win, None, th) == ""
-    assert _verdict(fit, win, (math.nan, math.nan), th) == ""
+    assert _verdict(_cm(*_along(-0.008, TH), TH)) == ""
+    assert _verdict(None) == ""
+    assert _verdict((math.nan, math.nan)) == ""
     # beside the middle of the two, 2.5 mm from each: no verdict
-    mid = _cm(2.0 + 0.002 * math.cos(th) - 0.0015 * math.sin(th),
-              1.5 + 0.002 * math.sin(th) + 0.0015 * math.cos(th), th)
-    assert _verdict(fit, win, mid, th) == ""
+    mid = _cm(2.0 + 0.002 * math.cos(TH) - 0.0015 * math.sin(TH),
+              1.5 + 0.002 * math.sin(TH) + 0.0015 * math.cos(TH), TH)
+    assert _verdict(mid) == ""
 
 
 @pytest.fixture(scope="module")
